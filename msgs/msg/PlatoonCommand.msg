@@ -1,0 +1,22 @@
+# Physics (MPC) speed commands for all followers at control step `step`.
+
+uint8 STATUS_SOLVED=0
+uint8 STATUS_ALMOST_SOLVED=1
+uint8 STATUS_MAX_ITERATIONS=2
+uint8 STATUS_INFEASIBLE=3
+uint8 STATUS_NUMERICAL_ERROR=4
+uint8 STATUS_INVALID_INPUT=5
+
+std_msgs/Header header
+# Control step index this command is for.
+uint64 step
+# Speed command per follower, in platoon order [m/s].
+float64[] speed_command_mps
+# Solver outcome, one of the STATUS_* constants.
+uint8 solver_status
+# Interior-point iterations used.
+uint32 iterations
+# Wall time of the solve [s].
+float64 solve_time_s
+# True when the commands are the fallback (the solve failed or the input was invalid).
+bool fallback

@@ -1,0 +1,16 @@
+# Measured state of one follower vehicle at one control step.
+
+# Vehicle id: 1 is the first follower behind the leader.
+uint32 id
+# Position along the road or track [m].
+float64 position_m
+# Speed [m/s].
+float64 speed_mps
+# Acceleration [m/s^2].
+float64 acceleration_mps2
+# Speed the actuator actually produced during the previous step [m/s].
+float64 actuator_speed_mps
+# Speed command applied during the previous step (physics command + residual) [m/s].
+float64 applied_command_mps
+# True when this vehicle's measurement is not current (e.g. a robot that disconnected).
+bool stale

@@ -1,0 +1,245 @@
+//! [`SimCore`]: one platoon simulation, stepped by whoever owns it (the node or the
+//! in-process pipeline). It has no clock and no I/O: time is the step index times `dt`.
+
+use platoon_msgs::{Header, PlatoonReference, PlatoonState, Time, VehicleReference, VehicleState};
+use serde::{Deserialize, Serialize};
+
+use crate::noise::NumpyLegacyNormal;
+use crate::plant::{ErrorModel, MotorModel, VehicleKinematics};
+use crate::scenario::{Scenario, Track};
+
+/// Parameters of the simulation (the `sim_node` parameters that shape the plant).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimParams {
+    /// Time constant tau of the first-order lag per follower [s]; one value applies to all.
+    /// Range (0, 100].
+    pub tau_s: Vec<f64>,
+    /// Actuator error model.
+    pub error_model: ErrorModel,
+    /// Linear motor model of equation (29) used for the command round trip.
+    pub motor: MotorModel,
+    /// Seed of the actuator noise (NumPy legacy generator) [-].
+    pub seed: u32,
+    /// Steps to run; 0 runs as many as the reference allows (rows - preview_steps) [-].
+    pub steps: u64,
+    /// Reference entries published per step (the MPC needs at least its horizon) [-].
+    /// Range [1, 1000].
+    pub preview_steps: usize,
+}
+
+impl Default for SimParams {
+    fn default() -> Self {
+        Self {
+            tau_s: vec![0.15],
+            error_model: ErrorModel::default(),
+            motor: MotorModel::default(),
+            seed: 1,
+            steps: 0,
+            preview_steps: 5,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum SimError {
+    #[error("parameter {key} = {value} is out of range: {allowed}")]
+    Parameter { key: &'static str, value: String, allowed: String },
+    #[error("command for step {step} has {got} speeds, the platoon has {expected} followers")]
+    CommandLength { step: u64, got: usize, expected: usize },
+    #[error("command for step {step}: speed of vehicle {vehicle} is {value}, not a finite number")]
+    CommandValue { step: u64, vehicle: usize, value: f64 },
+    #[error("the run is complete after {steps} steps")]
+    Finished { steps: u64 },
+}
+
+/// One simulated platoon: followers driven by the plant, the leader on its reference.
+#[derive(Debug, Clone)]
+pub struct SimCore {
+    params: SimParams,
+    scenario: Scenario,
+    tau_s: Vec<f64>,
+    vehicles: Vec<VehicleKinematics>,
+    actuator_speed_mps: Vec<f64>,
+    applied_command_mps: Vec<f64>,
+    noise: NumpyLegacyNormal,
+    step: u64,
+    steps: u64,
+}
+
+fn parameter_error(key: &'static str, value: impl std::fmt::Debug, allowed: impl Into<String>) -> SimError {
+    SimError::Parameter { key, value: format!("{value:?}"), allowed: allowed.into() }
+}
+
+impl SimCore {
+    pub fn new(params: SimParams, scenario: Scenario) -> Result<Self, SimError> {
+        let n = scenario.followers.len();
+        let tau_s = match params.tau_s.len() {
+            1 => vec![params.tau_s[0]; n],
+            len if len == n => params.tau_s.clone(),
+            _ => {
+                return Err(parameter_error(
+                    "tau_s",
+                    &params.tau_s,
+                    format!("one value, or one per follower ({n})"),
+                ))
+            }
+        };
+        if let Some(t) = tau_s.iter().find(|t| !(**t > 0.0 && **t <= 100.0)) {
+            return Err(parameter_error("tau_s", t, "(0, 100] s"));
+        }
+        if !(1..=1000).contains(&params.preview_steps) {
+            return Err(parameter_error("preview_steps", params.preview_steps, "[1, 1000]"));
+        }
+        let e = &params.error_model;
+        for (key, v) in [
+            ("error_model.affine_gain", e.affine_gain),
+            ("error_model.quadratic_coefficient", e.quadratic_coefficient),
+            ("error_model.offset_mps", e.offset_mps),
+        ] {
+            if !v.is_finite() {
+                return Err(parameter_error(key, v, "a finite number"));
+            }
+        }
+        if !(e.noise_std_mps >= 0.0 && e.noise_std_mps <= 100.0) {
+            return Err(parameter_error("error_model.noise_std_mps", e.noise_std_mps, "[0, 100] m/s"));
+        }
+        if !(params.motor.alpha.is_finite() && params.motor.alpha != 0.0 && params.motor.beta.is_finite()) {
+            return Err(parameter_error("motor", params.motor, "alpha finite and non-zero, beta finite"));
+        }
+        let available = scenario.len().saturating_sub(params.preview_steps) as u64;
+        let steps = if params.steps == 0 { available } else { params.steps };
+        if steps == 0 || steps > available {
+            return Err(parameter_error(
+                "steps",
+                params.steps,
+                format!("[1, {available}] for a reference of {} rows and preview_steps {} (0 = all)", scenario.len(), params.preview_steps),
+            ));
+        }
+        let vehicles = scenario
+            .followers
+            .iter()
+            .map(|t| VehicleKinematics {
+                position_m: t.position_m[0],
+                speed_mps: t.speed_mps[0],
+                acceleration_mps2: t.acceleration_mps2[0],
+            })
+            .collect();
+        let start_speed: Vec<f64> = scenario.followers.iter().map(|t| t.speed_mps[0]).collect();
+        Ok(Self {
+            noise: NumpyLegacyNormal::new(params.seed),
+            params,
+            tau_s,
+            vehicles,
+            actuator_speed_mps: start_speed.clone(),
+            applied_command_mps: start_speed,
+            scenario,
+            step: 0,
+            steps,
+        })
+    }
+
+    pub fn params(&self) -> &SimParams {
+        &self.params
+    }
+
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    /// Steps this run takes in all.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// Index of the current step (the state not yet acted on).
+    pub fn step_index(&self) -> u64 {
+        self.step
+    }
+
+    pub fn is_finished(&self) -> bool {
+        self.step >= self.steps
+    }
+
+    /// Simulation time of step `step` (step * dt).
+    pub fn stamp(&self, step: u64) -> Time {
+        Time::from_nanos((step as f64 * self.scenario.dt_s * 1e9).round() as i64)
+    }
+
+    pub fn state(&self) -> PlatoonState {
+        PlatoonState {
+            header: Header { stamp: self.stamp(self.step), frame_id: "platoon".into() },
+            step: self.step,
+            vehicles: self
+                .vehicles
+                .iter()
+                .enumerate()
+                .map(|(i, v)| VehicleState {
+                    id: i as u32 + 1,
+                    position_m: v.position_m,
+                    speed_mps: v.speed_mps,
+                    acceleration_mps2: v.acceleration_mps2,
+                    actuator_speed_mps: self.actuator_speed_mps[i],
+                    applied_command_mps: self.applied_command_mps[i],
+                    stale: false,
+                })
+                .collect(),
+        }
+    }
+
+    /// Reference for steps `step .. step + preview_steps`.
+    pub fn reference(&self) -> PlatoonReference {
+        let k = self.step as usize;
+        let window = k..k + self.params.preview_steps;
+        let slice = |id: u32, t: &Track| VehicleReference {
+            id,
+            position_m: t.position_m[window.clone()].to_vec(),
+            speed_mps: t.speed_mps[window.clone()].to_vec(),
+            acceleration_mps2: t.acceleration_mps2[window.clone()].to_vec(),
+        };
+        PlatoonReference {
+            header: Header { stamp: self.stamp(self.step), frame_id: "platoon".into() },
+            step: self.step,
+            dt_s: self.scenario.dt_s,
+            leader: slice(0, &self.scenario.leader),
+            followers: self
+                .scenario
+                .followers
+                .iter()
+                .enumerate()
+                .map(|(i, t)| slice(i as u32 + 1, t))
+                .collect(),
+        }
+    }
+
+    /// Applies the speed command of the current step to every follower and advances one
+    /// step. An invalid command is refused and leaves the simulation as it was.
+    pub fn apply(&mut self, speed_command_mps: &[f64]) -> Result<(), SimError> {
+        if self.is_finished() {
+            return Err(SimError::Finished { steps: self.steps });
+        }
+        if speed_command_mps.len() != self.vehicles.len() {
+            return Err(SimError::CommandLength {
+                step: self.step,
+                got: speed_command_mps.len(),
+                expected: self.vehicles.len(),
+            });
+        }
+        if let Some((vehicle, &value)) =
+            speed_command_mps.iter().enumerate().find(|(_, v)| !v.is_finite())
+        {
+            return Err(SimError::CommandValue { step: self.step, vehicle: vehicle + 1, value });
+        }
+        let dt = self.scenario.dt_s;
+        for (i, &u) in speed_command_mps.iter().enumerate() {
+            let motor = self.params.motor;
+            let q = motor.to_speed(motor.to_motor(u));
+            let s = self.params.error_model.apply(q, &mut self.noise);
+            self.vehicles[i] = self.vehicles[i].step(s, dt, self.tau_s[i]);
+            self.actuator_speed_mps[i] = s;
+            self.applied_command_mps[i] = u;
+        }
+        self.step += 1;
+        Ok(())
+    }
+}

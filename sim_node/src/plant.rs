@@ -1,0 +1,122 @@
+//! The vehicle plant of equation (1) and the actuator error models of section 4.1.
+
+use serde::{Deserialize, Serialize};
+
+use crate::noise::NumpyLegacyNormal;
+
+/// State of one vehicle: position [m], speed [m/s], acceleration [m/s^2].
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct VehicleKinematics {
+    pub position_m: f64,
+    pub speed_mps: f64,
+    pub acceleration_mps2: f64,
+}
+
+impl VehicleKinematics {
+    /// One step of equation (1): `p' = p + v dt + a dt^2/2`, `v' = v + a dt`,
+    /// `a' = (dt/tau)(s - v)`, where `s` is the speed the actuator produced [m/s].
+    pub fn step(&self, actuator_speed_mps: f64, dt_s: f64, tau_s: f64) -> Self {
+        Self {
+            position_m: self.position_m
+                + self.speed_mps * dt_s
+                + self.acceleration_mps2 * dt_s * dt_s / 2.0,
+            speed_mps: self.speed_mps + self.acceleration_mps2 * dt_s,
+            acceleration_mps2: dt_s / tau_s * (actuator_speed_mps - self.speed_mps),
+        }
+    }
+}
+
+/// How the actuator distorts a speed command (the unknown the residual learner must learn).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorModelKind {
+    /// `s = q`: an ideal actuator, no noise.
+    None,
+    /// `s = c1 q + c0 + n` (paper: `1.1 q - 3 + n`).
+    Affine,
+    /// `s = q + c2 q^2 + c0 + n` (paper: `q + 0.01 q^2 - 3 + n`).
+    #[default]
+    Quadratic,
+}
+
+impl std::str::FromStr for ErrorModelKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "none" => Ok(Self::None),
+            "affine" => Ok(Self::Affine),
+            "quadratic" => Ok(Self::Quadratic),
+            _ => Err(format!("unknown error model '{s}' (allowed: none, affine, quadratic)")),
+        }
+    }
+}
+
+/// Actuator error model `s = c1 q + c2 q^2 + c0 + n`, `n ~ N(0, noise_std^2)`, with the
+/// coefficients that do not belong to the chosen kind ignored.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ErrorModel {
+    pub kind: ErrorModelKind,
+    /// Linear gain of the affine model [-].
+    pub affine_gain: f64,
+    /// Quadratic coefficient of the quadratic model [1/(m/s)].
+    pub quadratic_coefficient: f64,
+    /// Constant offset of both models [m/s].
+    pub offset_mps: f64,
+    /// Standard deviation of the additive noise n [m/s].
+    pub noise_std_mps: f64,
+}
+
+impl Default for ErrorModel {
+    fn default() -> Self {
+        Self {
+            kind: ErrorModelKind::Quadratic,
+            affine_gain: 1.1,
+            quadratic_coefficient: 0.01,
+            offset_mps: -3.0,
+            noise_std_mps: 1.0,
+        }
+    }
+}
+
+impl ErrorModel {
+    /// Speed the actuator produces for the commanded speed `q` [m/s]. Draws noise only when
+    /// the model has any, one draw per call, so the draw sequence is the reference's.
+    pub fn apply(&self, q: f64, noise: &mut NumpyLegacyNormal) -> f64 {
+        match self.kind {
+            ErrorModelKind::None => q,
+            ErrorModelKind::Affine => {
+                self.affine_gain * q + self.offset_mps + noise.normal(0.0, self.noise_std_mps)
+            }
+            ErrorModelKind::Quadratic => {
+                q + self.quadratic_coefficient * q * q
+                    + self.offset_mps
+                    + noise.normal(0.0, self.noise_std_mps)
+            }
+        }
+    }
+}
+
+/// The linear motor model of equation (29), `v = alpha * rpm + beta`, used to turn a speed
+/// command into a motor command and back (the reference code does the round trip).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MotorModel {
+    /// [(m/s)/rpm] in the paper's units; 615.4.
+    pub alpha: f64,
+    /// [m/s]; 25.
+    pub beta: f64,
+}
+
+impl Default for MotorModel {
+    fn default() -> Self {
+        Self { alpha: 615.4, beta: 25.0 }
+    }
+}
+
+impl MotorModel {
+    pub fn to_motor(&self, speed_mps: f64) -> f64 {
+        (speed_mps - self.beta) / self.alpha
+    }
+    pub fn to_speed(&self, motor: f64) -> f64 {
+        self.alpha * motor + self.beta
+    }
+}

@@ -1,0 +1,326 @@
+//! Reference scenarios: speed profiles from CSV files or from the IDM generator, turned into
+//! reference positions, speeds and accelerations for the leader and every follower.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+/// Reference trajectory of one vehicle, one entry per control step.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Track {
+    pub position_m: Vec<f64>,
+    pub speed_mps: Vec<f64>,
+    pub acceleration_mps2: Vec<f64>,
+}
+
+/// The reference of a whole platoon: the leader (not controlled) and the followers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Scenario {
+    /// Where it came from (file path or generator), for messages.
+    pub source: String,
+    /// Control period [s].
+    pub dt_s: f64,
+    pub leader: Track,
+    pub followers: Vec<Track>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    #[error("{path}: cannot read: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: line {line}: {message}")]
+    Csv { path: PathBuf, line: u64, message: String },
+    #[error("{path}: header must be `Time,Speed_1,...` (or `Speed1,...`) with a leader and at least one follower, found `{header}`")]
+    Header { path: PathBuf, header: String },
+    #[error("{path}: line {line}, column `{column}`: value `{value}` is not a finite number")]
+    Value { path: PathBuf, line: u64, column: String, value: String },
+    #[error("{path}: line {line}: time step {dt_s} s differs from the first step {first_dt_s} s (the control period must be constant)")]
+    TimeStep { path: PathBuf, line: u64, dt_s: f64, first_dt_s: f64 },
+    #[error("{source_name}: {rows} rows, at least {needed} needed")]
+    TooShort { source_name: String, rows: usize, needed: usize },
+    #[error("{source_name}: infeasible reference: vehicle {ahead} and vehicle {behind} overlap at step {step} (t = {time_s:.1} s, gap {gap_m:.3} m); change the initial gaps or the speed profiles")]
+    Overlap { source_name: String, ahead: usize, behind: usize, step: usize, time_s: f64, gap_m: f64 },
+    #[error("invalid scenario parameter {key} = {value}: {allowed}")]
+    Parameter { key: &'static str, value: String, allowed: &'static str },
+}
+
+/// Where a reference gap leaves the MPC's gap constraint `[d_min, d_max]`: the MPC cannot
+/// follow such a reference exactly, so it is reported before the run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GapWarning {
+    pub ahead: usize,
+    pub behind: usize,
+    pub step: usize,
+    pub gap_m: f64,
+}
+
+impl std::fmt::Display for GapWarning {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "reference gap between vehicle {} and {} is {:.3} m at step {}, outside the MPC's gap bounds",
+            self.ahead, self.behind, self.gap_m, self.step
+        )
+    }
+}
+
+impl Scenario {
+    /// Builds a scenario from speed profiles (`speeds[0]` is the leader): positions by the
+    /// trapezoid rule from `initial_positions_m`, accelerations by forward difference with
+    /// the last one 0, as the reference implementation does.
+    pub fn from_speeds(
+        source: String,
+        dt_s: f64,
+        speeds: Vec<Vec<f64>>,
+        initial_positions_m: &[f64],
+    ) -> Result<Self, ScenarioError> {
+        if initial_positions_m.len() != speeds.len() {
+            return Err(ScenarioError::Parameter {
+                key: "initial_positions_m",
+                value: format!("{initial_positions_m:?}"),
+                allowed: "one position per vehicle of the scenario (leader first)",
+            });
+        }
+        let mut tracks: Vec<Track> = speeds
+            .into_iter()
+            .zip(initial_positions_m)
+            .map(|(v, &p0)| track_from_speed(v, p0, dt_s))
+            .collect();
+        let leader = tracks.remove(0);
+        Ok(Self { source, dt_s, leader, followers: tracks })
+    }
+
+    /// Number of reference rows.
+    pub fn len(&self) -> usize {
+        self.leader.speed_mps.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Refuses overlapping vehicles; returns where reference gaps leave `[d_min, d_max]`.
+    pub fn check_gaps(&self, d_min_m: f64, d_max_m: f64) -> Result<Vec<GapWarning>, ScenarioError> {
+        let mut warnings = Vec::new();
+        let all: Vec<&Track> = std::iter::once(&self.leader).chain(&self.followers).collect();
+        for (i, pair) in all.windows(2).enumerate() {
+            for k in 0..self.len() {
+                let gap = pair[0].position_m[k] - pair[1].position_m[k];
+                if gap <= 0.0 {
+                    return Err(ScenarioError::Overlap {
+                        source_name: self.source.clone(),
+                        ahead: i,
+                        behind: i + 1,
+                        step: k,
+                        time_s: k as f64 * self.dt_s,
+                        gap_m: gap,
+                    });
+                }
+                if (gap < d_min_m || gap > d_max_m) && warnings.len() < 1000 {
+                    warnings.push(GapWarning { ahead: i, behind: i + 1, step: k, gap_m: gap });
+                }
+            }
+        }
+        Ok(warnings)
+    }
+}
+
+fn track_from_speed(speed_mps: Vec<f64>, p0: f64, dt_s: f64) -> Track {
+    let n = speed_mps.len();
+    let mut position_m = Vec::with_capacity(n);
+    let mut p = p0;
+    position_m.push(p);
+    for w in speed_mps.windows(2) {
+        p += dt_s * (w[0] + w[1]) / 2.0;
+        position_m.push(p);
+    }
+    let mut acceleration_mps2: Vec<f64> =
+        speed_mps.windows(2).map(|w| (w[1] - w[0]) / dt_s).collect();
+    acceleration_mps2.push(0.0);
+    Track { position_m, speed_mps, acceleration_mps2 }
+}
+
+/// Initial positions `[I*gap, (I-1)*gap, ..., 0]` for a leader and `followers` vehicles.
+pub fn evenly_spaced(followers: usize, gap_m: f64) -> Vec<f64> {
+    (0..=followers).rev().map(|i| i as f64 * gap_m).collect()
+}
+
+/// Speed profiles of a reference CSV in the sample format: `Time,Speed_1,...,Speed_n`
+/// (`Speed1,...` also accepted), speeds in m/s, a constant time step.
+/// Returns the time step [s] and the speed columns (leader first).
+pub fn read_speed_csv(path: &Path) -> Result<(f64, Vec<Vec<f64>>), ScenarioError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|source| ScenarioError::Io { path: path.to_owned(), source })?;
+    parse_speed_csv(path, &text)
+}
+
+pub fn parse_speed_csv(path: &Path, text: &str) -> Result<(f64, Vec<Vec<f64>>), ScenarioError> {
+    let csv_err = |e: csv::Error| ScenarioError::Csv {
+        path: path.to_owned(),
+        line: e.position().map_or(0, |p| p.line()),
+        message: e.to_string(),
+    };
+    let mut reader = csv::ReaderBuilder::new().trim(csv::Trim::All).from_reader(text.as_bytes());
+    let header: Vec<String> = reader.headers().map_err(csv_err)?.iter().map(str::to_owned).collect();
+    let speed_index = |h: &str| {
+        let rest = h.strip_prefix("Speed")?;
+        rest.strip_prefix('_').unwrap_or(rest).parse::<usize>().ok()
+    };
+    let ok = header.len() >= 3
+        && header[0] == "Time"
+        && header[1..].iter().enumerate().all(|(i, h)| speed_index(h) == Some(i + 1));
+    if !ok {
+        return Err(ScenarioError::Header { path: path.to_owned(), header: header.join(",") });
+    }
+    let mut times = Vec::new();
+    let mut speeds = vec![Vec::new(); header.len() - 1];
+    for record in reader.records() {
+        let record = record.map_err(csv_err)?;
+        let line = record.position().map_or(0, |p| p.line());
+        for (j, field) in record.iter().enumerate() {
+            let value: f64 = field.parse().ok().filter(|v: &f64| v.is_finite()).ok_or_else(|| {
+                ScenarioError::Value {
+                    path: path.to_owned(),
+                    line,
+                    column: header[j].clone(),
+                    value: field.to_owned(),
+                }
+            })?;
+            if j == 0 {
+                times.push((line, value));
+            } else {
+                speeds[j - 1].push(value);
+            }
+        }
+    }
+    if times.len() < 2 {
+        return Err(ScenarioError::TooShort {
+            source_name: path.display().to_string(),
+            rows: times.len(),
+            needed: 2,
+        });
+    }
+    let first_dt_s = times[1].1 - times[0].1;
+    for w in times.windows(2) {
+        let dt_s = w[1].1 - w[0].1;
+        // The sample files write times such as 0.30000000000000004: allow rounding noise.
+        if !(first_dt_s > 0.0) || (dt_s - first_dt_s).abs() > 1e-6 * first_dt_s.max(1.0) {
+            return Err(ScenarioError::TimeStep { path: path.to_owned(), line: w[1].0, dt_s, first_dt_s });
+        }
+    }
+    // Sample times are written with rounding noise; the nominal period is what was meant.
+    let dt_s = (first_dt_s * 1e6).round() / 1e6;
+    Ok((dt_s, speeds))
+}
+
+/// Parameters of the IDM reference generator (equations 30-31, Table 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IdmParams {
+    /// Desired speed v0 [m/s].
+    pub desired_speed_mps: f64,
+    /// Safety time headway T [s].
+    pub time_headway_s: f64,
+    /// Maximum acceleration a_max [m/s^2].
+    pub max_acceleration_mps2: f64,
+    /// Desired deceleration b [m/s^2].
+    pub desired_deceleration_mps2: f64,
+    /// Acceleration exponent delta [-].
+    pub exponent: f64,
+    /// Jam distance s0 [m].
+    pub jam_distance_m: f64,
+    /// Jam distance s1 [m].
+    pub jam_distance_1_m: f64,
+    /// Number of vehicles, leader included [-].
+    pub vehicles: usize,
+    /// Number of rows generated [-].
+    pub rows: usize,
+    /// Control period [s].
+    pub dt_s: f64,
+    /// Leader speed `base + amplitude * sin(frequency * k)`: base [m/s].
+    pub leader_base_speed_mps: f64,
+    /// Leader speed amplitude [m/s].
+    pub leader_amplitude_mps: f64,
+    /// Leader speed frequency per step [rad/step].
+    pub leader_frequency_per_step: f64,
+}
+
+impl Default for IdmParams {
+    fn default() -> Self {
+        Self {
+            desired_speed_mps: 33.3,
+            time_headway_s: 1.6,
+            max_acceleration_mps2: 0.73,
+            desired_deceleration_mps2: 1.67,
+            exponent: 4.0,
+            jam_distance_m: 2.0,
+            jam_distance_1_m: 0.0,
+            vehicles: 5,
+            rows: 301,
+            dt_s: 0.1,
+            leader_base_speed_mps: 20.0,
+            leader_amplitude_mps: 5.0,
+            leader_frequency_per_step: 0.02,
+        }
+    }
+}
+
+/// Speed profiles from the IDM: every vehicle starts at the leader's base speed with the
+/// IDM's desired gap `s*(v, 0)`; speeds advance by explicit Euler, positions by the trapezoid
+/// rule. This reproduces the sample files `IDM_trajectory_1.csv` (T = 1.6 s) and `_2`
+/// (T = 2.0 s) to their two decimals.
+pub fn idm_speeds(p: &IdmParams) -> Result<Vec<Vec<f64>>, ScenarioError> {
+    let positive = |key: &'static str, v: f64| {
+        if v.is_finite() && v > 0.0 {
+            Ok(())
+        } else {
+            Err(ScenarioError::Parameter { key, value: v.to_string(), allowed: "a finite number > 0" })
+        }
+    };
+    positive("idm.desired_speed_mps", p.desired_speed_mps)?;
+    positive("idm.max_acceleration_mps2", p.max_acceleration_mps2)?;
+    positive("idm.desired_deceleration_mps2", p.desired_deceleration_mps2)?;
+    positive("idm.dt_s", p.dt_s)?;
+    positive("idm.leader_base_speed_mps", p.leader_base_speed_mps)?;
+    if p.vehicles < 2 || p.rows < 2 {
+        return Err(ScenarioError::Parameter {
+            key: "idm.vehicles / idm.rows",
+            value: format!("{} / {}", p.vehicles, p.rows),
+            allowed: "at least 2 vehicles and 2 rows",
+        });
+    }
+    let leader_speed = |k: usize| {
+        p.leader_base_speed_mps + p.leader_amplitude_mps * (p.leader_frequency_per_step * k as f64).sin()
+    };
+    let v_start = p.leader_base_speed_mps;
+    let desired_gap = |v: f64, dv: f64| {
+        p.jam_distance_m
+            + p.jam_distance_1_m * (v / p.desired_speed_mps).sqrt()
+            + p.time_headway_s * v
+            + v * dv / (2.0 * (p.max_acceleration_mps2 * p.desired_deceleration_mps2).sqrt())
+    };
+    let gap0 = desired_gap(v_start, 0.0);
+    let mut x: Vec<f64> = (0..p.vehicles).map(|i| -(i as f64) * gap0).collect();
+    let mut v = vec![v_start; p.vehicles];
+    let mut out = vec![Vec::with_capacity(p.rows); p.vehicles];
+    for k in 0..p.rows {
+        for (col, &vi) in out.iter_mut().zip(&v) {
+            col.push(vi);
+        }
+        let mut new_v = v.clone();
+        new_v[0] = leader_speed(k + 1);
+        for i in 1..p.vehicles {
+            let s = x[i - 1] - x[i];
+            let accel = p.max_acceleration_mps2
+                * (1.0
+                    - (v[i] / p.desired_speed_mps).powf(p.exponent)
+                    - (desired_gap(v[i], v[i] - v[i - 1]) / s).powi(2));
+            new_v[i] = v[i] + accel * p.dt_s;
+        }
+        for i in 0..p.vehicles {
+            x[i] += (v[i] + new_v[i]) / 2.0 * p.dt_s;
+        }
+        v = new_v;
+    }
+    Ok(out)
+}
