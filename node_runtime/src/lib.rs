@@ -1,1 +1,11 @@
+//! What every platoon node shares: the ROS 2 command line, parameter files loaded into
+//! typed structs, loopback-only DDS by default, QoS per topic kind, and diagnostics.
 
+pub mod diagnostics;
+pub mod node;
+pub mod params;
+pub mod qos;
+
+pub use node::{NodeArgs, RosNode};
+pub use params::{ParamError, ParamSet};
+pub use qos::TopicKind;

@@ -1,4 +1,6 @@
 //! Launcher and tools of the PERL platoon nodes.
 
+pub mod config;
+pub mod launch;
 pub mod metrics;
 pub mod pipeline;

@@ -1,6 +1,6 @@
 //! The in-process pipeline: the same cores the nodes run, called directly in lockstep.
 
-use platoon_mpc_node::{MpcCore, MpcInput, MpcParams, MpcSolution};
+use platoon_mpc_node::{MpcCore, MpcInput, MpcSolution};
 use platoon_msgs::PlatoonState;
 use sim_node::SimCore;
 
@@ -14,13 +14,11 @@ pub struct RunRecord {
 }
 
 /// Runs `sim` to the end with `mpc` as the controller.
-pub fn run_physics(mut sim: SimCore, mpc_params: MpcParams) -> anyhow::Result<RunRecord> {
-    let mut mpc = MpcCore::new(mpc_params)?;
+pub fn run_physics(mut sim: SimCore, mut mpc: MpcCore) -> anyhow::Result<RunRecord> {
     let mut record = RunRecord::default();
     while !sim.is_finished() {
         let state = sim.state();
-        let reference = sim.reference();
-        let input = MpcInput::from_msgs(mpc.params(), &state, &reference)?;
+        let input = MpcInput::from_msgs(mpc.params(), &state, &sim.reference())?;
         let solution = mpc.solve(&input)?;
         sim.apply(&solution.speed_command_mps)?;
         record.states.push(state);

@@ -152,6 +152,16 @@ pub enum MpcError {
     Setup(String),
 }
 
+impl MpcError {
+    /// The parameter the error is about, if it is about one.
+    pub fn key(&self) -> Option<&str> {
+        match self {
+            MpcError::Parameter { key, .. } => Some(key),
+            _ => None,
+        }
+    }
+}
+
 impl MpcParams {
     /// Predicted states carried as variables: x[1..=M].
     fn predicted_states(&self) -> usize {
@@ -348,6 +358,17 @@ pub struct MpcSolution {
 }
 
 impl MpcSolution {
+    pub fn from_msg(c: &PlatoonCommand) -> Self {
+        Self {
+            step: c.step,
+            speed_command_mps: c.speed_command_mps.clone(),
+            status: c.solver_status,
+            iterations: c.iterations,
+            solve_time_s: c.solve_time_s,
+            fallback: c.fallback,
+        }
+    }
+
     pub fn to_msg(&self, header: platoon_msgs::Header) -> PlatoonCommand {
         PlatoonCommand {
             header,

@@ -1,0 +1,292 @@
+//! Starting a node: the ROS 2 command line, its parameters, a DDS participant that stays on
+//! loopback unless told otherwise, and typed publishers and subscriptions.
+
+use std::net::IpAddr;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context as _};
+use platoon_msgs::RosMessage;
+use ros2_client::{
+    Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, Publisher,
+    QosProfile, Subscription,
+};
+use rustdds::DomainParticipantBuilder;
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+use serde_json::Value;
+
+use crate::params::{ParamError, ParamSet};
+use crate::qos::TopicKind;
+
+/// Environment variable that opts in to DDS on other interfaces: a comma-separated list of
+/// local IP addresses, or `all` for RustDDS's default (every interface, multicast).
+/// Unset, every participant uses 127.0.0.1 only.
+pub const DDS_INTERFACES_ENV: &str = "PLATOON_DDS_INTERFACES";
+
+/// Parameters every node has, handled here rather than by the node's own struct.
+pub const RUNTIME_KEYS: &[&str] = &["use_sim_time", "dds_interfaces"];
+
+/// A node's command line: name, namespace, remappings, parameter sources.
+#[derive(Debug, Clone)]
+pub struct NodeArgs {
+    pub name: String,
+    pub namespace: String,
+    /// `from:=to` topic remappings (already filtered to this node).
+    pub remaps: Vec<(String, String)>,
+    pub param_files: Vec<PathBuf>,
+    /// `name:=value` texts of `-p`, in order.
+    pub param_assignments: Vec<String>,
+    /// Arguments outside `--ros-args`.
+    pub other: Vec<String>,
+}
+
+impl NodeArgs {
+    /// Parses `argv` (program name first) as `ros2 run` passes it.
+    pub fn parse(default_name: &str, argv: &[String]) -> anyhow::Result<Self> {
+        let (ros, other) = ros2args::parse_ros2_args(argv)
+            .map_err(|e| anyhow::anyhow!("invalid --ros-args: {e}"))?;
+        let mut name = default_name.to_owned();
+        let mut namespace = "/".to_owned();
+        // `__node` and `__ns` are remappings of the node itself and come first.
+        for r in &ros.remap_rules {
+            match r.from.as_str() {
+                "__node" | "__name" => name = r.to.clone(),
+                "__ns" => namespace = r.to.clone(),
+                _ => {}
+            }
+        }
+        ros2args::validate_node_name(&name).map_err(|e| anyhow::anyhow!("node name `{name}`: {e}"))?;
+        if !namespace.starts_with('/') {
+            namespace = format!("/{namespace}");
+        }
+        ros2args::validate_namespace(&namespace)
+            .map_err(|e| anyhow::anyhow!("namespace `{namespace}`: {e}"))?;
+        let remaps = ros
+            .remap_rules
+            .iter()
+            .filter(|r| !r.from.starts_with("__") && r.node_name.as_deref().is_none_or(|n| n == name))
+            .map(|r| (r.from.clone(), r.to.clone()))
+            .collect();
+        let param_assignments = ros
+            .param_assignments
+            .iter()
+            .filter(|p| p.node_name.as_deref().is_none_or(|n| n == name))
+            .map(|p| format!("{}:={}", p.name, yaml_text(&p.value)))
+            .collect();
+        Ok(Self {
+            name,
+            namespace,
+            remaps,
+            param_files: ros.param_files.clone(),
+            param_assignments,
+            other: other.into_iter().skip(1).collect(),
+        })
+    }
+
+    pub fn fully_qualified_name(&self) -> String {
+        if self.namespace == "/" {
+            format!("/{}", self.name)
+        } else {
+            format!("{}/{}", self.namespace, self.name)
+        }
+    }
+
+    /// Parameter values from the files (in order) then from `-p` (later wins).
+    pub fn param_set(&self) -> Result<ParamSet, ParamError> {
+        let mut set = ParamSet::default();
+        let fqn = self.fully_qualified_name();
+        for f in &self.param_files {
+            set.add_file(f, &fqn)?;
+        }
+        for a in &self.param_assignments {
+            set.add_assignment(a)?;
+        }
+        Ok(set)
+    }
+
+    /// The absolute name of `topic` for this node: resolved in the namespace, then remapped
+    /// (a rule matches when its `from` resolves to the same name).
+    pub fn resolve_topic(&self, topic: &str) -> String {
+        let absolute = self.in_namespace(topic);
+        self.remaps
+            .iter()
+            .find(|(from, _)| self.in_namespace(from) == absolute)
+            .map(|(_, to)| self.in_namespace(to))
+            .unwrap_or(absolute)
+    }
+
+    fn in_namespace(&self, name: &str) -> String {
+        if name.starts_with('/') {
+            name.to_owned()
+        } else if self.namespace == "/" {
+            format!("/{name}")
+        } else {
+            format!("{}/{name}", self.namespace)
+        }
+    }
+}
+
+/// `-p` values come back from ros2args as parsed YAML; turn them into YAML text again.
+fn yaml_text(y: &yaml_rust2::Yaml) -> String {
+    use yaml_rust2::Yaml as Y;
+    match y {
+        Y::Real(s) => s.clone(),
+        Y::Integer(i) => i.to_string(),
+        Y::String(s) => serde_json::to_string(s).expect("string"),
+        Y::Boolean(b) => b.to_string(),
+        Y::Array(a) => format!("[{}]", a.iter().map(yaml_text).collect::<Vec<_>>().join(", ")),
+        Y::Null => "null".into(),
+        _ => "null".into(),
+    }
+}
+
+/// `ROS_DOMAIN_ID` (default 0), as ROS 2 reads it.
+pub fn domain_id() -> anyhow::Result<u16> {
+    match std::env::var("ROS_DOMAIN_ID") {
+        Ok(s) if !s.trim().is_empty() => {
+            let id: u16 = s.trim().parse().with_context(|| format!("ROS_DOMAIN_ID=`{s}` is not a number"))?;
+            // Port arithmetic of the RTPS spec leaves 0..=232 usable.
+            if id > 232 {
+                bail!("ROS_DOMAIN_ID={id} is out of range [0, 232]");
+            }
+            Ok(id)
+        }
+        _ => Ok(0),
+    }
+}
+
+/// Interfaces DDS may use: from the `dds_interfaces` parameter if set, else the
+/// environment; loopback only by default. `None` means every interface.
+pub fn dds_interfaces(params: &ParamSet) -> anyhow::Result<Option<Vec<IpAddr>>> {
+    let text = match params.get("dds_interfaces") {
+        Some(Value::String(s)) => s.clone(),
+        Some(other) => bail!("parameter `dds_interfaces` = {other}: expected a string such as \"127.0.0.1\" or \"all\""),
+        None => std::env::var(DDS_INTERFACES_ENV).unwrap_or_default(),
+    };
+    let text = text.trim();
+    if text.is_empty() {
+        return Ok(Some(vec![IpAddr::from([127, 0, 0, 1])]));
+    }
+    if text == "all" {
+        return Ok(None);
+    }
+    text.split(',')
+        .map(|s| s.trim().parse::<IpAddr>().with_context(|| format!("dds_interfaces: `{s}` is not an IP address")))
+        .collect::<anyhow::Result<Vec<_>>>()
+        .map(Some)
+}
+
+/// A started node: its DDS context and node, and what it was started with.
+pub struct RosNode {
+    pub args: NodeArgs,
+    pub params: ParamSet,
+    pub use_sim_time: bool,
+    pub context: Context,
+    pub node: Node,
+}
+
+impl RosNode {
+    /// Creates the participant and the node, declaring `declared` (the node's typed
+    /// parameters, flattened) so the parameter services show them. Spawns the spinner.
+    pub fn start(args: NodeArgs, params: ParamSet, declared: &impl Serialize) -> anyhow::Result<Self> {
+        let use_sim_time = match params.get("use_sim_time") {
+            None => false,
+            Some(Value::Bool(b)) => *b,
+            Some(v) => bail!("parameter `use_sim_time` = {v}: expected true or false"),
+        };
+        let domain = domain_id()?;
+        let mut builder = DomainParticipantBuilder::new(domain);
+        if let Some(addrs) = dds_interfaces(&params)? {
+            builder = builder.with_only_networks(addrs);
+        }
+        let participant = builder.build().context("cannot create the DDS participant")?;
+        let context = Context::from_domain_participant(participant).context("cannot create the ROS 2 context")?;
+        let mut options = NodeOptions::new().enable_rosout(true);
+        for (key, value) in ros_parameters(declared) {
+            options = options.declare_parameter(&key, value);
+        }
+        let mut node = context
+            .new_node(
+                NodeName::new(&args.namespace, &args.name).map_err(|e| anyhow::anyhow!("node name: {e:?}"))?,
+                options,
+            )
+            .context("cannot create the node")?;
+        if use_sim_time {
+            node.set_parameter("use_sim_time", ParameterValue::Boolean(true))
+                .map_err(|e| anyhow::anyhow!("use_sim_time: {e}"))?;
+        }
+        let spinner = node.spinner().context("cannot start the node's spinner")?;
+        tokio::spawn(spinner.spin());
+        Ok(Self { args, params, use_sim_time, context, node })
+    }
+
+    fn topic<M: RosMessage>(&mut self, topic: &str, kind: TopicKind) -> anyhow::Result<(rustdds::Topic, QosProfile)> {
+        let name = self.args.resolve_topic(topic);
+        let (package, ty) = split_type(M::TYPE_NAME);
+        let qos = kind.qos();
+        let t = self
+            .node
+            .create_topic(
+                &Name::parse(&name).map_err(|e| anyhow::anyhow!("topic `{name}`: {e:?}"))?,
+                MessageTypeName::new(package, ty),
+                &qos,
+            )
+            .with_context(|| format!("cannot create topic {name}"))?;
+        Ok((t, qos))
+    }
+
+    pub fn publisher<M: RosMessage>(&mut self, topic: &str, kind: TopicKind) -> anyhow::Result<Publisher<M>> {
+        let (t, qos) = self.topic::<M>(topic, kind)?;
+        self.node.create_publisher(&t, Some(qos)).with_context(|| format!("cannot publish on {topic}"))
+    }
+
+    pub fn subscription<M: RosMessage + DeserializeOwned + 'static>(
+        &mut self,
+        topic: &str,
+        kind: TopicKind,
+    ) -> anyhow::Result<Subscription<M>> {
+        let (t, qos) = self.topic::<M>(topic, kind)?;
+        self.node.create_subscription(&t, Some(qos)).with_context(|| format!("cannot subscribe to {topic}"))
+    }
+}
+
+fn split_type(full: &str) -> (&str, &str) {
+    let mut parts = full.split('/');
+    let package = parts.next().unwrap_or_default();
+    let ty = parts.next_back().unwrap_or_default();
+    (package, ty)
+}
+
+/// The typed parameters as ROS 2 parameter values, with dotted names for nested structs.
+pub fn ros_parameters(params: &impl Serialize) -> Vec<(String, ParameterValue)> {
+    fn walk(prefix: &str, v: &Value, out: &mut Vec<(String, ParameterValue)>) {
+        let value = match v {
+            Value::Object(map) => {
+                for (k, x) in map {
+                    let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                    walk(&key, x, out);
+                }
+                return;
+            }
+            Value::Bool(b) => ParameterValue::Boolean(*b),
+            Value::Number(n) if n.is_f64() => ParameterValue::Double(n.as_f64().unwrap_or_default()),
+            Value::Number(n) => ParameterValue::Integer(n.as_i64().unwrap_or(i64::MAX)),
+            Value::String(s) => ParameterValue::String(s.clone()),
+            Value::Array(a) if a.iter().all(Value::is_boolean) && !a.is_empty() => {
+                ParameterValue::BooleanArray(a.iter().filter_map(Value::as_bool).collect())
+            }
+            Value::Array(a) if a.iter().all(|x| x.is_i64() || x.is_u64()) && !a.is_empty() => {
+                ParameterValue::IntegerArray(a.iter().filter_map(Value::as_i64).collect())
+            }
+            Value::Array(a) if a.iter().all(Value::is_number) => {
+                ParameterValue::DoubleArray(a.iter().filter_map(Value::as_f64).collect())
+            }
+            Value::Array(a) => ParameterValue::StringArray(a.iter().map(|x| x.to_string()).collect()),
+            Value::Null => ParameterValue::NotSet,
+        };
+        out.push((prefix.to_owned(), value));
+    }
+    let mut out = Vec::new();
+    walk("", &serde_json::to_value(params).expect("parameters serialize"), &mut out);
+    out
+}

@@ -1,0 +1,357 @@
+//! ROS 2 parameters: YAML parameter files and `-p` overrides loaded into typed structs.
+//!
+//! `ros2args` parses the command line, but its YAML reader neither flattens nested keys
+//! (`weights: {speed: 1.0}` is the parameter `weights.speed`), nor resolves node names
+//! under namespaces, nor keeps the file a value came from; that part is written here.
+//!
+//! A node's parameters are a serde struct with `Default` (the documented defaults). Values
+//! are applied one key at a time onto the defaults, so an error names the exact key, its
+//! value, where it came from, and what is allowed.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+use serde_json::Value;
+
+/// Where a parameter value came from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Source {
+    File(PathBuf),
+    CommandLine,
+}
+
+impl std::fmt::Display for Source {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Source::File(p) => write!(f, "{}", p.display()),
+            Source::CommandLine => write!(f, "command line"),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ParamError {
+    #[error("{path}: cannot read parameter file: {message}")]
+    Read { path: PathBuf, message: String },
+    #[error("{path}: YAML syntax error: {message}")]
+    Syntax { path: PathBuf, message: String },
+    #[error("{path}: {message} (expected `node_name:` or `/**:` keys holding `ros__parameters:`)")]
+    Layout { path: PathBuf, message: String },
+    #[error("{origin}: unknown parameter `{key}` for node {node}{suggestion}")]
+    Unknown { origin: Source, node: String, key: String, suggestion: String },
+    #[error("{origin}: parameter `{key}` = {value}: {message}")]
+    Invalid { origin: Source, key: String, value: String, message: String },
+    #[error("{origin}: bad `-p` assignment `{text}`: {message}")]
+    Assignment { origin: Source, text: String, message: String },
+}
+
+/// One value for one parameter, with its origin.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamValue {
+    pub key: String,
+    pub value: Value,
+    pub source: Source,
+}
+
+/// All values addressed to one node, in the order they apply (later wins).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ParamSet {
+    pub values: Vec<ParamValue>,
+}
+
+impl ParamSet {
+    pub fn push(&mut self, key: impl Into<String>, value: Value, source: Source) {
+        self.values.push(ParamValue { key: key.into(), value, source });
+    }
+
+    /// Where the value in force for `key` came from: a file, the command line, or the default.
+    pub fn origin_of(&self, key: &str) -> String {
+        self.values
+            .iter()
+            .rev()
+            .find(|v| v.key == key || v.key.starts_with(&format!("{key}.")))
+            .map_or_else(|| "default".to_owned(), |v| v.source.to_string())
+    }
+
+    /// An error about parameter `key` (if it is about one), prefixed with where that
+    /// parameter's value came from.
+    pub fn blame(&self, key: Option<&str>, error: impl std::fmt::Display) -> anyhow::Error {
+        match key {
+            Some(key) => anyhow::anyhow!("{}: {error}", self.origin_of(key)),
+            None => anyhow::anyhow!("{error}"),
+        }
+    }
+
+    /// The last value given for `key`, if any.
+    pub fn get(&self, key: &str) -> Option<&Value> {
+        self.values.iter().rev().find(|v| v.key == key).map(|v| &v.value)
+    }
+
+    /// Adds the values of a parameter file that apply to the node `node_fqn`
+    /// (e.g. `/sim_node` or `/ns/sim_node`).
+    pub fn add_file(&mut self, path: &Path, node_fqn: &str) -> Result<(), ParamError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ParamError::Read { path: path.to_owned(), message: e.to_string() })?;
+        self.add_yaml(path, &text, node_fqn)
+    }
+
+    pub fn add_yaml(&mut self, path: &Path, text: &str, node_fqn: &str) -> Result<(), ParamError> {
+        let doc: Value = serde_yaml_ng::from_str(text)
+            .map_err(|e| ParamError::Syntax { path: path.to_owned(), message: e.to_string() })?;
+        let layout = |message: String| ParamError::Layout { path: path.to_owned(), message };
+        let root = match doc {
+            Value::Null => return Ok(()),
+            Value::Object(map) => map,
+            _ => return Err(layout("the top level is not a mapping".into())),
+        };
+        let mut found = Vec::new();
+        collect_node_sections(&root, "", &mut found).map_err(layout)?;
+        for (pattern, params) in found {
+            if node_matches(&pattern, node_fqn) {
+                let mut flat = Vec::new();
+                flatten("", params, &mut flat);
+                for (key, value) in flat {
+                    self.push(key, value, Source::File(path.to_owned()));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Adds a `name:=value` assignment (value parsed as YAML, as `ros2 run ... -p` does).
+    pub fn add_assignment(&mut self, text: &str) -> Result<(), ParamError> {
+        let fail = |message: &str| ParamError::Assignment {
+            origin: Source::CommandLine,
+            text: text.to_owned(),
+            message: message.to_owned(),
+        };
+        let (key, raw) = text.split_once(":=").ok_or_else(|| fail("expected `name:=value`"))?;
+        if key.is_empty() {
+            return Err(fail("empty parameter name"));
+        }
+        let value: Value = serde_yaml_ng::from_str(raw).map_err(|e| fail(&e.to_string()))?;
+        self.push(key, value, Source::CommandLine);
+        Ok(())
+    }
+
+    /// Applies the values onto `T::default()` and returns the typed parameters. Keys in
+    /// `runtime_keys` belong to the node runtime and are skipped here.
+    pub fn resolve<T>(&self, node: &str, runtime_keys: &[&str]) -> Result<T, ParamError>
+    where
+        T: Serialize + DeserializeOwned + Default,
+    {
+        let defaults = serde_json::to_value(T::default()).expect("parameters serialize");
+        let mut known = Vec::new();
+        flatten("", &defaults, &mut known);
+        let known: BTreeMap<String, Value> = known.into_iter().collect();
+        let mut tree = defaults;
+        for v in &self.values {
+            if runtime_keys.contains(&v.key.as_str()) {
+                continue;
+            }
+            let Some(default) = known.get(&v.key) else {
+                return Err(ParamError::Unknown {
+                    origin: v.source.clone(),
+                    node: node.to_owned(),
+                    key: v.key.clone(),
+                    suggestion: suggest(&v.key, known.keys()),
+                });
+            };
+            let invalid = |message: String| ParamError::Invalid {
+                origin: v.source.clone(),
+                key: v.key.clone(),
+                value: v.value.to_string(),
+                message,
+            };
+            if !same_kind(default, &v.value) {
+                return Err(invalid(format!("expected {}", describe_kind(default))));
+            }
+            let previous = set_path(&mut tree, &v.key, v.value.clone());
+            if let Err(e) = serde_json::from_value::<T>(tree.clone()) {
+                set_path(&mut tree, &v.key, previous);
+                return Err(invalid(e.to_string()));
+            }
+        }
+        Ok(serde_json::from_value(tree).expect("checked key by key"))
+    }
+}
+
+/// Finds `ros__parameters` sections under node keys, possibly nested under namespaces
+/// (`/ns: {node: {ros__parameters: ...}}`).
+fn collect_node_sections<'a>(
+    map: &'a serde_json::Map<String, Value>,
+    prefix: &str,
+    out: &mut Vec<(String, &'a Value)>,
+) -> Result<(), String> {
+    for (key, value) in map {
+        let name = format!("{}/{}", prefix.trim_end_matches('/'), key.trim_start_matches('/'));
+        let Value::Object(inner) = value else {
+            return Err(format!("`{key}` must be a mapping"));
+        };
+        match inner.get("ros__parameters") {
+            Some(p @ Value::Object(_)) => out.push((name, p)),
+            Some(Value::Null) => {}
+            Some(_) => return Err(format!("`{key}.ros__parameters` must be a mapping")),
+            None => collect_node_sections(inner, &name, out)?,
+        }
+    }
+    Ok(())
+}
+
+/// Full names (`node` is `/node`, as rcl reads it) and the wildcards `*` and `/**`.
+fn node_matches(pattern: &str, node_fqn: &str) -> bool {
+    pattern == node_fqn || ros2args::match_wildcard_pattern(pattern, node_fqn)
+}
+
+fn flatten(prefix: &str, value: &Value, out: &mut Vec<(String, Value)>) {
+    match value {
+        Value::Object(map) if !map.is_empty() => {
+            for (k, v) in map {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                flatten(&key, v, out);
+            }
+        }
+        _ => out.push((prefix.to_owned(), value.clone())),
+    }
+}
+
+fn set_path(tree: &mut Value, key: &str, value: Value) -> Value {
+    let mut node = tree;
+    let mut parts = key.split('.').peekable();
+    while let Some(part) = parts.next() {
+        let map = node.as_object_mut().expect("known keys follow the default tree");
+        if parts.peek().is_none() {
+            return map.insert(part.to_owned(), value).unwrap_or(Value::Null);
+        }
+        node = map.get_mut(part).expect("known key");
+    }
+    Value::Null
+}
+
+fn same_kind(default: &Value, given: &Value) -> bool {
+    match (default, given) {
+        (Value::Number(_), Value::Number(_))
+        | (Value::Bool(_), Value::Bool(_))
+        | (Value::String(_), Value::String(_)) => true,
+        (Value::Array(d), Value::Array(g)) => {
+            g.is_empty() || d.first().is_none_or(|d0| g.iter().all(|x| same_kind(d0, x)))
+        }
+        _ => false,
+    }
+}
+
+fn describe_kind(v: &Value) -> String {
+    match v {
+        Value::Number(n) if n.is_f64() => "a number".into(),
+        Value::Number(_) => "an integer".into(),
+        Value::Bool(_) => "true or false".into(),
+        Value::String(_) => "a string".into(),
+        Value::Array(a) => match a.first() {
+            Some(x) => format!("a list of {}", describe_kind(x).trim_start_matches("a ").trim_start_matches("an ")),
+            None => "a list".into(),
+        },
+        _ => "a value".into(),
+    }
+}
+
+fn suggest<'a>(key: &str, known: impl Iterator<Item = &'a String>) -> String {
+    known
+        .map(|k| (strsim::levenshtein(key, k), k))
+        .filter(|(d, k)| *d <= 3.max(k.len() / 3))
+        .min()
+        .map(|(_, k)| format!(" (did you mean `{k}`?)"))
+        .unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde::Deserialize;
+
+    #[derive(Debug, Default, Serialize, Deserialize, PartialEq)]
+    #[serde(default, deny_unknown_fields)]
+    struct Inner {
+        speed: f64,
+        kind: Kind,
+    }
+
+    #[derive(Debug, Default, Serialize, Deserialize, PartialEq, Clone, Copy)]
+    #[serde(rename_all = "snake_case")]
+    enum Kind {
+        #[default]
+        One,
+        Two,
+    }
+
+    #[derive(Debug, Default, Serialize, Deserialize, PartialEq)]
+    #[serde(default, deny_unknown_fields)]
+    struct P {
+        horizon: u32,
+        tau_s: Vec<f64>,
+        weights: Inner,
+    }
+
+    const FILE: &str = "
+/**:
+  ros__parameters:
+    horizon: 7
+other_node:
+  ros__parameters:
+    horizon: 99
+/ns:
+  my_node:
+    ros__parameters:
+      weights:
+        speed: 2.5
+        kind: two
+";
+
+    #[test]
+    fn nested_keys_wildcards_and_namespaces_resolve() {
+        let mut set = ParamSet::default();
+        set.add_yaml(Path::new("f.yaml"), FILE, "/ns/my_node").unwrap();
+        set.add_assignment("tau_s:=[0.1, 0.2]").unwrap();
+        let p: P = set.resolve("/ns/my_node", &[]).unwrap();
+        assert_eq!(p.horizon, 7);
+        assert_eq!(p.tau_s, vec![0.1, 0.2]);
+        assert_eq!(p.weights, Inner { speed: 2.5, kind: Kind::Two });
+        // Another node of the same name outside /ns does not get the /ns section.
+        let mut set = ParamSet::default();
+        set.add_yaml(Path::new("f.yaml"), FILE, "/my_node").unwrap();
+        let p: P = set.resolve("/my_node", &[]).unwrap();
+        assert_eq!(p.weights.speed, 0.0);
+    }
+
+    #[test]
+    fn later_values_win() {
+        let mut set = ParamSet::default();
+        set.add_yaml(Path::new("f.yaml"), FILE, "/ns/my_node").unwrap();
+        set.add_assignment("horizon:=3").unwrap();
+        assert_eq!(set.resolve::<P>("/ns/my_node", &[]).unwrap().horizon, 3);
+    }
+
+    #[test]
+    fn errors_name_source_key_value_and_what_is_allowed() {
+        let mut set = ParamSet::default();
+        set.add_assignment("wieghts.speed:=1.0").unwrap();
+        let e = set.resolve::<P>("/n", &[]).unwrap_err().to_string();
+        assert!(e.contains("unknown parameter `wieghts.speed`"), "{e}");
+        assert!(e.contains("did you mean `weights.speed`"), "{e}");
+
+        let mut set = ParamSet::default();
+        set.add_yaml(Path::new("bad.yaml"), "/**:\n  ros__parameters:\n    horizon: fast\n", "/n").unwrap();
+        let e = set.resolve::<P>("/n", &[]).unwrap_err().to_string();
+        assert!(e.starts_with("bad.yaml: parameter `horizon` = \"fast\": expected an integer"), "{e}");
+
+        let mut set = ParamSet::default();
+        set.add_assignment("weights.kind:=three").unwrap();
+        let e = set.resolve::<P>("/n", &[]).unwrap_err().to_string();
+        assert!(e.contains("unknown variant `three`, expected `one` or `two`"), "{e}");
+
+        let mut set = ParamSet::default();
+        let e = set.add_yaml(Path::new("s.yaml"), "a: [1,\n", "/n").unwrap_err().to_string();
+        assert!(e.starts_with("s.yaml: YAML syntax error"), "{e}");
+    }
+}

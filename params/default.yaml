@@ -1,0 +1,35 @@
+# The paper's equations (12)-(28) with the values of its section 4.1.
+/**:
+  ros__parameters:
+    use_sim_time: true
+sim_node:
+  ros__parameters:
+    scenario:
+      # Empty: the built-in IDM scenario (equations 30-31, Table 1).
+      reference_csv: ""
+      initial_gap_m: 20.0
+    sim:
+      tau_s: [0.15]
+      error_model:
+        kind: quadratic
+      seed: 1
+      # One reference entry per predicted state x[0..N] for horizon 5.
+      preview_steps: 6
+platoon_mpc_node:
+  ros__parameters:
+    horizon: 5
+    tau_s: [0.15]
+    weights:
+      position: 0.1
+      speed: 1.0
+      acceleration: 0.1
+      control_change: 0.1
+    control_change_cost: sum_of_squares
+    previous_input: applied_command
+    constrain_terminal_state: true
+    gap_min_m: 5.0
+    gap_max_m: 80.0
+    speed_min_mps: 5.0
+    speed_max_mps: 50.0
+    accel_min_mps2: -5.0
+    accel_max_mps2: 5.0

@@ -1,0 +1,91 @@
+//! One run's configuration: parameter files and overrides per node, resolved the same way
+//! whether the nodes run as processes (they get `--params-file` and `-p`) or in-process.
+
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use node_runtime::{node::RUNTIME_KEYS, ParamSet};
+use platoon_mpc_node::{MpcCore, MpcParams};
+use sim_node::{SimCore, SimNodeParams};
+
+pub const SIM_NODE: &str = "sim_node";
+pub const MPC_NODE: &str = "platoon_mpc_node";
+
+#[derive(Debug, Clone, Default)]
+pub struct RunConfig {
+    pub param_files: Vec<PathBuf>,
+    /// `(node, "key:=value")`, applied after the files in order.
+    pub overrides: Vec<(String, String)>,
+}
+
+impl RunConfig {
+    /// Adds `NODE.KEY=VALUE` (the `--set` syntax).
+    pub fn add_set(&mut self, text: &str) -> anyhow::Result<()> {
+        let (lhs, value) = text
+            .split_once('=')
+            .with_context(|| format!("--set `{text}`: expected NODE.PARAM=VALUE"))?;
+        let (node, key) = lhs
+            .split_once('.')
+            .with_context(|| format!("--set `{text}`: expected NODE.PARAM=VALUE, e.g. {MPC_NODE}.horizon=10"))?;
+        let known = [SIM_NODE, MPC_NODE];
+        if !known.contains(&node) {
+            anyhow::bail!("--set `{text}`: unknown node `{node}` (nodes: {})", known.join(", "));
+        }
+        self.overrides.push((node.to_owned(), format!("{key}:={value}")));
+        Ok(())
+    }
+
+    pub fn set(&mut self, node: &str, key: &str, value: &str) {
+        self.overrides.push((node.to_owned(), format!("{key}:={value}")));
+    }
+
+    pub fn param_set(&self, node: &str) -> anyhow::Result<ParamSet> {
+        let mut set = ParamSet::default();
+        for f in &self.param_files {
+            set.add_file(f, &format!("/{node}"))?;
+        }
+        for (n, a) in &self.overrides {
+            if n == node {
+                set.add_assignment(a)?;
+            }
+        }
+        Ok(set)
+    }
+
+    /// The command line that gives `node` these parameters.
+    pub fn node_args(&self, node: &str) -> Vec<String> {
+        let mut args = vec!["--ros-args".to_owned()];
+        for f in &self.param_files {
+            args.push("--params-file".into());
+            args.push(f.display().to_string());
+        }
+        for (n, a) in &self.overrides {
+            if n == node {
+                args.push("-p".into());
+                args.push(a.clone());
+            }
+        }
+        args
+    }
+
+    pub fn sim_params(&self) -> anyhow::Result<SimNodeParams> {
+        Ok(self.param_set(SIM_NODE)?.resolve(&format!("/{SIM_NODE}"), RUNTIME_KEYS)?)
+    }
+
+    pub fn mpc_params(&self) -> anyhow::Result<MpcParams> {
+        Ok(self.param_set(MPC_NODE)?.resolve(&format!("/{MPC_NODE}"), RUNTIME_KEYS)?)
+    }
+
+    /// The simulation these parameters describe (errors name the file or flag).
+    pub fn sim(&self) -> anyhow::Result<SimCore> {
+        let params = self.sim_params()?;
+        let set = self.param_set(SIM_NODE)?;
+        let (sim, _warnings) = params.build().map_err(|e| set.blame(e.key(), format!("{SIM_NODE}: {e}")))?;
+        Ok(sim)
+    }
+
+    pub fn mpc(&self) -> anyhow::Result<MpcCore> {
+        let set = self.param_set(MPC_NODE)?;
+        MpcCore::new(self.mpc_params()?).map_err(|e| set.blame(e.key(), format!("{MPC_NODE}: {e}")))
+    }
+}

@@ -1,0 +1,143 @@
+//! `platoon`: run the platoon pipeline and print the paper's metrics.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use clap::{Parser, Subcommand, ValueEnum};
+use platoon::config::{RunConfig, SIM_NODE};
+use platoon::metrics::{self, MetricWindow, RunMetrics};
+use platoon::pipeline::{self, RunRecord};
+
+#[derive(Parser)]
+#[command(name = "platoon", version, about = "PERL platoon control: launcher and tools")]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ErrorModel {
+    None,
+    Affine,
+    Quadratic,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Controller {
+    /// The MPC with the physics model alone.
+    Physics,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run a scenario in lockstep and print CAE, maximum error and MSE of position and speed.
+    Run {
+        /// ROS 2 parameter file(s), applied in order (later wins).
+        #[arg(long = "params", value_name = "FILE")]
+        params: Vec<PathBuf>,
+        /// Override one parameter: NODE.PARAM=VALUE, e.g. platoon_mpc_node.horizon=10.
+        #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
+        set: Vec<String>,
+        /// Reference speed CSV (`Time,Speed_1,...`); default: the built-in IDM scenario.
+        #[arg(long, value_name = "CSV")]
+        reference: Option<PathBuf>,
+        /// Actuator error model of the simulator.
+        #[arg(long, value_enum)]
+        error_model: Option<ErrorModel>,
+        #[arg(long, value_enum, default_value = "physics")]
+        controller: Controller,
+        /// Seed of the actuator noise.
+        #[arg(long)]
+        seed: Option<u32>,
+        /// Run the cores in this process instead of as ROS 2 nodes over DDS.
+        #[arg(long)]
+        in_process: bool,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, mode: &str, json: bool) {
+    let mut solve: Vec<f64> = record.solutions.iter().map(|s| s.solve_time_s).collect();
+    solve.sort_by(f64::total_cmp);
+    let fallbacks = record.solutions.iter().filter(|s| s.fallback).count();
+    if json {
+        let mut v = serde_json::to_value(m).expect("metrics serialize");
+        let obj = v.as_object_mut().expect("object");
+        obj.insert("steps".into(), record.states.len().into());
+        obj.insert("mode".into(), mode.into());
+        obj.insert("wall_time_s".into(), wall_s.into());
+        obj.insert("solve_time_median_s".into(), percentile(&solve, 0.5).into());
+        obj.insert("solve_time_p99_s".into(), percentile(&solve, 0.99).into());
+        obj.insert("fallbacks".into(), fallbacks.into());
+        println!("{v}");
+        return;
+    }
+    println!("{mode} run: {} steps in {wall_s:.3} s; errors over steps {}..={}", record.states.len(), m.first_step, m.last_step);
+    println!("{:<8} {:>10} {:>10} {:>9} {:>9} {:>10} {:>10}", "vehicle", "CAE_p [m]", "CAE_v[m/s]", "max|e_p|", "max|e_v|", "MSE_p", "MSE_v");
+    let row = |name: String, e: &metrics::ErrorMetrics| {
+        println!("{name:<8} {:>10.1} {:>10.1} {:>9.2} {:>9.2} {:>10.4} {:>10.4}", e.cae_p, e.cae_v, e.max_e_p, e.max_e_v, e.mse_p, e.mse_v);
+    };
+    for (i, e) in m.per_vehicle.iter().enumerate() {
+        row(format!("{}", i + 1), e);
+    }
+    row("total".into(), &m.total);
+    println!(
+        "MPC solve time: median {:.0} us, p99 {:.0} us; fallback commands: {fallbacks}",
+        percentile(&solve, 0.5) * 1e6,
+        percentile(&solve, 0.99) * 1e6
+    );
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Cmd::Run { params, set, reference, error_model, controller, seed, in_process, json } => {
+            let Controller::Physics = controller;
+            let mut config = RunConfig { param_files: params, overrides: Vec::new() };
+            if let Some(r) = reference {
+                let path = std::fs::canonicalize(&r).unwrap_or(r);
+                config.set(SIM_NODE, "scenario.reference_csv", &serde_json::to_string(&path.display().to_string())?);
+            }
+            if let Some(e) = error_model {
+                let name = match e {
+                    ErrorModel::None => "none",
+                    ErrorModel::Affine => "affine",
+                    ErrorModel::Quadratic => "quadratic",
+                };
+                config.set(SIM_NODE, "sim.error_model.kind", name);
+            }
+            if let Some(s) = seed {
+                config.set(SIM_NODE, "sim.seed", &s.to_string());
+            }
+            for s in &set {
+                config.add_set(s)?;
+            }
+            // Check everything before anything starts, in either mode.
+            let sim = config.sim()?;
+            let mpc = config.mpc()?;
+            let scenario = sim.scenario().clone();
+            let steps = sim.steps();
+            let started = Instant::now();
+            let (record, mode) = if in_process {
+                (pipeline::run_physics(sim, mpc)?, "in-process")
+            } else {
+                drop((sim, mpc));
+                let rt = tokio::runtime::Runtime::new()?;
+                (rt.block_on(platoon::launch::run_dds(&config, steps))?, "dds")
+            };
+            let wall = started.elapsed().as_secs_f64();
+            let m = metrics::evaluate(&record.states, &scenario, MetricWindow::default());
+            report(&m, &record, wall, mode, json);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,100 @@
+//! `platoon_mpc_node`: turns each platoon state (with the reference of the same step) into
+//! a physics speed command. Run as `platoon_mpc_node --ros-args --params-file FILE`.
+
+use std::collections::BTreeMap;
+
+use anyhow::Context as _;
+use futures::StreamExt;
+use node_runtime::{diagnostics, node::RUNTIME_KEYS, NodeArgs, RosNode, TopicKind};
+use platoon_mpc_node::{MpcCore, MpcInput, MpcParams};
+use platoon_msgs::{DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonReference, PlatoonState};
+
+/// References and states are kept for this many recent steps while their partner arrives.
+const PENDING_STEPS: usize = 64;
+
+#[derive(Debug, Default)]
+struct Counters {
+    solved: u64,
+    fallbacks: u64,
+    invalid_inputs: u64,
+    undecodable: u64,
+    repeats: u64,
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let argv: Vec<String> = std::env::args().collect();
+    let args = NodeArgs::parse("platoon_mpc_node", &argv)?;
+    let set = args.param_set()?;
+    let params: MpcParams = set.resolve(&args.fully_qualified_name(), RUNTIME_KEYS)?;
+    let mut mpc = MpcCore::new(params.clone()).map_err(|e| set.blame(e.key(), &e))?;
+    let mut node = RosNode::start(args, set, &params)?;
+    let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
+    let references = node.subscription::<PlatoonReference>("platoon/reference", TopicKind::Data)?;
+    let commands = node.publisher::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
+    let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
+    let name = node.args.fully_qualified_name();
+
+    let mut pending_refs: BTreeMap<u64, PlatoonReference> = BTreeMap::new();
+    let mut pending_states: BTreeMap<u64, PlatoonState> = BTreeMap::new();
+    // The last command, republished when the same state arrives again (a resend).
+    let mut last: Option<PlatoonCommand> = None;
+    let mut counters = Counters::default();
+    let mut state_stream = std::pin::pin!(states.async_stream());
+    let mut ref_stream = std::pin::pin!(references.async_stream());
+    loop {
+        tokio::select! {
+            Some(msg) = ref_stream.next() => match msg {
+                Ok((r, _)) => { pending_refs.insert(r.step, r); }
+                Err(e) => { counters.undecodable += 1; log::warn!("undecodable reference: {e:?}"); }
+            },
+            Some(msg) = state_stream.next() => match msg {
+                Ok((s, _)) => { pending_states.insert(s.step, s); }
+                Err(e) => { counters.undecodable += 1; log::warn!("undecodable state: {e:?}"); }
+            },
+            else => break,
+        }
+        // Solve every state whose reference is here, oldest first.
+        let ready: Vec<u64> = pending_states.keys().copied().filter(|k| pending_refs.contains_key(k)).collect();
+        for step in ready {
+            let state = pending_states.remove(&step).expect("listed");
+            if let Some(cmd) = last.as_ref().filter(|c| c.step == step) {
+                counters.repeats += 1;
+                commands.async_publish(cmd.clone()).await.ok();
+                continue;
+            }
+            let reference = &pending_refs[&step];
+            let solution = MpcInput::from_msgs(mpc.params(), &state, reference).and_then(|input| mpc.solve(&input));
+            match solution {
+                Ok(sol) => {
+                    let cmd = sol.to_msg(state.header.clone());
+                    if sol.fallback {
+                        counters.fallbacks += 1;
+                        let msg = format!("step {step}: solver status {}, fallback command applied", sol.status);
+                        let d = diagnostics::status(&name, state.header.stamp.clone(), DiagnosticStatus::LEVEL_WARN, msg, &[]);
+                        diag.async_publish(d).await.ok();
+                    } else {
+                        counters.solved += 1;
+                    }
+                    commands.async_publish(cmd.clone()).await.map_err(|e| anyhow::anyhow!("{e:?}")).context("publish command")?;
+                    last = Some(cmd);
+                }
+                Err(e) => {
+                    counters.invalid_inputs += 1;
+                    let values = [("invalid_inputs", counters.invalid_inputs.to_string())];
+                    let d = diagnostics::status(&name, state.header.stamp.clone(), DiagnosticStatus::LEVEL_WARN, format!("no command: {e}"), &values);
+                    diag.async_publish(d).await.ok();
+                    log::warn!("{e}");
+                }
+            }
+        }
+        while pending_refs.len() > PENDING_STEPS {
+            pending_refs.pop_first();
+        }
+        while pending_states.len() > PENDING_STEPS {
+            pending_states.pop_first();
+        }
+    }
+    log::info!("{counters:?}");
+    Ok(())
+}
