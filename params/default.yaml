@@ -13,8 +13,6 @@ sim_node:
       error_model:
         kind: quadratic
       seed: 1
-      # One reference entry per predicted state x[0..N] for horizon 5.
-      preview_steps: 6
 platoon_mpc_node:
   ros__parameters:
     horizon: 5

@@ -80,12 +80,12 @@ impl RunConfig {
     pub fn sim(&self) -> anyhow::Result<SimCore> {
         let params = self.sim_params()?;
         let set = self.param_set(SIM_NODE)?;
-        let (sim, _warnings) = params.build().map_err(|e| set.blame(e.key(), format!("{SIM_NODE}: {e}")))?;
+        let (sim, _warnings) = params.build().map_err(|e| set.blame(e.key().as_deref(), format!("{SIM_NODE}: {e}")))?;
         Ok(sim)
     }
 
     pub fn mpc(&self) -> anyhow::Result<MpcCore> {
         let set = self.param_set(MPC_NODE)?;
-        MpcCore::new(self.mpc_params()?).map_err(|e| set.blame(e.key(), format!("{MPC_NODE}: {e}")))
+        MpcCore::new(self.mpc_params()?).map_err(|e| set.blame(e.key().as_deref(), format!("{MPC_NODE}: {e}")))
     }
 }

@@ -8,7 +8,7 @@ use std::time::Duration;
 use anyhow::{bail, Context as _};
 use futures::StreamExt;
 use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
-use platoon_msgs::{PlatoonCommand, PlatoonState};
+use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonState};
 use tokio::process::{Child, Command};
 
 use crate::config::{RunConfig, MPC_NODE, SIM_NODE};
@@ -33,41 +33,68 @@ fn spawn(name: &str, args: Vec<String>) -> anyhow::Result<Child> {
         .with_context(|| format!("cannot start {name}"))
 }
 
-/// Runs the configured scenario over DDS in lockstep and returns what the launcher saw.
-pub async fn run_dds(config: &RunConfig, steps: u64) -> anyhow::Result<RunRecord> {
-    let argv = vec!["platoon".to_owned(), "--ros-args".to_owned(), "-r".to_owned(), "__node:=platoon_launcher".to_owned()];
+/// What the launcher saw besides the run record.
+#[derive(Debug, Clone, Default)]
+pub struct Observations {
+    /// The simulator's last `/diagnostics` status (its counters).
+    pub sim_status: Option<DiagnosticStatus>,
+    /// `/clock` messages received [ns of sim time], in arrival order.
+    pub clock_ns: Vec<i64>,
+}
+
+/// Runs the configured scenario over DDS and returns what the launcher saw. All nodes,
+/// the launcher's own included, run in `namespace`.
+pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str) -> anyhow::Result<(RunRecord, Observations)> {
+    let ns_remap = format!("__ns:={namespace}");
+    let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_launcher", "-r", &ns_remap].map(String::from).into();
     let mut node = RosNode::start(NodeArgs::parse("platoon_launcher", &argv)?, ParamSet::default(), &())?;
     let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
     let commands = node.subscription::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
+    let diagnostics = node.subscription::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
+    let clock = node.subscription::<Clock>("/clock", TopicKind::Clock)?;
 
-    let mut mpc = spawn(MPC_NODE, config.node_args(MPC_NODE))?;
+    let node_args = |name: &str, cfg: &RunConfig| {
+        let mut args = cfg.node_args(name);
+        args.extend(["-r".to_owned(), ns_remap.clone()]);
+        args
+    };
+    let mut mpc = spawn(MPC_NODE, node_args(MPC_NODE, config))?;
     let mut sim_config = config.clone();
     // The sim starts once the MPC and this launcher subscribe to the state.
     sim_config.set(SIM_NODE, "timing.wait_for_subscribers", "2");
-    let mut sim = spawn(SIM_NODE, sim_config.node_args(SIM_NODE))?;
+    let mut sim = spawn(SIM_NODE, node_args(SIM_NODE, &sim_config))?;
+    let sim_name = format!("{}/{SIM_NODE}", namespace.trim_end_matches('/'));
 
     let mut record = RunRecord::default();
+    let mut seen = Observations::default();
     let mut state_stream = std::pin::pin!(states.async_stream());
     let mut command_stream = std::pin::pin!(commands.async_stream());
+    let mut diag_stream = std::pin::pin!(diagnostics.async_stream());
+    let mut clock_stream = std::pin::pin!(clock.async_stream());
     let mut solutions = Vec::new();
-    let status = loop {
-        tokio::select! {
-            Some(Ok((s, _))) = state_stream.next() => record.states.push(s),
-            Some(Ok((c, _))) = command_stream.next() => solutions.push(c),
-            status = sim.wait() => break status?,
-            status = mpc.wait() => bail!("{MPC_NODE} exited during the run ({})", status?),
-        }
-    };
-    // Messages still in flight when the simulator exited.
-    let drain = tokio::time::sleep(Duration::from_millis(300));
+    let mut sim_exit = None;
+    // Until the simulator exits, then a short drain of messages still in flight.
+    let drain = tokio::time::sleep(Duration::from_secs(3600));
     tokio::pin!(drain);
     loop {
         tokio::select! {
             Some(Ok((s, _))) = state_stream.next() => record.states.push(s),
             Some(Ok((c, _))) = command_stream.next() => solutions.push(c),
+            Some(Ok((d, _))) = diag_stream.next() => {
+                if let Some(s) = d.status.into_iter().find(|s| s.name == sim_name) {
+                    seen.sim_status = Some(s);
+                }
+            }
+            Some(Ok((c, _))) = clock_stream.next() => seen.clock_ns.push(c.clock.to_nanos()),
+            status = sim.wait(), if sim_exit.is_none() => {
+                sim_exit = Some(status?);
+                drain.as_mut().reset(tokio::time::Instant::now() + Duration::from_millis(300));
+            }
+            status = mpc.wait() => bail!("{MPC_NODE} exited during the run ({})", status?),
             _ = &mut drain => break,
         }
     }
+    let status = sim_exit.expect("drain starts at the simulator's exit");
     mpc.start_kill().ok();
     mpc.wait().await.ok();
     if !status.success() {
@@ -81,5 +108,5 @@ pub async fn run_dds(config: &RunConfig, steps: u64) -> anyhow::Result<RunRecord
     solutions.sort_by_key(|c| c.step);
     solutions.dedup_by_key(|c| c.step);
     record.solutions = solutions.iter().map(platoon_mpc_node::MpcSolution::from_msg).collect();
-    Ok(record)
+    Ok((record, seen))
 }

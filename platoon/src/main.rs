@@ -6,6 +6,7 @@ use std::time::Instant;
 use clap::{Parser, Subcommand, ValueEnum};
 use platoon::config::{RunConfig, SIM_NODE};
 use platoon::metrics::{self, MetricWindow, RunMetrics};
+use platoon::launch::Observations;
 use platoon::pipeline::{self, RunRecord};
 
 #[derive(Parser)]
@@ -52,6 +53,9 @@ enum Cmd {
         /// Run the cores in this process instead of as ROS 2 nodes over DDS.
         #[arg(long)]
         in_process: bool,
+        /// ROS 2 namespace of all nodes (DDS runs only).
+        #[arg(long, default_value = "/")]
+        namespace: String,
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
@@ -65,7 +69,8 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
-fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, mode: &str, json: bool) {
+fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observations>, json: bool) {
+    let mode = if seen.is_some() { "dds" } else { "in-process" };
     let mut solve: Vec<f64> = record.solutions.iter().map(|s| s.solve_time_s).collect();
     solve.sort_by(f64::total_cmp);
     let fallbacks = record.solutions.iter().filter(|s| s.fallback).count();
@@ -78,6 +83,15 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, mode: &str, json: boo
         obj.insert("solve_time_median_s".into(), percentile(&solve, 0.5).into());
         obj.insert("solve_time_p99_s".into(), percentile(&solve, 0.99).into());
         obj.insert("fallbacks".into(), fallbacks.into());
+        if let Some(seen) = seen {
+            let diag: serde_json::Map<String, serde_json::Value> = seen
+                .sim_status
+                .iter()
+                .flat_map(|s| s.values.iter().map(|kv| (kv.key.clone(), kv.value.clone().into())))
+                .collect();
+            obj.insert("sim_diagnostics".into(), diag.into());
+            obj.insert("clock_ns".into(), seen.clock_ns.clone().into());
+        }
         println!("{v}");
         return;
     }
@@ -95,12 +109,15 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, mode: &str, json: boo
         percentile(&solve, 0.5) * 1e6,
         percentile(&solve, 0.99) * 1e6
     );
+    if let Some(status) = seen.and_then(|s| s.sim_status.as_ref()) {
+        println!("sim_node: {}", status.message);
+    }
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
-        Cmd::Run { params, set, reference, error_model, controller, seed, in_process, json } => {
+        Cmd::Run { params, set, reference, error_model, controller, seed, in_process, namespace, json } => {
             let Controller::Physics = controller;
             let mut config = RunConfig { param_files: params, overrides: Vec::new() };
             if let Some(r) = reference {
@@ -127,16 +144,17 @@ fn main() -> anyhow::Result<()> {
             let scenario = sim.scenario().clone();
             let steps = sim.steps();
             let started = Instant::now();
-            let (record, mode) = if in_process {
-                (pipeline::run_physics(sim, mpc)?, "in-process")
+            let (record, seen) = if in_process {
+                (pipeline::run_physics(sim, mpc)?, None)
             } else {
                 drop((sim, mpc));
                 let rt = tokio::runtime::Runtime::new()?;
-                (rt.block_on(platoon::launch::run_dds(&config, steps))?, "dds")
+                let (record, seen) = rt.block_on(platoon::launch::run_dds(&config, steps, &namespace))?;
+                (record, Some(seen))
             };
             let wall = started.elapsed().as_secs_f64();
             let m = metrics::evaluate(&record.states, &scenario, MetricWindow::default());
-            report(&m, &record, wall, mode, json);
+            report(&m, &record, wall, seen.as_ref(), json);
         }
     }
     Ok(())

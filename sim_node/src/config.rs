@@ -95,12 +95,12 @@ pub enum ConfigError {
 }
 
 impl ConfigError {
-    /// The parameter the error is about, if it is about one.
-    pub fn key(&self) -> Option<&str> {
+    /// The `sim_node` parameter the error is about, if it is about one.
+    pub fn key(&self) -> Option<String> {
         match self {
-            ConfigError::Parameter { key, .. }
-            | ConfigError::Sim(SimError::Parameter { key, .. })
-            | ConfigError::Scenario(ScenarioError::Parameter { key, .. }) => Some(key),
+            ConfigError::Parameter { key, .. } => Some((*key).to_owned()),
+            ConfigError::Sim(SimError::Parameter { key, .. }) => Some(format!("sim.{key}")),
+            ConfigError::Scenario(ScenarioError::Parameter { key, .. }) => Some(format!("scenario.{key}")),
             _ => None,
         }
     }

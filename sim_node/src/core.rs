@@ -36,7 +36,7 @@ impl Default for SimParams {
             motor: MotorModel::default(),
             seed: 1,
             steps: 0,
-            preview_steps: 5,
+            preview_steps: 6,
         }
     }
 }

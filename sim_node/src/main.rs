@@ -168,7 +168,7 @@ fn load(argv: &[String]) -> anyhow::Result<(NodeArgs, node_runtime::ParamSet, Si
     let args = NodeArgs::parse("sim_node", argv)?;
     let set = args.param_set()?;
     let p: SimNodeParams = set.resolve(&args.fully_qualified_name(), RUNTIME_KEYS)?;
-    let (sim, warnings) = p.build().map_err(|e| set.blame(e.key(), &e))?;
+    let (sim, warnings) = p.build().map_err(|e| set.blame(e.key().as_deref(), &e))?;
     for w in warnings.iter().take(5) {
         eprintln!("sim_node: warning: {}: {w}", sim.scenario().source);
     }

@@ -282,12 +282,10 @@ pub fn idm_speeds(p: &IdmParams) -> Result<Vec<Vec<f64>>, ScenarioError> {
     positive("idm.desired_deceleration_mps2", p.desired_deceleration_mps2)?;
     positive("idm.dt_s", p.dt_s)?;
     positive("idm.leader_base_speed_mps", p.leader_base_speed_mps)?;
-    if p.vehicles < 2 || p.rows < 2 {
-        return Err(ScenarioError::Parameter {
-            key: "idm.vehicles / idm.rows",
-            value: format!("{} / {}", p.vehicles, p.rows),
-            allowed: "at least 2 vehicles and 2 rows",
-        });
+    for (key, value) in [("idm.vehicles", p.vehicles), ("idm.rows", p.rows)] {
+        if value < 2 {
+            return Err(ScenarioError::Parameter { key, value: value.to_string(), allowed: "at least 2" });
+        }
     }
     let leader_speed = |k: usize| {
         p.leader_base_speed_mps + p.leader_amplitude_mps * (p.leader_frequency_per_step * k as f64).sin()

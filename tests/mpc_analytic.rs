@@ -1,0 +1,227 @@
+//! The MPC against solutions computed independently of its sparse QP: the objective of
+//! equation (19) written as a plain function of the absolute commands, its Hessian and
+//! gradient taken from that function (exact for a quadratic), and the minimizer from a
+//! dense pseudo-inverse. Plus active constraints, infeasibility and invalid input.
+
+use nalgebra::{DMatrix, DVector};
+use platoon_mpc_node::{ControlChangeCost, MpcCore, MpcInput, MpcParams, PreviousInput};
+use platoon_mpc_node::mpc::ReferenceWindow;
+use platoon_msgs::PlatoonCommand;
+
+const DT: f64 = 0.1;
+
+/// A platoon of `n` followers cruising near 20 m/s with a wavy reference, far from bounds.
+fn input(n: usize, len: usize) -> MpcInput {
+    let mut inp = MpcInput { step: 0, dt_s: DT, ..Default::default() };
+    let lead_speed = |k: usize| 20.0 + 0.8 * (0.4 * k as f64).sin();
+    let mut p = 30.0 * n as f64;
+    inp.leader_position_m = (0..len).map(|k| { let x = p; p += lead_speed(k) * DT; x }).collect();
+    for i in 0..n {
+        let offset = 30.0 * (n - 1 - i) as f64;
+        let speed: Vec<f64> = (0..len).map(|k| 20.0 + 0.5 * (0.3 * k as f64 + i as f64).cos()).collect();
+        let mut pos = Vec::new();
+        let mut x = offset;
+        for v in &speed {
+            pos.push(x);
+            x += v * DT;
+        }
+        let acc: Vec<f64> = (0..len).map(|k| if k + 1 < len { (speed[k + 1] - speed[k]) / DT } else { 0.0 }).collect();
+        inp.state.push([offset + 0.7 - 0.3 * i as f64, 19.6 + 0.2 * i as f64, 0.1]);
+        inp.previous_input_mps.push(19.8 + 0.1 * i as f64);
+        inp.reference.push(ReferenceWindow { position_m: pos, speed_mps: speed, acceleration_mps2: acc });
+    }
+    inp
+}
+
+/// Equation (19) evaluated directly: predicted states from x[0] with x[n+1] = A x[n] + B u[n],
+/// state cost on n = 1..N-1, control-change cost as configured. `u` is N x I, time-major.
+fn objective(p: &MpcParams, inp: &MpcInput, u: &[f64]) -> f64 {
+    let n_veh = inp.state.len();
+    let h = p.horizon;
+    let w = p.weights;
+    let tau = p.tau_s[0];
+    let mut cost = 0.0;
+    let mut sum_du = 0.0;
+    for i in 0..n_veh {
+        let [mut pos, mut vel, mut acc] = inp.state[i];
+        let r = &inp.reference[i];
+        let mut prev = inp.previous_input_mps[i];
+        for n in 0..h {
+            let un = u[n * n_veh + i];
+            let du = un - prev;
+            prev = un;
+            match p.control_change_cost {
+                ControlChangeCost::SumOfSquares => cost += w.control_change * du * du,
+                ControlChangeCost::SquareOfSum => sum_du += du,
+            }
+            // x[n+1]
+            let (np, nv, na) = (pos + vel * DT + acc * DT * DT / 2.0, vel + acc * DT, DT / tau * (un - vel));
+            pos = np;
+            vel = nv;
+            acc = na;
+            let k = n + 1;
+            if k < h {
+                let (ep, ev, ea) = (pos - r.position_m[k], vel - r.speed_mps[k], acc - r.acceleration_mps2[k]);
+                cost += w.position * ep * ep + w.speed * ev * ev + w.acceleration * ea * ea;
+            }
+        }
+    }
+    cost + w.control_change * sum_du * sum_du
+}
+
+/// Minimizer of the unconstrained quadratic `objective` (minimum-norm where it is flat).
+fn dense_minimizer(p: &MpcParams, inp: &MpcInput) -> Vec<f64> {
+    let n = p.horizon * inp.state.len();
+    let f = |u: &DVector<f64>| objective(p, inp, u.as_slice());
+    let zero = DVector::zeros(n);
+    let f0 = f(&zero);
+    let unit = |i: usize| { let mut e = DVector::zeros(n); e[i] = 1.0; e };
+    let fi: Vec<f64> = (0..n).map(|i| f(&unit(i))).collect();
+    let mut hess = DMatrix::zeros(n, n);
+    let mut grad = DVector::zeros(n);
+    for i in 0..n {
+        // f(e_i) - f(0) = g_i + H_ii / 2, f(-e_i) - f(0) = -g_i + H_ii / 2
+        let fm = f(&(-unit(i)));
+        grad[i] = (fi[i] - fm) / 2.0;
+        for j in 0..n {
+            let fij = f(&(unit(i) + unit(j)));
+            hess[(i, j)] = fij - fi[i] - fi[j] + f0;
+        }
+    }
+    let pinv = hess.pseudo_inverse(1e-9).unwrap();
+    (-(pinv * grad)).as_slice().to_vec()
+}
+
+fn paper_params() -> MpcParams {
+    MpcParams { horizon: 6, ..MpcParams::default() }
+}
+
+fn assert_first_commands_match(p: MpcParams, vehicles: usize) {
+    let inp = input(vehicles, p.horizon + 1);
+    let expected = dense_minimizer(&p, &inp);
+    let mut mpc = MpcCore::new(p).unwrap();
+    let sol = mpc.solve(&inp).unwrap();
+    assert_eq!(sol.status, PlatoonCommand::STATUS_SOLVED);
+    assert!(!sol.fallback);
+    for i in 0..vehicles {
+        let d = (sol.speed_command_mps[i] - expected[i]).abs();
+        assert!(d < 1e-6, "vehicle {}: {} vs dense {}", i + 1, sol.speed_command_mps[i], expected[i]);
+    }
+}
+
+#[test]
+fn paper_form_matches_the_dense_solution_of_equation_19() {
+    assert_first_commands_match(paper_params(), 3);
+}
+
+#[test]
+fn reference_code_form_matches_the_dense_solution() {
+    let p = MpcParams {
+        horizon: 5,
+        control_change_cost: ControlChangeCost::SquareOfSum,
+        previous_input: PreviousInput::ActuatorSpeed,
+        constrain_terminal_state: false,
+        ..MpcParams::default()
+    };
+    assert_first_commands_match(p, 4);
+}
+
+#[test]
+fn heavier_control_change_weight_changes_the_command() {
+    let inp = input(2, 7);
+    let mut light = MpcCore::new(paper_params()).unwrap();
+    let mut p = paper_params();
+    p.weights.control_change = 50.0;
+    let mut heavy = MpcCore::new(p).unwrap();
+    let a = light.solve(&inp).unwrap().speed_command_mps;
+    let b = heavy.solve(&inp).unwrap().speed_command_mps;
+    // A heavy change penalty keeps the command nearer u_prev.
+    for i in 0..2 {
+        assert!((b[i] - inp.previous_input_mps[i]).abs() < (a[i] - inp.previous_input_mps[i]).abs());
+    }
+}
+
+#[test]
+fn an_active_speed_limit_holds_in_the_prediction() {
+    // Horizon 3 and only a speed cost: u[0] alone decides v[2], which wants 25 m/s.
+    let mut p = MpcParams { horizon: 3, ..MpcParams::default() };
+    p.weights.position = 0.0;
+    p.weights.acceleration = 0.0;
+    p.weights.control_change = 1e-4;
+    let mut inp = input(1, p.horizon + 1);
+    // The reference asks for 25 m/s; the limit is 20.0 m/s (below what a_max allows, 20.11).
+    inp.reference[0].speed_mps.iter_mut().for_each(|v| *v = 25.0);
+    p.speed_max_mps = 20.0;
+    let mut mpc = MpcCore::new(p.clone()).unwrap();
+    let sol = mpc.solve(&inp).unwrap();
+    assert!(!sol.fallback);
+    let [_, v0, a0] = inp.state[0];
+    let v1 = v0 + a0 * DT;
+    let a1 = DT / p.tau_s[0] * (sol.speed_command_mps[0] - v0);
+    let v2 = v1 + a1 * DT;
+    assert!(v2 <= 20.0 + 1e-6, "v[2] = {v2}");
+    assert!(v2 > 20.0 - 1e-4, "the limit should be active, v[2] = {v2}");
+    // Without the limit the command is higher.
+    p.speed_max_mps = 50.0;
+    let free = MpcCore::new(p).unwrap().solve(&inp).unwrap();
+    assert!(free.speed_command_mps[0] > sol.speed_command_mps[0] + 0.1);
+}
+
+#[test]
+fn an_unrecoverable_gap_gives_the_documented_fallback_not_nan() {
+    let p = paper_params();
+    let mut inp = input(2, p.horizon + 1);
+    // Follower 2 sits 1 m behind follower 1 and is faster: x[1] is fixed, its gap < d_min.
+    inp.state[1][0] = inp.state[0][0] - 1.0;
+    inp.state[1][1] = 25.0;
+    let mut mpc = MpcCore::new(p.clone()).unwrap();
+    let sol = mpc.solve(&inp).unwrap();
+    assert!(sol.fallback);
+    assert_eq!(sol.status, PlatoonCommand::STATUS_INFEASIBLE);
+    assert!(sol.speed_command_mps.iter().all(|c| c.is_finite()));
+    assert_eq!(sol.speed_command_mps[1], p.speed_min_mps);
+    assert_eq!(sol.speed_command_mps[0], inp.reference[0].speed_mps[1]);
+    // The solver recovers on the next feasible input.
+    let ok = mpc.solve(&input(2, p.horizon + 1)).unwrap();
+    assert!(!ok.fallback);
+}
+
+#[test]
+fn invalid_messages_are_refused_before_the_solver() {
+    let p = MpcParams::default();
+    let mut state = platoon_msgs::PlatoonState { step: 3, ..Default::default() };
+    let mut reference = platoon_msgs::PlatoonReference { step: 3, dt_s: 0.1, ..Default::default() };
+    reference.leader.position_m = vec![100.0; 6];
+    for id in 1..=2u32 {
+        state.vehicles.push(platoon_msgs::VehicleState { id, position_m: 50.0 - 20.0 * id as f64, speed_mps: 20.0, ..Default::default() });
+        reference.followers.push(platoon_msgs::VehicleReference {
+            id,
+            position_m: vec![0.0; 6],
+            speed_mps: vec![20.0; 6],
+            acceleration_mps2: vec![0.0; 6],
+        });
+    }
+    assert!(MpcInput::from_msgs(&p, &state, &reference).is_ok());
+    let mut bad = state.clone();
+    bad.vehicles[1].speed_mps = f64::NAN;
+    let e = MpcInput::from_msgs(&p, &bad, &reference).unwrap_err().to_string();
+    assert!(e.contains("state of vehicle 2 contains NaN"), "{e}");
+    let mut bad = state.clone();
+    bad.vehicles.pop();
+    assert!(MpcInput::from_msgs(&p, &bad, &reference).unwrap_err().to_string().contains("state has 1 vehicles"));
+    let mut short = reference.clone();
+    short.followers[0].speed_mps.truncate(3);
+    assert!(MpcInput::from_msgs(&p, &state, &short).unwrap_err().to_string().contains("has 3 entries, the horizon needs 6"));
+    let mut other = reference.clone();
+    other.step = 4;
+    assert!(MpcInput::from_msgs(&p, &state, &other).is_err());
+}
+
+#[test]
+fn out_of_range_parameters_are_refused_with_key_and_range() {
+    let p = MpcParams { horizon: 1, ..MpcParams::default() };
+    assert_eq!(MpcCore::new(p).unwrap_err().to_string(), "parameter horizon = 1 is out of range: [2, 200] steps");
+    let mut p = MpcParams::default();
+    p.gap_min_m = 90.0;
+    assert!(MpcCore::new(p).unwrap_err().to_string().contains("gap_min_m = 90.0"));
+}

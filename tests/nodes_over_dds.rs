@@ -1,0 +1,135 @@
+//! The nodes as separate processes over DDS. Every run happens inside a network namespace
+//! this test creates (`unshare -n`, loopback up) when it runs as root; otherwise on the
+//! default loopback-only participants. Each test uses its own ROS domain id.
+
+mod common;
+
+use std::io::Write;
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+/// `cmd args...` inside a fresh network namespace when possible, in ROS domain `domain`.
+fn isolated(domain: u16, program: &std::path::Path, args: &[&str]) -> Output {
+    let as_root = Command::new("id").arg("-u").output().map(|o| o.stdout == b"0\n").unwrap_or(false);
+    let mut cmd = if as_root && Command::new("unshare").arg("--version").output().is_ok() {
+        let mut c = Command::new("unshare");
+        c.args(["-n", "sh", "-c", "ip link set lo up && exec \"$@\"", "sh"]).arg(program);
+        c
+    } else {
+        Command::new(program)
+    };
+    cmd.args(args).env("ROS_DOMAIN_ID", domain.to_string()).env_remove(node_runtime::node::DDS_INTERFACES_ENV);
+    let out = cmd.output().expect("run");
+    out
+}
+
+fn run_json(domain: u16, args: &[&str]) -> Value {
+    let mut all = vec!["run", "--json"];
+    all.extend_from_slice(args);
+    let out = isolated(domain, &common::bin("platoon"), &all);
+    assert!(out.status.success(), "platoon {all:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("bad JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+const METRIC_KEYS: [&str; 7] = ["cae_p", "cae_v", "max_e_p", "max_e_v", "mse_p", "mse_v", "per_vehicle"];
+
+fn assert_same_metrics(a: &Value, b: &Value) {
+    for k in METRIC_KEYS {
+        // serde_json prints f64 round-trip exact, so equal text is equal bits.
+        assert_eq!(a[k].to_string(), b[k].to_string(), "metric {k}");
+    }
+    assert_eq!(a["steps"], b["steps"]);
+}
+
+#[test]
+fn default_scenario_gives_bit_identical_metrics_in_process_and_over_dds() {
+    let inproc = run_json(61, &["--in-process"]);
+    let dds = run_json(61, &[]);
+    assert_eq!(dds["mode"], "dds");
+    assert_same_metrics(&inproc, &dds);
+    assert_eq!(dds["steps"], 295);
+    // The simulator counted every command and needed no resends or fallbacks.
+    let d = &dds["sim_diagnostics"];
+    assert_eq!(d["commands_received"], "295", "{d}");
+    assert_eq!(d["commands_rejected"], "0");
+    // /clock carries the simulation time of each step, k * 0.1 s.
+    let clock: Vec<i64> = dds["clock_ns"].as_array().unwrap().iter().map(|v| v.as_i64().unwrap()).collect();
+    assert!(!clock.is_empty());
+    assert!(clock.windows(2).all(|w| w[0] <= w[1]));
+    assert!(clock.iter().all(|t| t % 100_000_000 == 0), "{clock:?}");
+}
+
+#[test]
+fn reference_code_run_over_dds_reproduces_table_2_and_the_in_process_run() {
+    let Some(data) = common::reference_data() else { return };
+    let params = common::repo().join("params/reference_code.yaml");
+    let csv = data.join("IDM_trajectory_1.csv");
+    let args = ["--params", params.to_str().unwrap(), "--reference", csv.to_str().unwrap(), "--error-model", "quadratic", "--seed", "1"];
+    let dds = run_json(62, &args);
+    let mut with_flag = args.to_vec();
+    with_flag.push("--in-process");
+    assert_same_metrics(&run_json(62, &with_flag), &dds);
+    assert!(common::rel(dds["cae_p"].as_f64().unwrap(), 5503.2) < 0.002, "{}", dds["cae_p"]);
+}
+
+#[test]
+fn nodes_run_in_a_namespace() {
+    let dds = run_json(63, &["--namespace", "/platoon_a", "--set", "sim_node.sim.steps=40"]);
+    assert_eq!(dds["steps"], 40);
+}
+
+#[test]
+fn real_time_mode_completes_and_counts_commands() {
+    let dds = run_json(64, &["--set", "sim_node.timing.mode=real_time", "--set", "sim_node.sim.steps=20"]);
+    assert_eq!(dds["steps"], 20);
+    let d = &dds["sim_diagnostics"];
+    let received: u64 = d["commands_received"].as_str().unwrap().parse().unwrap();
+    let missing: u64 = d["commands_missing"].as_str().unwrap().parse().unwrap();
+    assert!(received >= 20 - missing, "{d}");
+    assert!(dds["wall_time_s"].as_f64().unwrap() >= 1.9, "20 steps of 0.1 s take 2 s");
+}
+
+fn write_temp(name: &str, text: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("platoon-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join(name);
+    std::fs::File::create(&path).unwrap().write_all(text.as_bytes()).unwrap();
+    path
+}
+
+/// A node refuses a bad parameter before it starts any DDS traffic, with a message that
+/// names the file, the key, the value and the allowed range, and a non-zero exit.
+fn refused(node: &str, yaml: &str, expect: &[&str]) {
+    let file = write_temp(&format!("{node}-{}.yaml", expect[0].len()), yaml);
+    let out = isolated(65, &common::bin(node), &["--ros-args", "--params-file", file.to_str().unwrap()]);
+    assert!(!out.status.success(), "{node} accepted {yaml}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(file.to_str().unwrap()), "no file name in: {err}");
+    for e in expect {
+        assert!(err.contains(e), "`{e}` missing from: {err}");
+    }
+}
+
+#[test]
+fn bad_parameter_files_are_refused_with_file_key_value_and_range() {
+    refused("sim_node", "sim_node:\n  ros__parameters:\n    sim:\n      tau_s: [-1.0]\n", &["tau_s", "-1.0", "(0, 100] s"]);
+    refused("sim_node", "/**:\n  ros__parameters:\n    sim:\n      sead: 3\n", &["unknown parameter `sim.sead`", "did you mean `sim.seed`"]);
+    refused("sim_node", "sim_node:\n  ros__parameters:\n    sim:\n      error_model:\n        kind: cubic\n", &["sim.error_model.kind", "cubic", "none", "quadratic"]);
+    refused("platoon_mpc_node", "platoon_mpc_node:\n  ros__parameters:\n    horizon: 500\n", &["horizon = 500", "[2, 200]"]);
+    refused("platoon_mpc_node", "platoon_mpc_node:\n  ros__parameters:\n    weights: {speed: fast}\n", &["weights.speed", "expected a number"]);
+    refused("platoon_mpc_node", "platoon_mpc_node:\n  ros__parameters:\n    horizon: [5,\n", &["YAML syntax error"]);
+}
+
+#[test]
+fn the_launcher_refuses_bad_input_before_starting_anything() {
+    let out = isolated(66, &common::bin("platoon"), &["run", "--set", "platoon_mpc_node.horizon=1"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("command line") && err.contains("horizon = 1") && err.contains("[2, 200]"), "{err}");
+    let out = isolated(66, &common::bin("platoon"), &["run", "--reference", "/nonexistent.csv"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.csv: cannot read"));
+    let out = isolated(66, &common::bin("platoon"), &["run", "--set", "nonode.x=1"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown node `nonode`"));
+}
