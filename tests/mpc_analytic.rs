@@ -4,7 +4,7 @@
 //! dense pseudo-inverse. Plus active constraints, infeasibility and invalid input.
 
 use nalgebra::{DMatrix, DVector};
-use platoon_mpc_node::{ControlChangeCost, MpcCore, MpcInput, MpcParams, PreviousInput};
+use platoon_mpc_node::{ControlChangeCost, Formulation, MpcCore, MpcInput, MpcParams, PreviousInput};
 use platoon_mpc_node::mpc::ReferenceWindow;
 use platoon_msgs::PlatoonCommand;
 
@@ -99,13 +99,15 @@ fn paper_params() -> MpcParams {
 fn assert_first_commands_match(p: MpcParams, vehicles: usize) {
     let inp = input(vehicles, p.horizon + 1);
     let expected = dense_minimizer(&p, &inp);
-    let mut mpc = MpcCore::new(p).unwrap();
-    let sol = mpc.solve(&inp).unwrap();
-    assert_eq!(sol.status, PlatoonCommand::STATUS_SOLVED);
-    assert!(!sol.fallback);
-    for i in 0..vehicles {
-        let d = (sol.speed_command_mps[i] - expected[i]).abs();
-        assert!(d < 1e-6, "vehicle {}: {} vs dense {}", i + 1, sol.speed_command_mps[i], expected[i]);
+    for formulation in [Formulation::Sparse, Formulation::Condensed] {
+        let mut mpc = MpcCore::new(MpcParams { formulation, ..p.clone() }).unwrap();
+        let sol = mpc.solve(&inp).unwrap();
+        assert_eq!(sol.status, PlatoonCommand::STATUS_SOLVED);
+        assert!(!sol.fallback);
+        for i in 0..vehicles {
+            let d = (sol.speed_command_mps[i] - expected[i]).abs();
+            assert!(d < 1e-6, "{formulation:?}, vehicle {}: {} vs dense {}", i + 1, sol.speed_command_mps[i], expected[i]);
+        }
     }
 }
 
@@ -155,6 +157,8 @@ fn an_active_speed_limit_holds_in_the_prediction() {
     let mut mpc = MpcCore::new(p.clone()).unwrap();
     let sol = mpc.solve(&inp).unwrap();
     assert!(!sol.fallback);
+    let condensed = MpcCore::new(MpcParams { formulation: Formulation::Condensed, ..p.clone() }).unwrap().solve(&inp).unwrap();
+    assert!((condensed.speed_command_mps[0] - sol.speed_command_mps[0]).abs() < 1e-6);
     let [_, v0, a0] = inp.state[0];
     let v1 = v0 + a0 * DT;
     let a1 = DT / p.tau_s[0] * (sol.speed_command_mps[0] - v0);

@@ -5,6 +5,6 @@
 pub mod mpc;
 
 pub use mpc::{
-    ControlChangeCost, MpcCore, MpcError, MpcInput, MpcParams, MpcSolution, PreviousInput,
+    ControlChangeCost, Formulation, MpcCore, MpcError, MpcInput, MpcParams, MpcSolution, PreviousInput,
     SolverParams, Weights,
 };

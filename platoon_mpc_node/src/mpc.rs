@@ -6,7 +6,8 @@
 //! The dynamics of equation (2) are equality constraints, (20)-(22) are inequalities.
 //! In these error coordinates the linear cost is zero and only the right-hand side `b`
 //! changes from step to step, so one Clarabel solver is set up once and reused with
-//! `update_b`. Why sparse rather than the condensed form of equation (23): see BENCHMARKS.md.
+//! `update_b`. The condensed form of equation (23) (inputs only) is kept as an option; it
+//! updates q and b per step. Why sparse is the default: BENCHMARKS.md.
 //!
 //! Cost, as in equations (19) and (23): `sum_{n=1}^{N-1} sum_i q1 e_p^2 + q2 e_v^2 + q3 e_a^2`
 //! (n = 0 is the measured state, a constant; Omega's last block is zero) plus the
@@ -30,6 +31,17 @@ pub enum ControlChangeCost {
     SumOfSquares,
     /// `q4 * (sum_n sum_i du)^2`, as the reference implementation codes it.
     SquareOfSum,
+}
+
+/// How the QP is posed to Clarabel (results agree to solver tolerance; speed differs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Formulation {
+    /// States and inputs as variables, the dynamics as equality constraints (default).
+    Sparse,
+    /// Inputs only, states eliminated as in equation (23); the Hessian is block-diagonal
+    /// across vehicles and built per vehicle.
+    Condensed,
 }
 
 /// What `u_prev` (`U_{k-1}` of equation 12) is.
@@ -77,6 +89,10 @@ pub struct SolverParams {
     /// Iterative refinement of the KKT solves. Off is 30-40% faster here with first
     /// inputs unchanged to 1e-9 m/s (BENCHMARKS.md).
     pub iterative_refinement: bool,
+    /// Fraction of the step to the cone boundary taken per iteration [-]. Range
+    /// [0.9, 0.9999]. Clarabel's default is 0.99; 0.999 saves 15-18% of the iterations on
+    /// these QPs with the same commands to 1e-8 m/s (BENCHMARKS.md).
+    pub max_step_fraction: f64,
 }
 
 impl Default for SolverParams {
@@ -87,6 +103,7 @@ impl Default for SolverParams {
             tol_gap_rel: 1e-8,
             tol_feas: 1e-8,
             iterative_refinement: false,
+            max_step_fraction: 0.999,
         }
     }
 }
@@ -119,6 +136,8 @@ pub struct MpcParams {
     pub accel_min_mps2: f64,
     /// a_max of (22) [m/s^2]. Range [0, 100].
     pub accel_max_mps2: f64,
+    /// QP formulation; see BENCHMARKS.md for why sparse is the default.
+    pub formulation: Formulation,
     pub solver: SolverParams,
 }
 
@@ -137,6 +156,7 @@ impl Default for MpcParams {
             speed_max_mps: 50.0,
             accel_min_mps2: -5.0,
             accel_max_mps2: 5.0,
+            formulation: Formulation::Sparse,
             solver: SolverParams::default(),
         }
     }
@@ -221,6 +241,9 @@ impl MpcParams {
         if !(1..=1000).contains(&s.max_iter) {
             return Err(err("solver.max_iter", s.max_iter, "[1, 1000]"));
         }
+        if !within(s.max_step_fraction, 0.9, 0.9999) {
+            return Err(err("solver.max_step_fraction", s.max_step_fraction, "[0.9, 0.9999]"));
+        }
         for (key, v) in [
             ("solver.tol_gap_abs", s.tol_gap_abs),
             ("solver.tol_gap_rel", s.tol_gap_rel),
@@ -241,6 +264,7 @@ impl MpcParams {
             .tol_gap_rel(self.solver.tol_gap_rel)
             .tol_feas(self.solver.tol_feas)
             .iterative_refinement_enable(self.solver.iterative_refinement)
+            .max_step_fraction(self.solver.max_step_fraction)
             // Data updates (update_b) are refused once presolve has reshaped the problem.
             .presolve_enable(false)
             .build()
@@ -382,45 +406,219 @@ impl MpcSolution {
     }
 }
 
-/// Variable and row layout of the sparse QP for I vehicles.
+/// Problem shape: I vehicles, M predicted states, N inputs.
 #[derive(Debug, Clone, Copy)]
-struct Layout {
+struct Shape {
+    formulation: Formulation,
     vehicles: usize,
     horizon: usize,
-    /// Predicted states M per vehicle.
     states: usize,
 }
 
-impl Layout {
+impl Shape {
+    /// State variables per vehicle: the sparse form's position and speed errors of
+    /// x[2..=M] (x[1]'s are constants).
+    fn state_vars(&self) -> usize {
+        match self.formulation {
+            Formulation::Sparse => 2 * self.states.saturating_sub(1),
+            Formulation::Condensed => 0,
+        }
+    }
+    /// Variables of one vehicle, kept together: its inputs, then its states.
     fn block(&self) -> usize {
-        3 * self.states + self.horizon
+        self.horizon + self.state_vars()
     }
     fn n_vars(&self) -> usize {
         self.vehicles * self.block()
     }
-    /// Error of state component c (0 p, 1 v, 2 a) of vehicle i at predicted step n >= 1.
-    fn e(&self, i: usize, n: usize, c: usize) -> usize {
-        i * self.block() + (n - 1) * 3 + c
-    }
-    /// Input deviation w[n] of vehicle i, n = 0..N-1.
+    /// Input deviation w[n] of vehicle i.
     fn w(&self, i: usize, n: usize) -> usize {
-        i * self.block() + 3 * self.states + n
+        i * self.block() + n
     }
-    fn n_eq(&self) -> usize {
-        self.vehicles * self.states * 3
+}
+
+/// A state-error component: vehicle, predicted step n (0 = measured), component (p, v, a).
+#[derive(Debug, Clone, Copy)]
+struct StateRef {
+    vehicle: usize,
+    step: usize,
+    component: usize,
+}
+
+/// An affine expression `sum coef * x[var] + c` in the QP variables. The terms depend only
+/// on the problem shape; the constant carries the step's data.
+#[derive(Debug, Clone, Default)]
+struct Expr {
+    terms: Vec<(usize, f64)>,
+    c: f64,
+}
+
+impl Expr {
+    fn constant(c: f64) -> Self {
+        Self { terms: Vec::new(), c }
     }
-    /// Inequality rows: per step, 2 per vehicle for speed and acceleration and 2 per gap.
-    fn n_ineq(&self) -> usize {
-        self.states * self.vehicles * 6
+    fn var(index: usize) -> Self {
+        Self { terms: vec![(index, 1.0)], c: 0.0 }
     }
+    /// `sum scale_k * parts_k + c`, with equal variables merged so condensed expressions stay
+    /// at one term per input.
+    fn combine(parts: &[(f64, &Expr)], c: f64) -> Self {
+        let mut terms: Vec<(usize, f64)> = Vec::new();
+        let mut out_c = c;
+        for &(s, e) in parts {
+            if s == 0.0 {
+                continue;
+            }
+            out_c += s * e.c;
+            terms.extend(e.terms.iter().map(|&(v, k)| (v, s * k)));
+        }
+        terms.sort_by_key(|t| t.0);
+        terms.dedup_by(|b, a| {
+            if a.0 == b.0 {
+                a.1 += b.1;
+                true
+            } else {
+                false
+            }
+        });
+        terms.retain(|t| t.1 != 0.0);
+        Self { terms, c: out_c }
+    }
+}
+
+/// The data one step brings: measured state, u_prev and reference of one vehicle.
+struct VehicleData<'a> {
+    x0: [f64; 3],
+    u_prev: f64,
+    reference: Option<&'a ReferenceWindow>,
+}
+
+impl VehicleData<'_> {
+    fn r(&self, n: usize) -> [f64; 3] {
+        self.reference.map_or([0.0; 3], |r| [r.position_m[n], r.speed_mps[n], r.acceleration_mps2[n]])
+    }
+}
+
+/// State errors of all vehicles and steps as expressions, plus the state variables the
+/// sparse form introduces with their defining dynamics (`x[var] = definition`).
+struct Expressions {
+    /// `e[i][n][c]` for n = 0..=M.
+    e: Vec<Vec<[Expr; 3]>>,
+    definitions: Vec<(usize, Expr)>,
+}
+
+impl Expressions {
+    fn at(&self, s: StateRef) -> &Expr {
+        &self.e[s.vehicle][s.step][s.component]
+    }
+}
+
+/// Rolls equation (2) forward in error coordinates,
+/// `e[n+1] = A e[n] + B w[n] + (A r[n] + B u_prev - r[n+1])`, with `e[0]` measured.
+/// Sparse form: position and speed errors that depend on inputs become variables defined by
+/// that equation; the acceleration, `a[n+1] = (dt/tau)(u[n] - v[n])`, is no state of its
+/// own and stays an expression, and x[1]'s position and speed are constants. Condensed
+/// form: everything stays an expression in the inputs.
+fn expressions(shape: &Shape, models: &[Model], data: &[VehicleData]) -> Expressions {
+    let mut definitions = Vec::new();
+    let e = (0..shape.vehicles)
+        .map(|i| {
+            let mut next_var = shape.w(i, 0) + shape.horizon;
+            let (m, d) = (&models[i], &data[i]);
+            let r0 = d.r(0);
+            let mut e: Vec<[Expr; 3]> = vec![[0, 1, 2].map(|c| Expr::constant(d.x0[c] - r0[c]))];
+            for n in 0..shape.states {
+                let (r, r_next) = (d.r(n), d.r(n + 1));
+                let ar = mat_vec(&m.a, &r);
+                let w = Expr::var(shape.w(i, n));
+                let prev = &e[n];
+                let next: [Expr; 3] = [0, 1, 2].map(|c| {
+                    Expr::combine(
+                        &[(m.a[c][0], &prev[0]), (m.a[c][1], &prev[1]), (m.a[c][2], &prev[2]), (m.b[c], &w)],
+                        ar[c] + m.b[c] * d.u_prev - r_next[c],
+                    )
+                });
+                let next = match shape.formulation {
+                    Formulation::Condensed => next,
+                    Formulation::Sparse => {
+                        let [p, v, a] = next;
+                        let mut keep = |x: Expr| {
+                            if x.terms.is_empty() {
+                                x
+                            } else {
+                                let z = next_var;
+                                next_var += 1;
+                                definitions.push((z, x));
+                                Expr::var(z)
+                            }
+                        };
+                        let p = keep(p);
+                        let v = keep(v);
+                        [p, v, a]
+                    }
+                };
+                e.push(next);
+            }
+            e
+        })
+        .collect();
+    Expressions { e, definitions }
+}
+
+/// Discrete model of equation (3) with alpha = 1, beta = 0 (the command is a speed).
+#[derive(Debug, Clone, Copy)]
+struct Model {
+    a: [[f64; 3]; 3],
+    b: [f64; 3],
+}
+
+impl Model {
+    fn new(dt: f64, tau: f64) -> Self {
+        Self { a: [[1.0, dt, dt * dt / 2.0], [0.0, 1.0, dt], [0.0, -dt / tau, 0.0]], b: [0.0, 0.0, dt / tau] }
+    }
+}
+
+fn mat_vec(m: &[[f64; 3]; 3], v: &[f64; 3]) -> [f64; 3] {
+    [0, 1, 2].map(|r| m[r][0] * v[0] + m[r][1] * v[1] + m[r][2] * v[2])
+}
+
+/// The inequality rows `sum coef * e <= bound` in state-error terms, in the order
+/// [`MpcCore::fill_bounds`] writes their bounds.
+fn ineq_rows(shape: &Shape) -> Vec<Vec<(StateRef, f64)>> {
+    let mut rows = Vec::with_capacity(shape.states * shape.vehicles * 6);
+    for step in 1..=shape.states {
+        for i in 0..shape.vehicles {
+            let at = |vehicle, component| StateRef { vehicle, step, component };
+            for c in [1, 2] {
+                rows.push(vec![(at(i, c), 1.0)]);
+                rows.push(vec![(at(i, c), -1.0)]);
+            }
+            // Gap g = c + e_ahead - e_i to the vehicle ahead (e_ahead = 0 for the leader).
+            let (mut lower, mut upper) = (vec![(at(i, 0), 1.0)], vec![(at(i, 0), -1.0)]);
+            if i > 0 {
+                lower.push((at(i - 1, 0), -1.0));
+                upper.push((at(i - 1, 0), 1.0));
+            }
+            rows.push(lower); // g >= d_min
+            rows.push(upper); // g <= d_max
+        }
+    }
+    rows
 }
 
 /// A solver set up for one problem shape (vehicles, dt), reused while the shape holds.
 struct Prepared {
-    layout: Layout,
+    shape: Shape,
     dt_s: f64,
-    tau_s: Vec<f64>,
+    models: Vec<Model>,
+    /// Inequality rows; those in `constant_rows` involve no variable and are checked
+    /// directly instead of being passed to the solver.
+    rows: Vec<Vec<(StateRef, f64)>>,
+    constant_rows: Vec<bool>,
+    n_eq: usize,
     solver: DefaultSolver<f64>,
+    bounds: Vec<f64>,
+    q: Vec<f64>,
     b: Vec<f64>,
 }
 
@@ -436,12 +634,27 @@ impl std::fmt::Debug for MpcCore {
     }
 }
 
-/// Discrete model of equation (3) with alpha = 1, beta = 0 (the command is a speed).
-fn model(dt: f64, tau: f64) -> ([[f64; 3]; 3], [f64; 3]) {
-    (
-        [[1.0, dt, dt * dt / 2.0], [0.0, 1.0, dt], [0.0, -dt / tau, 0.0]],
-        [0.0, 0.0, dt / tau],
-    )
+/// Triplets of a sparse matrix; `upper` keeps only the upper triangle (for P).
+#[derive(Default)]
+struct Triplets {
+    rows: Vec<usize>,
+    cols: Vec<usize>,
+    vals: Vec<f64>,
+    upper: bool,
+}
+
+impl Triplets {
+    fn push(&mut self, r: usize, c: usize, v: f64) {
+        if v != 0.0 {
+            let (r, c) = if self.upper && r > c { (c, r) } else { (r, c) };
+            self.rows.push(r);
+            self.cols.push(c);
+            self.vals.push(v);
+        }
+    }
+    fn build(self, m: usize, n: usize) -> CscMatrix<f64> {
+        CscMatrix::new_from_triplets(m, n, self.rows, self.cols, self.vals)
+    }
 }
 
 impl MpcCore {
@@ -474,159 +687,164 @@ impl MpcCore {
         }
     }
 
+    /// Steps whose state errors carry cost: 1..N-1 (x[N], if present, has Omega's zero block).
+    fn cost_steps(&self, shape: &Shape) -> std::ops::RangeInclusive<usize> {
+        1..=shape.states.min(self.params.horizon - 1)
+    }
+
     fn prepare(&self, vehicles: usize, dt_s: f64) -> Result<Prepared, MpcError> {
         let p = &self.params;
-        let layout = Layout { vehicles, horizon: p.horizon, states: p.predicted_states() };
-        let tau_s = self.tau_for(vehicles)?;
-        let n = layout.n_vars();
-        let (mut pi, mut pj, mut pv) = (Vec::new(), Vec::new(), Vec::new());
-        let mut push_p = |r: usize, c: usize, v: f64| {
-            if v != 0.0 {
-                let (r, c) = if r <= c { (r, c) } else { (c, r) };
-                pi.push(r);
-                pj.push(c);
-                pv.push(v);
-            }
-        };
+        let shape = Shape { formulation: p.formulation, vehicles, horizon: p.horizon, states: p.predicted_states() };
+        let models: Vec<Model> = self.tau_for(vehicles)?.iter().map(|&tau| Model::new(dt_s, tau)).collect();
+        // Structure only: the constants of these expressions are filled per step.
+        let blank: Vec<VehicleData> =
+            (0..vehicles).map(|_| VehicleData { x0: [0.0; 3], u_prev: 0.0, reference: None }).collect();
+        let ex = expressions(&shape, &models, &blank);
+        let n = shape.n_vars();
+        debug_assert_eq!(ex.definitions.len(), vehicles * shape.state_vars());
+
+        let mut pm = Triplets { upper: true, ..Default::default() };
         let w = &p.weights;
         let weight = [w.position, w.speed, w.acceleration];
         for i in 0..vehicles {
-            // States 1..N-1 carry cost; x[N] (if present) has a zero block as in Omega.
-            for step in 1..=layout.states.min(p.horizon - 1) {
-                for (c, &q) in weight.iter().enumerate() {
-                    let k = layout.e(i, step, c);
-                    push_p(k, k, 2.0 * q);
-                }
-            }
-            if p.control_change_cost == ControlChangeCost::SumOfSquares {
-                let q4 = w.control_change;
-                for step in 0..p.horizon {
-                    let k = layout.w(i, step);
-                    let diag = if step + 1 < p.horizon { 4.0 * q4 } else { 2.0 * q4 };
-                    push_p(k, k, diag);
-                    if step + 1 < p.horizon {
-                        push_p(k, layout.w(i, step + 1), -2.0 * q4);
-                    }
-                }
-            }
-        }
-        if p.control_change_cost == ControlChangeCost::SquareOfSum {
-            let q4 = w.control_change;
-            for i in 0..vehicles {
-                for j in i..vehicles {
-                    push_p(layout.w(i, p.horizon - 1), layout.w(j, p.horizon - 1), 2.0 * q4);
-                }
-            }
-        }
-        // Clarabel wants a square upper-triangular P; keep every diagonal entry present so
-        // the KKT pattern is the same whatever the weights.
-        for k in 0..n {
-            pi.push(k);
-            pj.push(k);
-            pv.push(0.0);
-        }
-        let pmat = CscMatrix::new_from_triplets(n, n, pi, pj, pv);
-
-        let m = layout.n_eq() + layout.n_ineq();
-        let (mut ai, mut aj, mut av) = (Vec::new(), Vec::new(), Vec::new());
-        let mut push_a = |r: usize, c: usize, v: f64| {
-            if v != 0.0 {
-                ai.push(r);
-                aj.push(c);
-                av.push(v);
-            }
-        };
-        // Dynamics: e[n+1] - A e[n] - B w[n] = d[n].
-        let mut row = 0;
-        for (i, &tau) in tau_s.iter().enumerate() {
-            let (a, bvec) = model(dt_s, tau);
-            for step in 0..layout.states {
-                for c in 0..3 {
-                    push_a(row, layout.e(i, step + 1, c), 1.0);
-                    if step >= 1 {
-                        for (j, &acj) in a[c].iter().enumerate() {
-                            push_a(row, layout.e(i, step, j), -acj);
+            for step in self.cost_steps(&shape) {
+                for (component, &qc) in weight.iter().enumerate() {
+                    let e = ex.at(StateRef { vehicle: i, step, component });
+                    for &(a, ka) in &e.terms {
+                        for &(b, kb) in &e.terms {
+                            // Hessian of qc (sum k x)^2 is 2 qc k k'; P keeps its upper triangle.
+                            if a <= b {
+                                pm.push(a, b, 2.0 * qc * ka * kb);
+                            }
                         }
                     }
-                    push_a(row, layout.w(i, step), -bvec[c]);
-                    row += 1;
                 }
             }
         }
-        // Inequalities A x <= b, in the order `ineq_bounds` fills b.
-        for step in 1..=layout.states {
-            for i in 0..vehicles {
-                for c in [1, 2] {
-                    push_a(row, layout.e(i, step, c), 1.0);
-                    push_a(row + 1, layout.e(i, step, c), -1.0);
-                    row += 2;
+        let q4 = w.control_change;
+        match p.control_change_cost {
+            ControlChangeCost::SumOfSquares => {
+                for i in 0..vehicles {
+                    for step in 0..p.horizon {
+                        let k = shape.w(i, step);
+                        let last = step + 1 == p.horizon;
+                        pm.push(k, k, if last { 2.0 * q4 } else { 4.0 * q4 });
+                        if !last {
+                            pm.push(k, shape.w(i, step + 1), -2.0 * q4);
+                        }
+                    }
                 }
-                // Gap to the vehicle ahead: g = p_ahead - p_i.
-                push_a(row, layout.e(i, step, 0), 1.0); // g >= d_min
-                push_a(row + 1, layout.e(i, step, 0), -1.0); // g <= d_max
-                if i > 0 {
-                    push_a(row, layout.e(i - 1, step, 0), -1.0);
-                    push_a(row + 1, layout.e(i - 1, step, 0), 1.0);
+            }
+            ControlChangeCost::SquareOfSum => {
+                for i in 0..vehicles {
+                    for j in i..vehicles {
+                        pm.push(shape.w(i, p.horizon - 1), shape.w(j, p.horizon - 1), 2.0 * q4);
+                    }
                 }
-                row += 2;
             }
         }
-        debug_assert_eq!(row, m);
-        let amat = CscMatrix::new_from_triplets(m, n, ai, aj, av);
-        let cones = [
-            SupportedConeT::ZeroConeT(layout.n_eq()),
-            SupportedConeT::NonnegativeConeT(layout.n_ineq()),
-        ];
+        // Keep every diagonal entry present so the KKT pattern does not depend on weights.
+        for k in 0..n {
+            pm.rows.push(k);
+            pm.cols.push(k);
+            pm.vals.push(0.0);
+        }
+        let pmat = pm.build(n, n);
+
+        let rows = ineq_rows(&shape);
+        let constant_rows: Vec<bool> =
+            rows.iter().map(|terms| terms.iter().all(|&(s, _)| ex.at(s).terms.is_empty())).collect();
+        let n_eq = ex.definitions.len();
+        let n_ineq = constant_rows.iter().filter(|c| !**c).count();
+        let mut am = Triplets::default();
+        for (row, (z, def)) in ex.definitions.iter().enumerate() {
+            am.push(row, *z, 1.0);
+            for &(v, k) in &def.terms {
+                am.push(row, v, -k);
+            }
+        }
+        let mut row = n_eq;
+        for terms in rows.iter().zip(&constant_rows).filter(|(_, c)| !**c).map(|(t, _)| t) {
+            for &(s, coef) in terms {
+                for &(v, k) in &ex.at(s).terms {
+                    am.push(row, v, coef * k);
+                }
+            }
+            row += 1;
+        }
+        let m = n_eq + n_ineq;
+        let amat = am.build(m, n);
+        let cones = [SupportedConeT::ZeroConeT(n_eq), SupportedConeT::NonnegativeConeT(n_ineq)];
         let q = vec![0.0; n];
-        // A placeholder b: the real one is written by `update_b` before every solve.
+        // Placeholders: the real q and b are written before every solve.
         let b = vec![1.0; m];
         let solver = DefaultSolver::new(&pmat, &q, &amat, &b, &cones, p.settings())
             .map_err(|e| MpcError::Setup(e.to_string()))?;
-        Ok(Prepared { layout, dt_s, tau_s, solver, b })
+        let bounds = vec![0.0; rows.len()];
+        Ok(Prepared { shape, dt_s, models, rows, constant_rows, n_eq, solver, bounds, q, b })
     }
 
-    /// Fills the right-hand side for one input.
-    fn fill_b(params: &MpcParams, prep: &mut Prepared, input: &MpcInput) {
-        let layout = prep.layout;
-        let b = &mut prep.b;
-        let mut row = 0;
-        for (i, &tau) in prep.tau_s.iter().enumerate() {
-            let (a, bvec) = model(prep.dt_s, tau);
-            let r = &input.reference[i];
-            let rx = |n: usize| [r.position_m[n], r.speed_mps[n], r.acceleration_mps2[n]];
-            let u_prev = input.previous_input_mps[i];
-            for step in 0..layout.states {
-                // d[n] = A r[n] + B u_prev - r[n+1]; for n = 0 the known e[0] adds A e[0],
-                // so A x[0] is used directly.
-                let base = if step == 0 { input.state[i] } else { rx(step) };
-                let next = rx(step + 1);
-                for c in 0..3 {
-                    let ax: f64 = (0..3).map(|j| a[c][j] * base[j]).sum();
-                    b[row] = ax + bvec[c] * u_prev - next[c];
-                    row += 1;
-                }
-            }
-        }
+    /// Bounds of the inequality rows in state-error terms, in [`ineq_rows`] order.
+    fn fill_bounds(params: &MpcParams, shape: &Shape, input: &MpcInput, out: &mut [f64]) {
         let p = params;
-        for step in 1..=layout.states {
-            for i in 0..input.state.len() {
+        let mut row = 0;
+        for step in 1..=shape.states {
+            for i in 0..shape.vehicles {
                 let r = &input.reference[i];
-                b[row] = p.speed_max_mps - r.speed_mps[step];
-                b[row + 1] = r.speed_mps[step] - p.speed_min_mps;
-                b[row + 2] = p.accel_max_mps2 - r.acceleration_mps2[step];
-                b[row + 3] = r.acceleration_mps2[step] - p.accel_min_mps2;
-                let ahead = if i == 0 {
-                    input.leader_position_m[step]
-                } else {
-                    input.reference[i - 1].position_m[step]
-                };
-                // Reference gap c: g = c + e_ahead - e_i (e_ahead = 0 for the leader).
-                let c = ahead - r.position_m[step];
-                b[row + 4] = c - p.gap_min_m;
-                b[row + 5] = p.gap_max_m - c;
+                let ahead = if i == 0 { input.leader_position_m[step] } else { input.reference[i - 1].position_m[step] };
+                let gap = ahead - r.position_m[step];
+                out[row..row + 6].copy_from_slice(&[
+                    p.speed_max_mps - r.speed_mps[step],
+                    r.speed_mps[step] - p.speed_min_mps,
+                    p.accel_max_mps2 - r.acceleration_mps2[step],
+                    r.acceleration_mps2[step] - p.accel_min_mps2,
+                    gap - p.gap_min_m,
+                    p.gap_max_m - gap,
+                ]);
                 row += 6;
             }
         }
+    }
+
+    /// Writes q and b for one input. Returns false when a row without variables (a bound on
+    /// x[1]'s position or speed, which no input can move) is violated: then no command
+    /// can satisfy the constraints.
+    fn fill(&self, prep: &mut Prepared, input: &MpcInput) -> bool {
+        let shape = prep.shape;
+        let data: Vec<VehicleData> = (0..shape.vehicles)
+            .map(|i| VehicleData { x0: input.state[i], u_prev: input.previous_input_mps[i], reference: Some(&input.reference[i]) })
+            .collect();
+        let ex = expressions(&shape, &prep.models, &data);
+        for (row, (_, def)) in ex.definitions.iter().enumerate() {
+            prep.b[row] = def.c;
+        }
+        Self::fill_bounds(&self.params, &shape, input, &mut prep.bounds);
+        let mut feasible = true;
+        let mut row = prep.n_eq;
+        for ((terms, &bound), &constant) in prep.rows.iter().zip(&prep.bounds).zip(&prep.constant_rows) {
+            let slack = bound - terms.iter().map(|&(s, coef)| coef * ex.at(s).c).sum::<f64>();
+            if constant {
+                feasible &= slack >= -1e-9;
+            } else {
+                prep.b[row] = slack;
+                row += 1;
+            }
+        }
+        // q = 2 q_c * c * d(e)/dx for every cost term.
+        prep.q.iter_mut().for_each(|x| *x = 0.0);
+        let w = &self.params.weights;
+        let weight = [w.position, w.speed, w.acceleration];
+        for i in 0..shape.vehicles {
+            for step in self.cost_steps(&shape) {
+                for (component, &qc) in weight.iter().enumerate() {
+                    let e = ex.at(StateRef { vehicle: i, step, component });
+                    for &(v, k) in &e.terms {
+                        prep.q[v] += 2.0 * qc * e.c * k;
+                    }
+                }
+            }
+        }
+        feasible
     }
 
     /// The documented fallback, used when the QP has no usable solution: each follower is
@@ -664,32 +882,38 @@ impl MpcCore {
                 message: format!("input shape does not fit {vehicles} vehicles and {need} reference entries"),
             });
         }
-        let reuse = matches!(&self.prepared, Some(p) if p.layout.vehicles == vehicles && p.dt_s == input.dt_s);
+        let reuse = matches!(&self.prepared, Some(p) if p.shape.vehicles == vehicles && p.dt_s == input.dt_s);
         if !reuse {
             self.prepared = Some(self.prepare(vehicles, input.dt_s)?);
         }
-        let prep = self.prepared.as_mut().expect("prepared above");
-        Self::fill_b(&self.params, prep, input);
+        let mut prep = self.prepared.take().expect("prepared above");
         let start = Instant::now();
-        prep.solver.update_b(&prep.b).map_err(|e| MpcError::Setup(e.to_string()))?;
-        prep.solver.solve();
-        let solve_time_s = start.elapsed().as_secs_f64();
-        let sol = &prep.solver.solution;
-        let status = match sol.status {
-            SolverStatus::Solved => PlatoonCommand::STATUS_SOLVED,
-            SolverStatus::AlmostSolved => PlatoonCommand::STATUS_ALMOST_SOLVED,
-            SolverStatus::MaxIterations | SolverStatus::MaxTime => PlatoonCommand::STATUS_MAX_ITERATIONS,
-            SolverStatus::PrimalInfeasible
-            | SolverStatus::DualInfeasible
-            | SolverStatus::AlmostPrimalInfeasible
-            | SolverStatus::AlmostDualInfeasible => PlatoonCommand::STATUS_INFEASIBLE,
-            _ => PlatoonCommand::STATUS_NUMERICAL_ERROR,
+        let feasible = self.fill(&mut prep, input);
+        let result = if feasible {
+            prep.solver.update_q(&prep.q).map_err(|e| MpcError::Setup(e.to_string()))?;
+            prep.solver.update_b(&prep.b).map_err(|e| MpcError::Setup(e.to_string()))?;
+            prep.solver.solve();
+            let sol = &prep.solver.solution;
+            let status = match sol.status {
+                SolverStatus::Solved => PlatoonCommand::STATUS_SOLVED,
+                SolverStatus::AlmostSolved => PlatoonCommand::STATUS_ALMOST_SOLVED,
+                SolverStatus::MaxIterations | SolverStatus::MaxTime => PlatoonCommand::STATUS_MAX_ITERATIONS,
+                SolverStatus::PrimalInfeasible
+                | SolverStatus::DualInfeasible
+                | SolverStatus::AlmostPrimalInfeasible
+                | SolverStatus::AlmostDualInfeasible => PlatoonCommand::STATUS_INFEASIBLE,
+                _ => PlatoonCommand::STATUS_NUMERICAL_ERROR,
+            };
+            let command: Vec<f64> =
+                (0..vehicles).map(|i| sol.x[prep.shape.w(i, 0)] + input.previous_input_mps[i]).collect();
+            (status, command, sol.iterations)
+        } else {
+            (PlatoonCommand::STATUS_INFEASIBLE, Vec::new(), 0)
         };
-        let layout = prep.layout;
-        let command: Vec<f64> =
-            (0..vehicles).map(|i| sol.x[layout.w(i, 0)] + input.previous_input_mps[i]).collect();
+        let solve_time_s = start.elapsed().as_secs_f64();
+        self.prepared = Some(prep);
+        let (status, command, iterations) = result;
         let usable = status <= PlatoonCommand::STATUS_ALMOST_SOLVED && command.iter().all(|c| c.is_finite());
-        let iterations = sol.iterations;
         Ok(MpcSolution {
             step: input.step,
             speed_command_mps: if usable { command } else { self.fallback(input) },

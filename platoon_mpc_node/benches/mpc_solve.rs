@@ -1,0 +1,69 @@
+//! MPC solve time per step, median and p99, for I followers and horizon N, for each QP
+//! formulation, in one run so the ratios are fair. Closed loop on the built-in IDM scenario
+//! (I + 1 vehicles, quadratic actuator error), so the solver sees realistic data.
+//!
+//! `cargo bench -p platoon_mpc_node --bench mpc_solve [-- I,N ...]`
+
+use platoon_mpc_node::{Formulation, MpcCore, MpcInput, MpcParams};
+use sim_node::SimNodeParams;
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Solve times [s] of a closed-loop run of `steps` steps.
+fn run(followers: usize, horizon: usize, formulation: Formulation, steps: u64) -> (Vec<f64>, f64) {
+    let mut p = SimNodeParams::default();
+    p.scenario.idm.vehicles = followers + 1;
+    p.scenario.idm.rows = steps as usize + horizon + 1;
+    p.sim.steps = steps;
+    p.sim.preview_steps = horizon + 1;
+    let (mut sim, _) = p.build().expect("scenario");
+    let mut mpc = MpcCore::new(MpcParams { horizon, formulation, ..MpcParams::default() }).expect("params");
+    let mut times = Vec::new();
+    let mut iterations = 0u64;
+    while !sim.is_finished() {
+        let input = MpcInput::from_msgs(mpc.params(), &sim.state(), &sim.reference()).expect("input");
+        let sol = mpc.solve(&input).expect("solve");
+        times.push(sol.solve_time_s);
+        iterations += sol.iterations as u64;
+        sim.apply(&sol.speed_command_mps).expect("apply");
+    }
+    let mean_iter = iterations as f64 / times.len() as f64;
+    times.sort_by(f64::total_cmp);
+    (times, mean_iter)
+}
+
+fn main() {
+    let mut sizes: Vec<(usize, usize)> = std::env::args()
+        .skip(1)
+        .filter(|a| a.contains(','))
+        .map(|a| {
+            let (i, n) = a.split_once(',').expect("I,N");
+            (i.parse().expect("I"), n.parse().expect("N"))
+        })
+        .collect();
+    if sizes.is_empty() {
+        for i in [4, 20, 100] {
+            for n in [5, 10, 20, 50] {
+                sizes.push((i, n));
+            }
+        }
+    }
+    // Warm the CPU and caches so the first row is measured like the others.
+    run(4, 5, Formulation::Sparse, 300);
+    println!("| I | N | formulation | steps | median | p99 | mean iterations |");
+    println!("|---|---|---|---|---|---|---|");
+    for (i, n) in sizes {
+        for f in [Formulation::Sparse, Formulation::Condensed] {
+            // Bounded work per row: fewer steps for the big problems.
+            let steps = if i * n >= 2000 { 30 } else if i * n >= 400 { 100 } else { 300 };
+            let (t, it) = run(i, n, f, steps);
+            println!(
+                "| {i} | {n} | {f:?} | {steps} | {:.1} us | {:.1} us | {it:.1} |",
+                percentile(&t, 0.5) * 1e6,
+                percentile(&t, 0.99) * 1e6
+            );
+        }
+    }
+}
