@@ -9,19 +9,37 @@ use std::process::{Command, Output};
 
 use serde_json::Value;
 
-/// `cmd args...` inside a fresh network namespace when possible, in ROS domain `domain`.
-fn isolated(domain: u16, program: &std::path::Path, args: &[&str]) -> Output {
+/// A shell script inside a fresh network namespace when possible, in ROS domain `domain`;
+/// `$BIN` is the folder of the workspace binaries.
+fn isolated_script(domain: u16, script: &str) -> Output {
     let as_root = Command::new("id").arg("-u").output().map(|o| o.stdout == b"0\n").unwrap_or(false);
     let mut cmd = if as_root && Command::new("unshare").arg("--version").output().is_ok() {
         let mut c = Command::new("unshare");
-        c.args(["-n", "sh", "-c", "ip link set lo up && exec \"$@\"", "sh"]).arg(program);
+        c.args(["-n", "sh", "-c", &format!("ip link set lo up || exit 1\n{script}")]);
         c
     } else {
-        Command::new(program)
+        let mut c = Command::new("sh");
+        c.args(["-c", script]);
+        c
     };
-    cmd.args(args).env("ROS_DOMAIN_ID", domain.to_string()).env_remove(node_runtime::node::DDS_INTERFACES_ENV);
-    let out = cmd.output().expect("run");
-    out
+    cmd.env("ROS_DOMAIN_ID", domain.to_string())
+        .env("BIN", common::bin_dir())
+        .env_remove(node_runtime::node::DDS_INTERFACES_ENV);
+    cmd.output().expect("run")
+}
+
+fn quote(s: &str) -> String {
+    format!("'{}'", s.replace('\'', "'\\''"))
+}
+
+/// `program args...` inside a fresh network namespace when possible.
+fn isolated(domain: u16, program: &std::path::Path, args: &[&str]) -> Output {
+    let mut script = format!("exec {}", quote(program.to_str().unwrap()));
+    for a in args {
+        script.push(' ');
+        script.push_str(&quote(a));
+    }
+    isolated_script(domain, &script)
 }
 
 fn run_json(domain: u16, args: &[&str]) -> Value {
@@ -132,4 +150,19 @@ fn the_launcher_refuses_bad_input_before_starting_anything() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.csv: cannot read"));
     let out = isolated(66, &common::bin("platoon"), &["run", "--set", "nonode.x=1"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown node `nonode`"));
+}
+
+#[test]
+fn parameters_are_declared_and_readable_through_the_parameter_services() {
+    // The nodes wait (the simulator for subscribers that never come) while they are asked.
+    let script = "$BIN/sim_node --ros-args -p timing.wait_for_subscribers:=5 -p timing.startup_timeout_s:=20 -p sim.seed:=42 >/dev/null 2>&1 & s=$!; \
+        $BIN/platoon_mpc_node --ros-args -p horizon:=7 -p weights.speed:=2.5 >/dev/null 2>&1 & m=$!; \
+        $BIN/platoon param list /sim_node --timeout 15 && $BIN/platoon param list /platoon_mpc_node --timeout 15; \
+        status=$?; kill $s $m; wait; exit $status";
+    let out = isolated_script(67, script);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
+    for line in ["sim.seed: Integer(42)", "sim.tau_s: DoubleArray([0.15])", "timing.mode: String(\"lockstep\")", "horizon: Integer(7)", "weights.speed: Double(2.5)", "control_change_cost: String(\"sum_of_squares\")"] {
+        assert!(text.lines().any(|l| l == line), "`{line}` missing from:\n{text}");
+    }
 }

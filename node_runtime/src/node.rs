@@ -3,6 +3,8 @@
 
 use std::net::IpAddr;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 use anyhow::{bail, Context as _};
 use platoon_msgs::RosMessage;
@@ -11,6 +13,7 @@ use ros2_client::{
     QosProfile, Subscription,
 };
 use rustdds::DomainParticipantBuilder;
+pub use ros2_client::ros2::LogLevel;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use serde_json::Value;
@@ -201,7 +204,18 @@ impl RosNode {
         }
         let participant = builder.build().context("cannot create the DDS participant")?;
         let context = Context::from_domain_participant(participant).context("cannot create the ROS 2 context")?;
-        let mut options = NodeOptions::new().enable_rosout(true);
+        // Values are read once into the typed parameters at start, so a change through the
+        // parameter services would not take effect: once the node runs, refuse it rather
+        // than accept it silently.
+        let running = Arc::new(AtomicBool::new(false));
+        let running_in_validator = running.clone();
+        let mut options = NodeOptions::new().enable_rosout(true).parameter_validator(Box::new(move |name, _| {
+            if name == "use_sim_time" || !running_in_validator.load(Ordering::Relaxed) {
+                Ok(())
+            } else {
+                Err(format!("parameter `{name}` is read at start only; restart the node with -p {name}:=VALUE"))
+            }
+        }));
         for (key, value) in ros_parameters(declared) {
             options = options.declare_parameter(&key, value);
         }
@@ -215,9 +229,16 @@ impl RosNode {
             node.set_parameter("use_sim_time", ParameterValue::Boolean(true))
                 .map_err(|e| anyhow::anyhow!("use_sim_time: {e}"))?;
         }
+        running.store(true, Ordering::Relaxed);
         let spinner = node.spinner().context("cannot start the node's spinner")?;
         tokio::spawn(spinner.spin());
         Ok(Self { args, params, use_sim_time, context, node })
+    }
+
+    /// Logs to `/rosout` and to standard error.
+    pub fn log(&self, level: LogLevel, message: &str) {
+        eprintln!("[{level:?}] [{}]: {message}", self.args.fully_qualified_name());
+        ros2_client::rosout!(self.node, level, "{message}");
     }
 
     fn topic<M: RosMessage>(&mut self, topic: &str, kind: TopicKind) -> anyhow::Result<(rustdds::Topic, QosProfile)> {
@@ -282,11 +303,82 @@ pub fn ros_parameters(params: &impl Serialize) -> Vec<(String, ParameterValue)> 
                 ParameterValue::DoubleArray(a.iter().filter_map(Value::as_f64).collect())
             }
             Value::Array(a) => ParameterValue::StringArray(a.iter().map(|x| x.to_string()).collect()),
-            Value::Null => ParameterValue::NotSet,
+            Value::Null => return,
         };
         out.push((prefix.to_owned(), value));
     }
     let mut out = Vec::new();
     walk("", &serde_json::to_value(params).expect("parameters serialize"), &mut out);
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(list: &[&str]) -> NodeArgs {
+        let argv: Vec<String> = std::iter::once("prog").chain(list.iter().copied()).map(String::from).collect();
+        NodeArgs::parse("sim_node", &argv).unwrap()
+    }
+
+    #[test]
+    fn namespace_node_name_and_remaps_resolve_topics() {
+        let a = args(&["--ros-args", "-r", "__ns:=/p1", "-r", "__node:=sim_a", "-r", "platoon/state:=/other/state", "-p", "sim.seed:=4", "-p", "other_node:x:=1"]);
+        assert_eq!(a.fully_qualified_name(), "/p1/sim_a");
+        assert_eq!(a.resolve_topic("platoon/state"), "/other/state");
+        assert_eq!(a.resolve_topic("platoon/reference"), "/p1/platoon/reference");
+        assert_eq!(a.resolve_topic("/clock"), "/clock");
+        // Only this node's assignments (by its final name) are kept.
+        assert_eq!(a.param_assignments, vec!["sim.seed:=4".to_owned()]);
+        let set = a.param_set().unwrap();
+        assert_eq!(set.get("sim.seed"), Some(&Value::from(4)));
+    }
+
+    #[test]
+    fn defaults_and_bad_names() {
+        let a = args(&[]);
+        assert_eq!(a.fully_qualified_name(), "/sim_node");
+        assert_eq!(a.resolve_topic("platoon/state"), "/platoon/state");
+        let argv: Vec<String> = ["prog", "--ros-args", "-r", "__node:=bad-name"].map(String::from).into();
+        assert!(NodeArgs::parse("sim_node", &argv).is_err());
+    }
+
+    #[test]
+    fn nested_parameters_become_dotted_ros_parameters() {
+        #[derive(Serialize)]
+        struct Inner {
+            speed: f64,
+            kind: &'static str,
+        }
+        #[derive(Serialize)]
+        struct P {
+            horizon: u32,
+            tau_s: Vec<f64>,
+            weights: Inner,
+        }
+        let got = ros_parameters(&P { horizon: 5, tau_s: vec![0.1], weights: Inner { speed: 1.0, kind: "a" } });
+        let names: Vec<&str> = got.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["horizon", "tau_s", "weights.kind", "weights.speed"]);
+        assert!(matches!(got[0].1, ParameterValue::Integer(5)));
+        assert!(matches!(&got[1].1, ParameterValue::DoubleArray(v) if v == &vec![0.1]));
+        assert!(matches!(got[3].1, ParameterValue::Double(x) if x == 1.0));
+        assert!(ros_parameters(&()).is_empty());
+    }
+
+    #[test]
+    fn dds_interfaces_default_to_loopback() {
+        let set = ParamSet::default();
+        if std::env::var(DDS_INTERFACES_ENV).is_err() {
+            assert_eq!(dds_interfaces(&set).unwrap(), Some(vec![IpAddr::from([127, 0, 0, 1])]));
+        }
+        let mut set = ParamSet::default();
+        set.add_assignment("dds_interfaces:=\"all\"").unwrap();
+        assert_eq!(dds_interfaces(&set).unwrap(), None);
+        let mut set = ParamSet::default();
+        set.add_assignment("dds_interfaces:=\"10.77.0.1, 127.0.0.1\"").unwrap();
+        assert_eq!(dds_interfaces(&set).unwrap().unwrap().len(), 2);
+        let mut set = ParamSet::default();
+        set.add_assignment("dds_interfaces:=\"nonsense\"").unwrap();
+        assert!(dds_interfaces(&set).is_err());
+    }
 }

@@ -3,4 +3,5 @@
 pub mod config;
 pub mod launch;
 pub mod metrics;
+pub mod param_tool;
 pub mod pipeline;

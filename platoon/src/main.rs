@@ -30,7 +30,22 @@ enum Controller {
 }
 
 #[derive(Subcommand)]
+enum ParamCmd {
+    /// Print every parameter of a running node with its value.
+    List {
+        /// Fully qualified node name, e.g. /sim_node.
+        node: String,
+        /// Give up after this many seconds [s].
+        #[arg(long, default_value_t = 10.0)]
+        timeout: f64,
+    },
+}
+
+#[derive(Subcommand)]
 enum Cmd {
+    /// Parameters of running nodes, through the ROS 2 parameter services.
+    #[command(subcommand)]
+    Param(ParamCmd),
     /// Run a scenario in lockstep and print CAE, maximum error and MSE of position and speed.
     Run {
         /// ROS 2 parameter file(s), applied in order (later wins).
@@ -117,6 +132,13 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Cmd::Param(ParamCmd::List { node, timeout }) => {
+            let rt = tokio::runtime::Runtime::new()?;
+            let params = rt.block_on(platoon::param_tool::list(&node, std::time::Duration::from_secs_f64(timeout)))?;
+            for (name, value) in params {
+                println!("{name}: {value:?}");
+            }
+        }
         Cmd::Run { params, set, reference, error_model, controller, seed, in_process, namespace, json } => {
             let Controller::Physics = controller;
             let mut config = RunConfig { param_files: params, overrides: Vec::new() };

@@ -5,7 +5,8 @@ use std::collections::BTreeMap;
 
 use anyhow::Context as _;
 use futures::StreamExt;
-use node_runtime::{diagnostics, node::RUNTIME_KEYS, NodeArgs, RosNode, TopicKind};
+use node_runtime::node::{LogLevel, RUNTIME_KEYS};
+use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_mpc_node::{MpcCore, MpcInput, MpcParams};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonReference, PlatoonState};
 
@@ -34,6 +35,7 @@ async fn main() -> anyhow::Result<()> {
     let commands = node.publisher::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let name = node.args.fully_qualified_name();
+    node.log(LogLevel::Info, &format!("horizon {}, {:?} form, waiting for platoon/state", params.horizon, params.formulation));
 
     let mut pending_refs: BTreeMap<u64, PlatoonReference> = BTreeMap::new();
     let mut pending_states: BTreeMap<u64, PlatoonState> = BTreeMap::new();
@@ -46,11 +48,11 @@ async fn main() -> anyhow::Result<()> {
         tokio::select! {
             Some(msg) = ref_stream.next() => match msg {
                 Ok((r, _)) => { pending_refs.insert(r.step, r); }
-                Err(e) => { counters.undecodable += 1; log::warn!("undecodable reference: {e:?}"); }
+                Err(e) => { counters.undecodable += 1; node.log(LogLevel::Warn, &format!("undecodable reference: {e:?}")); }
             },
             Some(msg) = state_stream.next() => match msg {
                 Ok((s, _)) => { pending_states.insert(s.step, s); }
-                Err(e) => { counters.undecodable += 1; log::warn!("undecodable state: {e:?}"); }
+                Err(e) => { counters.undecodable += 1; node.log(LogLevel::Warn, &format!("undecodable state: {e:?}")); }
             },
             else => break,
         }
@@ -71,6 +73,7 @@ async fn main() -> anyhow::Result<()> {
                     if sol.fallback {
                         counters.fallbacks += 1;
                         let msg = format!("step {step}: solver status {}, fallback command applied", sol.status);
+                        node.log(LogLevel::Warn, &msg);
                         let d = diagnostics::status(&name, state.header.stamp.clone(), DiagnosticStatus::LEVEL_WARN, msg, &[]);
                         diag.async_publish(d).await.ok();
                     } else {
@@ -84,7 +87,7 @@ async fn main() -> anyhow::Result<()> {
                     let values = [("invalid_inputs", counters.invalid_inputs.to_string())];
                     let d = diagnostics::status(&name, state.header.stamp.clone(), DiagnosticStatus::LEVEL_WARN, format!("no command: {e}"), &values);
                     diag.async_publish(d).await.ok();
-                    log::warn!("{e}");
+                    node.log(LogLevel::Warn, &format!("no command: {e}"));
                 }
             }
         }
@@ -95,6 +98,6 @@ async fn main() -> anyhow::Result<()> {
             pending_states.pop_first();
         }
     }
-    log::info!("{counters:?}");
+    node.log(LogLevel::Info, &format!("stopped: {counters:?}"));
     Ok(())
 }

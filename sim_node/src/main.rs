@@ -4,10 +4,12 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _};
-use node_runtime::{diagnostics, node::RUNTIME_KEYS, NodeArgs, RosNode, TopicKind};
+use node_runtime::node::{LogLevel, RUNTIME_KEYS};
+use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonReference, PlatoonState};
 use ros2_client::{Publisher, Subscription};
 use sim_node::config::TimingMode;
+use sim_node::scenario::GapWarning;
 use sim_node::{SimCore, SimNodeParams};
 
 struct Io {
@@ -54,7 +56,7 @@ async fn publish_step(io: &Io, sim: &SimCore) -> anyhow::Result<()> {
 }
 
 /// Applies a received command if it is for the current step; returns whether it was used.
-fn try_apply(sim: &mut SimCore, cmd: &PlatoonCommand, counters: &mut Counters) -> bool {
+fn try_apply(node: &RosNode, sim: &mut SimCore, cmd: &PlatoonCommand, counters: &mut Counters) -> bool {
     counters.commands_received += 1;
     if cmd.step != sim.step_index() {
         counters.commands_other_step += 1;
@@ -67,13 +69,13 @@ fn try_apply(sim: &mut SimCore, cmd: &PlatoonCommand, counters: &mut Counters) -
         }
         Err(e) => {
             counters.commands_rejected += 1;
-            log::warn!("rejected command: {e}");
+            node.log(LogLevel::Warn, &format!("rejected command: {e}"));
             false
         }
     }
 }
 
-async fn run_lockstep(io: &Io, sim: &mut SimCore, p: &SimNodeParams, counters: &mut Counters) -> anyhow::Result<()> {
+async fn run_lockstep(node: &RosNode, io: &Io, sim: &mut SimCore, p: &SimNodeParams, counters: &mut Counters) -> anyhow::Result<()> {
     let resend = Duration::from_secs_f64(p.timing.resend_period_s);
     let give_up = Duration::from_secs_f64(p.timing.command_timeout_s);
     while !sim.is_finished() {
@@ -88,13 +90,13 @@ async fn run_lockstep(io: &Io, sim: &mut SimCore, p: &SimNodeParams, counters: &
             let until_resend = resend.saturating_sub(last_send.elapsed());
             match tokio::time::timeout(until_resend, io.command.async_take()).await {
                 Ok(Ok((cmd, _))) => {
-                    if try_apply(sim, &cmd, counters) {
+                    if try_apply(node, sim, &cmd, counters) {
                         break;
                     }
                 }
                 Ok(Err(e)) => {
                     counters.commands_rejected += 1;
-                    log::warn!("undecodable command: {e:?}");
+                    node.log(LogLevel::Warn, &format!("undecodable command: {e:?}"));
                 }
                 Err(_) => {
                     counters.resends += 1;
@@ -107,7 +109,7 @@ async fn run_lockstep(io: &Io, sim: &mut SimCore, p: &SimNodeParams, counters: &
     Ok(())
 }
 
-async fn run_real_time(io: &Io, sim: &mut SimCore, counters: &mut Counters) -> anyhow::Result<()> {
+async fn run_real_time(node: &RosNode, io: &Io, sim: &mut SimCore, counters: &mut Counters) -> anyhow::Result<()> {
     let period = Duration::from_secs_f64(sim.scenario().dt_s);
     let mut ticker = tokio::time::interval(period);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
@@ -123,7 +125,7 @@ async fn run_real_time(io: &Io, sim: &mut SimCore, counters: &mut Counters) -> a
                 _ = &mut deadline => break,
                 msg = io.command.async_take() => match msg {
                     Ok((cmd, _)) => {
-                        if !applied && try_apply(sim, &cmd, counters) {
+                        if !applied && try_apply(node, sim, &cmd, counters) {
                             applied = true;
                             latest = Some(cmd.speed_command_mps);
                         } else if cmd.step < sim.step_index() {
@@ -132,7 +134,7 @@ async fn run_real_time(io: &Io, sim: &mut SimCore, counters: &mut Counters) -> a
                     }
                     Err(e) => {
                         counters.commands_rejected += 1;
-                        log::warn!("undecodable command: {e:?}");
+                        node.log(LogLevel::Warn, &format!("undecodable command: {e:?}"));
                     }
                 },
             }
@@ -164,25 +166,27 @@ async fn wait_for_peers(io: &Io, node: &RosNode, p: &SimNodeParams) -> anyhow::R
     }
 }
 
-fn load(argv: &[String]) -> anyhow::Result<(NodeArgs, node_runtime::ParamSet, SimNodeParams, SimCore)> {
+type Loaded = (NodeArgs, node_runtime::ParamSet, SimNodeParams, SimCore, Vec<GapWarning>);
+
+fn load(argv: &[String]) -> anyhow::Result<Loaded> {
     let args = NodeArgs::parse("sim_node", argv)?;
     let set = args.param_set()?;
     let p: SimNodeParams = set.resolve(&args.fully_qualified_name(), RUNTIME_KEYS)?;
     let (sim, warnings) = p.build().map_err(|e| set.blame(e.key().as_deref(), &e))?;
-    for w in warnings.iter().take(5) {
-        eprintln!("sim_node: warning: {}: {w}", sim.scenario().source);
-    }
-    if warnings.len() > 5 {
-        eprintln!("sim_node: warning: {} more reference gaps outside the bounds", warnings.len() - 5);
-    }
-    Ok((args, set, p, sim))
+    Ok((args, set, p, sim, warnings))
 }
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
-    let (args, set, p, mut sim) = load(&argv)?;
+    let (args, set, p, mut sim, warnings) = load(&argv)?;
     let mut node = RosNode::start(args, set, &p)?;
+    for w in warnings.iter().take(5) {
+        node.log(LogLevel::Warn, &format!("{}: {w}", sim.scenario().source));
+    }
+    if warnings.len() > 5 {
+        node.log(LogLevel::Warn, &format!("{} more reference gaps outside the bounds", warnings.len() - 5));
+    }
     let io = Io {
         clock: node.publisher("/clock", TopicKind::Clock)?,
         state: node.publisher("platoon/state", TopicKind::Data)?,
@@ -191,11 +195,15 @@ async fn main() -> anyhow::Result<()> {
         command: node.subscription("platoon/physics_command", TopicKind::Data)?,
     };
     wait_for_peers(&io, &node, &p).await?;
+    node.log(
+        LogLevel::Info,
+        &format!("{} followers, {} steps of {} s from {}, {:?}", sim.scenario().followers.len(), sim.steps(), sim.scenario().dt_s, sim.scenario().source, p.timing.mode),
+    );
     let mut counters = Counters::default();
     let started = Instant::now();
     let result = match p.timing.mode {
-        TimingMode::Lockstep => run_lockstep(&io, &mut sim, &p, &mut counters).await,
-        TimingMode::RealTime => run_real_time(&io, &mut sim, &mut counters).await,
+        TimingMode::Lockstep => run_lockstep(&node, &io, &mut sim, &p, &mut counters).await,
+        TimingMode::RealTime => run_real_time(&node, &io, &mut sim, &mut counters).await,
     };
     let (level, message) = match &result {
         Ok(()) => (DiagnosticStatus::LEVEL_OK, format!("run complete: {} steps", sim.steps())),
@@ -203,6 +211,7 @@ async fn main() -> anyhow::Result<()> {
     };
     let mut values = counters.values();
     values.push(("wall_time_s", format!("{:.3}", started.elapsed().as_secs_f64())));
+    node.log(if result.is_ok() { LogLevel::Info } else { LogLevel::Error }, &message);
     let diag = diagnostics::status(&node.args.fully_qualified_name(), sim.stamp(sim.step_index()), level, message, &values);
     io.diagnostics.async_publish(diag).await.ok();
     // Let reliable writers deliver the last messages before the participant goes away.

@@ -1,0 +1,45 @@
+//! `platoon param list NODE`: reads a running node's parameters through the ROS 2
+//! parameter services (`list_parameters`, `get_parameters`), as `ros2 param dump` would.
+
+use std::time::Duration;
+
+use anyhow::{bail, Context as _};
+use node_runtime::{NodeArgs, ParamSet, RosNode};
+use ros2_client::parameters::ParameterValue;
+use ros2_client::qos::History;
+use ros2_client::rcl_interfaces::{GetParametersRequest, GetParametersResponse, ListParametersRequest, ListParametersResponse};
+use ros2_client::{Message, Name, QosProfile, ServiceMapping, ServiceTypeName};
+
+async fn call<Req, Resp>(node: &mut RosNode, target: &str, service: &str, ty: &str, request: Req, timeout: Duration) -> anyhow::Result<Resp>
+where
+    Req: Message + Clone + 'static,
+    Resp: Message + 'static,
+{
+    let qos = QosProfile::publisher_default().history(History::KeepLast { depth: 1 });
+    let name = Name::parse(&format!("{}/{service}", target.trim_end_matches('/'))).map_err(|e| anyhow::anyhow!("service name: {e:?}"))?;
+    let client = node
+        .node
+        .create_client::<Req, Resp>(ServiceMapping::Enhanced, &name, &ServiceTypeName::new("rcl_interfaces", ty), qos.clone(), qos)
+        .context("cannot create the service client")?;
+    let work = async {
+        client.wait_for_service(&node.node).await;
+        client.async_call_service(request).await.map_err(|e| anyhow::anyhow!("{service}: {e:?}"))
+    };
+    match tokio::time::timeout(timeout, work).await {
+        Ok(r) => r,
+        Err(_) => bail!("no answer from {target}/{service} within {:.0} s", timeout.as_secs_f64()),
+    }
+}
+
+/// Names and values of all parameters of `target` (a fully qualified node name).
+pub async fn list(target: &str, timeout: Duration) -> anyhow::Result<Vec<(String, ParameterValue)>> {
+    let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_param_client"].map(String::from).into();
+    let mut node = RosNode::start(NodeArgs::parse("platoon_param_client", &argv)?, ParamSet::default(), &())?;
+    let listed: ListParametersResponse =
+        call(&mut node, target, "list_parameters", "ListParameters", ListParametersRequest { prefixes: vec![], depth: 0 }, timeout).await?;
+    let mut names = listed.result.names;
+    names.sort();
+    let values: GetParametersResponse =
+        call(&mut node, target, "get_parameters", "GetParameters", GetParametersRequest { names: names.clone() }, timeout).await?;
+    Ok(names.into_iter().zip(values.values.into_iter().map(ParameterValue::from)).collect())
+}
