@@ -166,3 +166,29 @@ fn parameters_are_declared_and_readable_through_the_parameter_services() {
         assert!(text.lines().any(|l| l == line), "`{line}` missing from:\n{text}");
     }
 }
+
+fn rosout(run: &Value) -> Vec<(i64, String, String)> {
+    run["rosout"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| (r["stamp_ns"].as_i64().unwrap(), r["name"].as_str().unwrap().to_owned(), r["msg"].as_str().unwrap().to_owned()))
+        .collect()
+}
+
+#[test]
+fn use_sim_time_stamps_rosout_with_clock_time_and_wall_time_otherwise() {
+    let params = common::repo().join("params/default.yaml");
+    let sim_time = run_json(68, &["--params", params.to_str().unwrap(), "--set", "sim_node.sim.steps=30"]);
+    let logs = rosout(&sim_time);
+    assert!(logs.iter().any(|(_, n, _)| n == "platoon_mpc_node"), "{logs:?}");
+    let done = logs.iter().find(|(_, n, m)| n == "sim_node" && m.starts_with("run complete")).expect("completion logged");
+    assert_eq!(done.0, 2_900_000_000, "stamped with the last step's simulation time");
+    assert!(logs.iter().all(|(t, _, _)| *t <= 2_900_000_000), "{logs:?}");
+
+    let wall = run_json(68, &["--set", "sim_node.sim.steps=30"]);
+    let since_epoch = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as i64;
+    let logs = rosout(&wall);
+    assert!(!logs.is_empty());
+    assert!(logs.iter().all(|(t, _, _)| (since_epoch - t).abs() < 600_000_000_000), "{logs:?}");
+}

@@ -3,13 +3,13 @@
 
 use std::net::IpAddr;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 use std::sync::Arc;
 
 use anyhow::{bail, Context as _};
-use platoon_msgs::RosMessage;
+use platoon_msgs::{Clock, RosMessage, Time};
 use ros2_client::{
-    Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, Publisher,
+    Context, RosoutRaw, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, Publisher,
     QosProfile, Subscription,
 };
 use rustdds::DomainParticipantBuilder;
@@ -186,6 +186,8 @@ pub struct RosNode {
     pub use_sim_time: bool,
     pub context: Context,
     pub node: Node,
+    /// Latest `/clock` time [ns] under `use_sim_time` (0 before the first message).
+    sim_time_ns: Arc<AtomicI64>,
 }
 
 impl RosNode {
@@ -232,13 +234,43 @@ impl RosNode {
         running.store(true, Ordering::Relaxed);
         let spinner = node.spinner().context("cannot start the node's spinner")?;
         tokio::spawn(spinner.spin());
-        Ok(Self { args, params, use_sim_time, context, node })
+        let mut this = Self { args, params, use_sim_time, context, node, sim_time_ns: Arc::new(AtomicI64::new(0)) };
+        if use_sim_time {
+            let clock = this.subscription::<Clock>("/clock", TopicKind::Clock)?;
+            let sim_time_ns = this.sim_time_ns.clone();
+            tokio::spawn(async move {
+                loop {
+                    if let Ok((c, _)) = clock.async_take().await {
+                        sim_time_ns.store(c.clock.to_nanos(), Ordering::Relaxed);
+                    }
+                }
+            });
+        }
+        Ok(this)
     }
 
-    /// Logs to `/rosout` and to standard error.
+    /// For the node that publishes `/clock` itself (its own messages never reach it):
+    /// the simulation time it just published.
+    pub fn set_sim_time(&self, t: &Time) {
+        self.sim_time_ns.store(t.to_nanos(), Ordering::Relaxed);
+    }
+
+    /// The node's time: the latest `/clock` (rosgraph_msgs/Clock) under `use_sim_time`,
+    /// else the system clock.
+    pub fn now(&self) -> Time {
+        if self.use_sim_time {
+            Time::from_nanos(self.sim_time_ns.load(Ordering::Relaxed))
+        } else {
+            let since_epoch = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+            Time::from_nanos(since_epoch.as_nanos() as i64)
+        }
+    }
+
+    /// Logs to `/rosout` (stamped with [`RosNode::now`]) and to standard error.
     pub fn log(&self, level: LogLevel, message: &str) {
         eprintln!("[{level:?}] [{}]: {message}", self.args.fully_qualified_name());
-        ros2_client::rosout!(self.node, level, "{message}");
+        let stamp = ros2_client::builtin_interfaces::Time::from_nanos(self.now().to_nanos());
+        self.node.rosout_raw(stamp, level, self.node.base_name(), message, file!(), "", line!());
     }
 
     fn topic<M: RosMessage>(&mut self, topic: &str, kind: TopicKind) -> anyhow::Result<(rustdds::Topic, QosProfile)> {

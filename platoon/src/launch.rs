@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use anyhow::{bail, Context as _};
 use futures::StreamExt;
+use ros2_client::Log;
 use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonState};
 use tokio::process::{Child, Command};
@@ -40,6 +41,8 @@ pub struct Observations {
     pub sim_status: Option<DiagnosticStatus>,
     /// `/clock` messages received [ns of sim time], in arrival order.
     pub clock_ns: Vec<i64>,
+    /// `/rosout` records of the nodes: stamp [ns], logger name, message.
+    pub rosout: Vec<(i64, String, String)>,
 }
 
 /// Runs the configured scenario over DDS and returns what the launcher saw. All nodes,
@@ -52,6 +55,7 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str) -> anyhow:
     let commands = node.subscription::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let diagnostics = node.subscription::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let clock = node.subscription::<Clock>("/clock", TopicKind::Clock)?;
+    let rosout = node.node.create_subscription::<Log>(&node.context.get_rosout_topic(), None)?;
 
     let node_args = |name: &str, cfg: &RunConfig| {
         let mut args = cfg.node_args(name);
@@ -71,6 +75,7 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str) -> anyhow:
     let mut command_stream = std::pin::pin!(commands.async_stream());
     let mut diag_stream = std::pin::pin!(diagnostics.async_stream());
     let mut clock_stream = std::pin::pin!(clock.async_stream());
+    let mut rosout_stream = std::pin::pin!(rosout.async_stream());
     let mut solutions = Vec::new();
     let mut sim_exit = None;
     // Until the simulator exits, then a short drain of messages still in flight.
@@ -86,6 +91,7 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str) -> anyhow:
                 }
             }
             Some(Ok((c, _))) = clock_stream.next() => seen.clock_ns.push(c.clock.to_nanos()),
+            Some(Ok((l, _))) = rosout_stream.next() => seen.rosout.push((l.stamp.to_nanos(), l.name, l.msg)),
             status = sim.wait(), if sim_exit.is_none() => {
                 sim_exit = Some(status?);
                 drain.as_mut().reset(tokio::time::Instant::now() + Duration::from_millis(300));

@@ -106,6 +106,9 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
                 .collect();
             obj.insert("sim_diagnostics".into(), diag.into());
             obj.insert("clock_ns".into(), seen.clock_ns.clone().into());
+            let rosout: Vec<serde_json::Value> =
+                seen.rosout.iter().map(|(t, name, msg)| serde_json::json!({"stamp_ns": t, "name": name, "msg": msg})).collect();
+            obj.insert("rosout".into(), rosout.into());
         }
         println!("{v}");
         return;

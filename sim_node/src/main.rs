@@ -46,8 +46,9 @@ impl Counters {
     }
 }
 
-async fn publish_step(io: &Io, sim: &SimCore) -> anyhow::Result<()> {
+async fn publish_step(node: &RosNode, io: &Io, sim: &SimCore) -> anyhow::Result<()> {
     let stamp = sim.stamp(sim.step_index());
+    node.set_sim_time(&stamp);
     io.clock.async_publish(Clock { clock: stamp }).await.ok();
     // The reference goes first so a controller holding a state always has its reference.
     io.reference.async_publish(sim.reference()).await.map_err(|e| anyhow::anyhow!("publish reference: {e:?}"))?;
@@ -79,7 +80,7 @@ async fn run_lockstep(node: &RosNode, io: &Io, sim: &mut SimCore, p: &SimNodePar
     let resend = Duration::from_secs_f64(p.timing.resend_period_s);
     let give_up = Duration::from_secs_f64(p.timing.command_timeout_s);
     while !sim.is_finished() {
-        publish_step(io, sim).await?;
+        publish_step(node, io, sim).await?;
         let started = Instant::now();
         let mut last_send = started;
         loop {
@@ -100,7 +101,7 @@ async fn run_lockstep(node: &RosNode, io: &Io, sim: &mut SimCore, p: &SimNodePar
                 }
                 Err(_) => {
                     counters.resends += 1;
-                    publish_step(io, sim).await?;
+                    publish_step(node, io, sim).await?;
                     last_send = Instant::now();
                 }
             }
@@ -116,7 +117,7 @@ async fn run_real_time(node: &RosNode, io: &Io, sim: &mut SimCore, counters: &mu
     let mut latest: Option<Vec<f64>> = None;
     ticker.tick().await;
     while !sim.is_finished() {
-        publish_step(io, sim).await?;
+        publish_step(node, io, sim).await?;
         let mut applied = false;
         let deadline = ticker.tick();
         tokio::pin!(deadline);
