@@ -192,3 +192,13 @@ fn use_sim_time_stamps_rosout_with_clock_time_and_wall_time_otherwise() {
     assert!(!logs.is_empty());
     assert!(logs.iter().all(|(t, _, _)| (since_epoch - t).abs() < 600_000_000_000), "{logs:?}");
 }
+
+#[test]
+fn an_infeasible_mpc_falls_back_safely_and_reports_it() {
+    // d_max = 10 m below the 20 m reference gaps: no command can satisfy the constraints.
+    let run = run_json(69, &["--set", "platoon_mpc_node.gap_max_m=10.0", "--set", "platoon_mpc_node.gap_min_m=2.0", "--set", "sim_node.sim.steps=20"]);
+    assert_eq!(run["steps"], 20);
+    assert_eq!(run["fallbacks"], 20);
+    assert_eq!(run["sim_diagnostics"]["fallback_commands"], "20");
+    assert!(run["cae_p"].as_f64().unwrap().is_finite());
+}
