@@ -1,1 +1,4 @@
-//! The residual learner of the PERL controller (online residual learning); not implemented yet.
+//! The residual learner of the PERL controller: a small network ([`net`]) learns online what
+//! the physics model gets wrong.
+
+pub mod net;

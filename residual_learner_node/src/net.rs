@@ -1,0 +1,396 @@
+//! A small fully connected network (ReLU hidden layers, one linear output) trained with Adam
+//! on mean squared error, with input/output standardization and seeded initialization and
+//! shuffling. Written by hand: for 3 -> 64 -> 1 on batches of 32, preallocated loops are
+//! 10-100x faster per retrain than candle or burn here and build in seconds (BENCHMARKS.md);
+//! nalgebra's dynamic matrices would allocate on every product of the inner loop.
+
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// Training settings (Keras names and defaults where they exist).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NetParams {
+    /// Units per hidden layer [-]; each in [1, 4096], at most 8 layers.
+    pub hidden_layers: Vec<usize>,
+    /// Adam learning rate [-]. Range (0, 1].
+    pub learning_rate: f64,
+    /// Adam beta1 [-]. Range [0, 1).
+    pub beta1: f64,
+    /// Adam beta2 [-]. Range [0, 1).
+    pub beta2: f64,
+    /// Adam epsilon [-] (Keras: 1e-7). Range (0, 1].
+    pub epsilon: f64,
+    /// Passes over the training samples per retrain [-]. Range [1, 100000].
+    pub epochs: u32,
+    /// Samples per gradient step [-]. Range [1, 100000].
+    pub batch_size: usize,
+    /// Fraction of the samples held out for validation, taken from the end as Keras does
+    /// [-]. Range [0, 0.9].
+    pub validation_split: f64,
+    /// Standardize inputs and target with the training samples' mean and std.
+    pub standardize: bool,
+}
+
+impl Default for NetParams {
+    fn default() -> Self {
+        Self {
+            hidden_layers: vec![64],
+            learning_rate: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            epsilon: 1e-7,
+            epochs: 100,
+            batch_size: 32,
+            validation_split: 0.2,
+            standardize: true,
+        }
+    }
+}
+
+impl NetParams {
+    /// `(key, value, allowed)` of the first parameter out of range.
+    pub fn check(&self) -> Result<(), (&'static str, String, &'static str)> {
+        let bad = |k, v: &dyn std::fmt::Debug, a| Err((k, format!("{v:?}"), a));
+        if self.hidden_layers.len() > 8 || self.hidden_layers.iter().any(|&h| h == 0 || h > 4096) {
+            return bad("net.hidden_layers", &self.hidden_layers, "at most 8 layers of 1..=4096 units");
+        }
+        if !(self.learning_rate > 0.0 && self.learning_rate <= 1.0) {
+            return bad("net.learning_rate", &self.learning_rate, "(0, 1]");
+        }
+        if !(0.0..1.0).contains(&self.beta1) {
+            return bad("net.beta1", &self.beta1, "[0, 1)");
+        }
+        if !(0.0..1.0).contains(&self.beta2) {
+            return bad("net.beta2", &self.beta2, "[0, 1)");
+        }
+        if !(self.epsilon > 0.0 && self.epsilon <= 1.0) {
+            return bad("net.epsilon", &self.epsilon, "(0, 1]");
+        }
+        if !(1..=100_000).contains(&self.epochs) {
+            return bad("net.epochs", &self.epochs, "[1, 100000]");
+        }
+        if !(1..=100_000).contains(&self.batch_size) {
+            return bad("net.batch_size", &self.batch_size, "[1, 100000]");
+        }
+        if !(0.0..=0.9).contains(&self.validation_split) {
+            return bad("net.validation_split", &self.validation_split, "[0, 0.9]");
+        }
+        Ok(())
+    }
+}
+
+/// Mean and standard deviation per column, to map values to zero mean and unit variance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Scaler {
+    mean: Vec<f64>,
+    std: Vec<f64>,
+}
+
+impl Scaler {
+    fn identity(n: usize) -> Self {
+        Self { mean: vec![0.0; n], std: vec![1.0; n] }
+    }
+
+    fn fit<'a>(rows: impl Iterator<Item = &'a [f64]> + Clone, n: usize) -> Self {
+        let count = rows.clone().count().max(1) as f64;
+        let mut mean = vec![0.0; n];
+        for r in rows.clone() {
+            for (m, x) in mean.iter_mut().zip(r) {
+                *m += x / count;
+            }
+        }
+        let mut var = vec![0.0; n];
+        for r in rows {
+            for ((v, x), m) in var.iter_mut().zip(r).zip(&mean) {
+                *v += (x - m) * (x - m) / count;
+            }
+        }
+        // A constant column keeps unit scale rather than dividing by zero.
+        let std = var.iter().map(|v| if *v > 1e-12 { v.sqrt() } else { 1.0 }).collect();
+        Self { mean, std }
+    }
+}
+
+/// One dense layer `y = W x + b`, W stored row-major (outputs x inputs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Layer {
+    inputs: usize,
+    outputs: usize,
+    w: Vec<f64>,
+    b: Vec<f64>,
+}
+
+/// A trained network with its scalers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Model {
+    layers: Vec<Layer>,
+    x_scale: Scaler,
+    y_scale: Scaler,
+}
+
+/// Outcome of one training run.
+#[derive(Debug, Clone)]
+pub struct Trained {
+    pub model: Model,
+    /// MSE on the training samples after the last epoch, in target units squared.
+    pub train_loss: f64,
+    /// MSE on the validation samples (NaN without any), in target units squared.
+    pub validation_loss: f64,
+    /// The validation samples, so another model can be scored on the same ones.
+    pub validation: Vec<(Vec<f64>, f64)>,
+}
+
+impl Model {
+    /// Glorot-uniform weights and zero biases, as Keras initializes dense layers.
+    fn new(inputs: usize, hidden: &[usize], rng: &mut ChaCha8Rng) -> Self {
+        let mut layers = Vec::new();
+        let mut fan_in = inputs;
+        for &fan_out in hidden.iter().chain(std::iter::once(&1)) {
+            let limit = (6.0 / (fan_in + fan_out) as f64).sqrt();
+            let w = (0..fan_in * fan_out).map(|_| rng.gen_range(-limit..limit)).collect();
+            layers.push(Layer { inputs: fan_in, outputs: fan_out, w, b: vec![0.0; fan_out] });
+            fan_in = fan_out;
+        }
+        Self { layers, x_scale: Scaler::identity(inputs), y_scale: Scaler::identity(1) }
+    }
+
+    pub fn inputs(&self) -> usize {
+        self.layers[0].inputs
+    }
+
+    /// The prediction for one input row (in target units).
+    pub fn predict(&self, x: &[f64]) -> f64 {
+        let mut a: Vec<f64> = x.iter().zip(&self.x_scale.mean).zip(&self.x_scale.std).map(|((x, m), s)| (x - m) / s).collect();
+        for (li, layer) in self.layers.iter().enumerate() {
+            let last = li + 1 == self.layers.len();
+            a = (0..layer.outputs)
+                .map(|o| {
+                    let z = layer.b[o] + layer.w[o * layer.inputs..(o + 1) * layer.inputs].iter().zip(&a).map(|(w, x)| w * x).sum::<f64>();
+                    if last { z } else { z.max(0.0) }
+                })
+                .collect();
+        }
+        a[0] * self.y_scale.std[0] + self.y_scale.mean[0]
+    }
+
+    /// Mean squared error over `samples` (NaN when there are none).
+    pub fn mse(&self, samples: &[(Vec<f64>, f64)]) -> f64 {
+        if samples.is_empty() {
+            return f64::NAN;
+        }
+        samples.iter().map(|(x, y)| (self.predict(x) - y).powi(2)).sum::<f64>() / samples.len() as f64
+    }
+}
+
+/// Adam state for one parameter vector.
+struct Moments {
+    m: Vec<f64>,
+    v: Vec<f64>,
+}
+
+impl Moments {
+    fn new(n: usize) -> Self {
+        Self { m: vec![0.0; n], v: vec![0.0; n] }
+    }
+
+    /// Keras' Adam update: `lr_t = lr sqrt(1 - b2^t) / (1 - b1^t)`,
+    /// `w -= lr_t m / (sqrt(v) + eps)`.
+    fn step(&mut self, w: &mut [f64], g: &[f64], p: &NetParams, lr_t: f64) {
+        for i in 0..w.len() {
+            self.m[i] = p.beta1 * self.m[i] + (1.0 - p.beta1) * g[i];
+            self.v[i] = p.beta2 * self.v[i] + (1.0 - p.beta2) * g[i] * g[i];
+            w[i] -= lr_t * self.m[i] / (self.v[i].sqrt() + p.epsilon);
+        }
+    }
+}
+
+/// Buffers of one backpropagation: activations per layer (index 0: the input), deltas,
+/// and the gradients of the batch loss.
+struct Workspace {
+    act: Vec<Vec<f64>>,
+    delta: Vec<Vec<f64>>,
+    grad_w: Vec<Vec<f64>>,
+    grad_b: Vec<Vec<f64>>,
+}
+
+impl Workspace {
+    fn new(model: &Model) -> Self {
+        let widths: Vec<usize> = std::iter::once(model.inputs()).chain(model.layers.iter().map(|l| l.outputs)).collect();
+        Self {
+            act: widths.iter().map(|&w| vec![0.0; w]).collect(),
+            delta: widths.iter().map(|&w| vec![0.0; w]).collect(),
+            grad_w: model.layers.iter().map(|l| vec![0.0; l.w.len()]).collect(),
+            grad_b: model.layers.iter().map(|l| vec![0.0; l.b.len()]).collect(),
+        }
+    }
+
+    /// Gradients of the mean squared error over `batch` (standardized units).
+    fn gradients(&mut self, model: &Model, xs: &[Vec<f64>], ys: &[f64], batch: &[usize]) {
+        let n_layers = model.layers.len();
+        self.grad_w.iter_mut().for_each(|g| g.iter_mut().for_each(|x| *x = 0.0));
+        self.grad_b.iter_mut().for_each(|g| g.iter_mut().for_each(|x| *x = 0.0));
+        let scale = 2.0 / batch.len() as f64;
+        for &i in batch {
+            self.act[0].copy_from_slice(&xs[i]);
+            for (li, layer) in model.layers.iter().enumerate() {
+                let last = li + 1 == n_layers;
+                let (before, after) = self.act.split_at_mut(li + 1);
+                let input = &before[li];
+                for o in 0..layer.outputs {
+                    let row = &layer.w[o * layer.inputs..(o + 1) * layer.inputs];
+                    let z = layer.b[o] + row.iter().zip(input).map(|(w, x)| w * x).sum::<f64>();
+                    after[0][o] = if last { z } else { z.max(0.0) };
+                }
+            }
+            self.delta[n_layers][0] = scale * (self.act[n_layers][0] - ys[i]);
+            for li in (0..n_layers).rev() {
+                let layer = &model.layers[li];
+                let (lower, upper) = self.delta.split_at_mut(li + 1);
+                let d_out = &upper[0];
+                for o in 0..layer.outputs {
+                    self.grad_b[li][o] += d_out[o];
+                    let row = &mut self.grad_w[li][o * layer.inputs..(o + 1) * layer.inputs];
+                    for (g, x) in row.iter_mut().zip(&self.act[li]) {
+                        *g += d_out[o] * x;
+                    }
+                }
+                if li > 0 {
+                    for j in 0..layer.inputs {
+                        // Through the ReLU of the layer below: zero where it was inactive.
+                        if self.act[li][j] > 0.0 {
+                            lower[li][j] = (0..layer.outputs).map(|o| layer.w[o * layer.inputs + j] * d_out[o]).sum();
+                        } else {
+                            lower[li][j] = 0.0;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Trains on `samples` (input row, target). Starts from `warm` when given (keeping its
+/// scalers, so its weights stay meaningful), else from a fresh Glorot initialization drawn
+/// from `seed`. The same samples, parameters and seed give bit-identical results.
+pub fn train(samples: &[(Vec<f64>, f64)], params: &NetParams, warm: Option<&Model>, seed: u64) -> Trained {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let inputs = samples.first().map_or(warm.map_or(1, Model::inputs), |s| s.0.len());
+    let n_val = (samples.len() as f64 * params.validation_split).floor() as usize;
+    let (fit, val) = samples.split_at(samples.len() - n_val);
+    let mut model = match warm {
+        Some(m) => m.clone(),
+        None => {
+            let mut m = Model::new(inputs, &params.hidden_layers, &mut rng);
+            if params.standardize && !fit.is_empty() {
+                m.x_scale = Scaler::fit(fit.iter().map(|s| s.0.as_slice()), inputs);
+                let ys: Vec<[f64; 1]> = fit.iter().map(|s| [s.1]).collect();
+                m.y_scale = Scaler::fit(ys.iter().map(|y| y.as_slice()), 1);
+            }
+            m
+        }
+    };
+    // Standardized copies of the training samples.
+    let xs: Vec<Vec<f64>> = fit
+        .iter()
+        .map(|(x, _)| x.iter().zip(&model.x_scale.mean).zip(&model.x_scale.std).map(|((x, m), s)| (x - m) / s).collect())
+        .collect();
+    let ys: Vec<f64> = fit.iter().map(|(_, y)| (y - model.y_scale.mean[0]) / model.y_scale.std[0]).collect();
+
+    let n_layers = model.layers.len();
+    let mut moments_w: Vec<Moments> = model.layers.iter().map(|l| Moments::new(l.w.len())).collect();
+    let mut moments_b: Vec<Moments> = model.layers.iter().map(|l| Moments::new(l.b.len())).collect();
+    let mut work = Workspace::new(&model);
+    let mut order: Vec<usize> = (0..xs.len()).collect();
+    let mut t = 0i32;
+    for _ in 0..params.epochs {
+        order.shuffle(&mut rng);
+        for batch in order.chunks(params.batch_size) {
+            work.gradients(&model, &xs, &ys, batch);
+            t += 1;
+            let lr_t = params.learning_rate * (1.0 - params.beta2.powi(t)).sqrt() / (1.0 - params.beta1.powi(t));
+            for li in 0..n_layers {
+                moments_w[li].step(&mut model.layers[li].w, &work.grad_w[li], params, lr_t);
+                moments_b[li].step(&mut model.layers[li].b, &work.grad_b[li], params, lr_t);
+            }
+        }
+    }
+    let validation: Vec<(Vec<f64>, f64)> = val.to_vec();
+    Trained { train_loss: model.mse(fit), validation_loss: model.mse(&validation), validation, model }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn data(n: usize, f: impl Fn(f64, f64) -> f64) -> Vec<(Vec<f64>, f64)> {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        (0..n)
+            .map(|_| {
+                let (a, b) = (rng.gen_range(10.0..30.0), rng.gen_range(-2.0..2.0));
+                (vec![a, b], f(a, b))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn learns_a_smooth_nonlinear_map() {
+        let f = |a: f64, b: f64| -0.01 * a * a + 3.0 + 0.5 * b;
+        let samples = data(400, f);
+        let spread = {
+            let m = samples.iter().map(|s| s.1).sum::<f64>() / 400.0;
+            samples.iter().map(|s| (s.1 - m).powi(2)).sum::<f64>() / 400.0
+        };
+        let t = train(&samples, &NetParams::default(), None, 1);
+        assert!(t.validation_loss < spread / 100.0, "val {} vs variance {spread}", t.validation_loss);
+        // On a grid over the sampled region the error stays small everywhere.
+        let grid: Vec<(f64, f64)> = (0..9).flat_map(|i| (0..5).map(move |j| (11.0 + 2.25 * i as f64, -1.8 + 0.9 * j as f64))).collect();
+        let worst = grid.iter().map(|&(a, b)| (t.model.predict(&[a, b]) - f(a, b)).abs()).fold(0.0, f64::max);
+        assert!(worst < 0.3, "worst grid error {worst} (target std {})", spread.sqrt());
+    }
+
+    #[test]
+    fn same_seed_same_bits_other_seed_differs() {
+        let samples = data(100, |a, b| a * 0.1 + b);
+        let p = NetParams { epochs: 5, ..NetParams::default() };
+        let a = train(&samples, &p, None, 3).model;
+        let b = train(&samples, &p, None, 3).model;
+        let c = train(&samples, &p, None, 4).model;
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+    }
+
+    #[test]
+    fn gradients_match_finite_differences() {
+        let samples = data(12, |a, b| a * 0.05 - b);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let model = Model::new(2, &[5, 4], &mut rng);
+        let xs: Vec<Vec<f64>> = samples.iter().map(|s| s.0.clone()).collect();
+        let ys: Vec<f64> = samples.iter().map(|s| s.1).collect();
+        let batch: Vec<usize> = (0..xs.len()).collect();
+        let mut work = Workspace::new(&model);
+        work.gradients(&model, &xs, &ys, &batch);
+        // Identity scalers: the model's own MSE is the loss the gradients are of.
+        let loss = |m: &Model| m.mse(&samples);
+        let h = 1e-6;
+        for li in 0..model.layers.len() {
+            for k in 0..model.layers[li].w.len() {
+                let (mut up, mut down) = (model.clone(), model.clone());
+                up.layers[li].w[k] += h;
+                down.layers[li].w[k] -= h;
+                let numeric = (loss(&up) - loss(&down)) / (2.0 * h);
+                let analytic = work.grad_w[li][k];
+                assert!((numeric - analytic).abs() <= 1e-5 * (1.0 + analytic.abs()), "layer {li} w[{k}]: {analytic} vs {numeric}");
+            }
+            for k in 0..model.layers[li].b.len() {
+                let (mut up, mut down) = (model.clone(), model.clone());
+                up.layers[li].b[k] += h;
+                down.layers[li].b[k] -= h;
+                let numeric = (loss(&up) - loss(&down)) / (2.0 * h);
+                assert!((numeric - work.grad_b[li][k]).abs() <= 1e-5 * (1.0 + numeric.abs()), "layer {li} b[{k}]");
+            }
+        }
+    }
+}
