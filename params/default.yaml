@@ -23,7 +23,7 @@ platoon_mpc_node:
       acceleration: 0.1
       control_change: 0.1
     control_change_cost: sum_of_squares
-    previous_input: applied_command
+    previous_input: physics_command
     constrain_terminal_state: true
     gap_min_m: 5.0
     gap_max_m: 80.0

@@ -5,7 +5,7 @@ mod common;
 
 use platoon::config::{RunConfig, SIM_NODE};
 use platoon::metrics::{evaluate, MetricWindow};
-use platoon::pipeline::run_physics;
+use platoon::pipeline::run;
 
 fn physics_on_idm_1(error_model: &str) -> Option<platoon::metrics::RunMetrics> {
     let data = common::reference_data()?;
@@ -16,7 +16,7 @@ fn physics_on_idm_1(error_model: &str) -> Option<platoon::metrics::RunMetrics> {
     config.set(SIM_NODE, "sim.seed", "1");
     let sim = config.sim().unwrap();
     let scenario = sim.scenario().clone();
-    let record = run_physics(sim, config.mpc().unwrap()).unwrap();
+    let record = run(sim, config.mpc().unwrap(), None).unwrap();
     assert_eq!(record.states.len(), 295, "the reference code runs T - N = 295 steps");
     assert!(record.solutions.iter().all(|s| !s.fallback), "every QP solves");
     Some(evaluate(&record.states, &scenario, MetricWindow::default()))
@@ -52,7 +52,7 @@ fn same_seed_is_bit_identical_and_another_seed_differs() {
         let mut config = RunConfig::default();
         config.set(SIM_NODE, "sim.seed", seed);
         let sim = config.sim().unwrap();
-        let record = run_physics(sim, config.mpc().unwrap()).unwrap();
+        let record = run(sim, config.mpc().unwrap(), None).unwrap();
         record.states.iter().flat_map(|s| s.vehicles.iter().map(|v| v.position_m.to_bits())).collect::<Vec<_>>()
     };
     assert_eq!(run("7"), run("7"));

@@ -12,5 +12,7 @@ float64 acceleration_mps2
 float64 actuator_speed_mps
 # Speed command applied during the previous step (physics command + residual) [m/s].
 float64 applied_command_mps
+# Residual part of that command (0 without a residual learner) [m/s].
+float64 residual_mps
 # True when this vehicle's measurement is not current (e.g. a robot that disconnected).
 bool stale

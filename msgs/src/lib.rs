@@ -157,8 +157,10 @@ ros_message! {
         pub acceleration_mps2: f64,
         /// Speed the actuator produced during the previous step [m/s].
         pub actuator_speed_mps: f64,
-        /// Speed command applied during the previous step [m/s].
+        /// Speed command applied during the previous step (physics + residual) [m/s].
         pub applied_command_mps: f64,
+        /// Residual part of that command [m/s].
+        pub residual_mps: f64,
         /// The measurement is not current.
         pub stale: bool,
     }

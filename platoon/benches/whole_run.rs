@@ -7,7 +7,7 @@ use std::process::Command;
 use std::time::Instant;
 
 use platoon::config::RunConfig;
-use platoon::pipeline::run_physics;
+use platoon::pipeline::run;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -20,7 +20,7 @@ fn main() {
         .map(|_| {
             let (sim, mpc) = (config.sim().unwrap(), config.mpc().unwrap());
             let t = Instant::now();
-            let record = run_physics(sim, mpc).unwrap();
+            let record = run(sim, mpc, None).unwrap();
             assert_eq!(record.states.len(), 295);
             t.elapsed().as_secs_f64()
         })

@@ -6,10 +6,12 @@ use std::path::PathBuf;
 use anyhow::Context as _;
 use node_runtime::{node::RUNTIME_KEYS, ParamSet};
 use platoon_mpc_node::{MpcCore, MpcParams};
+use residual_learner_node::{LearnerParams, ResidualLearner};
 use sim_node::{SimCore, SimNodeParams};
 
 pub const SIM_NODE: &str = "sim_node";
 pub const MPC_NODE: &str = "platoon_mpc_node";
+pub const LEARNER_NODE: &str = "residual_learner_node";
 
 #[derive(Debug, Clone, Default)]
 pub struct RunConfig {
@@ -27,7 +29,7 @@ impl RunConfig {
         let (node, key) = lhs
             .split_once('.')
             .with_context(|| format!("--set `{text}`: expected NODE.PARAM=VALUE, e.g. {MPC_NODE}.horizon=10"))?;
-        let known = [SIM_NODE, MPC_NODE];
+        let known = [SIM_NODE, MPC_NODE, LEARNER_NODE];
         if !known.contains(&node) {
             anyhow::bail!("--set `{text}`: unknown node `{node}` (nodes: {})", known.join(", "));
         }
@@ -82,6 +84,12 @@ impl RunConfig {
         let set = self.param_set(SIM_NODE)?;
         let (sim, _warnings) = params.build().map_err(|e| set.blame(e.key().as_deref(), format!("{SIM_NODE}: {e}")))?;
         Ok(sim)
+    }
+
+    pub fn learner(&self) -> anyhow::Result<ResidualLearner> {
+        let set = self.param_set(LEARNER_NODE)?;
+        let params: LearnerParams = set.resolve(&format!("/{LEARNER_NODE}"), RUNTIME_KEYS)?;
+        ResidualLearner::new(params).map_err(|e| set.blame(e.key(), format!("{LEARNER_NODE}: {e}")))
     }
 
     pub fn mpc(&self) -> anyhow::Result<MpcCore> {

@@ -23,10 +23,12 @@ enum ErrorModel {
     Quadratic,
 }
 
-#[derive(Clone, Copy, ValueEnum)]
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
 enum Controller {
     /// The MPC with the physics model alone.
     Physics,
+    /// The MPC plus the online-learned residual correction (in-process only so far).
+    Perl,
 }
 
 #[derive(Subcommand)]
@@ -143,7 +145,9 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Cmd::Run { params, set, reference, error_model, controller, seed, in_process, namespace, json } => {
-            let Controller::Physics = controller;
+            if controller == Controller::Perl && !in_process {
+                anyhow::bail!("--controller perl runs in-process only so far (add --in-process)");
+            }
             let mut config = RunConfig { param_files: params, overrides: Vec::new() };
             if let Some(r) = reference {
                 let path = std::fs::canonicalize(&r).unwrap_or(r);
@@ -169,8 +173,9 @@ fn main() -> anyhow::Result<()> {
             let scenario = sim.scenario().clone();
             let steps = sim.steps();
             let started = Instant::now();
+            let learner = if controller == Controller::Perl { Some(config.learner()?) } else { None };
             let (record, seen) = if in_process {
-                (pipeline::run_physics(sim, mpc)?, None)
+                (pipeline::run(sim, mpc, learner)?, None)
             } else {
                 drop((sim, mpc));
                 let rt = tokio::runtime::Runtime::new()?;

@@ -2,6 +2,7 @@
 
 use platoon_mpc_node::{MpcCore, MpcInput, MpcSolution};
 use platoon_msgs::PlatoonState;
+use residual_learner_node::{ResidualLearner, RetrainReport};
 use sim_node::SimCore;
 
 /// Everything a run produced, in step order.
@@ -11,16 +12,32 @@ pub struct RunRecord {
     pub states: Vec<PlatoonState>,
     /// MPC results of steps 0..steps.
     pub solutions: Vec<MpcSolution>,
+    /// Residuals applied at steps 0..steps (empty without a learner).
+    pub residuals: Vec<Vec<f64>>,
+    /// Retrains, at the step their outcome took effect.
+    pub retrains: Vec<RetrainReport>,
 }
 
-/// Runs `sim` to the end with `mpc` as the controller.
-pub fn run_physics(mut sim: SimCore, mut mpc: MpcCore) -> anyhow::Result<RunRecord> {
+/// Runs `sim` to the end with `mpc` as the controller (physics), plus `learner`'s residual
+/// when given (PERL).
+pub fn run(mut sim: SimCore, mut mpc: MpcCore, mut learner: Option<ResidualLearner>) -> anyhow::Result<RunRecord> {
     let mut record = RunRecord::default();
     while !sim.is_finished() {
         let state = sim.state();
         let input = MpcInput::from_msgs(mpc.params(), &state, &sim.reference())?;
         let solution = mpc.solve(&input)?;
-        sim.apply(&solution.speed_command_mps)?;
+        match learner.as_mut() {
+            Some(l) => {
+                if let Some(job) = l.observe(&state) {
+                    l.install(job.run());
+                }
+                let (residual, report) = l.residual(&state, &solution.speed_command_mps);
+                sim.apply(&solution.speed_command_mps, Some(&residual))?;
+                record.residuals.push(residual);
+                record.retrains.extend(report);
+            }
+            None => sim.apply(&solution.speed_command_mps, None)?,
+        }
         record.states.push(state);
         record.solutions.push(solution);
     }

@@ -27,7 +27,7 @@ fn run(followers: usize, horizon: usize, formulation: Formulation, steps: u64) -
         let sol = mpc.solve(&input).expect("solve");
         times.push(sol.solve_time_s);
         iterations += sol.iterations as u64;
-        sim.apply(&sol.speed_command_mps).expect("apply");
+        sim.apply(&sol.speed_command_mps, None).expect("apply");
     }
     let mean_iter = iterations as f64 / times.len() as f64;
     times.sort_by(f64::total_cmp);

@@ -48,8 +48,9 @@ pub enum Formulation {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PreviousInput {
-    /// The speed command applied in the previous step (the paper).
-    AppliedCommand,
+    /// The physics command of the previous step, any learned residual excluded (the paper's
+    /// `U_{k-1}`: the MPC's own previous input).
+    PhysicsCommand,
     /// The speed the actuator actually produced (the reference implementation).
     ActuatorSpeed,
 }
@@ -148,7 +149,7 @@ impl Default for MpcParams {
             tau_s: vec![0.15],
             weights: Weights::default(),
             control_change_cost: ControlChangeCost::SumOfSquares,
-            previous_input: PreviousInput::AppliedCommand,
+            previous_input: PreviousInput::PhysicsCommand,
             constrain_terminal_state: true,
             gap_min_m: 5.0,
             gap_max_m: 80.0,
@@ -347,7 +348,7 @@ impl MpcInput {
                 )));
             }
             let prev = match params.previous_input {
-                PreviousInput::AppliedCommand => v.applied_command_mps,
+                PreviousInput::PhysicsCommand => v.applied_command_mps - v.residual_mps,
                 PreviousInput::ActuatorSpeed => v.actuator_speed_mps,
             };
             let values = [v.position_m, v.speed_mps, v.acceleration_mps2, prev];

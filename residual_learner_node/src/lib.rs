@@ -1,4 +1,8 @@
 //! The residual learner of the PERL controller: a small network ([`net`]) learns online what
-//! the physics model gets wrong.
+//! the physics model gets wrong ([`learner`]), and its prediction is added to the physics
+//! command.
 
+pub mod learner;
 pub mod net;
+
+pub use learner::{LearnerParams, ResidualLearner, RetrainReport, TrainJob, Window};

@@ -62,6 +62,7 @@ pub struct SimCore {
     vehicles: Vec<VehicleKinematics>,
     actuator_speed_mps: Vec<f64>,
     applied_command_mps: Vec<f64>,
+    residual_mps: Vec<f64>,
     noise: NumpyLegacyNormal,
     step: u64,
     steps: u64,
@@ -132,6 +133,7 @@ impl SimCore {
             tau_s,
             vehicles,
             actuator_speed_mps: start_speed.clone(),
+            residual_mps: vec![0.0; start_speed.len()],
             applied_command_mps: start_speed,
             scenario,
             step: 0,
@@ -181,6 +183,7 @@ impl SimCore {
                     acceleration_mps2: v.acceleration_mps2,
                     actuator_speed_mps: self.actuator_speed_mps[i],
                     applied_command_mps: self.applied_command_mps[i],
+                    residual_mps: self.residual_mps[i],
                     stale: false,
                 })
                 .collect(),
@@ -212,32 +215,38 @@ impl SimCore {
         }
     }
 
-    /// Applies the speed command of the current step to every follower and advances one
-    /// step. An invalid command is refused and leaves the simulation as it was.
-    pub fn apply(&mut self, speed_command_mps: &[f64]) -> Result<(), SimError> {
+    fn check(&self, speeds: &[f64]) -> Result<(), SimError> {
+        if speeds.len() != self.vehicles.len() {
+            return Err(SimError::CommandLength { step: self.step, got: speeds.len(), expected: self.vehicles.len() });
+        }
+        if let Some((vehicle, &value)) = speeds.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(SimError::CommandValue { step: self.step, vehicle: vehicle + 1, value });
+        }
+        Ok(())
+    }
+
+    /// Applies `physics + residual` (the residual may be absent) as the speed command of the
+    /// current step to every follower and advances one step. An invalid command is refused
+    /// and leaves the simulation as it was.
+    pub fn apply(&mut self, physics_mps: &[f64], residual_mps: Option<&[f64]>) -> Result<(), SimError> {
         if self.is_finished() {
             return Err(SimError::Finished { steps: self.steps });
         }
-        if speed_command_mps.len() != self.vehicles.len() {
-            return Err(SimError::CommandLength {
-                step: self.step,
-                got: speed_command_mps.len(),
-                expected: self.vehicles.len(),
-            });
-        }
-        if let Some((vehicle, &value)) =
-            speed_command_mps.iter().enumerate().find(|(_, v)| !v.is_finite())
-        {
-            return Err(SimError::CommandValue { step: self.step, vehicle: vehicle + 1, value });
+        self.check(physics_mps)?;
+        if let Some(r) = residual_mps {
+            self.check(r)?;
         }
         let dt = self.scenario.dt_s;
-        for (i, &u) in speed_command_mps.iter().enumerate() {
+        for (i, &physics) in physics_mps.iter().enumerate() {
+            let residual = residual_mps.map_or(0.0, |r| r[i]);
+            // The reference code converts speed + residual to a motor command and back.
             let motor = self.params.motor;
-            let q = motor.to_speed(motor.to_motor(u));
+            let q = motor.to_speed(motor.to_motor(physics + residual));
             let s = self.params.error_model.apply(q, &mut self.noise);
             self.vehicles[i] = self.vehicles[i].step(s, dt, self.tau_s[i]);
             self.actuator_speed_mps[i] = s;
-            self.applied_command_mps[i] = u;
+            self.applied_command_mps[i] = physics + residual;
+            self.residual_mps[i] = residual;
         }
         self.step += 1;
         Ok(())

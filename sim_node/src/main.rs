@@ -63,7 +63,7 @@ fn try_apply(node: &RosNode, sim: &mut SimCore, cmd: &PlatoonCommand, counters: 
         counters.commands_other_step += 1;
         return false;
     }
-    match sim.apply(&cmd.speed_command_mps) {
+    match sim.apply(&cmd.speed_command_mps, None) {
         Ok(()) => {
             counters.fallback_commands += u64::from(cmd.fallback);
             true
@@ -145,7 +145,7 @@ async fn run_real_time(node: &RosNode, io: &Io, sim: &mut SimCore, counters: &mu
             // Documented behaviour: hold the last command received; before any, hold the
             // speeds the vehicles have.
             let hold = latest.clone().unwrap_or_else(|| sim.state().vehicles.iter().map(|v| v.speed_mps).collect());
-            sim.apply(&hold).context("holding the last command")?;
+            sim.apply(&hold, None).context("holding the last command")?;
         }
     }
     Ok(())

@@ -1,0 +1,357 @@
+//! [`ResidualLearner`]: builds one training sample per vehicle per step, retrains every Cth
+//! steps, and predicts the residual speed correction added to the physics command.
+//!
+//! Paper features (Table 3, input dim 3): the desired speed asked of the actuator (the
+//! command q_k = u_k + r_k), the actual speed v_k, and the last residual r_{k-1}; the target
+//! is the residual between commanded and achieved speed, `s_k - q_k`. The network is so a
+//! model of what the actuator gets wrong, learned with exact inputs (the noise is only in
+//! the target). The correction for step k is the `r` that cancels the predicted error of
+//! the command `u_k + r`: `r = -e(u_k + r, v_k, r_{k-1})`, found by fixed-point iteration.
+//!
+//! Retraining is a [`TrainJob`], a pure function of its inputs, so a node can run it on
+//! another thread; the model it produces is used from a defined step on (`swap_delay_steps`
+//! after the step that started it), which keeps lockstep runs deterministic.
+
+use std::collections::VecDeque;
+use std::time::Instant;
+
+use platoon_msgs::PlatoonState;
+use serde::{Deserialize, Serialize};
+
+use crate::net::{self, Model, NetParams};
+
+/// Iterations of the fixed point `r = -e(u + r)` at most.
+const FIXED_POINT_ITERATIONS: usize = 20;
+
+/// Which samples a retrain uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Window {
+    /// Every sample so far.
+    All,
+    /// The last `window_samples` samples.
+    Last,
+    /// The samples since the previous retrain.
+    SinceRetrain,
+}
+
+/// Parameters of the residual learner.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerParams {
+    /// Cth: retrain every this many steps [steps]. Range [1, 100000].
+    pub retrain_every_steps: u64,
+    pub window: Window,
+    /// Samples kept for `window: last` (one per vehicle per step) [-]. Range [1, 1000000].
+    pub window_samples: usize,
+    /// Continue from the current weights instead of a fresh initialization.
+    pub warm_start: bool,
+    /// Steps between the start of a retrain and the first use of its model [steps].
+    /// Range [0, 1000].
+    pub swap_delay_steps: u64,
+    /// Residuals are clamped to +-this [m/s]. Range (0, 100].
+    pub residual_bound_mps: f64,
+    /// Fewer samples than this: no retrain, the correction stays as it is (zero at first).
+    /// Range [2, 1000000].
+    pub min_samples: usize,
+    /// Seed of initialization and shuffling; retrain n uses seed + n.
+    pub seed: u64,
+    pub net: NetParams,
+}
+
+impl Default for LearnerParams {
+    fn default() -> Self {
+        Self {
+            retrain_every_steps: 20,
+            window: Window::Last,
+            window_samples: 400,
+            warm_start: false,
+            swap_delay_steps: 1,
+            residual_bound_mps: 5.0,
+            min_samples: 20,
+            seed: 1,
+            net: NetParams::default(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LearnerError {
+    #[error("parameter {key} = {value} is out of range: {allowed}")]
+    Parameter { key: &'static str, value: String, allowed: &'static str },
+}
+
+impl LearnerError {
+    pub fn key(&self) -> Option<&str> {
+        match self {
+            LearnerError::Parameter { key, .. } => Some(key),
+        }
+    }
+}
+
+impl LearnerParams {
+    pub fn validate(&self) -> Result<(), LearnerError> {
+        let err = |key, value: String, allowed| Err(LearnerError::Parameter { key, value, allowed });
+        if !(1..=100_000).contains(&self.retrain_every_steps) {
+            return err("retrain_every_steps", self.retrain_every_steps.to_string(), "[1, 100000] steps");
+        }
+        if !(1..=1_000_000).contains(&self.window_samples) {
+            return err("window_samples", self.window_samples.to_string(), "[1, 1000000]");
+        }
+        if self.swap_delay_steps > 1000 {
+            return err("swap_delay_steps", self.swap_delay_steps.to_string(), "[0, 1000] steps");
+        }
+        if !(self.residual_bound_mps > 0.0 && self.residual_bound_mps <= 100.0) {
+            return err("residual_bound_mps", self.residual_bound_mps.to_string(), "(0, 100] m/s");
+        }
+        if !(2..=1_000_000).contains(&self.min_samples) {
+            return err("min_samples", self.min_samples.to_string(), "[2, 1000000]");
+        }
+        self.net.check().map_err(|(key, value, allowed)| LearnerError::Parameter { key, value, allowed })
+    }
+}
+
+/// What a retrain reports (the content of `platoon_msgs/LearnerStatus`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RetrainReport {
+    pub step: u64,
+    /// Model in use once this retrain's outcome applies.
+    pub model_version: u64,
+    pub samples: usize,
+    pub train_loss: f64,
+    pub validation_loss: f64,
+    pub epochs: u32,
+    pub train_time_s: f64,
+    pub accepted: bool,
+    pub reason: String,
+}
+
+/// One retrain, detached from the learner: run it anywhere, then hand the outcome back.
+#[derive(Debug, Clone)]
+pub struct TrainJob {
+    pub step: u64,
+    samples: Vec<(Vec<f64>, f64)>,
+    params: NetParams,
+    warm: Option<Model>,
+    current: Option<Model>,
+    seed: u64,
+}
+
+/// The result of a [`TrainJob`].
+#[derive(Debug, Clone)]
+pub struct TrainOutcome {
+    step: u64,
+    model: Option<Model>,
+    report: RetrainReport,
+}
+
+impl TrainJob {
+    /// Trains, then applies the guards: a model with a non-finite prediction, or whose
+    /// validation loss is worse than the current model's on the same samples, is rejected.
+    pub fn run(self) -> TrainOutcome {
+        let started = Instant::now();
+        let trained = net::train(&self.samples, &self.params, self.warm.as_ref(), self.seed);
+        let train_time_s = started.elapsed().as_secs_f64();
+        let finite = self.samples.iter().all(|(x, _)| trained.model.predict(x).is_finite());
+        let current_loss = self.current.as_ref().map(|m| m.mse(&trained.validation));
+        let reason = if !finite || !trained.train_loss.is_finite() {
+            "non-finite predictions".to_owned()
+        } else {
+            match current_loss {
+                Some(old) if trained.validation_loss > old => {
+                    format!("validation loss {:.4e} is worse than the current model's {old:.4e}", trained.validation_loss)
+                }
+                _ => String::new(),
+            }
+        };
+        let accepted = reason.is_empty();
+        TrainOutcome {
+            step: self.step,
+            report: RetrainReport {
+                step: self.step,
+                model_version: 0,
+                samples: self.samples.len(),
+                train_loss: trained.train_loss,
+                validation_loss: trained.validation_loss,
+                epochs: self.params.epochs,
+                train_time_s,
+                accepted,
+                reason,
+            },
+            model: accepted.then_some(trained.model),
+        }
+    }
+}
+
+/// Counters of what the learner did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LearnerCounters {
+    pub retrains: u64,
+    pub rejected: u64,
+    /// Residuals limited to the bound.
+    pub clamped: u64,
+}
+
+/// What the learner remembers of the previous step to build samples when the next state
+/// (which carries the actuator's response) arrives.
+#[derive(Debug, Clone)]
+struct Previous {
+    step: u64,
+    speed_mps: Vec<f64>,
+    last_residual_mps: Vec<f64>,
+}
+
+/// The online residual learner.
+#[derive(Debug, Clone)]
+pub struct ResidualLearner {
+    params: LearnerParams,
+    samples: VecDeque<(Vec<f64>, f64)>,
+    since_retrain: usize,
+    previous: Option<Previous>,
+    model: Option<Model>,
+    version: u64,
+    /// A retrain's model and the step it applies from.
+    pending: Option<(u64, TrainOutcome)>,
+    retrains_started: u64,
+    pub counters: LearnerCounters,
+}
+
+impl ResidualLearner {
+    pub fn new(params: LearnerParams) -> Result<Self, LearnerError> {
+        params.validate()?;
+        Ok(Self {
+            params,
+            samples: VecDeque::new(),
+            since_retrain: 0,
+            previous: None,
+            model: None,
+            version: 0,
+            pending: None,
+            retrains_started: 0,
+            counters: LearnerCounters::default(),
+        })
+    }
+
+    pub fn params(&self) -> &LearnerParams {
+        &self.params
+    }
+
+    /// Version of the model in use (0: none yet).
+    pub fn model_version(&self) -> u64 {
+        self.version
+    }
+
+    /// Takes in the state of step k: adds the samples of step k-1 (whose response the state
+    /// reports) and returns a retrain to run when step k is a retrain step. Call
+    /// [`ResidualLearner::install`] with its outcome before asking for the residual of the
+    /// step it applies from.
+    pub fn observe(&mut self, state: &PlatoonState) -> Option<TrainJob> {
+        if let Some(prev) = self.previous.as_ref().filter(|p| p.step + 1 == state.step && p.speed_mps.len() == state.vehicles.len()) {
+            for (i, v) in state.vehicles.iter().enumerate() {
+                let values = [v.actuator_speed_mps, v.applied_command_mps, prev.speed_mps[i], prev.last_residual_mps[i]];
+                if v.stale || values.iter().any(|x| !x.is_finite()) {
+                    continue;
+                }
+                let x = vec![v.applied_command_mps, prev.speed_mps[i], prev.last_residual_mps[i]];
+                self.samples.push_back((x, v.actuator_speed_mps - v.applied_command_mps));
+                self.since_retrain += 1;
+            }
+            let keep = match self.params.window {
+                Window::Last => self.params.window_samples,
+                // Only the newest samples can ever be used again.
+                Window::SinceRetrain => self.since_retrain,
+                Window::All => usize::MAX,
+            };
+            while self.samples.len() > keep {
+                self.samples.pop_front();
+            }
+        }
+        let k = state.step;
+        let due = k > 0 && k % self.params.retrain_every_steps == 0 && self.pending.is_none();
+        let window: Vec<(Vec<f64>, f64)> = match self.params.window {
+            Window::SinceRetrain => self.samples.iter().rev().take(self.since_retrain).rev().cloned().collect(),
+            _ => self.samples.iter().cloned().collect(),
+        };
+        if !due || window.len() < self.params.min_samples {
+            return None;
+        }
+        self.since_retrain = 0;
+        self.retrains_started += 1;
+        Some(TrainJob {
+            step: k,
+            samples: window,
+            params: self.params.net.clone(),
+            warm: if self.params.warm_start { self.model.clone() } else { None },
+            current: self.model.clone(),
+            seed: self.params.seed.wrapping_add(self.retrains_started),
+        })
+    }
+
+    /// Hands back a finished retrain; its model (if accepted) is used from step
+    /// `job.step + swap_delay_steps` on.
+    pub fn install(&mut self, outcome: TrainOutcome) {
+        let from = outcome.step + self.params.swap_delay_steps;
+        self.pending = Some((from, outcome));
+    }
+
+    /// Step from which the pending retrain applies, if one is pending.
+    pub fn pending_from(&self) -> Option<u64> {
+        self.pending.as_ref().map(|(from, _)| *from)
+    }
+
+    /// The residual for step k of `state` given the physics commands of that step, and the
+    /// report of a retrain whose outcome took effect at this step.
+    pub fn residual(&mut self, state: &PlatoonState, physics_mps: &[f64]) -> (Vec<f64>, Option<RetrainReport>) {
+        let mut report = None;
+        if let Some((from, _)) = &self.pending {
+            if *from <= state.step {
+                let (_, outcome) = self.pending.take().expect("checked");
+                self.counters.retrains += 1;
+                if let Some(model) = outcome.model {
+                    self.model = Some(model);
+                    self.version += 1;
+                } else {
+                    self.counters.rejected += 1;
+                }
+                report = Some(RetrainReport { model_version: self.version, ..outcome.report });
+            }
+        }
+        let bound = self.params.residual_bound_mps;
+        let last: Vec<f64> = state.vehicles.iter().map(|v| if v.residual_mps.is_finite() { v.residual_mps } else { 0.0 }).collect();
+        let residual: Vec<f64> = match &self.model {
+            None => vec![0.0; physics_mps.len()],
+            Some(model) => physics_mps
+                .iter()
+                .zip(&state.vehicles)
+                .zip(&last)
+                .map(|((&u, v), &last)| {
+                    // r = -e(u + r): a contraction while the learned error changes slower
+                    // than the command (|de/dq| < 1); a few steps reach 1e-9 m/s.
+                    let mut r = 0.0;
+                    for _ in 0..FIXED_POINT_ITERATIONS {
+                        let next = -model.predict(&[u + r, v.speed_mps, last]);
+                        if !next.is_finite() {
+                            return 0.0;
+                        }
+                        let next = next.clamp(-bound, bound);
+                        let done = (next - r).abs() < 1e-9;
+                        r = next;
+                        if done {
+                            break;
+                        }
+                    }
+                    if r.abs() >= bound {
+                        self.counters.clamped += 1;
+                    }
+                    r
+                })
+                .collect(),
+        };
+        self.previous = Some(Previous {
+            step: state.step,
+            speed_mps: state.vehicles.iter().map(|v| v.speed_mps).collect(),
+            last_residual_mps: last,
+        });
+        (residual, report)
+    }
+}
