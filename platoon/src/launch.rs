@@ -9,10 +9,11 @@ use anyhow::{bail, Context as _};
 use futures::StreamExt;
 use ros2_client::Log;
 use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
-use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonState};
+use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
+use residual_learner_node::RetrainReport;
 use tokio::process::{Child, Command};
 
-use crate::config::{RunConfig, MPC_NODE, SIM_NODE};
+use crate::config::{RunConfig, LEARNER_NODE, MPC_NODE, SIM_NODE};
 use crate::pipeline::RunRecord;
 
 /// Where the node binaries are: next to this executable (cargo puts them together).
@@ -47,7 +48,8 @@ pub struct Observations {
 
 /// Runs the configured scenario over DDS and returns what the launcher saw. All nodes,
 /// the launcher's own included, run in `namespace`.
-pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str) -> anyhow::Result<(RunRecord, Observations)> {
+/// With `perl`, `residual_learner_node` runs too and the simulator applies its residual.
+pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, perl: bool) -> anyhow::Result<(RunRecord, Observations)> {
     let ns_remap = format!("__ns:={namespace}");
     let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_launcher", "-r", &ns_remap].map(String::from).into();
     let mut node = RosNode::start(NodeArgs::parse("platoon_launcher", &argv)?, ParamSet::default(), &())?;
@@ -55,6 +57,8 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str) -> anyhow:
     let commands = node.subscription::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let diagnostics = node.subscription::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let clock = node.subscription::<Clock>("/clock", TopicKind::Clock)?;
+    let residuals = node.subscription::<ResidualCorrection>("platoon/residual", TopicKind::Data)?;
+    let statuses = node.subscription::<LearnerStatus>("platoon/learner_status", TopicKind::Latched)?;
     let rosout = node.node.create_subscription::<Log>(&node.context.get_rosout_topic(), None)?;
 
     let node_args = |name: &str, cfg: &RunConfig| {
@@ -63,9 +67,13 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str) -> anyhow:
         args
     };
     let mut mpc = spawn(MPC_NODE, node_args(MPC_NODE, config))?;
+    let mut learner = if perl { Some(spawn(LEARNER_NODE, node_args(LEARNER_NODE, config))?) } else { None };
     let mut sim_config = config.clone();
-    // The sim starts once the MPC and this launcher subscribe to the state.
-    sim_config.set(SIM_NODE, "timing.wait_for_subscribers", "2");
+    // The sim starts once the controllers and this launcher subscribe to the state.
+    sim_config.set(SIM_NODE, "timing.wait_for_subscribers", if perl { "3" } else { "2" });
+    if perl {
+        sim_config.set(SIM_NODE, "residual.enabled", "true");
+    }
     let mut sim = spawn(SIM_NODE, node_args(SIM_NODE, &sim_config))?;
     let sim_name = format!("{}/{SIM_NODE}", namespace.trim_end_matches('/'));
 
@@ -76,6 +84,9 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str) -> anyhow:
     let mut diag_stream = std::pin::pin!(diagnostics.async_stream());
     let mut clock_stream = std::pin::pin!(clock.async_stream());
     let mut rosout_stream = std::pin::pin!(rosout.async_stream());
+    let mut residual_stream = std::pin::pin!(residuals.async_stream());
+    let mut status_stream = std::pin::pin!(statuses.async_stream());
+    let mut residual_msgs = Vec::new();
     let mut solutions = Vec::new();
     let mut sim_exit = None;
     // Until the simulator exits, then a short drain of messages still in flight.
@@ -92,17 +103,34 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str) -> anyhow:
             }
             Some(Ok((c, _))) = clock_stream.next() => seen.clock_ns.push(c.clock.to_nanos()),
             Some(Ok((l, _))) = rosout_stream.next() => seen.rosout.push((l.stamp.to_nanos(), l.name, l.msg)),
+            Some(Ok((r, _))) = residual_stream.next() => residual_msgs.push(r),
+            Some(Ok((st, _))) = status_stream.next() => record.retrains.push(RetrainReport {
+                step: st.step,
+                model_version: st.model_version,
+                samples: st.samples as usize,
+                train_loss: st.train_loss,
+                validation_loss: st.validation_loss,
+                epochs: st.epochs,
+                train_time_s: st.train_time_s,
+                accepted: st.accepted,
+                reason: st.reason,
+            }),
             status = sim.wait(), if sim_exit.is_none() => {
                 sim_exit = Some(status?);
                 drain.as_mut().reset(tokio::time::Instant::now() + Duration::from_millis(300));
             }
             status = mpc.wait() => bail!("{MPC_NODE} exited during the run ({})", status?),
+            Some(status) = async { match learner.as_mut() { Some(l) => Some(l.wait().await), None => std::future::pending().await } } => {
+                bail!("{LEARNER_NODE} exited during the run ({})", status?)
+            }
             _ = &mut drain => break,
         }
     }
     let status = sim_exit.expect("drain starts at the simulator's exit");
-    mpc.start_kill().ok();
-    mpc.wait().await.ok();
+    for child in std::iter::once(&mut mpc).chain(learner.as_mut()) {
+        child.start_kill().ok();
+        child.wait().await.ok();
+    }
     if !status.success() {
         bail!("{SIM_NODE} failed ({status})");
     }
@@ -114,5 +142,8 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str) -> anyhow:
     solutions.sort_by_key(|c| c.step);
     solutions.dedup_by_key(|c| c.step);
     record.solutions = solutions.iter().map(platoon_mpc_node::MpcSolution::from_msg).collect();
+    residual_msgs.sort_by_key(|r| r.step);
+    residual_msgs.dedup_by_key(|r| r.step);
+    record.residuals = residual_msgs.into_iter().map(|r| r.residual_mps).collect();
     Ok((record, seen))
 }

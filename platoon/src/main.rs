@@ -27,7 +27,7 @@ enum ErrorModel {
 enum Controller {
     /// The MPC with the physics model alone.
     Physics,
-    /// The MPC plus the online-learned residual correction (in-process only so far).
+    /// The MPC plus the online-learned residual correction.
     Perl,
 }
 
@@ -145,9 +145,6 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Cmd::Run { params, set, reference, error_model, controller, seed, in_process, namespace, json } => {
-            if controller == Controller::Perl && !in_process {
-                anyhow::bail!("--controller perl runs in-process only so far (add --in-process)");
-            }
             let mut config = RunConfig { param_files: params, overrides: Vec::new() };
             if let Some(r) = reference {
                 let path = std::fs::canonicalize(&r).unwrap_or(r);
@@ -173,13 +170,15 @@ fn main() -> anyhow::Result<()> {
             let scenario = sim.scenario().clone();
             let steps = sim.steps();
             let started = Instant::now();
-            let learner = if controller == Controller::Perl { Some(config.learner()?) } else { None };
+            let perl = controller == Controller::Perl;
+            // Checked here even for DDS runs, so a bad learner parameter stops nothing midway.
+            let learner = if perl { Some(config.learner()?) } else { None };
             let (record, seen) = if in_process {
                 (pipeline::run(sim, mpc, learner)?, None)
             } else {
-                drop((sim, mpc));
+                drop((sim, mpc, learner));
                 let rt = tokio::runtime::Runtime::new()?;
-                let (record, seen) = rt.block_on(platoon::launch::run_dds(&config, steps, &namespace))?;
+                let (record, seen) = rt.block_on(platoon::launch::run_dds(&config, steps, &namespace, perl))?;
                 (record, Some(seen))
             };
             let wall = started.elapsed().as_secs_f64();

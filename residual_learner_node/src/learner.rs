@@ -212,6 +212,8 @@ pub struct ResidualLearner {
     version: u64,
     /// A retrain's model and the step it applies from.
     pending: Option<(u64, TrainOutcome)>,
+    /// A retrain handed out by `observe` and not yet installed: the step it applies from.
+    in_flight: Option<u64>,
     retrains_started: u64,
     pub counters: LearnerCounters,
 }
@@ -227,6 +229,7 @@ impl ResidualLearner {
             model: None,
             version: 0,
             pending: None,
+            in_flight: None,
             retrains_started: 0,
             counters: LearnerCounters::default(),
         })
@@ -267,7 +270,7 @@ impl ResidualLearner {
             }
         }
         let k = state.step;
-        let due = k > 0 && k % self.params.retrain_every_steps == 0 && self.pending.is_none();
+        let due = k > 0 && k % self.params.retrain_every_steps == 0 && self.pending.is_none() && self.in_flight.is_none();
         let window: Vec<(Vec<f64>, f64)> = match self.params.window {
             Window::SinceRetrain => self.samples.iter().rev().take(self.since_retrain).rev().cloned().collect(),
             _ => self.samples.iter().cloned().collect(),
@@ -277,6 +280,7 @@ impl ResidualLearner {
         }
         self.since_retrain = 0;
         self.retrains_started += 1;
+        self.in_flight = Some(k + self.params.swap_delay_steps);
         Some(TrainJob {
             step: k,
             samples: window,
@@ -291,12 +295,14 @@ impl ResidualLearner {
     /// `job.step + swap_delay_steps` on.
     pub fn install(&mut self, outcome: TrainOutcome) {
         let from = outcome.step + self.params.swap_delay_steps;
+        self.in_flight = None;
         self.pending = Some((from, outcome));
     }
 
-    /// Step from which the pending retrain applies, if one is pending.
-    pub fn pending_from(&self) -> Option<u64> {
-        self.pending.as_ref().map(|(from, _)| *from)
+    /// Whether a retrain handed out by `observe` must be installed before step `step` is
+    /// observed: its model applies from that step on.
+    pub fn must_install_before(&self, step: u64) -> bool {
+        self.in_flight.is_some_and(|from| from <= step)
     }
 
     /// The residual for step k of `state` given the physics commands of that step, and the

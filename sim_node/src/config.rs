@@ -75,6 +75,23 @@ impl Default for TimingParams {
     }
 }
 
+/// The learned residual added to the physics command (PERL).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ResidualParams {
+    /// Subscribe to `platoon/residual` and apply `physics + residual`.
+    pub enabled: bool,
+    /// Lockstep: after the physics command of a step, wait this long for its residual,
+    /// then apply the physics command alone and count it [s]. Range (0, 3600].
+    pub timeout_s: f64,
+}
+
+impl Default for ResidualParams {
+    fn default() -> Self {
+        Self { enabled: false, timeout_s: 5.0 }
+    }
+}
+
 /// All parameters of `sim_node`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -82,6 +99,7 @@ pub struct SimNodeParams {
     pub scenario: ScenarioParams,
     pub sim: SimParams,
     pub timing: TimingParams,
+    pub residual: ResidualParams,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -110,7 +128,9 @@ impl SimNodeParams {
     fn validate(&self) -> Result<(), ConfigError> {
         let t = &self.timing;
         let s = &self.scenario;
-        let checks: [(&'static str, f64, bool, &'static str); 5] = [
+        let r = &self.residual;
+        let checks: [(&'static str, f64, bool, &'static str); 6] = [
+            ("residual.timeout_s", r.timeout_s, r.timeout_s > 0.0 && r.timeout_s <= 3600.0, "(0, 3600] s"),
             ("scenario.initial_gap_m", s.initial_gap_m, s.initial_gap_m > 0.0 && s.initial_gap_m <= 1000.0, "(0, 1000] m"),
             ("timing.command_timeout_s", t.command_timeout_s, t.command_timeout_s > 0.0 && t.command_timeout_s <= 3600.0, "(0, 3600] s"),
             ("timing.resend_period_s", t.resend_period_s, t.resend_period_s > 0.0 && t.resend_period_s <= 60.0, "(0, 60] s"),

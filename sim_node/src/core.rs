@@ -215,7 +215,8 @@ impl SimCore {
         }
     }
 
-    fn check(&self, speeds: &[f64]) -> Result<(), SimError> {
+    /// Whether `speeds` fits the platoon: one finite value per follower.
+    pub fn check_speeds(&self, speeds: &[f64]) -> Result<(), SimError> {
         if speeds.len() != self.vehicles.len() {
             return Err(SimError::CommandLength { step: self.step, got: speeds.len(), expected: self.vehicles.len() });
         }
@@ -232,9 +233,9 @@ impl SimCore {
         if self.is_finished() {
             return Err(SimError::Finished { steps: self.steps });
         }
-        self.check(physics_mps)?;
+        self.check_speeds(physics_mps)?;
         if let Some(r) = residual_mps {
-            self.check(r)?;
+            self.check_speeds(r)?;
         }
         let dt = self.scenario.dt_s;
         for (i, &physics) in physics_mps.iter().enumerate() {

@@ -1,12 +1,13 @@
 //! `sim_node`: publishes `/clock`, the platoon state and reference, applies the speed
-//! commands it receives. Run as `sim_node --ros-args --params-file FILE -p key:=value`.
+//! commands it receives (physics command plus, when enabled, the learned residual).
+//! Run as `sim_node --ros-args --params-file FILE -p key:=value`.
 
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _};
 use node_runtime::node::{LogLevel, RUNTIME_KEYS};
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
-use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonReference, PlatoonState};
+use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection};
 use ros2_client::{Publisher, Subscription};
 use sim_node::config::TimingMode;
 use sim_node::scenario::GapWarning;
@@ -18,6 +19,17 @@ struct Io {
     reference: Publisher<PlatoonReference>,
     diagnostics: Publisher<DiagnosticArray>,
     command: Subscription<PlatoonCommand>,
+    /// Only when `residual.enabled`.
+    residual: Option<Subscription<ResidualCorrection>>,
+}
+
+impl Io {
+    async fn next_residual(&self) -> Option<Result<ResidualCorrection, String>> {
+        match &self.residual {
+            Some(sub) => Some(sub.async_take().await.map(|(r, _)| r).map_err(|e| format!("{e:?}"))),
+            None => std::future::pending().await,
+        }
+    }
 }
 
 /// Counters reported on `/diagnostics`.
@@ -30,6 +42,9 @@ struct Counters {
     commands_missing: u64,
     resends: u64,
     fallback_commands: u64,
+    residuals_received: u64,
+    residuals_rejected: u64,
+    residuals_missing: u64,
 }
 
 impl Counters {
@@ -42,6 +57,9 @@ impl Counters {
             ("commands_missing", self.commands_missing.to_string()),
             ("state_resends", self.resends.to_string()),
             ("fallback_commands", self.fallback_commands.to_string()),
+            ("residuals_received", self.residuals_received.to_string()),
+            ("residuals_rejected", self.residuals_rejected.to_string()),
+            ("residuals_missing", self.residuals_missing.to_string()),
         ]
     }
 }
@@ -56,53 +74,110 @@ async fn publish_step(node: &RosNode, io: &Io, sim: &SimCore) -> anyhow::Result<
     Ok(())
 }
 
-/// Applies a received command if it is for the current step; returns whether it was used.
-fn try_apply(node: &RosNode, sim: &mut SimCore, cmd: &PlatoonCommand, counters: &mut Counters) -> bool {
-    counters.commands_received += 1;
-    if cmd.step != sim.step_index() {
-        counters.commands_other_step += 1;
-        return false;
+/// The inputs of the current step as they arrive: the physics command, and the residual.
+#[derive(Default)]
+struct StepInputs {
+    command: Option<PlatoonCommand>,
+    command_at: Option<Instant>,
+    residual: Option<Vec<f64>>,
+}
+
+impl StepInputs {
+    /// Takes a command if it is a valid one for the current step.
+    fn offer_command(&mut self, node: &RosNode, sim: &SimCore, cmd: PlatoonCommand, counters: &mut Counters) {
+        counters.commands_received += 1;
+        if cmd.step != sim.step_index() {
+            counters.commands_other_step += 1;
+            return;
+        }
+        if self.command.is_some() {
+            return;
+        }
+        match sim.check_speeds(&cmd.speed_command_mps) {
+            Ok(()) => {
+                self.command = Some(cmd);
+                self.command_at = Some(Instant::now());
+            }
+            Err(e) => {
+                counters.commands_rejected += 1;
+                node.log(LogLevel::Warn, &format!("rejected command: {e}"));
+            }
+        }
     }
-    match sim.apply(&cmd.speed_command_mps, None) {
-        Ok(()) => {
-            counters.fallback_commands += u64::from(cmd.fallback);
-            true
+
+    fn offer_residual(&mut self, node: &RosNode, sim: &SimCore, r: ResidualCorrection, counters: &mut Counters) {
+        counters.residuals_received += 1;
+        if r.step != sim.step_index() || self.residual.is_some() {
+            return;
         }
-        Err(e) => {
-            counters.commands_rejected += 1;
-            node.log(LogLevel::Warn, &format!("rejected command: {e}"));
-            false
+        match sim.check_speeds(&r.residual_mps) {
+            Ok(()) => self.residual = Some(r.residual_mps),
+            Err(e) => {
+                counters.residuals_rejected += 1;
+                node.log(LogLevel::Warn, &format!("rejected residual: {e}"));
+            }
         }
+    }
+
+    /// Applies the command with the residual if one came, and resets for the next step.
+    fn apply(&mut self, sim: &mut SimCore, residual_wanted: bool, counters: &mut Counters) -> anyhow::Result<()> {
+        let cmd = self.command.take().context("no command to apply")?;
+        if residual_wanted && self.residual.is_none() {
+            counters.residuals_missing += 1;
+        }
+        counters.fallback_commands += u64::from(cmd.fallback);
+        sim.apply(&cmd.speed_command_mps, self.residual.take().as_deref())?;
+        self.command_at = None;
+        Ok(())
     }
 }
 
 async fn run_lockstep(node: &RosNode, io: &Io, sim: &mut SimCore, p: &SimNodeParams, counters: &mut Counters) -> anyhow::Result<()> {
     let resend = Duration::from_secs_f64(p.timing.resend_period_s);
     let give_up = Duration::from_secs_f64(p.timing.command_timeout_s);
+    let residual_wait = Duration::from_secs_f64(p.residual.timeout_s);
+    let wants_residual = io.residual.is_some();
+    let mut inputs = StepInputs::default();
     while !sim.is_finished() {
         publish_step(node, io, sim).await?;
         let started = Instant::now();
         let mut last_send = started;
         loop {
-            let waited = started.elapsed();
-            if waited >= give_up {
-                bail!("no valid command for step {} within {:.1} s (timing.command_timeout_s)", sim.step_index(), give_up.as_secs_f64());
-            }
-            let until_resend = resend.saturating_sub(last_send.elapsed());
-            match tokio::time::timeout(until_resend, io.command.async_take()).await {
-                Ok(Ok((cmd, _))) => {
-                    if try_apply(node, sim, &cmd, counters) {
-                        break;
+            let wait = match inputs.command_at {
+                // Without a residual after `residual.timeout_s`, the physics command alone.
+                Some(at) if !wants_residual || inputs.residual.is_some() || at.elapsed() >= residual_wait => {
+                    inputs.apply(sim, wants_residual, counters)?;
+                    break;
+                }
+                Some(at) => residual_wait.saturating_sub(at.elapsed()),
+                None => {
+                    if started.elapsed() >= give_up {
+                        bail!("no valid command for step {} within {:.1} s (timing.command_timeout_s)", sim.step_index(), give_up.as_secs_f64());
                     }
+                    resend.saturating_sub(last_send.elapsed())
                 }
-                Ok(Err(e)) => {
-                    counters.commands_rejected += 1;
-                    node.log(LogLevel::Warn, &format!("undecodable command: {e:?}"));
-                }
-                Err(_) => {
-                    counters.resends += 1;
-                    publish_step(node, io, sim).await?;
-                    last_send = Instant::now();
+            };
+            tokio::select! {
+                msg = io.command.async_take() => match msg {
+                    Ok((cmd, _)) => inputs.offer_command(node, sim, cmd, counters),
+                    Err(e) => {
+                        counters.commands_rejected += 1;
+                        node.log(LogLevel::Warn, &format!("undecodable command: {e:?}"));
+                    }
+                },
+                Some(msg) = io.next_residual() => match msg {
+                    Ok(r) => inputs.offer_residual(node, sim, r, counters),
+                    Err(e) => {
+                        counters.residuals_rejected += 1;
+                        node.log(LogLevel::Warn, &format!("undecodable residual: {e}"));
+                    }
+                },
+                _ = tokio::time::sleep(wait) => {
+                    if inputs.command.is_none() {
+                        counters.resends += 1;
+                        publish_step(node, io, sim).await?;
+                        last_send = Instant::now();
+                    }
                 }
             }
         }
@@ -114,39 +189,48 @@ async fn run_real_time(node: &RosNode, io: &Io, sim: &mut SimCore, counters: &mu
     let period = Duration::from_secs_f64(sim.scenario().dt_s);
     let mut ticker = tokio::time::interval(period);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let mut latest: Option<Vec<f64>> = None;
+    let wants_residual = io.residual.is_some();
+    let mut latest: Option<PlatoonCommand> = None;
+    let mut inputs = StepInputs::default();
     ticker.tick().await;
     while !sim.is_finished() {
         publish_step(node, io, sim).await?;
-        let mut applied = false;
         let deadline = ticker.tick();
         tokio::pin!(deadline);
+        // Collect until the tick: the step is applied at the tick with what has come.
         loop {
             tokio::select! {
                 _ = &mut deadline => break,
                 msg = io.command.async_take() => match msg {
                     Ok((cmd, _)) => {
-                        if !applied && try_apply(node, sim, &cmd, counters) {
-                            applied = true;
-                            latest = Some(cmd.speed_command_mps);
-                        } else if cmd.step < sim.step_index() {
+                        if cmd.step < sim.step_index() {
                             counters.commands_late += 1;
                         }
+                        inputs.offer_command(node, sim, cmd, counters);
                     }
                     Err(e) => {
                         counters.commands_rejected += 1;
                         node.log(LogLevel::Warn, &format!("undecodable command: {e:?}"));
                     }
                 },
+                Some(msg) = io.next_residual() => match msg {
+                    Ok(r) => inputs.offer_residual(node, sim, r, counters),
+                    Err(e) => {
+                        counters.residuals_rejected += 1;
+                        node.log(LogLevel::Warn, &format!("undecodable residual: {e}"));
+                    }
+                },
             }
         }
-        if !applied {
+        if inputs.command.is_none() {
             counters.commands_missing += 1;
             // Documented behaviour: hold the last command received; before any, hold the
             // speeds the vehicles have.
-            let hold = latest.clone().unwrap_or_else(|| sim.state().vehicles.iter().map(|v| v.speed_mps).collect());
-            sim.apply(&hold, None).context("holding the last command")?;
+            let speeds = latest.as_ref().map_or_else(|| sim.state().vehicles.iter().map(|v| v.speed_mps).collect(), |c| c.speed_command_mps.clone());
+            inputs.command = Some(PlatoonCommand { step: sim.step_index(), speed_command_mps: speeds, ..Default::default() });
         }
+        latest.clone_from(&inputs.command);
+        inputs.apply(sim, wants_residual, counters)?;
     }
     Ok(())
 }
@@ -157,11 +241,12 @@ async fn wait_for_peers(io: &Io, node: &RosNode, p: &SimNodeParams) -> anyhow::R
     loop {
         let subs = io.state.get_subscription_count(&node.node);
         let cmd_pubs = io.command.get_publisher_count(&node.node);
-        if subs >= wanted && (wanted == 0 || cmd_pubs >= 1) {
+        let residual_pubs = io.residual.as_ref().map_or(1, |r| r.get_publisher_count(&node.node));
+        if subs >= wanted && (wanted == 0 || (cmd_pubs >= 1 && residual_pubs >= 1)) {
             return Ok(());
         }
         if Instant::now() >= deadline {
-            bail!("startup: {subs} of {wanted} state subscribers and {cmd_pubs} command publishers after {:.0} s (timing.startup_timeout_s)", p.timing.startup_timeout_s);
+            bail!("startup: {subs} of {wanted} state subscribers, {cmd_pubs} command and {residual_pubs} residual publishers after {:.0} s (timing.startup_timeout_s)", p.timing.startup_timeout_s);
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
@@ -194,6 +279,7 @@ async fn main() -> anyhow::Result<()> {
         reference: node.publisher("platoon/reference", TopicKind::Data)?,
         diagnostics: node.publisher("/diagnostics", TopicKind::Diagnostics)?,
         command: node.subscription("platoon/physics_command", TopicKind::Data)?,
+        residual: if p.residual.enabled { Some(node.subscription("platoon/residual", TopicKind::Data)?) } else { None },
     };
     wait_for_peers(&io, &node, &p).await?;
     node.log(

@@ -1,0 +1,113 @@
+//! `residual_learner_node`: learns online from the platoon state and the physics command,
+//! publishes a residual correction for every step and a learner status after each retrain.
+//! Retraining runs on a blocking thread, off the step loop; its model is used from the
+//! step `swap_delay_steps` after the one that started it (the node waits for it there).
+
+use std::collections::BTreeMap;
+
+use futures::StreamExt;
+use node_runtime::node::{LogLevel, RUNTIME_KEYS};
+use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
+use platoon_msgs::{DiagnosticArray, DiagnosticStatus, Header, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
+use residual_learner_node::learner::TrainOutcome;
+use residual_learner_node::{LearnerParams, ResidualLearner};
+use tokio::task::JoinHandle;
+
+/// States and commands are kept for this many recent steps while their partner arrives.
+const PENDING_STEPS: usize = 64;
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let argv: Vec<String> = std::env::args().collect();
+    let args = NodeArgs::parse("residual_learner_node", &argv)?;
+    let set = args.param_set()?;
+    let params: LearnerParams = set.resolve(&args.fully_qualified_name(), RUNTIME_KEYS)?;
+    let mut learner = ResidualLearner::new(params.clone()).map_err(|e| set.blame(e.key(), &e))?;
+    let mut node = RosNode::start(args, set, &params)?;
+    let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
+    let commands = node.subscription::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
+    let residuals = node.publisher::<ResidualCorrection>("platoon/residual", TopicKind::Data)?;
+    let status = node.publisher::<LearnerStatus>("platoon/learner_status", TopicKind::Latched)?;
+    let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
+    let name = node.args.fully_qualified_name();
+    node.log(LogLevel::Info, &format!("retraining every {} steps on {:?} samples", params.retrain_every_steps, params.window));
+
+    let mut pending_states: BTreeMap<u64, PlatoonState> = BTreeMap::new();
+    let mut pending_commands: BTreeMap<u64, PlatoonCommand> = BTreeMap::new();
+    let mut last: Option<ResidualCorrection> = None;
+    let mut job: Option<JoinHandle<TrainOutcome>> = None;
+    let mut state_stream = std::pin::pin!(states.async_stream());
+    let mut command_stream = std::pin::pin!(commands.async_stream());
+    loop {
+        tokio::select! {
+            Some(msg) = state_stream.next() => match msg {
+                Ok((s, _)) => { pending_states.insert(s.step, s); }
+                Err(e) => node.log(LogLevel::Warn, &format!("undecodable state: {e:?}")),
+            },
+            Some(msg) = command_stream.next() => match msg {
+                Ok((c, _)) => { pending_commands.insert(c.step, c); }
+                Err(e) => node.log(LogLevel::Warn, &format!("undecodable command: {e:?}")),
+            },
+            else => break,
+        }
+        let ready: Vec<u64> = pending_states.keys().copied().filter(|k| pending_commands.contains_key(k)).collect();
+        for step in ready {
+            let state = pending_states.remove(&step).expect("listed");
+            let command = pending_commands.remove(&step).expect("listed");
+            if let Some(r) = last.as_ref().filter(|r| r.step == step) {
+                residuals.async_publish(r.clone()).await.ok();
+                continue;
+            }
+            if command.speed_command_mps.len() != state.vehicles.len() || command.speed_command_mps.iter().any(|c| !c.is_finite()) {
+                let msg = format!("step {step}: physics command does not fit the state ({} values for {} vehicles)", command.speed_command_mps.len(), state.vehicles.len());
+                node.log(LogLevel::Warn, &msg);
+                diag.async_publish(diagnostics::status(&name, state.header.stamp.clone(), DiagnosticStatus::LEVEL_WARN, msg, &[])).await.ok();
+                continue;
+            }
+            // The model of a running retrain applies from a defined step: wait for it there.
+            if learner.must_install_before(step) {
+                if let Some(handle) = job.take() {
+                    learner.install(handle.await?);
+                }
+            }
+            if let Some(j) = learner.observe(&state) {
+                job = Some(tokio::task::spawn_blocking(move || j.run()));
+            }
+            if learner.must_install_before(step) {
+                // A swap delay of 0: the model is needed for this very step.
+                if let Some(handle) = job.take() {
+                    learner.install(handle.await?);
+                }
+            }
+            let (residual, report) = learner.residual(&state, &command.speed_command_mps);
+            let msg = ResidualCorrection { header: state.header.clone(), step, residual_mps: residual, model_version: learner.model_version() };
+            residuals.async_publish(msg.clone()).await.map_err(|e| anyhow::anyhow!("publish residual: {e:?}"))?;
+            last = Some(msg);
+            if let Some(r) = report {
+                let s = LearnerStatus {
+                    header: Header { stamp: state.header.stamp.clone(), frame_id: String::new() },
+                    step: r.step,
+                    model_version: r.model_version,
+                    samples: r.samples as u32,
+                    train_loss: r.train_loss,
+                    validation_loss: r.validation_loss,
+                    epochs: r.epochs,
+                    train_time_s: r.train_time_s,
+                    accepted: r.accepted,
+                    reason: r.reason.clone(),
+                };
+                status.async_publish(s).await.ok();
+                if !r.accepted {
+                    node.log(LogLevel::Warn, &format!("retrain of step {} rejected: {}", r.step, r.reason));
+                }
+            }
+        }
+        while pending_states.len() > PENDING_STEPS {
+            pending_states.pop_first();
+        }
+        while pending_commands.len() > PENDING_STEPS {
+            pending_commands.pop_first();
+        }
+    }
+    Ok(())
+}
