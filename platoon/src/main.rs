@@ -100,6 +100,15 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
         obj.insert("solve_time_median_s".into(), percentile(&solve, 0.5).into());
         obj.insert("solve_time_p99_s".into(), percentile(&solve, 0.99).into());
         obj.insert("fallbacks".into(), fallbacks.into());
+        let retrains: Vec<serde_json::Value> = record
+            .retrains
+            .iter()
+            .map(|r| {
+                serde_json::json!({"step": r.step, "model_version": r.model_version, "samples": r.samples, "train_loss": r.train_loss,
+                    "validation_loss": r.validation_loss, "train_time_s": r.train_time_s, "accepted": r.accepted, "reason": r.reason})
+            })
+            .collect();
+        obj.insert("retrains".into(), retrains.into());
         if let Some(seen) = seen {
             let diag: serde_json::Map<String, serde_json::Value> = seen
                 .sim_status

@@ -361,3 +361,88 @@ impl ResidualLearner {
         (residual, report)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use platoon_msgs::VehicleState;
+
+    /// One vehicle whose actuator produces `1.1 q - 3` exactly; the physics command sweeps
+    /// 15..25 m/s. Returns the learner after `steps` steps and the last state.
+    fn drive(params: LearnerParams, steps: u64) -> (ResidualLearner, PlatoonState) {
+        let mut learner = ResidualLearner::new(params).unwrap();
+        let mut state = PlatoonState { step: 0, vehicles: vec![VehicleState { id: 1, speed_mps: 20.0, ..Default::default() }], ..Default::default() };
+        for k in 0..steps {
+            state.step = k;
+            if let Some(job) = learner.observe(&state) {
+                learner.install(job.run());
+            }
+            let u = 20.0 + 5.0 * (0.05 * k as f64).sin();
+            let (r, _) = learner.residual(&state, &[u]);
+            let q = u + r[0];
+            let v = &mut state.vehicles[0];
+            v.applied_command_mps = q;
+            v.residual_mps = r[0];
+            v.actuator_speed_mps = 1.1 * q - 3.0;
+            v.speed_mps = 0.8 * v.speed_mps + 0.2 * v.actuator_speed_mps;
+        }
+        state.step = steps;
+        (learner, state)
+    }
+
+    #[test]
+    fn the_residual_is_zero_before_a_model_and_inverts_the_actuator_after() {
+        let params = LearnerParams { min_samples: 20, ..LearnerParams::default() };
+        let (mut fresh, state) = drive(params.clone(), 10);
+        assert_eq!(fresh.model_version(), 0);
+        assert_eq!(fresh.residual(&state, &[20.0]).0, vec![0.0]);
+
+        let (mut trained, state) = drive(params, 400);
+        assert!(trained.model_version() >= 5, "version {}", trained.model_version());
+        for u in [17.0, 20.0, 23.0] {
+            let r = trained.residual(&state, &[u]).0[0];
+            // The actuator then produces 1.1 (u + r) - 3: close to the requested u.
+            let produced = 1.1 * (u + r) - 3.0;
+            assert!((produced - u).abs() < 0.15, "u {u}: r {r} gives {produced}");
+        }
+    }
+
+    #[test]
+    fn residuals_are_clamped_and_counted() {
+        let params = LearnerParams { residual_bound_mps: 0.1, ..LearnerParams::default() };
+        let (mut learner, state) = drive(params, 100);
+        let r = learner.residual(&state, &[16.0]).0[0];
+        assert!(r.abs() <= 0.1);
+        assert!(learner.counters.clamped > 0);
+    }
+
+    #[test]
+    fn a_model_worse_than_the_current_one_is_rejected() {
+        let samples: Vec<(Vec<f64>, f64)> = (0..200).map(|i| { let q = 15.0 + i as f64 * 0.05; (vec![q, q, 0.0], 0.1 * q - 3.0) }).collect();
+        let good = net::train(&samples, &NetParams::default(), None, 1).model;
+        let job = TrainJob { step: 40, samples, params: NetParams { epochs: 1, ..NetParams::default() }, warm: None, current: Some(good), seed: 2 };
+        let outcome = job.run();
+        assert!(!outcome.report.accepted);
+        assert!(outcome.report.reason.contains("worse than the current model"), "{}", outcome.report.reason);
+        assert!(outcome.model.is_none());
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_residuals() {
+        let run = |seed| {
+            let (mut l, s) = drive(LearnerParams { seed, ..LearnerParams::default() }, 120);
+            l.residual(&s, &[21.0]).0[0].to_bits()
+        };
+        assert_eq!(run(3), run(3));
+        assert_ne!(run(3), run(4));
+    }
+
+    #[test]
+    fn bad_parameters_are_refused_with_key_and_range() {
+        let e = ResidualLearner::new(LearnerParams { retrain_every_steps: 0, ..LearnerParams::default() }).unwrap_err();
+        assert_eq!(e.to_string(), "parameter retrain_every_steps = 0 is out of range: [1, 100000] steps");
+        let mut p = LearnerParams::default();
+        p.net.validation_split = 0.95;
+        assert!(ResidualLearner::new(p).unwrap_err().to_string().contains("net.validation_split"));
+    }
+}
