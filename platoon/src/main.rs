@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::{Parser, Subcommand, ValueEnum};
-use platoon::config::{RunConfig, SIM_NODE};
+use platoon::config::{RunConfig, LEARNER_NODE, SIM_NODE};
 use platoon::metrics::{self, MetricWindow, RunMetrics};
 use platoon::launch::Observations;
 use platoon::pipeline::{self, RunRecord};
@@ -64,7 +64,7 @@ enum Cmd {
         error_model: Option<ErrorModel>,
         #[arg(long, value_enum, default_value = "physics")]
         controller: Controller,
-        /// Seed of the actuator noise.
+        /// Seed of the actuator noise and of the learner's initialization and shuffling.
         #[arg(long)]
         seed: Option<u32>,
         /// Run the cores in this process instead of as ROS 2 nodes over DDS.
@@ -169,6 +169,7 @@ fn main() -> anyhow::Result<()> {
             }
             if let Some(s) = seed {
                 config.set(SIM_NODE, "sim.seed", &s.to_string());
+                config.set(LEARNER_NODE, "seed", &s.to_string());
             }
             for s in &set {
                 config.add_set(s)?;

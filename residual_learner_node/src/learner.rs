@@ -148,20 +148,26 @@ pub struct TrainOutcome {
 impl TrainJob {
     /// Trains, then applies the guards: a model with a non-finite prediction, or whose
     /// validation loss is worse than the current model's on the same samples, is rejected.
+    /// Without a current model the comparison is with the physics model alone (zero
+    /// residual), so nothing is learned where there is nothing to learn.
     pub fn run(self) -> TrainOutcome {
         let started = Instant::now();
         let trained = net::train(&self.samples, &self.params, self.warm.as_ref(), self.seed);
         let train_time_s = started.elapsed().as_secs_f64();
         let finite = self.samples.iter().all(|(x, _)| trained.model.predict(x).is_finite());
-        let current_loss = self.current.as_ref().map(|m| m.mse(&trained.validation));
+        let current_loss = match &self.current {
+            Some(m) => m.mse(&trained.validation),
+            None => trained.validation.iter().map(|(_, y)| y * y).sum::<f64>() / trained.validation.len() as f64,
+        };
         let reason = if !finite || !trained.train_loss.is_finite() {
             "non-finite predictions".to_owned()
         } else {
-            match current_loss {
-                Some(old) if trained.validation_loss > old => {
-                    format!("validation loss {:.4e} is worse than the current model's {old:.4e}", trained.validation_loss)
-                }
-                _ => String::new(),
+            // NaN (no validation samples) compares false: accepted.
+            let whose = if self.current.is_some() { "the current model's" } else { "the physics model's (zero residual)" };
+            if trained.validation_loss > current_loss {
+                format!("validation loss {:.4e} is worse than {whose} {current_loss:.4e}", trained.validation_loss)
+            } else {
+                String::new()
             }
         };
         let accepted = reason.is_empty();
