@@ -29,6 +29,8 @@ enum Controller {
     Physics,
     /// The MPC plus the online-learned residual correction.
     Perl,
+    /// The MPC's planned speed turned into the actuator command by a network alone.
+    Nn,
 }
 
 #[derive(Subcommand)]
@@ -180,7 +182,11 @@ fn main() -> anyhow::Result<()> {
             let scenario = sim.scenario().clone();
             let steps = sim.steps();
             let started = Instant::now();
-            let perl = controller == Controller::Perl;
+            if controller == Controller::Nn {
+                config.set(LEARNER_NODE, "output", "command");
+            }
+            // PERL and NN both run the learner node; they differ in what it learns.
+            let perl = controller != Controller::Physics;
             // Checked here even for DDS runs, so a bad learner parameter stops nothing midway.
             let learner = if perl { Some(config.learner()?) } else { None };
             let (record, seen) = if in_process {

@@ -20,6 +20,20 @@ use serde::{Deserialize, Serialize};
 
 use crate::net::{self, Model, NetParams};
 
+/// What the network learns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Output {
+    /// PERL: the actuator's error on top of the physics model, inputs (command, actual
+    /// speed, last residual), target `s - q`; the correction cancels the predicted error.
+    Residual,
+    /// The NN baseline, no physics prior: the whole actuator command from the desired
+    /// speed, inputs (desired speed, actual speed, last command), target the command that
+    /// produced the achieved speed taken as the desired one. Until its first model the
+    /// planned speed is the command.
+    Command,
+}
+
 /// Iterations of the fixed point `r = -e(u + r)` at most.
 const FIXED_POINT_ITERATIONS: usize = 20;
 
@@ -39,6 +53,8 @@ pub enum Window {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerParams {
+    /// `residual` (PERL) or `command` (the NN baseline).
+    pub output: Output,
     /// Cth: retrain every this many steps [steps]. Range [1, 100000].
     pub retrain_every_steps: u64,
     pub window: Window,
@@ -62,6 +78,7 @@ pub struct LearnerParams {
 impl Default for LearnerParams {
     fn default() -> Self {
         Self {
+            output: Output::Residual,
             retrain_every_steps: 20,
             window: Window::Last,
             window_samples: 400,
@@ -134,6 +151,7 @@ pub struct TrainJob {
     params: NetParams,
     warm: Option<Model>,
     current: Option<Model>,
+    output: Output,
     seed: u64,
 }
 
@@ -155,9 +173,11 @@ impl TrainJob {
         let trained = net::train(&self.samples, &self.params, self.warm.as_ref(), self.seed);
         let train_time_s = started.elapsed().as_secs_f64();
         let finite = self.samples.iter().all(|(x, _)| trained.model.predict(x).is_finite());
-        let current_loss = match &self.current {
-            Some(m) => m.mse(&trained.validation),
-            None => trained.validation.iter().map(|(_, y)| y * y).sum::<f64>() / trained.validation.len() as f64,
+        let current_loss = match (&self.current, self.output) {
+            (Some(m), _) => m.mse(&trained.validation),
+            (None, Output::Residual) => trained.validation.iter().map(|(_, y)| y * y).sum::<f64>() / trained.validation.len() as f64,
+            // No physics prior to compare a first command model with.
+            (None, Output::Command) => f64::NAN,
         };
         let reason = if !finite || !trained.train_loss.is_finite() {
             "non-finite predictions".to_owned()
@@ -189,6 +209,21 @@ impl TrainJob {
     }
 }
 
+/// The `r` with `r = -e(u + r, v, last)`: the correction that cancels the predicted actuator
+/// error of the command `u + r`. A contraction while the learned error changes slower than
+/// the command (|de/dq| < 1); a few steps reach 1e-9 m/s.
+fn cancel_error(model: &Model, u: f64, speed: f64, last: f64, bound: f64) -> f64 {
+    let mut r = 0.0;
+    for _ in 0..FIXED_POINT_ITERATIONS {
+        let next = (-model.predict(&[u + r, speed, last])).clamp(-bound, bound);
+        if !next.is_finite() || (next - r).abs() < 1e-9 {
+            return next;
+        }
+        r = next;
+    }
+    r
+}
+
 /// Counters of what the learner did.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct LearnerCounters {
@@ -204,7 +239,8 @@ pub struct LearnerCounters {
 struct Previous {
     step: u64,
     speed_mps: Vec<f64>,
-    last_residual_mps: Vec<f64>,
+    /// The third input at that step: last residual (PERL) or last command (NN).
+    last_mps: Vec<f64>,
 }
 
 /// The online residual learner.
@@ -257,12 +293,15 @@ impl ResidualLearner {
     pub fn observe(&mut self, state: &PlatoonState) -> Option<TrainJob> {
         if let Some(prev) = self.previous.as_ref().filter(|p| p.step + 1 == state.step && p.speed_mps.len() == state.vehicles.len()) {
             for (i, v) in state.vehicles.iter().enumerate() {
-                let values = [v.actuator_speed_mps, v.applied_command_mps, prev.speed_mps[i], prev.last_residual_mps[i]];
+                let values = [v.actuator_speed_mps, v.applied_command_mps, prev.speed_mps[i], prev.last_mps[i]];
                 if v.stale || values.iter().any(|x| !x.is_finite()) {
                     continue;
                 }
-                let x = vec![v.applied_command_mps, prev.speed_mps[i], prev.last_residual_mps[i]];
-                self.samples.push_back((x, v.actuator_speed_mps - v.applied_command_mps));
+                let (q, s) = (v.applied_command_mps, v.actuator_speed_mps);
+                self.samples.push_back(match self.params.output {
+                    Output::Residual => (vec![q, prev.speed_mps[i], prev.last_mps[i]], s - q),
+                    Output::Command => (vec![s, prev.speed_mps[i], prev.last_mps[i]], q),
+                });
                 self.since_retrain += 1;
             }
             let keep = match self.params.window {
@@ -293,6 +332,7 @@ impl ResidualLearner {
             params: self.params.net.clone(),
             warm: if self.params.warm_start { self.model.clone() } else { None },
             current: self.model.clone(),
+            output: self.params.output,
             seed: self.params.seed.wrapping_add(self.retrains_started),
         })
     }
@@ -329,7 +369,16 @@ impl ResidualLearner {
             }
         }
         let bound = self.params.residual_bound_mps;
-        let last: Vec<f64> = state.vehicles.iter().map(|v| if v.residual_mps.is_finite() { v.residual_mps } else { 0.0 }).collect();
+        let output = self.params.output;
+        let last: Vec<f64> = state
+            .vehicles
+            .iter()
+            .map(|v| match output {
+                Output::Residual => v.residual_mps,
+                Output::Command => v.applied_command_mps,
+            })
+            .map(|x| if x.is_finite() { x } else { 0.0 })
+            .collect();
         let residual: Vec<f64> = match &self.model {
             None => vec![0.0; physics_mps.len()],
             Some(model) => physics_mps
@@ -337,32 +386,24 @@ impl ResidualLearner {
                 .zip(&state.vehicles)
                 .zip(&last)
                 .map(|((&u, v), &last)| {
-                    // r = -e(u + r): a contraction while the learned error changes slower
-                    // than the command (|de/dq| < 1); a few steps reach 1e-9 m/s.
-                    let mut r = 0.0;
-                    for _ in 0..FIXED_POINT_ITERATIONS {
-                        let next = -model.predict(&[u + r, v.speed_mps, last]);
-                        if !next.is_finite() {
-                            return 0.0;
-                        }
-                        let next = next.clamp(-bound, bound);
-                        let done = (next - r).abs() < 1e-9;
-                        r = next;
-                        if done {
-                            break;
-                        }
+                    let r = match output {
+                        Output::Residual => cancel_error(model, u, v.speed_mps, last, bound),
+                        Output::Command => model.predict(&[u, v.speed_mps, last]) - u,
+                    };
+                    if !r.is_finite() {
+                        return 0.0;
                     }
                     if r.abs() >= bound {
                         self.counters.clamped += 1;
                     }
-                    r
+                    r.clamp(-bound, bound)
                 })
                 .collect(),
         };
         self.previous = Some(Previous {
             step: state.step,
             speed_mps: state.vehicles.iter().map(|v| v.speed_mps).collect(),
-            last_residual_mps: last,
+            last_mps: last,
         });
         (residual, report)
     }
@@ -426,7 +467,7 @@ mod tests {
     fn a_model_worse_than_the_current_one_is_rejected() {
         let samples: Vec<(Vec<f64>, f64)> = (0..200).map(|i| { let q = 15.0 + i as f64 * 0.05; (vec![q, q, 0.0], 0.1 * q - 3.0) }).collect();
         let good = net::train(&samples, &NetParams::default(), None, 1).model;
-        let job = TrainJob { step: 40, samples, params: NetParams { epochs: 1, ..NetParams::default() }, warm: None, current: Some(good), seed: 2 };
+        let job = TrainJob { step: 40, samples, params: NetParams { epochs: 1, ..NetParams::default() }, warm: None, current: Some(good), output: Output::Residual, seed: 2 };
         let outcome = job.run();
         assert!(!outcome.report.accepted);
         assert!(outcome.report.reason.contains("worse than the current model"), "{}", outcome.report.reason);
