@@ -5,6 +5,8 @@ mod common;
 
 use platoon::config::{RunConfig, LEARNER_NODE, SIM_NODE};
 use platoon::metrics::{evaluate, MetricWindow, RunMetrics};
+use platoon::metrics::ErrorMetrics as RunTotals;
+use platoon::paper_table::{paper_tests, run_all};
 use platoon::pipeline::run;
 
 fn metrics(csv: Option<&std::path::Path>, error_model: &str, perl: bool, seed: u32) -> RunMetrics {
@@ -27,25 +29,26 @@ fn gap(x: f64, perl: f64) -> f64 {
 }
 
 #[test]
-fn perl_beats_physics_on_the_four_tests_by_at_least_the_papers_average_gaps() {
+fn table_2_perl_beats_physics_and_nn_in_every_test_by_at_least_the_papers_average_gaps() {
     let Some(data) = common::reference_data() else { return };
-    let mut gaps_p = Vec::new();
-    let mut gaps_v = Vec::new();
-    for file in ["IDM_trajectory_1.csv", "OpenACC_trajectory_1.csv"] {
-        for error_model in ["affine", "quadratic"] {
-            let csv = data.join(file);
-            let physics = metrics(Some(&csv), error_model, false, 1);
-            let perl = metrics(Some(&csv), error_model, true, 1);
-            assert!(perl.total.cae_p < physics.total.cae_p, "{file} {error_model}: CAE_p {} vs {}", perl.total.cae_p, physics.total.cae_p);
-            assert!(perl.total.cae_v < physics.total.cae_v, "{file} {error_model}: CAE_v {} vs {}", perl.total.cae_v, physics.total.cae_v);
-            gaps_p.push(gap(physics.total.cae_p, perl.total.cae_p));
-            gaps_v.push(gap(physics.total.cae_v, perl.total.cae_v));
-        }
+    let base = RunConfig { param_files: vec![common::repo().join("params/reference_code.yaml")], overrides: vec![] };
+    let tests = paper_tests(&data.join("IDM_trajectory_1.csv"), &data.join("OpenACC_trajectory_1.csv"));
+    let seeds = [1, 2, 3, 4, 5];
+    let results = run_all(&base, &tests, &seeds, 2).unwrap();
+    let mean = |v: &[RunTotals], f: fn(&RunTotals) -> f64| v.iter().map(f).sum::<f64>() / v.len() as f64;
+    let (mut gaps, mut gaps_nn) = (vec![], vec![]);
+    for (t, test) in tests.iter().enumerate() {
+        let [physics, nn, perl] = [0, 1, 2].map(|m| (mean(&results[t][m], |e| e.cae_p), mean(&results[t][m], |e| e.cae_v)));
+        assert!(perl.0 < physics.0 && perl.0 < nn.0, "{}: CAE_p PERL {} physics {} NN {}", test.name, perl.0, physics.0, nn.0);
+        assert!(perl.1 < physics.1 && perl.1 < nn.1, "{}: CAE_v PERL {} physics {} NN {}", test.name, perl.1, physics.1, nn.1);
+        gaps.push((gap(physics.0, perl.0), gap(physics.1, perl.1)));
+        gaps_nn.push((gap(nn.0, perl.0), gap(nn.1, perl.1)));
     }
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    // The paper's Table 2 averages: 58.5% (CAE_p) and 40.1% (CAE_v).
-    assert!(mean(&gaps_p) >= 58.5, "CAE_p gaps {gaps_p:?}");
-    assert!(mean(&gaps_v) >= 40.1, "CAE_v gaps {gaps_v:?}");
+    let avg = |g: &[(f64, f64)]| (g.iter().map(|x| x.0).sum::<f64>() / 4.0, g.iter().map(|x| x.1).sum::<f64>() / 4.0);
+    let (p, v) = avg(&gaps);
+    assert!(p >= 58.5 && v >= 40.1, "PERL vs physics: {p:.1}% / {v:.1}% (paper 58.5% / 40.1%)");
+    let (p, v) = avg(&gaps_nn);
+    assert!(p >= 58.4 && v >= 47.7, "PERL vs NN: {p:.1}% / {v:.1}% (paper 58.4% / 47.7%)");
 }
 
 #[test]

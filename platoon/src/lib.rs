@@ -3,5 +3,6 @@
 pub mod config;
 pub mod launch;
 pub mod metrics;
+pub mod paper_table;
 pub mod param_tool;
 pub mod pipeline;

@@ -47,6 +47,28 @@ enum ParamCmd {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// Physics, NN and PERL on the paper's four tests over several seeds (Table 2 layout).
+    PaperTable {
+        /// Seeds 1..=K.
+        #[arg(long, default_value_t = 5)]
+        seeds: u32,
+        /// Write table.md and results.csv here.
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Scenario 1 reference (default: ../shared/data/perl_reference/IDM_trajectory_1.csv).
+        #[arg(long, value_name = "CSV")]
+        scenario1: Option<PathBuf>,
+        /// Scenario 2 reference (default: ../shared/data/perl_reference/OpenACC_trajectory_1.csv).
+        #[arg(long, value_name = "CSV")]
+        scenario2: Option<PathBuf>,
+        /// Parameter files applied before the scenario settings (default:
+        /// params/reference_code.yaml, the paper's physics model).
+        #[arg(long = "params", value_name = "FILE")]
+        params: Vec<PathBuf>,
+        /// Parallel runs (default: the number of cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+    },
     /// Parameters of running nodes, through the ROS 2 parameter services.
     #[command(subcommand)]
     Param(ParamCmd),
@@ -148,6 +170,31 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Cmd::PaperTable { seeds, out, scenario1, scenario2, params, jobs } => {
+            let data = PathBuf::from("../shared/data/perl_reference");
+            let s1 = scenario1.unwrap_or_else(|| data.join("IDM_trajectory_1.csv"));
+            let s2 = scenario2.unwrap_or_else(|| data.join("OpenACC_trajectory_1.csv"));
+            for f in [&s1, &s2] {
+                if !f.is_file() {
+                    anyhow::bail!("{}: no such reference file (give --scenario1/--scenario2)", f.display());
+                }
+            }
+            let params = if params.is_empty() { vec![PathBuf::from("params/reference_code.yaml")] } else { params };
+            let base = RunConfig { param_files: params, overrides: Vec::new() };
+            let tests = platoon::paper_table::paper_tests(&s1, &s2);
+            let seed_list: Vec<u32> = (1..=seeds.max(1)).collect();
+            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let started = Instant::now();
+            let results = platoon::paper_table::run_all(&base, &tests, &seed_list, jobs)?;
+            let (md, csv) = platoon::paper_table::render(&tests, &seed_list, &results);
+            println!("{md}");
+            eprintln!("{} runs in {:.1} s on {jobs} threads", tests.len() * 3 * seed_list.len(), started.elapsed().as_secs_f64());
+            if let Some(dir) = out {
+                std::fs::create_dir_all(&dir)?;
+                std::fs::write(dir.join("table.md"), &md)?;
+                std::fs::write(dir.join("results.csv"), &csv)?;
+            }
+        }
         Cmd::Param(ParamCmd::List { node, timeout }) => {
             let rt = tokio::runtime::Runtime::new()?;
             let params = rt.block_on(platoon::param_tool::list(&node, std::time::Duration::from_secs_f64(timeout)))?;

@@ -1,0 +1,164 @@
+//! `platoon paper-table`: the layout of the paper's Table 2 with this implementation's
+//! numbers: physics, NN and PERL on the four tests over several seeds, in parallel.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use crate::config::{RunConfig, LEARNER_NODE, SIM_NODE};
+use crate::metrics::{evaluate, ErrorMetrics, MetricWindow};
+use crate::pipeline::run;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Method {
+    Physics,
+    Nn,
+    Perl,
+}
+
+pub const METHODS: [Method; 3] = [Method::Physics, Method::Nn, Method::Perl];
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Physics => "Physics",
+            Method::Nn => "NN",
+            Method::Perl => "PERL",
+        }
+    }
+}
+
+/// One of the four tests: a reference file and an error model.
+#[derive(Debug, Clone)]
+pub struct Test {
+    pub name: String,
+    pub csv: PathBuf,
+    pub error_model: &'static str,
+    /// The paper's Table 2 values: [CAE_p, CAE_v, MAE_p, MAE_v] for Physics, NN, PERL.
+    pub paper: [[f64; 4]; 3],
+}
+
+/// The paper's four tests; Scenario 1 is `IDM_trajectory_1.csv` (the reference code's
+/// numbers match it), Scenario 2 the closest sample, `OpenACC_trajectory_1.csv`.
+pub fn paper_tests(idm: &Path, openacc: &Path) -> Vec<Test> {
+    let t = |name: &str, csv: &Path, error_model, paper| Test { name: name.to_owned(), csv: csv.to_owned(), error_model, paper };
+    vec![
+        t("Scenario 1 (affine error)", idm, "affine", [[3689.0, 268.6, 7.0, 0.6], [2409.0, 200.5, 5.0, 0.5], [1884.0, 154.0, 3.7, 0.5]]),
+        t("Scenario 1 (quadratic error)", idm, "quadratic", [[5503.0, 367.6, 8.1, 0.8], [9194.0, 631.3, 16.2, 1.1], [2892.0, 273.8, 5.4, 0.6]]),
+        t("Scenario 2 (affine error)", openacc, "affine", [[12953.0, 838.5, 21.4, 1.1], [5089.0, 345.1, 9.0, 1.3], [1985.0, 155.1, 3.7, 0.6]]),
+        t("Scenario 2 (quadratic error)", openacc, "quadratic", [[3752.0, 310.6, 6.9, 0.9], [10016.0, 629.0, 16.3, 1.3], [1769.0, 277.0, 3.4, 1.7]]),
+    ]
+}
+
+/// Metrics of one method on one test for one seed.
+pub fn run_one(base: &RunConfig, test: &Test, method: Method, seed: u32) -> anyhow::Result<ErrorMetrics> {
+    let mut config = base.clone();
+    config.set(SIM_NODE, "scenario.reference_csv", &serde_json::to_string(&test.csv.display().to_string())?);
+    config.set(SIM_NODE, "sim.error_model.kind", test.error_model);
+    config.set(SIM_NODE, "sim.seed", &seed.to_string());
+    config.set(LEARNER_NODE, "seed", &seed.to_string());
+    if method == Method::Nn {
+        config.set(LEARNER_NODE, "output", "command");
+    }
+    let sim = config.sim()?;
+    let scenario = sim.scenario().clone();
+    let learner = if method == Method::Physics { None } else { Some(config.learner()?) };
+    let record = run(sim, config.mpc()?, learner)?;
+    Ok(evaluate(&record.states, &scenario, MetricWindow::default()).total)
+}
+
+/// `results[test][method][seed]`, computed on `jobs` threads.
+pub fn run_all(base: &RunConfig, tests: &[Test], seeds: &[u32], jobs: usize) -> anyhow::Result<Vec<Vec<Vec<ErrorMetrics>>>> {
+    let work: Vec<(usize, usize, usize)> = (0..tests.len())
+        .flat_map(|t| (0..METHODS.len()).flat_map(move |m| (0..seeds.len()).map(move |s| (t, m, s))))
+        .collect();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let done: std::sync::Mutex<Vec<((usize, usize, usize), anyhow::Result<ErrorMetrics>)>> = Default::default();
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.max(1) {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(&(t, m, s)) = work.get(i) else { break };
+                let result = run_one(base, &tests[t], METHODS[m], seeds[s]);
+                done.lock().expect("no panics while locked").push(((t, m, s), result));
+            });
+        }
+    });
+    let mut results = vec![vec![vec![ErrorMetrics::default(); seeds.len()]; METHODS.len()]; tests.len()];
+    for ((t, m, s), r) in done.into_inner().expect("threads joined") {
+        results[t][m][s] = r?;
+    }
+    Ok(results)
+}
+
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 { v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
+    (mean, var.sqrt())
+}
+
+fn gap(x: f64, perl: f64) -> f64 {
+    (x - perl) / x * 100.0
+}
+
+/// Table 2's rows for one test: (label, per method "ours", per method paper).
+fn rows(test: &Test, results: &[Vec<ErrorMetrics>]) -> Vec<(String, [String; 3], [String; 3])> {
+    let pick = |e: &ErrorMetrics, i: usize| [e.cae_p, e.cae_v, e.max_e_p, e.max_e_v][i];
+    let names = ["CAE_p", "CAE_v", "MAE_p", "MAE_v"];
+    let digits = [0, 1, 2, 2];
+    let mut out = Vec::new();
+    for i in 0..4 {
+        let stats: Vec<(f64, f64)> = results.iter().map(|seeds| mean_std(&seeds.iter().map(|e| pick(e, i)).collect::<Vec<_>>())).collect();
+        let d = digits[i];
+        let ours = [0, 1, 2].map(|m| format!("{:.d$} ± {:.d$}", stats[m].0, stats[m].1));
+        let paper = [0, 1, 2].map(|m| format!("{}", test.paper[m][i]));
+        out.push((names[i].to_owned(), ours, paper));
+        let perl = stats[2].0;
+        let ours_gap = [0, 1, 2].map(|m| format!("{:.1}", gap(stats[m].0, perl)));
+        let paper_gap = [0, 1, 2].map(|m| format!("{:.1}", gap(test.paper[m][i], test.paper[2][i])));
+        out.push((format!("Gap {}", names[i]), ours_gap, paper_gap));
+    }
+    out
+}
+
+/// The table as Markdown, the per-seed results as CSV, and the headline average gaps.
+pub fn render(tests: &[Test], seeds: &[u32], results: &[Vec<Vec<ErrorMetrics>>]) -> (String, String) {
+    let mut md = String::new();
+    writeln!(md, "# Table 2, reproduced\n").unwrap();
+    writeln!(md, "Mean ± standard deviation over seeds {seeds:?}; the paper's value in brackets. Gap = (X - PERL) / X * 100 from the means.\n").unwrap();
+    for (t, test) in tests.iter().enumerate() {
+        writeln!(md, "## {} — `{}`\n", test.name, test.csv.file_name().map_or(String::new(), |f| f.to_string_lossy().into_owned())).unwrap();
+        writeln!(md, "| metric | Physics | NN | PERL |").unwrap();
+        writeln!(md, "|---|---|---|---|").unwrap();
+        for (label, ours, paper) in rows(test, &results[t]) {
+            writeln!(md, "| {label} | {} ({}) | {} ({}) | {} ({}) |", ours[0], paper[0], ours[1], paper[1], ours[2], paper[2]).unwrap();
+        }
+        writeln!(md).unwrap();
+    }
+    let avg_gap = |m: usize, i: usize| {
+        let g: Vec<f64> = results
+            .iter()
+            .map(|r| {
+                let mean = |k: usize| mean_std(&r[k].iter().map(|e| [e.cae_p, e.cae_v][i]).collect::<Vec<_>>()).0;
+                gap(mean(m), mean(2))
+            })
+            .collect();
+        g.iter().sum::<f64>() / g.len() as f64
+    };
+    writeln!(md, "## Average gaps over the four tests\n").unwrap();
+    writeln!(md, "| PERL vs | CAE_p | CAE_v |").unwrap();
+    writeln!(md, "|---|---|---|").unwrap();
+    writeln!(md, "| Physics | {:.1}% (paper 58.5%) | {:.1}% (paper 40.1%) |", avg_gap(0, 0), avg_gap(0, 1)).unwrap();
+    writeln!(md, "| NN | {:.1}% (paper 58.4%) | {:.1}% (paper 47.7%) |", avg_gap(1, 0), avg_gap(1, 1)).unwrap();
+
+    let mut csv = String::from("test,method,seed,cae_p,cae_v,max_e_p,max_e_v,mse_p,mse_v\n");
+    for (t, test) in tests.iter().enumerate() {
+        for (m, method) in METHODS.iter().enumerate() {
+            for (s, seed) in seeds.iter().enumerate() {
+                let e = &results[t][m][s];
+                writeln!(csv, "{},{},{seed},{},{},{},{},{},{}", test.name, method.name(), e.cae_p, e.cae_v, e.max_e_p, e.max_e_v, e.mse_p, e.mse_v).unwrap();
+            }
+        }
+    }
+    (md, csv)
+}
