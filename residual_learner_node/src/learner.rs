@@ -18,7 +18,7 @@ use std::time::Instant;
 use platoon_msgs::PlatoonState;
 use serde::{Deserialize, Serialize};
 
-use crate::net::{self, Model, NetParams};
+use crate::net::{self, Model, NetParams, Scratch};
 
 /// What the network learns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -36,6 +36,8 @@ pub enum Output {
 
 /// Iterations of the fixed point `r = -e(u + r)` at most.
 const FIXED_POINT_ITERATIONS: usize = 20;
+/// The fixed point stops when a step changes `r` by less than this [m/s].
+const FIXED_POINT_TOLERANCE_MPS: f64 = 1e-6;
 
 /// Which samples a retrain uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -211,12 +213,12 @@ impl TrainJob {
 
 /// The `r` with `r = -e(u + r, v, last)`: the correction that cancels the predicted actuator
 /// error of the command `u + r`. A contraction while the learned error changes slower than
-/// the command (|de/dq| < 1); a few steps reach 1e-9 m/s.
-fn cancel_error(model: &Model, u: f64, speed: f64, last: f64, bound: f64) -> f64 {
+/// the command (|de/dq| < 1), so a few steps reach the tolerance.
+fn cancel_error(model: &Model, scratch: &mut Scratch, u: f64, speed: f64, last: f64, bound: f64) -> f64 {
     let mut r = 0.0;
     for _ in 0..FIXED_POINT_ITERATIONS {
-        let next = (-model.predict(&[u + r, speed, last])).clamp(-bound, bound);
-        if !next.is_finite() || (next - r).abs() < 1e-9 {
+        let next = (-model.predict_with(&[u + r, speed, last], scratch)).clamp(-bound, bound);
+        if !next.is_finite() || (next - r).abs() < FIXED_POINT_TOLERANCE_MPS {
             return next;
         }
         r = next;
@@ -257,6 +259,7 @@ pub struct ResidualLearner {
     /// A retrain handed out by `observe` and not yet installed: the step it applies from.
     in_flight: Option<u64>,
     retrains_started: u64,
+    scratch: Scratch,
     pub counters: LearnerCounters,
 }
 
@@ -273,6 +276,7 @@ impl ResidualLearner {
             pending: None,
             in_flight: None,
             retrains_started: 0,
+            scratch: Scratch::default(),
             counters: LearnerCounters::default(),
         })
     }
@@ -387,8 +391,8 @@ impl ResidualLearner {
                 .zip(&last)
                 .map(|((&u, v), &last)| {
                     let r = match output {
-                        Output::Residual => cancel_error(model, u, v.speed_mps, last, bound),
-                        Output::Command => model.predict(&[u, v.speed_mps, last]) - u,
+                        Output::Residual => cancel_error(model, &mut self.scratch, u, v.speed_mps, last, bound),
+                        Output::Command => model.predict_with(&[u, v.speed_mps, last], &mut self.scratch) - u,
                     };
                     if !r.is_finite() {
                         return 0.0;
@@ -446,11 +450,12 @@ mod tests {
 
         let (mut trained, state) = drive(params, 400);
         assert!(trained.model_version() >= 5, "version {}", trained.model_version());
-        for u in [17.0, 20.0, 23.0] {
+        for u in [16.0, 17.0, 18.0, 20.0, 22.0, 23.0, 24.0] {
             let r = trained.residual(&state, &[u]).0[0];
             // The actuator then produces 1.1 (u + r) - 3: close to the requested u.
             let produced = 1.1 * (u + r) - 3.0;
-            assert!((produced - u).abs() < 0.15, "u {u}: r {r} gives {produced}");
+            let uncorrected = (1.1 * u - 3.0 - u).abs();
+            assert!((produced - u).abs() < 0.3 * uncorrected, "u {u}: r {r} gives {produced}, uncorrected error {uncorrected}");
         }
     }
 

@@ -114,13 +114,38 @@ impl Scaler {
     }
 }
 
-/// One dense layer `y = W x + b`, W stored row-major (outputs x inputs).
+/// One dense layer `y = W x + b`. W is stored input-major (`w[j * outputs + o]`), so the
+/// inner loops run over the outputs, contiguous, and vectorize.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct Layer {
     inputs: usize,
     outputs: usize,
     w: Vec<f64>,
     b: Vec<f64>,
+}
+
+impl Layer {
+    /// `out = W x + b`, through a ReLU unless `last`.
+    fn forward(&self, x: &[f64], out: &mut Vec<f64>, last: bool) {
+        out.clear();
+        out.extend_from_slice(&self.b);
+        for (j, &xj) in x.iter().enumerate() {
+            let col = &self.w[j * self.outputs..(j + 1) * self.outputs];
+            for (o, w) in out.iter_mut().zip(col) {
+                *o += w * xj;
+            }
+        }
+        if !last {
+            out.iter_mut().for_each(|o| *o = o.max(0.0));
+        }
+    }
+}
+
+/// Buffers for [`Model::predict_with`].
+#[derive(Debug, Clone, Default)]
+pub struct Scratch {
+    a: Vec<f64>,
+    z: Vec<f64>,
 }
 
 /// A trained network with its scalers.
@@ -163,15 +188,17 @@ impl Model {
 
     /// The prediction for one input row (in target units).
     pub fn predict(&self, x: &[f64]) -> f64 {
-        let mut a: Vec<f64> = x.iter().zip(&self.x_scale.mean).zip(&self.x_scale.std).map(|((x, m), s)| (x - m) / s).collect();
+        self.predict_with(x, &mut Scratch::default())
+    }
+
+    /// [`Model::predict`] reusing `scratch`'s buffers (no allocation once they are grown).
+    pub fn predict_with(&self, x: &[f64], scratch: &mut Scratch) -> f64 {
+        let Scratch { a, z } = scratch;
+        a.clear();
+        a.extend(x.iter().zip(&self.x_scale.mean).zip(&self.x_scale.std).map(|((x, m), s)| (x - m) / s));
         for (li, layer) in self.layers.iter().enumerate() {
-            let last = li + 1 == self.layers.len();
-            a = (0..layer.outputs)
-                .map(|o| {
-                    let z = layer.b[o] + layer.w[o * layer.inputs..(o + 1) * layer.inputs].iter().zip(&a).map(|(w, x)| w * x).sum::<f64>();
-                    if last { z } else { z.max(0.0) }
-                })
-                .collect();
+            layer.forward(a, z, li + 1 == self.layers.len());
+            std::mem::swap(a, z);
         }
         a[0] * self.y_scale.std[0] + self.y_scale.mean[0]
     }
@@ -236,35 +263,29 @@ impl Workspace {
         for &i in batch {
             self.act[0].copy_from_slice(&xs[i]);
             for (li, layer) in model.layers.iter().enumerate() {
-                let last = li + 1 == n_layers;
                 let (before, after) = self.act.split_at_mut(li + 1);
-                let input = &before[li];
-                for o in 0..layer.outputs {
-                    let row = &layer.w[o * layer.inputs..(o + 1) * layer.inputs];
-                    let z = layer.b[o] + row.iter().zip(input).map(|(w, x)| w * x).sum::<f64>();
-                    after[0][o] = if last { z } else { z.max(0.0) };
-                }
+                layer.forward(&before[li], &mut after[0], li + 1 == n_layers);
             }
             self.delta[n_layers][0] = scale * (self.act[n_layers][0] - ys[i]);
             for li in (0..n_layers).rev() {
                 let layer = &model.layers[li];
                 let (lower, upper) = self.delta.split_at_mut(li + 1);
                 let d_out = &upper[0];
-                for o in 0..layer.outputs {
-                    self.grad_b[li][o] += d_out[o];
-                    let row = &mut self.grad_w[li][o * layer.inputs..(o + 1) * layer.inputs];
-                    for (g, x) in row.iter_mut().zip(&self.act[li]) {
-                        *g += d_out[o] * x;
-                    }
+                for (g, d) in self.grad_b[li].iter_mut().zip(d_out) {
+                    *g += d;
                 }
-                if li > 0 {
-                    for j in 0..layer.inputs {
+                for (j, &xj) in self.act[li].iter().enumerate() {
+                    let grad = &mut self.grad_w[li][j * layer.outputs..(j + 1) * layer.outputs];
+                    for (g, d) in grad.iter_mut().zip(d_out) {
+                        *g += d * xj;
+                    }
+                    if li > 0 {
                         // Through the ReLU of the layer below: zero where it was inactive.
-                        if self.act[li][j] > 0.0 {
-                            lower[li][j] = (0..layer.outputs).map(|o| layer.w[o * layer.inputs + j] * d_out[o]).sum();
+                        lower[li][j] = if xj > 0.0 {
+                            layer.w[j * layer.outputs..(j + 1) * layer.outputs].iter().zip(d_out).map(|(w, d)| w * d).sum()
                         } else {
-                            lower[li][j] = 0.0;
-                        }
+                            0.0
+                        };
                     }
                 }
             }

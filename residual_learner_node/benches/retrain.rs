@@ -1,0 +1,80 @@
+//! Retrain time of the default network (3 inputs, 64 ReLU, 1 output; 100 epochs, batch 32,
+//! validation split 0.2) for W samples, and the learner's prediction time per step for 5
+//! vehicles (the fixed-point correction included).
+//!
+//! `cargo bench -p residual_learner_node --bench retrain`
+
+use std::time::Instant;
+
+use platoon_msgs::{PlatoonState, VehicleState};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use residual_learner_node::net::{self, NetParams};
+use residual_learner_node::{LearnerParams, ResidualLearner};
+
+/// Samples of the quadratic actuator error with N(0, 1) noise, as the simulator makes them.
+fn samples(n: usize, seed: u64) -> Vec<(Vec<f64>, f64)> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| {
+            let q: f64 = rng.gen_range(12.0..28.0);
+            let v: f64 = q + rng.gen_range(-1.0..1.0);
+            let r: f64 = rng.gen_range(-1.0..1.0);
+            let noise: f64 = (0..12).map(|_| rng.gen_range(0.0..1.0)).sum::<f64>() - 6.0;
+            (vec![q, v, r], 0.01 * q * q - 3.0 + noise)
+        })
+        .collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn main() {
+    println!("| W (samples) | median retrain | min | runs |");
+    println!("|---|---|---|---|");
+    for (w, runs) in [(20, 50), (80, 50), (200, 20), (400, 20), (2000, 7)] {
+        let data = samples(w, 1);
+        let times: Vec<f64> = (0..runs)
+            .map(|i| {
+                let t = Instant::now();
+                let trained = net::train(&data, &NetParams::default(), None, i);
+                assert!(trained.train_loss.is_finite());
+                t.elapsed().as_secs_f64()
+            })
+            .collect();
+        let min = times.iter().cloned().fold(f64::MAX, f64::min);
+        println!("| {w} | {:.2} ms | {:.2} ms | {runs} |", median(times) * 1e3, min * 1e3);
+    }
+
+    // Prediction: one step of the learner for 5 vehicles with a trained model.
+    let mut learner = ResidualLearner::new(LearnerParams { min_samples: 2, ..LearnerParams::default() }).unwrap();
+    let vehicles: Vec<VehicleState> = (1..=5).map(|id| VehicleState { id, speed_mps: 20.0, ..Default::default() }).collect();
+    let mut state = PlatoonState { vehicles, ..Default::default() };
+    for k in 0..=40 {
+        state.step = k;
+        for v in &mut state.vehicles {
+            v.applied_command_mps = 18.0 + (k as f64 * 0.3).sin() * 3.0 + v.id as f64 * 0.1;
+            v.actuator_speed_mps = v.applied_command_mps + 0.01 * v.applied_command_mps.powi(2) - 3.0;
+        }
+        if let Some(job) = learner.observe(&state) {
+            learner.install(job.run());
+        }
+        learner.residual(&state, &[20.0; 5]);
+    }
+    assert!(learner.model_version() > 0);
+    let physics = [19.0, 20.0, 21.0, 22.0, 23.0];
+    let n = 20_000;
+    let t = Instant::now();
+    let mut sink = 0.0;
+    for _ in 0..n {
+        sink += learner.residual(&state, &physics).0[0];
+    }
+    let per_step = t.elapsed().as_secs_f64() / n as f64;
+    assert!(sink.is_finite());
+    println!();
+    println!("| prediction | per step, 5 vehicles |");
+    println!("|---|---|");
+    println!("| residual (fixed point of the learned error, <= 20 evaluations per vehicle) | {:.2} us |", per_step * 1e6);
+}
