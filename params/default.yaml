@@ -31,3 +31,25 @@ platoon_mpc_node:
     speed_max_mps: 50.0
     accel_min_mps2: -5.0
     accel_max_mps2: 5.0
+residual_learner_node:
+  ros__parameters:
+    # residual: PERL; command: the NN baseline (no physics prior).
+    output: residual
+    # Cth: retrain every 20 steps (2 s in simulation; 5 on the robots).
+    retrain_every_steps: 20
+    window: last
+    window_samples: 400
+    warm_start: false
+    swap_delay_steps: 1
+    residual_bound_mps: 5.0
+    min_samples: 20
+    seed: 1
+    net:
+      hidden_layers: [64]
+      learning_rate: 0.001
+      beta1: 0.9
+      beta2: 0.999
+      epochs: 100
+      batch_size: 32
+      validation_split: 0.2
+      standardize: true
