@@ -23,7 +23,14 @@ where
         .context("cannot create the service client")?;
     let work = async {
         client.wait_for_service(&node.node).await;
-        client.async_call_service(request).await.map_err(|e| anyhow::anyhow!("{service}: {e:?}"))
+        // The server may answer before its reply writer has matched this client's reader
+        // (discovery is not symmetric in time), and a volatile reply is then lost: ask again.
+        loop {
+            let attempt = client.async_call_service(request.clone());
+            if let Ok(reply) = tokio::time::timeout(Duration::from_secs(1), attempt).await {
+                return reply.map_err(|e| anyhow::anyhow!("{service}: {e:?}"));
+            }
+        }
     };
     match tokio::time::timeout(timeout, work).await {
         Ok(r) => r,

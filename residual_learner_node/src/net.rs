@@ -128,6 +128,12 @@ impl Layer {
     /// `out = W x + b`, through a ReLU unless `last`.
     fn forward(&self, x: &[f64], out: &mut Vec<f64>, last: bool) {
         out.clear();
+        if self.outputs == 1 {
+            // The output layer: one dot product (the general loop would run length-1 loops).
+            let z = self.b[0] + self.w.iter().zip(x).map(|(w, x)| w * x).sum::<f64>();
+            out.push(if last { z } else { z.max(0.0) });
+            return;
+        }
         out.extend_from_slice(&self.b);
         for (j, &xj) in x.iter().enumerate() {
             let col = &self.w[j * self.outputs..(j + 1) * self.outputs];
@@ -226,10 +232,11 @@ impl Moments {
     /// Keras' Adam update: `lr_t = lr sqrt(1 - b2^t) / (1 - b1^t)`,
     /// `w -= lr_t m / (sqrt(v) + eps)`.
     fn step(&mut self, w: &mut [f64], g: &[f64], p: &NetParams, lr_t: f64) {
-        for i in 0..w.len() {
-            self.m[i] = p.beta1 * self.m[i] + (1.0 - p.beta1) * g[i];
-            self.v[i] = p.beta2 * self.v[i] + (1.0 - p.beta2) * g[i] * g[i];
-            w[i] -= lr_t * self.m[i] / (self.v[i].sqrt() + p.epsilon);
+        // Zipped iterators: no bounds checks, so the square roots and divisions vectorize.
+        for (((w, g), m), v) in w.iter_mut().zip(g).zip(&mut self.m).zip(&mut self.v) {
+            *m = p.beta1 * *m + (1.0 - p.beta1) * g;
+            *v = p.beta2 * *v + (1.0 - p.beta2) * g * g;
+            *w -= lr_t * *m / (v.sqrt() + p.epsilon);
         }
     }
 }
@@ -273,6 +280,19 @@ impl Workspace {
                 let d_out = &upper[0];
                 for (g, d) in self.grad_b[li].iter_mut().zip(d_out) {
                     *g += d;
+                }
+                if layer.outputs == 1 {
+                    // Contiguous over the inputs, as W of a one-output layer is one row.
+                    let d = d_out[0];
+                    for (g, x) in self.grad_w[li].iter_mut().zip(&self.act[li]) {
+                        *g += d * x;
+                    }
+                    if li > 0 {
+                        for ((l, w), x) in lower[li].iter_mut().zip(&layer.w).zip(&self.act[li]) {
+                            *l = if *x > 0.0 { w * d } else { 0.0 };
+                        }
+                    }
+                    continue;
                 }
                 for (j, &xj) in self.act[li].iter().enumerate() {
                     let grad = &mut self.grad_w[li][j * layer.outputs..(j + 1) * layer.outputs];

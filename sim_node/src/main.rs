@@ -149,7 +149,7 @@ async fn run_lockstep(node: &RosNode, io: &Io, sim: &mut SimCore, p: &SimNodePar
                     inputs.apply(sim, wants_residual, counters)?;
                     break;
                 }
-                Some(at) => residual_wait.saturating_sub(at.elapsed()),
+                Some(at) => residual_wait.saturating_sub(at.elapsed()).min(resend.saturating_sub(last_send.elapsed())),
                 None => {
                     if started.elapsed() >= give_up {
                         bail!("no valid command for step {} within {:.1} s (timing.command_timeout_s)", sim.step_index(), give_up.as_secs_f64());
@@ -173,7 +173,9 @@ async fn run_lockstep(node: &RosNode, io: &Io, sim: &mut SimCore, p: &SimNodePar
                     }
                 },
                 _ = tokio::time::sleep(wait) => {
-                    if inputs.command.is_none() {
+                    // Whatever is missing (command or residual), the state of the step again:
+                    // the controllers answer a repeated state with their cached reply.
+                    if last_send.elapsed() >= resend {
                         counters.resends += 1;
                         publish_step(node, io, sim).await?;
                         last_send = Instant::now();
