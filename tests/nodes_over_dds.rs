@@ -204,15 +204,17 @@ fn an_infeasible_mpc_falls_back_safely_and_reports_it() {
 }
 
 #[test]
-fn perl_gives_bit_identical_metrics_in_process_and_over_dds() {
-    let args = ["--controller", "perl", "--error-model", "affine", "--set", "sim_node.sim.steps=120"];
-    let dds = run_json(70, &args);
-    let mut with_flag = args.to_vec();
-    with_flag.push("--in-process");
-    assert_same_metrics(&run_json(70, &with_flag), &dds);
-    let d = &dds["sim_diagnostics"];
-    assert_eq!(d["residuals_received"], "120", "{d}");
-    assert_eq!(d["residuals_missing"], "0");
-    // Retrains at steps 20, 40, ..., 100 take effect one step later, each reported.
-    assert_eq!(dds["retrains"].as_array().unwrap().len(), 5, "{}", dds["retrains"]);
+fn perl_and_nn_give_bit_identical_metrics_in_process_and_over_dds() {
+    for controller in ["perl", "nn"] {
+        let args = ["--controller", controller, "--error-model", "affine", "--set", "sim_node.sim.steps=120"];
+        let dds = run_json(70, &args);
+        let mut with_flag = args.to_vec();
+        with_flag.push("--in-process");
+        assert_same_metrics(&run_json(70, &with_flag), &dds);
+        let d = &dds["sim_diagnostics"];
+        assert_eq!(d["residuals_received"], "120", "{controller}: {d}");
+        assert_eq!(d["residuals_missing"], "0");
+        // Retrains at steps 20, 40, ..., 100 take effect one step later, each reported.
+        assert_eq!(dds["retrains"].as_array().unwrap().len(), 5, "{controller}: {}", dds["retrains"]);
+    }
 }

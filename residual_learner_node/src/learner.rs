@@ -27,6 +27,10 @@ pub enum Output {
     /// PERL: the actuator's error on top of the physics model, inputs (command, actual
     /// speed, last residual), target `s - q`; the correction cancels the predicted error.
     Residual,
+    /// The reference implementation's learner: inputs (physics command, actual speed),
+    /// target the error that remains, `u - s`; the prediction is added to the command as
+    /// it is.
+    ReferenceCode,
     /// The NN baseline, no physics prior: the whole actuator command from the desired
     /// speed, inputs (desired speed, actual speed, last command), target the command that
     /// produced the achieved speed taken as the desired one. Until its first model the
@@ -177,7 +181,9 @@ impl TrainJob {
         let finite = self.samples.iter().all(|(x, _)| trained.model.predict(x).is_finite());
         let current_loss = match (&self.current, self.output) {
             (Some(m), _) => m.mse(&trained.validation),
-            (None, Output::Residual) => trained.validation.iter().map(|(_, y)| y * y).sum::<f64>() / trained.validation.len() as f64,
+            (None, Output::Residual | Output::ReferenceCode) => {
+                trained.validation.iter().map(|(_, y)| y * y).sum::<f64>() / trained.validation.len() as f64
+            }
             // No physics prior to compare a first command model with.
             (None, Output::Command) => f64::NAN,
         };
@@ -260,6 +266,8 @@ pub struct ResidualLearner {
     in_flight: Option<u64>,
     retrains_started: u64,
     scratch: Scratch,
+    /// A retrain step skipped for too few samples, reported with the next residual.
+    skipped: Option<RetrainReport>,
     pub counters: LearnerCounters,
 }
 
@@ -277,6 +285,7 @@ impl ResidualLearner {
             in_flight: None,
             retrains_started: 0,
             scratch: Scratch::default(),
+            skipped: None,
             counters: LearnerCounters::default(),
         })
     }
@@ -304,6 +313,10 @@ impl ResidualLearner {
                 let (q, s) = (v.applied_command_mps, v.actuator_speed_mps);
                 self.samples.push_back(match self.params.output {
                     Output::Residual => (vec![q, prev.speed_mps[i], prev.last_mps[i]], s - q),
+                    Output::ReferenceCode => {
+                        let u = q - v.residual_mps;
+                        (vec![u, prev.speed_mps[i]], u - s)
+                    }
                     Output::Command => (vec![s, prev.speed_mps[i], prev.last_mps[i]], q),
                 });
                 self.since_retrain += 1;
@@ -324,7 +337,21 @@ impl ResidualLearner {
             Window::SinceRetrain => self.samples.iter().rev().take(self.since_retrain).rev().cloned().collect(),
             _ => self.samples.iter().cloned().collect(),
         };
-        if !due || window.len() < self.params.min_samples {
+        if !due {
+            return None;
+        }
+        if window.len() < self.params.min_samples {
+            self.skipped = Some(RetrainReport {
+                step: k,
+                model_version: self.version,
+                samples: window.len(),
+                train_loss: f64::NAN,
+                validation_loss: f64::NAN,
+                epochs: 0,
+                train_time_s: 0.0,
+                accepted: false,
+                reason: format!("too few samples: {} < min_samples {}", window.len(), self.params.min_samples),
+            });
             return None;
         }
         self.since_retrain = 0;
@@ -358,7 +385,7 @@ impl ResidualLearner {
     /// The residual for step k of `state` given the physics commands of that step, and the
     /// report of a retrain whose outcome took effect at this step.
     pub fn residual(&mut self, state: &PlatoonState, physics_mps: &[f64]) -> (Vec<f64>, Option<RetrainReport>) {
-        let mut report = None;
+        let mut report = self.skipped.take();
         if let Some((from, _)) = &self.pending {
             if *from <= state.step {
                 let (_, outcome) = self.pending.take().expect("checked");
@@ -378,7 +405,7 @@ impl ResidualLearner {
             .vehicles
             .iter()
             .map(|v| match output {
-                Output::Residual => v.residual_mps,
+                Output::Residual | Output::ReferenceCode => v.residual_mps,
                 Output::Command => v.applied_command_mps,
             })
             .map(|x| if x.is_finite() { x } else { 0.0 })
@@ -392,6 +419,7 @@ impl ResidualLearner {
                 .map(|((&u, v), &last)| {
                     let r = match output {
                         Output::Residual => cancel_error(model, &mut self.scratch, u, v.speed_mps, last, bound),
+                        Output::ReferenceCode => model.predict_with(&[u, v.speed_mps], &mut self.scratch),
                         Output::Command => model.predict_with(&[u, v.speed_mps, last], &mut self.scratch) - u,
                     };
                     if !r.is_finite() {
@@ -457,6 +485,35 @@ mod tests {
             let uncorrected = (1.1 * u - 3.0 - u).abs();
             assert!((produced - u).abs() < 0.3 * uncorrected, "u {u}: r {r} gives {produced}, uncorrected error {uncorrected}");
         }
+    }
+
+    #[test]
+    fn too_few_samples_are_reported_and_leave_the_correction_at_zero() {
+        let params = LearnerParams { min_samples: 1000, retrain_every_steps: 10, ..LearnerParams::default() };
+        let mut learner = ResidualLearner::new(params).unwrap();
+        let mut state = PlatoonState { vehicles: vec![VehicleState { id: 1, speed_mps: 20.0, ..Default::default() }], ..Default::default() };
+        let mut reports = Vec::new();
+        for k in 0..=10 {
+            state.step = k;
+            assert!(learner.observe(&state).is_none());
+            let (r, report) = learner.residual(&state, &[20.0]);
+            assert_eq!(r, vec![0.0]);
+            reports.extend(report);
+        }
+        assert_eq!(reports.len(), 1);
+        assert!(!reports[0].accepted);
+        assert_eq!(reports[0].reason, "too few samples: 10 < min_samples 1000");
+    }
+
+    #[test]
+    fn the_reference_code_variant_learns_the_remaining_error() {
+        // Its first model sees uncorrected data: target u - s = 3 - 0.1 u, about 1 m/s at
+        // 20 m/s, a first-order correction. (Later models learn the error left after the
+        // correction, which shrinks it again: the code's variant does not settle.)
+        let (mut learner, state) = drive(LearnerParams { output: Output::ReferenceCode, ..LearnerParams::default() }, 25);
+        assert_eq!(learner.model_version(), 1);
+        let r = learner.residual(&state, &[20.0]).0[0];
+        assert!(r > 0.6 && r < 1.3, "r = {r}");
     }
 
     #[test]

@@ -97,6 +97,16 @@ async fn main() -> anyhow::Result<()> {
                     reason: r.reason.clone(),
                 };
                 status.async_publish(s).await.ok();
+                let c = learner.counters;
+                let values = [
+                    ("model_version", learner.model_version().to_string()),
+                    ("retrains", c.retrains.to_string()),
+                    ("rejected", c.rejected.to_string()),
+                    ("clamped_residuals", c.clamped.to_string()),
+                ];
+                let level = if r.accepted { DiagnosticStatus::LEVEL_OK } else { DiagnosticStatus::LEVEL_WARN };
+                let text = if r.accepted { format!("model {} from step {}", r.model_version, r.step) } else { r.reason.clone() };
+                diag.async_publish(diagnostics::status(&name, state.header.stamp.clone(), level, text, &values)).await.ok();
                 if !r.accepted {
                     node.log(LogLevel::Warn, &format!("retrain of step {} rejected: {}", r.step, r.reason));
                 }
