@@ -104,9 +104,8 @@ fn assert_first_commands_match(p: MpcParams, vehicles: usize) {
         let sol = mpc.solve(&inp).unwrap();
         assert_eq!(sol.status, PlatoonCommand::STATUS_SOLVED);
         assert!(!sol.fallback);
-        for i in 0..vehicles {
-            let d = (sol.speed_command_mps[i] - expected[i]).abs();
-            assert!(d < 1e-6, "{formulation:?}, vehicle {}: {} vs dense {}", i + 1, sol.speed_command_mps[i], expected[i]);
+        for (i, (got, want)) in sol.speed_command_mps.iter().zip(&expected).enumerate() {
+            assert!((got - want).abs() < 1e-6, "{formulation:?}, vehicle {}: {got} vs dense {want}", i + 1);
         }
     }
 }
@@ -225,7 +224,6 @@ fn invalid_messages_are_refused_before_the_solver() {
 fn out_of_range_parameters_are_refused_with_key_and_range() {
     let p = MpcParams { horizon: 1, ..MpcParams::default() };
     assert_eq!(MpcCore::new(p).unwrap_err().to_string(), "parameter horizon = 1 is out of range: [2, 200] steps");
-    let mut p = MpcParams::default();
-    p.gap_min_m = 90.0;
+    let p = MpcParams { gap_min_m: 90.0, ..MpcParams::default() };
     assert!(MpcCore::new(p).unwrap_err().to_string().contains("gap_min_m = 90.0"));
 }

@@ -94,6 +94,6 @@ impl RunConfig {
 
     pub fn mpc(&self) -> anyhow::Result<MpcCore> {
         let set = self.param_set(MPC_NODE)?;
-        MpcCore::new(self.mpc_params()?).map_err(|e| set.blame(e.key().as_deref(), format!("{MPC_NODE}: {e}")))
+        MpcCore::new(self.mpc_params()?).map_err(|e| set.blame(e.key(), format!("{MPC_NODE}: {e}")))
     }
 }

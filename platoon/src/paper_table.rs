@@ -72,7 +72,8 @@ pub fn run_all(base: &RunConfig, tests: &[Test], seeds: &[u32], jobs: usize) -> 
         .flat_map(|t| (0..METHODS.len()).flat_map(move |m| (0..seeds.len()).map(move |s| (t, m, s))))
         .collect();
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let done: std::sync::Mutex<Vec<((usize, usize, usize), anyhow::Result<ErrorMetrics>)>> = Default::default();
+    type Done = Vec<((usize, usize, usize), anyhow::Result<ErrorMetrics>)>;
+    let done: std::sync::Mutex<Done> = Default::default();
     std::thread::scope(|scope| {
         for _ in 0..jobs.max(1) {
             scope.spawn(|| loop {

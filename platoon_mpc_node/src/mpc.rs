@@ -764,14 +764,13 @@ impl MpcCore {
                 am.push(row, v, -k);
             }
         }
-        let mut row = n_eq;
-        for terms in rows.iter().zip(&constant_rows).filter(|(_, c)| !**c).map(|(t, _)| t) {
+        let solver_rows = rows.iter().zip(&constant_rows).filter(|(_, c)| !**c).map(|(t, _)| t);
+        for (row, terms) in (n_eq..).zip(solver_rows) {
             for &(s, coef) in terms {
                 for &(v, k) in &ex.at(s).terms {
                     am.push(row, v, coef * k);
                 }
             }
-            row += 1;
         }
         let m = n_eq + n_ineq;
         let amat = am.build(m, n);

@@ -332,7 +332,7 @@ impl ResidualLearner {
             }
         }
         let k = state.step;
-        let due = k > 0 && k % self.params.retrain_every_steps == 0 && self.pending.is_none() && self.in_flight.is_none();
+        let due = k > 0 && k.is_multiple_of(self.params.retrain_every_steps) && self.pending.is_none() && self.in_flight.is_none();
         let window: Vec<(Vec<f64>, f64)> = match self.params.window {
             Window::SinceRetrain => self.samples.iter().rev().take(self.since_retrain).rev().cloned().collect(),
             _ => self.samples.iter().cloned().collect(),

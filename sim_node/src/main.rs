@@ -83,9 +83,32 @@ struct StepInputs {
 }
 
 impl StepInputs {
+    /// Waits for the next command or residual and takes it in.
+    async fn receive(&mut self, node: &RosNode, io: &Io, sim: &SimCore, counters: &mut Counters) {
+        tokio::select! {
+            msg = io.command.async_take() => match msg {
+                Ok((cmd, _)) => self.offer_command(node, sim, cmd, counters),
+                Err(e) => {
+                    counters.commands_rejected += 1;
+                    node.log(LogLevel::Warn, &format!("undecodable command: {e:?}"));
+                }
+            },
+            Some(msg) = io.next_residual() => match msg {
+                Ok(r) => self.offer_residual(node, sim, r, counters),
+                Err(e) => {
+                    counters.residuals_rejected += 1;
+                    node.log(LogLevel::Warn, &format!("undecodable residual: {e}"));
+                }
+            },
+        }
+    }
+
     /// Takes a command if it is a valid one for the current step.
     fn offer_command(&mut self, node: &RosNode, sim: &SimCore, cmd: PlatoonCommand, counters: &mut Counters) {
         counters.commands_received += 1;
+        if cmd.step < sim.step_index() {
+            counters.commands_late += 1;
+        }
         if cmd.step != sim.step_index() {
             counters.commands_other_step += 1;
             return;
@@ -158,20 +181,7 @@ async fn run_lockstep(node: &RosNode, io: &Io, sim: &mut SimCore, p: &SimNodePar
                 }
             };
             tokio::select! {
-                msg = io.command.async_take() => match msg {
-                    Ok((cmd, _)) => inputs.offer_command(node, sim, cmd, counters),
-                    Err(e) => {
-                        counters.commands_rejected += 1;
-                        node.log(LogLevel::Warn, &format!("undecodable command: {e:?}"));
-                    }
-                },
-                Some(msg) = io.next_residual() => match msg {
-                    Ok(r) => inputs.offer_residual(node, sim, r, counters),
-                    Err(e) => {
-                        counters.residuals_rejected += 1;
-                        node.log(LogLevel::Warn, &format!("undecodable residual: {e}"));
-                    }
-                },
+                () = inputs.receive(node, io, sim, counters) => {}
                 _ = tokio::time::sleep(wait) => {
                     // Whatever is missing (command or residual), the state of the step again:
                     // the controllers answer a repeated state with their cached reply.
@@ -203,25 +213,7 @@ async fn run_real_time(node: &RosNode, io: &Io, sim: &mut SimCore, counters: &mu
         loop {
             tokio::select! {
                 _ = &mut deadline => break,
-                msg = io.command.async_take() => match msg {
-                    Ok((cmd, _)) => {
-                        if cmd.step < sim.step_index() {
-                            counters.commands_late += 1;
-                        }
-                        inputs.offer_command(node, sim, cmd, counters);
-                    }
-                    Err(e) => {
-                        counters.commands_rejected += 1;
-                        node.log(LogLevel::Warn, &format!("undecodable command: {e:?}"));
-                    }
-                },
-                Some(msg) = io.next_residual() => match msg {
-                    Ok(r) => inputs.offer_residual(node, sim, r, counters),
-                    Err(e) => {
-                        counters.residuals_rejected += 1;
-                        node.log(LogLevel::Warn, &format!("undecodable residual: {e}"));
-                    }
-                },
+                () = inputs.receive(node, io, sim, counters) => {}
             }
         }
         if inputs.command.is_none() {

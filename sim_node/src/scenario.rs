@@ -204,7 +204,8 @@ pub fn parse_speed_csv(path: &Path, text: &str) -> Result<(f64, Vec<Vec<f64>>), 
     for w in times.windows(2) {
         let dt_s = w[1].1 - w[0].1;
         // The sample files write times such as 0.30000000000000004: allow rounding noise.
-        if !(first_dt_s > 0.0) || (dt_s - first_dt_s).abs() > 1e-6 * first_dt_s.max(1.0) {
+        let consistent = first_dt_s > 0.0 && (dt_s - first_dt_s).abs() <= 1e-6 * first_dt_s.max(1.0);
+        if !consistent {
             return Err(ScenarioError::TimeStep { path: path.to_owned(), line: w[1].0, dt_s, first_dt_s });
         }
     }
