@@ -3,6 +3,7 @@
 
 pub mod diagnostics;
 pub mod node;
+pub mod pairing;
 pub mod params;
 pub mod qos;
 

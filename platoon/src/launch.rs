@@ -10,7 +10,6 @@ use futures::StreamExt;
 use ros2_client::Log;
 use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
-use residual_learner_node::RetrainReport;
 use tokio::process::{Child, Command};
 
 use crate::config::{RunConfig, LEARNER_NODE, MPC_NODE, SIM_NODE};
@@ -104,17 +103,7 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, perl: bool
             Some(Ok((c, _))) = clock_stream.next() => seen.clock_ns.push(c.clock.to_nanos()),
             Some(Ok((l, _))) = rosout_stream.next() => seen.rosout.push((l.stamp.to_nanos(), l.name, l.msg)),
             Some(Ok((r, _))) = residual_stream.next() => residual_msgs.push(r),
-            Some(Ok((st, _))) = status_stream.next() => record.retrains.push(RetrainReport {
-                step: st.step,
-                model_version: st.model_version,
-                samples: st.samples as usize,
-                train_loss: st.train_loss,
-                validation_loss: st.validation_loss,
-                epochs: st.epochs,
-                train_time_s: st.train_time_s,
-                accepted: st.accepted,
-                reason: st.reason,
-            }),
+            Some(Ok((st, _))) = status_stream.next() => record.retrains.push(st),
             status = sim.wait(), if sim_exit.is_none() => {
                 sim_exit = Some(status?);
                 drain.as_mut().reset(tokio::time::Instant::now() + Duration::from_millis(300));

@@ -1,8 +1,8 @@
 //! The in-process pipeline: the same cores the nodes run, called directly in lockstep.
 
 use platoon_mpc_node::{MpcCore, MpcInput, MpcSolution};
-use platoon_msgs::PlatoonState;
-use residual_learner_node::{ResidualLearner, RetrainReport};
+use platoon_msgs::{LearnerStatus, PlatoonState};
+use residual_learner_node::ResidualLearner;
 use sim_node::SimCore;
 
 /// Everything a run produced, in step order.
@@ -15,7 +15,7 @@ pub struct RunRecord {
     /// Residuals applied at steps 0..steps (empty without a learner).
     pub residuals: Vec<Vec<f64>>,
     /// Retrains, at the step their outcome took effect.
-    pub retrains: Vec<RetrainReport>,
+    pub retrains: Vec<LearnerStatus>,
 }
 
 /// Runs `sim` to the end with `mpc` as the controller (physics), plus `learner`'s residual

@@ -1,11 +1,10 @@
 //! `platoon_mpc_node`: turns each platoon state (with the reference of the same step) into
 //! a physics speed command. Run as `platoon_mpc_node --ros-args --params-file FILE`.
 
-use std::collections::BTreeMap;
-
 use anyhow::Context as _;
 use futures::StreamExt;
 use node_runtime::node::{LogLevel, RUNTIME_KEYS};
+use node_runtime::pairing::StepPairs;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_mpc_node::{MpcCore, MpcInput, MpcParams};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonReference, PlatoonState};
@@ -37,8 +36,7 @@ async fn main() -> anyhow::Result<()> {
     let name = node.args.fully_qualified_name();
     node.log(LogLevel::Info, &format!("horizon {}, {:?} form, waiting for platoon/state", params.horizon, params.formulation));
 
-    let mut pending_refs: BTreeMap<u64, PlatoonReference> = BTreeMap::new();
-    let mut pending_states: BTreeMap<u64, PlatoonState> = BTreeMap::new();
+    let mut pending: StepPairs<PlatoonState, PlatoonReference> = StepPairs::new(PENDING_STEPS);
     // The last command, republished when the same state arrives again (a resend).
     let mut last: Option<PlatoonCommand> = None;
     let mut counters = Counters::default();
@@ -47,26 +45,23 @@ async fn main() -> anyhow::Result<()> {
     loop {
         tokio::select! {
             Some(msg) = ref_stream.next() => match msg {
-                Ok((r, _)) => { pending_refs.insert(r.step, r); }
+                Ok((r, _)) => pending.insert_b(r.step, r),
                 Err(e) => { counters.undecodable += 1; node.log(LogLevel::Warn, &format!("undecodable reference: {e:?}")); }
             },
             Some(msg) = state_stream.next() => match msg {
-                Ok((s, _)) => { pending_states.insert(s.step, s); }
+                Ok((s, _)) => pending.insert_a(s.step, s),
                 Err(e) => { counters.undecodable += 1; node.log(LogLevel::Warn, &format!("undecodable state: {e:?}")); }
             },
             else => break,
         }
         // Solve every state whose reference is here, oldest first.
-        let ready: Vec<u64> = pending_states.keys().copied().filter(|k| pending_refs.contains_key(k)).collect();
-        for step in ready {
-            let state = pending_states.remove(&step).expect("listed");
+        for (step, state, reference) in pending.take_ready() {
             if let Some(cmd) = last.as_ref().filter(|c| c.step == step) {
                 counters.repeats += 1;
                 commands.async_publish(cmd.clone()).await.ok();
                 continue;
             }
-            let reference = &pending_refs[&step];
-            let solution = MpcInput::from_msgs(mpc.params(), &state, reference).and_then(|input| mpc.solve(&input));
+            let solution = MpcInput::from_msgs(mpc.params(), &state, &reference).and_then(|input| mpc.solve(&input));
             match solution {
                 Ok(sol) => {
                     let cmd = sol.to_msg(state.header.clone());
@@ -90,12 +85,6 @@ async fn main() -> anyhow::Result<()> {
                     node.log(LogLevel::Warn, &format!("no command: {e}"));
                 }
             }
-        }
-        while pending_refs.len() > PENDING_STEPS {
-            pending_refs.pop_first();
-        }
-        while pending_states.len() > PENDING_STEPS {
-            pending_states.pop_first();
         }
     }
     node.log(LogLevel::Info, &format!("stopped: {counters:?}"));

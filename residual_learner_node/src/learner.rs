@@ -15,7 +15,7 @@
 use std::collections::VecDeque;
 use std::time::Instant;
 
-use platoon_msgs::PlatoonState;
+use platoon_msgs::{Header, LearnerStatus, PlatoonState};
 use serde::{Deserialize, Serialize};
 
 use crate::net::{self, Model, NetParams, Scratch};
@@ -134,21 +134,6 @@ impl LearnerParams {
     }
 }
 
-/// What a retrain reports (the content of `platoon_msgs/LearnerStatus`).
-#[derive(Debug, Clone, PartialEq)]
-pub struct RetrainReport {
-    pub step: u64,
-    /// Model in use once this retrain's outcome applies.
-    pub model_version: u64,
-    pub samples: usize,
-    pub train_loss: f64,
-    pub validation_loss: f64,
-    pub epochs: u32,
-    pub train_time_s: f64,
-    pub accepted: bool,
-    pub reason: String,
-}
-
 /// One retrain, detached from the learner: run it anywhere, then hand the outcome back.
 #[derive(Debug, Clone)]
 pub struct TrainJob {
@@ -166,7 +151,7 @@ pub struct TrainJob {
 pub struct TrainOutcome {
     step: u64,
     model: Option<Model>,
-    report: RetrainReport,
+    report: LearnerStatus,
 }
 
 impl TrainJob {
@@ -201,10 +186,11 @@ impl TrainJob {
         let accepted = reason.is_empty();
         TrainOutcome {
             step: self.step,
-            report: RetrainReport {
+            report: LearnerStatus {
+                header: Header::default(),
                 step: self.step,
                 model_version: 0,
-                samples: self.samples.len(),
+                samples: self.samples.len() as u32,
                 train_loss: trained.train_loss,
                 validation_loss: trained.validation_loss,
                 epochs: self.params.epochs,
@@ -267,7 +253,7 @@ pub struct ResidualLearner {
     retrains_started: u64,
     scratch: Scratch,
     /// A retrain step skipped for too few samples, reported with the next residual.
-    skipped: Option<RetrainReport>,
+    skipped: Option<LearnerStatus>,
     pub counters: LearnerCounters,
 }
 
@@ -341,10 +327,11 @@ impl ResidualLearner {
             return None;
         }
         if window.len() < self.params.min_samples {
-            self.skipped = Some(RetrainReport {
+            self.skipped = Some(LearnerStatus {
+                header: Header::default(),
                 step: k,
                 model_version: self.version,
-                samples: window.len(),
+                samples: window.len() as u32,
                 train_loss: f64::NAN,
                 validation_loss: f64::NAN,
                 epochs: 0,
@@ -383,8 +370,9 @@ impl ResidualLearner {
     }
 
     /// The residual for step k of `state` given the physics commands of that step, and the
-    /// report of a retrain whose outcome took effect at this step.
-    pub fn residual(&mut self, state: &PlatoonState, physics_mps: &[f64]) -> (Vec<f64>, Option<RetrainReport>) {
+    /// status of a retrain whose outcome took effect at this step (or that was skipped),
+    /// stamped by the caller.
+    pub fn residual(&mut self, state: &PlatoonState, physics_mps: &[f64]) -> (Vec<f64>, Option<LearnerStatus>) {
         let mut report = self.skipped.take();
         if let Some((from, _)) = &self.pending {
             if *from <= state.step {
@@ -396,7 +384,7 @@ impl ResidualLearner {
                 } else {
                     self.counters.rejected += 1;
                 }
-                report = Some(RetrainReport { model_version: self.version, ..outcome.report });
+                report = Some(LearnerStatus { model_version: self.version, ..outcome.report });
             }
         }
         let bound = self.params.residual_bound_mps;

@@ -5,4 +5,4 @@
 pub mod learner;
 pub mod net;
 
-pub use learner::{LearnerParams, Output, ResidualLearner, RetrainReport, TrainJob, Window};
+pub use learner::{LearnerParams, Output, ResidualLearner, TrainJob, Window};

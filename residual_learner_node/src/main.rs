@@ -3,12 +3,11 @@
 //! Retraining runs on a blocking thread, off the step loop; its model is used from the
 //! step `swap_delay_steps` after the one that started it (the node waits for it there).
 
-use std::collections::BTreeMap;
-
 use futures::StreamExt;
 use node_runtime::node::{LogLevel, RUNTIME_KEYS};
+use node_runtime::pairing::StepPairs;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
-use platoon_msgs::{DiagnosticArray, DiagnosticStatus, Header, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
+use platoon_msgs::{DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
 use residual_learner_node::learner::TrainOutcome;
 use residual_learner_node::{LearnerParams, ResidualLearner};
 use tokio::task::JoinHandle;
@@ -32,8 +31,7 @@ async fn main() -> anyhow::Result<()> {
     let name = node.args.fully_qualified_name();
     node.log(LogLevel::Info, &format!("retraining every {} steps on {:?} samples", params.retrain_every_steps, params.window));
 
-    let mut pending_states: BTreeMap<u64, PlatoonState> = BTreeMap::new();
-    let mut pending_commands: BTreeMap<u64, PlatoonCommand> = BTreeMap::new();
+    let mut pending: StepPairs<PlatoonState, PlatoonCommand> = StepPairs::new(PENDING_STEPS);
     let mut last: Option<ResidualCorrection> = None;
     let mut job: Option<JoinHandle<TrainOutcome>> = None;
     let mut state_stream = std::pin::pin!(states.async_stream());
@@ -41,19 +39,16 @@ async fn main() -> anyhow::Result<()> {
     loop {
         tokio::select! {
             Some(msg) = state_stream.next() => match msg {
-                Ok((s, _)) => { pending_states.insert(s.step, s); }
+                Ok((s, _)) => pending.insert_a(s.step, s),
                 Err(e) => node.log(LogLevel::Warn, &format!("undecodable state: {e:?}")),
             },
             Some(msg) = command_stream.next() => match msg {
-                Ok((c, _)) => { pending_commands.insert(c.step, c); }
+                Ok((c, _)) => pending.insert_b(c.step, c),
                 Err(e) => node.log(LogLevel::Warn, &format!("undecodable command: {e:?}")),
             },
             else => break,
         }
-        let ready: Vec<u64> = pending_states.keys().copied().filter(|k| pending_commands.contains_key(k)).collect();
-        for step in ready {
-            let state = pending_states.remove(&step).expect("listed");
-            let command = pending_commands.remove(&step).expect("listed");
+        for (step, state, command) in pending.take_ready() {
             if let Some(r) = last.as_ref().filter(|r| r.step == step) {
                 residuals.async_publish(r.clone()).await.ok();
                 continue;
@@ -83,20 +78,9 @@ async fn main() -> anyhow::Result<()> {
             let msg = ResidualCorrection { header: state.header.clone(), step, residual_mps: residual, model_version: learner.model_version() };
             residuals.async_publish(msg.clone()).await.map_err(|e| anyhow::anyhow!("publish residual: {e:?}"))?;
             last = Some(msg);
-            if let Some(r) = report {
-                let s = LearnerStatus {
-                    header: Header { stamp: state.header.stamp.clone(), frame_id: String::new() },
-                    step: r.step,
-                    model_version: r.model_version,
-                    samples: r.samples as u32,
-                    train_loss: r.train_loss,
-                    validation_loss: r.validation_loss,
-                    epochs: r.epochs,
-                    train_time_s: r.train_time_s,
-                    accepted: r.accepted,
-                    reason: r.reason.clone(),
-                };
-                status.async_publish(s).await.ok();
+            if let Some(mut r) = report {
+                r.header.stamp = state.header.stamp.clone();
+                status.async_publish(r.clone()).await.ok();
                 let c = learner.counters;
                 let values = [
                     ("model_version", learner.model_version().to_string()),
@@ -111,12 +95,6 @@ async fn main() -> anyhow::Result<()> {
                     node.log(LogLevel::Warn, &format!("retrain of step {} rejected: {}", r.step, r.reason));
                 }
             }
-        }
-        while pending_states.len() > PENDING_STEPS {
-            pending_states.pop_first();
-        }
-        while pending_commands.len() > PENDING_STEPS {
-            pending_commands.pop_first();
         }
     }
     Ok(())
