@@ -150,6 +150,12 @@ fn the_launcher_refuses_bad_input_before_starting_anything() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.csv: cannot read"));
     let out = isolated(66, &common::bin("platoon"), &["run", "--set", "nonode.x=1"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown node `nonode`"));
+    // A preview too short for the horizon is caught before the run; unset, it follows it.
+    let out = isolated(66, &common::bin("platoon"), &["run", "--set", "platoon_mpc_node.horizon=10", "--set", "sim_node.sim.preview_steps=8"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("needs 11 reference entries"), "{}", String::from_utf8_lossy(&out.stderr));
+    let run = run_json(66, &["--in-process", "--set", "platoon_mpc_node.horizon=10", "--set", "sim_node.sim.steps=20"]);
+    assert_eq!(run["steps"], 20);
 }
 
 #[test]

@@ -78,6 +78,24 @@ impl RunConfig {
         Ok(self.param_set(MPC_NODE)?.resolve(&format!("/{MPC_NODE}"), RUNTIME_KEYS)?)
     }
 
+    /// Makes the simulator publish as many reference entries as the MPC's horizon needs,
+    /// unless `sim.preview_steps` was given, in which case a mismatch is an error here
+    /// rather than at the first step.
+    pub fn align_preview(&mut self) -> anyhow::Result<()> {
+        let need = self.mpc_params()?.reference_len();
+        let set = self.param_set(SIM_NODE)?;
+        let given = self.sim_params()?.sim.preview_steps;
+        if set.origin_of("sim.preview_steps") == "default" {
+            self.set(SIM_NODE, "sim.preview_steps", &need.to_string());
+        } else if given < need {
+            anyhow::bail!(
+                "{}: {SIM_NODE} sim.preview_steps = {given}, but {MPC_NODE} needs {need} reference entries for its horizon (horizon + 1, or horizon without constrain_terminal_state)",
+                set.origin_of("sim.preview_steps")
+            );
+        }
+        Ok(())
+    }
+
     /// The simulation these parameters describe (errors name the file or flag).
     pub fn sim(&self) -> anyhow::Result<SimCore> {
         let params = self.sim_params()?;

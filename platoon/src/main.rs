@@ -223,6 +223,7 @@ fn main() -> anyhow::Result<()> {
             for s in &set {
                 config.add_set(s)?;
             }
+            config.align_preview()?;
             // Check everything before anything starts, in either mode.
             let sim = config.sim()?;
             let mpc = config.mpc()?;

@@ -59,6 +59,7 @@ pub fn run_one(base: &RunConfig, test: &Test, method: Method, seed: u32) -> anyh
     if method == Method::Nn {
         config.set(LEARNER_NODE, "output", "command");
     }
+    config.align_preview()?;
     let sim = config.sim()?;
     let scenario = sim.scenario().clone();
     let learner = if method == Method::Physics { None } else { Some(config.learner()?) };
