@@ -47,8 +47,9 @@ pub struct Observations {
 
 /// Runs the configured scenario over DDS and returns what the launcher saw. All nodes,
 /// the launcher's own included, run in `namespace`.
-/// With `perl`, `residual_learner_node` runs too and the simulator applies its residual.
-pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, perl: bool) -> anyhow::Result<(RunRecord, Observations)> {
+/// With `with_learner` (PERL or NN), `residual_learner_node` runs too and the simulator
+/// applies its residual.
+pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learner: bool) -> anyhow::Result<(RunRecord, Observations)> {
     let ns_remap = format!("__ns:={namespace}");
     let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_launcher", "-r", &ns_remap].map(String::from).into();
     let mut node = RosNode::start(NodeArgs::parse("platoon_launcher", &argv)?, ParamSet::default(), &())?;
@@ -66,11 +67,11 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, perl: bool
         args
     };
     let mut mpc = spawn(MPC_NODE, node_args(MPC_NODE, config))?;
-    let mut learner = if perl { Some(spawn(LEARNER_NODE, node_args(LEARNER_NODE, config))?) } else { None };
+    let mut learner = if with_learner { Some(spawn(LEARNER_NODE, node_args(LEARNER_NODE, config))?) } else { None };
     let mut sim_config = config.clone();
     // The sim starts once the controllers and this launcher subscribe to the state.
-    sim_config.set(SIM_NODE, "timing.wait_for_subscribers", if perl { "3" } else { "2" });
-    if perl {
+    sim_config.set(SIM_NODE, "timing.wait_for_subscribers", if with_learner { "3" } else { "2" });
+    if with_learner {
         sim_config.set(SIM_NODE, "residual.enabled", "true");
     }
     let mut sim = spawn(SIM_NODE, node_args(SIM_NODE, &sim_config))?;

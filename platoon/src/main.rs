@@ -234,15 +234,15 @@ fn main() -> anyhow::Result<()> {
                 config.set(LEARNER_NODE, "output", "command");
             }
             // PERL and NN both run the learner node; they differ in what it learns.
-            let perl = controller != Controller::Physics;
+            let with_learner = controller != Controller::Physics;
             // Checked here even for DDS runs, so a bad learner parameter stops nothing midway.
-            let learner = if perl { Some(config.learner()?) } else { None };
+            let learner = if with_learner { Some(config.learner()?) } else { None };
             let (record, seen) = if in_process {
                 (pipeline::run(sim, mpc, learner)?, None)
             } else {
                 drop((sim, mpc, learner));
                 let rt = tokio::runtime::Runtime::new()?;
-                let (record, seen) = rt.block_on(platoon::launch::run_dds(&config, steps, &namespace, perl))?;
+                let (record, seen) = rt.block_on(platoon::launch::run_dds(&config, steps, &namespace, with_learner))?;
                 (record, Some(seen))
             };
             let wall = started.elapsed().as_secs_f64();
