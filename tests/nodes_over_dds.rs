@@ -218,7 +218,10 @@ fn perl_and_nn_give_bit_identical_metrics_in_process_and_over_dds() {
         with_flag.push("--in-process");
         assert_same_metrics(&run_json(70, &with_flag), &dds);
         let d = &dds["sim_diagnostics"];
-        assert_eq!(d["residuals_received"], "120", "{controller}: {d}");
+        // A resent state (after a message lost to discovery timing) brings a repeated
+        // residual, so at least one per step.
+        let received: u64 = d["residuals_received"].as_str().unwrap().parse().unwrap();
+        assert!(received >= 120, "{controller}: {d}");
         assert_eq!(d["residuals_missing"], "0");
         // Retrains at steps 20, 40, ..., 100 take effect one step later, each reported.
         assert_eq!(dds["retrains"].as_array().unwrap().len(), 5, "{controller}: {}", dds["retrains"]);
