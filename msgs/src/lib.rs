@@ -283,3 +283,15 @@ pub fn constants(type_name: &str) -> Vec<(&'static str, u8)> {
         _ => vec![],
     }
 }
+
+/// The `.msg` text of every type this crate defines, by full name (`pkg/msg/Type`).
+pub fn definition_of(type_name: &str) -> Option<&'static str> {
+    macro_rules! table {
+        ($($t:ty),*) => {
+            [$((<$t>::TYPE_NAME, <$t>::DEFINITION)),*]
+        };
+    }
+    let all = table!(Time, Header, Clock, KeyValue, DiagnosticStatus, DiagnosticArray, VehicleState, PlatoonState,
+        VehicleReference, PlatoonReference, PlatoonCommand, ResidualCorrection, LearnerStatus);
+    all.iter().find(|(n, _)| *n == type_name).map(|(_, d)| *d)
+}

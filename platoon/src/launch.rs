@@ -1,7 +1,7 @@
 //! Running the nodes as separate processes in one DDS domain, as `ros2 launch` would, and
 //! observing the run from a node of the launcher's own.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::time::Duration;
 
@@ -9,7 +9,8 @@ use anyhow::{bail, Context as _};
 use futures::StreamExt;
 use ros2_client::Log;
 use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
-use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
+use platoon_bag::{BagWriter, RecordedQos};
+use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage, Time};
 use tokio::process::{Child, Command};
 
 use crate::config::{RunConfig, LEARNER_NODE, MPC_NODE, SIM_NODE};
@@ -43,17 +44,70 @@ pub struct Observations {
     pub clock_ns: Vec<i64>,
     /// `/rosout` records of the nodes: stamp [ns], logger name, message.
     pub rosout: Vec<(i64, String, String)>,
+    /// Messages written per topic, when recording.
+    pub recorded: Option<std::collections::BTreeMap<String, u64>>,
+}
+
+/// Chunk size of recordings [bytes]: a recorder killed mid-run loses at most this much.
+const RECORD_CHUNK_BYTES: u64 = 256 * 1024;
+
+/// The bag of a run; a write error stops the recording (reported once), not the run.
+struct Recorder {
+    bag: Option<BagWriter>,
+    error: Option<String>,
+}
+
+impl Recorder {
+    fn new(bag: BagWriter) -> Self {
+        Self { bag: Some(bag), error: None }
+    }
+
+    fn write<M: RosMessage>(&mut self, topic: &str, kind: TopicKind, msg: &M, stamp: &Time) {
+        let Some(bag) = self.bag.as_mut() else { return };
+        let qos = kind.qos();
+        let recorded = RecordedQos {
+            reliable: matches!(qos.reliability, ros2_client::qos::Reliability::Reliable { .. }),
+            transient_local: matches!(qos.durability, ros2_client::qos::Durability::TransientLocal),
+            depth: match qos.history {
+                ros2_client::qos::History::KeepLast { depth } => depth,
+                ros2_client::qos::History::KeepAll => 0,
+            },
+        };
+        let t = stamp.to_nanos().max(0) as u64;
+        if let Err(e) = bag.write(topic, recorded, msg, t, t) {
+            eprintln!("recording stopped: {e}");
+            self.error = Some(e.to_string());
+            self.bag = None;
+        }
+    }
+
+    fn finish(self) -> anyhow::Result<std::collections::BTreeMap<String, u64>> {
+        match (self.bag, self.error) {
+            (Some(bag), _) => Ok(bag.finish()?),
+            (None, Some(e)) => bail!("the recording failed: {e}"),
+            (None, None) => Ok(Default::default()),
+        }
+    }
 }
 
 /// Runs the configured scenario over DDS and returns what the launcher saw. All nodes,
 /// the launcher's own included, run in `namespace`.
 /// With `with_learner` (PERL or NN), `residual_learner_node` runs too and the simulator
 /// applies its residual.
-pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learner: bool) -> anyhow::Result<(RunRecord, Observations)> {
+/// With `record`, every message the launcher receives (states, references, commands,
+/// residuals, learner status, `/clock`, `/diagnostics`) is written to that MCAP bag.
+pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learner: bool, record: Option<&Path>) -> anyhow::Result<(RunRecord, Observations)> {
+    let mut bag = match record {
+        Some(path) => Some(Recorder::new(BagWriter::create(path, RECORD_CHUNK_BYTES)?)),
+        None => None,
+    };
     let ns_remap = format!("__ns:={namespace}");
     let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_launcher", "-r", &ns_remap].map(String::from).into();
     let mut node = RosNode::start(NodeArgs::parse("platoon_launcher", &argv)?, ParamSet::default(), &())?;
     let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
+    let references = node.subscription::<PlatoonReference>("platoon/reference", TopicKind::Data)?;
+    let topic = |name: &str| node.args.resolve_topic(name);
+    let names = [topic("platoon/state"), topic("platoon/reference"), topic("platoon/physics_command"), topic("platoon/residual"), topic("platoon/learner_status")];
     let commands = node.subscription::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let diagnostics = node.subscription::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let clock = node.subscription::<Clock>("/clock", TopicKind::Clock)?;
@@ -85,6 +139,7 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learn
     let mut clock_stream = std::pin::pin!(clock.async_stream());
     let mut rosout_stream = std::pin::pin!(rosout.async_stream());
     let mut residual_stream = std::pin::pin!(residuals.async_stream());
+    let mut reference_stream = std::pin::pin!(references.async_stream());
     let mut status_stream = std::pin::pin!(statuses.async_stream());
     let mut residual_msgs = Vec::new();
     let mut solutions = Vec::new();
@@ -94,17 +149,36 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learn
     tokio::pin!(drain);
     loop {
         tokio::select! {
-            Some(Ok((s, _))) = state_stream.next() => record.states.push(s),
-            Some(Ok((c, _))) = command_stream.next() => solutions.push(c),
+            Some(Ok((s, _))) = state_stream.next() => {
+                bag.as_mut().map(|b| b.write(&names[0], TopicKind::Data, &s, &s.header.stamp));
+                record.states.push(s);
+            }
+            Some(Ok((r, _))) = reference_stream.next() => {
+                bag.as_mut().map(|b| b.write(&names[1], TopicKind::Data, &r, &r.header.stamp));
+            }
+            Some(Ok((c, _))) = command_stream.next() => {
+                bag.as_mut().map(|b| b.write(&names[2], TopicKind::Data, &c, &c.header.stamp));
+                solutions.push(c);
+            }
             Some(Ok((d, _))) = diag_stream.next() => {
+                bag.as_mut().map(|b| b.write("/diagnostics", TopicKind::Diagnostics, &d, &d.header.stamp));
                 if let Some(s) = d.status.into_iter().find(|s| s.name == sim_name) {
                     seen.sim_status = Some(s);
                 }
             }
-            Some(Ok((c, _))) = clock_stream.next() => seen.clock_ns.push(c.clock.to_nanos()),
+            Some(Ok((c, _))) = clock_stream.next() => {
+                bag.as_mut().map(|b| b.write("/clock", TopicKind::Clock, &c, &c.clock));
+                seen.clock_ns.push(c.clock.to_nanos());
+            }
             Some(Ok((l, _))) = rosout_stream.next() => seen.rosout.push((l.stamp.to_nanos(), l.name, l.msg)),
-            Some(Ok((r, _))) = residual_stream.next() => residual_msgs.push(r),
-            Some(Ok((st, _))) = status_stream.next() => record.retrains.push(st),
+            Some(Ok((r, _))) = residual_stream.next() => {
+                bag.as_mut().map(|b| b.write(&names[3], TopicKind::Data, &r, &r.header.stamp));
+                residual_msgs.push(r);
+            }
+            Some(Ok((st, _))) = status_stream.next() => {
+                bag.as_mut().map(|b| b.write(&names[4], TopicKind::Latched, &st, &st.header.stamp));
+                record.retrains.push(st);
+            }
             status = sim.wait(), if sim_exit.is_none() => {
                 sim_exit = Some(status?);
                 drain.as_mut().reset(tokio::time::Instant::now() + Duration::from_millis(300));
@@ -117,6 +191,9 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learn
         }
     }
     let status = sim_exit.expect("drain starts at the simulator's exit");
+    if let Some(b) = bag {
+        seen.recorded = Some(b.finish()?);
+    }
     for child in std::iter::once(&mut mpc).chain(learner.as_mut()) {
         child.start_kill().ok();
         child.wait().await.ok();

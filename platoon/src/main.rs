@@ -94,6 +94,9 @@ enum Cmd {
         /// Run the cores in this process instead of as ROS 2 nodes over DDS.
         #[arg(long)]
         in_process: bool,
+        /// Record the run to this MCAP bag (DDS runs only).
+        #[arg(long, value_name = "FILE.mcap")]
+        record: Option<PathBuf>,
         /// ROS 2 namespace of all nodes (DDS runs only).
         #[arg(long, default_value = "/")]
         namespace: String,
@@ -141,6 +144,9 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
                 .collect();
             obj.insert("sim_diagnostics".into(), diag.into());
             obj.insert("clock_ns".into(), seen.clock_ns.clone().into());
+            if let Some(counts) = &seen.recorded {
+                obj.insert("recorded".into(), serde_json::to_value(counts).expect("counts serialize"));
+            }
             let rosout: Vec<serde_json::Value> =
                 seen.rosout.iter().map(|(t, name, msg)| serde_json::json!({"stamp_ns": t, "name": name, "msg": msg})).collect();
             obj.insert("rosout".into(), rosout.into());
@@ -202,7 +208,7 @@ fn main() -> anyhow::Result<()> {
                 println!("{name}: {value:?}");
             }
         }
-        Cmd::Run { params, set, reference, error_model, controller, seed, in_process, namespace, json } => {
+        Cmd::Run { params, set, reference, error_model, controller, seed, in_process, record, namespace, json } => {
             let mut config = RunConfig { param_files: params, overrides: Vec::new() };
             if let Some(r) = reference {
                 let path = std::fs::canonicalize(&r).unwrap_or(r);
@@ -237,12 +243,16 @@ fn main() -> anyhow::Result<()> {
             let with_learner = controller != Controller::Physics;
             // Checked here even for DDS runs, so a bad learner parameter stops nothing midway.
             let learner = if with_learner { Some(config.learner()?) } else { None };
+            if in_process && record.is_some() {
+                anyhow::bail!("--record records the topics of a DDS run; drop --in-process");
+            }
+            let bag = record;
             let (record, seen) = if in_process {
                 (pipeline::run(sim, mpc, learner)?, None)
             } else {
                 drop((sim, mpc, learner));
                 let rt = tokio::runtime::Runtime::new()?;
-                let (record, seen) = rt.block_on(platoon::launch::run_dds(&config, steps, &namespace, with_learner))?;
+                let (record, seen) = rt.block_on(platoon::launch::run_dds(&config, steps, &namespace, with_learner, bag.as_deref()))?;
                 (record, Some(seen))
             };
             let wall = started.elapsed().as_secs_f64();
