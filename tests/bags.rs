@@ -77,5 +77,20 @@ print("ok", total)
 "#;
     let out = Command::new(&python).args(["-c", script, bag.to_str().unwrap()]).output().expect("python from scripts/test's .venv");
     assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+
+    // `platoon bag info` reads the same counts back from the bag's summary.
+    let out = Command::new(&platoon).args(["bag", "info", bag.to_str().unwrap()]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    assert!(text.contains("Duration:  3.000 s"), "{text}");
+    for topic in ["/platoon/state", "/platoon/physics_command", "/platoon/residual", "/platoon/reference"] {
+        let line = text.lines().find(|l| l.trim_start().starts_with(topic)).unwrap_or_else(|| panic!("{topic} missing:\n{text}"));
+        assert!(line.contains(" 30 msgs") && line.contains("10.0 Hz"), "{line}");
+    }
+    let bad = dir.join("bad.mcap");
+    std::fs::write(&bad, b"not a bag").unwrap();
+    let out = Command::new(&platoon).args(["bag", "info", bad.to_str().unwrap()]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not a readable MCAP file"));
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -14,7 +14,9 @@ use platoon_msgs::RosMessage;
 pub enum BagError {
     #[error("{path}: cannot create the bag: {source}")]
     Create { path: PathBuf, source: std::io::Error },
-    #[error("{path}: MCAP write failed: {message}")]
+    #[error("{path}: cannot read: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {message}")]
     Write { path: PathBuf, message: String },
     #[error("message type {type_name}: its definition or that of {missing} is unknown")]
     Schema { type_name: String, missing: String },
@@ -116,12 +118,12 @@ impl BagWriter {
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(chunk_size))
             .create(BufWriter::new(file))
-            .map_err(|e| BagError::Write { path: path.to_owned(), message: e.to_string() })?;
+            .map_err(|e| BagError::Write { path: path.to_owned(), message: format!("MCAP write failed: {e}") })?;
         Ok(Self { path: path.to_owned(), mcap, schemas: BTreeMap::new(), channels: BTreeMap::new(), sequence: 0, counts: BTreeMap::new() })
     }
 
     fn write_err(&self, e: impl std::fmt::Display) -> BagError {
-        BagError::Write { path: self.path.clone(), message: e.to_string() }
+        BagError::Write { path: self.path.clone(), message: format!("MCAP write failed: {e}") }
     }
 
     /// Writes one message received on `topic` (stamped `stamp_ns` [ns], received at
@@ -195,4 +197,49 @@ mod tests {
         .concat();
         assert_eq!(bytes, expected);
     }
+}
+
+/// One topic of a bag, as `ros2 bag info` lists it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TopicInfo {
+    pub topic: String,
+    pub type_name: String,
+    pub count: u64,
+}
+
+/// What `platoon bag info` prints: the bag's time span and topics with counts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BagInfo {
+    pub messages: u64,
+    /// First and last message times [ns].
+    pub start_ns: u64,
+    pub end_ns: u64,
+    pub topics: Vec<TopicInfo>,
+}
+
+impl BagInfo {
+    pub fn duration_s(&self) -> f64 {
+        self.end_ns.saturating_sub(self.start_ns) as f64 / 1e9
+    }
+}
+
+/// Reads the summary section of a finished bag.
+pub fn info(path: &Path) -> Result<BagInfo, BagError> {
+    let err = |message: String| BagError::Write { path: path.to_owned(), message };
+    let bytes = std::fs::read(path).map_err(|source| BagError::Read { path: path.to_owned(), source })?;
+    let summary = mcap::Summary::read(&bytes)
+        .map_err(|e| err(format!("not a readable MCAP file: {e}")))?
+        .ok_or_else(|| err("no summary section (an unfinished recording)".into()))?;
+    let stats = summary.stats.ok_or_else(|| err("no statistics record".into()))?;
+    let mut topics: Vec<TopicInfo> = summary
+        .channels
+        .iter()
+        .map(|(id, ch)| TopicInfo {
+            topic: ch.topic.clone(),
+            type_name: ch.schema.as_ref().map_or_else(String::new, |s| s.name.clone()),
+            count: stats.channel_message_counts.get(id).copied().unwrap_or(0),
+        })
+        .collect();
+    topics.sort_by(|a, b| a.topic.cmp(&b.topic));
+    Ok(BagInfo { messages: stats.message_count, start_ns: stats.message_start_time, end_ns: stats.message_end_time, topics })
 }

@@ -51,17 +51,14 @@ pub struct Observations {
 /// Chunk size of recordings [bytes]: a recorder killed mid-run loses at most this much.
 const RECORD_CHUNK_BYTES: u64 = 256 * 1024;
 
-/// The bag of a run; a write error stops the recording (reported once), not the run.
+/// The bag of a run, if one is recorded; a write error stops the recording (reported
+/// once), not the run.
 struct Recorder {
     bag: Option<BagWriter>,
     error: Option<String>,
 }
 
 impl Recorder {
-    fn new(bag: BagWriter) -> Self {
-        Self { bag: Some(bag), error: None }
-    }
-
     fn write<M: RosMessage>(&mut self, topic: &str, kind: TopicKind, msg: &M, stamp: &Time) {
         let Some(bag) = self.bag.as_mut() else { return };
         let qos = kind.qos();
@@ -81,11 +78,12 @@ impl Recorder {
         }
     }
 
-    fn finish(self) -> anyhow::Result<std::collections::BTreeMap<String, u64>> {
+    /// Counts per topic when recording.
+    fn finish(self) -> anyhow::Result<Option<std::collections::BTreeMap<String, u64>>> {
         match (self.bag, self.error) {
-            (Some(bag), _) => Ok(bag.finish()?),
+            (Some(bag), _) => Ok(Some(bag.finish()?)),
             (None, Some(e)) => bail!("the recording failed: {e}"),
-            (None, None) => Ok(Default::default()),
+            (None, None) => Ok(None),
         }
     }
 }
@@ -97,10 +95,7 @@ impl Recorder {
 /// With `record`, every message the launcher receives (states, references, commands,
 /// residuals, learner status, `/clock`, `/diagnostics`) is written to that MCAP bag.
 pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learner: bool, record: Option<&Path>) -> anyhow::Result<(RunRecord, Observations)> {
-    let mut bag = match record {
-        Some(path) => Some(Recorder::new(BagWriter::create(path, RECORD_CHUNK_BYTES)?)),
-        None => None,
-    };
+    let mut bag = Recorder { bag: record.map(|path| BagWriter::create(path, RECORD_CHUNK_BYTES)).transpose()?, error: None };
     let ns_remap = format!("__ns:={namespace}");
     let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_launcher", "-r", &ns_remap].map(String::from).into();
     let mut node = RosNode::start(NodeArgs::parse("platoon_launcher", &argv)?, ParamSet::default(), &())?;
@@ -150,33 +145,33 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learn
     loop {
         tokio::select! {
             Some(Ok((s, _))) = state_stream.next() => {
-                bag.as_mut().map(|b| b.write(&names[0], TopicKind::Data, &s, &s.header.stamp));
+                bag.write(&names[0], TopicKind::Data, &s, &s.header.stamp);
                 record.states.push(s);
             }
             Some(Ok((r, _))) = reference_stream.next() => {
-                bag.as_mut().map(|b| b.write(&names[1], TopicKind::Data, &r, &r.header.stamp));
+                bag.write(&names[1], TopicKind::Data, &r, &r.header.stamp);
             }
             Some(Ok((c, _))) = command_stream.next() => {
-                bag.as_mut().map(|b| b.write(&names[2], TopicKind::Data, &c, &c.header.stamp));
+                bag.write(&names[2], TopicKind::Data, &c, &c.header.stamp);
                 solutions.push(c);
             }
             Some(Ok((d, _))) = diag_stream.next() => {
-                bag.as_mut().map(|b| b.write("/diagnostics", TopicKind::Diagnostics, &d, &d.header.stamp));
+                bag.write("/diagnostics", TopicKind::Diagnostics, &d, &d.header.stamp);
                 if let Some(s) = d.status.into_iter().find(|s| s.name == sim_name) {
                     seen.sim_status = Some(s);
                 }
             }
             Some(Ok((c, _))) = clock_stream.next() => {
-                bag.as_mut().map(|b| b.write("/clock", TopicKind::Clock, &c, &c.clock));
+                bag.write("/clock", TopicKind::Clock, &c, &c.clock);
                 seen.clock_ns.push(c.clock.to_nanos());
             }
             Some(Ok((l, _))) = rosout_stream.next() => seen.rosout.push((l.stamp.to_nanos(), l.name, l.msg)),
             Some(Ok((r, _))) = residual_stream.next() => {
-                bag.as_mut().map(|b| b.write(&names[3], TopicKind::Data, &r, &r.header.stamp));
+                bag.write(&names[3], TopicKind::Data, &r, &r.header.stamp);
                 residual_msgs.push(r);
             }
             Some(Ok((st, _))) = status_stream.next() => {
-                bag.as_mut().map(|b| b.write(&names[4], TopicKind::Latched, &st, &st.header.stamp));
+                bag.write(&names[4], TopicKind::Latched, &st, &st.header.stamp);
                 record.retrains.push(st);
             }
             status = sim.wait(), if sim_exit.is_none() => {
@@ -191,9 +186,7 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learn
         }
     }
     let status = sim_exit.expect("drain starts at the simulator's exit");
-    if let Some(b) = bag {
-        seen.recorded = Some(b.finish()?);
-    }
+    seen.recorded = bag.finish()?;
     for child in std::iter::once(&mut mpc).chain(learner.as_mut()) {
         child.start_kill().ok();
         child.wait().await.ok();

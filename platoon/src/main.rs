@@ -46,7 +46,16 @@ enum ParamCmd {
 }
 
 #[derive(Subcommand)]
+enum BagCmd {
+    /// Duration, topics with types, counts and rates, like `ros2 bag info`.
+    Info { file: PathBuf },
+}
+
+#[derive(Subcommand)]
 enum Cmd {
+    /// Recorded runs (MCAP bags).
+    #[command(subcommand)]
+    Bag(BagCmd),
     /// Physics, NN and PERL on the paper's four tests over several seeds (Table 2 layout).
     PaperTable {
         /// Seeds 1..=K.
@@ -176,6 +185,20 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Cmd::Bag(BagCmd::Info { file }) => {
+            let info = platoon_bag::info(&file)?;
+            let d = info.duration_s();
+            println!("Files:     {}", file.display());
+            println!("Duration:  {d:.3} s");
+            println!("Start:     {:.3} s", info.start_ns as f64 / 1e9);
+            println!("End:       {:.3} s", info.end_ns as f64 / 1e9);
+            println!("Messages:  {}", info.messages);
+            println!("Topics:");
+            for t in &info.topics {
+                let rate = if d > 0.0 { format!("{:.1} Hz", t.count as f64 / d) } else { "-".into() };
+                println!("  {:<32} {:<40} {:>7} msgs  {rate}", t.topic, t.type_name, t.count);
+            }
+        }
         Cmd::PaperTable { seeds, out, scenario1, scenario2, params, jobs } => {
             let data = PathBuf::from("../shared/data/perl_reference");
             let s1 = scenario1.unwrap_or_else(|| data.join("IDM_trajectory_1.csv"));
