@@ -182,7 +182,6 @@ pub fn dds_interfaces(params: &ParamSet) -> anyhow::Result<Option<Vec<IpAddr>>> 
 /// A started node: its DDS context and node, and what it was started with.
 pub struct RosNode {
     pub args: NodeArgs,
-    pub params: ParamSet,
     pub use_sim_time: bool,
     pub context: Context,
     pub node: Node,
@@ -234,7 +233,7 @@ impl RosNode {
         running.store(true, Ordering::Relaxed);
         let spinner = node.spinner().context("cannot start the node's spinner")?;
         tokio::spawn(spinner.spin());
-        let mut this = Self { args, params, use_sim_time, context, node, sim_time_ns: Arc::new(AtomicI64::new(0)) };
+        let mut this = Self { args, use_sim_time, context, node, sim_time_ns: Arc::new(AtomicI64::new(0)) };
         if use_sim_time {
             let clock = this.subscription::<Clock>("/clock", TopicKind::Clock)?;
             let sim_time_ns = this.sim_time_ns.clone();

@@ -668,14 +668,6 @@ impl MpcCore {
         &self.params
     }
 
-    /// Replaces the parameters; the solver is set up again at the next step.
-    pub fn set_params(&mut self, params: MpcParams) -> Result<(), MpcError> {
-        params.validate()?;
-        self.params = params;
-        self.prepared = None;
-        Ok(())
-    }
-
     fn tau_for(&self, vehicles: usize) -> Result<Vec<f64>, MpcError> {
         match self.params.tau_s.len() {
             1 => Ok(vec![self.params.tau_s[0]; vehicles]),

@@ -276,10 +276,6 @@ impl ResidualLearner {
         })
     }
 
-    pub fn params(&self) -> &LearnerParams {
-        &self.params
-    }
-
     /// Version of the model in use (0: none yet).
     pub fn model_version(&self) -> u64 {
         self.version

@@ -141,10 +141,6 @@ impl SimCore {
         })
     }
 
-    pub fn params(&self) -> &SimParams {
-        &self.params
-    }
-
     pub fn scenario(&self) -> &Scenario {
         &self.scenario
     }
