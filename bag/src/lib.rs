@@ -3,6 +3,8 @@
 //! `cdr` messages with the 4-byte encapsulation header, `offered_qos_profiles` metadata per
 //! channel, zstd-compressed chunks.
 
+pub mod recorder;
+
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
@@ -22,6 +24,8 @@ pub enum BagError {
     Schema { type_name: String, missing: String },
     #[error("CDR encoding of a {type_name} failed: {message}")]
     Encode { type_name: String, message: String },
+    #[error("{path}: {topic}: message {index} is not a valid {type_name}: {message}")]
+    Decode { path: PathBuf, topic: String, index: usize, type_name: String, message: String },
 }
 
 /// Types a `.msg` text refers to, as full names (`pkg/msg/Type`).
@@ -77,12 +81,23 @@ pub fn cdr_bytes<M: RosMessage>(msg: &M) -> Result<Vec<u8>, BagError> {
     Ok(out)
 }
 
-/// QoS of a topic as rosbag2 records it in `offered_qos_profiles`.
+/// QoS of a topic as rosbag2 records it in `offered_qos_profiles` (history 1 = keep last,
+/// reliability 1 = reliable / 2 = best effort, durability 1 = transient local / 2 = volatile).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RecordedQos {
     pub reliable: bool,
     pub transient_local: bool,
+    /// Keep-last depth [messages].
     pub depth: usize,
+}
+
+/// The part of one `offered_qos_profiles` entry this crate reads back.
+#[derive(serde::Deserialize)]
+struct QosEntry {
+    #[serde(default)]
+    depth: usize,
+    reliability: u8,
+    durability: u8,
 }
 
 impl RecordedQos {
@@ -94,6 +109,24 @@ impl RecordedQos {
             if self.transient_local { 1 } else { 2 },
         )
     }
+
+    /// The first profile of an `offered_qos_profiles` text, as rosbag2 writes it.
+    pub fn parse(yaml: &str) -> Result<Self, String> {
+        let entries: Vec<QosEntry> = serde_yaml_ng::from_str(yaml).map_err(|e| format!("offered_qos_profiles: {e}"))?;
+        let e = entries.first().ok_or("offered_qos_profiles: no profile")?;
+        Ok(Self { reliable: e.reliability == 1, transient_local: e.durability == 1, depth: e.depth.max(1) })
+    }
+}
+
+fn write_error(path: &Path, e: mcap::McapError) -> BagError {
+    // The I/O cause (e.g. "No space left on device") is in the source chain.
+    let mut message = format!("MCAP write failed: {e}");
+    let mut source = std::error::Error::source(&e);
+    while let Some(s) = source {
+        message.push_str(&format!(": {s}"));
+        source = s.source();
+    }
+    BagError::Write { path: path.to_owned(), message }
 }
 
 /// A bag being written. Messages are counted per topic; `finish` writes the summary.
@@ -103,6 +136,8 @@ pub struct BagWriter {
     schemas: BTreeMap<String, u16>,
     channels: BTreeMap<String, u16>,
     sequence: u32,
+    /// Messages written since the last [`BagWriter::flush`].
+    unflushed: u64,
     /// Messages written per topic.
     pub counts: BTreeMap<String, u64>,
 }
@@ -118,40 +153,60 @@ impl BagWriter {
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(chunk_size))
             .create(BufWriter::new(file))
-            .map_err(|e| BagError::Write { path: path.to_owned(), message: format!("MCAP write failed: {e}") })?;
-        Ok(Self { path: path.to_owned(), mcap, schemas: BTreeMap::new(), channels: BTreeMap::new(), sequence: 0, counts: BTreeMap::new() })
+            .map_err(|e| write_error(path, e))?;
+        let mut this = Self { path: path.to_owned(), mcap, schemas: BTreeMap::new(), channels: BTreeMap::new(), sequence: 0, unflushed: 0, counts: BTreeMap::new() };
+        // The header reaches the disk now, so an unwritable file fails here, not mid-run.
+        this.mcap.flush().map_err(|e| this.write_err(e))?;
+        Ok(this)
     }
 
-    fn write_err(&self, e: impl std::fmt::Display) -> BagError {
-        BagError::Write { path: self.path.clone(), message: format!("MCAP write failed: {e}") }
+    pub fn path(&self) -> &Path {
+        &self.path
     }
 
-    /// Writes one message received on `topic` (stamped `stamp_ns` [ns], received at
-    /// `log_time_ns` [ns]).
-    pub fn write<M: RosMessage>(&mut self, topic: &str, qos: RecordedQos, msg: &M, stamp_ns: u64, log_time_ns: u64) -> Result<(), BagError> {
-        let channel = match self.channels.get(topic) {
-            Some(&c) => c,
+    fn write_err(&self, e: mcap::McapError) -> BagError {
+        write_error(&self.path, e)
+    }
+
+    /// The channel of `topic`, created with the schema of `type_name` on first use.
+    fn channel(&mut self, topic: &str, type_name: &str, qos: RecordedQos) -> Result<u16, BagError> {
+        if let Some(&c) = self.channels.get(topic) {
+            return Ok(c);
+        }
+        let schema = match self.schemas.get(type_name) {
+            Some(&s) => s,
             None => {
-                let schema = match self.schemas.get(M::TYPE_NAME) {
-                    Some(&s) => s,
-                    None => {
-                        let text = schema_text(M::TYPE_NAME)?;
-                        let id = self.mcap.add_schema(M::TYPE_NAME, "ros2msg", text.as_bytes()).map_err(|e| self.write_err(e))?;
-                        self.schemas.insert(M::TYPE_NAME.to_owned(), id);
-                        id
-                    }
-                };
-                let metadata = BTreeMap::from([("offered_qos_profiles".to_owned(), qos.yaml())]);
-                let id = self.mcap.add_channel(schema, topic, "cdr", &metadata).map_err(|e| self.write_err(e))?;
-                self.channels.insert(topic.to_owned(), id);
+                let text = schema_text(type_name)?;
+                let id = self.mcap.add_schema(type_name, "ros2msg", text.as_bytes()).map_err(|e| self.write_err(e))?;
+                self.schemas.insert(type_name.to_owned(), id);
                 id
             }
         };
-        let data = cdr_bytes(msg)?;
-        self.sequence += 1;
-        let header = mcap::records::MessageHeader { channel_id: channel, sequence: self.sequence, log_time: log_time_ns, publish_time: stamp_ns };
-        self.mcap.write_to_known_channel(&header, &data).map_err(|e| self.write_err(e))?;
+        let metadata = BTreeMap::from([("offered_qos_profiles".to_owned(), qos.yaml())]);
+        let id = self.mcap.add_channel(schema, topic, "cdr", &metadata).map_err(|e| self.write_err(e))?;
+        self.channels.insert(topic.to_owned(), id);
+        Ok(id)
+    }
+
+    /// Writes one serialized message (encapsulation header included) of `type_name`
+    /// received on `topic`, logged at `log_time_ns` and published at `publish_time_ns` [ns].
+    pub fn write_raw(&mut self, topic: &str, type_name: &str, qos: RecordedQos, data: &[u8], log_time_ns: u64, publish_time_ns: u64) -> Result<(), BagError> {
+        let channel = self.channel(topic, type_name, qos)?;
+        self.sequence = self.sequence.wrapping_add(1);
+        let header = mcap::records::MessageHeader { channel_id: channel, sequence: self.sequence, log_time: log_time_ns, publish_time: publish_time_ns };
+        self.mcap.write_to_known_channel(&header, data).map_err(|e| self.write_err(e))?;
         *self.counts.entry(topic.to_owned()).or_default() += 1;
+        self.unflushed += 1;
+        Ok(())
+    }
+
+    /// Closes the current chunk and pushes it to the file, if anything was written since
+    /// the last flush: what is on disk is then readable even if the process dies.
+    pub fn flush(&mut self) -> Result<(), BagError> {
+        if self.unflushed > 0 {
+            self.mcap.flush().map_err(|e| self.write_err(e))?;
+            self.unflushed = 0;
+        }
         Ok(())
     }
 
@@ -160,6 +215,23 @@ impl BagWriter {
         self.mcap.finish().map_err(|e| self.write_err(e))?;
         Ok(self.counts)
     }
+}
+
+/// The time a message carries, for types that start with a `std_msgs/Header` or a
+/// `builtin_interfaces/Time` (stamped messages and `/clock`) [ns].
+pub fn stamp_ns(type_name: &str, data: &[u8]) -> Option<u64> {
+    let first_field = platoon_msgs::definition_of(type_name)?
+        .lines()
+        .map(|l| l.split('#').next().unwrap_or_default().trim())
+        .find(|l| !l.is_empty() && !l.contains('='))?
+        .split_whitespace()
+        .next()?;
+    if !matches!(first_field, "std_msgs/Header" | "builtin_interfaces/Time") {
+        return None;
+    }
+    let sec = i32::from_le_bytes(data.get(4..8)?.try_into().ok()?);
+    let nanosec = u32::from_le_bytes(data.get(8..12)?.try_into().ok()?);
+    u64::try_from(i64::from(sec) * 1_000_000_000 + i64::from(nanosec)).ok()
 }
 
 #[cfg(test)]
@@ -215,6 +287,8 @@ pub struct BagInfo {
     pub start_ns: u64,
     pub end_ns: u64,
     pub topics: Vec<TopicInfo>,
+    /// For an unfinished recording: where reading stopped.
+    pub truncated: Option<String>,
 }
 
 impl BagInfo {
@@ -223,14 +297,31 @@ impl BagInfo {
     }
 }
 
-/// Reads the summary section of a finished bag.
+/// Reads the summary section of a finished bag, or scans an unfinished one (a recorder
+/// that was killed) up to its last complete chunk.
 pub fn info(path: &Path) -> Result<BagInfo, BagError> {
     let err = |message: String| BagError::Write { path: path.to_owned(), message };
     let bytes = std::fs::read(path).map_err(|source| BagError::Read { path: path.to_owned(), source })?;
-    let summary = mcap::Summary::read(&bytes)
-        .map_err(|e| err(format!("not a readable MCAP file: {e}")))?
-        .ok_or_else(|| err("no summary section (an unfinished recording)".into()))?;
-    let stats = summary.stats.ok_or_else(|| err("no statistics record".into()))?;
+    let summary = mcap::Summary::read(&bytes).ok().flatten();
+    let Some(stats) = summary.as_ref().and_then(|s| s.stats.clone()) else {
+        let bag = Bag::open(path)?;
+        let mut topics: Vec<TopicInfo> = bag
+            .channels
+            .iter()
+            .enumerate()
+            .map(|(i, c)| TopicInfo { topic: c.topic.clone(), type_name: c.type_name.clone(), count: bag.messages.iter().filter(|m| m.channel == i).count() as u64 })
+            .collect();
+        topics.sort_by(|a, b| a.topic.cmp(&b.topic));
+        let times = || bag.messages.iter().map(|m| m.log_time_ns);
+        return Ok(BagInfo {
+            messages: bag.messages.len() as u64,
+            start_ns: times().min().unwrap_or(0),
+            end_ns: times().max().unwrap_or(0),
+            topics,
+            truncated: Some(bag.truncated.unwrap_or_else(|| "no summary section: an unfinished recording".into())),
+        });
+    };
+    let summary = summary.ok_or_else(|| err("no summary".into()))?;
     let mut topics: Vec<TopicInfo> = summary
         .channels
         .iter()
@@ -241,5 +332,100 @@ pub fn info(path: &Path) -> Result<BagInfo, BagError> {
         })
         .collect();
     topics.sort_by(|a, b| a.topic.cmp(&b.topic));
-    Ok(BagInfo { messages: stats.message_count, start_ns: stats.message_start_time, end_ns: stats.message_end_time, topics })
+    Ok(BagInfo { messages: stats.message_count, start_ns: stats.message_start_time, end_ns: stats.message_end_time, topics, truncated: None })
+}
+
+/// One channel of a bag.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BagChannel {
+    pub topic: String,
+    pub type_name: String,
+    /// The QoS it was offered with (`offered_qos_profiles`).
+    pub qos: RecordedQos,
+}
+
+/// One message of a bag: the channel index and the serialized bytes as recorded.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BagMessage {
+    pub channel: usize,
+    pub log_time_ns: u64,
+    pub publish_time_ns: u64,
+    pub data: Vec<u8>,
+}
+
+/// A whole bag in memory, in file order. A recording that ended without its summary (the
+/// recorder was killed) is read up to its last complete record.
+#[derive(Debug, Clone)]
+pub struct Bag {
+    pub path: PathBuf,
+    pub channels: Vec<BagChannel>,
+    pub messages: Vec<BagMessage>,
+    /// Why reading stopped early, for an unfinished recording.
+    pub truncated: Option<String>,
+}
+
+impl Bag {
+    pub fn open(path: &Path) -> Result<Self, BagError> {
+        let err = |message: String| BagError::Write { path: path.to_owned(), message };
+        let bytes = std::fs::read(path).map_err(|source| BagError::Read { path: path.to_owned(), source })?;
+        let stream = mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+            .map_err(|e| err(format!("not an MCAP file: {e}")))?;
+        let mut bag = Bag { path: path.to_owned(), channels: Vec::new(), messages: Vec::new(), truncated: None };
+        let mut index: BTreeMap<u16, usize> = BTreeMap::new();
+        for m in stream {
+            let m = match m {
+                Ok(m) => m,
+                Err(e) => {
+                    bag.truncated = Some(format!("unreadable after {} messages ({e}): an unfinished recording", bag.messages.len()));
+                    break;
+                }
+            };
+            let channel = match index.get(&m.channel.id) {
+                Some(&c) => c,
+                None => {
+                    let qos = match m.channel.metadata.get("offered_qos_profiles") {
+                        Some(y) => RecordedQos::parse(y).map_err(|e| err(format!("topic {}: {e}", m.channel.topic)))?,
+                        None => RecordedQos { reliable: true, transient_local: false, depth: 10 },
+                    };
+                    let type_name = m.channel.schema.as_ref().map_or_else(String::new, |s| s.name.clone());
+                    bag.channels.push(BagChannel { topic: m.channel.topic.clone(), type_name, qos });
+                    index.insert(m.channel.id, bag.channels.len() - 1);
+                    bag.channels.len() - 1
+                }
+            };
+            bag.messages.push(BagMessage { channel, log_time_ns: m.log_time, publish_time_ns: m.publish_time, data: m.data.into_owned() });
+        }
+        Ok(bag)
+    }
+
+    /// The channel index of `topic`.
+    pub fn channel_of(&self, topic: &str) -> Option<usize> {
+        self.channels.iter().position(|c| c.topic == topic)
+    }
+
+    /// Every message of `topic` decoded as `M`, in file order; an unknown topic gives none.
+    pub fn decode<M: RosMessage + serde::de::DeserializeOwned>(&self, topic: &str) -> Result<Vec<M>, BagError> {
+        let Some(channel) = self.channel_of(topic) else { return Ok(Vec::new()) };
+        let bad = |index: usize, message: String| BagError::Decode {
+            path: self.path.clone(),
+            topic: topic.to_owned(),
+            index,
+            type_name: M::TYPE_NAME.to_owned(),
+            message,
+        };
+        if self.channels[channel].type_name != M::TYPE_NAME {
+            return Err(bad(0, format!("the topic's type is {}", self.channels[channel].type_name)));
+        }
+        self.messages
+            .iter()
+            .filter(|m| m.channel == channel)
+            .enumerate()
+            .map(|(i, m)| match m.data.get(..4) {
+                Some([0, 1, 0, 0]) => cdr_encoding::from_bytes::<M, byteorder::LittleEndian>(&m.data[4..])
+                    .map(|(v, _)| v)
+                    .map_err(|e| bad(i, e.to_string())),
+                _ => Err(bad(i, "no little-endian CDR header 00 01 00 00".into())),
+            })
+            .collect()
+    }
 }

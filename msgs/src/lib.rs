@@ -107,6 +107,29 @@ ros_message! {
 }
 
 ros_message! {
+    /// `rcl_interfaces/msg/Log`, the message of `/rosout` (defined here so bags can carry
+    /// its schema).
+    "rcl_interfaces/msg/Log", "ros_std/rcl_interfaces__Log.msg",
+    pub struct Log {
+        pub stamp: Time,
+        pub level: u8,
+        pub name: String,
+        pub msg: String,
+        pub file: String,
+        pub function: String,
+        pub line: u32,
+    }
+}
+
+impl Log {
+    pub const DEBUG: u8 = 10;
+    pub const INFO: u8 = 20;
+    pub const WARN: u8 = 30;
+    pub const ERROR: u8 = 40;
+    pub const FATAL: u8 = 50;
+}
+
+ros_message! {
     /// `diagnostic_msgs/msg/KeyValue`.
     "diagnostic_msgs/msg/KeyValue", "ros_std/diagnostic_msgs__KeyValue.msg",
     pub struct KeyValue {
@@ -274,6 +297,13 @@ pub fn constants(type_name: &str) -> Vec<(&'static str, u8)> {
             ("STATUS_NUMERICAL_ERROR", PlatoonCommand::STATUS_NUMERICAL_ERROR),
             ("STATUS_INVALID_INPUT", PlatoonCommand::STATUS_INVALID_INPUT),
         ],
+        "rcl_interfaces/msg/Log" => vec![
+            ("DEBUG", Log::DEBUG),
+            ("INFO", Log::INFO),
+            ("WARN", Log::WARN),
+            ("ERROR", Log::ERROR),
+            ("FATAL", Log::FATAL),
+        ],
         "diagnostic_msgs/msg/DiagnosticStatus" => vec![
             ("OK", DiagnosticStatus::LEVEL_OK),
             ("WARN", DiagnosticStatus::LEVEL_WARN),
@@ -291,7 +321,7 @@ pub fn definition_of(type_name: &str) -> Option<&'static str> {
             [$((<$t>::TYPE_NAME, <$t>::DEFINITION)),*]
         };
     }
-    let all = table!(Time, Header, Clock, KeyValue, DiagnosticStatus, DiagnosticArray, VehicleState, PlatoonState,
+    let all = table!(Time, Header, Clock, Log, KeyValue, DiagnosticStatus, DiagnosticArray, VehicleState, PlatoonState,
         VehicleReference, PlatoonReference, PlatoonCommand, ResidualCorrection, LearnerStatus);
     all.iter().find(|(n, _)| *n == type_name).map(|(_, d)| *d)
 }

@@ -65,6 +65,7 @@ fn standard_types_match_their_definitions() {
     check::<Time>();
     check::<Header>();
     check::<Clock>();
+    check::<Log>();
     check::<KeyValue>();
     check::<DiagnosticStatus>();
     check::<DiagnosticArray>();

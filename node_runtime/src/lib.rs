@@ -6,6 +6,7 @@ pub mod node;
 pub mod pairing;
 pub mod params;
 pub mod qos;
+pub mod raw;
 
 pub use node::{NodeArgs, RosNode};
 pub use params::{ParamError, ParamSet};

@@ -302,6 +302,35 @@ impl RosNode {
     }
 }
 
+impl RosNode {
+    fn raw_topic(&self, topic: &str, ros_type: &str, qos: &QosProfile) -> anyhow::Result<rustdds::Topic> {
+        let (package, ty) = split_type(ros_type);
+        self.context
+            .create_topic(crate::raw::dds_topic_name(topic), MessageTypeName::new(package, ty), qos)
+            .with_context(|| format!("cannot create topic {topic} of type {ros_type}"))
+    }
+
+    /// A subscription to the absolute `topic` that yields the serialized messages.
+    pub fn raw_subscription(&self, topic: &str, ros_type: &str, qos: &QosProfile) -> anyhow::Result<crate::raw::RawReader> {
+        let t = self.raw_topic(topic, ros_type, qos)?;
+        let policies = rustdds::QosPolicies::from(qos);
+        let subscriber = self.context.domain_participant().create_subscriber(&policies)?;
+        subscriber
+            .create_simple_datareader_no_key(&t, Some(policies))
+            .with_context(|| format!("cannot subscribe to {topic}"))
+    }
+
+    /// A publisher on the absolute `topic` that sends serialized messages as they are.
+    pub fn raw_publisher(&self, topic: &str, ros_type: &str, qos: &QosProfile) -> anyhow::Result<crate::raw::RawWriter> {
+        let t = self.raw_topic(topic, ros_type, qos)?;
+        let policies = rustdds::QosPolicies::from(qos);
+        let publisher = self.context.domain_participant().create_publisher(&policies)?;
+        publisher
+            .create_datawriter_no_key(&t, Some(policies))
+            .with_context(|| format!("cannot publish on {topic}"))
+    }
+}
+
 fn split_type(full: &str) -> (&str, &str) {
     let mut parts = full.split('/');
     let package = parts.next().unwrap_or_default();

@@ -8,6 +8,7 @@
 //! - `/diagnostics`: reliable, volatile, keep last 10 (the ROS 2 default profile).
 
 use ros2_client::qos::{Durability, History, Reliability, WhenFull};
+use platoon_msgs::{Clock, DiagnosticArray, LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage};
 use ros2_client::QosProfile;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -38,3 +39,15 @@ impl TopicKind {
         }
     }
 }
+
+/// The topics of the platoon pipeline: name (relative ones resolve in the node's
+/// namespace), ROS 2 type and kind.
+pub const PLATOON_TOPICS: &[(&str, &str, TopicKind)] = &[
+    ("platoon/state", PlatoonState::TYPE_NAME, TopicKind::Data),
+    ("platoon/reference", PlatoonReference::TYPE_NAME, TopicKind::Data),
+    ("platoon/physics_command", PlatoonCommand::TYPE_NAME, TopicKind::Data),
+    ("platoon/residual", ResidualCorrection::TYPE_NAME, TopicKind::Data),
+    ("platoon/learner_status", LearnerStatus::TYPE_NAME, TopicKind::Latched),
+    ("/clock", Clock::TYPE_NAME, TopicKind::Clock),
+    ("/diagnostics", DiagnosticArray::TYPE_NAME, TopicKind::Diagnostics),
+];

@@ -12,6 +12,7 @@ use sim_node::{SimCore, SimNodeParams};
 pub const SIM_NODE: &str = "sim_node";
 pub const MPC_NODE: &str = "platoon_mpc_node";
 pub const LEARNER_NODE: &str = "residual_learner_node";
+pub const RECORDER_NODE: &str = "platoon_recorder";
 
 #[derive(Debug, Clone, Default)]
 pub struct RunConfig {

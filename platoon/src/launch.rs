@@ -9,11 +9,10 @@ use anyhow::{bail, Context as _};
 use futures::StreamExt;
 use ros2_client::Log;
 use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
-use platoon_bag::{BagWriter, RecordedQos};
-use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage, Time};
+use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
 use tokio::process::{Child, Command};
 
-use crate::config::{RunConfig, LEARNER_NODE, MPC_NODE, SIM_NODE};
+use crate::config::{RunConfig, LEARNER_NODE, MPC_NODE, RECORDER_NODE, SIM_NODE};
 use crate::pipeline::RunRecord;
 
 /// Where the node binaries are: next to this executable (cargo puts them together).
@@ -46,63 +45,55 @@ pub struct Observations {
     pub rosout: Vec<(i64, String, String)>,
     /// Messages written per topic, when recording.
     pub recorded: Option<std::collections::BTreeMap<String, u64>>,
+    /// Why the recording is incomplete, when it is (the run itself went on).
+    pub recording_error: Option<String>,
 }
 
-/// Chunk size of recordings [bytes]: a recorder killed mid-run loses at most this much.
-const RECORD_CHUNK_BYTES: u64 = 256 * 1024;
-
-/// The bag of a run, if one is recorded; a write error stops the recording (reported
-/// once), not the run.
-struct Recorder {
-    bag: Option<BagWriter>,
-    error: Option<String>,
+/// Waits for `platoon_recorder` to show it is running (its first `/diagnostics`) or to
+/// fail; a recorder that cannot start stops the run before anything else starts.
+async fn wait_for_recorder(
+    recorder: &mut Child,
+    diagnostics: &mut (impl futures::Stream<Item = ros2_client::ReadResult<(DiagnosticArray, ros2_client::MessageInfo)>> + Unpin),
+    name: &str,
+) -> anyhow::Result<()> {
+    let deadline = tokio::time::sleep(Duration::from_secs(30));
+    tokio::pin!(deadline);
+    loop {
+        tokio::select! {
+            Some(Ok((d, _))) = diagnostics.next() => if d.status.iter().any(|s| s.name == name) { return Ok(()) },
+            status = recorder.wait() => bail!("{RECORDER_NODE} could not start ({})", status?),
+            _ = &mut deadline => bail!("{RECORDER_NODE} did not start within 30 s"),
+        }
+    }
 }
 
-impl Recorder {
-    fn write<M: RosMessage>(&mut self, topic: &str, kind: TopicKind, msg: &M, stamp: &Time) {
-        let Some(bag) = self.bag.as_mut() else { return };
-        let qos = kind.qos();
-        let recorded = RecordedQos {
-            reliable: matches!(qos.reliability, ros2_client::qos::Reliability::Reliable { .. }),
-            transient_local: matches!(qos.durability, ros2_client::qos::Durability::TransientLocal),
-            depth: match qos.history {
-                ros2_client::qos::History::KeepLast { depth } => depth,
-                ros2_client::qos::History::KeepAll => 0,
-            },
-        };
-        let t = stamp.to_nanos().max(0) as u64;
-        if let Err(e) = bag.write(topic, recorded, msg, t, t) {
-            eprintln!("recording stopped: {e}");
-            self.error = Some(e.to_string());
-            self.bag = None;
-        }
+/// Ends a recording (SIGINT, as Ctrl-C ends `ros2 bag record`) and returns the messages
+/// written per topic, or why the recording is incomplete.
+async fn stop_recorder(mut recorder: Child, path: &Path) -> Result<std::collections::BTreeMap<String, u64>, String> {
+    if let Some(pid) = recorder.id() {
+        nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), nix::sys::signal::Signal::SIGINT).ok();
     }
-
-    /// Counts per topic when recording.
-    fn finish(self) -> anyhow::Result<Option<std::collections::BTreeMap<String, u64>>> {
-        match (self.bag, self.error) {
-            (Some(bag), _) => Ok(Some(bag.finish()?)),
-            (None, Some(e)) => bail!("the recording failed: {e}"),
-            (None, None) => Ok(None),
-        }
+    match tokio::time::timeout(Duration::from_secs(30), recorder.wait()).await {
+        Ok(Ok(status)) if status.success() => {}
+        Ok(Ok(status)) => return Err(format!("{RECORDER_NODE} failed ({status}); see its messages above")),
+        Ok(Err(e)) => return Err(e.to_string()),
+        Err(_) => return Err(format!("{RECORDER_NODE} did not finish within 30 s of SIGINT")),
     }
+    let info = platoon_bag::info(path).map_err(|e| e.to_string())?;
+    Ok(info.topics.into_iter().map(|t| (t.topic, t.count)).collect())
 }
 
 /// Runs the configured scenario over DDS and returns what the launcher saw. All nodes,
 /// the launcher's own included, run in `namespace`.
 /// With `with_learner` (PERL or NN), `residual_learner_node` runs too and the simulator
 /// applies its residual.
-/// With `record`, every message the launcher receives (states, references, commands,
-/// residuals, learner status, `/clock`, `/diagnostics`) is written to that MCAP bag.
-pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learner: bool, record: Option<&Path>) -> anyhow::Result<(RunRecord, Observations)> {
-    let mut bag = Recorder { bag: record.map(|path| BagWriter::create(path, RECORD_CHUNK_BYTES)).transpose()?, error: None };
+/// With `bag_path`, `platoon_recorder` runs too and writes every topic to that MCAP bag; a
+/// recording that fails midway is reported in [`Observations::recording_error`].
+pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learner: bool, bag_path: Option<&Path>) -> anyhow::Result<(RunRecord, Observations)> {
     let ns_remap = format!("__ns:={namespace}");
     let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_launcher", "-r", &ns_remap].map(String::from).into();
     let mut node = RosNode::start(NodeArgs::parse("platoon_launcher", &argv)?, ParamSet::default(), &())?;
     let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
-    let references = node.subscription::<PlatoonReference>("platoon/reference", TopicKind::Data)?;
-    let topic = |name: &str| node.args.resolve_topic(name);
-    let names = [topic("platoon/state"), topic("platoon/reference"), topic("platoon/physics_command"), topic("platoon/residual"), topic("platoon/learner_status")];
     let commands = node.subscription::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let diagnostics = node.subscription::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let clock = node.subscription::<Clock>("/clock", TopicKind::Clock)?;
@@ -115,26 +106,37 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learn
         args.extend(["-r".to_owned(), ns_remap.clone()]);
         args
     };
+    let mut diag_stream = std::pin::pin!(diagnostics.async_stream());
+    let recorder_name = format!("{}/{RECORDER_NODE}", namespace.trim_end_matches('/'));
+    let mut recorder = match bag_path {
+        Some(path) => {
+            let mut args = node_args(RECORDER_NODE, config);
+            args.extend(["-p".to_owned(), format!("output:={}", serde_json::to_string(&path.display().to_string())?)]);
+            let mut child = spawn(RECORDER_NODE, args)?;
+            wait_for_recorder(&mut child, &mut diag_stream, &recorder_name).await?;
+            Some(child)
+        }
+        None => None,
+    };
     let mut mpc = spawn(MPC_NODE, node_args(MPC_NODE, config))?;
     let mut learner = if with_learner { Some(spawn(LEARNER_NODE, node_args(LEARNER_NODE, config))?) } else { None };
     let mut sim_config = config.clone();
     // The sim starts once the controllers and this launcher subscribe to the state.
-    sim_config.set(SIM_NODE, "timing.wait_for_subscribers", if with_learner { "3" } else { "2" });
+    let subscribers = 2 + u32::from(with_learner) + u32::from(recorder.is_some());
+    sim_config.set(SIM_NODE, "timing.wait_for_subscribers", &subscribers.to_string());
     if with_learner {
         sim_config.set(SIM_NODE, "residual.enabled", "true");
     }
     let mut sim = spawn(SIM_NODE, node_args(SIM_NODE, &sim_config))?;
     let sim_name = format!("{}/{SIM_NODE}", namespace.trim_end_matches('/'));
 
-    let mut record = RunRecord::default();
+    let (mut state_msgs, mut retrains) = (Vec::new(), Vec::new());
     let mut seen = Observations::default();
     let mut state_stream = std::pin::pin!(states.async_stream());
     let mut command_stream = std::pin::pin!(commands.async_stream());
-    let mut diag_stream = std::pin::pin!(diagnostics.async_stream());
     let mut clock_stream = std::pin::pin!(clock.async_stream());
     let mut rosout_stream = std::pin::pin!(rosout.async_stream());
     let mut residual_stream = std::pin::pin!(residuals.async_stream());
-    let mut reference_stream = std::pin::pin!(references.async_stream());
     let mut status_stream = std::pin::pin!(statuses.async_stream());
     let mut residual_msgs = Vec::new();
     let mut solutions = Vec::new();
@@ -145,38 +147,34 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learn
     loop {
         tokio::select! {
             Some(Ok((s, _))) = state_stream.next() => {
-                bag.write(&names[0], TopicKind::Data, &s, &s.header.stamp);
-                record.states.push(s);
-            }
-            Some(Ok((r, _))) = reference_stream.next() => {
-                bag.write(&names[1], TopicKind::Data, &r, &r.header.stamp);
+                state_msgs.push(s);
             }
             Some(Ok((c, _))) = command_stream.next() => {
-                bag.write(&names[2], TopicKind::Data, &c, &c.header.stamp);
                 solutions.push(c);
             }
             Some(Ok((d, _))) = diag_stream.next() => {
-                bag.write("/diagnostics", TopicKind::Diagnostics, &d, &d.header.stamp);
                 if let Some(s) = d.status.into_iter().find(|s| s.name == sim_name) {
                     seen.sim_status = Some(s);
                 }
             }
             Some(Ok((c, _))) = clock_stream.next() => {
-                bag.write("/clock", TopicKind::Clock, &c, &c.clock);
                 seen.clock_ns.push(c.clock.to_nanos());
             }
             Some(Ok((l, _))) = rosout_stream.next() => seen.rosout.push((l.stamp.to_nanos(), l.name, l.msg)),
             Some(Ok((r, _))) = residual_stream.next() => {
-                bag.write(&names[3], TopicKind::Data, &r, &r.header.stamp);
                 residual_msgs.push(r);
             }
             Some(Ok((st, _))) = status_stream.next() => {
-                bag.write(&names[4], TopicKind::Latched, &st, &st.header.stamp);
-                record.retrains.push(st);
+                retrains.push(st);
             }
             status = sim.wait(), if sim_exit.is_none() => {
                 sim_exit = Some(status?);
                 drain.as_mut().reset(tokio::time::Instant::now() + Duration::from_millis(300));
+            }
+            Some(status) = async { match recorder.as_mut() { Some(r) => Some(r.wait().await), None => std::future::pending().await } } => {
+                // The recording is lost, not the run.
+                seen.recording_error = Some(format!("{RECORDER_NODE} exited during the run ({})", status?));
+                recorder = None;
             }
             status = mpc.wait() => bail!("{MPC_NODE} exited during the run ({})", status?),
             Some(status) = async { match learner.as_mut() { Some(l) => Some(l.wait().await), None => std::future::pending().await } } => {
@@ -186,7 +184,12 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learn
         }
     }
     let status = sim_exit.expect("drain starts at the simulator's exit");
-    seen.recorded = bag.finish()?;
+    if let (Some(child), Some(path)) = (recorder.take(), bag_path) {
+        match stop_recorder(child, path).await {
+            Ok(counts) => seen.recorded = Some(counts),
+            Err(e) => seen.recording_error = Some(e),
+        }
+    }
     for child in std::iter::once(&mut mpc).chain(learner.as_mut()) {
         child.start_kill().ok();
         child.wait().await.ok();
@@ -194,16 +197,9 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learn
     if !status.success() {
         bail!("{SIM_NODE} failed ({status})");
     }
-    record.states.sort_by_key(|s| s.step);
-    record.states.dedup_by_key(|s| s.step);
+    let record = RunRecord::from_messages(state_msgs, solutions, residual_msgs, retrains);
     if record.states.len() as u64 != steps {
         bail!("the launcher saw {} of {steps} states", record.states.len());
     }
-    solutions.sort_by_key(|c| c.step);
-    solutions.dedup_by_key(|c| c.step);
-    record.solutions = solutions.iter().map(platoon_mpc_node::MpcSolution::from_msg).collect();
-    residual_msgs.sort_by_key(|r| r.step);
-    residual_msgs.dedup_by_key(|r| r.step);
-    record.residuals = residual_msgs.into_iter().map(|r| r.residual_mps).collect();
     Ok((record, seen))
 }

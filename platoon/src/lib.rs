@@ -1,8 +1,11 @@
 //! Launcher and tools of the PERL platoon nodes.
 
+pub mod bag_eval;
 pub mod config;
 pub mod launch;
 pub mod metrics;
 pub mod paper_table;
 pub mod param_tool;
 pub mod pipeline;
+pub mod play;
+pub mod plot;

@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use clap::{Parser, Subcommand, ValueEnum};
 use platoon::config::{RunConfig, LEARNER_NODE, SIM_NODE};
-use platoon::metrics::{self, MetricWindow, RunMetrics};
+use platoon::metrics::{self, percentile, MetricWindow, RunMetrics};
 use platoon::launch::Observations;
 use platoon::pipeline::{self, RunRecord};
 
@@ -49,6 +49,56 @@ enum ParamCmd {
 enum BagCmd {
     /// Duration, topics with types, counts and rates, like `ros2 bag info`.
     Info { file: PathBuf },
+    /// Republish a bag's messages with their recorded timing and QoS, like `ros2 bag play`.
+    Play {
+        file: PathBuf,
+        /// Speed factor of the recorded timing; 0: as fast as subscribers acknowledge.
+        #[arg(long, default_value_t = 1.0)]
+        rate: f64,
+        /// Publish /clock with the recorded times (the bag's own /clock is left out).
+        #[arg(long)]
+        clock: bool,
+        /// Only these topics.
+        #[arg(long, num_args = 1..)]
+        topics: Vec<String>,
+        /// Rename a topic: FROM:=TO (repeatable).
+        #[arg(long, value_name = "FROM:=TO")]
+        remap: Vec<String>,
+        /// Play again from the start until Ctrl-C.
+        #[arg(long = "loop")]
+        repeat: bool,
+        /// Wait up to this long for a subscriber on every topic before starting [s].
+        #[arg(long, default_value_t = 0.0, value_name = "SECONDS")]
+        wait_for_subscribers: f64,
+    },
+    /// The paper's metrics, solver and learner statistics of recorded runs, side by side.
+    Eval {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// PNG and SVG figures of recorded runs: trajectories, errors, residual and losses,
+    /// and one comparing the bags.
+    Plot {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+    },
+    /// Replay recorded states and commands to the residual learner open-loop, with other
+    /// learner parameters, and score its residuals against the realized ones.
+    ReplayLearner {
+        file: PathBuf,
+        /// ROS 2 parameter file(s) for residual_learner_node, in order.
+        #[arg(long = "params", value_name = "FILE")]
+        params: Vec<PathBuf>,
+        /// Override a learner parameter: residual_learner_node.PARAM=VALUE.
+        #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
+        set: Vec<String>,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Subcommand)]
@@ -103,8 +153,9 @@ enum Cmd {
         /// Run the cores in this process instead of as ROS 2 nodes over DDS.
         #[arg(long)]
         in_process: bool,
-        /// Record the run to this MCAP bag (DDS runs only).
-        #[arg(long, value_name = "FILE.mcap")]
+        /// Record every topic of the run to this MCAP bag with platoon_recorder (DDS runs
+        /// only); without a name, to bags/run_<date>_<time>.mcap.
+        #[arg(long, value_name = "FILE.mcap", num_args = 0..=1, default_missing_value = "")]
         record: Option<PathBuf>,
         /// ROS 2 namespace of all nodes (DDS runs only).
         #[arg(long, default_value = "/")]
@@ -113,13 +164,6 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-}
-
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
 fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observations>, json: bool) {
@@ -193,10 +237,71 @@ fn main() -> anyhow::Result<()> {
             println!("Start:     {:.3} s", info.start_ns as f64 / 1e9);
             println!("End:       {:.3} s", info.end_ns as f64 / 1e9);
             println!("Messages:  {}", info.messages);
+            if let Some(t) = &info.truncated {
+                println!("Unfinished: {t}");
+            }
             println!("Topics:");
             for t in &info.topics {
                 let rate = if d > 0.0 { format!("{:.1} Hz", t.count as f64 / d) } else { "-".into() };
                 println!("  {:<32} {:<40} {:>7} msgs  {rate}", t.topic, t.type_name, t.count);
+            }
+        }
+        Cmd::Bag(BagCmd::Play { file, rate, clock, topics, remap, repeat, wait_for_subscribers }) => {
+            let bag = platoon::bag_eval::open(&file)?;
+            let remaps = remap
+                .iter()
+                .map(|r| r.split_once(":=").map(|(a, b)| (a.to_owned(), b.to_owned())).ok_or_else(|| anyhow::anyhow!("--remap `{r}`: expected FROM:=TO")))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let opts = platoon::play::PlayOptions { rate, clock, topics, remaps, repeat, wait_for_subscribers_s: wait_for_subscribers };
+            let rt = tokio::runtime::Runtime::new()?;
+            let counts = rt.block_on(async {
+                tokio::select! {
+                    r = platoon::play::play(&bag, &opts) => r.map(Some),
+                    _ = tokio::signal::ctrl_c() => Ok(None),
+                }
+            })?;
+            for (topic, n) in counts.unwrap_or_default() {
+                eprintln!("{topic}: {n} messages published");
+            }
+        }
+        Cmd::Bag(BagCmd::Eval { files, json }) => {
+            let evals = files
+                .iter()
+                .map(|f| platoon::bag_eval::open(f).and_then(|b| platoon::bag_eval::evaluate(&b)))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            if json {
+                println!("{}", serde_json::to_string(&evals)?);
+            } else {
+                print!("{}", platoon::bag_eval::render(&evals));
+            }
+        }
+        Cmd::Bag(BagCmd::Plot { files, out }) => {
+            let mut runs = Vec::new();
+            for f in &files {
+                let bag = platoon::bag_eval::open(f)?;
+                let name = f.file_stem().map_or_else(|| "bag".into(), |s| s.to_string_lossy().into_owned());
+                runs.push((name, platoon::bag_eval::RecordedRun::from_bag(&bag)?));
+            }
+            for f in platoon::plot::plot(&runs, &out)? {
+                println!("{}", f.display());
+            }
+        }
+        Cmd::Bag(BagCmd::ReplayLearner { file, params, set, json }) => {
+            let mut config = RunConfig { param_files: params, overrides: Vec::new() };
+            for s in &set {
+                config.add_set(s)?;
+            }
+            let bag = platoon::bag_eval::open(&file)?;
+            let r = platoon::bag_eval::replay_learner(&bag, config.learner()?)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("{}: {} vehicle-steps replayed, {} retrains ({} accepted)", r.file, r.samples, r.retrains.len(), r.retrains.iter().filter(|s| s.accepted).count());
+                println!("MSE against the realized residual [(m/s)^2]:");
+                println!("  replayed learner   {:.6}", r.mse_replayed_vs_realized);
+                println!("  recorded residual  {:.6}", r.mse_recorded_vs_realized);
+                println!("  no correction      {:.6}", r.mse_zero_vs_realized);
+                println!("replayed vs recorded residual: MSE {:.3e} (m/s)^2, max |diff| {:.3e} m/s", r.mse_replayed_vs_recorded, r.max_abs_replayed_vs_recorded);
             }
         }
         Cmd::PaperTable { seeds, out, scenario1, scenario2, params, jobs } => {
@@ -269,7 +374,13 @@ fn main() -> anyhow::Result<()> {
             if in_process && record.is_some() {
                 anyhow::bail!("--record records the topics of a DDS run; drop --in-process");
             }
-            let bag = record;
+            let bag = record.map(|p| {
+                let output = p.display().to_string();
+                platoon_bag::recorder::RecorderParams { output, ..Default::default() }.output_path(std::time::SystemTime::now())
+            });
+            if let Some(dir) = bag.as_ref().and_then(|b| b.parent()).filter(|d| !d.as_os_str().is_empty() && !d.exists()) {
+                std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
+            }
             let (record, seen) = if in_process {
                 (pipeline::run(sim, mpc, learner)?, None)
             } else {
@@ -281,6 +392,9 @@ fn main() -> anyhow::Result<()> {
             let wall = started.elapsed().as_secs_f64();
             let m = metrics::evaluate(&record.states, &scenario, MetricWindow::default());
             report(&m, &record, wall, seen.as_ref(), json);
+            if let Some(e) = seen.and_then(|s| s.recording_error) {
+                anyhow::bail!("the run completed but its recording is incomplete: {e}");
+            }
         }
     }
     Ok(())

@@ -5,7 +5,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use crate::config::{RunConfig, LEARNER_NODE, SIM_NODE};
-use crate::metrics::{evaluate, ErrorMetrics, MetricWindow};
+use crate::metrics::{evaluate, gap_percent, ErrorMetrics, MetricWindow};
 use crate::pipeline::run;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -99,10 +99,6 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
     (mean, var.sqrt())
 }
 
-fn gap(x: f64, perl: f64) -> f64 {
-    (x - perl) / x * 100.0
-}
-
 /// Table 2's rows for one test: (label, per method "ours", per method paper).
 fn rows(test: &Test, results: &[Vec<ErrorMetrics>]) -> Vec<(String, [String; 3], [String; 3])> {
     let pick = |e: &ErrorMetrics, i: usize| [e.cae_p, e.cae_v, e.max_e_p, e.max_e_v][i];
@@ -116,8 +112,8 @@ fn rows(test: &Test, results: &[Vec<ErrorMetrics>]) -> Vec<(String, [String; 3],
         let paper = [0, 1, 2].map(|m| format!("{}", test.paper[m][i]));
         out.push((names[i].to_owned(), ours, paper));
         let perl = stats[2].0;
-        let ours_gap = [0, 1, 2].map(|m| format!("{:.1}", gap(stats[m].0, perl)));
-        let paper_gap = [0, 1, 2].map(|m| format!("{:.1}", gap(test.paper[m][i], test.paper[2][i])));
+        let ours_gap = [0, 1, 2].map(|m| format!("{:.1}", gap_percent(stats[m].0, perl)));
+        let paper_gap = [0, 1, 2].map(|m| format!("{:.1}", gap_percent(test.paper[m][i], test.paper[2][i])));
         out.push((format!("Gap {}", names[i]), ours_gap, paper_gap));
     }
     out
@@ -142,7 +138,7 @@ pub fn render(tests: &[Test], seeds: &[u32], results: &[Vec<Vec<ErrorMetrics>>])
             .iter()
             .map(|r| {
                 let mean = |k: usize| mean_std(&r[k].iter().map(|e| [e.cae_p, e.cae_v][i]).collect::<Vec<_>>()).0;
-                gap(mean(m), mean(2))
+                gap_percent(mean(m), mean(2))
             })
             .collect();
         g.iter().sum::<f64>() / g.len() as f64

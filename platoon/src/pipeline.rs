@@ -1,7 +1,7 @@
 //! The in-process pipeline: the same cores the nodes run, called directly in lockstep.
 
 use platoon_mpc_node::{MpcCore, MpcInput, MpcSolution};
-use platoon_msgs::{LearnerStatus, PlatoonState};
+use platoon_msgs::{LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
 use residual_learner_node::ResidualLearner;
 use sim_node::SimCore;
 
@@ -16,6 +16,26 @@ pub struct RunRecord {
     pub residuals: Vec<Vec<f64>>,
     /// Retrains, at the step their outcome took effect.
     pub retrains: Vec<LearnerStatus>,
+}
+
+impl RunRecord {
+    /// The record of messages as a subscriber received them: states, commands and
+    /// residuals sorted by step, each step once (a resend repeats a step); retrain reports
+    /// as they came.
+    pub fn from_messages(mut states: Vec<PlatoonState>, mut commands: Vec<PlatoonCommand>, mut residuals: Vec<ResidualCorrection>, retrains: Vec<LearnerStatus>) -> Self {
+        states.sort_by_key(|s| s.step);
+        states.dedup_by_key(|s| s.step);
+        commands.sort_by_key(|c| c.step);
+        commands.dedup_by_key(|c| c.step);
+        residuals.sort_by_key(|r| r.step);
+        residuals.dedup_by_key(|r| r.step);
+        Self {
+            states,
+            solutions: commands.iter().map(MpcSolution::from_msg).collect(),
+            residuals: residuals.into_iter().map(|r| r.residual_mps).collect(),
+            retrains,
+        }
+    }
 }
 
 /// Runs `sim` to the end with `mpc` as the controller (physics), plus `learner`'s residual

@@ -1,0 +1,211 @@
+//! `platoon_recorder`: records topics to a rosbag2-compatible MCAP bag, as
+//! `ros2 bag record` does, storing the bytes it receives. Run as
+//! `platoon_recorder --ros-args -p output:=bags/run.mcap [-p topics:="[platoon/state]"]`;
+//! SIGINT or SIGTERM ends the recording and writes the summary.
+
+use std::collections::BTreeSet;
+use std::time::{Duration, SystemTime};
+
+use anyhow::Context as _;
+use futures::StreamExt;
+use node_runtime::node::{LogLevel, RUNTIME_KEYS};
+use node_runtime::qos::PLATOON_TOPICS;
+use node_runtime::raw::{self, RawMessage};
+use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
+use platoon_bag::recorder::RecorderParams;
+use platoon_bag::{BagWriter, RecordedQos};
+use platoon_msgs::{DiagnosticArray, DiagnosticStatus};
+use ros2_client::qos::{Durability, History, Reliability, WhenFull};
+use ros2_client::QosProfile;
+
+/// A recorded topic and its counters.
+struct Channel {
+    topic: String,
+    type_name: String,
+    qos: RecordedQos,
+    received: u64,
+    written: u64,
+}
+
+fn recorded_qos(q: &QosProfile) -> RecordedQos {
+    RecordedQos {
+        reliable: matches!(q.reliability, Reliability::Reliable { .. }),
+        transient_local: matches!(q.durability, Durability::TransientLocal),
+        depth: match q.history {
+            History::KeepLast { depth } => depth,
+            History::KeepAll => 0,
+        },
+    }
+}
+
+/// The QoS a discovered topic is offered with.
+fn discovered_qos(t: &rustdds::discovery::TopicBuiltinTopicData) -> QosProfile {
+    use rustdds::policy;
+    QosProfile {
+        reliability: match t.reliability {
+            Some(policy::Reliability::Reliable { .. }) => Reliability::Reliable { when_full: WhenFull::DEFAULT },
+            _ => Reliability::BestEffort,
+        },
+        durability: match t.durability {
+            Some(policy::Durability::Volatile) | None => Durability::Volatile,
+            Some(_) => Durability::TransientLocal,
+        },
+        history: match t.history {
+            Some(policy::History::KeepLast { depth }) => History::KeepLast { depth: depth.max(1) as usize },
+            Some(policy::History::KeepAll) => History::KeepAll,
+            None => History::KeepLast { depth: 10 },
+        },
+        ..QosProfile::publisher_default()
+    }
+}
+
+struct Recorder {
+    node: RosNode,
+    channels: Vec<Channel>,
+    tx: tokio::sync::mpsc::UnboundedSender<(usize, RawMessage)>,
+    bag: BagWriter,
+    /// Why the bag stopped being written; messages are still counted.
+    failure: Option<String>,
+}
+
+impl Recorder {
+    /// Subscribes to `topic` and forwards what arrives, tagged with the channel index.
+    fn subscribe(&mut self, topic: &str, type_name: &str, offered: &QosProfile) -> anyhow::Result<()> {
+        let reader = self.node.raw_subscription(topic, type_name, &raw::recording_qos(offered))?;
+        let index = self.channels.len();
+        self.channels.push(Channel { topic: topic.to_owned(), type_name: type_name.to_owned(), qos: recorded_qos(offered), received: 0, written: 0 });
+        let tx = self.tx.clone();
+        let name = topic.to_owned();
+        tokio::spawn(async move {
+            let mut stream = std::pin::pin!(reader.as_async_stream());
+            while let Some(sample) = stream.next().await {
+                match sample {
+                    Ok(s) => {
+                        if tx.send((index, s.into_value())).is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => eprintln!("[platoon_recorder] {name}: receive error: {e:?}"),
+                }
+            }
+        });
+        self.node.log(LogLevel::Info, &format!("recording {topic} ({type_name})"));
+        Ok(())
+    }
+
+    fn fail(&mut self, e: impl std::fmt::Display) {
+        self.node.log(LogLevel::Error, &format!("recording stopped: {e}; messages are still counted"));
+        self.failure = Some(e.to_string());
+    }
+
+    /// Writes one received message, stamped with its header time (or the node's clock).
+    fn write(&mut self, index: usize, msg: RawMessage) {
+        let c = &mut self.channels[index];
+        c.received += 1;
+        if self.failure.is_some() {
+            return;
+        }
+        let stamp = platoon_bag::stamp_ns(&c.type_name, &msg.0).unwrap_or_else(|| self.node.now().to_nanos().max(0) as u64);
+        match self.bag.write_raw(&c.topic, &c.type_name, c.qos, &msg.0, stamp, stamp) {
+            Ok(()) => c.written += 1,
+            Err(e) => self.fail(e),
+        }
+    }
+
+    fn flush(&mut self) {
+        if self.failure.is_none() {
+            if let Err(e) = self.bag.flush() {
+                self.fail(e);
+            }
+        }
+    }
+
+    fn status(&self) -> DiagnosticArray {
+        let received: u64 = self.channels.iter().map(|c| c.received).sum();
+        let written: u64 = self.channels.iter().map(|c| c.written).sum();
+        let mut values = vec![("received", received.to_string()), ("written", written.to_string())];
+        values.extend(self.channels.iter().map(|c| (c.topic.as_str(), format!("{} of {} written", c.written, c.received))));
+        let (level, message) = match &self.failure {
+            None => (DiagnosticStatus::LEVEL_OK, format!("{written} of {received} messages written to {}", self.bag.path().display())),
+            Some(e) => (DiagnosticStatus::LEVEL_ERROR, format!("recording failed, {written} of {received} messages written: {e}")),
+        };
+        diagnostics::status(&self.node.args.fully_qualified_name(), self.node.now(), level, message, &values)
+    }
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let argv: Vec<String> = std::env::args().collect();
+    let args = NodeArgs::parse("platoon_recorder", &argv)?;
+    let set = args.param_set()?;
+    let params: RecorderParams = set.resolve(&args.fully_qualified_name(), RUNTIME_KEYS)?;
+    params.validate().map_err(|e| set.blame(Some(e.key), &e))?;
+    let selection = params.selection(|t| args.resolve_topic(t)).map_err(|e| set.blame(Some(e.key), &e))?;
+    let path = params.output_path(SystemTime::now());
+    if let Some(dir) = path.parent().filter(|d| params.output.is_empty() && !d.exists()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    // The file first: a bag that cannot be written stops the recorder before it subscribes.
+    let bag = BagWriter::create(&path, params.chunk_size_bytes)?;
+    let mut node = RosNode::start(args, set, &params)?;
+    let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+    let mut rec = Recorder { node, channels: Vec::new(), tx, bag, failure: None };
+    rec.node.log(LogLevel::Info, &format!("recording to {}", path.display()));
+
+    // The pipeline's own topics at once, the state last: a simulator that waits for its
+    // state subscribers then finds this recorder's other subscriptions in place.
+    for (name, type_name, kind) in PLATOON_TOPICS.iter().rev() {
+        let topic = rec.node.args.resolve_topic(name);
+        if selection.matches(&topic) {
+            rec.subscribe(&topic, type_name, &kind.qos())?;
+        }
+    }
+    let mut known: BTreeSet<String> = rec.channels.iter().map(|c| c.topic.clone()).collect();
+
+    let mut discovery = tokio::time::interval(Duration::from_secs_f64(params.discovery_period_s));
+    let mut flush = tokio::time::interval(Duration::from_secs_f64(params.flush_period_s));
+    let mut report = tokio::time::interval(Duration::from_secs_f64(params.diagnostics_period_s));
+    let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    loop {
+        tokio::select! {
+            Some((index, msg)) = rx.recv() => rec.write(index, msg),
+            _ = discovery.tick() => {
+                for d in rec.node.context.discovered_topics_raw() {
+                    let (Some(topic), Some(type_name)) = (raw::ros_topic_name(d.topic_name()), raw::ros_type_name(d.type_name())) else { continue };
+                    if !selection.matches(&topic) || !known.insert(topic.clone()) {
+                        continue;
+                    }
+                    if platoon_msgs::definition_of(&type_name).is_some() {
+                        rec.subscribe(&topic, &type_name, &discovered_qos(&d.topic_data))?;
+                    } else {
+                        rec.node.log(LogLevel::Warn, &format!("not recording {topic}: no message definition of {type_name} is known"));
+                    }
+                }
+            }
+            _ = flush.tick() => rec.flush(),
+            _ = report.tick() => { diag.async_publish(rec.status()).await.ok(); }
+            _ = tokio::signal::ctrl_c() => break,
+            _ = sigterm.recv() => break,
+        }
+    }
+    while let Ok((index, msg)) = rx.try_recv() {
+        rec.write(index, msg);
+    }
+    diag.async_publish(rec.status()).await.ok();
+    for c in &rec.channels {
+        eprintln!("[platoon_recorder] {}: {} of {} messages written", c.topic, c.written, c.received);
+    }
+    let Recorder { bag, failure, .. } = rec;
+    let failure = match failure {
+        None => bag.finish().err().map(|e| e.to_string()),
+        some => some,
+    };
+    match failure {
+        None => {
+            eprintln!("[platoon_recorder] wrote {}", path.display());
+            Ok(())
+        }
+        Some(e) => anyhow::bail!("the recording to {} is incomplete: {e}", path.display()),
+    }
+}

@@ -1,0 +1,145 @@
+//! Parameters of `platoon_recorder` and which topics it records.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+/// Parameters of `platoon_recorder`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RecorderParams {
+    /// Bag file to write; empty writes `bags/run_<UTC date>_<time>.mcap` (the folder is
+    /// created).
+    pub output: String,
+    /// Topics to record (names resolved in the node's namespace); empty records every topic
+    /// whose message definition is known.
+    pub topics: Vec<String>,
+    /// Also record topics whose absolute name matches this regular expression (empty: none
+    /// beyond `topics`; with `topics` empty as well, everything).
+    pub topic_regex: String,
+    /// Uncompressed size at which a chunk is closed, compressed and written [bytes].
+    /// Range [1024, 1073741824].
+    pub chunk_size_bytes: u64,
+    /// Flush policy: at least this often the open chunk is closed and written to the file,
+    /// so a recorder killed with SIGKILL loses at most the messages of this period (or of
+    /// `chunk_size_bytes`, whichever comes first) [s]. Range (0, 3600].
+    pub flush_period_s: f64,
+    /// How often discovered topics are checked for new ones to record [s]. Range (0, 60].
+    pub discovery_period_s: f64,
+    /// Period of the counters on `/diagnostics` [s]. Range (0, 3600].
+    pub diagnostics_period_s: f64,
+}
+
+impl Default for RecorderParams {
+    fn default() -> Self {
+        Self {
+            output: String::new(),
+            topics: Vec::new(),
+            topic_regex: String::new(),
+            chunk_size_bytes: 256 * 1024,
+            flush_period_s: 1.0,
+            discovery_period_s: 0.2,
+            diagnostics_period_s: 1.0,
+        }
+    }
+}
+
+/// A parameter out of its range, or a topic selection that cannot be used.
+#[derive(Debug, thiserror::Error)]
+#[error("invalid recorder parameter {key} = {value}: {allowed}")]
+pub struct RecorderParamError {
+    pub key: &'static str,
+    pub value: String,
+    pub allowed: String,
+}
+
+impl RecorderParams {
+    pub fn validate(&self) -> Result<(), RecorderParamError> {
+        let checks: [(&'static str, f64, bool, &str); 4] = [
+            ("chunk_size_bytes", self.chunk_size_bytes as f64, (1024..=1 << 30).contains(&self.chunk_size_bytes), "[1024, 1073741824] bytes"),
+            ("flush_period_s", self.flush_period_s, self.flush_period_s > 0.0 && self.flush_period_s <= 3600.0, "(0, 3600] s"),
+            ("discovery_period_s", self.discovery_period_s, self.discovery_period_s > 0.0 && self.discovery_period_s <= 60.0, "(0, 60] s"),
+            ("diagnostics_period_s", self.diagnostics_period_s, self.diagnostics_period_s > 0.0 && self.diagnostics_period_s <= 3600.0, "(0, 3600] s"),
+        ];
+        for (key, value, ok, allowed) in checks {
+            if !ok {
+                return Err(RecorderParamError { key, value: value.to_string(), allowed: allowed.to_owned() });
+            }
+        }
+        self.selection(|t| t.to_owned())?;
+        Ok(())
+    }
+
+    /// The topic selection, with the listed names resolved by `resolve`.
+    pub fn selection(&self, resolve: impl Fn(&str) -> String) -> Result<Selection, RecorderParamError> {
+        let regex = match self.topic_regex.as_str() {
+            "" => None,
+            r => Some(regex::Regex::new(r).map_err(|e| RecorderParamError {
+                key: "topic_regex",
+                value: r.to_owned(),
+                allowed: format!("a regular expression ({e})"),
+            })?),
+        };
+        Ok(Selection { topics: self.topics.iter().map(|t| resolve(t)).collect(), regex })
+    }
+
+    /// The bag to write: `output`, or a new name under `bags/` stamped with `now`.
+    pub fn output_path(&self, now: std::time::SystemTime) -> PathBuf {
+        if self.output.is_empty() {
+            let stamp: String = humantime::format_rfc3339_seconds(now).to_string().chars().filter(|c| c.is_ascii_digit() || *c == 'T').collect();
+            PathBuf::from("bags").join(format!("run_{}.mcap", stamp.replace('T', "_")))
+        } else {
+            PathBuf::from(&self.output)
+        }
+    }
+}
+
+/// Which topics a recorder takes.
+#[derive(Debug, Clone)]
+pub struct Selection {
+    topics: Vec<String>,
+    regex: Option<regex::Regex>,
+}
+
+impl Selection {
+    pub fn records_all(&self) -> bool {
+        self.topics.is_empty() && self.regex.is_none()
+    }
+
+    /// Whether the absolute `topic` is recorded.
+    pub fn matches(&self, topic: &str) -> bool {
+        self.records_all() || self.topics.iter().any(|t| t == topic) || self.regex.as_ref().is_some_and(|r| r.is_match(topic))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn selection_by_list_and_pattern() {
+        let p = RecorderParams { topics: vec!["platoon/state".into()], topic_regex: "^/diag".into(), ..Default::default() };
+        let s = p.selection(|t| format!("/ns/{t}")).unwrap();
+        assert!(s.matches("/ns/platoon/state") && s.matches("/diagnostics"));
+        assert!(!s.matches("/platoon/state") && !s.matches("/ns/platoon/reference"));
+        assert!(RecorderParams::default().selection(|t| t.to_owned()).unwrap().matches("/anything"));
+    }
+
+    #[test]
+    fn bad_values_name_the_key_and_range() {
+        let bad = RecorderParams { topic_regex: "(".into(), ..Default::default() };
+        assert_eq!(bad.validate().unwrap_err().key, "topic_regex");
+        let bad = RecorderParams { flush_period_s: 0.0, ..Default::default() };
+        let e = bad.validate().unwrap_err();
+        assert_eq!(e.key, "flush_period_s");
+        assert!(e.to_string().contains("(0, 3600] s"), "{e}");
+    }
+
+    #[test]
+    fn default_output_is_a_stamped_file_under_bags() {
+        let t = std::time::UNIX_EPOCH + std::time::Duration::from_secs(1_800_000_000);
+        assert_eq!(RecorderParams::default().output_path(t), PathBuf::from("bags/run_20270115_080000.mcap"));
+        let named = RecorderParams { output: "x.mcap".into(), ..Default::default() };
+        assert_eq!(named.output_path(t), PathBuf::from("x.mcap"));
+    }
+}

@@ -1,0 +1,329 @@
+//! Evaluating recorded runs: a bag back into the run's record and reference, the paper's
+//! metrics with solver and learner statistics, and the open-loop replay of the residual
+//! learner on recorded states and commands.
+
+use std::collections::BTreeMap;
+
+use anyhow::{bail, Context as _};
+use platoon_bag::Bag;
+use platoon_msgs::{LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage};
+use residual_learner_node::ResidualLearner;
+use serde::Serialize;
+use sim_node::scenario::{Scenario, Track};
+
+use crate::metrics::{self, percentile, MetricWindow, RunMetrics};
+use crate::pipeline::RunRecord;
+
+/// A run as its bag holds it.
+#[derive(Debug, Clone)]
+pub struct RecordedRun {
+    pub record: RunRecord,
+    /// The reference, rebuilt from the first entry of each step's reference message.
+    pub scenario: Scenario,
+    /// The residual applied at each step, by step.
+    pub residual_by_step: BTreeMap<u64, Vec<f64>>,
+    /// Physics commands by step.
+    pub command_by_step: BTreeMap<u64, Vec<f64>>,
+}
+
+/// The one topic of type `M` in `bag` (a bag of several platoons must be split first).
+fn decode_only<M: RosMessage + serde::de::DeserializeOwned>(bag: &Bag) -> anyhow::Result<Vec<M>> {
+    let topics: Vec<&str> = bag.channels.iter().filter(|c| c.type_name == M::TYPE_NAME).map(|c| c.topic.as_str()).collect();
+    match topics.as_slice() {
+        [] => Ok(Vec::new()),
+        [t] => Ok(bag.decode::<M>(t)?),
+        many => bail!("{}: several topics of type {} ({}); give a bag of one platoon", bag.path.display(), M::TYPE_NAME, many.join(", ")),
+    }
+}
+
+impl RecordedRun {
+    pub fn from_bag(bag: &Bag) -> anyhow::Result<Self> {
+        let states: Vec<PlatoonState> = decode_only(bag)?;
+        if states.is_empty() {
+            bail!("{}: no {} messages: not a recording of a platoon run", bag.path.display(), PlatoonState::TYPE_NAME);
+        }
+        let commands: Vec<PlatoonCommand> = decode_only(bag)?;
+        let residuals: Vec<ResidualCorrection> = decode_only(bag)?;
+        let statuses: Vec<LearnerStatus> = decode_only(bag)?;
+        let references: Vec<PlatoonReference> = decode_only(bag)?;
+        let scenario = scenario_of(bag, &references)?;
+        let residual_by_step = residuals.iter().map(|r| (r.step, r.residual_mps.clone())).collect();
+        let command_by_step = commands.iter().map(|c| (c.step, c.speed_command_mps.clone())).collect();
+        let record = RunRecord::from_messages(states, commands, residuals, statuses);
+        if let Some(s) = record.states.iter().find(|s| s.step as usize >= scenario.len() || !scenario.followers.iter().all(|f| f.position_m[s.step as usize].is_finite())) {
+            bail!("{}: the reference of step {} is not in the bag", bag.path.display(), s.step);
+        }
+        Ok(Self { record, scenario, residual_by_step, command_by_step })
+    }
+}
+
+/// The reference of each recorded step (entry 0 of its preview); steps without one are NaN.
+fn scenario_of(bag: &Bag, references: &[PlatoonReference]) -> anyhow::Result<Scenario> {
+    let Some(first) = references.first() else {
+        bail!("{}: no {} messages, so no reference to measure errors against", bag.path.display(), PlatoonReference::TYPE_NAME);
+    };
+    let len = references.iter().map(|r| r.step as usize + 1).max().unwrap_or(0);
+    let empty = || Track { position_m: vec![f64::NAN; len], speed_mps: vec![f64::NAN; len], acceleration_mps2: vec![f64::NAN; len] };
+    let mut leader = empty();
+    let mut followers = vec![empty(); first.followers.len()];
+    for r in references {
+        if r.followers.len() != followers.len() {
+            bail!("{}: reference of step {} has {} followers, the first has {}", bag.path.display(), r.step, r.followers.len(), followers.len());
+        }
+        let k = r.step as usize;
+        for (track, v) in std::iter::once((&mut leader, &r.leader)).chain(followers.iter_mut().zip(&r.followers)) {
+            let entry = |x: &[f64]| x.first().copied().unwrap_or(f64::NAN);
+            track.position_m[k] = entry(&v.position_m);
+            track.speed_mps[k] = entry(&v.speed_mps);
+            track.acceleration_mps2[k] = entry(&v.acceleration_mps2);
+        }
+    }
+    Ok(Scenario { source: bag.path.display().to_string(), dt_s: first.dt_s, leader, followers })
+}
+
+/// What the MPC reported over a run.
+#[derive(Debug, Clone, Serialize)]
+pub struct SolverStats {
+    pub commands: usize,
+    /// Solve wall time, median and 99th percentile [s].
+    pub solve_time_median_s: f64,
+    pub solve_time_p99_s: f64,
+    pub mean_iterations: f64,
+    pub fallbacks: usize,
+    /// Commands per solver status (`STATUS_*` of PlatoonCommand).
+    pub statuses: BTreeMap<String, usize>,
+}
+
+/// What the residual learner reported over a run.
+#[derive(Debug, Clone, Serialize)]
+pub struct LearnerStats {
+    pub retrains: usize,
+    pub accepted: usize,
+    pub rejected: usize,
+    /// Losses of the last accepted model [(m/s)^2].
+    pub last_train_loss: f64,
+    pub last_validation_loss: f64,
+    pub mean_train_time_s: f64,
+    /// Root mean square and largest magnitude of the applied residuals [m/s].
+    pub residual_rms_mps: f64,
+    pub residual_max_abs_mps: f64,
+}
+
+/// `platoon bag eval` of one bag.
+#[derive(Debug, Clone, Serialize)]
+pub struct BagEvaluation {
+    pub file: String,
+    pub steps: usize,
+    #[serde(flatten)]
+    pub metrics: RunMetrics,
+    pub solver: SolverStats,
+    pub learner: Option<LearnerStats>,
+    /// Set for an unfinished recording: why reading stopped.
+    pub truncated: Option<String>,
+}
+
+fn status_name(status: u8) -> String {
+    platoon_msgs::constants(PlatoonCommand::TYPE_NAME)
+        .into_iter()
+        .find(|(_, v)| *v == status)
+        .map_or_else(|| format!("UNKNOWN_{status}"), |(n, _)| n.trim_start_matches("STATUS_").to_lowercase())
+}
+
+pub fn solver_stats(record: &RunRecord) -> SolverStats {
+    let mut solve: Vec<f64> = record.solutions.iter().map(|s| s.solve_time_s).collect();
+    solve.sort_by(f64::total_cmp);
+    let n = record.solutions.len();
+    let mut statuses = BTreeMap::new();
+    for s in &record.solutions {
+        *statuses.entry(status_name(s.status)).or_default() += 1;
+    }
+    SolverStats {
+        commands: n,
+        solve_time_median_s: percentile(&solve, 0.5),
+        solve_time_p99_s: percentile(&solve, 0.99),
+        mean_iterations: record.solutions.iter().map(|s| f64::from(s.iterations)).sum::<f64>() / n.max(1) as f64,
+        fallbacks: record.solutions.iter().filter(|s| s.fallback).count(),
+        statuses,
+    }
+}
+
+fn learner_stats(record: &RunRecord) -> Option<LearnerStats> {
+    if record.residuals.is_empty() && record.retrains.is_empty() {
+        return None;
+    }
+    let accepted: Vec<&LearnerStatus> = record.retrains.iter().filter(|r| r.accepted).collect();
+    let all: Vec<f64> = record.residuals.iter().flatten().copied().collect();
+    let trained: Vec<&LearnerStatus> = record.retrains.iter().filter(|r| r.epochs > 0).collect();
+    Some(LearnerStats {
+        retrains: trained.len(),
+        accepted: accepted.len(),
+        rejected: trained.len() - accepted.len(),
+        last_train_loss: accepted.last().map_or(f64::NAN, |r| r.train_loss),
+        last_validation_loss: accepted.last().map_or(f64::NAN, |r| r.validation_loss),
+        mean_train_time_s: trained.iter().map(|r| r.train_time_s).sum::<f64>() / trained.len().max(1) as f64,
+        residual_rms_mps: (all.iter().map(|x| x * x).sum::<f64>() / all.len().max(1) as f64).sqrt(),
+        residual_max_abs_mps: all.iter().fold(0.0, |m, x| m.max(x.abs())),
+    })
+}
+
+/// The metrics a run printed, from its bag.
+pub fn evaluate(bag: &Bag) -> anyhow::Result<BagEvaluation> {
+    let run = RecordedRun::from_bag(bag)?;
+    Ok(BagEvaluation {
+        file: bag.path.display().to_string(),
+        steps: run.record.states.len(),
+        metrics: metrics::evaluate(&run.record.states, &run.scenario, MetricWindow::default()),
+        solver: solver_stats(&run.record),
+        learner: learner_stats(&run.record),
+        truncated: bag.truncated.clone(),
+    })
+}
+
+/// How the learner, replayed open-loop on a bag, predicts the residual the actuator needed.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReplayReport {
+    pub file: String,
+    /// Vehicle-steps compared (a step counts when the next step's state is recorded).
+    pub samples: usize,
+    /// The realized residual of a vehicle at step k is `q - s`: the applied command minus
+    /// the speed the actuator then achieved (reported in the state of step k+1), the
+    /// correction that would have cancelled that step's actuator error.
+    /// Mean squared error of the replayed learner's residual against it [(m/s)^2].
+    pub mse_replayed_vs_realized: f64,
+    /// The same for the residual applied in the recording [(m/s)^2].
+    pub mse_recorded_vs_realized: f64,
+    /// The same for no correction at all (the physics model alone) [(m/s)^2].
+    pub mse_zero_vs_realized: f64,
+    /// Mean squared and largest difference between replayed and recorded residuals:
+    /// zero when replaying with the recording's own learner parameters.
+    pub mse_replayed_vs_recorded: f64,
+    pub max_abs_replayed_vs_recorded: f64,
+    /// Retrains of the replay, as the node would have reported them.
+    pub retrains: Vec<LearnerStatus>,
+}
+
+/// Feeds the recorded states and physics commands, in step order, to `learner` and compares
+/// its residuals with the realized and the recorded ones.
+pub fn replay_learner(bag: &Bag, mut learner: ResidualLearner) -> anyhow::Result<ReplayReport> {
+    let run = RecordedRun::from_bag(bag)?;
+    if run.command_by_step.is_empty() {
+        bail!("{}: no {} messages to replay", bag.path.display(), PlatoonCommand::TYPE_NAME);
+    }
+    let states = &run.record.states;
+    let mut replayed: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+    let mut retrains = Vec::new();
+    for state in states {
+        let Some(command) = run.command_by_step.get(&state.step) else { continue };
+        if let Some(job) = learner.observe(state) {
+            learner.install(job.run());
+        }
+        let (residual, report) = learner.residual(state, command);
+        retrains.extend(report);
+        replayed.insert(state.step, residual);
+    }
+    let (mut n, mut replay_sq, mut recorded_sq, mut zero_sq) = (0usize, 0.0, 0.0, 0.0);
+    let (mut diff_n, mut diff_sq, mut diff_max) = (0usize, 0.0, 0.0f64);
+    for pair in states.windows(2) {
+        let (now, next) = (&pair[0], &pair[1]);
+        let Some(r_hat) = replayed.get(&now.step) else { continue };
+        let recorded = run.residual_by_step.get(&now.step);
+        if let Some(rec) = recorded {
+            for (a, b) in r_hat.iter().zip(rec) {
+                diff_n += 1;
+                diff_sq += (a - b).powi(2);
+                diff_max = diff_max.max((a - b).abs());
+            }
+        }
+        if next.step != now.step + 1 {
+            continue;
+        }
+        for (i, v) in next.vehicles.iter().enumerate() {
+            let realized = v.applied_command_mps - v.actuator_speed_mps;
+            if v.stale || !realized.is_finite() {
+                continue;
+            }
+            n += 1;
+            replay_sq += (r_hat.get(i).copied().unwrap_or(0.0) - realized).powi(2);
+            recorded_sq += (recorded.and_then(|r| r.get(i)).copied().unwrap_or(0.0) - realized).powi(2);
+            zero_sq += realized * realized;
+        }
+    }
+    if n == 0 {
+        bail!("{}: no consecutive recorded steps to compare", bag.path.display());
+    }
+    let per = |x: f64, n: usize| if n == 0 { f64::NAN } else { x / n as f64 };
+    Ok(ReplayReport {
+        file: bag.path.display().to_string(),
+        samples: n,
+        mse_replayed_vs_realized: per(replay_sq, n),
+        mse_recorded_vs_realized: per(recorded_sq, n),
+        mse_zero_vs_realized: per(zero_sq, n),
+        mse_replayed_vs_recorded: per(diff_sq, diff_n),
+        max_abs_replayed_vs_recorded: if diff_n == 0 { f64::NAN } else { diff_max },
+        retrains,
+    })
+}
+
+/// Loads a bag for the tools, naming the file in errors.
+pub fn open(path: &std::path::Path) -> anyhow::Result<Bag> {
+    let bag = Bag::open(path).with_context(|| format!("cannot read the bag {}", path.display()))?;
+    if let Some(t) = &bag.truncated {
+        eprintln!("warning: {}: {t}", path.display());
+    }
+    Ok(bag)
+}
+
+/// The evaluations side by side, one column per bag; with several bags, Gap rows give how
+/// far each is above the best of them (the paper's Gap, 0.0 for the best).
+pub fn render(evals: &[BagEvaluation]) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    let name = |e: &BagEvaluation| std::path::Path::new(&e.file).file_stem().map_or_else(|| e.file.clone(), |s| s.to_string_lossy().into_owned());
+    let mut row = |label: &str, cells: Vec<String>| {
+        write!(out, "{label:<24}").unwrap();
+        for c in cells {
+            write!(out, " {c:>22}").unwrap();
+        }
+        out.push('\n');
+    };
+    row("", evals.iter().map(name).collect());
+    row("steps", evals.iter().map(|e| e.steps.to_string()).collect());
+    let totals: [(&str, fn(&metrics::ErrorMetrics) -> f64, usize); 6] = [
+        ("CAE_p [m]", |m| m.cae_p, 1),
+        ("CAE_v [m/s]", |m| m.cae_v, 1),
+        ("MAE_p (max|e_p|) [m]", |m| m.max_e_p, 2),
+        ("MAE_v (max|e_v|) [m/s]", |m| m.max_e_v, 2),
+        ("MSE_p [m^2]", |m| m.mse_p, 4),
+        ("MSE_v [m^2/s^2]", |m| m.mse_v, 4),
+    ];
+    for (label, pick, digits) in totals {
+        row(label, evals.iter().map(|e| format!("{:.*}", digits, pick(&e.metrics.total))).collect());
+    }
+    if evals.len() > 1 {
+        for (label, pick, _) in &totals[..4] {
+            let best = evals.iter().map(|e| pick(&e.metrics.total)).fold(f64::INFINITY, f64::min);
+            let label = format!("Gap {} [%]", label.split(' ').next().unwrap_or_default());
+            row(&label, evals.iter().map(|e| format!("{:.1}", metrics::gap_percent(pick(&e.metrics.total), best))).collect());
+        }
+    }
+    let vehicles = evals.iter().map(|e| e.metrics.per_vehicle.len()).max().unwrap_or(0);
+    for i in 0..vehicles {
+        for (label, pick, digits) in &totals[..2] {
+            let cell = |e: &BagEvaluation| e.metrics.per_vehicle.get(i).map_or_else(|| "-".into(), |m| format!("{:.*}", digits, pick(m)));
+            row(&format!("vehicle {} {label}", i + 1), evals.iter().map(cell).collect());
+        }
+    }
+    row("solve median [us]", evals.iter().map(|e| format!("{:.0}", e.solver.solve_time_median_s * 1e6)).collect());
+    row("solve p99 [us]", evals.iter().map(|e| format!("{:.0}", e.solver.solve_time_p99_s * 1e6)).collect());
+    row("solver iterations", evals.iter().map(|e| format!("{:.1}", e.solver.mean_iterations)).collect());
+    row("fallback commands", evals.iter().map(|e| e.solver.fallbacks.to_string()).collect());
+    let learner = |f: fn(&LearnerStats) -> String| evals.iter().map(|e| e.learner.as_ref().map_or_else(|| "-".into(), f)).collect::<Vec<_>>();
+    row("retrains (accepted)", learner(|l| format!("{} ({})", l.retrains, l.accepted)));
+    row("last val. loss", learner(|l| format!("{:.3e}", l.last_validation_loss)));
+    row("mean train time [ms]", learner(|l| format!("{:.2}", l.mean_train_time_s * 1e3)));
+    row("residual RMS [m/s]", learner(|l| format!("{:.4}", l.residual_rms_mps)));
+    for e in evals.iter().filter(|e| e.truncated.is_some()) {
+        writeln!(out, "note: {}: {}", e.file, e.truncated.as_deref().unwrap_or_default()).unwrap();
+    }
+    out
+}

@@ -1,0 +1,116 @@
+//! `platoon bag play`: republishes a bag's messages, byte for byte, on their topics with the
+//! QoS stored in the bag, like `ros2 bag play`.
+
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+use anyhow::{bail, Context as _};
+use node_runtime::raw::{RawMessage, RawWriter};
+use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
+use platoon_bag::{Bag, RecordedQos};
+use platoon_msgs::{Clock, Time};
+use ros2_client::qos::{Durability, History, Reliability, WhenFull};
+use ros2_client::QosProfile;
+
+/// How a bag is played.
+#[derive(Debug, Clone)]
+pub struct PlayOptions {
+    /// Speed factor of the recorded timing; 0 publishes as fast as the subscribers
+    /// acknowledge (reliable topics wait for every matched subscriber) [-].
+    pub rate: f64,
+    /// Publish `/clock` with each message's log time before it, for nodes under
+    /// `use_sim_time`; the bag's own `/clock` is then left out.
+    pub clock: bool,
+    /// Only these topics (as recorded); empty plays all.
+    pub topics: Vec<String>,
+    /// `from:=to` topic renames.
+    pub remaps: Vec<(String, String)>,
+    /// Play again from the start until interrupted.
+    pub repeat: bool,
+    /// Wait up to this long for every topic to have a subscriber before the first
+    /// message [s]; 0 starts at once, as `ros2 bag play` does.
+    pub wait_for_subscribers_s: f64,
+}
+
+/// Messages published per topic (after remapping), summed over loops.
+pub type PlayCounts = BTreeMap<String, u64>;
+
+fn qos_of(q: &RecordedQos) -> QosProfile {
+    QosProfile {
+        reliability: if q.reliable { Reliability::Reliable { when_full: WhenFull::DEFAULT } } else { Reliability::BestEffort },
+        durability: if q.transient_local { Durability::TransientLocal } else { Durability::Volatile },
+        history: History::KeepLast { depth: q.depth.max(1) },
+        ..QosProfile::publisher_default()
+    }
+}
+
+/// The longest wait for acknowledgements of one message when playing at rate 0 [s].
+const ACK_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Plays `bag` until its end (or forever with `repeat`; Ctrl-C stops).
+pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
+    if !(opts.rate >= 0.0 && opts.rate.is_finite()) {
+        bail!("--rate {}: must be 0 (as fast as acknowledged) or a positive factor", opts.rate);
+    }
+    for t in &opts.topics {
+        if bag.channel_of(t).is_none() {
+            let have: Vec<&str> = bag.channels.iter().map(|c| c.topic.as_str()).collect();
+            bail!("--topics: {t} is not in {} (it has {})", bag.path.display(), have.join(", "));
+        }
+    }
+    let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_player"].map(String::from).into();
+    let mut node = RosNode::start(NodeArgs::parse("platoon_player", &argv)?, ParamSet::default(), &())?;
+    let renamed = |topic: &str| opts.remaps.iter().find(|(from, _)| from == topic).map_or_else(|| topic.to_owned(), |(_, to)| to.clone());
+    let played = |topic: &str| (opts.topics.is_empty() || opts.topics.iter().any(|t| t == topic)) && !(opts.clock && topic == "/clock");
+    // One writer per channel; `None` for a channel left out.
+    let mut writers: Vec<Option<(String, RawWriter, bool)>> = Vec::new();
+    for c in &bag.channels {
+        if !played(&c.topic) {
+            writers.push(None);
+            continue;
+        }
+        let name = renamed(&c.topic);
+        let w = node.raw_publisher(&name, &c.type_name, &qos_of(&c.qos)).with_context(|| format!("topic {} of the bag", c.topic))?;
+        writers.push(Some((name, w, c.qos.reliable)));
+    }
+    let clock = if opts.clock { Some(node.publisher::<Clock>("/clock", TopicKind::Clock)?) } else { None };
+    if opts.wait_for_subscribers_s > 0.0 {
+        let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(opts.wait_for_subscribers_s);
+        while writers.iter().flatten().any(|(name, _, _)| node.node.subscription_count(name) == 0) && tokio::time::Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+    let mut counts = PlayCounts::new();
+    let Some(first_ns) = bag.messages.iter().map(|m| m.log_time_ns).min() else { return Ok(counts) };
+    loop {
+        let start = tokio::time::Instant::now();
+        let mut last_clock = None;
+        for m in &bag.messages {
+            let Some((name, writer, reliable)) = &writers[m.channel] else { continue };
+            if opts.rate > 0.0 {
+                let offset = Duration::from_nanos(m.log_time_ns.saturating_sub(first_ns)).div_f64(opts.rate);
+                tokio::time::sleep_until(start + offset).await;
+            }
+            if let Some(c) = clock.as_ref().filter(|_| last_clock != Some(m.log_time_ns)) {
+                c.async_publish(Clock { clock: Time::from_nanos(m.log_time_ns as i64) }).await.map_err(|e| anyhow::anyhow!("/clock: {e:?}"))?;
+                last_clock = Some(m.log_time_ns);
+            }
+            writer.async_write(RawMessage(m.data.clone()), None).await.map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
+            if opts.rate == 0.0 && *reliable {
+                tokio::task::block_in_place(|| writer.wait_for_acknowledgments(ACK_TIMEOUT))
+                    .map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
+            }
+            *counts.entry(name.clone()).or_default() += 1;
+        }
+        if !opts.repeat {
+            break;
+        }
+    }
+    // Give reliable writers a moment to deliver the tail before the participant goes.
+    for (name, w, reliable) in writers.iter().flatten() {
+        if *reliable {
+            tokio::task::block_in_place(|| w.wait_for_acknowledgments(ACK_TIMEOUT)).map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
+        }
+    }
+    Ok(counts)
+}
