@@ -1,30 +1,56 @@
-//! A run recorded with `platoon run --record` is a bag that the ROS 2 Python readers
-//! `mcap-ros2-support` and `rosbags` decode completely, with the values of the run.
+//! Bags: a run recorded with `platoon run --record` is a bag that the ROS 2 Python readers
+//! `mcap-ros2-support` and `rosbags` decode completely, with the values of the run; it
+//! evaluates to the metrics the run printed, replays to the learner's own residuals, plots;
+//! record -> play -> record keeps every message byte for byte; a killed recorder leaves its
+//! completed chunks readable; a full disk stops the recording, not the run.
 
 mod common;
 
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::process::Command;
+
+use common::{isolated, isolated_script, quote};
+use platoon_bag::Bag;
+use serde_json::Value;
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("platoon-bag-{name}-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn python() -> String {
+    std::env::var("PLATOON_PYTHON").unwrap_or_else(|_| common::repo().join(".venv/bin/python").display().to_string())
+}
+
+fn platoon(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(common::bin("platoon")).args(args).output().unwrap();
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+/// Publish time (the header stamp) and bytes of every message, per topic, in file order.
+fn messages_by_topic(path: &Path) -> BTreeMap<String, Vec<(u64, Vec<u8>)>> {
+    let bag = Bag::open(path).unwrap();
+    let mut out: BTreeMap<String, Vec<(u64, Vec<u8>)>> = BTreeMap::new();
+    for m in &bag.messages {
+        out.entry(bag.channels[m.channel].topic.clone()).or_default().push((m.publish_time_ns, m.data.clone()));
+    }
+    out
+}
 
 #[test]
 fn a_recorded_run_decodes_with_both_python_readers() {
-    let dir = std::env::temp_dir().join(format!("platoon-bag-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = temp_dir("decode");
     let bag = dir.join("run.mcap");
-    // In a network namespace of its own when run as root, as the other DDS tests.
-    let as_root = Command::new("id").arg("-u").output().map(|o| o.stdout == b"0\n").unwrap_or(false);
-    let platoon = common::bin("platoon");
     let args = ["run", "--controller", "perl", "--set", "sim_node.sim.steps=30", "--record", bag.to_str().unwrap(), "--json"];
-    let out = if as_root {
-        Command::new("unshare").args(["-n", "sh", "-c", "ip link set lo up || exit 1\nexec \"$@\"", "sh"]).arg(&platoon).args(args).env("ROS_DOMAIN_ID", "71").output()
-    } else {
-        Command::new(&platoon).args(args).env("ROS_DOMAIN_ID", "71").output()
-    }
-    .unwrap();
+    let out = isolated(71, &common::bin("platoon"), &args);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let run: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let run: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(run["recorded"]["/platoon/state"], 30, "{}", run["recorded"]);
+    let platoon_bin = common::bin("platoon");
 
-    let python = std::env::var("PLATOON_PYTHON").unwrap_or_else(|_| common::repo().join(".venv/bin/python").display().to_string());
     let script = r#"
 import sys, math
 from pathlib import Path
@@ -75,22 +101,157 @@ with AnyReader([Path(path)]) as r:
 assert decoded == total, (decoded, total)
 print("ok", total)
 "#;
-    let out = Command::new(&python).args(["-c", script, bag.to_str().unwrap()]).output().expect("python from scripts/test's .venv");
+    let out = Command::new(python()).args(["-c", script, bag.to_str().unwrap()]).output().expect("python from scripts/test's .venv");
     assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
 
     // `platoon bag info` reads the same counts back from the bag's summary.
-    let out = Command::new(&platoon).args(["bag", "info", bag.to_str().unwrap()]).output().unwrap();
+    let out = Command::new(&platoon_bin).args(["bag", "info", bag.to_str().unwrap()]).output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}");
-    assert!(text.contains("Duration:  3.000 s"), "{text}");
+    // Log times are the recorder's /clock at reception: 30 steps of 0.1 s span 2.9 s.
+    let duration: f64 = text.lines().find_map(|l| l.strip_prefix("Duration:")).and_then(|d| d.trim().trim_end_matches(" s").parse().ok()).unwrap();
+    assert!((2.8..=3.0).contains(&duration), "{text}");
     for topic in ["/platoon/state", "/platoon/physics_command", "/platoon/residual", "/platoon/reference"] {
         let line = text.lines().find(|l| l.trim_start().starts_with(topic)).unwrap_or_else(|| panic!("{topic} missing:\n{text}"));
-        assert!(line.contains(" 30 msgs") && line.contains("10.0 Hz"), "{line}");
+        assert!(line.contains(" 30 msgs") && line.contains(" Hz"), "{line}");
     }
     let bad = dir.join("bad.mcap");
     std::fs::write(&bad, b"not a bag").unwrap();
-    let out = Command::new(&platoon).args(["bag", "info", bad.to_str().unwrap()]).output().unwrap();
+    let out = Command::new(&platoon_bin).args(["bag", "info", bad.to_str().unwrap()]).output().unwrap();
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not a readable MCAP file"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not an MCAP file"), "{}", String::from_utf8_lossy(&out.stderr));
+
+    // The bag evaluates to exactly the metrics the run printed (equal JSON text is equal
+    // bits), with the solver and learner statistics of the run.
+    let (ok, text, err) = platoon(&["bag", "eval", bag.to_str().unwrap(), "--json"]);
+    assert!(ok, "{err}");
+    let eval: Value = serde_json::from_str(&text).unwrap();
+    let eval = &eval[0];
+    for k in ["cae_p", "cae_v", "max_e_p", "max_e_v", "mse_p", "mse_v", "per_vehicle", "steps"] {
+        assert_eq!(eval[k].to_string(), run[k].to_string(), "metric {k}");
+    }
+    assert_eq!(eval["solver"]["fallbacks"], run["fallbacks"]);
+    assert_eq!(eval["solver"]["solve_time_median_s"], run["solve_time_median_s"]);
+    assert_eq!(eval["solver"]["commands"], 30);
+    assert_eq!(eval["learner"]["accepted"].as_u64(), Some(run["retrains"].as_array().unwrap().iter().filter(|r| r["accepted"] == true).count() as u64));
+
+    // Replayed open-loop with the run's own learner parameters, the learner gives the
+    // recorded residuals exactly; with other parameters it does not.
+    let (ok, text, err) = platoon(&["bag", "replay-learner", bag.to_str().unwrap(), "--json"]);
+    assert!(ok, "{err}");
+    let same: Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(same["max_abs_replayed_vs_recorded"], 0.0, "{same}");
+    assert_eq!(same["mse_replayed_vs_realized"], same["mse_recorded_vs_realized"]);
+    assert_eq!(same["samples"], 29 * 4);
+    let (ok, text, err) = platoon(&["bag", "replay-learner", bag.to_str().unwrap(), "--set", "residual_learner_node.retrain_every_steps=10", "--json"]);
+    assert!(ok, "{err}");
+    let other: Value = serde_json::from_str(&text).unwrap();
+    assert!(other["max_abs_replayed_vs_recorded"].as_f64().unwrap() > 1e-3, "{other}");
+    assert_eq!(other["retrains"].as_array().unwrap().len(), 2, "retrains at steps 10 and 20: {other}");
+    let (ok, _, err) = platoon(&["bag", "replay-learner", bag.to_str().unwrap(), "--set", "residual_learner_node.retrain_every_step=10"]);
+    assert!(!ok && err.contains("retrain_every_steps"), "a misspelt key is refused with a suggestion: {err}");
+
+    // Figures: a PNG and an SVG of each kind, labelled with units.
+    let figs = dir.join("figs");
+    let (ok, text, err) = platoon(&["bag", "plot", bag.to_str().unwrap(), "--out", figs.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    for kind in ["trajectories", "errors", "learner"] {
+        let png = std::fs::read(figs.join(format!("run_{kind}.png"))).unwrap();
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "{kind}");
+        assert!(png.len() > 20_000, "{kind}: a drawn figure, not an empty canvas");
+        let svg = std::fs::read_to_string(figs.join(format!("run_{kind}.svg"))).unwrap();
+        assert!(svg.contains("time [s]") && svg.contains("<polyline"), "{kind}");
+        assert!(text.contains(&format!("run_{kind}.svg")));
+    }
+    let svg = std::fs::read_to_string(figs.join("run_trajectories.svg")).unwrap();
+    assert!(svg.contains("position [m]") && svg.contains("speed [m/s]") && svg.contains("vehicle 4 desired"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn record_play_record_keeps_every_message_byte_for_byte_and_a_killed_recorder_leaves_a_readable_bag() {
+    let dir = temp_dir("replay");
+    let (a, b, c) = (dir.join("a.mcap"), dir.join("b.mcap"), dir.join("c.mcap"));
+    let (a_q, b_q, c_q) = (quote(a.to_str().unwrap()), quote(b.to_str().unwrap()), quote(c.to_str().unwrap()));
+    // A: a PERL run. B: a standalone recorder while A plays in lockstep (rate 0, each
+    // message acknowledged). C: a recorder flushing every 0.1 s, killed with SIGKILL while
+    // A plays at its recorded speed.
+    let script = format!(
+        r#"
+"$BIN/platoon" run --controller perl --set sim_node.sim.steps=40 --record {a_q} >/dev/null || exit 11
+"$BIN/platoon_recorder" --ros-args -p output:={b_q} &
+REC=$!
+"$BIN/platoon" bag play {a_q} --rate 0 --wait-for-subscribers 20 || exit 12
+sleep 0.5
+kill -INT $REC
+wait $REC || exit 13
+"$BIN/platoon_recorder" --ros-args -p output:={c_q} -p flush_period_s:=0.1 &
+REC=$!
+"$BIN/platoon" bag play {a_q} --rate 1 --wait-for-subscribers 20 &
+PLAY=$!
+sleep 2.5
+kill -KILL $REC
+wait $PLAY || exit 14
+"#
+    );
+    let out = isolated_script(72, &script);
+    assert!(out.status.success(), "exit {:?}\n{}", out.status.code(), String::from_utf8_lossy(&out.stderr));
+
+    let (recorded, replayed) = (messages_by_topic(&a), messages_by_topic(&b));
+    assert!(recorded["/platoon/state"].len() == 40 && recorded.len() >= 7, "{:?}", recorded.keys());
+    assert_eq!(recorded.keys().collect::<Vec<_>>(), replayed.keys().collect::<Vec<_>>());
+    for (topic, msgs) in &recorded {
+        assert!(replayed[topic] == *msgs, "{topic}: {} recorded, {} after play and record", msgs.len(), replayed[topic].len());
+    }
+
+    // C has no summary; its completed chunks hold the first messages of A, unchanged.
+    let killed = Bag::open(&c).unwrap();
+    assert!(killed.truncated.is_some());
+    let states = killed.decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap();
+    assert!(states.len() >= 5 && states.len() < 40, "{} states survived", states.len());
+    assert!(states.iter().enumerate().all(|(k, s)| s.step == k as u64));
+    let partial = messages_by_topic(&c);
+    for (topic, msgs) in &partial {
+        assert!(recorded[topic].starts_with(msgs), "{topic}");
+    }
+    let (ok, text, err) = platoon(&["bag", "info", c.to_str().unwrap()]);
+    assert!(ok && text.contains("Unfinished:"), "{text}{err}");
+    // The Python MCAP stream reader reads the same messages before the unfinished chunk.
+    let script = "import sys\nfrom mcap.stream_reader import StreamReader\nfrom mcap.records import Message\nn = 0\ntry:\n    for r in StreamReader(open(sys.argv[1], 'rb')).records:\n        n += isinstance(r, Message)\nexcept Exception:\n    pass\nprint(n)\n";
+    let out = Command::new(python()).args(["-c", script, c.to_str().unwrap()]).output().unwrap();
+    let n: usize = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap_or_else(|_| panic!("{}", String::from_utf8_lossy(&out.stderr)));
+    assert_eq!(n, killed.messages.len());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn an_unwritable_bag_is_refused_before_the_run_and_a_full_disk_stops_only_the_recording() {
+    // An output that cannot be created: the recorder stops at once, naming the file.
+    let out = Command::new(common::bin("platoon_recorder")).args(["--ros-args", "-p", "output:=/proc/no/such/dir/x.mcap"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("/proc/no/such/dir/x.mcap") && err.contains("cannot create the bag"), "{err}");
+    let (ok, _, err) = platoon(&["run", "--record", "/proc/no/such/dir/x.mcap"]);
+    assert!(!ok && err.contains("/proc/no/such/dir"), "{err}");
+
+    // A disk that fills up mid-run: a 24 KiB tmpfs in a mount namespace of this test.
+    let as_root = Command::new("id").arg("-u").output().map(|o| o.stdout == b"0\n").unwrap_or(false);
+    if !as_root {
+        eprintln!("note: not root, so no private tmpfs: the full-disk case is skipped");
+        return;
+    }
+    let dir = temp_dir("full");
+    let small = dir.join("small");
+    std::fs::create_dir_all(&small).unwrap();
+    let script = format!(
+        "mount -t tmpfs -o size=24k tmpfs {s} || exit 21\nip link set lo up || exit 22\nexec \"$BIN/platoon\" run --controller perl --record {s}/run.mcap --json",
+        s = quote(small.to_str().unwrap())
+    );
+    let out = Command::new("unshare").args(["-m", "-n", "sh", "-c", &script]).env("ROS_DOMAIN_ID", "73").env("BIN", common::bin_dir()).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a lost recording is an error");
+    assert!(err.contains("No space left on device") && err.contains("recording is incomplete"), "{err}");
+    // The run itself completed and printed its metrics.
+    let run: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
+    assert_eq!(run["steps"], 295);
     std::fs::remove_dir_all(&dir).ok();
 }

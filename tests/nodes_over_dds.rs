@@ -5,42 +5,10 @@
 mod common;
 
 use std::io::Write;
-use std::process::{Command, Output};
+
+use common::{isolated, isolated_script};
 
 use serde_json::Value;
-
-/// A shell script inside a fresh network namespace when possible, in ROS domain `domain`;
-/// `$BIN` is the folder of the workspace binaries.
-fn isolated_script(domain: u16, script: &str) -> Output {
-    let as_root = Command::new("id").arg("-u").output().map(|o| o.stdout == b"0\n").unwrap_or(false);
-    let mut cmd = if as_root && Command::new("unshare").arg("--version").output().is_ok() {
-        let mut c = Command::new("unshare");
-        c.args(["-n", "sh", "-c", &format!("ip link set lo up || exit 1\n{script}")]);
-        c
-    } else {
-        let mut c = Command::new("sh");
-        c.args(["-c", script]);
-        c
-    };
-    cmd.env("ROS_DOMAIN_ID", domain.to_string())
-        .env("BIN", common::bin_dir())
-        .env_remove(node_runtime::node::DDS_INTERFACES_ENV);
-    cmd.output().expect("run")
-}
-
-fn quote(s: &str) -> String {
-    format!("'{}'", s.replace('\'', "'\\''"))
-}
-
-/// `program args...` inside a fresh network namespace when possible.
-fn isolated(domain: u16, program: &std::path::Path, args: &[&str]) -> Output {
-    let mut script = format!("exec {}", quote(program.to_str().unwrap()));
-    for a in args {
-        script.push(' ');
-        script.push_str(&quote(a));
-    }
-    isolated_script(domain, &script)
-}
 
 fn run_json(domain: u16, args: &[&str]) -> Value {
     let mut all = vec!["run", "--json"];

@@ -368,6 +368,9 @@ impl Bag {
     pub fn open(path: &Path) -> Result<Self, BagError> {
         let err = |message: String| BagError::Write { path: path.to_owned(), message };
         let bytes = std::fs::read(path).map_err(|source| BagError::Read { path: path.to_owned(), source })?;
+        if !bytes.starts_with(mcap::MAGIC) {
+            return Err(err("not an MCAP file (it does not start with the MCAP magic bytes)".into()));
+        }
         let stream = mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
             .map_err(|e| err(format!("not an MCAP file: {e}")))?;
         let mut bag = Bag { path: path.to_owned(), channels: Vec::new(), messages: Vec::new(), truncated: None };

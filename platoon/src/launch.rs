@@ -111,7 +111,8 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learn
     let mut recorder = match bag_path {
         Some(path) => {
             let mut args = node_args(RECORDER_NODE, config);
-            args.extend(["-p".to_owned(), format!("output:={}", serde_json::to_string(&path.display().to_string())?)]);
+            // The simulator is the clock: log times are simulation times.
+            args.extend(["-p".to_owned(), format!("output:={}", serde_json::to_string(&path.display().to_string())?), "-p".to_owned(), "use_sim_time:=true".to_owned()]);
             let mut child = spawn(RECORDER_NODE, args)?;
             wait_for_recorder(&mut child, &mut diag_stream, &recorder_name).await?;
             Some(child)

@@ -260,8 +260,11 @@ fn main() -> anyhow::Result<()> {
                     _ = tokio::signal::ctrl_c() => Ok(None),
                 }
             })?;
-            for (topic, n) in counts.unwrap_or_default() {
-                eprintln!("{topic}: {n} messages published");
+            let counts = counts.unwrap_or_default();
+            let topics: std::collections::BTreeSet<&String> = counts.published.keys().chain(counts.dropped.keys()).collect();
+            for topic in topics {
+                let n = |m: &std::collections::BTreeMap<String, u64>| m.get(topic).copied().unwrap_or(0);
+                eprintln!("{topic}: {} messages published, {} dropped", n(&counts.published), n(&counts.dropped));
             }
         }
         Cmd::Bag(BagCmd::Eval { files, json }) => {

@@ -32,20 +32,31 @@ pub struct PlayOptions {
     pub wait_for_subscribers_s: f64,
 }
 
-/// Messages published per topic (after remapping), summed over loops.
-pub type PlayCounts = BTreeMap<String, u64>;
+/// What a play did, per topic (after remapping), summed over loops.
+#[derive(Debug, Clone, Default)]
+pub struct PlayCounts {
+    pub published: BTreeMap<String, u64>,
+    /// Messages not sent because a reliable subscriber had not acknowledged the earlier
+    /// ones (its send window was full, e.g. the subscriber died).
+    pub dropped: BTreeMap<String, u64>,
+}
 
 fn qos_of(q: &RecordedQos) -> QosProfile {
     QosProfile {
-        reliability: if q.reliable { Reliability::Reliable { when_full: WhenFull::DEFAULT } } else { Reliability::BestEffort },
+        // A full send window means a subscriber that does not acknowledge; waiting would
+        // stall playback (RustDDS's async write waits without bound), so the message is
+        // dropped and counted.
+        reliability: if q.reliable { Reliability::Reliable { when_full: WhenFull::Fail } } else { Reliability::BestEffort },
         durability: if q.transient_local { Durability::TransientLocal } else { Durability::Volatile },
         history: History::KeepLast { depth: q.depth.max(1) },
         ..QosProfile::publisher_default()
     }
 }
 
-/// The longest wait for acknowledgements of one message when playing at rate 0 [s].
+/// The longest wait for acknowledgements of one message when playing at rate 0.
 const ACK_TIMEOUT: Duration = Duration::from_secs(10);
+/// The longest wait for the last messages to be acknowledged at the end.
+const TAIL_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Plays `bag` until its end (or forever with `repeat`; Ctrl-C stops).
 pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
@@ -62,7 +73,8 @@ pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
     let mut node = RosNode::start(NodeArgs::parse("platoon_player", &argv)?, ParamSet::default(), &())?;
     let renamed = |topic: &str| opts.remaps.iter().find(|(from, _)| from == topic).map_or_else(|| topic.to_owned(), |(_, to)| to.clone());
     let played = |topic: &str| (opts.topics.is_empty() || opts.topics.iter().any(|t| t == topic)) && !(opts.clock && topic == "/clock");
-    // One writer per channel; `None` for a channel left out.
+    // One writer per channel (topic, writer, whether to wait for acknowledgements); `None`
+    // for a channel left out.
     let mut writers: Vec<Option<(String, RawWriter, bool)>> = Vec::new();
     for c in &bag.channels {
         if !played(&c.topic) {
@@ -80,13 +92,13 @@ pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     }
-    let mut counts = PlayCounts::new();
+    let mut counts = PlayCounts::default();
     let Some(first_ns) = bag.messages.iter().map(|m| m.log_time_ns).min() else { return Ok(counts) };
     loop {
         let start = tokio::time::Instant::now();
         let mut last_clock = None;
         for m in &bag.messages {
-            let Some((name, writer, reliable)) = &writers[m.channel] else { continue };
+            let Some((name, writer, acknowledged)) = &mut writers[m.channel] else { continue };
             if opts.rate > 0.0 {
                 let offset = Duration::from_nanos(m.log_time_ns.saturating_sub(first_ns)).div_f64(opts.rate);
                 tokio::time::sleep_until(start + offset).await;
@@ -95,21 +107,36 @@ pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
                 c.async_publish(Clock { clock: Time::from_nanos(m.log_time_ns as i64) }).await.map_err(|e| anyhow::anyhow!("/clock: {e:?}"))?;
                 last_clock = Some(m.log_time_ns);
             }
-            writer.async_write(RawMessage(m.data.clone()), None).await.map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
-            if opts.rate == 0.0 && *reliable {
-                tokio::task::block_in_place(|| writer.wait_for_acknowledgments(ACK_TIMEOUT))
-                    .map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
+            match writer.write(RawMessage(m.data.clone()), None) {
+                Ok(()) => *counts.published.entry(name.clone()).or_default() += 1,
+                Err(rustdds::dds::WriteError::WouldBlock { .. }) => {
+                    let dropped = counts.dropped.entry(name.clone()).or_default();
+                    if *dropped == 0 {
+                        eprintln!("warning: {name}: a subscriber does not acknowledge; messages it has no room for are dropped and counted");
+                    }
+                    *dropped += 1;
+                }
+                Err(e) => bail!("{name}: {e}"),
             }
-            *counts.entry(name.clone()).or_default() += 1;
+            if opts.rate == 0.0 && *acknowledged {
+                let all = tokio::task::block_in_place(|| writer.wait_for_acknowledgments(ACK_TIMEOUT)).map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
+                if !all {
+                    eprintln!("warning: {name}: a subscriber stopped acknowledging for {} s; publishing on without waiting", ACK_TIMEOUT.as_secs());
+                    *acknowledged = false;
+                }
+            }
         }
         if !opts.repeat {
             break;
         }
     }
-    // Give reliable writers a moment to deliver the tail before the participant goes.
-    for (name, w, reliable) in writers.iter().flatten() {
-        if *reliable {
-            tokio::task::block_in_place(|| w.wait_for_acknowledgments(ACK_TIMEOUT)).map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
+    // Let reliable writers deliver the tail before the participant goes, within one bound
+    // for all of them (a subscriber that died never acknowledges).
+    let deadline = std::time::Instant::now() + TAIL_TIMEOUT;
+    for (name, w, acknowledged) in writers.iter().flatten() {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        if *acknowledged && !left.is_zero() {
+            tokio::task::block_in_place(|| w.wait_for_acknowledgments(left)).map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
         }
     }
     Ok(counts)

@@ -98,15 +98,18 @@ impl Recorder {
         self.failure = Some(e.to_string());
     }
 
-    /// Writes one received message, stamped with its header time (or the node's clock).
+    /// Writes one received message: logged at the node's clock (`/clock` under
+    /// `use_sim_time`, as `ros2 bag record --use-sim-time`), published at its header stamp
+    /// (or the log time for a message without one).
     fn write(&mut self, index: usize, msg: RawMessage) {
         let c = &mut self.channels[index];
         c.received += 1;
         if self.failure.is_some() {
             return;
         }
-        let stamp = platoon_bag::stamp_ns(&c.type_name, &msg.0).unwrap_or_else(|| self.node.now().to_nanos().max(0) as u64);
-        match self.bag.write_raw(&c.topic, &c.type_name, c.qos, &msg.0, stamp, stamp) {
+        let received = self.node.now().to_nanos().max(0) as u64;
+        let stamp = platoon_bag::stamp_ns(&c.type_name, &msg.0).unwrap_or(received);
+        match self.bag.write_raw(&c.topic, &c.type_name, c.qos, &msg.0, received, stamp) {
             Ok(()) => c.written += 1,
             Err(e) => self.fail(e),
         }
