@@ -171,11 +171,12 @@ print("ok", total)
 #[test]
 fn record_play_record_keeps_every_message_byte_for_byte_and_a_killed_recorder_leaves_a_readable_bag() {
     let dir = temp_dir("replay");
-    let (a, b, c) = (dir.join("a.mcap"), dir.join("b.mcap"), dir.join("c.mcap"));
-    let (a_q, b_q, c_q) = (quote(a.to_str().unwrap()), quote(b.to_str().unwrap()), quote(c.to_str().unwrap()));
+    let (a, b, c, d) = (dir.join("a.mcap"), dir.join("b.mcap"), dir.join("c.mcap"), dir.join("d.mcap"));
+    let [a_q, b_q, c_q, d_q] = [&a, &b, &c, &d].map(|p| quote(p.to_str().unwrap()));
     // A: a PERL run. B: a standalone recorder while A plays in lockstep (rate 0, each
     // message acknowledged). C: a recorder flushing every 0.1 s, killed with SIGKILL while
-    // A plays at its recorded speed.
+    // A plays at its recorded speed. D: a recorder of two topics while A's state plays
+    // renamed, with /clock from the bag's times.
     let script = format!(
         r#"
 "$BIN/platoon" run --controller perl --set sim_node.sim.steps=40 --record {a_q} >/dev/null || exit 11
@@ -192,6 +193,12 @@ PLAY=$!
 sleep 2.5
 kill -KILL $REC
 wait $PLAY || exit 14
+"$BIN/platoon_recorder" --ros-args -p output:={d_q} -p "topics:=[/replayed/state, /clock]" &
+REC=$!
+"$BIN/platoon" bag play {a_q} --rate 0 --topics /platoon/state --remap /platoon/state:=/replayed/state --clock --wait-for-subscribers 20 || exit 15
+sleep 0.5
+kill -TERM $REC
+wait $REC || exit 16
 "#
     );
     let out = isolated_script(72, &script);
@@ -204,15 +211,31 @@ wait $PLAY || exit 14
         assert!(replayed[topic] == *msgs, "{topic}: {} recorded, {} after play and record", msgs.len(), replayed[topic].len());
     }
 
+    // D: only the state, renamed, with /clock at the state's recorded log times.
+    let selected = messages_by_topic(&d);
+    assert_eq!(selected.keys().collect::<Vec<_>>(), ["/clock", "/replayed/state"]);
+    assert!(selected["/replayed/state"] == recorded["/platoon/state"]);
+    let a_bag = Bag::open(&a).unwrap();
+    let state_channel = a_bag.channel_of("/platoon/state").unwrap();
+    let mut state_log_times: Vec<i64> = a_bag.messages.iter().filter(|m| m.channel == state_channel).map(|m| m.log_time_ns as i64).collect();
+    state_log_times.dedup();
+    let clocks = Bag::open(&d).unwrap().decode::<platoon_msgs::Clock>("/clock").unwrap();
+    let clock_ns: Vec<i64> = clocks.iter().map(|c| c.clock.to_nanos()).collect();
+    // Best effort: the first ones may go before the match.
+    assert!(clock_ns.len() + 2 >= state_log_times.len() && state_log_times.ends_with(&clock_ns), "{clock_ns:?} vs {state_log_times:?}");
+
     // C has no summary; its completed chunks hold the first messages of A, unchanged.
     let killed = Bag::open(&c).unwrap();
     assert!(killed.truncated.is_some());
     let states = killed.decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap();
     assert!(states.len() >= 5 && states.len() < 40, "{} states survived", states.len());
     assert!(states.iter().enumerate().all(|(k, s)| s.step == k as u64));
+    // Every surviving message is one of A's, in A's order (best-effort /clock may miss its
+    // first messages before the match).
     let partial = messages_by_topic(&c);
     for (topic, msgs) in &partial {
-        assert!(recorded[topic].starts_with(msgs), "{topic}");
+        let mut of_a = recorded[topic].iter();
+        assert!(msgs.iter().all(|m| of_a.any(|a| a == m)), "{topic}");
     }
     let (ok, text, err) = platoon(&["bag", "info", c.to_str().unwrap()]);
     assert!(ok && text.contains("Unfinished:"), "{text}{err}");
