@@ -69,6 +69,7 @@ with open(path, "rb") as f:
         assert name in schemas, schemas
     for ch in summary.channels.values():
         assert ch.message_encoding == "cdr" and "offered_qos_profiles" in ch.metadata, ch
+        assert ch.metadata["topic_type_hash"].startswith("RIHS01_") and len(ch.metadata["topic_type_hash"]) == 71, ch
 
 states, commands, residuals, total = [], [], [], 0
 for m in read_ros2_messages(path):

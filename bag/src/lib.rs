@@ -1,7 +1,7 @@
 //! Recording platoon runs as MCAP files that ROS 2 tools read (rosbag2's `ros2` profile):
 //! one `ros2msg` schema per type with the full definition text including dependencies,
-//! `cdr` messages with the 4-byte encapsulation header, `offered_qos_profiles` metadata per
-//! channel, zstd-compressed chunks.
+//! `cdr` messages with the 4-byte encapsulation header, `offered_qos_profiles` and
+//! `topic_type_hash` metadata per channel, zstd-compressed chunks.
 
 pub mod recorder;
 
@@ -182,7 +182,10 @@ impl BagWriter {
                 id
             }
         };
-        let metadata = BTreeMap::from([("offered_qos_profiles".to_owned(), qos.yaml())]);
+        let mut metadata = BTreeMap::from([("offered_qos_profiles".to_owned(), qos.yaml())]);
+        if let Some(hash) = platoon_msgs::type_hash::type_hash(type_name) {
+            metadata.insert("topic_type_hash".to_owned(), hash);
+        }
         let id = self.mcap.add_channel(schema, topic, "cdr", &metadata).map_err(|e| self.write_err(e))?;
         self.channels.insert(topic.to_owned(), id);
         Ok(id)

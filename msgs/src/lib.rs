@@ -5,6 +5,8 @@
 //! Field order is the `.msg` order because CDR serializes fields in declaration order.
 //! `tests/msg_files.rs` checks every type against its file, field for field.
 
+pub mod type_hash;
+
 use serde::{Deserialize, Serialize};
 
 /// The `.msg` type of one field, as a ROS 2 interface file writes it.
