@@ -327,3 +327,32 @@ pub fn render(evals: &[BagEvaluation]) -> String {
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metrics::ErrorMetrics;
+
+    fn evaluation(file: &str, cae_p: f64) -> BagEvaluation {
+        let total = ErrorMetrics { cae_p, cae_v: 10.0, max_e_p: 1.0, max_e_v: 1.0, mse_p: 0.1, mse_v: 0.1 };
+        BagEvaluation {
+            file: file.into(),
+            steps: 100,
+            metrics: RunMetrics { total, per_vehicle: vec![total], first_step: 2, last_step: 99 },
+            solver: solver_stats(&RunRecord::default()),
+            learner: None,
+            truncated: None,
+        }
+    }
+
+    #[test]
+    fn gap_rows_measure_each_bag_against_the_best() {
+        let table = render(&[evaluation("bags/physics.mcap", 400.0), evaluation("bags/perl.mcap", 100.0)]);
+        let gap = table.lines().find(|l| l.starts_with("Gap CAE_p")).unwrap();
+        let cells: Vec<&str> = gap.split_whitespace().skip(3).collect();
+        // (400 - 100) / 400 = 75 %; the best bag has 0.
+        assert_eq!(cells, ["75.0", "0.0"], "{table}");
+        assert!(table.lines().next().unwrap().contains("physics") && table.contains("vehicle 1 CAE_p [m]"));
+        assert!(!render(&[evaluation("one.mcap", 1.0)]).contains("Gap"));
+    }
+}
