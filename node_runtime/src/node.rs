@@ -86,6 +86,18 @@ impl NodeArgs {
         })
     }
 
+    /// Parses `argv` and resolves the node's typed parameters `T` from its parameter files
+    /// and `-p` assignments (the runtime's own keys left out).
+    pub fn load<T>(default_name: &str, argv: &[String]) -> anyhow::Result<(Self, ParamSet, T)>
+    where
+        T: Serialize + DeserializeOwned + Default,
+    {
+        let args = Self::parse(default_name, argv)?;
+        let set = args.param_set()?;
+        let params = set.resolve(&args.fully_qualified_name(), RUNTIME_KEYS)?;
+        Ok((args, set, params))
+    }
+
     pub fn fully_qualified_name(&self) -> String {
         if self.namespace == "/" {
             format!("/{}", self.name)

@@ -3,7 +3,7 @@
 
 use anyhow::Context as _;
 use futures::StreamExt;
-use node_runtime::node::{LogLevel, RUNTIME_KEYS};
+use node_runtime::node::LogLevel;
 use node_runtime::pairing::StepPairs;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_mpc_node::{MpcCore, MpcInput, MpcParams};
@@ -24,9 +24,7 @@ struct Counters {
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
-    let args = NodeArgs::parse("platoon_mpc_node", &argv)?;
-    let set = args.param_set()?;
-    let params: MpcParams = set.resolve(&args.fully_qualified_name(), RUNTIME_KEYS)?;
+    let (args, set, params) = NodeArgs::load::<MpcParams>("platoon_mpc_node", &argv)?;
     let mut mpc = MpcCore::new(params.clone()).map_err(|e| set.blame(e.key(), &e))?;
     let mut node = RosNode::start(args, set, &params)?;
     let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;

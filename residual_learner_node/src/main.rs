@@ -4,7 +4,7 @@
 //! step `swap_delay_steps` after the one that started it (the node waits for it there).
 
 use futures::StreamExt;
-use node_runtime::node::{LogLevel, RUNTIME_KEYS};
+use node_runtime::node::LogLevel;
 use node_runtime::pairing::StepPairs;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
@@ -18,9 +18,7 @@ const PENDING_STEPS: usize = 64;
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
-    let args = NodeArgs::parse("residual_learner_node", &argv)?;
-    let set = args.param_set()?;
-    let params: LearnerParams = set.resolve(&args.fully_qualified_name(), RUNTIME_KEYS)?;
+    let (args, set, params) = NodeArgs::load::<LearnerParams>("residual_learner_node", &argv)?;
     let mut learner = ResidualLearner::new(params.clone()).map_err(|e| set.blame(e.key(), &e))?;
     let mut node = RosNode::start(args, set, &params)?;
     let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;

@@ -5,7 +5,7 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _};
-use node_runtime::node::{LogLevel, RUNTIME_KEYS};
+use node_runtime::node::LogLevel;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection};
 use ros2_client::{Publisher, Subscription};
@@ -249,9 +249,7 @@ async fn wait_for_peers(io: &Io, node: &RosNode, p: &SimNodeParams) -> anyhow::R
 type Loaded = (NodeArgs, node_runtime::ParamSet, SimNodeParams, SimCore, Vec<GapWarning>);
 
 fn load(argv: &[String]) -> anyhow::Result<Loaded> {
-    let args = NodeArgs::parse("sim_node", argv)?;
-    let set = args.param_set()?;
-    let p: SimNodeParams = set.resolve(&args.fully_qualified_name(), RUNTIME_KEYS)?;
+    let (args, set, p) = NodeArgs::load::<SimNodeParams>("sim_node", argv)?;
     let (sim, warnings) = p.build().map_err(|e| set.blame(e.key().as_deref(), &e))?;
     Ok((args, set, p, sim, warnings))
 }

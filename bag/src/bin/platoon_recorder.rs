@@ -8,7 +8,7 @@ use std::time::{Duration, SystemTime};
 
 use anyhow::Context as _;
 use futures::StreamExt;
-use node_runtime::node::{LogLevel, RUNTIME_KEYS};
+use node_runtime::node::LogLevel;
 use node_runtime::qos::PLATOON_TOPICS;
 use node_runtime::raw::{self, RawMessage};
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
@@ -139,9 +139,7 @@ impl Recorder {
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
-    let args = NodeArgs::parse("platoon_recorder", &argv)?;
-    let set = args.param_set()?;
-    let params: RecorderParams = set.resolve(&args.fully_qualified_name(), RUNTIME_KEYS)?;
+    let (args, set, params) = NodeArgs::load::<RecorderParams>("platoon_recorder", &argv)?;
     params.validate().map_err(|e| set.blame(Some(e.key), &e))?;
     let selection = params.selection(|t| args.resolve_topic(t)).map_err(|e| set.blame(Some(e.key), &e))?;
     let path = params.output_path(SystemTime::now());
