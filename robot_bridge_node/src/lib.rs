@@ -1,1 +1,5 @@
-//! Bridge to the Zumo 32U4 robots over TCP; not implemented yet.
+//! The PERL platoon on Pololu Zumo 32U4 robots (section 5 of the paper): the TCP link
+//! protocol of PROTOCOL.md, and an emulator of the robots for when none is at hand.
+
+pub mod emulator;
+pub mod protocol;
