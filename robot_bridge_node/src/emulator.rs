@@ -152,7 +152,7 @@ pub enum Disturbance {
 #[serde(deny_unknown_fields)]
 pub struct RobotSpec {
     pub id: u8,
-    /// TCP port on the listen address.
+    /// TCP port on the listen address (0: any free port, printed at start).
     pub port: u16,
     /// Arc position of the robot's front on the centre line at start [m].
     pub start_m: f64,

@@ -228,6 +228,20 @@ pub struct DecodeCounters {
     pub truncated: u64,
 }
 
+impl std::ops::AddAssign for DecodeCounters {
+    fn add_assign(&mut self, o: Self) {
+        self.frames += o.frames;
+        self.garbage_bytes += o.garbage_bytes;
+        self.unknown_version += o.unknown_version;
+        self.unknown_kind += o.unknown_kind;
+        self.oversized += o.oversized;
+        self.bad_length += o.bad_length;
+        self.bad_checksum += o.bad_checksum;
+        self.bad_field += o.bad_field;
+        self.truncated += o.truncated;
+    }
+}
+
 impl DecodeCounters {
     fn count(&mut self, e: &FrameError) {
         match e {

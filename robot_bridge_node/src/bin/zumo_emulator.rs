@@ -1,0 +1,110 @@
+//! `zumo_emulator [CONFIG.yaml]`: serves emulated Zumo 32U4 robots over TCP, one port per
+//! robot on the configured address (loopback by default), speaking PROTOCOL.md. The physics
+//! advances in real time; each robot sends HELLO on connection and TELEMETRY every period,
+//! and runs the firmware watchdog. Ctrl-C or SIGTERM stops it with its counters printed.
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::Context as _;
+use robot_bridge_node::emulator::{Emulator, EmulatorConfig};
+use robot_bridge_node::protocol::{DecodeCounters, Decoder, Frame};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::{TcpListener, TcpStream};
+
+type Shared = Arc<Mutex<Emulator>>;
+
+fn load(path: Option<&str>) -> anyhow::Result<EmulatorConfig> {
+    let Some(path) = path else { return Ok(EmulatorConfig::default()) };
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {path}"))?;
+    let config: EmulatorConfig = serde_yaml_ng::from_str(&text).map_err(|e| anyhow::anyhow!("{path}: {e}"))?;
+    Ok(config)
+}
+
+/// Serves one PC connection to robot `id` until it closes.
+async fn serve(emulator: Shared, id: u8, stream: TcpStream, period: Duration, totals: Arc<Mutex<DecodeCounters>>) -> anyhow::Result<()> {
+    stream.set_nodelay(true)?;
+    let (mut rx, mut tx) = stream.into_split();
+    let hello = emulator.lock().expect("emulator lock").hello(id);
+    tx.write_all(&Frame::Hello(hello).encode()).await?;
+    emulator.lock().expect("emulator lock").set_connected(id, true);
+    let mut decoder = Decoder::default();
+    let mut buf = [0u8; 512];
+    let mut ticker = tokio::time::interval(period);
+    let result = loop {
+        tokio::select! {
+            n = rx.read(&mut buf) => {
+                let n = match n { Ok(0) => break Ok(()), Ok(n) => n, Err(e) => break Err(e.into()) };
+                decoder.push(&buf[..n]);
+                while let Some(frame) = decoder.next() {
+                    let mut e = emulator.lock().expect("emulator lock");
+                    match frame {
+                        Ok(Frame::Command(c)) => e.command(id, c),
+                        Ok(Frame::Heartbeat { .. }) => e.heartbeat(id),
+                        // Robot-to-PC kinds coming the wrong way, and bad input: counted, ignored.
+                        Ok(_) | Err(_) => {}
+                    }
+                }
+            }
+            _ = ticker.tick() => {
+                let t = emulator.lock().expect("emulator lock").telemetry(id);
+                if let Some(t) = t {
+                    if let Err(e) = tx.write_all(&Frame::Telemetry(t).encode()).await {
+                        break Err(e.into());
+                    }
+                }
+            }
+        }
+    };
+    decoder.finish();
+    emulator.lock().expect("emulator lock").set_connected(id, false);
+    let c = decoder.counters;
+    *totals.lock().expect("counter lock") += c;
+    eprintln!("[zumo_emulator] robot {id}: connection closed; {c:?}");
+    result
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let path = std::env::args().nth(1);
+    let config = load(path.as_deref())?;
+    let emulator = Emulator::new(config.clone()).map_err(|e| anyhow::anyhow!("{}: {e}", path.as_deref().unwrap_or("default configuration")))?;
+    let shared: Shared = Arc::new(Mutex::new(emulator));
+    let totals = Arc::new(Mutex::new(DecodeCounters::default()));
+    let period = Duration::from_secs_f64(config.telemetry_period_s);
+    for robot in &config.robots {
+        let address = format!("{}:{}", config.listen_address, robot.port);
+        let listener = TcpListener::bind(&address).await.with_context(|| format!("robot {}: cannot listen on {address}", robot.id))?;
+        // Port 0 takes a free port; the line below says which.
+        eprintln!("[zumo_emulator] robot {} listening on {}", robot.id, listener.local_addr()?);
+        let (shared, totals, id) = (shared.clone(), totals.clone(), robot.id);
+        tokio::spawn(async move {
+            // One PC at a time, as the ESP8266 serves it; a second waits for the first to go.
+            while let Ok((stream, peer)) = listener.accept().await {
+                eprintln!("[zumo_emulator] robot {id}: connection from {peer}");
+                if let Err(e) = serve(shared.clone(), id, stream, period, totals.clone()).await {
+                    eprintln!("[zumo_emulator] robot {id}: {e}");
+                }
+            }
+        });
+    }
+    // Real time: the physics catches up with the wall clock in fixed steps.
+    let started = tokio::time::Instant::now();
+    let mut physics = tokio::time::interval(Duration::from_millis(1));
+    let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    loop {
+        tokio::select! {
+            _ = physics.tick() => {
+                let mut e = shared.lock().expect("emulator lock");
+                let behind = started.elapsed().as_secs_f64() - e.time_s();
+                if behind > 0.0 {
+                    e.advance(behind);
+                }
+            }
+            _ = tokio::signal::ctrl_c() => break,
+            _ = sigterm.recv() => break,
+        }
+    }
+    eprintln!("[zumo_emulator] stopped after {:.3} s; input {:?}", shared.lock().expect("emulator lock").time_s(), totals.lock().expect("counter lock"));
+    Ok(())
+}

@@ -1,0 +1,203 @@
+//! The Zumo emulator as a separate process over TCP on loopback, driven by a client speaking
+//! PROTOCOL.md: a robot drives when commanded, its watchdog stops it when commands stop,
+//! hostile frames are dropped while the robot keeps serving, and a robot accepts a new
+//! connection after one closes.
+
+mod common;
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use robot_bridge_node::protocol::{status, Command as MotorCommand, Decoder, Frame, MotorMode, Telemetry};
+
+/// A running emulator and the ports of its robots, by robot id.
+struct Emulator {
+    child: Child,
+    ports: Vec<(u8, u16)>,
+}
+
+impl Drop for Emulator {
+    fn drop(&mut self) {
+        self.child.kill().ok();
+        self.child.wait().ok();
+    }
+}
+
+fn start_emulator(yaml: &str) -> Emulator {
+    let dir = std::env::temp_dir().join(format!("platoon-robots-{}-{}", std::process::id(), yaml.len()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = dir.join("emulator.yaml");
+    std::fs::write(&config, yaml).unwrap();
+    let mut child = Command::new(common::bin("zumo_emulator")).arg(&config).stderr(Stdio::piped()).spawn().unwrap();
+    let robots = yaml.matches("port:").count();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let mut ports = Vec::new();
+    while ports.len() < robots {
+        let line = lines.next().expect("emulator output").unwrap();
+        // "[zumo_emulator] robot 1 listening on 127.0.0.1:40123"
+        if let Some(rest) = line.strip_prefix("[zumo_emulator] robot ") {
+            let (id, addr) = rest.split_once(" listening on ").unwrap();
+            ports.push((id.parse().unwrap(), addr.rsplit(':').next().unwrap().parse().unwrap()));
+        }
+    }
+    // Keep draining its messages so it never blocks on a full pipe.
+    std::thread::spawn(move || lines.for_each(drop));
+    Emulator { child, ports }
+}
+
+/// A PC-side connection to one robot.
+struct Link {
+    stream: TcpStream,
+    decoder: Decoder,
+}
+
+impl Link {
+    fn connect(port: u16) -> Self {
+        let stream = TcpStream::connect(("127.0.0.1", port)).unwrap();
+        stream.set_read_timeout(Some(Duration::from_millis(20))).unwrap();
+        Self { stream, decoder: Decoder::default() }
+    }
+
+    /// Frames received within `window`.
+    fn receive(&mut self, window: Duration) -> Vec<Frame> {
+        let end = Instant::now() + window;
+        let mut out = Vec::new();
+        let mut buf = [0u8; 1024];
+        while Instant::now() < end {
+            match self.stream.read(&mut buf) {
+                Ok(0) => break,
+                Ok(n) => self.decoder.push(&buf[..n]),
+                Err(_) => {}
+            }
+            while let Some(f) = self.decoder.next() {
+                out.extend(f.ok());
+            }
+        }
+        out
+    }
+
+    fn last_telemetry(&mut self, window: Duration) -> Telemetry {
+        self.receive(window)
+            .into_iter()
+            .filter_map(|f| match f {
+                Frame::Telemetry(t) => Some(t),
+                _ => None,
+            })
+            .next_back()
+            .expect("telemetry")
+    }
+
+    fn send(&mut self, bytes: &[u8]) {
+        self.stream.write_all(bytes).unwrap();
+    }
+
+    fn duty(&mut self, seq: u32, duty: i16) {
+        self.send(&Frame::Command(MotorCommand { seq, mode: MotorMode::Duty, left: duty, right: duty, watchdog_ms: 300 }).encode());
+    }
+}
+
+const ONE_ROBOT: &str = "seed: 3\nrobots:\n  - {id: 4, port: 0, start_m: 0.0}\n";
+
+#[test]
+fn a_commanded_robot_drives_and_its_watchdog_stops_it() {
+    let emulator = start_emulator(ONE_ROBOT);
+    let mut link = Link::connect(emulator.ports[0].1);
+    let hello = link.receive(Duration::from_millis(100));
+    assert!(matches!(hello.first(), Some(Frame::Hello(h)) if h.robot_id == 4 && h.counts_per_rev_x100 == 90972), "{hello:?}");
+
+    // 2 s at 3/4 duty, a command every 80 ms as the bridge sends them.
+    let start = link.last_telemetry(Duration::from_millis(50));
+    for k in 0..25 {
+        link.duty(k, 300);
+        link.receive(Duration::from_millis(80));
+    }
+    let moving = link.last_telemetry(Duration::from_millis(40));
+    assert_eq!(moving.ack_seq, 24);
+    assert_eq!(moving.status & status::WATCHDOG_STOPPED, 0);
+    let metres = f64::from(moving.left_counts - start.left_counts) * std::f64::consts::PI * 0.039 / 909.72;
+    assert!((0.3..1.5).contains(&metres), "{metres} m in 2 s");
+    assert!(moving.battery_mv > 4000 && moving.battery_mv < 5200, "{}", moving.battery_mv);
+
+    // No more commands: after the 300 ms watchdog the motors stop, friction stops the robot.
+    link.receive(Duration::from_millis(1200));
+    let stopped = link.last_telemetry(Duration::from_millis(40));
+    assert_ne!(stopped.status & status::WATCHDOG_STOPPED, 0);
+    let later = link.last_telemetry(Duration::from_millis(300));
+    assert_eq!(later.left_counts, stopped.left_counts, "still");
+}
+
+#[test]
+fn hostile_frames_are_dropped_and_the_robot_keeps_serving() {
+    let emulator = start_emulator(ONE_ROBOT);
+    let mut link = Link::connect(emulator.ports[0].1);
+    link.receive(Duration::from_millis(100));
+    // Seeded junk: random bytes, fake magics with huge lengths, bad checksums, unknown kinds
+    // and versions, oversized frames, commands out of range.
+    let mut state = 0x9E37_79B9_7F4A_7C15u64;
+    let mut rnd = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    for i in 0..300u32 {
+        let junk: Vec<u8> = match i % 5 {
+            0 => (0..rnd() % 200).map(|_| rnd() as u8).collect(),
+            1 => [&[0x5A, 0x55, 1, 3, 0xFF, 0xFF][..], &[0u8; 16]].concat(),
+            2 => {
+                let mut f = Frame::Command(MotorCommand { seq: i, mode: MotorMode::Duty, left: 400, right: 400, watchdog_ms: 300 }).encode();
+                let n = f.len();
+                f[n - 1] ^= 0x55;
+                f
+            }
+            3 => {
+                let mut f = Frame::Heartbeat { seq: i }.encode();
+                f[2] = 7;
+                f
+            }
+            _ => Frame::Command(MotorCommand { seq: i, mode: MotorMode::Duty, left: 900, right: -900, watchdog_ms: 300 }).encode(),
+        };
+        link.send(&junk);
+    }
+    link.receive(Duration::from_millis(100));
+    let t = link.last_telemetry(Duration::from_millis(60));
+    // Nothing of that moved the robot; the refused command is reported.
+    assert_eq!(t.ack_seq, 0);
+    assert_ne!(t.status & status::COMMAND_REFUSED, 0);
+    // A valid command is still understood.
+    for k in 1..10 {
+        link.duty(1000 + k, 300);
+        link.receive(Duration::from_millis(80));
+    }
+    let t = link.last_telemetry(Duration::from_millis(40));
+    assert_eq!(t.ack_seq, 1009);
+    assert_eq!(t.status & status::COMMAND_REFUSED, 0);
+    assert!(link.decoder.counters.frames > 10 && link.decoder.counters.bad_checksum == 0, "{:?}", link.decoder.counters);
+}
+
+#[test]
+fn a_robot_stops_when_its_connection_drops_and_accepts_the_next_one() {
+    let emulator = start_emulator("robots:\n  - {id: 1, port: 0, start_m: 0.0}\n  - {id: 2, port: 0, start_m: 0.5}\n");
+    let port = |id: u8| emulator.ports.iter().find(|(i, _)| *i == id).unwrap().1;
+    let mut link = Link::connect(port(2));
+    link.receive(Duration::from_millis(50));
+    for k in 0..10 {
+        link.duty(k, 300);
+        link.receive(Duration::from_millis(80));
+    }
+    drop(link);
+    std::thread::sleep(Duration::from_millis(800));
+    let mut again = Link::connect(port(2));
+    let frames = again.receive(Duration::from_millis(100));
+    assert!(matches!(frames.first(), Some(Frame::Hello(h)) if h.robot_id == 2));
+    let a = again.last_telemetry(Duration::from_millis(60));
+    let b = again.last_telemetry(Duration::from_millis(200));
+    assert_eq!(a.left_counts, b.left_counts, "stopped at once when the PC went away");
+    assert!(a.left_counts > 0);
+    // Robot 1 is its own connection and never moved.
+    let mut one = Link::connect(port(1));
+    one.receive(Duration::from_millis(50));
+    assert_eq!(one.last_telemetry(Duration::from_millis(60)).left_counts, 0);
+}
