@@ -14,5 +14,8 @@ float64 actuator_speed_mps
 float64 applied_command_mps
 # Residual part of that command (0 without a residual learner) [m/s].
 float64 residual_mps
+# Measured distance to the vehicle ahead, rear to front (the robots' infrared sensor) [m];
+# NaN when not measured or nothing is in range.
+float64 gap_ahead_m
 # True when this vehicle's measurement is not current (e.g. a robot that disconnected).
 bool stale

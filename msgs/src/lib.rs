@@ -186,6 +186,8 @@ ros_message! {
         pub applied_command_mps: f64,
         /// Residual part of that command [m/s].
         pub residual_mps: f64,
+        /// Measured distance to the vehicle ahead [m]; NaN when not measured.
+        pub gap_ahead_m: f64,
         /// The measurement is not current.
         pub stale: bool,
     }

@@ -240,6 +240,8 @@ struct Robot {
     id: u8,
     /// Front of the robot along the centre line, unwrapped [m].
     position_m: f64,
+    /// Where it was switched on: its encoders count from there [m].
+    start_m: f64,
     speed_mps: f64,
     /// Duty applied to each side [-1, 1].
     duty: [f64; 2],
@@ -272,6 +274,7 @@ impl Emulator {
             .map(|r| Robot {
                 id: r.id,
                 position_m: r.start_m,
+                start_m: r.start_m,
                 speed_mps: 0.0,
                 duty: [0.0; 2],
                 command: None,
@@ -466,7 +469,7 @@ impl Emulator {
         let ir = &z.ir;
         let noisy = gap + Normal::new(0.0, ir.noise_std_m.max(0.0)).map_or(0.0, |n| n.sample(&mut self.noise));
         let ir_distance_mm = if (ir.min_m..=ir.max_m).contains(&gap) { (noisy.clamp(ir.min_m, ir.max_m) * 1000.0).round() as u16 } else { 0 };
-        let counts = (me.position_m / (std::f64::consts::PI * z.wheel_diameter_m) * z.counts_per_rev).floor() as i64 as i32;
+        let counts = ((me.position_m - me.start_m) / (std::f64::consts::PI * z.wheel_diameter_m) * z.counts_per_rev).floor() as i64 as i32;
         let r = &mut self.robots[i];
         let t = Telemetry {
             seq: r.telemetry_seq,

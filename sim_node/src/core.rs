@@ -180,6 +180,8 @@ impl SimCore {
                     actuator_speed_mps: self.actuator_speed_mps[i],
                     applied_command_mps: self.applied_command_mps[i],
                     residual_mps: self.residual_mps[i],
+                    // The simulated vehicles carry no distance sensor.
+                    gap_ahead_m: f64::NAN,
                     stale: false,
                 })
                 .collect(),

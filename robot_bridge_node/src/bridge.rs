@@ -1,0 +1,313 @@
+//! What `robot_bridge_node` computes, apart from its sockets and topics: its parameters,
+//! the speed-to-duty map of equation (29), odometry from encoder telemetry, and the
+//! reference the robots follow around the ring.
+
+use serde::{Deserialize, Serialize};
+use sim_node::scenario::{Scenario, ScenarioError};
+
+use crate::emulator::TrackParams;
+use crate::protocol::{Hello, Telemetry, MAX_DUTY};
+
+/// Equation (29), `v = alpha u + beta`: wheel speed [mm/s] from the duty fraction `u`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MotorModel {
+    /// alpha [mm/s per unit duty]. The paper: 615.4. Range (0, 10000].
+    pub alpha_mm_s: f64,
+    /// beta, the motor's rotation resistance [mm/s]. The paper: 25. Range [-1000, 1000].
+    pub beta_mm_s: f64,
+}
+
+impl Default for MotorModel {
+    fn default() -> Self {
+        Self { alpha_mm_s: 615.4, beta_mm_s: 25.0 }
+    }
+}
+
+impl MotorModel {
+    /// The duty command (1/400 of full scale, as the firmware takes it) for `speed_mps`.
+    /// The robots never reverse on the ring: zero or negative speeds give zero duty.
+    pub fn duty(&self, speed_mps: f64) -> i16 {
+        if !(speed_mps > 0.0) {
+            return 0;
+        }
+        let u = (speed_mps * 1000.0 - self.beta_mm_s) / self.alpha_mm_s;
+        (u * f64::from(MAX_DUTY)).round().clamp(0.0, f64::from(MAX_DUTY)) as i16
+    }
+}
+
+/// The reference: every robot follows a target speed (reached with a constant
+/// acceleration from rest) at its starting gap, for a number of laps.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReferenceParams {
+    /// [m/s] Range (0, 2].
+    pub target_speed_mps: f64,
+    /// Acceleration from rest to the target speed [m/s^2]. Range (0, 10].
+    pub acceleration_mps2: f64,
+    /// Laps of the track the first robot drives [-]. Range (0, 1000].
+    pub laps: f64,
+    /// Distance from the virtual leader to the first robot's front [m]. Range (0, 10].
+    pub leader_gap_m: f64,
+    /// Steps of reference preview published with each state [steps]. Range [1, 1000].
+    pub preview_steps: usize,
+}
+
+impl Default for ReferenceParams {
+    fn default() -> Self {
+        Self { target_speed_mps: 0.3, acceleration_mps2: 0.2, laps: 10.0, leader_gap_m: 0.3, preview_steps: 6 }
+    }
+}
+
+/// Reconnection to a robot that went away.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReconnectParams {
+    /// Longest wait for a TCP connection [s]. Range (0, 60].
+    pub connect_timeout_s: f64,
+    /// First wait after a failure, doubled up to the maximum [s]. Range (0, 60].
+    pub initial_backoff_s: f64,
+    /// [s] Range (0, 600].
+    pub max_backoff_s: f64,
+}
+
+impl Default for ReconnectParams {
+    fn default() -> Self {
+        Self { connect_timeout_s: 1.0, initial_backoff_s: 0.1, max_backoff_s: 2.0 }
+    }
+}
+
+/// Parameters of `robot_bridge_node`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BridgeParams {
+    /// TCP address of each robot in platoon order (`host:port`); the bridge connects to
+    /// these only.
+    pub robot_addresses: Vec<String>,
+    /// Arc position of each robot's front at start [m] (encoders count from there).
+    pub robot_start_m: Vec<f64>,
+    /// Control period [s]. The paper's robots: 0.08. Range [0.01, 1].
+    pub control_period_s: f64,
+    /// Watchdog time sent with every command [ms]. Range [50, 5000].
+    pub watchdog_ms: u16,
+    /// Without a new command the last one is held this long, then the robots are stopped
+    /// [s]. Range (0, 60].
+    pub command_hold_s: f64,
+    /// A robot whose telemetry is older than this is marked stale [s]. Range (0, 10].
+    pub stale_after_s: f64,
+    /// Speed estimates are differences over this many telemetry frames [-]. Range [1, 50].
+    pub speed_window_frames: usize,
+    /// Apply the residual from `platoon/residual` (PERL, NN); the physics command waits up
+    /// to `residual_timeout_s` for it.
+    pub residual_enabled: bool,
+    /// [s] Range (0, 1].
+    pub residual_timeout_s: f64,
+    pub motor: MotorModel,
+    pub track: TrackParams,
+    pub reference: ReferenceParams,
+    pub reconnect: ReconnectParams,
+}
+
+impl Default for BridgeParams {
+    fn default() -> Self {
+        Self {
+            robot_addresses: vec!["127.0.0.1:47001".into()],
+            robot_start_m: vec![0.0],
+            control_period_s: 0.08,
+            watchdog_ms: 300,
+            command_hold_s: 0.5,
+            stale_after_s: 0.25,
+            speed_window_frames: 4,
+            residual_enabled: false,
+            residual_timeout_s: 0.03,
+            motor: MotorModel::default(),
+            track: TrackParams::default(),
+            reference: ReferenceParams::default(),
+            reconnect: ReconnectParams::default(),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("invalid robot_bridge_node parameter {key} = {value}: {allowed}")]
+pub struct BridgeParamError {
+    pub key: &'static str,
+    pub value: String,
+    pub allowed: &'static str,
+}
+
+impl BridgeParams {
+    pub fn validate(&self) -> Result<(), BridgeParamError> {
+        let r = &self.reference;
+        let c = &self.reconnect;
+        let checks: [(&'static str, f64, bool, &'static str); 14] = [
+            ("control_period_s", self.control_period_s, (0.01..=1.0).contains(&self.control_period_s), "[0.01, 1] s"),
+            ("watchdog_ms", f64::from(self.watchdog_ms), crate::protocol::WATCHDOG_RANGE_MS.contains(&self.watchdog_ms), "[50, 5000] ms"),
+            ("command_hold_s", self.command_hold_s, self.command_hold_s > 0.0 && self.command_hold_s <= 60.0, "(0, 60] s"),
+            ("stale_after_s", self.stale_after_s, self.stale_after_s > 0.0 && self.stale_after_s <= 10.0, "(0, 10] s"),
+            ("speed_window_frames", self.speed_window_frames as f64, (1..=50).contains(&self.speed_window_frames), "[1, 50]"),
+            ("residual_timeout_s", self.residual_timeout_s, self.residual_timeout_s > 0.0 && self.residual_timeout_s <= 1.0, "(0, 1] s"),
+            ("motor.alpha_mm_s", self.motor.alpha_mm_s, self.motor.alpha_mm_s > 0.0 && self.motor.alpha_mm_s <= 10000.0, "(0, 10000] mm/s"),
+            ("motor.beta_mm_s", self.motor.beta_mm_s, (-1000.0..=1000.0).contains(&self.motor.beta_mm_s), "[-1000, 1000] mm/s"),
+            ("reference.target_speed_mps", r.target_speed_mps, r.target_speed_mps > 0.0 && r.target_speed_mps <= 2.0, "(0, 2] m/s"),
+            ("reference.acceleration_mps2", r.acceleration_mps2, r.acceleration_mps2 > 0.0 && r.acceleration_mps2 <= 10.0, "(0, 10] m/s^2"),
+            ("reference.laps", r.laps, r.laps > 0.0 && r.laps <= 1000.0, "(0, 1000]"),
+            ("reference.leader_gap_m", r.leader_gap_m, r.leader_gap_m > 0.0 && r.leader_gap_m <= 10.0, "(0, 10] m"),
+            ("reconnect.connect_timeout_s", c.connect_timeout_s, c.connect_timeout_s > 0.0 && c.connect_timeout_s <= 60.0, "(0, 60] s"),
+            ("reconnect.max_backoff_s", c.max_backoff_s, c.initial_backoff_s > 0.0 && c.initial_backoff_s <= c.max_backoff_s && c.max_backoff_s <= 600.0, "(0, 600] s and >= reconnect.initial_backoff_s"),
+        ];
+        for (key, value, ok, allowed) in checks {
+            if !ok {
+                return Err(BridgeParamError { key, value: value.to_string(), allowed });
+            }
+        }
+        if self.robot_addresses.is_empty() || self.robot_addresses.len() != self.robot_start_m.len() {
+            return Err(BridgeParamError {
+                key: "robot_start_m",
+                value: format!("{:?}", self.robot_start_m),
+                allowed: "one start position per entry of robot_addresses (at least one)",
+            });
+        }
+        if let Some(a) = self.robot_addresses.iter().find(|a| a.parse::<std::net::SocketAddr>().is_err()) {
+            return Err(BridgeParamError { key: "robot_addresses", value: a.clone(), allowed: "IP:port, e.g. 127.0.0.1:47001" });
+        }
+        Ok(())
+    }
+
+    /// Steps of a run: the ramp to the target speed, then the laps at it.
+    pub fn steps(&self) -> usize {
+        let r = &self.reference;
+        let distance = r.laps * self.track.length_m();
+        let ramp_s = r.target_speed_mps / r.acceleration_mps2;
+        let ramp_m = r.target_speed_mps * ramp_s / 2.0;
+        let duration_s = if distance <= ramp_m { (2.0 * distance / r.acceleration_mps2).sqrt() } else { ramp_s + (distance - ramp_m) / r.target_speed_mps };
+        (duration_s / self.control_period_s).ceil() as usize
+    }
+
+    /// The reference of the run (with `preview_steps` rows to spare at the end): the virtual
+    /// leader `leader_gap_m` ahead of the first robot, every vehicle at the same speed.
+    pub fn scenario(&self) -> Result<Scenario, ScenarioError> {
+        let r = &self.reference;
+        let rows = self.steps() + r.preview_steps;
+        let speed: Vec<f64> = (0..rows).map(|k| (k as f64 * self.control_period_s * r.acceleration_mps2).min(r.target_speed_mps)).collect();
+        let mut starts = vec![self.robot_start_m[0] + r.leader_gap_m];
+        starts.extend(&self.robot_start_m);
+        Scenario::from_speeds("robot ring reference".into(), self.control_period_s, vec![speed; starts.len()], &starts)
+    }
+}
+
+/// Position, speed and acceleration of one robot from its encoder telemetry.
+#[derive(Debug, Clone)]
+pub struct Odometry {
+    start_m: f64,
+    metres_per_count: f64,
+    window: usize,
+    /// Recent (robot time [s], position [m]), oldest first.
+    history: std::collections::VecDeque<(f64, f64)>,
+    /// Previous speed estimate and its time, for the acceleration.
+    last_speed: Option<(f64, f64)>,
+    pub speed_mps: f64,
+    pub acceleration_mps2: f64,
+    pub position_m: f64,
+    /// Distance to the robot ahead [m], NaN when out of the sensor's range.
+    pub gap_ahead_m: f64,
+}
+
+impl Odometry {
+    /// For a robot that said `hello`, starting at `start_m`, estimating the speed over
+    /// `window` frames.
+    pub fn new(hello: &Hello, start_m: f64, window: usize) -> Self {
+        let wheel_m = f64::from(hello.wheel_diameter_um) * 1e-6;
+        let counts = f64::from(hello.counts_per_rev_x100) / 100.0;
+        Self {
+            start_m,
+            metres_per_count: std::f64::consts::PI * wheel_m / counts,
+            window: window.max(1),
+            history: Default::default(),
+            last_speed: None,
+            speed_mps: 0.0,
+            acceleration_mps2: 0.0,
+            position_m: start_m,
+            gap_ahead_m: f64::NAN,
+        }
+    }
+
+    /// Takes in one telemetry frame. Encoder counts are the mean of both sides.
+    pub fn update(&mut self, t: &Telemetry) {
+        let counts = (f64::from(t.left_counts) + f64::from(t.right_counts)) / 2.0;
+        let time_s = f64::from(t.time_ms) / 1e3;
+        self.position_m = self.start_m + counts * self.metres_per_count;
+        self.gap_ahead_m = if t.ir_distance_mm == 0 { f64::NAN } else { f64::from(t.ir_distance_mm) / 1e3 };
+        if self.history.back().is_some_and(|(t0, _)| time_s <= *t0) {
+            return; // a repeated or reordered frame carries no new motion
+        }
+        self.history.push_back((time_s, self.position_m));
+        while self.history.len() > self.window + 1 {
+            self.history.pop_front();
+        }
+        if let (Some(&(t0, p0)), Some(&(t1, p1))) = (self.history.front(), self.history.back()) {
+            if t1 > t0 {
+                self.speed_mps = (p1 - p0) / (t1 - t0);
+                // The speed estimate belongs to the middle of its window.
+                let at = (t0 + t1) / 2.0;
+                if let Some((v_prev, at_prev)) = self.last_speed.filter(|(_, a)| at > *a) {
+                    self.acceleration_mps2 = (self.speed_mps - v_prev) / (at - at_prev);
+                }
+                self.last_speed = Some((self.speed_mps, at));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn equation_29_turns_speeds_into_duties() {
+        let m = MotorModel::default();
+        // u = (300 - 25) / 615.4 = 0.4469 -> 178.7 of 400.
+        assert_eq!(m.duty(0.3), 179);
+        assert_eq!(m.duty(0.0), 0);
+        assert_eq!(m.duty(-0.2), 0);
+        assert_eq!(m.duty(5.0), 400);
+        assert_eq!(m.duty(f64::NAN), 0);
+    }
+
+    #[test]
+    fn odometry_follows_the_encoders() {
+        let hello = Hello { robot_id: 1, firmware_version: 1, counts_per_rev_x100: 90972, wheel_diameter_um: 39000 };
+        let mut o = Odometry::new(&hello, 1.5, 4);
+        let per_count = std::f64::consts::PI * 0.039 / 909.72;
+        // 0.25 m/s accelerating by 0.5 m/s^2, a frame every 20 ms.
+        for k in 0..=50u32 {
+            let t = f64::from(k) * 0.02;
+            let s = 0.25 * t + 0.25 * t * t;
+            let counts = (s / per_count).floor() as i32;
+            o.update(&Telemetry { seq: k, time_ms: k * 20, left_counts: counts, right_counts: counts, ir_distance_mm: 95, battery_mv: 5000, status: 0, ack_seq: 0 });
+        }
+        // At t = 1 s: speed 0.75 m/s (the window's centre lags 40 ms: 0.73), position 1.5 + 0.5.
+        assert!((o.position_m - 2.0).abs() < 2.0 * per_count, "{}", o.position_m);
+        assert!((o.speed_mps - 0.73).abs() < 0.01, "{}", o.speed_mps);
+        assert!((o.acceleration_mps2 - 0.5).abs() < 0.1, "{}", o.acceleration_mps2);
+        assert_eq!(o.gap_ahead_m, 0.095);
+    }
+
+    #[test]
+    fn the_reference_drives_the_laps_at_the_target_speed() {
+        let p = BridgeParams { robot_addresses: vec!["127.0.0.1:1".into(); 3], robot_start_m: vec![0.6, 0.3, 0.0], ..Default::default() };
+        p.validate().unwrap();
+        let s = p.scenario().unwrap();
+        let steps = p.steps();
+        // 10 laps of 7.07 m at 0.3 m/s after a 1.5 s ramp: about 237 s.
+        assert!((steps as f64 * 0.08 - (1.5 + (10.0 * p.track.length_m() - 0.225) / 0.3)).abs() < 0.1);
+        assert_eq!(s.followers.len(), 3);
+        let last = steps - 1;
+        assert!((s.followers[0].position_m[last] - 0.6 - 10.0 * p.track.length_m()).abs() < 0.05);
+        assert!((s.followers[0].position_m[last] - s.followers[1].position_m[last] - 0.3).abs() < 1e-9);
+        let bad = BridgeParams { robot_start_m: vec![], ..Default::default() };
+        assert_eq!(bad.validate().unwrap_err().key, "robot_start_m");
+        let bad = BridgeParams { robot_addresses: vec!["robot.local".into()], ..Default::default() };
+        assert_eq!(bad.validate().unwrap_err().key, "robot_addresses");
+    }
+}
