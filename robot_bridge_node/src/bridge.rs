@@ -102,6 +102,10 @@ pub struct BridgeParams {
     pub residual_enabled: bool,
     /// [s] Range (0, 1].
     pub residual_timeout_s: f64,
+    /// Before the first step: subscribers of the state to wait for [-]. Range [0, 100].
+    pub wait_for_subscribers: u32,
+    /// Longest wait at start for the robots and the subscribers [s]. Range (0, 3600].
+    pub startup_timeout_s: f64,
     pub motor: MotorModel,
     pub track: TrackParams,
     pub reference: ReferenceParams,
@@ -120,6 +124,8 @@ impl Default for BridgeParams {
             speed_window_frames: 4,
             residual_enabled: false,
             residual_timeout_s: 0.03,
+            wait_for_subscribers: 1,
+            startup_timeout_s: 30.0,
             motor: MotorModel::default(),
             track: TrackParams::default(),
             reference: ReferenceParams::default(),
@@ -140,7 +146,9 @@ impl BridgeParams {
     pub fn validate(&self) -> Result<(), BridgeParamError> {
         let r = &self.reference;
         let c = &self.reconnect;
-        let checks: [(&'static str, f64, bool, &'static str); 14] = [
+        let checks: [(&'static str, f64, bool, &'static str); 16] = [
+            ("wait_for_subscribers", f64::from(self.wait_for_subscribers), self.wait_for_subscribers <= 100, "[0, 100]"),
+            ("startup_timeout_s", self.startup_timeout_s, self.startup_timeout_s > 0.0 && self.startup_timeout_s <= 3600.0, "(0, 3600] s"),
             ("control_period_s", self.control_period_s, (0.01..=1.0).contains(&self.control_period_s), "[0.01, 1] s"),
             ("watchdog_ms", f64::from(self.watchdog_ms), crate::protocol::WATCHDOG_RANGE_MS.contains(&self.watchdog_ms), "[50, 5000] ms"),
             ("command_hold_s", self.command_hold_s, self.command_hold_s > 0.0 && self.command_hold_s <= 60.0, "(0, 60] s"),

@@ -1,12 +1,12 @@
 //! [`SimCore`]: one platoon simulation, stepped by whoever owns it (the node or the
 //! in-process pipeline). It has no clock and no I/O: time is the step index times `dt`.
 
-use platoon_msgs::{Header, PlatoonReference, PlatoonState, Time, VehicleReference, VehicleState};
+use platoon_msgs::{Header, PlatoonReference, PlatoonState, Time, VehicleState};
 use serde::{Deserialize, Serialize};
 
 use crate::noise::NumpyLegacyNormal;
 use crate::plant::{ErrorModel, MotorModel, VehicleKinematics};
-use crate::scenario::{Scenario, Track};
+use crate::scenario::Scenario;
 
 /// Parameters of the simulation (the `sim_node` parameters that shape the plant).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -190,27 +190,7 @@ impl SimCore {
 
     /// Reference for steps `step .. step + preview_steps`.
     pub fn reference(&self) -> PlatoonReference {
-        let k = self.step as usize;
-        let window = k..k + self.params.preview_steps;
-        let slice = |id: u32, t: &Track| VehicleReference {
-            id,
-            position_m: t.position_m[window.clone()].to_vec(),
-            speed_mps: t.speed_mps[window.clone()].to_vec(),
-            acceleration_mps2: t.acceleration_mps2[window.clone()].to_vec(),
-        };
-        PlatoonReference {
-            header: Header { stamp: self.stamp(self.step), frame_id: "platoon".into() },
-            step: self.step,
-            dt_s: self.scenario.dt_s,
-            leader: slice(0, &self.scenario.leader),
-            followers: self
-                .scenario
-                .followers
-                .iter()
-                .enumerate()
-                .map(|(i, t)| slice(i as u32 + 1, t))
-                .collect(),
-        }
+        self.scenario.reference(self.step, self.params.preview_steps, Header { stamp: self.stamp(self.step), frame_id: "platoon".into() })
     }
 
     /// Whether `speeds` fits the platoon: one finite value per follower.

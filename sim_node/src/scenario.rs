@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
+use platoon_msgs::{Header, PlatoonReference, VehicleReference};
 use serde::{Deserialize, Serialize};
 
 /// Reference trajectory of one vehicle, one entry per control step.
@@ -88,6 +89,25 @@ impl Scenario {
             .collect();
         let leader = tracks.remove(0);
         Ok(Self { source, dt_s, leader, followers: tracks })
+    }
+
+    /// The reference message of steps `step .. step + preview_steps` (which must exist).
+    pub fn reference(&self, step: u64, preview_steps: usize, header: Header) -> PlatoonReference {
+        let k = step as usize;
+        let window = k..k + preview_steps;
+        let slice = |id: u32, t: &Track| VehicleReference {
+            id,
+            position_m: t.position_m[window.clone()].to_vec(),
+            speed_mps: t.speed_mps[window.clone()].to_vec(),
+            acceleration_mps2: t.acceleration_mps2[window.clone()].to_vec(),
+        };
+        PlatoonReference {
+            header,
+            step,
+            dt_s: self.dt_s,
+            leader: slice(0, &self.leader),
+            followers: self.followers.iter().enumerate().map(|(i, t)| slice(i as u32 + 1, t)).collect(),
+        }
     }
 
     /// Number of reference rows.
