@@ -1,7 +1,8 @@
 //! The Zumo emulator as a separate process over TCP on loopback, driven by a client speaking
 //! PROTOCOL.md: a robot drives when commanded, its watchdog stops it when commands stop,
 //! hostile frames are dropped while the robot keeps serving, and a robot accepts a new
-//! connection after one closes.
+//! connection after one closes. Then the bridge node drives emulated robots over DDS and
+//! TCP, and a robot that restarts mid-run rejoins.
 
 mod common;
 
@@ -200,4 +201,113 @@ fn a_robot_stops_when_its_connection_drops_and_accepts_the_next_one() {
     let mut one = Link::connect(port(1));
     one.receive(Duration::from_millis(50));
     assert_eq!(one.last_telemetry(Duration::from_millis(60)).left_counts, 0);
+}
+
+/// The whole chain as separate processes: two emulated robots (one emulator process each),
+/// `platoon_mpc_node`, `platoon_recorder` and `robot_bridge_node` over DDS, the bridge
+/// talking TCP to the robots. Robot 2's emulator is killed mid-run and started again.
+#[test]
+fn the_bridge_drives_the_robots_and_a_restarted_robot_rejoins() {
+    let dir = std::env::temp_dir().join(format!("platoon-bridge-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("e1.yaml"), "robots:\n  - {id: 1, port: 47101, start_m: 0.3}\n").unwrap();
+    std::fs::write(dir.join("e2.yaml"), "robots:\n  - {id: 2, port: 47102, start_m: 0.0}\n").unwrap();
+    let params = common::repo().join("params/robots_platoon.yaml");
+    let script = format!(
+        r#"
+cd {dir}
+"$BIN/zumo_emulator" e1.yaml 2>e1.log &
+E1=$!
+"$BIN/zumo_emulator" e2.yaml 2>e2.log &
+E2=$!
+"$BIN/platoon_mpc_node" --ros-args --params-file {params} 2>mpc.log &
+MPC=$!
+"$BIN/platoon_recorder" --ros-args -p output:=run.mcap 2>rec.log &
+REC=$!
+"$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=["127.0.0.1:47101", "127.0.0.1:47102"]' -p 'robot_start_m:=[0.3, 0.0]' -p reference.laps:=0.5 -p wait_for_subscribers:=2 2>bridge.log &
+BRIDGE=$!
+sleep 4
+kill -KILL $E2
+wait $E2
+sleep 1.5
+"$BIN/zumo_emulator" e2.yaml 2>e2b.log &
+E2=$!
+wait $BRIDGE
+STATUS=$?
+kill -INT $REC
+wait $REC
+kill $MPC $E1 $E2
+exit $STATUS
+"#,
+        dir = common::quote(dir.to_str().unwrap()),
+        params = common::quote(params.to_str().unwrap())
+    );
+    let out = common::isolated_script(74, &script);
+    let log = std::fs::read_to_string(dir.join("bridge.log")).unwrap_or_default();
+    assert!(out.status.success(), "bridge failed:\n{log}\n{}", String::from_utf8_lossy(&out.stderr));
+
+    let bag = platoon_bag::Bag::open(&dir.join("run.mcap")).unwrap();
+    let states = bag.decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap();
+    let commands = bag.decode::<platoon_msgs::PlatoonCommand>("/platoon/physics_command").unwrap();
+    assert!(states.len() > 100 && states.iter().enumerate().all(|(k, s)| s.step == k as u64), "{} states", states.len());
+    assert!(commands.len() * 10 >= states.len() * 9, "{} commands for {} states", commands.len(), states.len());
+    let robot = |s: &platoon_msgs::PlatoonState, i: usize| s.vehicles[i].clone();
+    // Robot 1 is never stale and keeps driving through robot 2's outage.
+    assert!(states.iter().all(|s| !robot(s, 0).stale));
+    assert!(states.windows(2).all(|w| robot(&w[1], 0).position_m >= robot(&w[0], 0).position_m - 1e-3));
+    let driven = robot(states.last().unwrap(), 0).position_m - robot(&states[0], 0).position_m;
+    assert!(driven > 2.5, "robot 1 drove {driven} m of 3.5");
+    // Robot 2 is stale while its emulator is down (about 1.5 s, 19 periods), fresh before
+    // and after.
+    let stale: Vec<usize> = states.iter().enumerate().filter(|(_, s)| robot(s, 1).stale).map(|(k, _)| k).collect();
+    assert!(stale.len() >= 10 && stale.len() < states.len() / 2, "{} stale states of robot 2", stale.len());
+    let (first, last) = (stale[0], *stale.last().unwrap());
+    assert!(first > 20 && last + 20 < states.len(), "stale over {first}..={last} of {}", states.len());
+    assert!(!robot(states.last().unwrap(), 1).stale, "robot 2 rejoined");
+    // After rejoining it drives on from where it was.
+    let after = robot(states.last().unwrap(), 1).position_m - robot(&states[last], 1).position_m;
+    assert!(after > 0.5, "robot 2 drove {after} m after rejoining");
+    // The bridge reported the second connection of robot 2.
+    let diags = bag.decode::<platoon_msgs::DiagnosticArray>("/diagnostics").unwrap();
+    let bridge = diags.iter().flat_map(|d| &d.status).filter(|s| s.name == "/robot_bridge_node").last().expect("bridge diagnostics");
+    let value = |k: &str| bridge.values.iter().find(|v| v.key == k).map(|v| v.value.clone()).unwrap_or_default();
+    assert_eq!(value("robot2.connections"), "2", "{bridge:?}");
+    assert_eq!(value("robot1.connections"), "1");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A bridge that hangs (SIGSTOP: its connections stay open, its commands stop) leaves the
+/// robots to their firmware watchdog, which stops the motors.
+#[test]
+fn the_watchdog_stops_a_robot_whose_bridge_hangs() {
+    let dir = std::env::temp_dir().join(format!("platoon-hang-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("e.yaml"), "robots:\n  - {id: 1, port: 47201, start_m: 0.0}\n").unwrap();
+    let params = common::repo().join("params/robots_platoon.yaml");
+    let script = format!(
+        r#"
+cd {dir}
+"$BIN/zumo_emulator" e.yaml 2>e.log &
+EMU=$!
+"$BIN/platoon_mpc_node" --ros-args --params-file {params} 2>mpc.log &
+MPC=$!
+"$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=["127.0.0.1:47201"]' -p 'robot_start_m:=[0.0]' -p reference.laps:=1.0 2>bridge.log &
+BRIDGE=$!
+sleep 3
+grep -q "motors stopped" e.log && exit 31
+kill -STOP $BRIDGE
+sleep 1
+kill -KILL $BRIDGE
+kill $MPC $EMU
+grep -q "motors stopped" e.log || exit 32
+"#,
+        dir = common::quote(dir.to_str().unwrap()),
+        params = common::quote(params.to_str().unwrap())
+    );
+    let out = common::isolated_script(75, &script);
+    let log = std::fs::read_to_string(dir.join("e.log")).unwrap_or_default();
+    assert!(out.status.success(), "exit {:?}:\n{log}", out.status.code());
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use anyhow::Context as _;
 use robot_bridge_node::emulator::{Emulator, EmulatorConfig};
-use robot_bridge_node::protocol::{DecodeCounters, Decoder, Frame};
+use robot_bridge_node::protocol::{status, DecodeCounters, Decoder, Frame};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 
@@ -31,6 +31,7 @@ async fn serve(emulator: Shared, id: u8, stream: TcpStream, period: Duration, to
     let mut decoder = Decoder::default();
     let mut buf = [0u8; 512];
     let mut ticker = tokio::time::interval(period);
+    let mut watchdog_reported = false;
     let result = loop {
         tokio::select! {
             n = rx.read(&mut buf) => {
@@ -49,6 +50,11 @@ async fn serve(emulator: Shared, id: u8, stream: TcpStream, period: Duration, to
             _ = ticker.tick() => {
                 let t = emulator.lock().expect("emulator lock").telemetry(id);
                 if let Some(t) = t {
+                    let stopped = t.status & status::WATCHDOG_STOPPED != 0;
+                    if stopped && !watchdog_reported {
+                        eprintln!("[zumo_emulator] robot {id}: no command for the watchdog time: motors stopped");
+                    }
+                    watchdog_reported = stopped;
                     if let Err(e) = tx.write_all(&Frame::Telemetry(t).encode()).await {
                         break Err(e.into());
                     }
