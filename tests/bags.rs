@@ -172,12 +172,12 @@ print("ok", total)
 #[test]
 fn record_play_record_keeps_every_message_byte_for_byte_and_a_killed_recorder_leaves_a_readable_bag() {
     let dir = temp_dir("replay");
-    let (a, b, c, d) = (dir.join("a.mcap"), dir.join("b.mcap"), dir.join("c.mcap"), dir.join("d.mcap"));
-    let [a_q, b_q, c_q, d_q] = [&a, &b, &c, &d].map(|p| quote(p.to_str().unwrap()));
+    let (a, b, c, d, e) = (dir.join("a.mcap"), dir.join("b.mcap"), dir.join("c.mcap"), dir.join("d.mcap"), dir.join("e.mcap"));
+    let [a_q, b_q, c_q, d_q, e_q] = [&a, &b, &c, &d, &e].map(|p| quote(p.to_str().unwrap()));
     // A: a PERL run. B: a standalone recorder while A plays in lockstep (rate 0, each
     // message acknowledged). C: a recorder flushing every 0.1 s, killed with SIGKILL while
     // A plays at its recorded speed. D: a recorder of two topics while A's state plays
-    // renamed, with /clock from the bag's times.
+    // renamed, with /clock from the bag's times. E: A's state played in a loop until SIGINT.
     let script = format!(
         r#"
 "$BIN/platoon" run --controller perl --set sim_node.sim.steps=40 --record {a_q} >/dev/null || exit 11
@@ -200,6 +200,13 @@ REC=$!
 sleep 0.5
 kill -TERM $REC
 wait $REC || exit 16
+"$BIN/platoon_recorder" --ros-args -p output:={e_q} -p "topics:=[/platoon/state]" &
+REC=$!
+timeout -k 5 -s INT 2 "$BIN/platoon" bag play {a_q} --loop --rate 0 --topics /platoon/state --wait-for-subscribers 20
+[ $? -eq 124 ] || exit 17
+sleep 0.5
+kill -INT $REC
+wait $REC || exit 18
 "#
     );
     let out = isolated_script(72, &script);
@@ -224,6 +231,12 @@ wait $REC || exit 16
     let clock_ns: Vec<i64> = clocks.iter().map(|c| c.clock.to_nanos()).collect();
     // Best effort: the first ones may go before the match.
     assert!(clock_ns.len() + 2 >= state_log_times.len() && state_log_times.ends_with(&clock_ns), "{clock_ns:?} vs {state_log_times:?}");
+
+    // E: the states of A over and over, none lost.
+    let looped = &messages_by_topic(&e)["/platoon/state"];
+    let once = &recorded["/platoon/state"];
+    assert!(looped.len() >= 2 * once.len(), "{} messages in the loop", looped.len());
+    assert!(looped.iter().enumerate().all(|(i, m)| *m == once[i % once.len()]));
 
     // C has no summary; its completed chunks hold the first messages of A, unchanged.
     let killed = Bag::open(&c).unwrap();

@@ -102,6 +102,9 @@ pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
             if opts.rate > 0.0 {
                 let offset = Duration::from_nanos(m.log_time_ns.saturating_sub(first_ns)).div_f64(opts.rate);
                 tokio::time::sleep_until(start + offset).await;
+            } else {
+                // Nothing else awaits at rate 0: let Ctrl-C through.
+                tokio::task::yield_now().await;
             }
             if let Some(c) = clock.as_ref().filter(|_| last_clock != Some(m.log_time_ns)) {
                 c.async_publish(Clock { clock: Time::from_nanos(m.log_time_ns as i64) }).await.map_err(|e| anyhow::anyhow!("/clock: {e:?}"))?;
