@@ -21,12 +21,12 @@ platoon_mpc_node:
       speed: 1.0
       acceleration: 0.1
       control_change: 0.1
-    gap_min_m: 0.15
+    gap_min_m: 0.05
     gap_max_m: 1.0
-    speed_min_mps: 0.0
-    speed_max_mps: 0.6
-    accel_min_mps2: -1.0
-    accel_max_mps2: 1.0
+    speed_min_mps: -0.5
+    speed_max_mps: 1.0
+    accel_min_mps2: -5.0
+    accel_max_mps2: 5.0
 residual_learner_node:
   ros__parameters:
     output: residual

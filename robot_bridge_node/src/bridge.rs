@@ -212,8 +212,10 @@ pub struct Odometry {
     window: usize,
     /// Recent (robot time [s], position [m]), oldest first.
     history: std::collections::VecDeque<(f64, f64)>,
-    /// Previous speed estimate and its time, for the acceleration.
-    last_speed: Option<(f64, f64)>,
+    /// Recent speed estimates (time [s], speed [m/s]), oldest first, for the acceleration
+    /// over the same window as the speed (differences of overlapping windows 20 ms apart
+    /// would be mostly quantization noise).
+    speeds: std::collections::VecDeque<(f64, f64)>,
     pub speed_mps: f64,
     pub acceleration_mps2: f64,
     pub position_m: f64,
@@ -232,7 +234,7 @@ impl Odometry {
             metres_per_count: std::f64::consts::PI * wheel_m / counts,
             window: window.max(1),
             history: Default::default(),
-            last_speed: None,
+            speeds: Default::default(),
             speed_mps: 0.0,
             acceleration_mps2: 0.0,
             position_m: start_m,
@@ -257,11 +259,15 @@ impl Odometry {
             if t1 > t0 {
                 self.speed_mps = (p1 - p0) / (t1 - t0);
                 // The speed estimate belongs to the middle of its window.
-                let at = (t0 + t1) / 2.0;
-                if let Some((v_prev, at_prev)) = self.last_speed.filter(|(_, a)| at > *a) {
-                    self.acceleration_mps2 = (self.speed_mps - v_prev) / (at - at_prev);
+                self.speeds.push_back(((t0 + t1) / 2.0, self.speed_mps));
+                while self.speeds.len() > self.window + 1 {
+                    self.speeds.pop_front();
                 }
-                self.last_speed = Some((self.speed_mps, at));
+                if let (Some(&(a0, v0)), Some(&(a1, v1))) = (self.speeds.front(), self.speeds.back()) {
+                    if a1 > a0 {
+                        self.acceleration_mps2 = (v1 - v0) / (a1 - a0);
+                    }
+                }
             }
         }
     }
@@ -294,7 +300,8 @@ mod tests {
             let counts = (s / per_count).floor() as i32;
             o.update(&Telemetry { seq: k, time_ms: k * 20, left_counts: counts, right_counts: counts, ir_distance_mm: 95, battery_mv: 5000, status: 0, ack_seq: 0 });
         }
-        // At t = 1 s: speed 0.75 m/s (the window's centre lags 40 ms: 0.73), position 1.5 + 0.5.
+        // At t = 1 s: speed 0.75 m/s (the window's centre lags 40 ms: 0.73), position 1.5 + 0.5;
+        // the acceleration is constant.
         assert!((o.position_m - 2.0).abs() < 2.0 * per_count, "{}", o.position_m);
         assert!((o.speed_mps - 0.73).abs() < 0.01, "{}", o.speed_mps);
         assert!((o.acceleration_mps2 - 0.5).abs() < 0.1, "{}", o.acceleration_mps2);
