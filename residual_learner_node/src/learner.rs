@@ -42,6 +42,10 @@ pub enum Output {
 const FIXED_POINT_ITERATIONS: usize = 20;
 /// The fixed point stops when a step changes `r` by less than this [m/s].
 const FIXED_POINT_TOLERANCE_MPS: f64 = 1e-6;
+/// Intervals of the grid that brackets the root when the iteration does not settle.
+const ROOT_GRID: usize = 40;
+/// Bisections of the bracket: 2 bound / 40 / 2^30, far below the tolerance.
+const BISECTIONS: usize = 30;
 
 /// Which samples a retrain uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -204,18 +208,44 @@ impl TrainJob {
 }
 
 /// The `r` with `r = -e(u + r, v, last)`: the correction that cancels the predicted actuator
-/// error of the command `u + r`. A contraction while the learned error changes slower than
-/// the command (|de/dq| < 1), so a few steps reach the tolerance.
+/// error of the command `u + r`. The fixed-point iteration is a contraction while the
+/// learned error changes slower than the command (|de/dq| < 1) and then reaches the
+/// tolerance in a few steps. Where it does not settle (a steep learned error, e.g. around
+/// commands the samples barely cover), the root of `g(r) = r + e(u + r)` is bracketed on a
+/// grid over [-bound, bound] and bisected, the root nearest zero winning; with no root, the
+/// grid point with the smallest |g|.
 fn cancel_error(model: &Model, scratch: &mut Scratch, u: f64, speed: f64, last: f64, bound: f64) -> f64 {
+    let mut e = |r: f64| model.predict_with(&[u + r, speed, last], scratch);
     let mut r = 0.0;
     for _ in 0..FIXED_POINT_ITERATIONS {
-        let next = (-model.predict_with(&[u + r, speed, last], scratch)).clamp(-bound, bound);
+        let next = (-e(r)).clamp(-bound, bound);
         if !next.is_finite() || (next - r).abs() < FIXED_POINT_TOLERANCE_MPS {
             return next;
         }
         r = next;
     }
-    r
+    let mut g = |r: f64| r + e(r);
+    let grid: Vec<(f64, f64)> = (0..=ROOT_GRID).map(|i| -bound + 2.0 * bound * i as f64 / ROOT_GRID as f64).map(|r| (r, g(r))).collect();
+    let bracket = grid
+        .windows(2)
+        .filter(|w| w[0].1.is_finite() && w[1].1.is_finite() && w[0].1.signum() != w[1].1.signum())
+        .min_by(|a, b| a[0].0.abs().min(a[1].0.abs()).total_cmp(&b[0].0.abs().min(b[1].0.abs())));
+    match bracket {
+        Some(w) => {
+            let ((mut lo, mut g_lo), (mut hi, _)) = (w[0], w[1]);
+            for _ in 0..BISECTIONS {
+                let mid = 0.5 * (lo + hi);
+                let g_mid = g(mid);
+                if g_mid.signum() == g_lo.signum() {
+                    (lo, g_lo) = (mid, g_mid);
+                } else {
+                    hi = mid;
+                }
+            }
+            0.5 * (lo + hi)
+        }
+        None => grid.iter().filter(|p| p.1.is_finite()).min_by(|a, b| a.1.abs().total_cmp(&b.1.abs())).map_or(0.0, |p| p.0),
+    }
 }
 
 /// Counters of what the learner did.
@@ -433,6 +463,10 @@ mod tests {
     /// One vehicle whose actuator produces `1.1 q - 3` exactly; the physics command sweeps
     /// 15..25 m/s. Returns the learner after `steps` steps and the last state.
     fn drive(params: LearnerParams, steps: u64) -> (ResidualLearner, PlatoonState) {
+        drive_actuator(params, steps, |q| 1.1 * q - 3.0)
+    }
+
+    fn drive_actuator(params: LearnerParams, steps: u64, actuator: impl Fn(f64) -> f64) -> (ResidualLearner, PlatoonState) {
         let mut learner = ResidualLearner::new(params).unwrap();
         let mut state = PlatoonState { step: 0, vehicles: vec![VehicleState { id: 1, speed_mps: 20.0, ..Default::default() }], ..Default::default() };
         for k in 0..steps {
@@ -446,7 +480,7 @@ mod tests {
             let v = &mut state.vehicles[0];
             v.applied_command_mps = q;
             v.residual_mps = r[0];
-            v.actuator_speed_mps = 1.1 * q - 3.0;
+            v.actuator_speed_mps = actuator(q);
             v.speed_mps = 0.8 * v.speed_mps + 0.2 * v.actuator_speed_mps;
         }
         state.step = steps;
@@ -467,6 +501,21 @@ mod tests {
             // The actuator then produces 1.1 (u + r) - 3: close to the requested u.
             let produced = 1.1 * (u + r) - 3.0;
             let uncorrected = (1.1 * u - 3.0 - u).abs();
+            assert!((produced - u).abs() < 0.3 * uncorrected, "u {u}: r {r} gives {produced}, uncorrected error {uncorrected}");
+        }
+    }
+
+    #[test]
+    fn an_over_responsive_actuator_is_inverted_where_the_iteration_would_diverge() {
+        // s = 2.6 q - 32: the error's slope is 1.6, so r = -e(u + r) alternates with growing
+        // steps; the bracketed root still gives the command that produces u.
+        let actuator = |q: f64| 2.6 * q - 32.0;
+        let (mut trained, state) = drive_actuator(LearnerParams { min_samples: 20, ..LearnerParams::default() }, 400, actuator);
+        assert!(trained.model_version() >= 1);
+        for u in [18.0, 19.0, 21.0, 22.0] {
+            let r = trained.residual(&state, &[u]).0[0];
+            let produced = actuator(u + r);
+            let uncorrected = (actuator(u) - u).abs();
             assert!((produced - u).abs() < 0.3 * uncorrected, "u {u}: r {r} gives {produced}, uncorrected error {uncorrected}");
         }
     }
