@@ -311,3 +311,29 @@ grep -q "motors stopped" e.log || exit 32
     assert!(out.status.success(), "exit {:?}:\n{log}", out.status.code());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `platoon run --plant robots` starts the emulator, the bridge and the controllers and
+/// measures the robots against the bridge's reference.
+#[test]
+fn platoon_run_drives_emulated_robots() {
+    let dir = std::env::temp_dir().join(format!("platoon-launch-robots-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let emulator = dir.join("ring.yaml");
+    std::fs::write(&emulator, "robots:\n  - {id: 1, port: 47001, start_m: 0.6}\n  - {id: 2, port: 47002, start_m: 0.3}\n  - {id: 3, port: 47003, start_m: 0.0}\n").unwrap();
+    let params = common::repo().join("params/robots_platoon.yaml");
+    let args = ["run", "--plant", "robots", "--emulator", emulator.to_str().unwrap(), "--params", params.to_str().unwrap(), "--set", "robot_bridge_node.reference.laps=0.2", "--json"];
+    let out = common::isolated(76, &common::bin("platoon"), &args);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let run: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // 0.2 laps of 7.07 m: the 1.5 s ramp covers 0.225 m, the remaining 1.19 m at 0.3 m/s
+    // take 3.96 s; 5.46 s are 69 steps of 80 ms.
+    assert_eq!(run["steps"], 69, "{run}");
+    assert_eq!(run["fallbacks"], 0);
+    assert_eq!(run["per_vehicle"].as_array().unwrap().len(), 3);
+    // Within a few centimetres and centimetres per second of the reference.
+    assert!(run["max_e_p"].as_f64().unwrap() < 0.3 && run["mse_v"].as_f64().unwrap() < 0.01, "{run}");
+    assert_eq!(run["sim_diagnostics"]["commands_applied"], "69");
+    let refused = Command::new(common::bin("platoon")).args(["run", "--plant", "robots", "--in-process"]).output().unwrap();
+    assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("drop --in-process"));
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -7,12 +7,16 @@ use anyhow::Context as _;
 use node_runtime::{node::RUNTIME_KEYS, ParamSet};
 use platoon_mpc_node::{MpcCore, MpcParams};
 use residual_learner_node::{LearnerParams, ResidualLearner};
+use robot_bridge_node::bridge::BridgeParams;
 use sim_node::{SimCore, SimNodeParams};
 
 pub const SIM_NODE: &str = "sim_node";
 pub const MPC_NODE: &str = "platoon_mpc_node";
 pub const LEARNER_NODE: &str = "residual_learner_node";
 pub const RECORDER_NODE: &str = "platoon_recorder";
+pub const BRIDGE_NODE: &str = "robot_bridge_node";
+/// Not a ROS node: the emulated robots the bridge talks to.
+pub const EMULATOR: &str = "zumo_emulator";
 
 #[derive(Debug, Clone, Default)]
 pub struct RunConfig {
@@ -30,7 +34,7 @@ impl RunConfig {
         let (node, key) = lhs
             .split_once('.')
             .with_context(|| format!("--set `{text}`: expected NODE.PARAM=VALUE, e.g. {MPC_NODE}.horizon=10"))?;
-        let known = [SIM_NODE, MPC_NODE, LEARNER_NODE];
+        let known = [SIM_NODE, MPC_NODE, LEARNER_NODE, BRIDGE_NODE, RECORDER_NODE];
         if !known.contains(&node) {
             anyhow::bail!("--set `{text}`: unknown node `{node}` (nodes: {})", known.join(", "));
         }
@@ -103,6 +107,14 @@ impl RunConfig {
         let set = self.param_set(SIM_NODE)?;
         let (sim, _warnings) = params.build().map_err(|e| set.blame(e.key().as_deref(), format!("{SIM_NODE}: {e}")))?;
         Ok(sim)
+    }
+
+    /// The robot bridge's parameters, checked.
+    pub fn bridge(&self) -> anyhow::Result<BridgeParams> {
+        let set = self.param_set(BRIDGE_NODE)?;
+        let params: BridgeParams = set.resolve(&format!("/{BRIDGE_NODE}"), RUNTIME_KEYS)?;
+        params.validate().map_err(|e| set.blame(Some(e.key), &e))?;
+        Ok(params)
     }
 
     pub fn learner(&self) -> anyhow::Result<ResidualLearner> {

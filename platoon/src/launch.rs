@@ -12,7 +12,7 @@ use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
 use tokio::process::{Child, Command};
 
-use crate::config::{RunConfig, LEARNER_NODE, MPC_NODE, RECORDER_NODE, SIM_NODE};
+use crate::config::{RunConfig, BRIDGE_NODE, EMULATOR, LEARNER_NODE, MPC_NODE, RECORDER_NODE, SIM_NODE};
 use crate::pipeline::RunRecord;
 
 /// Where the node binaries are: next to this executable (cargo puts them together).
@@ -83,13 +83,33 @@ async fn stop_recorder(mut recorder: Child, path: &Path) -> Result<std::collecti
     Ok(info.topics.into_iter().map(|t| (t.topic, t.count)).collect())
 }
 
+/// What produces the platoon state.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Plant {
+    /// `sim_node`, in simulation time.
+    Sim,
+    /// `robot_bridge_node` and the robots at its addresses, in real time; with an emulator
+    /// configuration, `zumo_emulator` serves them.
+    Robots { emulator: Option<PathBuf> },
+}
+
+impl Plant {
+    /// The node, its subscriber-count key and its residual switch.
+    fn node(&self) -> (&'static str, &'static str, &'static str) {
+        match self {
+            Plant::Sim => (SIM_NODE, "timing.wait_for_subscribers", "residual.enabled"),
+            Plant::Robots { .. } => (BRIDGE_NODE, "wait_for_subscribers", "residual_enabled"),
+        }
+    }
+}
+
 /// Runs the configured scenario over DDS and returns what the launcher saw. All nodes,
 /// the launcher's own included, run in `namespace`.
 /// With `with_learner` (PERL or NN), `residual_learner_node` runs too and the simulator
 /// applies its residual.
 /// With `bag_path`, `platoon_recorder` runs too and writes every topic to that MCAP bag; a
 /// recording that fails midway is reported in [`Observations::recording_error`].
-pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learner: bool, bag_path: Option<&Path>) -> anyhow::Result<(RunRecord, Observations)> {
+pub async fn run_dds(config: &RunConfig, plant: &Plant, steps: u64, namespace: &str, with_learner: bool, bag_path: Option<&Path>) -> anyhow::Result<(RunRecord, Observations)> {
     let ns_remap = format!("__ns:={namespace}");
     let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_launcher", "-r", &ns_remap].map(String::from).into();
     let mut node = RosNode::start(NodeArgs::parse("platoon_launcher", &argv)?, ParamSet::default(), &())?;
@@ -112,7 +132,8 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learn
         Some(path) => {
             let mut args = node_args(RECORDER_NODE, config);
             // The simulator is the clock: log times are simulation times.
-            args.extend(["-p".to_owned(), format!("output:={}", serde_json::to_string(&path.display().to_string())?), "-p".to_owned(), "use_sim_time:=true".to_owned()]);
+            let sim_time = *plant == Plant::Sim;
+            args.extend(["-p".to_owned(), format!("output:={}", serde_json::to_string(&path.display().to_string())?), "-p".to_owned(), format!("use_sim_time:={sim_time}")]);
             let mut child = spawn(RECORDER_NODE, args)?;
             wait_for_recorder(&mut child, &mut diag_stream, &recorder_name).await?;
             Some(child)
@@ -121,15 +142,20 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learn
     };
     let mut mpc = spawn(MPC_NODE, node_args(MPC_NODE, config))?;
     let mut learner = if with_learner { Some(spawn(LEARNER_NODE, node_args(LEARNER_NODE, config))?) } else { None };
+    let _emulator = match plant {
+        Plant::Robots { emulator: Some(file) } => Some(spawn(EMULATOR, vec![file.display().to_string()])?),
+        _ => None,
+    };
+    let (plant_node, wait_key, residual_key) = plant.node();
     let mut sim_config = config.clone();
-    // The sim starts once the controllers and this launcher subscribe to the state.
+    // The plant starts once the controllers and this launcher subscribe to the state.
     let subscribers = 2 + u32::from(with_learner) + u32::from(recorder.is_some());
-    sim_config.set(SIM_NODE, "timing.wait_for_subscribers", &subscribers.to_string());
+    sim_config.set(plant_node, wait_key, &subscribers.to_string());
     if with_learner {
-        sim_config.set(SIM_NODE, "residual.enabled", "true");
+        sim_config.set(plant_node, residual_key, "true");
     }
-    let mut sim = spawn(SIM_NODE, node_args(SIM_NODE, &sim_config))?;
-    let sim_name = format!("{}/{SIM_NODE}", namespace.trim_end_matches('/'));
+    let mut sim = spawn(plant_node, node_args(plant_node, &sim_config))?;
+    let sim_name = format!("{}/{plant_node}", namespace.trim_end_matches('/'));
 
     let (mut state_msgs, mut retrains) = (Vec::new(), Vec::new());
     let mut seen = Observations::default();
@@ -196,7 +222,7 @@ pub async fn run_dds(config: &RunConfig, steps: u64, namespace: &str, with_learn
         child.wait().await.ok();
     }
     if !status.success() {
-        bail!("{SIM_NODE} failed ({status})");
+        bail!("{plant_node} failed ({status})");
     }
     let record = RunRecord::from_messages(state_msgs, solutions, residual_msgs, retrains);
     if record.states.len() as u64 != steps {

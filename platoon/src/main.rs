@@ -6,7 +6,7 @@ use std::time::Instant;
 use clap::{Parser, Subcommand, ValueEnum};
 use platoon::config::{RunConfig, LEARNER_NODE, SIM_NODE};
 use platoon::metrics::{self, percentile, MetricWindow, RunMetrics};
-use platoon::launch::Observations;
+use platoon::launch::{Observations, Plant};
 use platoon::pipeline::{self, RunRecord};
 
 #[derive(Parser)]
@@ -21,6 +21,12 @@ enum ErrorModel {
     None,
     Affine,
     Quadratic,
+}
+
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
+enum PlantKind {
+    Sim,
+    Robots,
 }
 
 #[derive(Clone, Copy, PartialEq, ValueEnum)]
@@ -150,6 +156,12 @@ enum Cmd {
         /// Seed of the actuator noise and of the learner's initialization and shuffling.
         #[arg(long)]
         seed: Option<u32>,
+        /// What produces the state: the simulator, or robots through robot_bridge_node.
+        #[arg(long, value_enum, default_value = "sim")]
+        plant: PlantKind,
+        /// With --plant robots: serve the robots with zumo_emulator and this configuration.
+        #[arg(long, value_name = "YAML")]
+        emulator: Option<PathBuf>,
         /// Run the cores in this process instead of as ROS 2 nodes over DDS.
         #[arg(long)]
         in_process: bool,
@@ -222,7 +234,7 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
         percentile(&solve, 0.99) * 1e6
     );
     if let Some(status) = seen.and_then(|s| s.sim_status.as_ref()) {
-        println!("sim_node: {}", status.message);
+        println!("{}: {}", status.name.trim_start_matches('/'), status.message);
     }
 }
 
@@ -339,8 +351,9 @@ fn main() -> anyhow::Result<()> {
                 println!("{name}: {value:?}");
             }
         }
-        Cmd::Run { params, set, reference, error_model, controller, seed, in_process, record, namespace, json } => {
+        Cmd::Run { params, set, reference, error_model, controller, seed, plant, emulator, in_process, record, namespace, json } => {
             let mut config = RunConfig { param_files: params, overrides: Vec::new() };
+            let sim_options_given = reference.is_some() || error_model.is_some();
             if let Some(r) = reference {
                 let path = std::fs::canonicalize(&r).unwrap_or(r);
                 config.set(SIM_NODE, "scenario.reference_csv", &serde_json::to_string(&path.display().to_string())?);
@@ -360,12 +373,31 @@ fn main() -> anyhow::Result<()> {
             for s in &set {
                 config.add_set(s)?;
             }
-            config.align_preview()?;
             // Check everything before anything starts, in either mode.
-            let sim = config.sim()?;
             let mpc = config.mpc()?;
-            let scenario = sim.scenario().clone();
-            let steps = sim.steps();
+            let (sim, scenario, steps, plant) = match plant {
+                PlantKind::Sim => {
+                    if emulator.is_some() {
+                        anyhow::bail!("--emulator serves robots: add --plant robots");
+                    }
+                    config.align_preview()?;
+                    let sim = config.sim()?;
+                    let (scenario, steps) = (sim.scenario().clone(), sim.steps());
+                    (Some(sim), scenario, steps, Plant::Sim)
+                }
+                PlantKind::Robots => {
+                    if in_process || sim_options_given {
+                        anyhow::bail!("--plant robots runs robot_bridge_node over DDS in real time: drop --in-process, --reference and --error-model (the reference is the bridge's, the errors the robots')");
+                    }
+                    let bridge = config.bridge()?;
+                    let need = config.mpc_params()?.reference_len();
+                    if bridge.reference.preview_steps < need {
+                        anyhow::bail!("robot_bridge_node reference.preview_steps = {}, but platoon_mpc_node needs {need} reference entries", bridge.reference.preview_steps);
+                    }
+                    let emulator = emulator.map(|e| std::fs::canonicalize(&e).map_err(|err| anyhow::anyhow!("--emulator {}: {err}", e.display()))).transpose()?;
+                    (None, bridge.scenario()?, bridge.steps() as u64, Plant::Robots { emulator })
+                }
+            };
             let started = Instant::now();
             if controller == Controller::Nn {
                 config.set(LEARNER_NODE, "output", "command");
@@ -384,13 +416,14 @@ fn main() -> anyhow::Result<()> {
             if let Some(dir) = bag.as_ref().and_then(|b| b.parent()).filter(|d| !d.as_os_str().is_empty() && !d.exists()) {
                 std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
             }
-            let (record, seen) = if in_process {
-                (pipeline::run(sim, mpc, learner)?, None)
-            } else {
-                drop((sim, mpc, learner));
-                let rt = tokio::runtime::Runtime::new()?;
-                let (record, seen) = rt.block_on(platoon::launch::run_dds(&config, steps, &namespace, with_learner, bag.as_deref()))?;
-                (record, Some(seen))
+            let (record, seen) = match sim.filter(|_| in_process) {
+                Some(sim) => (pipeline::run(sim, mpc, learner)?, None),
+                None => {
+                    drop((mpc, learner));
+                    let rt = tokio::runtime::Runtime::new()?;
+                    let (record, seen) = rt.block_on(platoon::launch::run_dds(&config, &plant, steps, &namespace, with_learner, bag.as_deref()))?;
+                    (record, Some(seen))
+                }
             };
             let wall = started.elapsed().as_secs_f64();
             let m = metrics::evaluate(&record.states, &scenario, MetricWindow::default());
