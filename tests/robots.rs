@@ -99,6 +99,14 @@ impl Link {
     }
 }
 
+/// A fresh, empty folder for one test's files.
+fn scratch_dir(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("platoon-{name}-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
 const ONE_ROBOT: &str = "seed: 3\nrobots:\n  - {id: 4, port: 0, start_m: 0.0}\n";
 
 #[test]
@@ -208,9 +216,7 @@ fn a_robot_stops_when_its_connection_drops_and_accepts_the_next_one() {
 /// talking TCP to the robots. Robot 2's emulator is killed mid-run and started again.
 #[test]
 fn the_bridge_drives_the_robots_and_a_restarted_robot_rejoins() {
-    let dir = std::env::temp_dir().join(format!("platoon-bridge-{}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch_dir("bridge");
     std::fs::write(dir.join("e1.yaml"), "robots:\n  - {id: 1, port: 47101, start_m: 0.3}\n").unwrap();
     std::fs::write(dir.join("e2.yaml"), "robots:\n  - {id: 2, port: 47102, start_m: 0.0}\n").unwrap();
     let params = common::repo().join("params/robots_platoon.yaml");
@@ -281,9 +287,7 @@ exit $STATUS
 /// robots to their firmware watchdog, which stops the motors.
 #[test]
 fn the_watchdog_stops_a_robot_whose_bridge_hangs() {
-    let dir = std::env::temp_dir().join(format!("platoon-hang-{}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch_dir("hang");
     std::fs::write(dir.join("e.yaml"), "robots:\n  - {id: 1, port: 47201, start_m: 0.0}\n").unwrap();
     let params = common::repo().join("params/robots_platoon.yaml");
     let script = format!(
@@ -316,8 +320,7 @@ grep -q "motors stopped" e.log || exit 32
 /// measures the robots against the bridge's reference.
 #[test]
 fn platoon_run_drives_emulated_robots() {
-    let dir = std::env::temp_dir().join(format!("platoon-launch-robots-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch_dir("launch-robots");
     let emulator = dir.join("ring.yaml");
     std::fs::write(&emulator, "robots:\n  - {id: 1, port: 47001, start_m: 0.6}\n  - {id: 2, port: 47002, start_m: 0.3}\n  - {id: 3, port: 47003, start_m: 0.0}\n").unwrap();
     let params = common::repo().join("params/robots_platoon.yaml");

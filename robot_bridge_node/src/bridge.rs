@@ -3,37 +3,21 @@
 //! reference the robots follow around the ring.
 
 use serde::{Deserialize, Serialize};
+use sim_node::plant::MotorModel;
 use sim_node::scenario::{Scenario, ScenarioError};
 
 use crate::emulator::TrackParams;
 use crate::protocol::{Hello, Telemetry, MAX_DUTY};
 
-/// Equation (29), `v = alpha u + beta`: wheel speed [mm/s] from the duty fraction `u`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct MotorModel {
-    /// alpha [mm/s per unit duty]. The paper: 615.4. Range (0, 10000].
-    pub alpha_mm_s: f64,
-    /// beta, the motor's rotation resistance [mm/s]. The paper: 25. Range [-1000, 1000].
-    pub beta_mm_s: f64,
-}
-
-impl Default for MotorModel {
-    fn default() -> Self {
-        Self { alpha_mm_s: 615.4, beta_mm_s: 25.0 }
+/// The duty command (1/400 of full scale, as the firmware takes it) for `speed_mps`, by
+/// equation (29) with `motor` in mm/s per unit duty and mm/s. The robots never reverse on
+/// the ring: zero or negative speeds give zero duty.
+pub fn duty(motor: &MotorModel, speed_mps: f64) -> i16 {
+    if !(speed_mps > 0.0) {
+        return 0;
     }
-}
-
-impl MotorModel {
-    /// The duty command (1/400 of full scale, as the firmware takes it) for `speed_mps`.
-    /// The robots never reverse on the ring: zero or negative speeds give zero duty.
-    pub fn duty(&self, speed_mps: f64) -> i16 {
-        if !(speed_mps > 0.0) {
-            return 0;
-        }
-        let u = (speed_mps * 1000.0 - self.beta_mm_s) / self.alpha_mm_s;
-        (u * f64::from(MAX_DUTY)).round().clamp(0.0, f64::from(MAX_DUTY)) as i16
-    }
+    let u = motor.to_motor(speed_mps * 1000.0);
+    (u * f64::from(MAX_DUTY)).round().clamp(0.0, f64::from(MAX_DUTY)) as i16
 }
 
 /// The reference: every robot follows a target speed (reached with a constant
@@ -106,6 +90,8 @@ pub struct BridgeParams {
     pub wait_for_subscribers: u32,
     /// Longest wait at start for the robots and the subscribers [s]. Range (0, 3600].
     pub startup_timeout_s: f64,
+    /// Equation (29) for the robots: `motor.alpha` [mm/s per unit duty] (the paper: 615.4)
+    /// and `motor.beta` [mm/s] (the paper: 25).
     pub motor: MotorModel,
     pub track: TrackParams,
     pub reference: ReferenceParams,
@@ -155,8 +141,8 @@ impl BridgeParams {
             ("stale_after_s", self.stale_after_s, self.stale_after_s > 0.0 && self.stale_after_s <= 10.0, "(0, 10] s"),
             ("speed_window_frames", self.speed_window_frames as f64, (1..=50).contains(&self.speed_window_frames), "[1, 50]"),
             ("residual_timeout_s", self.residual_timeout_s, self.residual_timeout_s > 0.0 && self.residual_timeout_s <= 1.0, "(0, 1] s"),
-            ("motor.alpha_mm_s", self.motor.alpha_mm_s, self.motor.alpha_mm_s > 0.0 && self.motor.alpha_mm_s <= 10000.0, "(0, 10000] mm/s"),
-            ("motor.beta_mm_s", self.motor.beta_mm_s, (-1000.0..=1000.0).contains(&self.motor.beta_mm_s), "[-1000, 1000] mm/s"),
+            ("motor.alpha", self.motor.alpha, self.motor.alpha > 0.0 && self.motor.alpha <= 10000.0, "(0, 10000] mm/s"),
+            ("motor.beta", self.motor.beta, (-1000.0..=1000.0).contains(&self.motor.beta), "[-1000, 1000] mm/s"),
             ("reference.target_speed_mps", r.target_speed_mps, r.target_speed_mps > 0.0 && r.target_speed_mps <= 2.0, "(0, 2] m/s"),
             ("reference.acceleration_mps2", r.acceleration_mps2, r.acceleration_mps2 > 0.0 && r.acceleration_mps2 <= 10.0, "(0, 10] m/s^2"),
             ("reference.laps", r.laps, r.laps > 0.0 && r.laps <= 1000.0, "(0, 1000]"),
@@ -281,11 +267,11 @@ mod tests {
     fn equation_29_turns_speeds_into_duties() {
         let m = MotorModel::default();
         // u = (300 - 25) / 615.4 = 0.4469 -> 178.7 of 400.
-        assert_eq!(m.duty(0.3), 179);
-        assert_eq!(m.duty(0.0), 0);
-        assert_eq!(m.duty(-0.2), 0);
-        assert_eq!(m.duty(5.0), 400);
-        assert_eq!(m.duty(f64::NAN), 0);
+        assert_eq!(duty(&m, 0.3), 179);
+        assert_eq!(duty(&m, 0.0), 0);
+        assert_eq!(duty(&m, -0.2), 0);
+        assert_eq!(duty(&m, 5.0), 400);
+        assert_eq!(duty(&m, f64::NAN), 0);
     }
 
     #[test]

@@ -365,26 +365,30 @@ impl Emulator {
         robot.is_none_or(|r| r == id)
     }
 
-    fn extra_mass_kg(&self, id: u8) -> f64 {
+    /// The sum of what `pick` takes from the disturbances under way for robot `id`; `pick`
+    /// gives (start time [s], robot or all, value).
+    fn scheduled(&self, id: u8, pick: impl Fn(&Disturbance) -> Option<(f64, Option<u8>, f64)>) -> f64 {
         self.config
             .disturbances
             .iter()
-            .filter_map(|d| match d {
-                Disturbance::Payload { at_s, extra_kg, robot } if self.time_s >= *at_s && Self::applies(*robot, id) => Some(*extra_kg),
-                _ => None,
-            })
+            .filter_map(pick)
+            .filter(|(at_s, robot, _)| self.time_s >= *at_s && Self::applies(*robot, id))
+            .map(|(_, _, value)| value)
             .sum()
     }
 
+    fn extra_mass_kg(&self, id: u8) -> f64 {
+        self.scheduled(id, |d| match d {
+            Disturbance::Payload { at_s, extra_kg, robot } => Some((*at_s, *robot, *extra_kg)),
+            _ => None,
+        })
+    }
+
     fn battery_drop_v(&self, id: u8) -> f64 {
-        self.config
-            .disturbances
-            .iter()
-            .filter_map(|d| match d {
-                Disturbance::BatteryDrop { at_s, drop_v, robot } if self.time_s >= *at_s && Self::applies(*robot, id) => Some(*drop_v),
-                _ => None,
-            })
-            .sum()
+        self.scheduled(id, |d| match d {
+            Disturbance::BatteryDrop { at_s, drop_v, robot } => Some((*at_s, *robot, *drop_v)),
+            _ => None,
+        })
     }
 
     fn wheel_rpm(&self, speed_mps: f64) -> f64 {

@@ -14,7 +14,7 @@ use futures::StreamExt;
 use node_runtime::node::LogLevel;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, Header, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, VehicleState};
-use robot_bridge_node::bridge::{BridgeParams, Odometry};
+use robot_bridge_node::bridge::{duty, BridgeParams, Odometry};
 use robot_bridge_node::protocol::{Command, DecodeCounters, Decoder, Frame, MotorMode};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
@@ -251,7 +251,7 @@ async fn main() -> anyhow::Result<()> {
                     let speed = p[i] + r[i];
                     applied[i] = speed;
                     applied_residual[i] = r[i];
-                    robot.send(motor_command(seq, params.motor.duty(speed)));
+                    robot.send(motor_command(seq, duty(&params.motor, speed)));
                 }
                 counters.commands_applied += 1;
                 last_command_at = Instant::now();
