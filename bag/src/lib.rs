@@ -22,8 +22,6 @@ pub enum BagError {
     Write { path: PathBuf, message: String },
     #[error("message type {type_name}: its definition or that of {missing} is unknown")]
     Schema { type_name: String, missing: String },
-    #[error("CDR encoding of a {type_name} failed: {message}")]
-    Encode { type_name: String, message: String },
     #[error("{path}: {topic}: message {index} is not a valid {type_name}: {message}")]
     Decode { path: PathBuf, topic: String, index: usize, type_name: String, message: String },
 }
@@ -69,16 +67,6 @@ pub fn schema_text(type_name: &str) -> Result<String, BagError> {
 
 fn package(type_name: &str) -> &str {
     type_name.split('/').next().unwrap_or_default()
-}
-
-/// CDR bytes of a message as ROS 2 sends them: the little-endian encapsulation header
-/// `00 01 00 00`, then the body.
-pub fn cdr_bytes<M: RosMessage>(msg: &M) -> Result<Vec<u8>, BagError> {
-    let body = cdr_encoding::to_vec::<M, byteorder::LittleEndian>(msg)
-        .map_err(|e| BagError::Encode { type_name: M::TYPE_NAME.to_owned(), message: e.to_string() })?;
-    let mut out = vec![0, 1, 0, 0];
-    out.extend(body);
-    Ok(out)
 }
 
 /// QoS of a topic as rosbag2 records it in `offered_qos_profiles` (history 1 = keep last,
@@ -249,28 +237,6 @@ mod tests {
             assert_eq!(text.matches(dep).count(), 1, "{dep} in\n{text}");
         }
         assert!(schema_text("platoon_msgs/msg/Unknown").is_err());
-    }
-
-    #[test]
-    fn cdr_layout_is_the_ros2_one() {
-        // Header (stamp 1 s 2 ns, frame "ab"), step 7, no vehicles: encapsulation 00 01 00 00,
-        // then sec/nanosec, the string with its length and NUL (body offsets 8..15), one
-        // padding byte so the u64 starts at a multiple of 8 of the body, the empty sequence.
-        let msg = platoon_msgs::PlatoonState {
-            header: platoon_msgs::Header { stamp: platoon_msgs::Time { sec: 1, nanosec: 2 }, frame_id: "ab".into() },
-            step: 7,
-            vehicles: vec![],
-        };
-        let bytes = cdr_bytes(&msg).unwrap();
-        let expected: Vec<u8> = [
-            &[0u8, 1, 0, 0][..],
-            &1i32.to_le_bytes(), &2u32.to_le_bytes(),
-            &3u32.to_le_bytes(), b"ab\0", &[0u8; 1],
-            &7u64.to_le_bytes(),
-            &0u32.to_le_bytes(),
-        ]
-        .concat();
-        assert_eq!(bytes, expected);
     }
 }
 

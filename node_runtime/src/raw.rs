@@ -3,9 +3,9 @@
 //! no untyped publisher or subscription, so these are RustDDS readers and writers with an
 //! adapter that keeps the serialized payload.
 
-use ros2_client::{MessageTypeName, QosProfile};
+use ros2_client::QosProfile;
 use rustdds::no_key::{Decode, DefaultDecoder, DeserializerAdapter, SerializerAdapter};
-use rustdds::{QosPolicies, RepresentationIdentifier};
+use rustdds::RepresentationIdentifier;
 
 /// One serialized message: the 4-byte encapsulation header (`00 01 00 00` for
 /// little-endian CDR) followed by the CDR body, as ROS 2 bags store it.
@@ -75,14 +75,6 @@ impl SerializerAdapter<RawMessage> for RawAdapter {
 pub type RawReader = rustdds::no_key::SimpleDataReader<RawMessage, RawAdapter>;
 pub type RawWriter = rustdds::no_key::DataWriter<RawMessage, RawAdapter>;
 
-/// `pkg/msg/Type` as the DDS type name ROS 2 uses (`pkg::msg::dds_::Type_`).
-pub fn dds_type_name(ros_type: &str) -> String {
-    let mut parts = ros_type.split('/');
-    let package = parts.next().unwrap_or_default();
-    let ty = parts.next_back().unwrap_or_default();
-    MessageTypeName::new(package, ty).dds_msg_type()
-}
-
 /// The DDS type name `pkg::msg::dds_::Type_` as `pkg/msg/Type`, if it is a ROS 2 one.
 pub fn ros_type_name(dds_type: &str) -> Option<String> {
     let (package, rest) = dds_type.split_once("::msg::dds_::")?;
@@ -105,18 +97,12 @@ pub fn recording_qos(offered: &QosProfile) -> QosProfile {
     QosProfile { history: ros2_client::qos::History::KeepLast { depth: 10_000 }, ..offered.clone() }
 }
 
-/// QoS a discovered topic is offered with.
-pub fn offered_qos(policies: &QosPolicies) -> QosProfile {
-    QosProfile::from(policies)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn names_round_trip() {
-        assert_eq!(dds_type_name("platoon_msgs/msg/PlatoonState"), "platoon_msgs::msg::dds_::PlatoonState_");
         assert_eq!(ros_type_name("platoon_msgs::msg::dds_::PlatoonState_").as_deref(), Some("platoon_msgs/msg/PlatoonState"));
         assert_eq!(ros_type_name("rcl_interfaces::srv::dds_::GetParameters_Request_"), None);
         assert_eq!(ros_topic_name(&dds_topic_name("/p/platoon/state")).as_deref(), Some("/p/platoon/state"));
