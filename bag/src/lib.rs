@@ -238,6 +238,27 @@ mod tests {
         }
         assert!(schema_text("platoon_msgs/msg/Unknown").is_err());
     }
+
+    #[test]
+    fn qos_profiles_read_back_as_written() {
+        for q in [RecordedQos { reliable: true, transient_local: true, depth: 1 }, RecordedQos { reliable: false, transient_local: false, depth: 10 }] {
+            assert_eq!(RecordedQos::parse(&q.yaml()).unwrap(), q);
+        }
+        assert!(RecordedQos::parse("not: [a list").is_err());
+    }
+
+    #[test]
+    fn stamps_come_from_the_header_or_the_clock_field() {
+        // Encapsulation header, then sec = 3, nanosec = 500: the first field of a Header and of
+        // a Clock alike.
+        let data = [&[0u8, 1, 0, 0][..], &3i32.to_le_bytes(), &500u32.to_le_bytes(), &[0u8; 8]].concat();
+        assert_eq!(stamp_ns("platoon_msgs/msg/PlatoonState", &data), Some(3_000_000_500));
+        assert_eq!(stamp_ns("rosgraph_msgs/msg/Clock", &data), Some(3_000_000_500));
+        // Log's constants come before its stamp; a KeyValue has none.
+        assert_eq!(stamp_ns("rcl_interfaces/msg/Log", &data), Some(3_000_000_500));
+        assert_eq!(stamp_ns("diagnostic_msgs/msg/KeyValue", &data), None);
+        assert_eq!(stamp_ns("platoon_msgs/msg/PlatoonState", &data[..6]), None);
+    }
 }
 
 /// One topic of a bag, as `ros2 bag info` lists it.
