@@ -307,9 +307,10 @@ pub fn render(evals: &[BagEvaluation]) -> String {
         }
     }
     let vehicles = evals.iter().map(|e| e.metrics.per_vehicle.len()).max().unwrap_or(0);
+    // Per vehicle: CAE as Table 2 reports it, MSE as Table 4 does.
     for i in 0..vehicles {
-        for (label, pick, digits) in &totals[..2] {
-            let cell = |e: &BagEvaluation| e.metrics.per_vehicle.get(i).map_or_else(|| "-".into(), |m| format!("{:.*}", digits, pick(m)));
+        for (label, pick, digits) in [&totals[0], &totals[1], &totals[4], &totals[5]] {
+            let cell = |e: &BagEvaluation| e.metrics.per_vehicle.get(i).map_or_else(|| "-".into(), |m| format!("{:.*}", *digits, pick(m)));
             row(&format!("vehicle {} {label}", i + 1), evals.iter().map(cell).collect());
         }
     }
@@ -352,7 +353,7 @@ mod tests {
         let cells: Vec<&str> = gap.split_whitespace().skip(3).collect();
         // (400 - 100) / 400 = 75 %; the best bag has 0.
         assert_eq!(cells, ["75.0", "0.0"], "{table}");
-        assert!(table.lines().next().unwrap().contains("physics") && table.contains("vehicle 1 CAE_p [m]"));
+        assert!(table.lines().next().unwrap().contains("physics") && table.contains("vehicle 1 CAE_p [m]") && table.contains("vehicle 1 MSE_v [m^2/s^2]"));
         assert!(!render(&[evaluation("one.mcap", 1.0)]).contains("Gap"));
     }
 }
