@@ -121,7 +121,7 @@ fn register_font() {
 }
 
 /// Per follower over time [s]: (desired, actual) of what `pick` selects.
-fn per_vehicle(run: &RecordedRun, pick: impl Fn(&platoon_msgs::VehicleState) -> f64, reference: impl Fn(usize, usize) -> f64) -> Vec<(Vec<(f64, f64)>, Vec<(f64, f64)>)> {
+fn per_vehicle(run: &RecordedRun, pick: impl Fn(&platoon_msgs::VehicleState) -> f64, reference: impl Fn(usize, usize) -> f64) -> Tracked {
     let dt = run.scenario.dt_s;
     (0..run.scenario.followers.len())
         .map(|i| {
@@ -132,50 +132,68 @@ fn per_vehicle(run: &RecordedRun, pick: impl Fn(&platoon_msgs::VehicleState) -> 
         .collect()
 }
 
-fn trajectories(run: &RecordedRun, name: &str) -> Vec<Panel> {
+/// Per follower, desired and actual (time [s], value).
+type Tracked = Vec<(Vec<(f64, f64)>, Vec<(f64, f64)>)>;
+
+/// One quantity of every follower, desired and actual, with its axis labels.
+struct Quantity {
+    name: &'static str,
+    value_label: &'static str,
+    error_label: &'static str,
+    data: Tracked,
+}
+
+/// Position and speed: what Fig. 6 and the error figure both draw.
+fn position_and_speed(run: &RecordedRun) -> [Quantity; 2] {
     let f = &run.scenario.followers;
-    let panel = |title: &str, y_label: &'static str, data: Vec<(Vec<(f64, f64)>, Vec<(f64, f64)>)>| Panel {
-        title: format!("{name}: {title}, desired (dashed) and actual"),
-        x_label: "time [s]",
-        y_label,
-        series: data
-            .into_iter()
-            .enumerate()
-            .flat_map(|(i, (desired, actual))| {
-                [
-                    Series { label: format!("vehicle {} desired", i + 1), points: desired, color: color(i), dashed: true },
-                    Series { label: format!("vehicle {} actual", i + 1), points: actual, color: color(i), dashed: false },
-                ]
-            })
-            .collect(),
-    };
-    vec![
-        panel("position", "position [m]", per_vehicle(run, |v| v.position_m, |i, k| f[i].position_m[k])),
-        panel("speed", "speed [m/s]", per_vehicle(run, |v| v.speed_mps, |i, k| f[i].speed_mps[k])),
+    [
+        Quantity { name: "position", value_label: "position [m]", error_label: "position error [m]", data: per_vehicle(run, |v| v.position_m, |i, k| f[i].position_m[k]) },
+        Quantity { name: "speed", value_label: "speed [m/s]", error_label: "speed error [m/s]", data: per_vehicle(run, |v| v.speed_mps, |i, k| f[i].speed_mps[k]) },
     ]
 }
 
+fn trajectories(run: &RecordedRun, name: &str) -> Vec<Panel> {
+    position_and_speed(run)
+        .into_iter()
+        .map(|q| Panel {
+            title: format!("{name}: {}, desired (dashed) and actual", q.name),
+            x_label: "time [s]",
+            y_label: q.value_label,
+            series: q
+                .data
+                .into_iter()
+                .enumerate()
+                .flat_map(|(i, (desired, actual))| {
+                    [
+                        Series { label: format!("vehicle {} desired", i + 1), points: desired, color: color(i), dashed: true },
+                        Series { label: format!("vehicle {} actual", i + 1), points: actual, color: color(i), dashed: false },
+                    ]
+                })
+                .collect(),
+        })
+        .collect()
+}
+
 fn errors(run: &RecordedRun, name: &str) -> Vec<Panel> {
-    let f = &run.scenario.followers;
-    let panel = |title: &str, y_label: &'static str, data: Vec<(Vec<(f64, f64)>, Vec<(f64, f64)>)>| Panel {
-        title: format!("{name}: {title} error, actual - desired"),
-        x_label: "time [s]",
-        y_label,
-        series: data
-            .into_iter()
-            .enumerate()
-            .map(|(i, (desired, actual))| Series {
-                label: format!("vehicle {}", i + 1),
-                points: actual.iter().zip(&desired).map(|(a, d)| (a.0, a.1 - d.1)).collect(),
-                color: color(i),
-                dashed: false,
-            })
-            .collect(),
-    };
-    vec![
-        panel("position", "position error [m]", per_vehicle(run, |v| v.position_m, |i, k| f[i].position_m[k])),
-        panel("speed", "speed error [m/s]", per_vehicle(run, |v| v.speed_mps, |i, k| f[i].speed_mps[k])),
-    ]
+    position_and_speed(run)
+        .into_iter()
+        .map(|q| Panel {
+            title: format!("{name}: {} error, actual - desired", q.name),
+            x_label: "time [s]",
+            y_label: q.error_label,
+            series: q
+                .data
+                .into_iter()
+                .enumerate()
+                .map(|(i, (desired, actual))| Series {
+                    label: format!("vehicle {}", i + 1),
+                    points: actual.iter().zip(&desired).map(|(a, d)| (a.0, a.1 - d.1)).collect(),
+                    color: color(i),
+                    dashed: false,
+                })
+                .collect(),
+        })
+        .collect()
 }
 
 fn learner(run: &RecordedRun, name: &str) -> Vec<Panel> {
