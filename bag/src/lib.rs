@@ -259,6 +259,26 @@ mod tests {
         assert_eq!(stamp_ns("diagnostic_msgs/msg/KeyValue", &data), None);
         assert_eq!(stamp_ns("platoon_msgs/msg/PlatoonState", &data[..6]), None);
     }
+
+    #[test]
+    fn a_bag_cut_between_two_chunks_is_read_as_unfinished() {
+        let path = std::env::temp_dir().join(format!("platoon_bag_cut_{}.mcap", std::process::id()));
+        let mut writer = BagWriter::create(&path, 1 << 16).unwrap();
+        let clock = [&[0u8, 1, 0, 0][..], &1i32.to_le_bytes(), &0u32.to_le_bytes()].concat();
+        let qos = RecordedQos { reliable: true, transient_local: false, depth: 10 };
+        for _ in 0..3 {
+            writer.write_raw("/clock", "rosgraph_msgs/msg/Clock", qos, &clock, 1, 1).unwrap();
+        }
+        writer.flush().unwrap();
+        // What a recorder killed now leaves: whole records, no footer.
+        let cut = Bag::open(&path).unwrap();
+        assert_eq!(cut.messages.len(), 3);
+        assert!(cut.truncated.as_deref().is_some_and(|t| t.contains("no footer after 3 messages")), "{:?}", cut.truncated);
+        writer.finish().unwrap();
+        let whole = Bag::open(&path).unwrap();
+        assert_eq!((whole.messages.len(), whole.truncated), (3, None));
+        std::fs::remove_file(&path).ok();
+    }
 }
 
 /// One topic of a bag, as `ros2 bag info` lists it.
@@ -387,6 +407,11 @@ impl Bag {
                 }
             };
             bag.messages.push(BagMessage { channel, log_time_ns: m.log_time, publish_time_ns: m.publish_time, data: m.data.into_owned() });
+        }
+        // A recorder killed between two chunks leaves a file of whole records: the stream
+        // reads cleanly, and only the missing end magic tells it is unfinished.
+        if bag.truncated.is_none() && (bytes.len() < 2 * mcap::MAGIC.len() || !bytes.ends_with(mcap::MAGIC)) {
+            bag.truncated = Some(format!("no footer after {} messages: an unfinished recording", bag.messages.len()));
         }
         Ok(bag)
     }
