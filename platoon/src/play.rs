@@ -48,11 +48,20 @@ fn qos_of(q: &RecordedQos) -> QosProfile {
         // dropped and counted.
         reliability: if q.reliable { Reliability::Reliable { when_full: WhenFull::Fail } } else { Reliability::BestEffort },
         durability: if q.transient_local { Durability::TransientLocal } else { Durability::Volatile },
-        history: History::KeepLast { depth: q.depth.max(1) },
+        // A late joiner of a transient-local topic gets what the recording's writer kept;
+        // a volatile topic gets a deep history so that no sample is replaced before it is
+        // sent, when messages recorded apart are played back to back.
+        history: History::KeepLast { depth: if q.transient_local { q.depth.max(1) } else { q.depth.max(PLAY_DEPTH) } },
         ..QosProfile::publisher_default()
     }
 }
 
+/// History depth of the writers of volatile topics [messages].
+const PLAY_DEPTH: usize = 1000;
+/// How long the writers stay after the last acknowledgement. A RustDDS reader hides the
+/// samples it has acknowledged but not yet handed to its application once their writer
+/// leaves, so a busy subscriber needs the writer to stay until it has taken them.
+const LINGER: Duration = Duration::from_secs(1);
 /// The longest wait for acknowledgements of one message when playing at rate 0.
 const ACK_TIMEOUT: Duration = Duration::from_secs(10);
 /// The longest wait for the last messages to be acknowledged at the end.
@@ -141,6 +150,9 @@ pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
         if *acknowledged && !left.is_zero() {
             tokio::task::block_in_place(|| w.wait_for_acknowledgments(left)).map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
         }
+    }
+    if writers.iter().flatten().any(|(_, _, acknowledged)| *acknowledged) {
+        tokio::time::sleep(LINGER).await;
     }
     Ok(counts)
 }

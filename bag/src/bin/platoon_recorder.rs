@@ -63,6 +63,9 @@ struct Recorder {
     node: RosNode,
     channels: Vec<Channel>,
     tx: tokio::sync::mpsc::UnboundedSender<(usize, RawMessage)>,
+    /// Turns true when the recording ends; each reader task then drains its reader.
+    stop: tokio::sync::watch::Receiver<bool>,
+    readers: Vec<tokio::task::JoinHandle<()>>,
     bag: BagWriter,
     /// Why the bag stopped being written; messages are still counted.
     failure: Option<String>,
@@ -76,19 +79,30 @@ impl Recorder {
         self.channels.push(Channel { topic: topic.to_owned(), type_name: type_name.to_owned(), qos: recorded_qos(offered), received: 0, written: 0 });
         let tx = self.tx.clone();
         let name = topic.to_owned();
-        tokio::spawn(async move {
+        let mut stop = self.stop.clone();
+        self.readers.push(tokio::spawn(async move {
+            let forward = |sample: rustdds::dds::ReadResult<_>| match sample {
+                Ok(s) => tx.send((index, rustdds::no_key::DeserializedCacheChange::into_value(s))).is_ok(),
+                Err(e) => {
+                    eprintln!("[platoon_recorder] {name}: receive error: {e:?}");
+                    true
+                }
+            };
             let mut stream = std::pin::pin!(reader.as_async_stream());
-            while let Some(sample) = stream.next().await {
-                match sample {
-                    Ok(s) => {
-                        if tx.send((index, s.into_value())).is_err() {
-                            break;
-                        }
-                    }
-                    Err(e) => eprintln!("[platoon_recorder] {name}: receive error: {e:?}"),
+            loop {
+                tokio::select! {
+                    Some(sample) = stream.next() => if !forward(sample) { return },
+                    _ = stop.changed() => break,
                 }
             }
-        });
+            // At the end, what DDS has already received and acknowledged is still taken:
+            // a reliable writer counts it as delivered.
+            while let Some(sample) = reader.try_take_one().transpose() {
+                if !forward(sample) {
+                    return;
+                }
+            }
+        }));
         self.node.log(LogLevel::Info, &format!("recording {topic} ({type_name})"));
         Ok(())
     }
@@ -151,7 +165,8 @@ async fn main() -> anyhow::Result<()> {
     let mut node = RosNode::start(args, set, &params)?;
     let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
-    let mut rec = Recorder { node, channels: Vec::new(), tx, bag, failure: None };
+    let (stop_tx, stop) = tokio::sync::watch::channel(false);
+    let mut rec = Recorder { node, channels: Vec::new(), tx, stop, readers: Vec::new(), bag, failure: None };
     rec.node.log(LogLevel::Info, &format!("recording to {}", path.display()));
 
     // The pipeline's own topics at once, the state last: a simulator that waits for its
@@ -189,6 +204,10 @@ async fn main() -> anyhow::Result<()> {
             _ = tokio::signal::ctrl_c() => break,
             _ = sigterm.recv() => break,
         }
+    }
+    stop_tx.send_replace(true);
+    for task in std::mem::take(&mut rec.readers) {
+        task.await.ok();
     }
     while let Ok((index, msg)) = rx.try_recv() {
         rec.write(index, msg);
