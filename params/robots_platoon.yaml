@@ -14,13 +14,15 @@ robot_bridge_node:
 platoon_mpc_node:
   ros__parameters:
     horizon: 5
-    # The robots answer a duty change within a few tens of ms; one control period lags it.
-    tau_s: [0.08]
+    # A Zumo settles within about 40 ms of a new duty; the lag model's tau and weights
+    # are set for a steady loop at 80 ms (with tau 0.08 s and control_change 0.1 the speed
+    # alternates from period to period).
+    tau_s: [0.15]
     weights:
-      position: 0.1
+      position: 1.0
       speed: 1.0
       acceleration: 0.1
-      control_change: 0.1
+      control_change: 1.0
     gap_min_m: 0.05
     gap_max_m: 1.0
     speed_min_mps: -0.5
@@ -32,6 +34,11 @@ residual_learner_node:
     output: residual
     retrain_every_steps: 5
     window: last
-    window_samples: 400
+    # The last 50 steps of 3 robots (4 s): a disturbance is learned within seconds.
+    window_samples: 150
     residual_bound_mps: 0.3
     min_samples: 20
+    net:
+      # Cruising at 0.3 m/s the inputs vary by millimetres per second; without a floor a
+      # small departure is far outside the samples and the correction runs away.
+      min_input_std: 0.05

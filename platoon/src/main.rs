@@ -8,6 +8,7 @@ use platoon::config::{RunConfig, LEARNER_NODE, SIM_NODE};
 use platoon::metrics::{self, percentile, MetricWindow, RunMetrics};
 use platoon::launch::{Observations, Plant};
 use platoon::pipeline::{self, RunRecord};
+use robot_bridge_node::emulator::EmulatorConfig;
 
 #[derive(Parser)]
 #[command(name = "platoon", version, about = "PERL platoon control: launcher and tools")]
@@ -162,7 +163,9 @@ enum Cmd {
         /// With --plant robots: serve the robots with zumo_emulator and this configuration.
         #[arg(long, value_name = "YAML")]
         emulator: Option<PathBuf>,
-        /// Run the cores in this process instead of as ROS 2 nodes over DDS.
+        /// Run the cores in this process instead of as ROS 2 nodes over DDS. With --plant
+        /// robots: emulated robots in virtual time (default robots where the bridge expects
+        /// them, unless --emulator gives a configuration).
         #[arg(long)]
         in_process: bool,
         /// Record every topic of the run to this MCAP bag with platoon_recorder (DDS runs
@@ -386,8 +389,8 @@ fn main() -> anyhow::Result<()> {
                     (Some(sim), scenario, steps, Plant::Sim)
                 }
                 PlantKind::Robots => {
-                    if in_process || sim_options_given {
-                        anyhow::bail!("--plant robots runs robot_bridge_node over DDS in real time: drop --in-process, --reference and --error-model (the reference is the bridge's, the errors the robots')");
+                    if sim_options_given {
+                        anyhow::bail!("--plant robots: drop --reference and --error-model (the reference is the bridge's, the errors the robots')");
                     }
                     let bridge = config.bridge()?;
                     let need = config.mpc_params()?.reference_len();
@@ -416,9 +419,18 @@ fn main() -> anyhow::Result<()> {
             if let Some(dir) = bag.as_ref().and_then(|b| b.parent()).filter(|d| !d.as_os_str().is_empty() && !d.exists()) {
                 std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
             }
-            let (record, seen) = match sim.filter(|_| in_process) {
-                Some(sim) => (pipeline::run(sim, mpc, learner)?, None),
-                None => {
+            let (record, seen) = match (sim, &plant) {
+                (Some(sim), _) if in_process => (pipeline::run(sim, mpc, learner)?, None),
+                (None, Plant::Robots { emulator }) if in_process => {
+                    // Without a file, default robots where the bridge expects them.
+                    let bridge = config.bridge()?;
+                    let robots = match emulator {
+                        Some(file) => EmulatorConfig::load(file)?,
+                        None => EmulatorConfig::with_robots_at(&bridge.robot_start_m),
+                    };
+                    (pipeline::run_robots(&bridge, robots, mpc, learner)?, None)
+                }
+                _ => {
                     drop((mpc, learner));
                     let rt = tokio::runtime::Runtime::new()?;
                     let (record, seen) = rt.block_on(platoon::launch::run_dds(&config, &plant, steps, &namespace, with_learner, bag.as_deref()))?;

@@ -1,7 +1,11 @@
 //! The in-process pipeline: the same cores the nodes run, called directly in lockstep.
 
 use platoon_mpc_node::{MpcCore, MpcInput, MpcSolution};
-use platoon_msgs::{LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
+use anyhow::bail;
+use platoon_msgs::{Header, LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, Time};
+use robot_bridge_node::bridge::{duty, BridgeCore, BridgeParams, Odometry};
+use robot_bridge_node::emulator::{Emulator, EmulatorConfig};
+use robot_bridge_node::protocol::{Command, MotorMode};
 use residual_learner_node::ResidualLearner;
 use sim_node::SimCore;
 
@@ -38,25 +42,97 @@ impl RunRecord {
     }
 }
 
+/// The controller side of a step: the MPC, plus the learner's residual when there is one.
+struct Controller {
+    mpc: MpcCore,
+    learner: Option<ResidualLearner>,
+}
+
+impl Controller {
+    /// The physics solution and the residual (none without a learner) for `state`.
+    fn step(&mut self, state: &PlatoonState, reference: &PlatoonReference, record: &mut RunRecord) -> anyhow::Result<(MpcSolution, Option<Vec<f64>>)> {
+        let input = MpcInput::from_msgs(self.mpc.params(), state, reference)?;
+        let solution = self.mpc.solve(&input)?;
+        let residual = self.learner.as_mut().map(|l| {
+            if let Some(job) = l.observe(state) {
+                l.install(job.run());
+            }
+            let (residual, report) = l.residual(state, &solution.speed_command_mps);
+            record.residuals.push(residual.clone());
+            record.retrains.extend(report);
+            residual
+        });
+        Ok((solution, residual))
+    }
+}
+
 /// Runs `sim` to the end with `mpc` as the controller (physics), plus `learner`'s residual
 /// when given (PERL).
-pub fn run(mut sim: SimCore, mut mpc: MpcCore, mut learner: Option<ResidualLearner>) -> anyhow::Result<RunRecord> {
+pub fn run(mut sim: SimCore, mpc: MpcCore, learner: Option<ResidualLearner>) -> anyhow::Result<RunRecord> {
     let mut record = RunRecord::default();
+    let mut controller = Controller { mpc, learner };
     while !sim.is_finished() {
         let state = sim.state();
-        let input = MpcInput::from_msgs(mpc.params(), &state, &sim.reference())?;
-        let solution = mpc.solve(&input)?;
-        match learner.as_mut() {
-            Some(l) => {
-                if let Some(job) = l.observe(&state) {
-                    l.install(job.run());
-                }
-                let (residual, report) = l.residual(&state, &solution.speed_command_mps);
-                sim.apply(&solution.speed_command_mps, Some(&residual))?;
-                record.residuals.push(residual);
-                record.retrains.extend(report);
+        let (solution, residual) = controller.step(&state, &sim.reference(), &mut record)?;
+        sim.apply(&solution.speed_command_mps, residual.as_deref())?;
+        record.states.push(state);
+        record.solutions.push(solution);
+    }
+    Ok(record)
+}
+
+/// Runs the robots of `emulator` through the bridge's computations in virtual time, with
+/// the controller of [`run`]: each control period the state from the latest telemetry, the
+/// command sent as duties at once, then the emulator advanced by one period with telemetry
+/// at its own period. Deterministic for the emulator's and learner's seeds, and as fast as
+/// the cores, so the 10-lap experiments take seconds instead of minutes of real time. The
+/// links are ideal: no latency, no loss (the DDS run over TCP has both).
+pub fn run_robots(bridge: &BridgeParams, emulator: EmulatorConfig, mpc: MpcCore, learner: Option<ResidualLearner>) -> anyhow::Result<RunRecord> {
+    if emulator.robots.len() != bridge.robot_start_m.len() {
+        bail!("the emulator serves {} robots, robot_bridge_node drives {}", emulator.robots.len(), bridge.robot_start_m.len());
+    }
+    let ids: Vec<u8> = emulator.robots.iter().map(|r| r.id).collect();
+    let mut robots = Emulator::new(emulator)?;
+    let mut odometry: Vec<Odometry> = ids
+        .iter()
+        .zip(&bridge.robot_start_m)
+        .map(|(&id, &start)| {
+            robots.set_connected(id, true);
+            Odometry::new(&robots.hello(id), start, bridge.speed_window_frames, bridge.settled_speed_frames)
+        })
+        .collect();
+    let telemetry_period_s = robots.config.telemetry_period_s;
+    let telemetry = |robots: &mut Emulator, odometry: &mut [Odometry]| {
+        for (o, &id) in odometry.iter_mut().zip(&ids) {
+            o.update(&robots.telemetry(id).expect("a configured robot"));
+        }
+    };
+    telemetry(&mut robots, &mut odometry);
+    let mut next_telemetry_s = telemetry_period_s;
+    let scenario = bridge.scenario()?;
+    let mut core = BridgeCore::new(&bridge.robot_start_m);
+    let mut controller = Controller { mpc, learner };
+    let mut record = RunRecord::default();
+    let dt = bridge.control_period_s;
+    for k in 0..bridge.steps() {
+        let header = Header { stamp: Time::from_nanos((k as f64 * dt * 1e9).round() as i64), frame_id: "ring".into() };
+        let views: Vec<(Option<&Odometry>, bool)> = odometry.iter().map(|o| (Some(o), true)).collect();
+        let state = PlatoonState { header: header.clone(), step: k as u64, vehicles: core.vehicles(&views) };
+        let (solution, residual) = controller.step(&state, &scenario.reference(k as u64, bridge.reference.preview_steps, header), &mut record)?;
+        let speeds = core.apply(&solution.speed_command_mps, residual.as_deref());
+        for (&id, &speed) in ids.iter().zip(speeds) {
+            let d = duty(&bridge.motor, speed);
+            robots.command(id, Command { seq: k as u32 + 1, mode: MotorMode::Duty, left: d, right: d, watchdog_ms: bridge.watchdog_ms });
+        }
+        // Half a physics step of slack against rounding of the period sums.
+        let end_s = (k + 1) as f64 * dt;
+        let slack_s = robots.config.step_s / 2.0;
+        while robots.time_s() < end_s - slack_s {
+            robots.advance(next_telemetry_s.min(end_s) - robots.time_s());
+            if robots.time_s() >= next_telemetry_s - slack_s {
+                telemetry(&mut robots, &mut odometry);
+                next_telemetry_s += telemetry_period_s;
             }
-            None => sim.apply(&solution.speed_command_mps, None)?,
         }
         record.states.push(state);
         record.solutions.push(solution);

@@ -219,7 +219,8 @@ fn cancel_error(model: &Model, scratch: &mut Scratch, u: f64, speed: f64, last: 
     let mut r = 0.0;
     for _ in 0..FIXED_POINT_ITERATIONS {
         let next = (-e(r)).clamp(-bound, bound);
-        if !next.is_finite() || (next - r).abs() < FIXED_POINT_TOLERANCE_MPS {
+        // A value held at the bound by the clamp is no fixed point of `r = -e(u + r)`.
+        if !next.is_finite() || ((next - r).abs() < FIXED_POINT_TOLERANCE_MPS && next.abs() < bound) {
             return next;
         }
         r = next;

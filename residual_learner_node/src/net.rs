@@ -32,6 +32,11 @@ pub struct NetParams {
     pub validation_split: f64,
     /// Standardize inputs and target with the training samples' mean and std.
     pub standardize: bool,
+    /// Inputs are divided by at least this when standardized [m/s]: a column the samples
+    /// barely vary in (a robot cruising at one speed) would otherwise put a small departure
+    /// many standard deviations out, where the network extrapolates wildly. 0: no floor,
+    /// only a constant column keeps unit scale (the simulations). Range [0, 100].
+    pub min_input_std: f64,
 }
 
 impl Default for NetParams {
@@ -46,6 +51,7 @@ impl Default for NetParams {
             batch_size: 32,
             validation_split: 0.2,
             standardize: true,
+            min_input_std: 0.0,
         }
     }
 }
@@ -78,6 +84,9 @@ impl NetParams {
         if !(0.0..=0.9).contains(&self.validation_split) {
             return bad("net.validation_split", &self.validation_split, "[0, 0.9]");
         }
+        if !(0.0..=100.0).contains(&self.min_input_std) {
+            return bad("net.min_input_std", &self.min_input_std, "[0, 100] m/s");
+        }
         Ok(())
     }
 }
@@ -94,7 +103,8 @@ impl Scaler {
         Self { mean: vec![0.0; n], std: vec![1.0; n] }
     }
 
-    fn fit<'a>(rows: impl Iterator<Item = &'a [f64]> + Clone, n: usize) -> Self {
+    /// The scaler of `rows`, with a standard deviation of at least `min_std`.
+    fn fit<'a>(rows: impl Iterator<Item = &'a [f64]> + Clone, n: usize, min_std: f64) -> Self {
         let count = rows.clone().count().max(1) as f64;
         let mut mean = vec![0.0; n];
         for r in rows.clone() {
@@ -108,8 +118,8 @@ impl Scaler {
                 *v += (x - m) * (x - m) / count;
             }
         }
-        // A constant column keeps unit scale rather than dividing by zero.
-        let std = var.iter().map(|v| if *v > 1e-12 { v.sqrt() } else { 1.0 }).collect();
+        // Without a floor, a constant column keeps unit scale rather than dividing by zero.
+        let std = var.iter().map(|v| if *v > 1e-12 { v.sqrt().max(min_std) } else if min_std > 0.0 { min_std } else { 1.0 }).collect();
         Self { mean, std }
     }
 }
@@ -326,9 +336,9 @@ pub fn train(samples: &[(Vec<f64>, f64)], params: &NetParams, warm: Option<&Mode
         None => {
             let mut m = Model::new(inputs, &params.hidden_layers, &mut rng);
             if params.standardize && !fit.is_empty() {
-                m.x_scale = Scaler::fit(fit.iter().map(|s| s.0.as_slice()), inputs);
+                m.x_scale = Scaler::fit(fit.iter().map(|s| s.0.as_slice()), inputs, params.min_input_std);
                 let ys: Vec<[f64; 1]> = fit.iter().map(|s| [s.1]).collect();
-                m.y_scale = Scaler::fit(ys.iter().map(|y| y.as_slice()), 1);
+                m.y_scale = Scaler::fit(ys.iter().map(|y| y.as_slice()), 1, 0.0);
             }
             m
         }

@@ -2,6 +2,7 @@
 //! the speed-to-duty map of equation (29), odometry from encoder telemetry, and the
 //! reference the robots follow around the ring.
 
+use platoon_msgs::VehicleState;
 use serde::{Deserialize, Serialize};
 use sim_node::plant::MotorModel;
 use sim_node::scenario::{Scenario, ScenarioError};
@@ -81,6 +82,12 @@ pub struct BridgeParams {
     pub stale_after_s: f64,
     /// Speed estimates are differences over this many telemetry frames [-]. Range [1, 50].
     pub speed_window_frames: usize,
+    /// The speed a robot settled at on its last command (the state's
+    /// `actuator_speed_mps`, what the learner compares with the command) is the difference
+    /// over this many of the newest frames: a Zumo settles within about 40 ms of a new
+    /// duty, so over a 80 ms period the older frames still show the transient [-].
+    /// Range [1, speed_window_frames].
+    pub settled_speed_frames: usize,
     /// Apply the residual from `platoon/residual` (PERL, NN); the physics command waits up
     /// to `residual_timeout_s` for it.
     pub residual_enabled: bool,
@@ -108,6 +115,7 @@ impl Default for BridgeParams {
             command_hold_s: 0.5,
             stale_after_s: 0.25,
             speed_window_frames: 4,
+            settled_speed_frames: 2,
             residual_enabled: false,
             residual_timeout_s: 0.03,
             wait_for_subscribers: 1,
@@ -132,7 +140,7 @@ impl BridgeParams {
     pub fn validate(&self) -> Result<(), BridgeParamError> {
         let r = &self.reference;
         let c = &self.reconnect;
-        let checks: [(&'static str, f64, bool, &'static str); 16] = [
+        let checks: [(&'static str, f64, bool, &'static str); 17] = [
             ("wait_for_subscribers", f64::from(self.wait_for_subscribers), self.wait_for_subscribers <= 100, "[0, 100]"),
             ("startup_timeout_s", self.startup_timeout_s, self.startup_timeout_s > 0.0 && self.startup_timeout_s <= 3600.0, "(0, 3600] s"),
             ("control_period_s", self.control_period_s, (0.01..=1.0).contains(&self.control_period_s), "[0.01, 1] s"),
@@ -140,6 +148,7 @@ impl BridgeParams {
             ("command_hold_s", self.command_hold_s, self.command_hold_s > 0.0 && self.command_hold_s <= 60.0, "(0, 60] s"),
             ("stale_after_s", self.stale_after_s, self.stale_after_s > 0.0 && self.stale_after_s <= 10.0, "(0, 10] s"),
             ("speed_window_frames", self.speed_window_frames as f64, (1..=50).contains(&self.speed_window_frames), "[1, 50]"),
+            ("settled_speed_frames", self.settled_speed_frames as f64, (1..=self.speed_window_frames).contains(&self.settled_speed_frames), "[1, speed_window_frames]"),
             ("residual_timeout_s", self.residual_timeout_s, self.residual_timeout_s > 0.0 && self.residual_timeout_s <= 1.0, "(0, 1] s"),
             ("motor.alpha", self.motor.alpha, self.motor.alpha > 0.0 && self.motor.alpha <= 10000.0, "(0, 10000] mm/s"),
             ("motor.beta", self.motor.beta, (-1000.0..=1000.0).contains(&self.motor.beta), "[-1000, 1000] mm/s"),
@@ -202,7 +211,10 @@ pub struct Odometry {
     /// over the same window as the speed (differences of overlapping windows 20 ms apart
     /// would be mostly quantization noise).
     speeds: std::collections::VecDeque<(f64, f64)>,
+    settled_frames: usize,
     pub speed_mps: f64,
+    /// Speed over the newest `settled_frames` frames [m/s].
+    pub settled_speed_mps: f64,
     pub acceleration_mps2: f64,
     pub position_m: f64,
     /// Distance to the robot ahead [m], NaN when out of the sensor's range.
@@ -211,17 +223,19 @@ pub struct Odometry {
 
 impl Odometry {
     /// For a robot that said `hello`, starting at `start_m`, estimating the speed over
-    /// `window` frames.
-    pub fn new(hello: &Hello, start_m: f64, window: usize) -> Self {
+    /// `window` frames and the settled speed over the newest `settled_frames` of them.
+    pub fn new(hello: &Hello, start_m: f64, window: usize, settled_frames: usize) -> Self {
         let wheel_m = f64::from(hello.wheel_diameter_um) * 1e-6;
         let counts = f64::from(hello.counts_per_rev_x100) / 100.0;
         Self {
             start_m,
             metres_per_count: std::f64::consts::PI * wheel_m / counts,
             window: window.max(1),
+            settled_frames: settled_frames.clamp(1, window.max(1)),
             history: Default::default(),
             speeds: Default::default(),
             speed_mps: 0.0,
+            settled_speed_mps: 0.0,
             acceleration_mps2: 0.0,
             position_m: start_m,
             gap_ahead_m: f64::NAN,
@@ -241,6 +255,12 @@ impl Odometry {
         while self.history.len() > self.window + 1 {
             self.history.pop_front();
         }
+        let settled_from = self.history.len().saturating_sub(self.settled_frames + 1);
+        if let (Some(&(t0, p0)), Some(&(t1, p1))) = (self.history.get(settled_from), self.history.back()) {
+            if t1 > t0 {
+                self.settled_speed_mps = (p1 - p0) / (t1 - t0);
+            }
+        }
         if let (Some(&(t0, p0)), Some(&(t1, p1))) = (self.history.front(), self.history.back()) {
             if t1 > t0 {
                 self.speed_mps = (p1 - p0) / (t1 - t0);
@@ -256,6 +276,57 @@ impl Odometry {
                 }
             }
         }
+    }
+}
+
+/// The state-and-command bookkeeping of the bridge, apart from time and the wire: it
+/// remembers what each robot was told, to report it in the next state.
+#[derive(Debug, Clone)]
+pub struct BridgeCore {
+    start_m: Vec<f64>,
+    applied_mps: Vec<f64>,
+    applied_residual_mps: Vec<f64>,
+}
+
+impl BridgeCore {
+    pub fn new(start_m: &[f64]) -> Self {
+        Self { start_m: start_m.to_vec(), applied_mps: vec![0.0; start_m.len()], applied_residual_mps: vec![0.0; start_m.len()] }
+    }
+
+    /// The vehicles of this period's state, from each robot's odometry (none before its
+    /// HELLO) and whether its telemetry is fresh.
+    pub fn vehicles(&self, robots: &[(Option<&Odometry>, bool)]) -> Vec<VehicleState> {
+        robots
+            .iter()
+            .enumerate()
+            .map(|(i, &(o, fresh))| VehicleState {
+                id: i as u32 + 1,
+                position_m: o.map_or(self.start_m[i], |o| o.position_m),
+                speed_mps: o.map_or(0.0, |o| o.speed_mps),
+                acceleration_mps2: o.map_or(0.0, |o| o.acceleration_mps2),
+                // What the robot settled at on the command of the previous period.
+                actuator_speed_mps: o.map_or(0.0, |o| o.settled_speed_mps),
+                applied_command_mps: self.applied_mps[i],
+                residual_mps: self.applied_residual_mps[i],
+                gap_ahead_m: o.map_or(f64::NAN, |o| o.gap_ahead_m),
+                stale: !fresh,
+            })
+            .collect()
+    }
+
+    /// The speed each robot is told: the physics command plus the residual (none: zero).
+    pub fn apply(&mut self, physics_mps: &[f64], residual_mps: Option<&[f64]>) -> &[f64] {
+        for i in 0..self.applied_mps.len() {
+            let r = residual_mps.map_or(0.0, |r| r[i]);
+            self.applied_mps[i] = physics_mps[i] + r;
+            self.applied_residual_mps[i] = r;
+        }
+        &self.applied_mps
+    }
+
+    /// The robots were stopped.
+    pub fn stop(&mut self) {
+        self.applied_mps.iter_mut().for_each(|a| *a = 0.0);
     }
 }
 
@@ -277,7 +348,7 @@ mod tests {
     #[test]
     fn odometry_follows_the_encoders() {
         let hello = Hello { robot_id: 1, firmware_version: 1, counts_per_rev_x100: 90972, wheel_diameter_um: 39000 };
-        let mut o = Odometry::new(&hello, 1.5, 4);
+        let mut o = Odometry::new(&hello, 1.5, 4, 2);
         let per_count = std::f64::consts::PI * 0.039 / 909.72;
         // 0.25 m/s accelerating by 0.5 m/s^2, a frame every 20 ms.
         for k in 0..=50u32 {
@@ -291,6 +362,8 @@ mod tests {
         assert!((o.position_m - 2.0).abs() < 2.0 * per_count, "{}", o.position_m);
         assert!((o.speed_mps - 0.73).abs() < 0.01, "{}", o.speed_mps);
         assert!((o.acceleration_mps2 - 0.5).abs() < 0.1, "{}", o.acceleration_mps2);
+        // Over the newest 2 frames the centre lags 20 ms: 0.74.
+        assert!((o.settled_speed_mps - 0.74).abs() < 0.01, "{}", o.settled_speed_mps);
         assert_eq!(o.gap_ahead_m, 0.095);
     }
 

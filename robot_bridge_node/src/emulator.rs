@@ -204,7 +204,32 @@ pub struct ConfigError {
     pub allowed: String,
 }
 
+/// Why an emulator configuration file was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    #[error("cannot read {path}: {source}")]
+    Read { path: std::path::PathBuf, source: std::io::Error },
+    #[error("{path}: {message}")]
+    Parse { path: std::path::PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Invalid { path: std::path::PathBuf, source: ConfigError },
+}
+
 impl EmulatorConfig {
+    /// Reads and validates a YAML configuration.
+    pub fn load(path: &std::path::Path) -> Result<Self, LoadError> {
+        let text = std::fs::read_to_string(path).map_err(|source| LoadError::Read { path: path.to_owned(), source })?;
+        let config: Self = serde_yaml_ng::from_str(&text).map_err(|e| LoadError::Parse { path: path.to_owned(), message: e.to_string() })?;
+        config.validate().map_err(|source| LoadError::Invalid { path: path.to_owned(), source })?;
+        Ok(config)
+    }
+
+    /// The default robots, one at each of `start_m` (ids 1, 2, ...).
+    pub fn with_robots_at(start_m: &[f64]) -> Self {
+        let robots = start_m.iter().enumerate().map(|(i, &start_m)| RobotSpec { id: i as u8 + 1, port: 0, start_m }).collect();
+        Self { robots, ..Self::default() }
+    }
+
     pub fn validate(&self) -> Result<(), ConfigError> {
         let err = |key: &str, value: f64, allowed: &str| Err(ConfigError { key: key.into(), value: value.to_string(), allowed: allowed.into() });
         if !(1e-4..=0.01).contains(&self.step_s) {

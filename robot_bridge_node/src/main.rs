@@ -13,8 +13,8 @@ use anyhow::{bail, Context as _};
 use futures::StreamExt;
 use node_runtime::node::LogLevel;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
-use platoon_msgs::{DiagnosticArray, DiagnosticStatus, Header, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, VehicleState};
-use robot_bridge_node::bridge::{duty, BridgeParams, Odometry};
+use platoon_msgs::{DiagnosticArray, DiagnosticStatus, Header, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection};
+use robot_bridge_node::bridge::{duty, BridgeCore, BridgeParams, Odometry};
 use robot_bridge_node::protocol::{Command, DecodeCounters, Decoder, Frame, MotorMode};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
@@ -40,7 +40,7 @@ type Shared = Arc<Mutex<RobotStatus>>;
 const COMMAND_QUEUE: usize = 4;
 
 /// Serves one connection until it fails; the reason is returned.
-async fn run_connection(stream: TcpStream, status: &Shared, start_m: f64, window: usize, commands: &mut mpsc::Receiver<Frame>) -> String {
+async fn run_connection(stream: TcpStream, status: &Shared, start_m: f64, params: &BridgeParams, commands: &mut mpsc::Receiver<Frame>) -> String {
     stream.set_nodelay(true).ok();
     let (mut rx, mut tx) = stream.into_split();
     let mut decoder = Decoder::default();
@@ -58,7 +58,7 @@ async fn run_connection(stream: TcpStream, status: &Shared, start_m: f64, window
                             Ok(Frame::Hello(h)) => {
                                 // A robot that rebooted counts from zero where it stands.
                                 let here = s.odometry.as_ref().map_or(start_m, |o| o.position_m);
-                                s.odometry = Some(Odometry::new(&h, here, window));
+                                s.odometry = Some(Odometry::new(&h, here, params.speed_window_frames, params.settled_speed_frames));
                                 s.connected = true;
                             }
                             Ok(Frame::Telemetry(t)) => {
@@ -93,7 +93,7 @@ async fn connection_task(address: String, status: Shared, start_m: f64, params: 
             Ok(Ok(stream)) => {
                 status.lock().expect("status lock").connections += 1;
                 backoff = Duration::from_secs_f64(r.initial_backoff_s);
-                let reason = run_connection(stream, &status, start_m, params.speed_window_frames, &mut commands).await;
+                let reason = run_connection(stream, &status, start_m, &params, &mut commands).await;
                 let mut s = status.lock().expect("status lock");
                 s.connected = false;
                 s.last_error = reason;
@@ -188,8 +188,7 @@ async fn main() -> anyhow::Result<()> {
     let mut ticker = tokio::time::interval(period);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut counters = Counters::default();
-    let mut applied = vec![0.0; robots.len()];
-    let mut applied_residual = vec![0.0; robots.len()];
+    let mut core = BridgeCore::new(&params.robot_start_m);
     let mut last_command_at = Instant::now();
     let mut seq = 0u32;
     let stale_after = Duration::from_secs_f64(params.stale_after_s);
@@ -198,27 +197,11 @@ async fn main() -> anyhow::Result<()> {
         ticker.tick().await;
         let stamp = node.now();
         let header = Header { stamp, frame_id: "ring".into() };
-        let vehicles: Vec<VehicleState> = robots
-            .iter()
-            .enumerate()
-            .map(|(i, r)| {
-                let s = r.status.lock().expect("status lock");
-                let fresh = s.connected && s.telemetry_at.is_some_and(|t| t.elapsed() <= stale_after);
-                let o = s.odometry.as_ref();
-                VehicleState {
-                    id: i as u32 + 1,
-                    position_m: o.map_or(params.robot_start_m[i], |o| o.position_m),
-                    speed_mps: o.map_or(0.0, |o| o.speed_mps),
-                    acceleration_mps2: o.map_or(0.0, |o| o.acceleration_mps2),
-                    // What the robot achieved on the command of the previous period.
-                    actuator_speed_mps: o.map_or(0.0, |o| o.speed_mps),
-                    applied_command_mps: applied[i],
-                    residual_mps: applied_residual[i],
-                    gap_ahead_m: o.map_or(f64::NAN, |o| o.gap_ahead_m),
-                    stale: !fresh,
-                }
-            })
-            .collect();
+        let statuses: Vec<_> = robots.iter().map(|r| r.status.lock().expect("status lock")).collect();
+        let views: Vec<(Option<&Odometry>, bool)> =
+            statuses.iter().map(|s| (s.odometry.as_ref(), s.connected && s.telemetry_at.is_some_and(|t| t.elapsed() <= stale_after))).collect();
+        let vehicles = core.vehicles(&views);
+        drop(statuses);
         counters.stale_states += vehicles.iter().filter(|v| v.stale).count() as u64;
         reference_pub.async_publish(scenario.reference(k, params.reference.preview_steps, header.clone())).await.map_err(|e| anyhow::anyhow!("reference: {e:?}"))?;
         state_pub.async_publish(PlatoonState { header, step: k, vehicles }).await.map_err(|e| anyhow::anyhow!("state: {e:?}"))?;
@@ -245,12 +228,9 @@ async fn main() -> anyhow::Result<()> {
                 if params.residual_enabled && residual.is_none() {
                     counters.residuals_missing += 1;
                 }
-                let r = residual.filter(|_| params.residual_enabled).unwrap_or_else(|| vec![0.0; robots.len()]);
                 seq = seq.wrapping_add(1);
-                for (i, robot) in robots.iter().enumerate() {
-                    let speed = p[i] + r[i];
-                    applied[i] = speed;
-                    applied_residual[i] = r[i];
+                let speeds = core.apply(&p, residual.as_deref().filter(|_| params.residual_enabled));
+                for (robot, &speed) in robots.iter().zip(speeds) {
                     robot.send(motor_command(seq, duty(&params.motor, speed)));
                 }
                 counters.commands_applied += 1;
@@ -265,7 +245,7 @@ async fn main() -> anyhow::Result<()> {
                     robots.iter().for_each(|r| r.send(Frame::Heartbeat { seq }));
                 } else {
                     counters.stops += 1;
-                    applied.iter_mut().for_each(|a| *a = 0.0);
+                    core.stop();
                     robots.iter().for_each(|r| r.send(motor_command(seq, 0)));
                 }
             }

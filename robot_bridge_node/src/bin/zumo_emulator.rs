@@ -15,10 +15,10 @@ use tokio::net::{TcpListener, TcpStream};
 type Shared = Arc<Mutex<Emulator>>;
 
 fn load(path: Option<&str>) -> anyhow::Result<EmulatorConfig> {
-    let Some(path) = path else { return Ok(EmulatorConfig::default()) };
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {path}"))?;
-    let config: EmulatorConfig = serde_yaml_ng::from_str(&text).map_err(|e| anyhow::anyhow!("{path}: {e}"))?;
-    Ok(config)
+    Ok(match path {
+        Some(path) => EmulatorConfig::load(std::path::Path::new(path))?,
+        None => EmulatorConfig::default(),
+    })
 }
 
 /// Serves one PC connection to robot `id` until it closes.

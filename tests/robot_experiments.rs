@@ -1,0 +1,58 @@
+//! Section 5's experiments on emulated Zumo robots, in virtual time (`platoon run --plant
+//! robots --in-process`) with the repository's parameter files: a single robot and the
+//! 3-robot platoon, 10 laps each, with the disturbances of stage 2. The floor of Table 4:
+//! PERL has the lowest speed and position MSE of the three controllers for every robot.
+
+mod common;
+
+use std::process::Command;
+
+use serde_json::Value;
+
+/// Speed and position MSE per robot of one 10-lap run.
+fn run(params: &[&str], emulator: &str, controller: &str) -> (Vec<(f64, f64)>, Value) {
+    let repo = common::repo();
+    let mut args: Vec<String> = ["run", "--plant", "robots", "--in-process", "--json", "--controller", controller].map(String::from).into();
+    for p in params {
+        args.extend(["--params".into(), repo.join(p).display().to_string()]);
+    }
+    args.extend(["--emulator".into(), repo.join(emulator).display().to_string()]);
+    let out = Command::new(common::bin("platoon")).args(&args).output().unwrap();
+    assert!(out.status.success(), "{controller} on {emulator}: {}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let mse = v["per_vehicle"].as_array().unwrap().iter().map(|r| (r["mse_v"].as_f64().unwrap(), r["mse_p"].as_f64().unwrap())).collect();
+    (mse, v)
+}
+
+fn check_floor(params: &[&str], emulator: &str, robots: usize) {
+    let (physics, physics_run) = run(params, emulator, "physics");
+    let (nn, _) = run(params, emulator, "nn");
+    let (perl, perl_run) = run(params, emulator, "perl");
+    // 10 laps of the 7.07 m ring at 0.3 m/s after the ramp: about 237 s of 80 ms steps.
+    assert_eq!(perl_run["steps"], 2955, "{perl_run}");
+    assert_eq!(perl.len(), robots);
+    assert_eq!(perl_run["fallbacks"], 0, "every MPC solve of the PERL run succeeds");
+    assert!(perl_run["retrains"].as_array().unwrap().len() > 500, "Cth = 5: a retrain every 0.4 s");
+    for i in 0..robots {
+        let table = format!("robot {}: physics {:?}, nn {:?}, perl {:?}", i + 1, physics[i], nn[i], perl[i]);
+        assert!(perl[i].0 < physics[i].0 && perl[i].0 < nn[i].0, "speed MSE, {table}");
+        assert!(perl[i].1 < physics[i].1 && perl[i].1 < nn[i].1, "position MSE, {table}");
+    }
+    // The disturbances cost the fixed physical model its position: the rough arc and the
+    // payload slow it, and it lags its reference by tens of centimetres.
+    let max_lag = physics_run["max_e_p"].as_f64().unwrap();
+    assert!(max_lag > 0.15, "{physics_run}");
+    // Deterministic: the same files give the same run, bit for bit.
+    let (again, _) = run(params, emulator, "perl");
+    assert_eq!(again, perl);
+}
+
+#[test]
+fn a_disturbed_single_robot_is_tracked_best_by_perl() {
+    check_floor(&["params/robots_platoon.yaml", "params/robots_single.yaml"], "params/emulator/ring_1_robot_disturbed.yaml", 1);
+}
+
+#[test]
+fn a_disturbed_robot_platoon_is_tracked_best_by_perl_for_every_robot() {
+    check_floor(&["params/robots_platoon.yaml"], "params/emulator/ring_3_robots_disturbed.yaml", 3);
+}
