@@ -9,10 +9,15 @@ use std::process::Command;
 
 use serde_json::Value;
 
-/// Speed and position MSE per robot of one 10-lap run.
+/// Speed and position MSE per robot of one 10-lap run, and its JSON report.
 fn run(params: &[&str], emulator: &str, controller: &str) -> (Vec<(f64, f64)>, Value) {
+    run_with(params, emulator, controller, &[])
+}
+
+fn run_with(params: &[&str], emulator: &str, controller: &str, extra: &[&str]) -> (Vec<(f64, f64)>, Value) {
     let repo = common::repo();
     let mut args: Vec<String> = ["run", "--plant", "robots", "--in-process", "--json", "--controller", controller].map(String::from).into();
+    args.extend(extra.iter().map(|a| a.to_string()));
     for p in params {
         args.extend(["--params".into(), repo.join(p).display().to_string()]);
     }
@@ -42,9 +47,19 @@ fn check_floor(params: &[&str], emulator: &str, robots: usize) {
     // payload slow it, and it lags its reference by tens of centimetres.
     let max_lag = physics_run["max_e_p"].as_f64().unwrap();
     assert!(max_lag > 0.15, "{physics_run}");
-    // Deterministic: the same files give the same run, bit for bit.
-    let (again, _) = run(params, emulator, "perl");
+    // Deterministic: the same files give the same run, bit for bit; recorded, it evaluates
+    // to the same metrics.
+    let bag = std::env::temp_dir().join(format!("platoon-robot-experiment-{}-{robots}.mcap", std::process::id()));
+    let (again, _) = run_with(params, emulator, "perl", &["--record", bag.to_str().unwrap()]);
     assert_eq!(again, perl);
+    let out = Command::new(common::bin("platoon")).args(["bag", "eval", bag.to_str().unwrap(), "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let eval: Value = serde_json::from_slice(&out.stdout).unwrap();
+    for key in ["mse_v", "mse_p", "cae_p", "cae_v", "steps"] {
+        assert_eq!(eval[0][key], perl_run[key], "{key}");
+    }
+    assert_eq!(eval[0]["per_vehicle"], perl_run["per_vehicle"]);
+    std::fs::remove_file(&bag).ok();
 }
 
 #[test]

@@ -336,7 +336,15 @@ fn platoon_run_drives_emulated_robots() {
     // Within a few centimetres and centimetres per second of the reference.
     assert!(run["max_e_p"].as_f64().unwrap() < 0.3 && run["mse_v"].as_f64().unwrap() < 0.01, "{run}");
     assert_eq!(run["sim_diagnostics"]["commands_applied"], "69");
-    let refused = Command::new(common::bin("platoon")).args(["run", "--plant", "robots", "--in-process"]).output().unwrap();
-    assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("drop --in-process"));
+    // The same 0.2 laps in virtual time: ideal links, so close to the real-time run, not equal.
+    let mut in_process = args.to_vec();
+    in_process.insert(3, "--in-process");
+    let out = Command::new(common::bin("platoon")).args(&in_process).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let virtual_time: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((virtual_time["steps"].clone(), virtual_time["mode"].clone()), (69.into(), "in-process".into()));
+    assert!((virtual_time["max_e_p"].as_f64().unwrap() - run["max_e_p"].as_f64().unwrap()).abs() < 0.05, "{virtual_time} vs {run}");
+    let refused = Command::new(common::bin("platoon")).args(["run", "--plant", "robots", "--in-process", "--reference", "x.csv"]).output().unwrap();
+    assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("drop --reference"));
     std::fs::remove_dir_all(&dir).ok();
 }

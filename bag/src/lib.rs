@@ -89,6 +89,19 @@ struct QosEntry {
 }
 
 impl RecordedQos {
+    /// What a bag stores of `q`.
+    pub fn of(q: &ros2_client::QosProfile) -> Self {
+        use ros2_client::qos::{Durability, History, Reliability};
+        Self {
+            reliable: matches!(q.reliability, Reliability::Reliable { .. }),
+            transient_local: matches!(q.durability, Durability::TransientLocal),
+            depth: match q.history {
+                History::KeepLast { depth } => depth,
+                History::KeepAll => 0,
+            },
+        }
+    }
+
     fn yaml(&self) -> String {
         format!(
             "- history: 1\n  depth: {}\n  reliability: {}\n  durability: {}\n  deadline:\n    sec: 2147483647\n    nsec: 4294967295\n  lifespan:\n    sec: 2147483647\n    nsec: 4294967295\n  liveliness: 1\n  liveliness_lease_duration:\n    sec: 2147483647\n    nsec: 4294967295\n  avoid_ros_namespace_conventions: false",
@@ -189,6 +202,15 @@ impl BagWriter {
         *self.counts.entry(topic.to_owned()).or_default() += 1;
         self.unflushed += 1;
         Ok(())
+    }
+
+    /// Writes `msg` on `topic` (CDR, little-endian), logged at `log_time_ns` and published
+    /// at its stamp (the log time for a message without one) [ns].
+    pub fn write<M: RosMessage + serde::Serialize>(&mut self, topic: &str, qos: RecordedQos, msg: &M, log_time_ns: u64) -> Result<(), BagError> {
+        let mut data = vec![0, 1, 0, 0];
+        data.extend(cdr_encoding::to_vec::<M, byteorder::LittleEndian>(msg).map_err(|e| BagError::Write { path: self.path.clone(), message: format!("{topic}: cannot encode {}: {e}", M::TYPE_NAME) })?);
+        let stamp = stamp_ns(M::TYPE_NAME, &data).unwrap_or(log_time_ns);
+        self.write_raw(topic, M::TYPE_NAME, qos, &data, log_time_ns, stamp)
     }
 
     /// Closes the current chunk and pushes it to the file, if anything was written since

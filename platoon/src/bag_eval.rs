@@ -273,6 +273,16 @@ pub fn open(path: &std::path::Path) -> anyhow::Result<Bag> {
     Ok(bag)
 }
 
+/// `x` in fixed point with `SIGNIFICANT` significant digits (0.0305, 0.0000612).
+fn significant(x: f64) -> String {
+    const SIGNIFICANT: i32 = 3;
+    if x == 0.0 || !x.is_finite() {
+        return format!("{x:.1}");
+    }
+    let decimals = (SIGNIFICANT - 1 - x.abs().log10().floor() as i32).clamp(0, 12) as usize;
+    format!("{x:.decimals$}")
+}
+
 /// The evaluations side by side, one column per bag; with several bags, Gap rows give how
 /// far each is above the best of them (the paper's Gap, 0.0 for the best).
 pub fn render(evals: &[BagEvaluation]) -> String {
@@ -288,16 +298,18 @@ pub fn render(evals: &[BagEvaluation]) -> String {
     };
     row("", evals.iter().map(name).collect());
     row("steps", evals.iter().map(|e| e.steps.to_string()).collect());
-    let totals: [(&str, fn(&metrics::ErrorMetrics) -> f64, usize); 6] = [
-        ("CAE_p [m]", |m| m.cae_p, 1),
-        ("CAE_v [m/s]", |m| m.cae_v, 1),
-        ("MAE_p (max|e_p|) [m]", |m| m.max_e_p, 2),
-        ("MAE_v (max|e_v|) [m/s]", |m| m.max_e_v, 2),
-        ("MSE_p [m^2]", |m| m.mse_p, 4),
-        ("MSE_v [m^2/s^2]", |m| m.mse_v, 4),
+    let (one, two): (fn(f64) -> String, fn(f64) -> String) = (|x| format!("{x:.1}"), |x| format!("{x:.2}"));
+    let totals: [(&str, fn(&metrics::ErrorMetrics) -> f64, fn(f64) -> String); 6] = [
+        ("CAE_p [m]", |m| m.cae_p, one),
+        ("CAE_v [m/s]", |m| m.cae_v, one),
+        ("MAE_p (max|e_p|) [m]", |m| m.max_e_p, two),
+        ("MAE_v (max|e_v|) [m/s]", |m| m.max_e_v, two),
+        // Robot runs have MSEs of 1e-5 m^2/s^2: three significant digits, whatever the scale.
+        ("MSE_p [m^2]", |m| m.mse_p, significant),
+        ("MSE_v [m^2/s^2]", |m| m.mse_v, significant),
     ];
-    for (label, pick, digits) in totals {
-        row(label, evals.iter().map(|e| format!("{:.*}", digits, pick(&e.metrics.total))).collect());
+    for (label, pick, format) in totals {
+        row(label, evals.iter().map(|e| format(pick(&e.metrics.total))).collect());
     }
     if evals.len() > 1 {
         for (label, pick, _) in &totals[..4] {
@@ -309,8 +321,8 @@ pub fn render(evals: &[BagEvaluation]) -> String {
     let vehicles = evals.iter().map(|e| e.metrics.per_vehicle.len()).max().unwrap_or(0);
     // Per vehicle: CAE as Table 2 reports it, MSE as Table 4 does.
     for i in 0..vehicles {
-        for (label, pick, digits) in [&totals[0], &totals[1], &totals[4], &totals[5]] {
-            let cell = |e: &BagEvaluation| e.metrics.per_vehicle.get(i).map_or_else(|| "-".into(), |m| format!("{:.*}", *digits, pick(m)));
+        for (label, pick, format) in [&totals[0], &totals[1], &totals[4], &totals[5]] {
+            let cell = |e: &BagEvaluation| e.metrics.per_vehicle.get(i).map_or_else(|| "-".into(), |m| format(pick(m)));
             row(&format!("vehicle {} {label}", i + 1), evals.iter().map(cell).collect());
         }
     }
@@ -333,6 +345,15 @@ pub fn render(evals: &[BagEvaluation]) -> String {
 mod tests {
     use super::*;
     use crate::metrics::ErrorMetrics;
+
+    #[test]
+    fn mses_keep_three_significant_digits_at_any_scale() {
+        assert_eq!(significant(0.030549), "0.0305");
+        assert_eq!(significant(6.123e-5), "0.0000612");
+        assert_eq!(significant(1.2345), "1.23");
+        assert_eq!(significant(1234.5), "1234");
+        assert_eq!(significant(0.0), "0.0");
+    }
 
     fn evaluation(file: &str, cae_p: f64) -> BagEvaluation {
         let total = ErrorMetrics { cae_p, cae_v: 10.0, max_e_p: 1.0, max_e_v: 1.0, mse_p: 0.1, mse_v: 0.1 };

@@ -8,4 +8,5 @@ pub mod paper_table;
 pub mod param_tool;
 pub mod pipeline;
 pub mod play;
+pub mod run_bag;
 pub mod plot;

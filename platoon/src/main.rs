@@ -168,8 +168,9 @@ enum Cmd {
         /// them, unless --emulator gives a configuration).
         #[arg(long)]
         in_process: bool,
-        /// Record every topic of the run to this MCAP bag with platoon_recorder (DDS runs
-        /// only); without a name, to bags/run_<date>_<time>.mcap.
+        /// Record every topic of the run to this MCAP bag with platoon_recorder; an
+        /// in-process run writes the messages its nodes would publish. Without a name, to
+        /// bags/run_<date>_<time>.mcap.
         #[arg(long, value_name = "FILE.mcap", num_args = 0..=1, default_missing_value = "")]
         record: Option<PathBuf>,
         /// ROS 2 namespace of all nodes (DDS runs only).
@@ -409,9 +410,6 @@ fn main() -> anyhow::Result<()> {
             let with_learner = controller != Controller::Physics;
             // Checked here even for DDS runs, so a bad learner parameter stops nothing midway.
             let learner = if with_learner { Some(config.learner()?) } else { None };
-            if in_process && record.is_some() {
-                anyhow::bail!("--record records the topics of a DDS run; drop --in-process");
-            }
             let bag = record.map(|p| {
                 let output = p.display().to_string();
                 platoon_bag::recorder::RecorderParams { output, ..Default::default() }.output_path(std::time::SystemTime::now())
@@ -440,6 +438,10 @@ fn main() -> anyhow::Result<()> {
             let wall = started.elapsed().as_secs_f64();
             let m = metrics::evaluate(&record.states, &scenario, MetricWindow::default());
             report(&m, &record, wall, seen.as_ref(), json);
+            if let (None, Some(path)) = (&seen, &bag) {
+                let counts = platoon::run_bag::write(path, &record, &scenario, config.mpc_params()?.reference_len())?;
+                eprintln!("wrote {} ({} messages)", path.display(), counts.values().sum::<u64>());
+            }
             if let Some(e) = seen.and_then(|s| s.recording_error) {
                 anyhow::bail!("the run completed but its recording is incomplete: {e}");
             }

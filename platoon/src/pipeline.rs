@@ -18,6 +18,8 @@ pub struct RunRecord {
     pub solutions: Vec<MpcSolution>,
     /// Residuals applied at steps 0..steps (empty without a learner).
     pub residuals: Vec<Vec<f64>>,
+    /// The model version behind each residual.
+    pub model_versions: Vec<u64>,
     /// Retrains, at the step their outcome took effect.
     pub retrains: Vec<LearnerStatus>,
 }
@@ -36,6 +38,7 @@ impl RunRecord {
         Self {
             states,
             solutions: commands.iter().map(MpcSolution::from_msg).collect(),
+            model_versions: residuals.iter().map(|r| r.model_version).collect(),
             residuals: residuals.into_iter().map(|r| r.residual_mps).collect(),
             retrains,
         }
@@ -59,7 +62,9 @@ impl Controller {
             }
             let (residual, report) = l.residual(state, &solution.speed_command_mps);
             record.residuals.push(residual.clone());
-            record.retrains.extend(report);
+            record.model_versions.push(l.model_version());
+            // Stamped with the step it took effect at, as the node stamps it.
+            record.retrains.extend(report.map(|r| LearnerStatus { header: Header { stamp: state.header.stamp.clone(), ..r.header }, ..r }));
             residual
         });
         Ok((solution, residual))

@@ -27,17 +27,6 @@ struct Channel {
     written: u64,
 }
 
-fn recorded_qos(q: &QosProfile) -> RecordedQos {
-    RecordedQos {
-        reliable: matches!(q.reliability, Reliability::Reliable { .. }),
-        transient_local: matches!(q.durability, Durability::TransientLocal),
-        depth: match q.history {
-            History::KeepLast { depth } => depth,
-            History::KeepAll => 0,
-        },
-    }
-}
-
 /// The QoS a discovered topic is offered with.
 fn discovered_qos(t: &rustdds::discovery::TopicBuiltinTopicData) -> QosProfile {
     use rustdds::policy;
@@ -76,7 +65,7 @@ impl Recorder {
     fn subscribe(&mut self, topic: &str, type_name: &str, offered: &QosProfile) -> anyhow::Result<()> {
         let reader = self.node.raw_subscription(topic, type_name, &raw::recording_qos(offered))?;
         let index = self.channels.len();
-        self.channels.push(Channel { topic: topic.to_owned(), type_name: type_name.to_owned(), qos: recorded_qos(offered), received: 0, written: 0 });
+        self.channels.push(Channel { topic: topic.to_owned(), type_name: type_name.to_owned(), qos: RecordedQos::of(offered), received: 0, written: 0 });
         let tx = self.tx.clone();
         let name = topic.to_owned();
         let mut stop = self.stop.clone();
