@@ -2,10 +2,12 @@
 
 use std::path::PathBuf;
 
+use node_runtime::schema::{self, RangeError};
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 /// Parameters of `platoon_recorder`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct RecorderParams {
     /// Bag file to write; empty writes `bags/run_<UTC date>_<time>.mcap` (the folder is
@@ -17,16 +19,19 @@ pub struct RecorderParams {
     /// Also record topics whose absolute name matches this regular expression (empty: none
     /// beyond `topics`; with `topics` empty as well, everything).
     pub topic_regex: String,
-    /// Uncompressed size at which a chunk is closed, compressed and written [bytes].
-    /// Range [1024, 1073741824].
+    /// Uncompressed size at which a chunk is closed, compressed and written.
+    #[schemars(range(min = 1024, max = 1073741824), extend("x-unit" = "bytes"))]
     pub chunk_size_bytes: u64,
     /// Flush policy: at least this often the open chunk is closed and written to the file,
     /// so a recorder killed with SIGKILL loses at most the messages of this period (or of
-    /// `chunk_size_bytes`, whichever comes first) [s]. Range (0, 3600].
+    /// `chunk_size_bytes`, whichever comes first).
+    #[schemars(range(max = 3600.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub flush_period_s: f64,
-    /// How often discovered topics are checked for new ones to record [s]. Range (0, 60].
+    /// How often discovered topics are checked for new ones to record.
+    #[schemars(range(max = 60.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub discovery_period_s: f64,
-    /// Period of the counters on `/diagnostics` [s]. Range (0, 3600].
+    /// Period of the counters on `/diagnostics`.
+    #[schemars(range(max = 3600.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub diagnostics_period_s: f64,
 }
 
@@ -44,38 +49,20 @@ impl Default for RecorderParams {
     }
 }
 
-/// A parameter out of its range, or a topic selection that cannot be used.
-#[derive(Debug, thiserror::Error)]
-#[error("invalid recorder parameter {key} = {value}: {allowed}")]
-pub struct RecorderParamError {
-    pub key: &'static str,
-    pub value: String,
-    pub allowed: String,
-}
-
 impl RecorderParams {
-    pub fn validate(&self) -> Result<(), RecorderParamError> {
-        let checks: [(&'static str, f64, bool, &str); 4] = [
-            ("chunk_size_bytes", self.chunk_size_bytes as f64, (1024..=1 << 30).contains(&self.chunk_size_bytes), "[1024, 1073741824] bytes"),
-            ("flush_period_s", self.flush_period_s, self.flush_period_s > 0.0 && self.flush_period_s <= 3600.0, "(0, 3600] s"),
-            ("discovery_period_s", self.discovery_period_s, self.discovery_period_s > 0.0 && self.discovery_period_s <= 60.0, "(0, 60] s"),
-            ("diagnostics_period_s", self.diagnostics_period_s, self.diagnostics_period_s > 0.0 && self.diagnostics_period_s <= 3600.0, "(0, 3600] s"),
-        ];
-        for (key, value, ok, allowed) in checks {
-            if !ok {
-                return Err(RecorderParamError { key, value: value.to_string(), allowed: allowed.to_owned() });
-            }
-        }
+    /// Every value within its schema's range, and a usable topic selection.
+    pub fn validate(&self) -> Result<(), RangeError> {
+        schema::check(self)?;
         self.selection(|t| t.to_owned())?;
         Ok(())
     }
 
     /// The topic selection, with the listed names resolved by `resolve`.
-    pub fn selection(&self, resolve: impl Fn(&str) -> String) -> Result<Selection, RecorderParamError> {
+    pub fn selection(&self, resolve: impl Fn(&str) -> String) -> Result<Selection, RangeError> {
         let regex = match self.topic_regex.as_str() {
             "" => None,
-            r => Some(regex::Regex::new(r).map_err(|e| RecorderParamError {
-                key: "topic_regex",
+            r => Some(regex::Regex::new(r).map_err(|e| RangeError {
+                key: "topic_regex".into(),
                 value: r.to_owned(),
                 allowed: format!("a regular expression ({e})"),
             })?),

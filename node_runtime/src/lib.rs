@@ -7,6 +7,7 @@ pub mod pairing;
 pub mod params;
 pub mod qos;
 pub mod raw;
+pub mod schema;
 
 pub use node::{NodeArgs, RosNode};
 pub use params::{ParamError, ParamSet};

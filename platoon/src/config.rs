@@ -113,7 +113,7 @@ impl RunConfig {
     pub fn bridge(&self) -> anyhow::Result<BridgeParams> {
         let set = self.param_set(BRIDGE_NODE)?;
         let params: BridgeParams = set.resolve(&format!("/{BRIDGE_NODE}"), RUNTIME_KEYS)?;
-        params.validate().map_err(|e| set.blame(Some(e.key), &e))?;
+        params.validate().map_err(|e| set.blame(Some(&e.key), &e))?;
         Ok(params)
     }
 

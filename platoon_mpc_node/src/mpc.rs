@@ -21,10 +21,12 @@ use clarabel::solver::{
     SupportedConeT,
 };
 use platoon_msgs::{PlatoonCommand, PlatoonReference, PlatoonState};
+use node_runtime::schema::{self, RangeError};
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 /// How the control change `du = u[n] - u[n-1]` is penalized.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ControlChangeCost {
     /// `q4 * sum_n sum_i du^2`, equation (19).
@@ -34,7 +36,7 @@ pub enum ControlChangeCost {
 }
 
 /// How the QP is posed to Clarabel (results agree to solver tolerance; speed differs).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Formulation {
     /// States and inputs as variables, the dynamics as equality constraints (default).
@@ -45,7 +47,7 @@ pub enum Formulation {
 }
 
 /// What `u_prev` (`U_{k-1}` of equation 12) is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum PreviousInput {
     /// The physics command of the previous step, any learned residual excluded (the paper's
@@ -56,16 +58,20 @@ pub enum PreviousInput {
 }
 
 /// Cost weights q1..q4 of equation (19).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct Weights {
-    /// q1, on position error [1/m^2]. Range [0, 1e6].
+    /// q1, on position error.
+    #[schemars(range(min = 0.0, max = 1e6), extend("x-unit" = "1/m^2"))]
     pub position: f64,
-    /// q2, on speed error [1/(m/s)^2]. Range [0, 1e6].
+    /// q2, on speed error.
+    #[schemars(range(min = 0.0, max = 1e6), extend("x-unit" = "1/(m/s)^2"))]
     pub speed: f64,
-    /// q3, on acceleration error [1/(m/s^2)^2]. Range [0, 1e6].
+    /// q3, on acceleration error.
+    #[schemars(range(min = 0.0, max = 1e6), extend("x-unit" = "1/(m/s^2)^2"))]
     pub acceleration: f64,
-    /// q4, on control change [1/(m/s)^2]. Range [0, 1e6].
+    /// q4, on control change.
+    #[schemars(range(min = 0.0, max = 1e6), extend("x-unit" = "1/(m/s)^2"))]
     pub control_change: f64,
 }
 
@@ -76,23 +82,28 @@ impl Default for Weights {
 }
 
 /// Clarabel settings exposed as parameters; the rest keep Clarabel's defaults.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct SolverParams {
-    /// Maximum interior-point iterations [-]. Range [1, 1000].
+    /// Maximum interior-point iterations.
+    #[schemars(range(min = 1, max = 1000))]
     pub max_iter: u32,
-    /// Absolute duality-gap tolerance [-]. Range [1e-12, 1e-2].
+    /// Absolute duality-gap tolerance.
+    #[schemars(range(min = 1e-12, max = 1e-2))]
     pub tol_gap_abs: f64,
-    /// Relative duality-gap tolerance [-]. Range [1e-12, 1e-2].
+    /// Relative duality-gap tolerance.
+    #[schemars(range(min = 1e-12, max = 1e-2))]
     pub tol_gap_rel: f64,
-    /// Feasibility tolerance [-]. Range [1e-12, 1e-2].
+    /// Feasibility tolerance.
+    #[schemars(range(min = 1e-12, max = 1e-2))]
     pub tol_feas: f64,
     /// Iterative refinement of the KKT solves. Off is 30-40% faster here with first
     /// inputs unchanged to 1e-9 m/s (BENCHMARKS.md).
     pub iterative_refinement: bool,
-    /// Fraction of the step to the cone boundary taken per iteration [-]. Range
-    /// [0.9, 0.9999]. Clarabel's default is 0.99; 0.999 saves 15-18% of the iterations on
-    /// these QPs with the same commands to 1e-8 m/s (BENCHMARKS.md).
+    /// Fraction of the step to the cone boundary taken per iteration. Clarabel's default
+    /// is 0.99; 0.999 saves 15-18% of the iterations on these QPs with the same commands to
+    /// 1e-8 m/s (BENCHMARKS.md).
+    #[schemars(range(min = 0.9, max = 0.9999))]
     pub max_step_fraction: f64,
 }
 
@@ -111,33 +122,44 @@ impl Default for SolverParams {
 
 /// Parameters of the MPC. Defaults follow the paper's equations; `params/reference_code.yaml`
 /// selects the reference implementation's variants.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct MpcParams {
-    /// Prediction horizon N [steps]. Range [2, 200].
+    /// Prediction horizon N.
+    #[schemars(range(min = 2, max = 200), extend("x-unit" = "steps"))]
     pub horizon: usize,
-    /// Time constant tau of the model per follower [s]; one value applies to all.
-    /// Range (0, 100].
+    /// Time constant tau of the model per follower; one value applies to all.
+    #[schemars(length(min = 1), extend("items" = {"type": "number", "exclusiveMinimum": 0.0, "maximum": 100.0, "x-unit": "s"}))]
     pub tau_s: Vec<f64>,
     pub weights: Weights,
+    /// How the control change is penalized: `sum_of_squares` (equation 19) or
+    /// `square_of_sum` (the reference code).
     pub control_change_cost: ControlChangeCost,
+    /// What U_{k-1} is: `physics_command` (the paper) or `actuator_speed` (the reference
+    /// code).
     pub previous_input: PreviousInput,
     /// Also constrain the state x[N] that only the last input moves (the paper's (24) does;
     /// the reference code predicts only x[1..N-1]).
     pub constrain_terminal_state: bool,
-    /// d_min of (20) [m]. Range [0, 1000], < gap_max_m.
+    /// d_min of (20); less than gap_max_m.
+    #[schemars(range(min = 0.0, max = 1000.0), extend("x-unit" = "m"))]
     pub gap_min_m: f64,
-    /// d_max of (20) [m]. Range (0, 10000].
+    /// d_max of (20).
+    #[schemars(range(max = 10000.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m"))]
     pub gap_max_m: f64,
-    /// v_min of (21) [m/s]. Range [-100, 100], < speed_max_mps.
+    /// v_min of (21); less than speed_max_mps.
+    #[schemars(range(min = -100.0, max = 100.0), extend("x-unit" = "m/s"))]
     pub speed_min_mps: f64,
-    /// v_max of (21) [m/s]. Range [-100, 200].
+    /// v_max of (21).
+    #[schemars(range(min = -100.0, max = 200.0), extend("x-unit" = "m/s"))]
     pub speed_max_mps: f64,
-    /// a_min of (22) [m/s^2]. Range [-100, 0].
+    /// a_min of (22).
+    #[schemars(range(min = -100.0, max = 0.0), extend("x-unit" = "m/s^2"))]
     pub accel_min_mps2: f64,
-    /// a_max of (22) [m/s^2]. Range [0, 100].
+    /// a_max of (22).
+    #[schemars(range(min = 0.0, max = 100.0), extend("x-unit" = "m/s^2"))]
     pub accel_max_mps2: f64,
-    /// QP formulation; see BENCHMARKS.md for why sparse is the default.
+    /// QP formulation: `sparse` or `condensed` (BENCHMARKS.md: why sparse is the default).
     pub formulation: Formulation,
     pub solver: SolverParams,
 }
@@ -165,8 +187,8 @@ impl Default for MpcParams {
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MpcError {
-    #[error("parameter {key} = {value} is out of range: {allowed}")]
-    Parameter { key: &'static str, value: String, allowed: String },
+    #[error(transparent)]
+    Parameter(#[from] RangeError),
     #[error("invalid input at step {step}: {message}")]
     Input { step: u64, message: String },
     #[error("the solver refused the problem: {0}")]
@@ -177,7 +199,7 @@ impl MpcError {
     /// The parameter the error is about, if it is about one.
     pub fn key(&self) -> Option<&str> {
         match self {
-            MpcError::Parameter { key, .. } => Some(key),
+            MpcError::Parameter(e) => Some(&e.key),
             _ => None,
         }
     }
@@ -198,61 +220,15 @@ impl MpcParams {
         self.predicted_states() + 1
     }
 
+    /// Every value within its schema's range, and the lower bounds below the upper ones.
     pub fn validate(&self) -> Result<(), MpcError> {
-        fn err(key: &'static str, value: impl std::fmt::Debug, allowed: &str) -> MpcError {
-            MpcError::Parameter { key, value: format!("{value:?}"), allowed: allowed.into() }
+        schema::check(self)?;
+        let below = |key: &str, value: f64, upper: &str| RangeError { key: key.into(), value: format!("{value:?}"), allowed: format!("less than {upper}") };
+        if self.gap_min_m >= self.gap_max_m {
+            return Err(below("gap_min_m", self.gap_min_m, "gap_max_m").into());
         }
-        let within = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
-        if !(2..=200).contains(&self.horizon) {
-            return Err(err("horizon", self.horizon, "[2, 200] steps"));
-        }
-        if self.tau_s.is_empty() || self.tau_s.iter().any(|t| !(*t > 0.0 && *t <= 100.0)) {
-            return Err(err("tau_s", &self.tau_s, "non-empty, each in (0, 100] s"));
-        }
-        let w = &self.weights;
-        for (key, v) in [
-            ("weights.position", w.position),
-            ("weights.speed", w.speed),
-            ("weights.acceleration", w.acceleration),
-            ("weights.control_change", w.control_change),
-        ] {
-            if !within(v, 0.0, 1e6) {
-                return Err(err(key, v, "[0, 1e6]"));
-            }
-        }
-        if !within(self.gap_max_m, f64::MIN_POSITIVE, 10_000.0) {
-            return Err(err("gap_max_m", self.gap_max_m, "(0, 10000] m"));
-        }
-        if !within(self.gap_min_m, 0.0, 1000.0) || self.gap_min_m >= self.gap_max_m {
-            return Err(err("gap_min_m", self.gap_min_m, "[0, 1000] m and < gap_max_m"));
-        }
-        if !within(self.speed_max_mps, -100.0, 200.0) {
-            return Err(err("speed_max_mps", self.speed_max_mps, "[-100, 200] m/s"));
-        }
-        if !within(self.speed_min_mps, -100.0, 100.0) || self.speed_min_mps >= self.speed_max_mps {
-            return Err(err("speed_min_mps", self.speed_min_mps, "[-100, 100] m/s and < speed_max_mps"));
-        }
-        if !within(self.accel_min_mps2, -100.0, 0.0) {
-            return Err(err("accel_min_mps2", self.accel_min_mps2, "[-100, 0] m/s^2"));
-        }
-        if !within(self.accel_max_mps2, 0.0, 100.0) {
-            return Err(err("accel_max_mps2", self.accel_max_mps2, "[0, 100] m/s^2"));
-        }
-        let s = &self.solver;
-        if !(1..=1000).contains(&s.max_iter) {
-            return Err(err("solver.max_iter", s.max_iter, "[1, 1000]"));
-        }
-        if !within(s.max_step_fraction, 0.9, 0.9999) {
-            return Err(err("solver.max_step_fraction", s.max_step_fraction, "[0.9, 0.9999]"));
-        }
-        for (key, v) in [
-            ("solver.tol_gap_abs", s.tol_gap_abs),
-            ("solver.tol_gap_rel", s.tol_gap_rel),
-            ("solver.tol_feas", s.tol_feas),
-        ] {
-            if !within(v, 1e-12, 1e-2) {
-                return Err(err(key, v, "[1e-12, 1e-2]"));
-            }
+        if self.speed_min_mps >= self.speed_max_mps {
+            return Err(below("speed_min_mps", self.speed_min_mps, "speed_max_mps").into());
         }
         Ok(())
     }
@@ -672,11 +648,12 @@ impl MpcCore {
         match self.params.tau_s.len() {
             1 => Ok(vec![self.params.tau_s[0]; vehicles]),
             n if n == vehicles => Ok(self.params.tau_s.clone()),
-            n => Err(MpcError::Parameter {
-                key: "tau_s",
+            n => Err(RangeError {
+                key: "tau_s".into(),
                 value: format!("{:?}", self.params.tau_s),
                 allowed: format!("one value or one per follower ({vehicles}), got {n}"),
-            }),
+            }
+            .into()),
         }
     }
 

@@ -16,12 +16,14 @@ use std::collections::VecDeque;
 use std::time::Instant;
 
 use platoon_msgs::{Header, LearnerStatus, PlatoonState};
+use node_runtime::schema::{self, RangeError};
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::net::{self, Model, NetParams, Scratch};
 
 /// What the network learns.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Output {
     /// PERL: the actuator's error on top of the physics model, inputs (command, actual
@@ -48,7 +50,7 @@ const ROOT_GRID: usize = 40;
 const BISECTIONS: usize = 30;
 
 /// Which samples a retrain uses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Window {
     /// Every sample so far.
@@ -60,25 +62,31 @@ pub enum Window {
 }
 
 /// Parameters of the residual learner.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerParams {
-    /// `residual` (PERL) or `command` (the NN baseline).
+    /// `residual` (PERL), `reference_code` (the published code's learner) or `command`
+    /// (the NN baseline).
     pub output: Output,
-    /// Cth: retrain every this many steps [steps]. Range [1, 100000].
+    /// Cth: retrain every this many steps (5 on the robots).
+    #[schemars(range(min = 1, max = 100000), extend("x-unit" = "steps"))]
     pub retrain_every_steps: u64,
+    /// Which samples a retrain uses: all, the last `window_samples`, or those since the
+    /// previous retrain.
     pub window: Window,
-    /// Samples kept for `window: last` (one per vehicle per step) [-]. Range [1, 1000000].
+    /// Samples kept for `window: last` (one per vehicle per step).
+    #[schemars(range(min = 1, max = 1000000), extend("x-unit" = "samples"))]
     pub window_samples: usize,
     /// Continue from the current weights instead of a fresh initialization.
     pub warm_start: bool,
-    /// Steps between the start of a retrain and the first use of its model [steps].
-    /// Range [0, 1000].
+    /// Steps between the start of a retrain and the first use of its model.
+    #[schemars(range(min = 0, max = 1000), extend("x-unit" = "steps"))]
     pub swap_delay_steps: u64,
-    /// Residuals are clamped to +-this [m/s]. Range (0, 100].
+    /// Residuals are clamped to +-this.
+    #[schemars(range(max = 100.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s"))]
     pub residual_bound_mps: f64,
     /// Fewer samples than this: no retrain, the correction stays as it is (zero at first).
-    /// Range [2, 1000000].
+    #[schemars(range(min = 2, max = 1000000), extend("x-unit" = "samples"))]
     pub min_samples: usize,
     /// Seed of initialization and shuffling; retrain n uses seed + n.
     pub seed: u64,
@@ -104,37 +112,22 @@ impl Default for LearnerParams {
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LearnerError {
-    #[error("parameter {key} = {value} is out of range: {allowed}")]
-    Parameter { key: &'static str, value: String, allowed: &'static str },
+    #[error(transparent)]
+    Parameter(#[from] RangeError),
 }
 
 impl LearnerError {
     pub fn key(&self) -> Option<&str> {
         match self {
-            LearnerError::Parameter { key, .. } => Some(key),
+            LearnerError::Parameter(e) => Some(&e.key),
         }
     }
 }
 
 impl LearnerParams {
+    /// Every value within the range its schema gives.
     pub fn validate(&self) -> Result<(), LearnerError> {
-        let err = |key, value: String, allowed| Err(LearnerError::Parameter { key, value, allowed });
-        if !(1..=100_000).contains(&self.retrain_every_steps) {
-            return err("retrain_every_steps", self.retrain_every_steps.to_string(), "[1, 100000] steps");
-        }
-        if !(1..=1_000_000).contains(&self.window_samples) {
-            return err("window_samples", self.window_samples.to_string(), "[1, 1000000]");
-        }
-        if self.swap_delay_steps > 1000 {
-            return err("swap_delay_steps", self.swap_delay_steps.to_string(), "[0, 1000] steps");
-        }
-        if !(self.residual_bound_mps > 0.0 && self.residual_bound_mps <= 100.0) {
-            return err("residual_bound_mps", self.residual_bound_mps.to_string(), "(0, 100] m/s");
-        }
-        if !(2..=1_000_000).contains(&self.min_samples) {
-            return err("min_samples", self.min_samples.to_string(), "[2, 1000000]");
-        }
-        self.net.check().map_err(|(key, value, allowed)| LearnerError::Parameter { key, value, allowed })
+        Ok(schema::check(self)?)
     }
 }
 

@@ -7,35 +7,44 @@
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 /// Training settings (Keras names and defaults where they exist).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct NetParams {
-    /// Units per hidden layer [-]; each in [1, 4096], at most 8 layers.
+    /// ReLU units per hidden layer, at most 8 layers.
+    #[schemars(length(max = 8), extend("items" = {"type": "integer", "minimum": 1, "maximum": 4096, "x-unit": "units"}))]
     pub hidden_layers: Vec<usize>,
-    /// Adam learning rate [-]. Range (0, 1].
+    /// Adam learning rate.
+    #[schemars(range(max = 1.0), extend("exclusiveMinimum" = 0.0))]
     pub learning_rate: f64,
-    /// Adam beta1 [-]. Range [0, 1).
+    /// Adam beta1.
+    #[schemars(range(min = 0.0), extend("exclusiveMaximum" = 1.0))]
     pub beta1: f64,
-    /// Adam beta2 [-]. Range [0, 1).
+    /// Adam beta2.
+    #[schemars(range(min = 0.0), extend("exclusiveMaximum" = 1.0))]
     pub beta2: f64,
-    /// Adam epsilon [-] (Keras: 1e-7). Range (0, 1].
+    /// Adam epsilon (Keras: 1e-7).
+    #[schemars(range(max = 1.0), extend("exclusiveMinimum" = 0.0))]
     pub epsilon: f64,
-    /// Passes over the training samples per retrain [-]. Range [1, 100000].
+    /// Passes over the training samples per retrain.
+    #[schemars(range(min = 1, max = 100000))]
     pub epochs: u32,
-    /// Samples per gradient step [-]. Range [1, 100000].
+    /// Samples per gradient step.
+    #[schemars(range(min = 1, max = 100000), extend("x-unit" = "samples"))]
     pub batch_size: usize,
-    /// Fraction of the samples held out for validation, taken from the end as Keras does
-    /// [-]. Range [0, 0.9].
+    /// Fraction of the samples held out for validation, taken from the end as Keras does.
+    #[schemars(range(min = 0.0, max = 0.9))]
     pub validation_split: f64,
     /// Standardize inputs and target with the training samples' mean and std.
     pub standardize: bool,
-    /// Inputs are divided by at least this when standardized [m/s]: a column the samples
-    /// barely vary in (a robot cruising at one speed) would otherwise put a small departure
-    /// many standard deviations out, where the network extrapolates wildly. 0: no floor,
-    /// only a constant column keeps unit scale (the simulations). Range [0, 100].
+    /// Inputs are divided by at least this when standardized: a column the samples barely
+    /// vary in (a robot cruising at one speed) would otherwise put a small departure many
+    /// standard deviations out, where the network extrapolates wildly. 0: no floor, only a
+    /// constant column keeps unit scale (the simulations).
+    #[schemars(range(min = 0.0, max = 100.0), extend("x-unit" = "m/s"))]
     pub min_input_std: f64,
 }
 
@@ -53,41 +62,6 @@ impl Default for NetParams {
             standardize: true,
             min_input_std: 0.0,
         }
-    }
-}
-
-impl NetParams {
-    /// `(key, value, allowed)` of the first parameter out of range.
-    pub fn check(&self) -> Result<(), (&'static str, String, &'static str)> {
-        let bad = |k, v: &dyn std::fmt::Debug, a| Err((k, format!("{v:?}"), a));
-        if self.hidden_layers.len() > 8 || self.hidden_layers.iter().any(|&h| h == 0 || h > 4096) {
-            return bad("net.hidden_layers", &self.hidden_layers, "at most 8 layers of 1..=4096 units");
-        }
-        if !(self.learning_rate > 0.0 && self.learning_rate <= 1.0) {
-            return bad("net.learning_rate", &self.learning_rate, "(0, 1]");
-        }
-        if !(0.0..1.0).contains(&self.beta1) {
-            return bad("net.beta1", &self.beta1, "[0, 1)");
-        }
-        if !(0.0..1.0).contains(&self.beta2) {
-            return bad("net.beta2", &self.beta2, "[0, 1)");
-        }
-        if !(self.epsilon > 0.0 && self.epsilon <= 1.0) {
-            return bad("net.epsilon", &self.epsilon, "(0, 1]");
-        }
-        if !(1..=100_000).contains(&self.epochs) {
-            return bad("net.epochs", &self.epochs, "[1, 100000]");
-        }
-        if !(1..=100_000).contains(&self.batch_size) {
-            return bad("net.batch_size", &self.batch_size, "[1, 100000]");
-        }
-        if !(0.0..=0.9).contains(&self.validation_split) {
-            return bad("net.validation_split", &self.validation_split, "[0, 0.9]");
-        }
-        if !(0.0..=100.0).contains(&self.min_input_std) {
-            return bad("net.min_input_std", &self.min_input_std, "[0, 100] m/s");
-        }
-        Ok(())
     }
 }
 

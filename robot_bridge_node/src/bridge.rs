@@ -3,6 +3,8 @@
 //! reference the robots follow around the ring.
 
 use platoon_msgs::VehicleState;
+use node_runtime::schema::{self, RangeError};
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use sim_node::plant::MotorModel;
 use sim_node::scenario::{Scenario, ScenarioError};
@@ -23,18 +25,23 @@ pub fn duty(motor: &MotorModel, speed_mps: f64) -> i16 {
 
 /// The reference: every robot follows a target speed (reached with a constant
 /// acceleration from rest) at its starting gap, for a number of laps.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ReferenceParams {
-    /// [m/s] Range (0, 2].
+    /// Target speed of every robot.
+    #[schemars(range(max = 2.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s"))]
     pub target_speed_mps: f64,
-    /// Acceleration from rest to the target speed [m/s^2]. Range (0, 10].
+    /// Acceleration from rest to the target speed.
+    #[schemars(range(max = 10.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s^2"))]
     pub acceleration_mps2: f64,
-    /// Laps of the track the first robot drives [-]. Range (0, 1000].
+    /// Laps of the track the first robot drives.
+    #[schemars(range(max = 1000.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "laps"))]
     pub laps: f64,
-    /// Distance from the virtual leader to the first robot's front [m]. Range (0, 10].
+    /// Distance from the virtual leader to the first robot's front.
+    #[schemars(range(max = 10.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m"))]
     pub leader_gap_m: f64,
-    /// Steps of reference preview published with each state [steps]. Range [1, 1000].
+    /// Steps of reference preview published with each state.
+    #[schemars(range(min = 1, max = 1000), extend("x-unit" = "steps"))]
     pub preview_steps: usize,
 }
 
@@ -45,14 +52,17 @@ impl Default for ReferenceParams {
 }
 
 /// Reconnection to a robot that went away.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ReconnectParams {
-    /// Longest wait for a TCP connection [s]. Range (0, 60].
+    /// Longest wait for a TCP connection.
+    #[schemars(range(max = 60.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub connect_timeout_s: f64,
-    /// First wait after a failure, doubled up to the maximum [s]. Range (0, 60].
+    /// First wait after a failure, doubled up to the maximum.
+    #[schemars(range(max = 60.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub initial_backoff_s: f64,
-    /// [s] Range (0, 600].
+    /// Longest wait between attempts; at least initial_backoff_s.
+    #[schemars(range(max = 600.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub max_backoff_s: f64,
 }
 
@@ -63,42 +73,53 @@ impl Default for ReconnectParams {
 }
 
 /// Parameters of `robot_bridge_node`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct BridgeParams {
-    /// TCP address of each robot in platoon order (`host:port`); the bridge connects to
+    /// TCP address of each robot in platoon order (`IP:port`); the bridge connects to
     /// these only.
+    #[schemars(length(min = 1))]
     pub robot_addresses: Vec<String>,
-    /// Arc position of each robot's front at start [m] (encoders count from there).
+    /// Arc position of each robot's front at start (encoders count from there), one per
+    /// address.
+    #[schemars(extend("items" = {"type": "number", "x-unit": "m"}))]
     pub robot_start_m: Vec<f64>,
-    /// Control period [s]. The paper's robots: 0.08. Range [0.01, 1].
+    /// Control period. The paper's robots: 0.08.
+    #[schemars(range(min = 0.01, max = 1.0), extend("x-unit" = "s"))]
     pub control_period_s: f64,
-    /// Watchdog time sent with every command [ms]. Range [50, 5000].
+    /// Watchdog time sent with every command.
+    #[schemars(range(min = 50, max = 5000), extend("x-unit" = "ms"))]
     pub watchdog_ms: u16,
-    /// Without a new command the last one is held this long, then the robots are stopped
-    /// [s]. Range (0, 60].
+    /// Without a new command the last one is held this long, then the robots are stopped.
+    #[schemars(range(max = 60.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub command_hold_s: f64,
-    /// A robot whose telemetry is older than this is marked stale [s]. Range (0, 10].
+    /// A robot whose telemetry is older than this is marked stale.
+    #[schemars(range(max = 10.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub stale_after_s: f64,
-    /// Speed estimates are differences over this many telemetry frames [-]. Range [1, 50].
+    /// Speed estimates are differences over this many telemetry frames.
+    #[schemars(range(min = 1, max = 50), extend("x-unit" = "frames"))]
     pub speed_window_frames: usize,
     /// The speed a robot settled at on its last command (the state's
     /// `actuator_speed_mps`, what the learner compares with the command) is the difference
-    /// over this many of the newest frames: a Zumo settles within about 40 ms of a new
-    /// duty, so over a 80 ms period the older frames still show the transient [-].
-    /// Range [1, speed_window_frames].
+    /// over this many of the newest frames, at most speed_window_frames: a Zumo settles
+    /// within about 40 ms of a new duty, so over a 80 ms period the older frames still
+    /// show the transient.
+    #[schemars(range(min = 1, max = 50), extend("x-unit" = "frames"))]
     pub settled_speed_frames: usize,
     /// Apply the residual from `platoon/residual` (PERL, NN); the physics command waits up
     /// to `residual_timeout_s` for it.
     pub residual_enabled: bool,
-    /// [s] Range (0, 1].
+    /// Longest wait for the residual after the physics command.
+    #[schemars(range(max = 1.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub residual_timeout_s: f64,
-    /// Before the first step: subscribers of the state to wait for [-]. Range [0, 100].
+    /// Before the first step: subscribers of the state to wait for.
+    #[schemars(range(min = 0, max = 100))]
     pub wait_for_subscribers: u32,
-    /// Longest wait at start for the robots and the subscribers [s]. Range (0, 3600].
+    /// Longest wait at start for the robots and the subscribers.
+    #[schemars(range(max = 3600.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub startup_timeout_s: f64,
-    /// Equation (29) for the robots: `motor.alpha` [mm/s per unit duty] (the paper: 615.4)
-    /// and `motor.beta` [mm/s] (the paper: 25).
+    /// Equation (29) for the robots: `motor.alpha` in mm/s per unit duty (the paper:
+    /// 615.4) and `motor.beta` in mm/s (the paper: 25).
     pub motor: MotorModel,
     pub track: TrackParams,
     pub reference: ReferenceParams,
@@ -128,51 +149,23 @@ impl Default for BridgeParams {
     }
 }
 
-#[derive(Debug, thiserror::Error)]
-#[error("invalid robot_bridge_node parameter {key} = {value}: {allowed}")]
-pub struct BridgeParamError {
-    pub key: &'static str,
-    pub value: String,
-    pub allowed: &'static str,
-}
-
 impl BridgeParams {
-    pub fn validate(&self) -> Result<(), BridgeParamError> {
-        let r = &self.reference;
-        let c = &self.reconnect;
-        let checks: [(&'static str, f64, bool, &'static str); 17] = [
-            ("wait_for_subscribers", f64::from(self.wait_for_subscribers), self.wait_for_subscribers <= 100, "[0, 100]"),
-            ("startup_timeout_s", self.startup_timeout_s, self.startup_timeout_s > 0.0 && self.startup_timeout_s <= 3600.0, "(0, 3600] s"),
-            ("control_period_s", self.control_period_s, (0.01..=1.0).contains(&self.control_period_s), "[0.01, 1] s"),
-            ("watchdog_ms", f64::from(self.watchdog_ms), crate::protocol::WATCHDOG_RANGE_MS.contains(&self.watchdog_ms), "[50, 5000] ms"),
-            ("command_hold_s", self.command_hold_s, self.command_hold_s > 0.0 && self.command_hold_s <= 60.0, "(0, 60] s"),
-            ("stale_after_s", self.stale_after_s, self.stale_after_s > 0.0 && self.stale_after_s <= 10.0, "(0, 10] s"),
-            ("speed_window_frames", self.speed_window_frames as f64, (1..=50).contains(&self.speed_window_frames), "[1, 50]"),
-            ("settled_speed_frames", self.settled_speed_frames as f64, (1..=self.speed_window_frames).contains(&self.settled_speed_frames), "[1, speed_window_frames]"),
-            ("residual_timeout_s", self.residual_timeout_s, self.residual_timeout_s > 0.0 && self.residual_timeout_s <= 1.0, "(0, 1] s"),
-            ("motor.alpha", self.motor.alpha, self.motor.alpha > 0.0 && self.motor.alpha <= 10000.0, "(0, 10000] mm/s"),
-            ("motor.beta", self.motor.beta, (-1000.0..=1000.0).contains(&self.motor.beta), "[-1000, 1000] mm/s"),
-            ("reference.target_speed_mps", r.target_speed_mps, r.target_speed_mps > 0.0 && r.target_speed_mps <= 2.0, "(0, 2] m/s"),
-            ("reference.acceleration_mps2", r.acceleration_mps2, r.acceleration_mps2 > 0.0 && r.acceleration_mps2 <= 10.0, "(0, 10] m/s^2"),
-            ("reference.laps", r.laps, r.laps > 0.0 && r.laps <= 1000.0, "(0, 1000]"),
-            ("reference.leader_gap_m", r.leader_gap_m, r.leader_gap_m > 0.0 && r.leader_gap_m <= 10.0, "(0, 10] m"),
-            ("reconnect.connect_timeout_s", c.connect_timeout_s, c.connect_timeout_s > 0.0 && c.connect_timeout_s <= 60.0, "(0, 60] s"),
-            ("reconnect.max_backoff_s", c.max_backoff_s, c.initial_backoff_s > 0.0 && c.initial_backoff_s <= c.max_backoff_s && c.max_backoff_s <= 600.0, "(0, 600] s and >= reconnect.initial_backoff_s"),
-        ];
-        for (key, value, ok, allowed) in checks {
-            if !ok {
-                return Err(BridgeParamError { key, value: value.to_string(), allowed });
-            }
+    /// Every value within its schema's range, and the values that depend on each other
+    /// consistent.
+    pub fn validate(&self) -> Result<(), RangeError> {
+        schema::check(self)?;
+        let bad = |key: &str, value: String, allowed: &str| Err(RangeError { key: key.into(), value, allowed: allowed.into() });
+        if self.settled_speed_frames > self.speed_window_frames {
+            return bad("settled_speed_frames", self.settled_speed_frames.to_string(), "at most speed_window_frames");
         }
-        if self.robot_addresses.is_empty() || self.robot_addresses.len() != self.robot_start_m.len() {
-            return Err(BridgeParamError {
-                key: "robot_start_m",
-                value: format!("{:?}", self.robot_start_m),
-                allowed: "one start position per entry of robot_addresses (at least one)",
-            });
+        if self.reconnect.max_backoff_s < self.reconnect.initial_backoff_s {
+            return bad("reconnect.max_backoff_s", format!("{:?}", self.reconnect.max_backoff_s), "at least reconnect.initial_backoff_s");
+        }
+        if self.robot_addresses.len() != self.robot_start_m.len() {
+            return bad("robot_start_m", format!("{:?}", self.robot_start_m), "one start position per entry of robot_addresses");
         }
         if let Some(a) = self.robot_addresses.iter().find(|a| a.parse::<std::net::SocketAddr>().is_err()) {
-            return Err(BridgeParamError { key: "robot_addresses", value: a.clone(), allowed: "IP:port, e.g. 127.0.0.1:47001" });
+            return bad("robot_addresses", a.clone(), "IP:port, e.g. 127.0.0.1:47001");
         }
         Ok(())
     }

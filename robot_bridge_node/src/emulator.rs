@@ -7,17 +7,20 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::protocol::{status, Command, Hello, MotorMode, Telemetry, MAX_DUTY};
 
 /// The ring track the robots follow (their line).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrackParams {
-    /// Inner radius of the ring [m]. The paper's track: 1.10 m.
+    /// Inner radius of the ring. The paper's track: 1.10 m.
+    #[schemars(range(max = 100.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m"))]
     pub inner_radius_m: f64,
-    /// Track width [m]; the robots follow its centre line. The paper's: 0.05 m.
+    /// Track width; the robots follow its centre line. The paper's: 0.05 m.
+    #[schemars(range(min = 0.0, max = 10.0), extend("x-unit" = "m"))]
     pub width_m: f64,
 }
 

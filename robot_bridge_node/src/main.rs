@@ -135,7 +135,7 @@ impl Robot {
 async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
     let (args, set, params) = NodeArgs::load::<BridgeParams>("robot_bridge_node", &argv)?;
-    params.validate().map_err(|e| set.blame(Some(e.key), &e))?;
+    params.validate().map_err(|e| set.blame(Some(&e.key), &e))?;
     let scenario = params.scenario().context("the robots' reference")?;
     let steps = params.steps() as u64;
     let mut node = RosNode::start(args, set, &params)?;

@@ -2,25 +2,29 @@
 
 use std::path::Path;
 
+use node_runtime::schema::{self, RangeError};
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::core::{SimCore, SimError, SimParams};
 use crate::scenario::{self, GapWarning, IdmParams, Scenario, ScenarioError};
 
 /// Where the reference comes from.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ScenarioParams {
     /// Reference speed CSV (`Time,Speed_1,...`); empty uses the built-in IDM generator.
     pub reference_csv: String,
-    /// Initial reference gap between consecutive vehicles [m]; the last follower starts at
-    /// 0 m. Range (0, 1000].
+    /// Initial reference gap between consecutive vehicles; the last follower starts at 0 m.
+    #[schemars(range(max = 1000.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m"))]
     pub initial_gap_m: f64,
     /// IDM generator used when `reference_csv` is empty.
     pub idm: IdmParams,
-    /// Reference gaps below this are reported before the run [m] (the MPC's d_min).
+    /// Reference gaps below this are reported before the run (the MPC's d_min).
+    #[schemars(extend("x-unit" = "m"))]
     pub check_gap_min_m: f64,
-    /// Reference gaps above this are reported before the run [m] (the MPC's d_max).
+    /// Reference gaps above this are reported before the run (the MPC's d_max).
+    #[schemars(extend("x-unit" = "m"))]
     pub check_gap_max_m: f64,
 }
 
@@ -37,7 +41,7 @@ impl Default for ScenarioParams {
 }
 
 /// How the simulation advances.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum TimingMode {
     /// Publish state k, wait for the command of step k, then step: deterministic.
@@ -46,20 +50,24 @@ pub enum TimingMode {
     RealTime,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// How `sim_node` paces the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct TimingParams {
+    /// `lockstep` (deterministic) or `real_time`.
     pub mode: TimingMode,
-    /// Lockstep: give up when no command for the current step comes within this [s].
-    /// Range (0, 3600].
+    /// Lockstep: give up when no command for the current step comes within this.
+    #[schemars(range(max = 3600.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub command_timeout_s: f64,
     /// Lockstep: publish the state of the current step again after this long without a
-    /// command [s], for a controller that joined late. Range (0, 60].
+    /// command, for a controller that joined late.
+    #[schemars(range(max = 60.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub resend_period_s: f64,
-    /// Subscribers of the state topic to wait for before the first step [-].
-    /// Range [0, 100].
+    /// Subscribers of the state topic to wait for before the first step.
+    #[schemars(range(min = 0, max = 100))]
     pub wait_for_subscribers: u32,
-    /// Longest wait for those subscribers [s]. Range (0, 3600].
+    /// Longest wait for those subscribers.
+    #[schemars(range(max = 3600.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub startup_timeout_s: f64,
 }
 
@@ -76,13 +84,14 @@ impl Default for TimingParams {
 }
 
 /// The learned residual added to the physics command (PERL).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ResidualParams {
     /// Subscribe to `platoon/residual` and apply `physics + residual`.
     pub enabled: bool,
     /// Lockstep: after the physics command of a step, wait this long for its residual,
-    /// then apply the physics command alone and count it [s]. Range (0, 3600].
+    /// then apply the physics command alone and count it.
+    #[schemars(range(max = 3600.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub timeout_s: f64,
 }
 
@@ -93,7 +102,7 @@ impl Default for ResidualParams {
 }
 
 /// All parameters of `sim_node`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct SimNodeParams {
     pub scenario: ScenarioParams,
@@ -108,17 +117,17 @@ pub enum ConfigError {
     Scenario(#[from] ScenarioError),
     #[error(transparent)]
     Sim(#[from] SimError),
-    #[error("parameter {key} = {value} is out of range: {allowed}")]
-    Parameter { key: &'static str, value: String, allowed: &'static str },
+    #[error(transparent)]
+    Parameter(#[from] RangeError),
 }
 
 impl ConfigError {
     /// The `sim_node` parameter the error is about, if it is about one.
     pub fn key(&self) -> Option<String> {
         match self {
-            ConfigError::Parameter { key, .. } => Some((*key).to_owned()),
-            ConfigError::Sim(SimError::Parameter { key, .. }) => Some(format!("sim.{key}")),
-            ConfigError::Scenario(ScenarioError::Parameter { key, .. }) => Some(format!("scenario.{key}")),
+            ConfigError::Parameter(e) => Some(e.key.clone()),
+            ConfigError::Sim(SimError::Parameter(e)) => Some(format!("sim.{}", e.key)),
+            ConfigError::Scenario(ScenarioError::Parameter(e)) => Some(format!("scenario.{}", e.key)),
             _ => None,
         }
     }
@@ -126,23 +135,7 @@ impl ConfigError {
 
 impl SimNodeParams {
     fn validate(&self) -> Result<(), ConfigError> {
-        let t = &self.timing;
-        let s = &self.scenario;
-        let r = &self.residual;
-        let checks: [(&'static str, f64, bool, &'static str); 6] = [
-            ("residual.timeout_s", r.timeout_s, r.timeout_s > 0.0 && r.timeout_s <= 3600.0, "(0, 3600] s"),
-            ("scenario.initial_gap_m", s.initial_gap_m, s.initial_gap_m > 0.0 && s.initial_gap_m <= 1000.0, "(0, 1000] m"),
-            ("timing.command_timeout_s", t.command_timeout_s, t.command_timeout_s > 0.0 && t.command_timeout_s <= 3600.0, "(0, 3600] s"),
-            ("timing.resend_period_s", t.resend_period_s, t.resend_period_s > 0.0 && t.resend_period_s <= 60.0, "(0, 60] s"),
-            ("timing.wait_for_subscribers", t.wait_for_subscribers as f64, t.wait_for_subscribers <= 100, "[0, 100]"),
-            ("timing.startup_timeout_s", t.startup_timeout_s, t.startup_timeout_s > 0.0 && t.startup_timeout_s <= 3600.0, "(0, 3600] s"),
-        ];
-        for (key, value, ok, allowed) in checks {
-            if !ok {
-                return Err(ConfigError::Parameter { key, value: value.to_string(), allowed });
-            }
-        }
-        Ok(())
+        Ok(schema::check(self)?)
     }
 
     /// The reference scenario these parameters name.

@@ -2,6 +2,8 @@
 //! in-process pipeline). It has no clock and no I/O: time is the step index times `dt`.
 
 use platoon_msgs::{Header, PlatoonReference, PlatoonState, Time, VehicleState};
+use node_runtime::schema::{self, RangeError};
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::noise::NumpyLegacyNormal;
@@ -9,22 +11,23 @@ use crate::plant::{ErrorModel, MotorModel, VehicleKinematics};
 use crate::scenario::Scenario;
 
 /// Parameters of the simulation (the `sim_node` parameters that shape the plant).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct SimParams {
-    /// Time constant tau of the first-order lag per follower [s]; one value applies to all.
-    /// Range (0, 100].
+    /// Time constant tau of the first-order lag per follower; one value applies to all.
+    #[schemars(length(min = 1), extend("items" = {"type": "number", "exclusiveMinimum": 0.0, "maximum": 100.0, "x-unit": "s"}))]
     pub tau_s: Vec<f64>,
     /// Actuator error model.
     pub error_model: ErrorModel,
     /// Linear motor model of equation (29) used for the command round trip.
     pub motor: MotorModel,
-    /// Seed of the actuator noise (NumPy legacy generator) [-].
+    /// Seed of the actuator noise (NumPy legacy generator).
     pub seed: u32,
-    /// Steps to run; 0 runs as many as the reference allows (rows - preview_steps) [-].
+    /// Steps to run; 0 runs as many as the reference allows (rows - preview_steps).
+    #[schemars(extend("x-unit" = "steps"))]
     pub steps: u64,
-    /// Reference entries published per step (the MPC needs at least its horizon) [-].
-    /// Range [1, 1000].
+    /// Reference entries published per step (the MPC needs at least its horizon).
+    #[schemars(range(min = 1, max = 1000), extend("x-unit" = "steps"))]
     pub preview_steps: usize,
 }
 
@@ -43,8 +46,8 @@ impl Default for SimParams {
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum SimError {
-    #[error("parameter {key} = {value} is out of range: {allowed}")]
-    Parameter { key: &'static str, value: String, allowed: String },
+    #[error(transparent)]
+    Parameter(#[from] RangeError),
     #[error("command for step {step} has {got} speeds, the platoon has {expected} followers")]
     CommandLength { step: u64, got: usize, expected: usize },
     #[error("command for step {step}: speed of vehicle {vehicle} is {value}, not a finite number")]
@@ -68,12 +71,13 @@ pub struct SimCore {
     steps: u64,
 }
 
-fn parameter_error(key: &'static str, value: impl std::fmt::Debug, allowed: impl Into<String>) -> SimError {
-    SimError::Parameter { key, value: format!("{value:?}"), allowed: allowed.into() }
+fn parameter_error(key: &str, value: impl std::fmt::Debug, allowed: impl Into<String>) -> SimError {
+    RangeError { key: key.into(), value: format!("{value:?}"), allowed: allowed.into() }.into()
 }
 
 impl SimCore {
     pub fn new(params: SimParams, scenario: Scenario) -> Result<Self, SimError> {
+        schema::check(&params)?;
         let n = scenario.followers.len();
         let tau_s = match params.tau_s.len() {
             1 => vec![params.tau_s[0]; n],
@@ -86,28 +90,6 @@ impl SimCore {
                 ))
             }
         };
-        if let Some(t) = tau_s.iter().find(|t| !(**t > 0.0 && **t <= 100.0)) {
-            return Err(parameter_error("tau_s", t, "(0, 100] s"));
-        }
-        if !(1..=1000).contains(&params.preview_steps) {
-            return Err(parameter_error("preview_steps", params.preview_steps, "[1, 1000]"));
-        }
-        let e = &params.error_model;
-        for (key, v) in [
-            ("error_model.affine_gain", e.affine_gain),
-            ("error_model.quadratic_coefficient", e.quadratic_coefficient),
-            ("error_model.offset_mps", e.offset_mps),
-        ] {
-            if !v.is_finite() {
-                return Err(parameter_error(key, v, "a finite number"));
-            }
-        }
-        if !(e.noise_std_mps >= 0.0 && e.noise_std_mps <= 100.0) {
-            return Err(parameter_error("error_model.noise_std_mps", e.noise_std_mps, "[0, 100] m/s"));
-        }
-        if !(params.motor.alpha.is_finite() && params.motor.alpha != 0.0 && params.motor.beta.is_finite()) {
-            return Err(parameter_error("motor", params.motor, "alpha finite and non-zero, beta finite"));
-        }
         let available = scenario.len().saturating_sub(params.preview_steps) as u64;
         let steps = if params.steps == 0 { available } else { params.steps };
         if steps == 0 || steps > available {

@@ -1,5 +1,6 @@
 //! The vehicle plant of equation (1) and the actuator error models of section 4.1.
 
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::noise::NumpyLegacyNormal;
@@ -27,7 +28,7 @@ impl VehicleKinematics {
 }
 
 /// How the actuator distorts a speed command (the unknown the residual learner must learn).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ErrorModelKind {
     /// `s = q`: an ideal actuator, no noise.
@@ -53,16 +54,20 @@ impl std::str::FromStr for ErrorModelKind {
 
 /// Actuator error model `s = c1 q + c2 q^2 + c0 + n`, `n ~ N(0, noise_std^2)`, with the
 /// coefficients that do not belong to the chosen kind ignored.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct ErrorModel {
+    /// `none`, `affine` or `quadratic`.
     pub kind: ErrorModelKind,
-    /// Linear gain of the affine model [-].
+    /// Linear gain c1 of the affine model.
     pub affine_gain: f64,
-    /// Quadratic coefficient of the quadratic model [1/(m/s)].
+    /// Quadratic coefficient c2 of the quadratic model.
+    #[schemars(extend("x-unit" = "1/(m/s)"))]
     pub quadratic_coefficient: f64,
-    /// Constant offset of both models [m/s].
+    /// Constant offset c0 of both models.
+    #[schemars(extend("x-unit" = "m/s"))]
     pub offset_mps: f64,
-    /// Standard deviation of the additive noise n [m/s].
+    /// Standard deviation of the additive noise n.
+    #[schemars(range(min = 0.0, max = 100.0), extend("x-unit" = "m/s"))]
     pub noise_std_mps: f64,
 }
 
@@ -98,11 +103,14 @@ impl ErrorModel {
 
 /// The linear motor model of equation (29), `v = alpha * rpm + beta`, used to turn a speed
 /// command into a motor command and back (the reference code does the round trip).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct MotorModel {
-    /// [(m/s)/rpm] in the paper's units; 615.4.
+    /// Speed per unit of motor command, in the paper's units (615.4); the robot bridge
+    /// reads it in mm/s per unit duty.
+    #[schemars(range(min = 1e-9, max = 1e6))]
     pub alpha: f64,
-    /// [m/s]; 25.
+    /// Speed offset, in the paper's units (25); the robot bridge reads it in mm/s.
+    #[schemars(range(min = -1e6, max = 1e6))]
     pub beta: f64,
 }
 

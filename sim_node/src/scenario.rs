@@ -4,6 +4,8 @@
 use std::path::{Path, PathBuf};
 
 use platoon_msgs::{Header, PlatoonReference, VehicleReference};
+use node_runtime::schema::{self, RangeError};
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 /// Reference trajectory of one vehicle, one entry per control step.
@@ -41,8 +43,8 @@ pub enum ScenarioError {
     TooShort { source_name: String, rows: usize, needed: usize },
     #[error("{source_name}: infeasible reference: vehicle {ahead} and vehicle {behind} overlap at step {step} (t = {time_s:.1} s, gap {gap_m:.3} m); change the initial gaps or the speed profiles")]
     Overlap { source_name: String, ahead: usize, behind: usize, step: usize, time_s: f64, gap_m: f64 },
-    #[error("invalid scenario parameter {key} = {value}: {allowed}")]
-    Parameter { key: &'static str, value: String, allowed: &'static str },
+    #[error(transparent)]
+    Parameter(#[from] RangeError),
 }
 
 /// Where a reference gap leaves the MPC's gap constraint `[d_min, d_max]`: the MPC cannot
@@ -76,11 +78,12 @@ impl Scenario {
         initial_positions_m: &[f64],
     ) -> Result<Self, ScenarioError> {
         if initial_positions_m.len() != speeds.len() {
-            return Err(ScenarioError::Parameter {
-                key: "initial_positions_m",
+            return Err(RangeError {
+                key: "initial_positions_m".into(),
                 value: format!("{initial_positions_m:?}"),
-                allowed: "one position per vehicle of the scenario (leader first)",
-            });
+                allowed: "one position per vehicle of the scenario (leader first)".into(),
+            }
+            .into());
         }
         let mut tracks: Vec<Track> = speeds
             .into_iter()
@@ -235,34 +238,46 @@ pub fn parse_speed_csv(path: &Path, text: &str) -> Result<(f64, Vec<Vec<f64>>), 
 }
 
 /// Parameters of the IDM reference generator (equations 30-31, Table 1).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct IdmParams {
-    /// Desired speed v0 [m/s].
+    /// Desired speed v0.
+    #[schemars(extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s"))]
     pub desired_speed_mps: f64,
-    /// Safety time headway T [s].
+    /// Safety time headway T.
+    #[schemars(extend("x-unit" = "s"))]
     pub time_headway_s: f64,
-    /// Maximum acceleration a_max [m/s^2].
+    /// Maximum acceleration a_max.
+    #[schemars(extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s^2"))]
     pub max_acceleration_mps2: f64,
-    /// Desired deceleration b [m/s^2].
+    /// Desired deceleration b.
+    #[schemars(extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s^2"))]
     pub desired_deceleration_mps2: f64,
-    /// Acceleration exponent delta [-].
+    /// Acceleration exponent delta.
     pub exponent: f64,
-    /// Jam distance s0 [m].
+    /// Jam distance s0.
+    #[schemars(extend("x-unit" = "m"))]
     pub jam_distance_m: f64,
-    /// Jam distance s1 [m].
+    /// Jam distance s1.
+    #[schemars(extend("x-unit" = "m"))]
     pub jam_distance_1_m: f64,
-    /// Number of vehicles, leader included [-].
+    /// Number of vehicles, leader included.
+    #[schemars(range(min = 2))]
     pub vehicles: usize,
-    /// Number of rows generated [-].
+    /// Number of rows generated.
+    #[schemars(range(min = 2))]
     pub rows: usize,
-    /// Control period [s].
+    /// Control period.
+    #[schemars(extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub dt_s: f64,
-    /// Leader speed `base + amplitude * sin(frequency * k)`: base [m/s].
+    /// Leader speed `base + amplitude * sin(frequency * k)`: base.
+    #[schemars(extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s"))]
     pub leader_base_speed_mps: f64,
-    /// Leader speed amplitude [m/s].
+    /// Leader speed amplitude.
+    #[schemars(extend("x-unit" = "m/s"))]
     pub leader_amplitude_mps: f64,
-    /// Leader speed frequency per step [rad/step].
+    /// Leader speed frequency per step.
+    #[schemars(extend("x-unit" = "rad/step"))]
     pub leader_frequency_per_step: f64,
 }
 
@@ -291,23 +306,7 @@ impl Default for IdmParams {
 /// rule. This reproduces the sample files `IDM_trajectory_1.csv` (T = 1.6 s) and `_2`
 /// (T = 2.0 s) to their two decimals.
 pub fn idm_speeds(p: &IdmParams) -> Result<Vec<Vec<f64>>, ScenarioError> {
-    let positive = |key: &'static str, v: f64| {
-        if v.is_finite() && v > 0.0 {
-            Ok(())
-        } else {
-            Err(ScenarioError::Parameter { key, value: v.to_string(), allowed: "a finite number > 0" })
-        }
-    };
-    positive("idm.desired_speed_mps", p.desired_speed_mps)?;
-    positive("idm.max_acceleration_mps2", p.max_acceleration_mps2)?;
-    positive("idm.desired_deceleration_mps2", p.desired_deceleration_mps2)?;
-    positive("idm.dt_s", p.dt_s)?;
-    positive("idm.leader_base_speed_mps", p.leader_base_speed_mps)?;
-    for (key, value) in [("idm.vehicles", p.vehicles), ("idm.rows", p.rows)] {
-        if value < 2 {
-            return Err(ScenarioError::Parameter { key, value: value.to_string(), allowed: "at least 2" });
-        }
-    }
+    schema::check(p).map_err(|e| RangeError { key: format!("idm.{}", e.key), ..e })?;
     let leader_speed = |k: usize| {
         p.leader_base_speed_mps + p.leader_amplitude_mps * (p.leader_frequency_per_step * k as f64).sin()
     };

@@ -143,8 +143,8 @@ impl Recorder {
 async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
     let (args, set, params) = NodeArgs::load::<RecorderParams>("platoon_recorder", &argv)?;
-    params.validate().map_err(|e| set.blame(Some(e.key), &e))?;
-    let selection = params.selection(|t| args.resolve_topic(t)).map_err(|e| set.blame(Some(e.key), &e))?;
+    params.validate().map_err(|e| set.blame(Some(&e.key), &e))?;
+    let selection = params.selection(|t| args.resolve_topic(t)).map_err(|e| set.blame(Some(&e.key), &e))?;
     let path = params.output_path(SystemTime::now());
     if let Some(dir) = path.parent().filter(|d| params.output.is_empty() && !d.exists()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;

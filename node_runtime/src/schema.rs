@@ -1,0 +1,171 @@
+//! Parameter schemas: each node's parameter struct derives [`JsonSchema`], whose doc
+//! comments, ranges and units (`x-unit`) are the one statement of what a parameter is.
+//! [`check`] validates values against that schema; `platoon param schema` writes it out as
+//! JSON Schema, the defaults as a parameter file, and the README's tables from it.
+
+use schemars::JsonSchema;
+use serde::Serialize;
+use serde_json::Value;
+
+/// A value outside what its schema allows.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("parameter {key} = {value} is out of range: {allowed}")]
+pub struct RangeError {
+    /// Dotted path of the parameter, e.g. `weights.position`.
+    pub key: String,
+    pub value: String,
+    pub allowed: String,
+}
+
+/// The JSON Schema of `T`.
+pub fn schema_of<T: JsonSchema>() -> Value {
+    serde_json::to_value(schemars::schema_for!(T)).expect("schemas serialize")
+}
+
+/// The first value of `params` that its schema refuses.
+pub fn check<T: Serialize + JsonSchema>(params: &T) -> Result<(), RangeError> {
+    let schema = schema_of::<T>();
+    let instance = serde_json::to_value(params).expect("parameters serialize");
+    // Non-finite numbers serialize as null; name them rather than report a type error.
+    if let Some(key) = first_null(&instance, "") {
+        return Err(RangeError { key, value: "NaN or infinite".into(), allowed: "a finite number".into() });
+    }
+    let validator = jsonschema::validator_for(&schema).expect("schemars emits valid schemas");
+    let Some(error) = validator.iter_errors(&instance).next() else { return Ok(()) };
+    let pointer = error.instance_path.to_string();
+    // An array element is reported as its array, with the element's value.
+    let key = pointer.split('/').filter(|p| !p.is_empty() && p.parse::<usize>().is_err()).collect::<Vec<_>>().join(".");
+    let value = instance.pointer(&pointer).map_or_else(String::new, Value::to_string);
+    let field = subschema(&schema, &key).unwrap_or(&Value::Null);
+    Err(RangeError { key, value, allowed: allowed(field, &schema).unwrap_or_else(|| error.to_string()) })
+}
+
+fn first_null(v: &Value, prefix: &str) -> Option<String> {
+    match v {
+        Value::Null => Some(prefix.to_owned()),
+        Value::Object(map) => map.iter().find_map(|(k, v)| first_null(v, &join(prefix, k))),
+        Value::Array(items) => items.iter().find_map(|v| first_null(v, prefix)),
+        _ => None,
+    }
+}
+
+fn join(prefix: &str, key: &str) -> String {
+    if prefix.is_empty() {
+        key.to_owned()
+    } else {
+        format!("{prefix}.{key}")
+    }
+}
+
+/// Follows `$ref` into the root's `$defs`.
+fn resolve<'a>(node: &'a Value, root: &'a Value) -> &'a Value {
+    match node.get("$ref").and_then(Value::as_str).and_then(|r| r.strip_prefix("#/")) {
+        Some(path) => root.pointer(&format!("/{path}")).unwrap_or(node),
+        None => node,
+    }
+}
+
+/// The schema of the parameter at dotted `key`.
+pub fn subschema<'a>(root: &'a Value, key: &str) -> Option<&'a Value> {
+    let mut node = resolve(root, root);
+    for part in key.split('.').filter(|p| !p.is_empty()) {
+        node = resolve(node.get("properties")?.get(part)?, root);
+    }
+    Some(node)
+}
+
+/// What a parameter's schema allows, as a reader would write it: `[1, 100000] steps`,
+/// `(0, 100] m/s`, `one of residual, command`, `non-empty, each in (0, 100] s`.
+pub fn allowed(field: &Value, root: &Value) -> Option<String> {
+    let field = resolve(field, root);
+    if let Some(options) = field.get("enum").and_then(Value::as_array) {
+        let names: Vec<String> = options.iter().map(|o| o.as_str().map_or_else(|| o.to_string(), str::to_owned)).collect();
+        return Some(format!("one of {}", names.join(", ")));
+    }
+    if let Some(items) = field.get("items") {
+        let each = allowed(items, root);
+        let sized = match (field.get("minItems").and_then(Value::as_u64), field.get("maxItems").and_then(Value::as_u64)) {
+            (Some(1), None) => Some("non-empty".to_owned()),
+            (Some(lo), Some(hi)) => Some(format!("{lo} to {hi} entries")),
+            (Some(lo), None) => Some(format!("at least {lo} entries")),
+            (None, Some(hi)) => Some(format!("at most {hi} entries")),
+            (None, None) => None,
+        };
+        let each = each.map(|e| format!("each in {e}"));
+        return match (sized, each) {
+            (Some(s), Some(e)) => Some(format!("{s}, {e}")),
+            (s, e) => s.or(e),
+        };
+    }
+    let bound = |inclusive: &str, exclusive: &str| {
+        field.get(exclusive).map(|v| (number(v), false)).or_else(|| field.get(inclusive).map(|v| (number(v), true)))
+    };
+    let (lo, hi) = (bound("minimum", "exclusiveMinimum"), bound("maximum", "exclusiveMaximum"));
+    if lo.is_none() && hi.is_none() {
+        return None;
+    }
+    let (lo_text, lo_open) = lo.map_or(("-inf".to_owned(), true), |(v, inclusive)| (v, !inclusive));
+    let (hi_text, hi_open) = hi.map_or(("inf".to_owned(), true), |(v, inclusive)| (v, !inclusive));
+    let unit = field.get("x-unit").and_then(Value::as_str).map_or_else(String::new, |u| format!(" {u}"));
+    Some(format!("{}{lo_text}, {hi_text}{}{unit}", if lo_open { "(" } else { "[" }, if hi_open { ")" } else { "]" }))
+}
+
+/// A bound as one would write it: 0, 0.9, 1e-12, 1e6.
+fn number(v: &Value) -> String {
+    match v.as_f64() {
+        Some(x) if x != 0.0 && (x.abs() < 1e-3 || x.abs() >= 1e6) => format!("{x:e}"),
+        Some(x) if x.fract() == 0.0 => format!("{}", x as i64),
+        Some(x) => format!("{x}"),
+        None => v.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde::Deserialize;
+
+    #[derive(Debug, Serialize, Deserialize, JsonSchema)]
+    #[serde(rename_all = "snake_case")]
+    enum Mode {
+        Fast,
+        Slow,
+    }
+
+    #[derive(Debug, Serialize, Deserialize, JsonSchema)]
+    struct Inner {
+        #[schemars(range(min = 1, max = 100), extend("x-unit" = "steps"))]
+        count: u32,
+    }
+
+    #[derive(Debug, Serialize, Deserialize, JsonSchema)]
+    struct Params {
+        #[schemars(range(max = 100.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s"))]
+        bound_mps: f64,
+        #[schemars(length(min = 1), extend("items" = {"type": "number", "exclusiveMinimum": 0.0, "maximum": 10.0, "x-unit": "s"}))]
+        tau_s: Vec<f64>,
+        mode: Mode,
+        inner: Inner,
+    }
+
+    fn params() -> Params {
+        Params { bound_mps: 5.0, tau_s: vec![0.15], mode: Mode::Fast, inner: Inner { count: 5 } }
+    }
+
+    #[test]
+    fn values_are_checked_against_their_ranges_with_key_value_and_range() {
+        assert_eq!(check(&params()), Ok(()));
+        let e = check(&Params { bound_mps: 0.0, ..params() }).unwrap_err();
+        assert_eq!((e.key.as_str(), e.value.as_str(), e.allowed.as_str()), ("bound_mps", "0.0", "(0, 100] m/s"));
+        let e = check(&Params { inner: Inner { count: 0 }, ..params() }).unwrap_err();
+        assert_eq!((e.key.as_str(), e.allowed.as_str()), ("inner.count", "[1, 100] steps"));
+        let e = check(&Params { tau_s: vec![], ..params() }).unwrap_err();
+        assert_eq!((e.key.as_str(), e.allowed.as_str()), ("tau_s", "non-empty, each in (0, 10] s"));
+        let e = check(&Params { tau_s: vec![0.1, 20.0], ..params() }).unwrap_err();
+        assert_eq!((e.key.as_str(), e.value.as_str()), ("tau_s", "20.0"));
+        let e = check(&Params { bound_mps: f64::NAN, ..params() }).unwrap_err();
+        assert_eq!((e.key.as_str(), e.allowed.as_str()), ("bound_mps", "a finite number"));
+        let schema = schema_of::<Params>();
+        assert_eq!(allowed(subschema(&schema, "mode").unwrap(), &schema).as_deref(), Some("one of fast, slow"));
+    }
+}
