@@ -65,20 +65,32 @@ fn resolve<'a>(node: &'a Value, root: &'a Value) -> &'a Value {
     }
 }
 
-/// The schema of the parameter at dotted `key`.
+/// The schema of the parameter at dotted `key`, as its parent declares it (a `$ref` with
+/// the field's own description stays unresolved).
 pub fn subschema<'a>(root: &'a Value, key: &str) -> Option<&'a Value> {
-    let mut node = resolve(root, root);
+    let mut node = root;
     for part in key.split('.').filter(|p| !p.is_empty()) {
-        node = resolve(node.get("properties")?.get(part)?, root);
+        node = resolve(node, root).get("properties")?.get(part)?;
     }
     Some(node)
+}
+
+/// A field's description, or that of the type it refers to.
+pub fn description<'a>(field: &'a Value, root: &'a Value) -> Option<&'a str> {
+    field.get("description").or_else(|| resolve(field, root).get("description")).and_then(Value::as_str)
 }
 
 /// What a parameter's schema allows, as a reader would write it: `[1, 100000] steps`,
 /// `(0, 100] m/s`, `one of residual, command`, `non-empty, each in (0, 100] s`.
 pub fn allowed(field: &Value, root: &Value) -> Option<String> {
     let field = resolve(field, root);
-    if let Some(options) = field.get("enum").and_then(Value::as_array) {
+    // Plain enums list their values; documented ones are a `oneOf` of constants.
+    let options: Option<Vec<&Value>> = match (field.get("enum").and_then(Value::as_array), field.get("oneOf").and_then(Value::as_array)) {
+        (Some(values), _) => Some(values.iter().collect()),
+        (None, Some(variants)) => variants.iter().map(|v| v.get("const")).collect(),
+        _ => None,
+    };
+    if let Some(options) = options {
         let names: Vec<String> = options.iter().map(|o| o.as_str().map_or_else(|| o.to_string(), str::to_owned)).collect();
         return Some(format!("one of {}", names.join(", ")));
     }
@@ -97,6 +109,7 @@ pub fn allowed(field: &Value, root: &Value) -> Option<String> {
             (s, e) => s.or(e),
         };
     }
+    // (bound, whether it is inclusive)
     let bound = |inclusive: &str, exclusive: &str| {
         field.get(exclusive).map(|v| (number(v), false)).or_else(|| field.get(inclusive).map(|v| (number(v), true)))
     };
@@ -104,10 +117,13 @@ pub fn allowed(field: &Value, root: &Value) -> Option<String> {
     if lo.is_none() && hi.is_none() {
         return None;
     }
-    let (lo_text, lo_open) = lo.map_or(("-inf".to_owned(), true), |(v, inclusive)| (v, !inclusive));
-    let (hi_text, hi_open) = hi.map_or(("inf".to_owned(), true), |(v, inclusive)| (v, !inclusive));
     let unit = field.get("x-unit").and_then(Value::as_str).map_or_else(String::new, |u| format!(" {u}"));
-    Some(format!("{}{lo_text}, {hi_text}{}{unit}", if lo_open { "(" } else { "[" }, if hi_open { ")" } else { "]" }))
+    Some(match (lo, hi) {
+        (Some((lo, lo_in)), Some((hi, hi_in))) => format!("{}{lo}, {hi}{}{unit}", if lo_in { "[" } else { "(" }, if hi_in { "]" } else { ")" }),
+        (Some((lo, lo_in)), None) => format!("{} {lo}{unit}", if lo_in { ">=" } else { ">" }),
+        (None, Some((hi, hi_in))) => format!("{} {hi}{unit}", if hi_in { "<=" } else { "<" }),
+        (None, None) => unreachable!("checked above"),
+    })
 }
 
 /// A bound as one would write it: 0, 0.9, 1e-12, 1e6.

@@ -5,6 +5,7 @@ pub mod config;
 pub mod launch;
 pub mod metrics;
 pub mod paper_table;
+pub mod param_docs;
 pub mod param_tool;
 pub mod pipeline;
 pub mod play;

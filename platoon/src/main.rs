@@ -42,6 +42,16 @@ enum Controller {
 
 #[derive(Subcommand)]
 enum ParamCmd {
+    /// Write each node's JSON Schema (params/schema/), its parameter file with every
+    /// default (params/NODE.param.yaml) and the README's parameter tables, from the code.
+    Generate {
+        /// The repository to write into.
+        #[arg(long, default_value = ".")]
+        repo: PathBuf,
+        /// Write nothing; fail if any generated file differs from what is there.
+        #[arg(long)]
+        check: bool,
+    },
     /// Print every parameter of a running node with its value.
     List {
         /// Fully qualified node name, e.g. /sim_node.
@@ -346,6 +356,15 @@ fn main() -> anyhow::Result<()> {
                 std::fs::create_dir_all(&dir)?;
                 std::fs::write(dir.join("table.md"), &md)?;
                 std::fs::write(dir.join("results.csv"), &csv)?;
+            }
+        }
+        Cmd::Param(ParamCmd::Generate { repo, check }) => {
+            let changed = platoon::param_docs::generate(&repo, check)?;
+            for path in &changed {
+                println!("{} {}", if check { "differs:" } else { "wrote" }, path.display());
+            }
+            if check && !changed.is_empty() {
+                anyhow::bail!("{} generated files differ from the parameter structs: run `platoon param generate`", changed.len());
             }
         }
         Cmd::Param(ParamCmd::List { node, timeout }) => {
