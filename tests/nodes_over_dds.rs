@@ -86,7 +86,7 @@ fn write_temp(name: &str, text: &str) -> std::path::PathBuf {
 
 /// A node refuses a bad parameter before it starts any DDS traffic, with a message that
 /// names the file, the key, the value and the allowed range, and a non-zero exit.
-fn refused(node: &str, yaml: &str, expect: &[&str]) {
+fn refused(node: &str, yaml: &str, expect: &[&str]) -> String {
     let file = write_temp(&format!("{node}-{}.yaml", expect[0].len()), yaml);
     let out = isolated(65, &common::bin(node), &["--ros-args", "--params-file", file.to_str().unwrap()]);
     assert!(!out.status.success(), "{node} accepted {yaml}");
@@ -95,16 +95,18 @@ fn refused(node: &str, yaml: &str, expect: &[&str]) {
     for e in expect {
         assert!(err.contains(e), "`{e}` missing from: {err}");
     }
+    err.replace(file.to_str().unwrap(), "FILE")
 }
 
 #[test]
 fn bad_parameter_files_are_refused_with_file_key_value_and_range() {
-    refused("sim_node", "sim_node:\n  ros__parameters:\n    sim:\n      tau_s: [-1.0]\n", &["tau_s", "-1.0", "(0, 100] s"]);
+    let err = refused("sim_node", "sim_node:\n  ros__parameters:\n    sim:\n      tau_s: [-1.0]\n", &["tau_s", "-1.0", "(0, 100] s"]);
+    assert!(err.contains("FILE:4: parameter sim.tau_s = -1.0"), "the line of the key: {err}");
     refused("sim_node", "/**:\n  ros__parameters:\n    sim:\n      sead: 3\n", &["unknown parameter `sim.sead`", "did you mean `sim.seed`"]);
     refused("sim_node", "sim_node:\n  ros__parameters:\n    sim:\n      error_model:\n        kind: cubic\n", &["sim.error_model.kind", "cubic", "none", "quadratic"]);
     refused("platoon_mpc_node", "platoon_mpc_node:\n  ros__parameters:\n    horizon: 500\n", &["horizon = 500", "[2, 200]"]);
     refused("platoon_mpc_node", "platoon_mpc_node:\n  ros__parameters:\n    weights: {speed: fast}\n", &["weights.speed", "expected a number"]);
-    refused("platoon_mpc_node", "platoon_mpc_node:\n  ros__parameters:\n    horizon: [5,\n", &["YAML syntax error"]);
+    refused("platoon_mpc_node", "platoon_mpc_node:\n  ros__parameters:\n    horizon: [5,\n", &["YAML syntax error", "line"]);
 }
 
 #[test]

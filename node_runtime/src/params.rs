@@ -18,14 +18,16 @@ use serde_json::Value;
 /// Where a parameter value came from.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Source {
-    File(PathBuf),
+    /// A parameter file, and the line of the key where it is known.
+    File { path: PathBuf, line: Option<usize> },
     CommandLine,
 }
 
 impl std::fmt::Display for Source {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            Source::File(p) => write!(f, "{}", p.display()),
+            Source::File { path, line: Some(line) } => write!(f, "{}:{line}", path.display()),
+            Source::File { path, line: None } => write!(f, "{}", path.display()),
             Source::CommandLine => write!(f, "command line"),
         }
     }
@@ -107,13 +109,17 @@ impl ParamSet {
             _ => return Err(layout("the top level is not a mapping".into())),
         };
         let mut found = Vec::new();
-        collect_node_sections(&root, "", &mut found).map_err(layout)?;
-        for (pattern, params) in found {
+        collect_node_sections(&root, "", &[], &mut found).map_err(layout)?;
+        let lines = key_lines(text);
+        for (pattern, section, params) in found {
             if node_matches(&pattern, node_fqn) {
                 let mut flat = Vec::new();
                 flatten("", params, &mut flat);
                 for (key, value) in flat {
-                    self.push(key, value, Source::File(path.to_owned()));
+                    let mut at = section.clone();
+                    at.extend(key.split('.').map(str::to_owned));
+                    let line = lines.get(&at).copied();
+                    self.push(key, value, Source::File { path: path.to_owned(), line });
                 }
             }
         }
@@ -180,24 +186,100 @@ impl ParamSet {
 
 /// Finds `ros__parameters` sections under node keys, possibly nested under namespaces
 /// (`/ns: {node: {ros__parameters: ...}}`).
+/// Each section is given as (node pattern, YAML keys down to its parameters, parameters).
 fn collect_node_sections<'a>(
     map: &'a serde_json::Map<String, Value>,
     prefix: &str,
-    out: &mut Vec<(String, &'a Value)>,
+    keys: &[String],
+    out: &mut Vec<(String, Vec<String>, &'a Value)>,
 ) -> Result<(), String> {
     for (key, value) in map {
         let name = format!("{}/{}", prefix.trim_end_matches('/'), key.trim_start_matches('/'));
         let Value::Object(inner) = value else {
             return Err(format!("`{key}` must be a mapping"));
         };
+        let mut path = keys.to_vec();
+        path.push(key.clone());
         match inner.get("ros__parameters") {
-            Some(p @ Value::Object(_)) => out.push((name, p)),
+            Some(p @ Value::Object(_)) => {
+                path.push("ros__parameters".into());
+                out.push((name, path, p));
+            }
             Some(Value::Null) => {}
             Some(_) => return Err(format!("`{key}.ros__parameters` must be a mapping")),
-            None => collect_node_sections(inner, &name, out)?,
+            None => collect_node_sections(inner, &name, &path, out)?,
         }
     }
     Ok(())
+}
+
+/// The line (1-based) of every mapping key of a YAML text, by its path of keys. serde's YAML
+/// values keep no positions, so the text is read again with yaml-rust2's marked events.
+fn key_lines(text: &str) -> BTreeMap<Vec<String>, usize> {
+    use yaml_rust2::parser::{Event, MarkedEventReceiver, Parser};
+    use yaml_rust2::scanner::Marker;
+
+    enum Frame {
+        /// A mapping at `path`, with the key whose value comes next.
+        Map { path: Vec<String>, key: Option<String> },
+        Seq { path: Vec<String> },
+    }
+    #[derive(Default)]
+    struct Lines {
+        stack: Vec<Frame>,
+        lines: BTreeMap<Vec<String>, usize>,
+    }
+    impl Lines {
+        /// The path of a value starting here; a mapping's pending key is consumed.
+        fn value_path(&mut self) -> Vec<String> {
+            match self.stack.last_mut() {
+                Some(Frame::Map { path, key }) => {
+                    let mut p = path.clone();
+                    p.extend(key.take());
+                    p
+                }
+                Some(Frame::Seq { path }) => path.clone(),
+                None => Vec::new(),
+            }
+        }
+    }
+    impl MarkedEventReceiver for Lines {
+        fn on_event(&mut self, ev: Event, mark: Marker) {
+            match ev {
+                Event::MappingStart(..) => {
+                    let path = self.value_path();
+                    self.stack.push(Frame::Map { path, key: None });
+                }
+                Event::SequenceStart(..) => {
+                    let path = self.value_path();
+                    self.stack.push(Frame::Seq { path });
+                }
+                Event::MappingEnd | Event::SequenceEnd => {
+                    self.stack.pop();
+                }
+                Event::Scalar(value, ..) => {
+                    if let Some(Frame::Map { path, key }) = self.stack.last_mut() {
+                        if key.is_none() {
+                            let mut at = path.clone();
+                            at.push(value.clone());
+                            self.lines.insert(at, mark.line());
+                            *key = Some(value);
+                            return;
+                        }
+                    }
+                    self.value_path();
+                }
+                Event::Alias(_) => {
+                    self.value_path();
+                }
+                _ => {}
+            }
+        }
+    }
+    let mut lines = Lines::default();
+    // A syntax error was reported by the serde parse already; lines are a courtesy.
+    Parser::new_from_str(text).load(&mut lines, false).ok();
+    lines.lines
 }
 
 /// Full names (`node` is `/node`, as rcl reads it) and the wildcards `*` and `/**`.
@@ -325,6 +407,17 @@ other_node:
     }
 
     #[test]
+    fn file_values_carry_the_line_of_their_key() {
+        let mut set = ParamSet::default();
+        set.add_yaml(Path::new("f.yaml"), FILE, "/ns/my_node").unwrap();
+        // FILE begins with a newline: `horizon: 7` is on line 4, `kind: two` on line 13.
+        assert_eq!(set.origin_of("horizon"), "f.yaml:4");
+        assert_eq!(set.origin_of("weights.kind"), "f.yaml:13");
+        let e = set.blame(Some("weights.kind"), "bad").to_string();
+        assert_eq!(e, "f.yaml:13: bad");
+    }
+
+    #[test]
     fn later_values_win() {
         let mut set = ParamSet::default();
         set.add_yaml(Path::new("f.yaml"), FILE, "/ns/my_node").unwrap();
@@ -343,7 +436,7 @@ other_node:
         let mut set = ParamSet::default();
         set.add_yaml(Path::new("bad.yaml"), "/**:\n  ros__parameters:\n    horizon: fast\n", "/n").unwrap();
         let e = set.resolve::<P>("/n", &[]).unwrap_err().to_string();
-        assert!(e.starts_with("bad.yaml: parameter `horizon` = \"fast\": expected an integer"), "{e}");
+        assert!(e.starts_with("bad.yaml:3: parameter `horizon` = \"fast\": expected an integer"), "{e}");
 
         let mut set = ParamSet::default();
         set.add_assignment("weights.kind:=three").unwrap();
