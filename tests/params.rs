@@ -1,6 +1,7 @@
-//! The parameter documentation is generated from the code: each node's JSON Schema, its
+//! Parameters: the documentation is generated from the code (each node's JSON Schema, its
 //! parameter file with every default and the README's tables match what `platoon param
-//! generate` makes from the parameter structs, and a stale copy is caught.
+//! generate` makes, and a stale copy is caught), and a parameter set on a running node
+//! takes effect at a defined step.
 
 mod common;
 
@@ -42,4 +43,54 @@ fn schemas_default_files_and_readme_tables_match_the_code() {
     let out = Command::new(common::bin("platoon")).args(["param", "generate", "--check", "--repo", copy.to_str().unwrap()]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
     std::fs::remove_dir_all(&copy).ok();
+}
+
+/// A weight changed through `set_parameters` while the platoon runs over DDS: the MPC
+/// takes it from a defined step on. Before that step every command equals a run without the
+/// change, bit for bit; from it on they differ. A value out of range is refused with the
+/// key and the range, and changes nothing.
+#[test]
+fn a_weight_set_mid_run_changes_the_commands_from_a_defined_step() {
+    let dir = std::env::temp_dir().join(format!("platoon-live-params-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (changed, baseline) = (dir.join("changed.mcap"), dir.join("baseline.mcap"));
+    // 3000 steps of the IDM scenario take several seconds in lockstep over DDS.
+    let run = "\"$BIN/platoon\" run --set sim_node.scenario.idm.rows=3007";
+    let script = format!(
+        r#"
+{run} --record {changed} >/dev/null &
+RUN=$!
+sleep 1.5
+"$BIN/platoon" param set /platoon_mpc_node weights.speed 1e7 --timeout 10 2>refused.txt && exit 21
+"$BIN/platoon" param set /platoon_mpc_node weights.speed 20 --timeout 10 || exit 22
+wait $RUN || exit 23
+{run} --record {baseline} >/dev/null || exit 24
+cat refused.txt >&2
+"#,
+        changed = common::quote(changed.to_str().unwrap()),
+        baseline = common::quote(baseline.to_str().unwrap()),
+    );
+    let out = common::isolated_script(77, &format!("cd {}\n{script}", common::quote(dir.to_str().unwrap())));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "exit {:?}\n{err}", out.status.code());
+    assert!(err.contains("refused weights.speed") && err.contains("weights.speed = 10000000.0") && err.contains("[0, 1e6]"), "{err}");
+
+    let commands = |path: &std::path::Path| -> Vec<Vec<f64>> {
+        let bag = platoon_bag::Bag::open(path).unwrap();
+        bag.decode::<platoon_msgs::PlatoonCommand>("/platoon/physics_command").unwrap().into_iter().map(|c| c.speed_command_mps).collect()
+    };
+    let logs = platoon_bag::Bag::open(&changed).unwrap().decode::<platoon_msgs::Log>("/rosout").unwrap();
+    let from: usize = logs
+        .iter()
+        .filter(|l| l.name == "platoon_mpc_node")
+        .find_map(|l| l.msg.strip_prefix("new parameters from step ").and_then(|k| k.parse().ok()))
+        .unwrap_or_else(|| panic!("no change logged: {:?}", logs.iter().map(|l| &l.msg).collect::<Vec<_>>()));
+    let (a, b) = (commands(&changed), commands(&baseline));
+    assert_eq!(a.len(), b.len());
+    assert!(from > 0 && from + 10 < a.len(), "changed at step {from} of {}", a.len());
+    assert!(a[..from] == b[..from], "the commands before step {from} are those of the unchanged run");
+    assert!(a[from..from + 10].iter().zip(&b[from..from + 10]).all(|(x, y)| x != y), "from step {from} the new weight acts");
+    // Only the accepted change was logged.
+    assert_eq!(logs.iter().filter(|l| l.msg.starts_with("new parameters")).count(), 1);
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -8,6 +8,7 @@ pub mod params;
 pub mod qos;
 pub mod raw;
 pub mod schema;
+pub mod stop;
 
 pub use node::{NodeArgs, RosNode};
 pub use params::{ParamError, ParamSet};

@@ -4,7 +4,7 @@
 use std::net::IpAddr;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use anyhow::{bail, Context as _};
 use platoon_msgs::{Clock, RosMessage, Time};
@@ -14,6 +14,9 @@ use ros2_client::{
 };
 use rustdds::DomainParticipantBuilder;
 pub use ros2_client::ros2::LogLevel;
+
+/// What ros2-client calls to validate or apply one parameter change.
+type ParameterFunc = dyn Fn(&str, &ParameterValue) -> Result<(), String> + Send + Sync;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use serde_json::Value;
@@ -205,6 +208,81 @@ impl RosNode {
     /// Creates the participant and the node, declaring `declared` (the node's typed
     /// parameters, flattened) so the parameter services show them. Spawns the spinner.
     pub fn start(args: NodeArgs, params: ParamSet, declared: &impl Serialize) -> anyhow::Result<Self> {
+        // Values are read once into the typed parameters at start, so a change through the
+        // parameter services would not take effect: once the node runs, refuse it rather
+        // than accept it silently.
+        let running = Arc::new(AtomicBool::new(false));
+        let running_in_validator = running.clone();
+        let validator: Box<ParameterFunc> = Box::new(move |name, _| {
+            if name == "use_sim_time" || !running_in_validator.load(Ordering::Relaxed) {
+                Ok(())
+            } else {
+                Err(format!("parameter `{name}` is read at start only; restart the node with -p {name}:=VALUE"))
+            }
+        });
+        Self::start_with(args, params, declared, validator, None, &running)
+    }
+
+    /// Starts a node whose parameters may change while it runs, through the ROS 2
+    /// parameter services. A change is checked like a value at start (known key, type, the
+    /// schema's range) and then by `check(current, candidate)`; a refused change leaves the
+    /// node as it was and the caller gets the reason. An accepted one is announced on
+    /// `/parameter_events` and handed out by [`LiveParams::changed`], so the node applies
+    /// it at a point of its own choosing (its next step).
+    pub fn start_live<T>(
+        args: NodeArgs,
+        params: ParamSet,
+        current: &T,
+        check: impl Fn(&T, &T) -> Result<(), String> + Send + Sync + 'static,
+    ) -> anyhow::Result<(Self, LiveParams<T>)>
+    where
+        T: Serialize + DeserializeOwned + Clone + Send + 'static,
+    {
+        let live = LiveParams { shared: Arc::new(Mutex::new((current.clone(), 0))), seen: 0 };
+        let running = Arc::new(AtomicBool::new(false));
+        let node_name = args.name.clone();
+        let candidate = {
+            let shared = live.shared.clone();
+            move |name: &str, value: &ParameterValue| -> Result<T, String> {
+                let Some(json) = json_of(value) else { return Err(format!("parameter `{name}`: unsupported value {value:?}")) };
+                let mut change = ParamSet::default();
+                change.push(name, json, crate::params::Source::Service);
+                let base = shared.lock().expect("parameter lock").0.clone();
+                let next = change.apply_onto(&node_name, &base, &[]).map_err(|e| e.to_string())?;
+                check(&base, &next)?;
+                Ok(next)
+            }
+        };
+        let candidate = Arc::new(candidate);
+        let (validate_with, apply_with) = (candidate.clone(), candidate);
+        let (running_v, running_a, shared) = (running.clone(), running.clone(), live.shared.clone());
+        let validator: Box<ParameterFunc> = Box::new(move |name, value| {
+            if name == "use_sim_time" || !running_v.load(Ordering::Relaxed) {
+                return Ok(());
+            }
+            validate_with(name, value).map(|_| ())
+        });
+        let set_action: Box<ParameterFunc> = Box::new(move |name, value| {
+            if name == "use_sim_time" || !running_a.load(Ordering::Relaxed) {
+                return Ok(());
+            }
+            let next = apply_with(name, value)?;
+            let mut guard = shared.lock().expect("parameter lock");
+            *guard = (next, guard.1 + 1);
+            Ok(())
+        });
+        let node = Self::start_with(args, params, current, validator, Some(set_action), &running)?;
+        Ok((node, live))
+    }
+
+    fn start_with(
+        args: NodeArgs,
+        params: ParamSet,
+        declared: &impl Serialize,
+        validator: Box<ParameterFunc>,
+        set_action: Option<Box<ParameterFunc>>,
+        running: &AtomicBool,
+    ) -> anyhow::Result<Self> {
         let use_sim_time = match params.get("use_sim_time") {
             None => false,
             Some(Value::Bool(b)) => *b,
@@ -217,18 +295,10 @@ impl RosNode {
         }
         let participant = builder.build().context("cannot create the DDS participant")?;
         let context = Context::from_domain_participant(participant).context("cannot create the ROS 2 context")?;
-        // Values are read once into the typed parameters at start, so a change through the
-        // parameter services would not take effect: once the node runs, refuse it rather
-        // than accept it silently.
-        let running = Arc::new(AtomicBool::new(false));
-        let running_in_validator = running.clone();
-        let mut options = NodeOptions::new().enable_rosout(true).parameter_validator(Box::new(move |name, _| {
-            if name == "use_sim_time" || !running_in_validator.load(Ordering::Relaxed) {
-                Ok(())
-            } else {
-                Err(format!("parameter `{name}` is read at start only; restart the node with -p {name}:=VALUE"))
-            }
-        }));
+        let mut options = NodeOptions::new().enable_rosout(true).parameter_validator(validator);
+        if let Some(action) = set_action {
+            options = options.parameter_set_action(action);
+        }
         for (key, value) in ros_parameters(declared) {
             options = options.declare_parameter(&key, value);
         }
@@ -348,6 +418,39 @@ fn split_type(full: &str) -> (&str, &str) {
     let package = parts.next().unwrap_or_default();
     let ty = parts.next_back().unwrap_or_default();
     (package, ty)
+}
+
+/// The accepted parameter changes of a node started with [`RosNode::start_live`].
+pub struct LiveParams<T> {
+    /// The parameters in force and how many changes made them.
+    shared: Arc<Mutex<(T, u64)>>,
+    seen: u64,
+}
+
+impl<T: Clone> LiveParams<T> {
+    /// The parameters, when a change was accepted since the last call.
+    pub fn changed(&mut self) -> Option<T> {
+        let guard = self.shared.lock().expect("parameter lock");
+        (guard.1 != self.seen).then(|| {
+            self.seen = guard.1;
+            guard.0.clone()
+        })
+    }
+}
+
+/// A ROS 2 parameter value as the value of a parameter file.
+fn json_of(v: &ParameterValue) -> Option<Value> {
+    Some(match v {
+        ParameterValue::Boolean(b) => Value::Bool(*b),
+        ParameterValue::Integer(i) => Value::from(*i),
+        ParameterValue::Double(x) => serde_json::Number::from_f64(*x).map(Value::Number)?,
+        ParameterValue::String(s) => Value::String(s.clone()),
+        ParameterValue::BooleanArray(a) => Value::from(a.clone()),
+        ParameterValue::IntegerArray(a) => Value::from(a.clone()),
+        ParameterValue::DoubleArray(a) => Value::Array(a.iter().map(|x| serde_json::Number::from_f64(*x).map(Value::Number)).collect::<Option<_>>()?),
+        ParameterValue::StringArray(a) => Value::from(a.clone()),
+        _ => return None,
+    })
 }
 
 /// The typed parameters as ROS 2 parameter values, with dotted names for nested structs.

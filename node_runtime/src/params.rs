@@ -21,6 +21,8 @@ pub enum Source {
     /// A parameter file, and the line of the key where it is known.
     File { path: PathBuf, line: Option<usize> },
     CommandLine,
+    /// A `set_parameters` request to the running node.
+    Service,
 }
 
 impl std::fmt::Display for Source {
@@ -29,6 +31,7 @@ impl std::fmt::Display for Source {
             Source::File { path, line: Some(line) } => write!(f, "{}:{line}", path.display()),
             Source::File { path, line: None } => write!(f, "{}", path.display()),
             Source::CommandLine => write!(f, "command line"),
+            Source::Service => write!(f, "set_parameters"),
         }
     }
 }
@@ -148,7 +151,15 @@ impl ParamSet {
     where
         T: Serialize + DeserializeOwned + Default,
     {
-        let defaults = serde_json::to_value(T::default()).expect("parameters serialize");
+        self.apply_onto(node, &T::default(), runtime_keys)
+    }
+
+    /// Applies the values onto `base`, checking each key and type against it.
+    pub fn apply_onto<T>(&self, node: &str, base: &T, runtime_keys: &[&str]) -> Result<T, ParamError>
+    where
+        T: Serialize + DeserializeOwned,
+    {
+        let defaults = serde_json::to_value(base).expect("parameters serialize");
         let mut known = Vec::new();
         flatten("", &defaults, &mut known);
         let known: BTreeMap<String, Value> = known.into_iter().collect();

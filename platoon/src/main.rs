@@ -52,6 +52,19 @@ enum ParamCmd {
         #[arg(long)]
         check: bool,
     },
+    /// Set a parameter of a running node through its parameter services; the node checks
+    /// it as at start and applies it at its next step, or refuses it with the reason.
+    Set {
+        /// Fully qualified node name, e.g. /platoon_mpc_node.
+        node: String,
+        /// Dotted parameter name, e.g. weights.speed.
+        name: String,
+        /// The value, as YAML (as after `-p NAME:=`).
+        value: String,
+        /// Give up after this many seconds [s].
+        #[arg(long, default_value_t = 10.0)]
+        timeout: f64,
+    },
     /// Print every parameter of a running node with its value.
     List {
         /// Fully qualified node name, e.g. /sim_node.
@@ -366,6 +379,11 @@ fn main() -> anyhow::Result<()> {
             if check && !changed.is_empty() {
                 anyhow::bail!("{} generated files differ from the parameter structs: run `platoon param generate`", changed.len());
             }
+        }
+        Cmd::Param(ParamCmd::Set { node, name, value, timeout }) => {
+            let rt = tokio::runtime::Runtime::new()?;
+            rt.block_on(platoon::param_tool::set(&node, &name, &value, std::time::Duration::from_secs_f64(timeout)))?;
+            println!("{node}: {name} = {value}");
         }
         Cmd::Param(ParamCmd::List { node, timeout }) => {
             let rt = tokio::runtime::Runtime::new()?;

@@ -26,7 +26,7 @@ async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
     let (args, set, params) = NodeArgs::load::<MpcParams>("platoon_mpc_node", &argv)?;
     let mut mpc = MpcCore::new(params.clone()).map_err(|e| set.blame(e.key(), &e))?;
-    let mut node = RosNode::start(args, set, &params)?;
+    let (mut node, mut live) = RosNode::start_live(args, set, &params, |_, next: &MpcParams| next.validate().map_err(|e| e.to_string()))?;
     let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
     let references = node.subscription::<PlatoonReference>("platoon/reference", TopicKind::Data)?;
     let commands = node.publisher::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
@@ -58,6 +58,17 @@ async fn main() -> anyhow::Result<()> {
                 counters.repeats += 1;
                 commands.async_publish(cmd.clone()).await.ok();
                 continue;
+            }
+            // An accepted parameter change applies from the next state solved.
+            if let Some(p) = live.changed() {
+                let text = match MpcCore::new(p) {
+                    Ok(m) => {
+                        mpc = m;
+                        format!("new parameters from step {step}")
+                    }
+                    Err(e) => format!("parameters not applied: {e}"),
+                };
+                node.log(LogLevel::Info, &text);
             }
             let solution = MpcInput::from_msgs(mpc.params(), &state, &reference).and_then(|input| mpc.solve(&input));
             match solution {

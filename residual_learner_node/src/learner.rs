@@ -300,6 +300,21 @@ impl ResidualLearner {
         })
     }
 
+    /// Takes new parameters, keeping the samples and the model: they apply from the next
+    /// step observed. What the samples are (`output`) cannot change in a run.
+    pub fn set_params(&mut self, params: LearnerParams) -> Result<(), LearnerError> {
+        params.validate()?;
+        if params.output != self.params.output {
+            return Err(RangeError { key: "output".into(), value: format!("{:?}", params.output), allowed: format!("{:?}, as at start (the samples are of that kind)", self.params.output) }.into());
+        }
+        self.params = params;
+        Ok(())
+    }
+
+    pub fn params(&self) -> &LearnerParams {
+        &self.params
+    }
+
     /// Version of the model in use (0: none yet).
     pub fn model_version(&self) -> u64 {
         self.version

@@ -20,7 +20,12 @@ async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
     let (args, set, params) = NodeArgs::load::<LearnerParams>("residual_learner_node", &argv)?;
     let mut learner = ResidualLearner::new(params.clone()).map_err(|e| set.blame(e.key(), &e))?;
-    let mut node = RosNode::start(args, set, &params)?;
+    // A change is checked as `set_params` will take it: on a learner with the current
+    // parameters.
+    let probe = learner.clone();
+    let (mut node, mut live) = RosNode::start_live(args, set, &params, move |_, next: &LearnerParams| {
+        probe.clone().set_params(next.clone()).map_err(|e| e.to_string())
+    })?;
     let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
     let commands = node.subscription::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let residuals = node.publisher::<ResidualCorrection>("platoon/residual", TopicKind::Data)?;
@@ -50,6 +55,13 @@ async fn main() -> anyhow::Result<()> {
             if let Some(r) = last.as_ref().filter(|r| r.step == step) {
                 residuals.async_publish(r.clone()).await.ok();
                 continue;
+            }
+            if let Some(p) = live.changed() {
+                let text = match learner.set_params(p) {
+                    Ok(()) => format!("new parameters from step {step}"),
+                    Err(e) => format!("parameters not applied: {e}"),
+                };
+                node.log(LogLevel::Info, &text);
             }
             if command.speed_command_mps.len() != state.vehicles.len() || command.speed_command_mps.iter().any(|c| !c.is_finite()) {
                 let msg = format!("step {step}: physics command does not fit the state ({} values for {} vehicles)", command.speed_command_mps.len(), state.vehicles.len());

@@ -86,8 +86,9 @@ impl Recorder {
             }
             // At the end, what DDS has already received and acknowledged is still taken:
             // a reliable writer counts it as delivered.
-            while let Some(sample) = reader.try_take_one().transpose() {
-                if !forward(sample) {
+            // An error ends the drain: it could repeat for ever.
+            while let Ok(Some(sample)) = reader.try_take_one() {
+                if !forward(Ok(sample)) {
                     return;
                 }
             }
@@ -171,7 +172,7 @@ async fn main() -> anyhow::Result<()> {
     let mut discovery = tokio::time::interval(Duration::from_secs_f64(params.discovery_period_s));
     let mut flush = tokio::time::interval(Duration::from_secs_f64(params.flush_period_s));
     let mut report = tokio::time::interval(Duration::from_secs_f64(params.diagnostics_period_s));
-    let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    let mut stop = node_runtime::stop::StopSignals::new()?;
     loop {
         tokio::select! {
             Some((index, msg)) = rx.recv() => rec.write(index, msg),
@@ -190,8 +191,7 @@ async fn main() -> anyhow::Result<()> {
             }
             _ = flush.tick() => rec.flush(),
             _ = report.tick() => { diag.async_publish(rec.status()).await.ok(); }
-            _ = tokio::signal::ctrl_c() => break,
-            _ = sigterm.recv() => break,
+            _ = stop.recv() => break,
         }
     }
     stop_tx.send_replace(true);

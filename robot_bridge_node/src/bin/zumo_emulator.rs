@@ -97,7 +97,7 @@ async fn main() -> anyhow::Result<()> {
     // Real time: the physics catches up with the wall clock in fixed steps.
     let started = tokio::time::Instant::now();
     let mut physics = tokio::time::interval(Duration::from_millis(1));
-    let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    let mut stop = node_runtime::stop::StopSignals::new()?;
     loop {
         tokio::select! {
             _ = physics.tick() => {
@@ -107,8 +107,7 @@ async fn main() -> anyhow::Result<()> {
                     e.advance(behind);
                 }
             }
-            _ = tokio::signal::ctrl_c() => break,
-            _ = sigterm.recv() => break,
+            _ = stop.recv() => break,
         }
     }
     eprintln!("[zumo_emulator] stopped after {:.3} s; input {:?}", shared.lock().expect("emulator lock").time_s(), totals.lock().expect("counter lock"));
