@@ -54,15 +54,16 @@ fn a_weight_set_mid_run_changes_the_commands_from_a_defined_step() {
     let dir = std::env::temp_dir().join(format!("platoon-live-params-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let (changed, baseline) = (dir.join("changed.mcap"), dir.join("baseline.mcap"));
-    // 3000 steps of the IDM scenario take several seconds in lockstep over DDS.
-    let run = "\"$BIN/platoon\" run --set sim_node.scenario.idm.rows=3007";
+    // 4500 steps of the IDM scenario with a 30-step horizon take several seconds in
+    // lockstep over DDS (about 1.4 ms per solve), so the change lands mid-run.
+    let run = "\"$BIN/platoon\" run --set sim_node.scenario.idm.rows=4507 --set platoon_mpc_node.horizon=30";
     let script = format!(
         r#"
 {run} --record {changed} >/dev/null &
 RUN=$!
 sleep 1.5
 "$BIN/platoon" param set /platoon_mpc_node weights.speed 1e7 --timeout 10 2>refused.txt && exit 21
-"$BIN/platoon" param set /platoon_mpc_node weights.speed 20 --timeout 10 || exit 22
+"$BIN/platoon" param set /platoon_mpc_node weights.speed 20 --timeout 20 || exit 22
 wait $RUN || exit 23
 {run} --record {baseline} >/dev/null || exit 24
 cat refused.txt >&2
@@ -90,7 +91,14 @@ cat refused.txt >&2
     assert!(from > 0 && from + 10 < a.len(), "changed at step {from} of {}", a.len());
     assert!(a[..from] == b[..from], "the commands before step {from} are those of the unchanged run");
     assert!(a[from..from + 10].iter().zip(&b[from..from + 10]).all(|(x, y)| x != y), "from step {from} the new weight acts");
-    // Only the accepted change was logged.
+    // Only the accepted change was logged, and announced on /parameter_events.
     assert_eq!(logs.iter().filter(|l| l.msg.starts_with("new parameters")).count(), 1);
+    let events = platoon_bag::Bag::open(&changed).unwrap().decode::<platoon_msgs::ParameterEvent>("/parameter_events").unwrap();
+    let changes: Vec<(String, u8, f64)> = events
+        .iter()
+        .filter(|e| e.node == "/platoon_mpc_node")
+        .flat_map(|e| e.changed_parameters.iter().map(|p| (p.name.clone(), p.value.r#type, p.value.double_value)))
+        .collect();
+    assert_eq!(changes, [("weights.speed".to_owned(), 3, 20.0)], "{events:?}");
     std::fs::remove_dir_all(&dir).ok();
 }

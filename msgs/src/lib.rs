@@ -31,7 +31,7 @@ macro_rules! primitive {
     };
 }
 primitive!(bool => "bool", u8 => "uint8", u32 => "uint32", i32 => "int32", u64 => "uint64",
-           f64 => "float64", String => "string");
+           i64 => "int64", f64 => "float64", String => "string");
 
 impl<T: RosField> RosField for Vec<T> {
     fn ros_type() -> String {
@@ -54,7 +54,8 @@ macro_rules! ros_message {
             const TYPE_NAME: &'static str = $type_name;
             const DEFINITION: &'static str = include_str!(concat!("../", $file));
             fn fields() -> Vec<(&'static str, String)> {
-                vec![$((stringify!($field), <$fty as RosField>::ros_type())),*]
+                // A field named like a Rust keyword is a raw identifier (`r#type`).
+                vec![$((stringify!($field).trim_start_matches("r#"), <$fty as RosField>::ros_type())),*]
             }
         }
 
@@ -129,6 +130,46 @@ impl Log {
     pub const WARN: u8 = 30;
     pub const ERROR: u8 = 40;
     pub const FATAL: u8 = 50;
+}
+
+ros_message! {
+    /// `rcl_interfaces/msg/ParameterValue`; `type` is the `ParameterType` of the one value
+    /// field that is set (1 bool, 2 integer, 3 double, 4 string, 5 bytes, 6-9 arrays).
+    "rcl_interfaces/msg/ParameterValue", "ros_std/rcl_interfaces__ParameterValue.msg",
+    pub struct ParameterValue {
+        pub r#type: u8,
+        pub bool_value: bool,
+        pub integer_value: i64,
+        pub double_value: f64,
+        pub string_value: String,
+        pub byte_array_value: Vec<u8>,
+        pub bool_array_value: Vec<bool>,
+        pub integer_array_value: Vec<i64>,
+        pub double_array_value: Vec<f64>,
+        pub string_array_value: Vec<String>,
+    }
+}
+
+ros_message! {
+    /// `rcl_interfaces/msg/Parameter`.
+    "rcl_interfaces/msg/Parameter", "ros_std/rcl_interfaces__Parameter.msg",
+    pub struct Parameter {
+        pub name: String,
+        pub value: ParameterValue,
+    }
+}
+
+ros_message! {
+    /// `rcl_interfaces/msg/ParameterEvent`, the message of `/parameter_events` (defined
+    /// here so bags can carry the parameter changes of a run).
+    "rcl_interfaces/msg/ParameterEvent", "ros_std/rcl_interfaces__ParameterEvent.msg",
+    pub struct ParameterEvent {
+        pub stamp: Time,
+        pub node: String,
+        pub new_parameters: Vec<Parameter>,
+        pub changed_parameters: Vec<Parameter>,
+        pub deleted_parameters: Vec<Parameter>,
+    }
 }
 
 ros_message! {
@@ -325,7 +366,7 @@ pub fn definition_of(type_name: &str) -> Option<&'static str> {
             [$((<$t>::TYPE_NAME, <$t>::DEFINITION)),*]
         };
     }
-    let all = table!(Time, Header, Clock, Log, KeyValue, DiagnosticStatus, DiagnosticArray, VehicleState, PlatoonState,
+    let all = table!(Time, Header, Clock, Log, ParameterValue, Parameter, ParameterEvent, KeyValue, DiagnosticStatus, DiagnosticArray, VehicleState, PlatoonState,
         VehicleReference, PlatoonReference, PlatoonCommand, ResidualCorrection, LearnerStatus);
     all.iter().find(|(n, _)| *n == type_name).map(|(_, d)| *d)
 }

@@ -21,7 +21,10 @@ fn parse(text: &str, own_package: &str) -> Parsed {
         let (ty, rest) = line.split_once(char::is_whitespace).expect("type and name");
         let rest = rest.trim();
         // `byte` is the ROS 2 alias of an unsigned 8-bit integer.
-        let mut ty = if ty == "byte" { "uint8".to_string() } else { ty.to_string() };
+        let mut ty = match ty.strip_prefix("byte") {
+            Some(rest) if rest.is_empty() || rest == "[]" => format!("uint8{rest}"),
+            _ => ty.to_string(),
+        };
         let is_primitive = ty.trim_end_matches("[]").chars().next().unwrap().is_lowercase()
             && !ty.contains('/');
         if !is_primitive && !ty.contains('/') {
@@ -66,6 +69,9 @@ fn standard_types_match_their_definitions() {
     check::<Header>();
     check::<Clock>();
     check::<Log>();
+    check::<ParameterValue>();
+    check::<Parameter>();
+    check::<ParameterEvent>();
     check::<KeyValue>();
     check::<DiagnosticStatus>();
     check::<DiagnosticArray>();

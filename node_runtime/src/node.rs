@@ -314,7 +314,12 @@ impl RosNode {
         }
         running.store(true, Ordering::Relaxed);
         let spinner = node.spinner().context("cannot start the node's spinner")?;
-        tokio::spawn(spinner.spin());
+        let who = args.fully_qualified_name();
+        tokio::spawn(async move {
+            if let Err(e) = spinner.spin().await {
+                eprintln!("[{who}] ROS 2 spinner stopped (parameter services, graph): {e:?}");
+            }
+        });
         let mut this = Self { args, use_sim_time, context, node, sim_time_ns: Arc::new(AtomicI64::new(0)) };
         if use_sim_time {
             let clock = this.subscription::<Clock>("/clock", TopicKind::Clock)?;
