@@ -14,15 +14,15 @@ use ros2_client::{
 };
 use rustdds::DomainParticipantBuilder;
 pub use ros2_client::ros2::LogLevel;
-
-/// What ros2-client calls to validate or apply one parameter change.
-type ParameterFunc = dyn Fn(&str, &ParameterValue) -> Result<(), String> + Send + Sync;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use serde_json::Value;
 
 use crate::params::{ParamError, ParamSet};
 use crate::qos::TopicKind;
+
+/// What ros2-client calls to validate or apply one parameter change.
+type ParameterFunc = dyn Fn(&str, &ParameterValue) -> Result<(), String> + Send + Sync;
 
 /// Environment variable that opts in to DDS on other interfaces: a comma-separated list of
 /// local IP addresses, or `all` for RustDDS's default (every interface, multicast).
