@@ -26,8 +26,11 @@ pub fn schema_of<T: JsonSchema>() -> Value {
 pub fn check<T: Serialize + JsonSchema>(params: &T) -> Result<(), RangeError> {
     let schema = schema_of::<T>();
     let instance = serde_json::to_value(params).expect("parameters serialize");
-    // Non-finite numbers serialize as null; name them rather than report a type error.
-    if let Some(key) = first_null(&instance, "") {
+    // Non-finite numbers serialize as null; name them rather than report a type error (a
+    // null where the schema allows one is an absent optional value).
+    let mut nulls = Vec::new();
+    nulls_in(&instance, "", &mut nulls);
+    if let Some(key) = nulls.into_iter().find(|k| !allows_null(&schema, k)) {
         return Err(RangeError { key, value: "NaN or infinite".into(), allowed: "a finite number".into() });
     }
     let validator = jsonschema::validator_for(&schema).expect("schemars emits valid schemas");
@@ -40,13 +43,30 @@ pub fn check<T: Serialize + JsonSchema>(params: &T) -> Result<(), RangeError> {
     Err(RangeError { key, value, allowed: allowed(field, &schema).unwrap_or_else(|| error.to_string()) })
 }
 
-fn first_null(v: &Value, prefix: &str) -> Option<String> {
+/// Dotted keys of the nulls in `v` (an array element is reported as its array).
+fn nulls_in(v: &Value, prefix: &str, out: &mut Vec<String>) {
     match v {
-        Value::Null => Some(prefix.to_owned()),
-        Value::Object(map) => map.iter().find_map(|(k, v)| first_null(v, &join(prefix, k))),
-        Value::Array(items) => items.iter().find_map(|v| first_null(v, prefix)),
-        _ => None,
+        Value::Null => out.push(prefix.to_owned()),
+        Value::Object(map) => map.iter().for_each(|(k, v)| nulls_in(v, &join(prefix, k), out)),
+        Value::Array(items) => items.iter().for_each(|v| nulls_in(v, prefix, out)),
+        _ => {}
     }
+}
+
+/// Whether the schema of `key` (or of its elements) admits null. Inside an array of tagged
+/// variants (`disturbances`) the key is not a property path, and nulls are the variants'
+/// optional fields.
+fn allows_null(root: &Value, key: &str) -> bool {
+    let Some(field) = subschema(root, key) else { return true };
+    let field = resolve(field, root);
+    let field = field.get("items").map_or(field, |items| resolve(items, root));
+    let admits = |f: &Value| match f.get("type") {
+        Some(Value::String(t)) => t == "null",
+        Some(Value::Array(ts)) => ts.iter().any(|t| t == "null"),
+        None => true,
+        _ => false,
+    };
+    admits(field)
 }
 
 fn join(prefix: &str, key: &str) -> String {

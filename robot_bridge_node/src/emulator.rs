@@ -7,6 +7,7 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
+use node_runtime::schema::{self, RangeError};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -38,7 +39,7 @@ impl TrackParams {
 }
 
 /// One DC gearmotor with its driver, at the wheel (gearbox included).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct MotorParams {
     /// Back-EMF constant at the wheel [V s/rad] (75:1 HP: free run 400 RPM at 6 V).
@@ -46,6 +47,7 @@ pub struct MotorParams {
     /// Torque constant at the wheel [N m/A].
     pub torque_constant_nm_per_a: f64,
     /// Winding resistance [ohm] (stall current 1.6 A at 6 V).
+    #[schemars(extend("exclusiveMinimum" = 0.0, "x-unit" = "ohm"))]
     pub resistance_ohm: f64,
     /// Gearbox efficiency [-].
     pub gear_efficiency: f64,
@@ -59,7 +61,7 @@ impl Default for MotorParams {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct BatteryParams {
     /// Open-circuit voltage when full [V] (4 NiMH AA cells).
@@ -79,7 +81,7 @@ impl Default for BatteryParams {
 }
 
 /// The Sharp GP2Y0A51SK0F distance sensor at the front.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct IrParams {
     /// Measuring range [m].
@@ -96,16 +98,19 @@ impl Default for IrParams {
 }
 
 /// A Zumo 32U4 with 75:1 HP gearmotors.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ZumoParams {
     /// [kg]
+    #[schemars(extend("exclusiveMinimum" = 0.0, "x-unit" = "kg"))]
     pub mass_kg: f64,
     /// [m]
     pub length_m: f64,
     /// [m]
+    #[schemars(extend("exclusiveMinimum" = 0.0, "x-unit" = "m"))]
     pub wheel_diameter_m: f64,
     /// Encoder counts per wheel revolution [counts] (12 CPR x 75.81).
+    #[schemars(extend("exclusiveMinimum" = 0.0, "x-unit" = "counts"))]
     pub counts_per_rev: f64,
     /// Rolling and track resistance independent of speed [N].
     pub coulomb_friction_n: f64,
@@ -139,7 +144,7 @@ impl Default for ZumoParams {
 }
 
 /// Something that happens to the robots during a run.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Disturbance {
     /// Friction times `factor` on the arc [start_m, end_m) of the centre line, for all robots.
@@ -151,7 +156,7 @@ pub enum Disturbance {
 }
 
 /// Where one robot starts.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RobotSpec {
     pub id: u8,
@@ -162,22 +167,26 @@ pub struct RobotSpec {
 }
 
 /// Everything `zumo_emulator` needs, read from one YAML file.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct EmulatorConfig {
     /// Seed of the sensor noise.
     pub seed: u64,
     /// Address the robots listen on (loopback unless told otherwise).
     pub listen_address: String,
-    /// Physics step [s]. Range [1e-4, 0.01].
+    /// Physics step.
+    #[schemars(range(min = 1e-4, max = 0.01), extend("x-unit" = "s"))]
     pub step_s: f64,
-    /// Telemetry period [s]. Range [0.005, 1].
+    /// Telemetry period.
+    #[schemars(range(min = 0.005, max = 1.0), extend("x-unit" = "s"))]
     pub telemetry_period_s: f64,
     /// Watchdog before the first command [s].
     pub initial_watchdog_s: f64,
     pub firmware_version: u16,
     pub track: TrackParams,
     pub zumo: ZumoParams,
+    /// At least one, with distinct ids.
+    #[schemars(length(min = 1))]
     pub robots: Vec<RobotSpec>,
     pub disturbances: Vec<Disturbance>,
 }
@@ -199,13 +208,8 @@ impl Default for EmulatorConfig {
     }
 }
 
-#[derive(Debug, thiserror::Error)]
-#[error("emulator configuration: {key} = {value}: {allowed}")]
-pub struct ConfigError {
-    pub key: String,
-    pub value: String,
-    pub allowed: String,
-}
+/// A value of the emulator's configuration out of its range.
+pub type ConfigError = RangeError;
 
 /// Why an emulator configuration file was refused.
 #[derive(Debug, thiserror::Error)]
@@ -233,30 +237,13 @@ impl EmulatorConfig {
         Self { robots, ..Self::default() }
     }
 
+    /// Every value within its schema's range, and distinct robot ids.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let err = |key: &str, value: f64, allowed: &str| Err(ConfigError { key: key.into(), value: value.to_string(), allowed: allowed.into() });
-        if !(1e-4..=0.01).contains(&self.step_s) {
-            return err("step_s", self.step_s, "[0.0001, 0.01] s");
-        }
-        if !(0.005..=1.0).contains(&self.telemetry_period_s) {
-            return err("telemetry_period_s", self.telemetry_period_s, "[0.005, 1] s");
-        }
-        if !(self.track.inner_radius_m > 0.0 && self.track.width_m >= 0.0) {
-            return err("track.inner_radius_m", self.track.inner_radius_m, "> 0 m");
-        }
-        let z = &self.zumo;
-        for (key, v) in [("zumo.mass_kg", z.mass_kg), ("zumo.wheel_diameter_m", z.wheel_diameter_m), ("zumo.counts_per_rev", z.counts_per_rev), ("zumo.motor.resistance_ohm", z.motor.resistance_ohm)] {
-            if !(v > 0.0 && v.is_finite()) {
-                return err(key, v, "a positive number");
-            }
-        }
-        if self.robots.is_empty() {
-            return Err(ConfigError { key: "robots".into(), value: "[]".into(), allowed: "at least one robot".into() });
-        }
+        schema::check(self)?;
         let mut ids: Vec<u8> = self.robots.iter().map(|r| r.id).collect();
         ids.sort_unstable();
         if ids.windows(2).any(|w| w[0] == w[1]) {
-            return Err(ConfigError { key: "robots".into(), value: format!("{ids:?}"), allowed: "distinct ids".into() });
+            return Err(RangeError { key: "robots".into(), value: format!("{ids:?}"), allowed: "distinct ids".into() });
         }
         Ok(())
     }
@@ -545,6 +532,22 @@ mod tests {
             e.command(1, duty(k, d));
             e.advance(0.08);
         }
+    }
+
+    #[test]
+    fn a_configuration_out_of_range_is_refused_with_key_value_and_range() {
+        let bad = |c: EmulatorConfig| c.validate().unwrap_err();
+        let e = bad(EmulatorConfig { step_s: 0.5, ..Default::default() });
+        assert_eq!((e.key.as_str(), e.value.as_str(), e.allowed.as_str()), ("step_s", "0.5", "[1e-4, 0.01] s"));
+        let mut zumo = ZumoParams::default();
+        zumo.motor.resistance_ohm = 0.0;
+        assert_eq!(bad(EmulatorConfig { zumo, ..Default::default() }).key, "zumo.motor.resistance_ohm");
+        assert_eq!(bad(EmulatorConfig { robots: vec![], ..Default::default() }).allowed, "non-empty");
+        let twice = vec![RobotSpec { id: 1, port: 0, start_m: 0.0 }, RobotSpec { id: 1, port: 0, start_m: 0.3 }];
+        assert_eq!(bad(EmulatorConfig { robots: twice, ..Default::default() }).allowed, "distinct ids");
+        // A disturbance for all robots (no `robot`) is no missing number.
+        let payload = vec![Disturbance::Payload { at_s: 1.0, extra_kg: 0.1, robot: None }];
+        assert!(EmulatorConfig { disturbances: payload, ..Default::default() }.validate().is_ok());
     }
 
     #[test]
