@@ -225,7 +225,7 @@ impl RosNode {
 
     /// Starts a node whose parameters may change while it runs, through the ROS 2
     /// parameter services. A change is checked like a value at start (known key, type, the
-    /// schema's range) and then by `check(current, candidate)`; a refused change leaves the
+    /// schema's range) and then by `check(candidate)`; a refused change leaves the
     /// node as it was and the caller gets the reason. An accepted one is announced on
     /// `/parameter_events` and handed out by [`LiveParams::changed`], so the node applies
     /// it at a point of its own choosing (its next step).
@@ -233,7 +233,7 @@ impl RosNode {
         args: NodeArgs,
         params: ParamSet,
         current: &T,
-        check: impl Fn(&T, &T) -> Result<(), String> + Send + Sync + 'static,
+        check: impl Fn(&T) -> Result<(), String> + Send + Sync + 'static,
     ) -> anyhow::Result<(Self, LiveParams<T>)>
     where
         T: Serialize + DeserializeOwned + Clone + Send + 'static,
@@ -249,7 +249,7 @@ impl RosNode {
                 change.push(name, json, crate::params::Source::Service);
                 let base = shared.lock().expect("parameter lock").0.clone();
                 let next = change.apply_onto(&node_name, &base, &[]).map_err(|e| e.to_string())?;
-                check(&base, &next)?;
+                check(&next)?;
                 Ok(next)
             }
         };

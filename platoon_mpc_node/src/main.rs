@@ -26,7 +26,7 @@ async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
     let (args, set, params) = NodeArgs::load::<MpcParams>("platoon_mpc_node", &argv)?;
     let mut mpc = MpcCore::new(params.clone()).map_err(|e| set.blame(e.key(), &e))?;
-    let (mut node, mut live) = RosNode::start_live(args, set, &params, |_, next: &MpcParams| next.validate().map_err(|e| e.to_string()))?;
+    let (mut node, mut live) = RosNode::start_live(args, set, &params, |next: &MpcParams| next.validate().map_err(|e| e.to_string()))?;
     let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
     let references = node.subscription::<PlatoonReference>("platoon/reference", TopicKind::Data)?;
     let commands = node.publisher::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;

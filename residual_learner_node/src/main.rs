@@ -23,7 +23,7 @@ async fn main() -> anyhow::Result<()> {
     // A change is checked as `set_params` will take it: on a learner with the current
     // parameters.
     let probe = learner.clone();
-    let (mut node, mut live) = RosNode::start_live(args, set, &params, move |_, next: &LearnerParams| {
+    let (mut node, mut live) = RosNode::start_live(args, set, &params, move |next: &LearnerParams| {
         probe.clone().set_params(next.clone()).map_err(|e| e.to_string())
     })?;
     let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
