@@ -1,5 +1,6 @@
-//! The paper's Table 2 "Physics" rows, reproduced with `params/reference_code.yaml`
-//! (controller physics, seed 1, NumPy-compatible noise, IDM_trajectory_1.csv).
+//! The paper's Table 2 "Physics" rows, reproduced with `params/reference_code.yaml` and the
+//! scenario files `params/paper/scenario1_*.yaml` (controller physics, seed 1,
+//! NumPy-compatible noise, IDM_trajectory_1.csv).
 
 mod common;
 
@@ -9,10 +10,11 @@ use platoon::pipeline::run;
 
 fn physics_on_idm_1(error_model: &str) -> Option<platoon::metrics::RunMetrics> {
     let data = common::reference_data()?;
-    let mut config = RunConfig { param_files: vec![common::repo().join("params/reference_code.yaml")], overrides: vec![] };
+    let repo = common::repo();
+    let scenario = repo.join(format!("params/paper/scenario1_{error_model}.yaml"));
+    let mut config = RunConfig { param_files: vec![repo.join("params/reference_code.yaml"), scenario], overrides: vec![] };
     let csv = data.join("IDM_trajectory_1.csv");
     config.set(SIM_NODE, "scenario.reference_csv", &format!("{:?}", csv.display().to_string()));
-    config.set(SIM_NODE, "sim.error_model.kind", error_model);
     config.set(SIM_NODE, "sim.seed", "1");
     let sim = config.sim().unwrap();
     let scenario = sim.scenario().clone();

@@ -1,8 +1,9 @@
 //! `platoon`: run the platoon pipeline and print the paper's metrics.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use anyhow::Context as _;
 use clap::{Parser, Subcommand, ValueEnum};
 use platoon::config::{RunConfig, LEARNER_NODE, SIM_NODE};
 use platoon::metrics::{self, percentile, MetricWindow, RunMetrics};
@@ -144,10 +145,10 @@ enum Cmd {
         /// Write table.md and results.csv here.
         #[arg(long, value_name = "DIR")]
         out: Option<PathBuf>,
-        /// Scenario 1 reference (default: ../shared/data/perl_reference/IDM_trajectory_1.csv).
+        /// Scenario 1 reference (default: params/paper/scenario1_*.yaml's, ../shared/data/perl_reference/IDM_trajectory_1.csv).
         #[arg(long, value_name = "CSV")]
         scenario1: Option<PathBuf>,
-        /// Scenario 2 reference (default: ../shared/data/perl_reference/OpenACC_trajectory_1.csv).
+        /// Scenario 2 reference (default: params/paper/scenario2_*.yaml's, ../shared/data/perl_reference/OpenACC_trajectory_1.csv).
         #[arg(long, value_name = "CSV")]
         scenario2: Option<PathBuf>,
         /// Parameter files applied before the scenario settings (default:
@@ -347,21 +348,14 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Cmd::PaperTable { seeds, out, scenario1, scenario2, params, jobs } => {
-            let data = PathBuf::from("../shared/data/perl_reference");
-            let s1 = scenario1.unwrap_or_else(|| data.join("IDM_trajectory_1.csv"));
-            let s2 = scenario2.unwrap_or_else(|| data.join("OpenACC_trajectory_1.csv"));
-            for f in [&s1, &s2] {
-                if !f.is_file() {
-                    anyhow::bail!("{}: no such reference file (give --scenario1/--scenario2)", f.display());
-                }
-            }
             let params = if params.is_empty() { vec![PathBuf::from("params/reference_code.yaml")] } else { params };
             let base = RunConfig { param_files: params, overrides: Vec::new() };
-            let tests = platoon::paper_table::paper_tests(&s1, &s2);
+            let tests = platoon::paper_table::paper_tests(Path::new("params/paper"), scenario1.as_deref(), scenario2.as_deref());
             let seed_list: Vec<u32> = (1..=seeds.max(1)).collect();
             let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             let started = Instant::now();
-            let results = platoon::paper_table::run_all(&base, &tests, &seed_list, jobs)?;
+            let results = platoon::paper_table::run_all(&base, &tests, &seed_list, jobs)
+                .context("a paper test did not run (the scenario files expect ../shared/data/perl_reference; or give --scenario1/--scenario2)")?;
             let (md, csv) = platoon::paper_table::render(&tests, &seed_list, &results);
             println!("{md}");
             eprintln!("{} runs in {:.1} s on {jobs} threads", tests.len() * 3 * seed_list.len(), started.elapsed().as_secs_f64());

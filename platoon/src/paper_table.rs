@@ -27,33 +27,44 @@ impl Method {
     }
 }
 
-/// One of the four tests: a reference file and an error model.
+/// One of the four tests: a scenario parameter file (reference and error model) and the
+/// paper's numbers for it.
 #[derive(Debug, Clone)]
 pub struct Test {
     pub name: String,
-    pub csv: PathBuf,
-    pub error_model: &'static str,
+    /// `params/paper/scenarioS_MODEL.yaml`, applied after the base parameter files.
+    pub scenario_file: PathBuf,
+    /// Replaces the scenario file's `reference_csv` when given.
+    pub reference_csv: Option<PathBuf>,
     /// The paper's Table 2 values: [CAE_p, CAE_v, MAE_p, MAE_v] for Physics, NN, PERL.
     pub paper: [[f64; 4]; 3],
 }
 
-/// The paper's four tests; Scenario 1 is `IDM_trajectory_1.csv` (the reference code's
-/// numbers match it), Scenario 2 the closest sample, `OpenACC_trajectory_1.csv`.
-pub fn paper_tests(idm: &Path, openacc: &Path) -> Vec<Test> {
-    let t = |name: &str, csv: &Path, error_model, paper| Test { name: name.to_owned(), csv: csv.to_owned(), error_model, paper };
+/// The paper's four tests, from the scenario files in `scenario_dir` (`params/paper`).
+/// Scenario 1 is `IDM_trajectory_1.csv` (the reference code's numbers match it), Scenario 2
+/// the closest sample, `OpenACC_trajectory_1.csv`; `scenario1`/`scenario2` replace them.
+pub fn paper_tests(scenario_dir: &Path, scenario1: Option<&Path>, scenario2: Option<&Path>) -> Vec<Test> {
+    let t = |s: u8, model: &str, paper| Test {
+        name: format!("Scenario {s} ({model} error)"),
+        scenario_file: scenario_dir.join(format!("scenario{s}_{model}.yaml")),
+        reference_csv: if s == 1 { scenario1 } else { scenario2 }.map(Path::to_owned),
+        paper,
+    };
     vec![
-        t("Scenario 1 (affine error)", idm, "affine", [[3689.0, 268.6, 7.0, 0.6], [2409.0, 200.5, 5.0, 0.5], [1884.0, 154.0, 3.7, 0.5]]),
-        t("Scenario 1 (quadratic error)", idm, "quadratic", [[5503.0, 367.6, 8.1, 0.8], [9194.0, 631.3, 16.2, 1.1], [2892.0, 273.8, 5.4, 0.6]]),
-        t("Scenario 2 (affine error)", openacc, "affine", [[12953.0, 838.5, 21.4, 1.1], [5089.0, 345.1, 9.0, 1.3], [1985.0, 155.1, 3.7, 0.6]]),
-        t("Scenario 2 (quadratic error)", openacc, "quadratic", [[3752.0, 310.6, 6.9, 0.9], [10016.0, 629.0, 16.3, 1.3], [1769.0, 277.0, 3.4, 1.7]]),
+        t(1, "affine", [[3689.0, 268.6, 7.0, 0.6], [2409.0, 200.5, 5.0, 0.5], [1884.0, 154.0, 3.7, 0.5]]),
+        t(1, "quadratic", [[5503.0, 367.6, 8.1, 0.8], [9194.0, 631.3, 16.2, 1.1], [2892.0, 273.8, 5.4, 0.6]]),
+        t(2, "affine", [[12953.0, 838.5, 21.4, 1.1], [5089.0, 345.1, 9.0, 1.3], [1985.0, 155.1, 3.7, 0.6]]),
+        t(2, "quadratic", [[3752.0, 310.6, 6.9, 0.9], [10016.0, 629.0, 16.3, 1.3], [1769.0, 277.0, 3.4, 1.7]]),
     ]
 }
 
 /// Metrics of one method on one test for one seed.
 pub fn run_one(base: &RunConfig, test: &Test, method: Method, seed: u32) -> anyhow::Result<ErrorMetrics> {
     let mut config = base.clone();
-    config.set(SIM_NODE, "scenario.reference_csv", &serde_json::to_string(&test.csv.display().to_string())?);
-    config.set(SIM_NODE, "sim.error_model.kind", test.error_model);
+    config.param_files.push(test.scenario_file.clone());
+    if let Some(csv) = &test.reference_csv {
+        config.set(SIM_NODE, "scenario.reference_csv", &serde_json::to_string(&csv.display().to_string())?);
+    }
     config.set(SIM_NODE, "sim.seed", &seed.to_string());
     config.set(LEARNER_NODE, "seed", &seed.to_string());
     if method == Method::Nn {
@@ -125,7 +136,8 @@ pub fn render(tests: &[Test], seeds: &[u32], results: &[Vec<Vec<ErrorMetrics>>])
     writeln!(md, "# Table 2, reproduced\n").unwrap();
     writeln!(md, "Mean ± standard deviation over seeds {seeds:?}; the paper's value in brackets. Gap = (X - PERL) / X * 100 from the means.\n").unwrap();
     for (t, test) in tests.iter().enumerate() {
-        writeln!(md, "## {} — `{}`\n", test.name, test.csv.file_name().map_or(String::new(), |f| f.to_string_lossy().into_owned())).unwrap();
+        let reference = test.reference_csv.as_ref().map_or(String::new(), |csv| format!(" on `{}`", csv.display()));
+        writeln!(md, "## {} — `{}`{reference}\n", test.name, test.scenario_file.display()).unwrap();
         writeln!(md, "| metric | Physics | NN | PERL |").unwrap();
         writeln!(md, "|---|---|---|---|").unwrap();
         for (label, ours, paper) in rows(test, &results[t]) {
