@@ -6,7 +6,8 @@ mod common;
 use platoon::config::{RunConfig, LEARNER_NODE, SIM_NODE};
 use platoon::metrics::{evaluate, MetricWindow, RunMetrics};
 use platoon::metrics::ErrorMetrics as RunTotals;
-use platoon::paper_table::{paper_tests, run_all, Method};
+use platoon::paper_table::{paper_tests, run_all};
+use platoon::sweep::{run_method, Method};
 use platoon::pipeline::run;
 
 fn metrics(csv: Option<&std::path::Path>, error_model: &str, perl: bool, seed: u32) -> RunMetrics {
@@ -74,21 +75,10 @@ fn with_an_ideal_actuator_perl_stays_close_to_physics() {
 
 #[test]
 fn perl_and_nn_runs_with_the_same_seed_are_bit_identical() {
-    let bits = |m: &RunMetrics| [m.total.cae_p, m.total.cae_v, m.total.mse_p].map(f64::to_bits);
+    let bits = |m: RunTotals| [m.cae_p, m.cae_v, m.mse_p].map(f64::to_bits);
     for method in [Method::Perl, Method::Nn] {
-        let run_once = |seed: u32| {
-            let mut config = RunConfig::default();
-            config.set(SIM_NODE, "sim.seed", &seed.to_string());
-            config.set(LEARNER_NODE, "seed", &seed.to_string());
-            if method == Method::Nn {
-                config.set(LEARNER_NODE, "output", "command");
-            }
-            let sim = config.sim().unwrap();
-            let scenario = sim.scenario().clone();
-            let record = run(sim, config.mpc().unwrap(), Some(config.learner().unwrap())).unwrap();
-            evaluate(&record.states, &scenario, MetricWindow::default())
-        };
-        assert_eq!(bits(&run_once(4)), bits(&run_once(4)), "{method:?}");
-        assert_ne!(bits(&run_once(4)), bits(&run_once(5)), "{method:?}");
+        let run_once = |seed: u32| bits(run_method(&RunConfig::default(), method, seed).unwrap().metrics);
+        assert_eq!(run_once(4), run_once(4), "{method:?}");
+        assert_ne!(run_once(4), run_once(5), "{method:?}");
     }
 }

@@ -131,8 +131,13 @@ impl ParamSet {
 
     /// Adds a `name:=value` assignment (value parsed as YAML, as `ros2 run ... -p` does).
     pub fn add_assignment(&mut self, text: &str) -> Result<(), ParamError> {
+        self.add_assignment_from(text, Source::CommandLine)
+    }
+
+    /// [`Self::add_assignment`] of an assignment that came from `origin`, which errors name.
+    pub fn add_assignment_from(&mut self, text: &str, origin: Source) -> Result<(), ParamError> {
         let fail = |message: &str| ParamError::Assignment {
-            origin: Source::CommandLine,
+            origin: origin.clone(),
             text: text.to_owned(),
             message: message.to_owned(),
         };
@@ -141,7 +146,7 @@ impl ParamSet {
             return Err(fail("empty parameter name"));
         }
         let value: Value = serde_yaml_ng::from_str(raw).map_err(|e| fail(&e.to_string()))?;
-        self.push(key, value, Source::CommandLine);
+        self.push(key, value, origin);
         Ok(())
     }
 
@@ -226,7 +231,7 @@ fn collect_node_sections<'a>(
 
 /// The line (1-based) of every mapping key of a YAML text, by its path of keys. serde's YAML
 /// values keep no positions, so the text is read again with yaml-rust2's marked events.
-fn key_lines(text: &str) -> BTreeMap<Vec<String>, usize> {
+pub fn key_lines(text: &str) -> BTreeMap<Vec<String>, usize> {
     use yaml_rust2::parser::{Event, MarkedEventReceiver, Parser};
     use yaml_rust2::scanner::Marker;
 

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context as _;
-use node_runtime::{node::RUNTIME_KEYS, ParamSet};
+use node_runtime::{node::RUNTIME_KEYS, params::Source, ParamSet};
 use platoon_mpc_node::{MpcCore, MpcParams};
 use residual_learner_node::{LearnerParams, ResidualLearner};
 use robot_bridge_node::bridge::BridgeParams;
@@ -21,8 +21,16 @@ pub const EMULATOR: &str = "zumo_emulator";
 #[derive(Debug, Clone, Default)]
 pub struct RunConfig {
     pub param_files: Vec<PathBuf>,
-    /// `(node, "key:=value")`, applied after the files in order.
-    pub overrides: Vec<(String, String)>,
+    /// Applied after the files, in order.
+    pub overrides: Vec<Override>,
+}
+
+/// One node's `key:=value`, and where it came from (errors name it).
+#[derive(Debug, Clone)]
+pub struct Override {
+    pub node: String,
+    pub assignment: String,
+    pub origin: Source,
 }
 
 impl RunConfig {
@@ -38,12 +46,17 @@ impl RunConfig {
         if !known.contains(&node) {
             anyhow::bail!("--set `{text}`: unknown node `{node}` (nodes: {})", known.join(", "));
         }
-        self.overrides.push((node.to_owned(), format!("{key}:={value}")));
+        self.overrides.push(Override { node: node.to_owned(), assignment: format!("{key}:={value}"), origin: Source::CommandLine });
         Ok(())
     }
 
     pub fn set(&mut self, node: &str, key: &str, value: &str) {
-        self.overrides.push((node.to_owned(), format!("{key}:={value}")));
+        self.set_from(node, key, value, Source::CommandLine);
+    }
+
+    /// [`Self::set`] of a value that came from `origin`.
+    pub fn set_from(&mut self, node: &str, key: &str, value: &str, origin: Source) {
+        self.overrides.push(Override { node: node.to_owned(), assignment: format!("{key}:={value}"), origin });
     }
 
     pub fn param_set(&self, node: &str) -> anyhow::Result<ParamSet> {
@@ -51,10 +64,8 @@ impl RunConfig {
         for f in &self.param_files {
             set.add_file(f, &format!("/{node}"))?;
         }
-        for (n, a) in &self.overrides {
-            if n == node {
-                set.add_assignment(a)?;
-            }
+        for o in self.overrides.iter().filter(|o| o.node == node) {
+            set.add_assignment_from(&o.assignment, o.origin.clone())?;
         }
         Ok(set)
     }
@@ -66,11 +77,9 @@ impl RunConfig {
             args.push("--params-file".into());
             args.push(f.display().to_string());
         }
-        for (n, a) in &self.overrides {
-            if n == node {
-                args.push("-p".into());
-                args.push(a.clone());
-            }
+        for o in self.overrides.iter().filter(|o| o.node == node) {
+            args.push("-p".into());
+            args.push(o.assignment.clone());
         }
         args
     }
@@ -117,10 +126,13 @@ impl RunConfig {
         Ok(params)
     }
 
+    pub fn learner_params(&self) -> anyhow::Result<LearnerParams> {
+        Ok(self.param_set(LEARNER_NODE)?.resolve(&format!("/{LEARNER_NODE}"), RUNTIME_KEYS)?)
+    }
+
     pub fn learner(&self) -> anyhow::Result<ResidualLearner> {
         let set = self.param_set(LEARNER_NODE)?;
-        let params: LearnerParams = set.resolve(&format!("/{LEARNER_NODE}"), RUNTIME_KEYS)?;
-        ResidualLearner::new(params).map_err(|e| set.blame(e.key(), format!("{LEARNER_NODE}: {e}")))
+        ResidualLearner::new(self.learner_params()?).map_err(|e| set.blame(e.key(), format!("{LEARNER_NODE}: {e}")))
     }
 
     pub fn mpc(&self) -> anyhow::Result<MpcCore> {

@@ -10,4 +10,6 @@ pub mod param_tool;
 pub mod pipeline;
 pub mod play;
 pub mod run_bag;
+pub mod sweep;
+pub mod tune;
 pub mod plot;

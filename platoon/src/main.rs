@@ -9,6 +9,7 @@ use platoon::config::{RunConfig, LEARNER_NODE, SIM_NODE};
 use platoon::metrics::{self, percentile, MetricWindow, RunMetrics};
 use platoon::launch::{Observations, Plant};
 use platoon::pipeline::{self, RunRecord};
+use platoon::sweep::{self, Method};
 use robot_bridge_node::emulator::EmulatorConfig;
 
 #[derive(Parser)]
@@ -29,16 +30,6 @@ enum ErrorModel {
 enum PlantKind {
     Sim,
     Robots,
-}
-
-#[derive(Clone, Copy, PartialEq, ValueEnum)]
-enum Controller {
-    /// The MPC with the physics model alone.
-    Physics,
-    /// The MPC plus the online-learned residual correction.
-    Perl,
-    /// The MPC's planned speed turned into the actuator command by a network alone.
-    Nn,
 }
 
 #[derive(Subcommand)]
@@ -162,6 +153,23 @@ enum Cmd {
     /// Parameters of running nodes, through the ROS 2 parameter services.
     #[command(subcommand)]
     Param(ParamCmd),
+    /// Search a parameter space with in-process runs; rank the configurations by an objective.
+    Tune {
+        /// The space file: base, scenarios, controller, search, parameters, objective, constraints.
+        space: PathBuf,
+        /// Run every configuration with seeds 1..=K (the simulator's noise and the learner).
+        #[arg(long, default_value_t = 1)]
+        seeds: u32,
+        /// Parallel runs (default: the number of cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Write results.csv, table.md and best.param.yaml here (default: tuning/<space file name>).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Rows of the printed ranking.
+        #[arg(long, default_value_t = 10)]
+        top: usize,
+    },
     /// Run a scenario in lockstep and print CAE, maximum error and MSE of position and speed.
     Run {
         /// ROS 2 parameter file(s), applied in order (later wins).
@@ -177,7 +185,7 @@ enum Cmd {
         #[arg(long, value_enum)]
         error_model: Option<ErrorModel>,
         #[arg(long, value_enum, default_value = "physics")]
-        controller: Controller,
+        controller: Method,
         /// Seed of the actuator noise and of the learner's initialization and shuffling.
         #[arg(long)]
         seed: Option<u32>,
@@ -352,7 +360,7 @@ fn main() -> anyhow::Result<()> {
             let base = RunConfig { param_files: params, overrides: Vec::new() };
             let tests = platoon::paper_table::paper_tests(Path::new("params/paper"), scenario1.as_deref(), scenario2.as_deref());
             let seed_list: Vec<u32> = (1..=seeds.max(1)).collect();
-            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let jobs = jobs.unwrap_or_else(sweep::cores);
             let started = Instant::now();
             let results = platoon::paper_table::run_all(&base, &tests, &seed_list, jobs)
                 .context("a paper test did not run (the scenario files expect ../shared/data/perl_reference; or give --scenario1/--scenario2)")?;
@@ -365,6 +373,7 @@ fn main() -> anyhow::Result<()> {
                 std::fs::write(dir.join("results.csv"), &csv)?;
             }
         }
+        Cmd::Tune { space, seeds, jobs, out, top } => tune(&space, seeds, jobs.unwrap_or_else(sweep::cores), out, top)?,
         Cmd::Param(ParamCmd::Generate { repo, check }) => {
             let changed = platoon::param_docs::generate(&repo, check)?;
             for path in &changed {
@@ -434,11 +443,8 @@ fn main() -> anyhow::Result<()> {
                 }
             };
             let started = Instant::now();
-            if controller == Controller::Nn {
-                config.set(LEARNER_NODE, "output", "command");
-            }
-            // PERL and NN both run the learner node; they differ in what it learns.
-            let with_learner = controller != Controller::Physics;
+            controller.configure(&mut config);
+            let with_learner = controller.learns();
             // Checked here even for DDS runs, so a bad learner parameter stops nothing midway.
             let learner = if with_learner { Some(config.learner()?) } else { None };
             let bag = record.map(|p| {
@@ -478,5 +484,52 @@ fn main() -> anyhow::Result<()> {
             }
         }
     }
+    Ok(())
+}
+
+/// `platoon tune`: load and check the space, run it with a progress bar, rank and write.
+fn tune(path: &Path, seeds: u32, jobs: usize, out: Option<PathBuf>, top: usize) -> anyhow::Result<()> {
+    use platoon::tune;
+    let space = tune::Space::load(path)?;
+    let configs = space.configurations()?;
+    space.check(&configs)?;
+    let seed_list: Vec<u32> = (1..=seeds.max(1)).collect();
+    let runs = configs.len() * space.scenarios.len().max(1) * seed_list.len();
+    eprintln!(
+        "{}: {} configuration(s) x {} scenario(s) x {} seed(s) = {runs} runs on {jobs} threads",
+        path.display(),
+        configs.len(),
+        space.scenarios.len().max(1),
+        seed_list.len()
+    );
+    let bar = indicatif::ProgressBar::new(runs as u64).with_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs, {elapsed} elapsed, about {eta} left").expect("a valid template"),
+    );
+    let started = Instant::now();
+    let evals = space.evaluate(&configs, &seed_list, jobs, |n| bar.set_position(n as u64));
+    bar.finish_and_clear();
+    let elapsed = started.elapsed().as_secs_f64();
+    let order = tune::ranking(&evals);
+    let table = tune::table(&space, &configs, &evals, &order, top);
+    println!("{table}");
+    let dir = out.unwrap_or_else(|| Path::new("tuning").join(path.file_stem().unwrap_or_default()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let write = |name: &str, text: &str| {
+        let file = dir.join(name);
+        std::fs::write(&file, text).with_context(|| format!("cannot write {}", file.display()))
+    };
+    write("results.csv", &tune::csv(&space, &configs, &evals, &order)?)?;
+    write("table.md", &table)?;
+    eprintln!(
+        "{runs} runs in {elapsed:.1} s ({:.2} configurations/s); every result in {}",
+        configs.len() as f64 / elapsed,
+        dir.join("results.csv").display()
+    );
+    let best = order[0];
+    if evals[best].error.is_some() || !evals[best].feasible {
+        anyhow::bail!("no configuration satisfies the constraints and runs (see {})", dir.join("results.csv").display());
+    }
+    write("best.param.yaml", &tune::best_param_file(&space, &configs[best], &evals[best], &seed_list)?)?;
+    eprintln!("best: configuration {} ({}); parameters in {}", best + 1, space.summary(&configs[best]), dir.join("best.param.yaml").display());
     Ok(())
 }

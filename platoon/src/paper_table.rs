@@ -4,28 +4,11 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::config::{RunConfig, LEARNER_NODE, SIM_NODE};
-use crate::metrics::{evaluate, gap_percent, ErrorMetrics, MetricWindow};
-use crate::pipeline::run;
+use anyhow::Context as _;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Method {
-    Physics,
-    Nn,
-    Perl,
-}
-
-pub const METHODS: [Method; 3] = [Method::Physics, Method::Nn, Method::Perl];
-
-impl Method {
-    pub fn name(self) -> &'static str {
-        match self {
-            Method::Physics => "Physics",
-            Method::Nn => "NN",
-            Method::Perl => "PERL",
-        }
-    }
-}
+use crate::config::{RunConfig, SIM_NODE};
+use crate::metrics::{gap_percent, ErrorMetrics};
+use crate::sweep::{parallel_map, run_method, METHODS};
 
 /// One of the four tests: a scenario parameter file (reference and error model) and the
 /// paper's numbers for it.
@@ -58,47 +41,26 @@ pub fn paper_tests(scenario_dir: &Path, scenario1: Option<&Path>, scenario2: Opt
     ]
 }
 
-/// Metrics of one method on one test for one seed.
-pub fn run_one(base: &RunConfig, test: &Test, method: Method, seed: u32) -> anyhow::Result<ErrorMetrics> {
+/// The test's configuration: `base`, then the scenario file, then the reference override.
+pub fn test_config(base: &RunConfig, test: &Test) -> anyhow::Result<RunConfig> {
     let mut config = base.clone();
     config.param_files.push(test.scenario_file.clone());
     if let Some(csv) = &test.reference_csv {
         config.set(SIM_NODE, "scenario.reference_csv", &serde_json::to_string(&csv.display().to_string())?);
     }
-    config.set(SIM_NODE, "sim.seed", &seed.to_string());
-    config.set(LEARNER_NODE, "seed", &seed.to_string());
-    if method == Method::Nn {
-        config.set(LEARNER_NODE, "output", "command");
-    }
-    config.align_preview()?;
-    let sim = config.sim()?;
-    let scenario = sim.scenario().clone();
-    let learner = if method == Method::Physics { None } else { Some(config.learner()?) };
-    let record = run(sim, config.mpc()?, learner)?;
-    Ok(evaluate(&record.states, &scenario, MetricWindow::default()).total)
+    Ok(config)
 }
 
 /// `results[test][method][seed]`, computed on `jobs` threads.
 pub fn run_all(base: &RunConfig, tests: &[Test], seeds: &[u32], jobs: usize) -> anyhow::Result<Vec<Vec<Vec<ErrorMetrics>>>> {
+    let configs = tests.iter().map(|t| test_config(base, t)).collect::<anyhow::Result<Vec<_>>>()?;
     let work: Vec<(usize, usize, usize)> = (0..tests.len())
         .flat_map(|t| (0..METHODS.len()).flat_map(move |m| (0..seeds.len()).map(move |s| (t, m, s))))
         .collect();
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    type Done = Vec<((usize, usize, usize), anyhow::Result<ErrorMetrics>)>;
-    let done: std::sync::Mutex<Done> = Default::default();
-    std::thread::scope(|scope| {
-        for _ in 0..jobs.max(1) {
-            scope.spawn(|| loop {
-                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                let Some(&(t, m, s)) = work.get(i) else { break };
-                let result = run_one(base, &tests[t], METHODS[m], seeds[s]);
-                done.lock().expect("no panics while locked").push(((t, m, s), result));
-            });
-        }
-    });
+    let outcomes = parallel_map(&work, jobs, |&(t, m, s)| run_method(&configs[t], METHODS[m], seeds[s]), |_| ());
     let mut results = vec![vec![vec![ErrorMetrics::default(); seeds.len()]; METHODS.len()]; tests.len()];
-    for ((t, m, s), r) in done.into_inner().expect("threads joined") {
-        results[t][m][s] = r?;
+    for (&(t, m, s), outcome) in work.iter().zip(outcomes) {
+        results[t][m][s] = outcome.with_context(|| format!("{}, {}, seed {}", tests[t].name, METHODS[m].name(), seeds[s]))?.metrics;
     }
     Ok(results)
 }

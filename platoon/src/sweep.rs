@@ -1,0 +1,97 @@
+//! Many in-process runs at once: one controller on one configuration and seed, and a pool of
+//! threads that runs a list of such jobs. `paper-table` and `tune` are both built on it.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{RunConfig, LEARNER_NODE, SIM_NODE};
+use crate::metrics::{evaluate, ErrorMetrics, MetricWindow};
+use crate::pipeline::run;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// The MPC with the physics model alone.
+    Physics,
+    /// The MPC's planned speed turned into the actuator command by a network alone.
+    Nn,
+    /// The MPC plus the online-learned residual correction.
+    Perl,
+}
+
+pub const METHODS: [Method; 3] = [Method::Physics, Method::Nn, Method::Perl];
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Physics => "Physics",
+            Method::Nn => "NN",
+            Method::Perl => "PERL",
+        }
+    }
+
+    /// Whether the method runs the learner (PERL and NN do; they differ in what it learns).
+    pub fn learns(self) -> bool {
+        self != Method::Physics
+    }
+
+    /// Sets what the method needs beyond the parameter files.
+    pub fn configure(self, config: &mut RunConfig) {
+        if self == Method::Nn {
+            config.set(LEARNER_NODE, "output", "command");
+        }
+    }
+}
+
+/// What one run gives a sweep.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RunOutcome {
+    pub metrics: ErrorMetrics,
+    /// MPC steps that fell back to the safe command.
+    pub fallbacks: usize,
+}
+
+/// `config` run in-process with `method`, the simulator's noise and the learner seeded with
+/// `seed`, evaluated over the default metric window.
+pub fn run_method(config: &RunConfig, method: Method, seed: u32) -> anyhow::Result<RunOutcome> {
+    let mut config = config.clone();
+    config.set(SIM_NODE, "sim.seed", &seed.to_string());
+    config.set(LEARNER_NODE, "seed", &seed.to_string());
+    method.configure(&mut config);
+    config.align_preview()?;
+    let sim = config.sim()?;
+    let scenario = sim.scenario().clone();
+    let learner = if method.learns() { Some(config.learner()?) } else { None };
+    let record = run(sim, config.mpc()?, learner)?;
+    Ok(RunOutcome {
+        metrics: evaluate(&record.states, &scenario, MetricWindow::default()).total,
+        fallbacks: record.solutions.iter().filter(|s| s.fallback).count(),
+    })
+}
+
+/// `f` of every job on `jobs` threads, in the jobs' order whatever order they finish in;
+/// `done` is called with the number finished so far after each.
+pub fn parallel_map<J: Sync, R: Send>(work: &[J], jobs: usize, f: impl Fn(&J) -> R + Sync, done: impl Fn(usize) + Sync) -> Vec<R> {
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<R>>> = Mutex::new(work.iter().map(|_| None).collect());
+    let finished = AtomicUsize::new(0);
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.clamp(1, work.len().max(1)) {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some(job) = work.get(i) else { break };
+                let result = f(job);
+                results.lock().expect("no panics while locked")[i] = Some(result);
+                done(finished.fetch_add(1, Ordering::Relaxed) + 1);
+            });
+        }
+    });
+    results.into_inner().expect("threads joined").into_iter().map(|r| r.expect("every job ran")).collect()
+}
+
+/// The number of cores, the default for `--jobs`.
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
