@@ -37,11 +37,16 @@ pub fn rel(a: f64, b: f64) -> f64 {
     (a - b).abs() / b.abs()
 }
 
+/// Whether this process may make network namespaces: root, with `unshare`.
+fn can_unshare() -> bool {
+    let as_root = Command::new("id").arg("-u").output().map(|o| o.stdout == b"0\n").unwrap_or(false);
+    as_root && Command::new("unshare").arg("--version").output().is_ok()
+}
+
 /// A shell script inside a fresh network namespace when possible, in ROS domain `domain`;
 /// `$BIN` is the folder of the workspace binaries.
 pub fn isolated_script(domain: u16, script: &str) -> Output {
-    let as_root = Command::new("id").arg("-u").output().map(|o| o.stdout == b"0\n").unwrap_or(false);
-    let mut cmd = if as_root && Command::new("unshare").arg("--version").output().is_ok() {
+    let mut cmd = if can_unshare() {
         let mut c = Command::new("unshare");
         c.args(["-n", "sh", "-c", &format!("ip link set lo up || exit 1\n{script}")]);
         c
@@ -54,6 +59,30 @@ pub fn isolated_script(domain: u16, script: &str) -> Output {
         .env("BIN", bin_dir())
         .env_remove(node_runtime::node::DDS_INTERFACES_ENV);
     cmd.output().expect("run")
+}
+
+/// A shell script inside a fresh network namespace whose veth pair carries multicast, as a
+/// LAN does, for peers that discover by multicast (Fast DDS; our nodes with
+/// `PLATOON_DDS_INTERFACES=all`); in ROS domain `domain`. `None` when no namespace can be
+/// made (not root): multicast discovery never runs outside one.
+pub fn isolated_lan_script(domain: u16, script: &str) -> Option<Output> {
+    if !can_unshare() {
+        eprintln!("note: not root, so no network namespace: the multicast test is skipped");
+        return None;
+    }
+    let setup = "ip link set lo up || exit 1\n\
+                 ip link add v0 type veth peer name v1 || exit 1\n\
+                 ip addr add 10.77.0.1/24 dev v0 && ip link set v0 up && ip link set v1 up || exit 1\n\
+                 ip route add 224.0.0.0/4 dev v0 || exit 1\n";
+    let out = Command::new("unshare")
+        .args(["-n", "sh", "-c", &format!("{setup}{script}")])
+        .env("ROS_DOMAIN_ID", domain.to_string())
+        .env("BIN", bin_dir())
+        .env(node_runtime::node::DDS_INTERFACES_ENV, "all")
+        .env("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+        .output()
+        .expect("run");
+    Some(out)
 }
 
 pub fn quote(s: &str) -> String {

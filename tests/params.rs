@@ -51,7 +51,26 @@ fn schemas_default_files_and_readme_tables_match_the_code() {
 /// key and the range, and changes nothing.
 #[test]
 fn a_weight_set_mid_run_changes_the_commands_from_a_defined_step() {
-    let dir = std::env::temp_dir().join(format!("platoon-live-params-{}", std::process::id()));
+    let set = |value: &str, timeout: u32| format!("\"$BIN/platoon\" param set /platoon_mpc_node weights.speed {value} --timeout {timeout}");
+    // An integer for a double parameter is sent as a double by `platoon param set`.
+    weight_set_mid_run("platoon", &set("10000000.0", 10), &set("20", 20), |script| Some(common::isolated_script(77, script)));
+}
+
+/// The same change from rclpy's parameter client (ROS 2 Kilted, Fast DDS), in a namespace
+/// with multicast so that Fast DDS discovers our nodes as on a LAN.
+#[test]
+fn a_weight_set_mid_run_by_rclpy_changes_the_commands_from_a_defined_step() {
+    let python = std::env::var("PLATOON_PYTHON").unwrap_or_else(|_| common::repo().join(".venv/bin/python").display().to_string());
+    let client = common::repo().join("tests/ros2_peer/set_parameter.py");
+    let set = |value: &str, timeout: u32| format!("{} {} /platoon_mpc_node weights.speed {value} --timeout {timeout}", common::quote(&python), common::quote(client.to_str().unwrap()));
+    weight_set_mid_run("rclpy", &set("10000000.0", 10), &set("20.0", 20), |script| common::isolated_lan_script(79, script));
+}
+
+/// A long lockstep run whose weights.speed `refuse` sets out of range and `accept` sets to
+/// 20 mid-run, against the same run unchanged: the commands are equal up to the logged
+/// step and differ from it, and only the accepted change is announced.
+fn weight_set_mid_run(name: &str, refuse: &str, accept: &str, isolated: impl Fn(&str) -> Option<std::process::Output>) {
+    let dir = std::env::temp_dir().join(format!("platoon-live-params-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let (changed, baseline) = (dir.join("changed.mcap"), dir.join("baseline.mcap"));
     // 4500 steps of the IDM scenario with a 30-step horizon take several seconds in
@@ -62,8 +81,8 @@ fn a_weight_set_mid_run_changes_the_commands_from_a_defined_step() {
 {run} --record {changed} >/dev/null &
 RUN=$!
 sleep 1.5
-"$BIN/platoon" param set /platoon_mpc_node weights.speed 1e7 --timeout 10 2>refused.txt && exit 21
-"$BIN/platoon" param set /platoon_mpc_node weights.speed 20 --timeout 20 || exit 22
+{refuse} 2>refused.txt && exit 21
+{accept} || exit 22
 wait $RUN || exit 23
 {run} --record {baseline} >/dev/null || exit 24
 cat refused.txt >&2
@@ -71,7 +90,7 @@ cat refused.txt >&2
         changed = common::quote(changed.to_str().unwrap()),
         baseline = common::quote(baseline.to_str().unwrap()),
     );
-    let out = common::isolated_script(77, &format!("cd {}\n{script}", common::quote(dir.to_str().unwrap())));
+    let Some(out) = isolated(&format!("cd {}\n{script}", common::quote(dir.to_str().unwrap()))) else { return };
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "exit {:?}\n{err}", out.status.code());
     assert!(err.contains("refused weights.speed") && err.contains("weights.speed = 10000000.0") && err.contains("[0, 1e6]"), "{err}");
