@@ -51,9 +51,14 @@ fn schemas_default_files_and_readme_tables_match_the_code() {
 /// key and the range, and changes nothing.
 #[test]
 fn a_weight_set_mid_run_changes_the_commands_from_a_defined_step() {
-    let set = |value: &str, timeout: u32| format!("\"$BIN/platoon\" param set /platoon_mpc_node weights.speed {value} --timeout {timeout}");
+    let set = |name: &str, value: &str, timeout: u32| format!("\"$BIN/platoon\" param set /platoon_mpc_node {name} {value} --timeout {timeout}");
+    // A horizon the simulator's 31-entry reference cannot serve is refused too.
+    let refusals = [
+        (set("weights.speed", "10000000.0", 10), vec!["refused weights.speed", "weights.speed = 10000000.0", "[0, 1e6]"]),
+        (set("horizon", "40", 10), vec!["refused horizon", "horizon = 40 needs 41 reference entries", "carries 31"]),
+    ];
     // An integer for a double parameter is sent as a double by `platoon param set`.
-    weight_set_mid_run("platoon", &set("10000000.0", 10), &set("20", 20), |script| Some(common::isolated_script(77, script)));
+    weight_set_mid_run("platoon", &refusals, &set("weights.speed", "20", 20), |script| Some(common::isolated_script(77, script)));
 }
 
 /// The same change from rclpy's parameter client (ROS 2 Kilted, Fast DDS), in a namespace
@@ -63,13 +68,15 @@ fn a_weight_set_mid_run_by_rclpy_changes_the_commands_from_a_defined_step() {
     let python = std::env::var("PLATOON_PYTHON").unwrap_or_else(|_| common::repo().join(".venv/bin/python").display().to_string());
     let client = common::repo().join("tests/ros2_peer/set_parameter.py");
     let set = |value: &str, timeout: u32| format!("{} {} /platoon_mpc_node weights.speed {value} --timeout {timeout}", common::quote(&python), common::quote(client.to_str().unwrap()));
-    weight_set_mid_run("rclpy", &set("10000000.0", 10), &set("20.0", 20), |script| common::isolated_lan_script(79, script));
+    let refusals = [(set("10000000.0", 10), vec!["refused weights.speed", "weights.speed = 10000000.0", "[0, 1e6]"])];
+    weight_set_mid_run("rclpy", &refusals, &set("20.0", 20), |script| common::isolated_lan_script(79, script));
 }
 
-/// A long lockstep run whose weights.speed `refuse` sets out of range and `accept` sets to
-/// 20 mid-run, against the same run unchanged: the commands are equal up to the logged
-/// step and differ from it, and only the accepted change is announced.
-fn weight_set_mid_run(name: &str, refuse: &str, accept: &str, isolated: impl Fn(&str) -> Option<std::process::Output>) {
+/// A long lockstep run in which each refusal's command is refused (its error naming the
+/// needles) and then `accept` sets weights.speed to 20, mid-run, against the same run
+/// unchanged: the commands are equal up to the logged step and differ from it, and only the
+/// accepted change is announced.
+fn weight_set_mid_run(name: &str, refusals: &[(String, Vec<&str>)], accept: &str, isolated: impl Fn(&str) -> Option<std::process::Output>) {
     let dir = std::env::temp_dir().join(format!("platoon-live-params-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let (changed, baseline) = (dir.join("changed.mcap"), dir.join("baseline.mcap"));
@@ -81,19 +88,22 @@ fn weight_set_mid_run(name: &str, refuse: &str, accept: &str, isolated: impl Fn(
 {run} --record {changed} >/dev/null &
 RUN=$!
 sleep 1.5
-{refuse} 2>refused.txt && exit 21
+{refuse}
 {accept} || exit 22
 wait $RUN || exit 23
 {run} --record {baseline} >/dev/null || exit 24
 cat refused.txt >&2
 "#,
+        refuse = refusals.iter().map(|(cmd, _)| format!("{cmd} 2>>refused.txt && exit 21")).collect::<Vec<_>>().join("\n"),
         changed = common::quote(changed.to_str().unwrap()),
         baseline = common::quote(baseline.to_str().unwrap()),
     );
     let Some(out) = isolated(&format!("cd {}\n{script}", common::quote(dir.to_str().unwrap()))) else { return };
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "exit {:?}\n{err}", out.status.code());
-    assert!(err.contains("refused weights.speed") && err.contains("weights.speed = 10000000.0") && err.contains("[0, 1e6]"), "{err}");
+    for needle in refusals.iter().flat_map(|(_, needles)| needles) {
+        assert!(err.contains(needle), "`{needle}` missing: {err}");
+    }
 
     let commands = |path: &std::path::Path| -> Vec<Vec<f64>> {
         let bag = platoon_bag::Bag::open(path).unwrap();

@@ -290,6 +290,17 @@ ros_message! {
     }
 }
 
+impl PlatoonReference {
+    /// Entries (steps k, k+1, ...) that every vehicle's reference carries.
+    pub fn preview_len(&self) -> usize {
+        std::iter::once(&self.leader)
+            .chain(&self.followers)
+            .map(|v| v.position_m.len().min(v.speed_mps.len()).min(v.acceleration_mps2.len()))
+            .min()
+            .unwrap_or(0)
+    }
+}
+
 impl PlatoonCommand {
     pub const STATUS_SOLVED: u8 = 0;
     pub const STATUS_ALMOST_SOLVED: u8 = 1;

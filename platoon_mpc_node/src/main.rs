@@ -1,6 +1,9 @@
 //! `platoon_mpc_node`: turns each platoon state (with the reference of the same step) into
 //! a physics speed command. Run as `platoon_mpc_node --ros-args --params-file FILE`.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+
 use anyhow::Context as _;
 use futures::StreamExt;
 use node_runtime::node::LogLevel;
@@ -26,7 +29,22 @@ async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
     let (args, set, params) = NodeArgs::load::<MpcParams>("platoon_mpc_node", &argv)?;
     let mut mpc = MpcCore::new(params.clone()).map_err(|e| set.blame(e.key(), &e))?;
-    let (mut node, mut live) = RosNode::start_live(args, set, &params, |next: &MpcParams| next.validate().map_err(|e| e.to_string()))?;
+    // Entries per vehicle of the newest reference (0: none yet). A live change that needs
+    // more (a longer horizon) is refused, rather than leaving every later state unsolvable.
+    let preview = Arc::new(AtomicUsize::new(0));
+    let seen = preview.clone();
+    let check = move |next: &MpcParams| {
+        next.validate().map_err(|e| e.to_string())?;
+        let (need, have) = (next.reference_len(), seen.load(Ordering::Relaxed));
+        if have > 0 && need > have {
+            return Err(format!(
+                "horizon = {} needs {need} reference entries per vehicle, platoon/reference carries {have} (raise the publisher's preview_steps first)",
+                next.horizon
+            ));
+        }
+        Ok(())
+    };
+    let (mut node, mut live) = RosNode::start_live(args, set, &params, check)?;
     let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
     let references = node.subscription::<PlatoonReference>("platoon/reference", TopicKind::Data)?;
     let commands = node.publisher::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
@@ -43,7 +61,10 @@ async fn main() -> anyhow::Result<()> {
     loop {
         tokio::select! {
             Some(msg) = ref_stream.next() => match msg {
-                Ok((r, _)) => pending.insert_b(r.step, r),
+                Ok((r, _)) => {
+                    preview.store(r.preview_len(), Ordering::Relaxed);
+                    pending.insert_b(r.step, r);
+                }
                 Err(e) => { counters.undecodable += 1; node.log(LogLevel::Warn, &format!("undecodable reference: {e:?}")); }
             },
             Some(msg) = state_stream.next() => match msg {
