@@ -38,7 +38,7 @@ async fn main() -> anyhow::Result<()> {
         let (need, have) = (next.reference_len(), seen.load(Ordering::Relaxed));
         if have > 0 && need > have {
             return Err(format!(
-                "horizon = {} needs {need} reference entries per vehicle, platoon/reference carries {have} (raise the publisher's preview_steps first)",
+                "horizon = {} needs {need} reference entries per vehicle, platoon/reference carries {have} (its publisher needs a larger preview_steps, set at its start)",
                 next.horizon
             ));
         }
