@@ -109,7 +109,16 @@ impl Plant {
 /// applies its residual.
 /// With `bag_path`, `platoon_recorder` runs too and writes every topic to that MCAP bag; a
 /// recording that fails midway is reported in [`Observations::recording_error`].
-pub async fn run_dds(config: &RunConfig, plant: &Plant, steps: u64, namespace: &str, with_learner: bool, bag_path: Option<&Path>) -> anyhow::Result<(RunRecord, Observations)> {
+/// The plant also waits for `external_subscribers` subscribers of the state from outside.
+pub async fn run_dds(
+    config: &RunConfig,
+    plant: &Plant,
+    steps: u64,
+    namespace: &str,
+    with_learner: bool,
+    bag_path: Option<&Path>,
+    external_subscribers: u32,
+) -> anyhow::Result<(RunRecord, Observations)> {
     let ns_remap = format!("__ns:={namespace}");
     let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_launcher", "-r", &ns_remap].map(String::from).into();
     let mut node = RosNode::start(NodeArgs::parse("platoon_launcher", &argv)?, ParamSet::default(), &())?;
@@ -149,7 +158,7 @@ pub async fn run_dds(config: &RunConfig, plant: &Plant, steps: u64, namespace: &
     let (plant_node, wait_key, residual_key) = plant.node();
     let mut sim_config = config.clone();
     // The plant starts once the controllers and this launcher subscribe to the state.
-    let subscribers = 2 + u32::from(with_learner) + u32::from(recorder.is_some());
+    let subscribers = 2 + u32::from(with_learner) + u32::from(recorder.is_some()) + external_subscribers;
     sim_config.set(plant_node, wait_key, &subscribers.to_string());
     if with_learner {
         sim_config.set(plant_node, residual_key, "true");

@@ -208,6 +208,10 @@ enum Cmd {
         /// ROS 2 namespace of all nodes (DDS runs only).
         #[arg(long, default_value = "/")]
         namespace: String,
+        /// Also wait for this many subscribers of the state from outside the launch (a ROS 2
+        /// monitor, say) before the first step, so that they see every step (DDS runs only).
+        #[arg(long, value_name = "N", default_value_t = 0)]
+        external_subscribers: u32,
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
@@ -395,7 +399,7 @@ fn main() -> anyhow::Result<()> {
                 println!("{name}: {value:?}");
             }
         }
-        Cmd::Run { params, set, reference, error_model, controller, seed, plant, emulator, in_process, record, namespace, json } => {
+        Cmd::Run { params, set, reference, error_model, controller, seed, plant, emulator, in_process, record, namespace, external_subscribers, json } => {
             let mut config = RunConfig { param_files: params, overrides: Vec::new() };
             let sim_options_given = reference.is_some() || error_model.is_some();
             if let Some(r) = reference {
@@ -468,7 +472,7 @@ fn main() -> anyhow::Result<()> {
                 _ => {
                     drop((mpc, learner));
                     let rt = tokio::runtime::Runtime::new()?;
-                    let (record, seen) = rt.block_on(platoon::launch::run_dds(&config, &plant, steps, &namespace, with_learner, bag.as_deref()))?;
+                    let (record, seen) = rt.block_on(platoon::launch::run_dds(&config, &plant, steps, &namespace, with_learner, bag.as_deref(), external_subscribers))?;
                     (record, Some(seen))
                 }
             };

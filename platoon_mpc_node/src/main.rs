@@ -56,6 +56,9 @@ async fn main() -> anyhow::Result<()> {
     // The last command, republished when the same state arrives again (a resend).
     let mut last: Option<PlatoonCommand> = None;
     let mut counters = Counters::default();
+    // Ctrl-C and SIGTERM end the loop, also where a shell started the node in the
+    // background with SIGINT ignored.
+    let mut stop = node_runtime::stop::StopSignals::new()?;
     let mut state_stream = std::pin::pin!(states.async_stream());
     let mut ref_stream = std::pin::pin!(references.async_stream());
     loop {
@@ -71,6 +74,7 @@ async fn main() -> anyhow::Result<()> {
                 Ok((s, _)) => pending.insert_a(s.step, s),
                 Err(e) => { counters.undecodable += 1; node.log(LogLevel::Warn, &format!("undecodable state: {e:?}")); }
             },
+            _ = stop.recv() => break,
             else => break,
         }
         // Solve every state whose reference is here, oldest first.

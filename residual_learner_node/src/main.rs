@@ -37,6 +37,9 @@ async fn main() -> anyhow::Result<()> {
     let mut pending: StepPairs<PlatoonState, PlatoonCommand> = StepPairs::new(PENDING_STEPS);
     let mut last: Option<ResidualCorrection> = None;
     let mut job: Option<JoinHandle<TrainOutcome>> = None;
+    // Ctrl-C and SIGTERM end the loop, also where a shell started the node in the
+    // background with SIGINT ignored.
+    let mut stop = node_runtime::stop::StopSignals::new()?;
     let mut state_stream = std::pin::pin!(states.async_stream());
     let mut command_stream = std::pin::pin!(commands.async_stream());
     loop {
@@ -49,6 +52,7 @@ async fn main() -> anyhow::Result<()> {
                 Ok((c, _)) => pending.insert_b(c.step, c),
                 Err(e) => node.log(LogLevel::Warn, &format!("undecodable command: {e:?}")),
             },
+            _ = stop.recv() => break,
             else => break,
         }
         for (step, state, command) in pending.take_ready() {
