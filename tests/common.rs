@@ -38,7 +38,7 @@ pub fn rel(a: f64, b: f64) -> f64 {
 }
 
 /// Whether this process may make network namespaces: root, with `unshare`.
-fn can_unshare() -> bool {
+pub fn can_unshare() -> bool {
     let as_root = Command::new("id").arg("-u").output().map(|o| o.stdout == b"0\n").unwrap_or(false);
     as_root && Command::new("unshare").arg("--version").output().is_ok()
 }
