@@ -69,6 +69,15 @@ pub struct TimingParams {
     /// Longest wait for those subscribers.
     #[schemars(range(max = 3600.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub startup_timeout_s: f64,
+    /// Real time: without a command, the last one is held this long; then the followers
+    /// slow down at `stop_decel_mps2` until commands come again.
+    #[schemars(range(max = 60.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
+    pub command_hold_s: f64,
+    /// Real time: after `command_hold_s` without a command, each follower's held command
+    /// ramps down at this rate to 0; all by the same amount, so their differences (and the
+    /// trends of the gaps) are kept while the platoon slows.
+    #[schemars(range(max = 10.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s^2"))]
+    pub stop_decel_mps2: f64,
 }
 
 impl Default for TimingParams {
@@ -79,8 +88,20 @@ impl Default for TimingParams {
             resend_period_s: 1.0,
             wait_for_subscribers: 1,
             startup_timeout_s: 60.0,
+            command_hold_s: 0.5,
+            stop_decel_mps2: 2.0,
         }
     }
+}
+
+/// What to command `missing_s` after the last command, when none comes: the last command
+/// (or, before any, the current speeds) for `hold_s`, then that command ramped down at
+/// `decel_mps2` for the time since, not below 0. The ramp starts from the command, not from
+/// the measured speed, so it slows the vehicles whatever the actuator's error.
+pub fn command_without_controller(t: &TimingParams, missing_s: f64, last: Option<&[f64]>, speeds_mps: &[f64]) -> Vec<f64> {
+    let held = last.unwrap_or(speeds_mps);
+    let slowing_s = (missing_s - t.command_hold_s).max(0.0);
+    held.iter().map(|c| (c - t.stop_decel_mps2 * slowing_s).max(0.0)).collect()
 }
 
 /// The learned residual added to the physics command (PERL).
@@ -159,5 +180,22 @@ impl SimNodeParams {
         let scenario = self.scenario()?;
         let warnings = scenario.check_gaps(self.scenario.check_gap_min_m, self.scenario.check_gap_max_m)?;
         Ok((SimCore::new(self.sim.clone(), scenario)?, warnings))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn without_a_controller_the_last_command_is_held_then_ramped_down_to_a_stop() {
+        let t = TimingParams { command_hold_s: 0.5, stop_decel_mps2: 2.0, ..Default::default() };
+        let (last, speeds) = ([21.0, 19.0, 1.0], [20.0, 18.0, 0.1]);
+        assert_eq!(command_without_controller(&t, 0.1, Some(&last), &speeds), last.to_vec());
+        assert_eq!(command_without_controller(&t, 0.5, None, &speeds), speeds.to_vec());
+        // 2 m/s^2 for the 0.25 s past the hold, from the held command, never backwards.
+        let slow = command_without_controller(&t, 0.75, Some(&last), &speeds);
+        assert_eq!(slow, vec![20.5, 18.5, 0.5]);
+        assert_eq!(command_without_controller(&t, 20.0, Some(&last), &speeds), vec![0.0; 3]);
     }
 }

@@ -45,6 +45,7 @@ struct Counters {
     residuals_received: u64,
     residuals_rejected: u64,
     residuals_missing: u64,
+    slowing_steps: u64,
 }
 
 impl Counters {
@@ -60,6 +61,7 @@ impl Counters {
             ("residuals_received", self.residuals_received.to_string()),
             ("residuals_rejected", self.residuals_rejected.to_string()),
             ("residuals_missing", self.residuals_missing.to_string()),
+            ("slowing_steps", self.slowing_steps.to_string()),
         ]
     }
 }
@@ -80,6 +82,8 @@ struct StepInputs {
     command: Option<PlatoonCommand>,
     command_at: Option<Instant>,
     residual: Option<Vec<f64>>,
+    /// A residual message (of any step) came since this was last cleared.
+    residual_seen: bool,
 }
 
 impl StepInputs {
@@ -130,6 +134,7 @@ impl StepInputs {
 
     fn offer_residual(&mut self, node: &RosNode, sim: &SimCore, r: ResidualCorrection, counters: &mut Counters) {
         counters.residuals_received += 1;
+        self.residual_seen = true;
         if r.step != sim.step_index() || self.residual.is_some() {
             return;
         }
@@ -159,17 +164,30 @@ async fn run_lockstep(node: &RosNode, io: &Io, sim: &mut SimCore, p: &SimNodePar
     let resend = Duration::from_secs_f64(p.timing.resend_period_s);
     let give_up = Duration::from_secs_f64(p.timing.command_timeout_s);
     let residual_wait = Duration::from_secs_f64(p.residual.timeout_s);
-    let wants_residual = io.residual.is_some();
     let mut inputs = StepInputs::default();
+    // Whether the learner answers: after a residual fails to come within
+    // `residual.timeout_s`, the steps go on with physics alone and without waiting, until a
+    // residual message (a restarted learner's) shows it is back.
+    let mut learner_answers = io.residual.is_some();
     while !sim.is_finished() {
         publish_step(node, io, sim).await?;
         let started = Instant::now();
         let mut last_send = started;
+        if io.residual.is_some() && !learner_answers && std::mem::take(&mut inputs.residual_seen) {
+            learner_answers = true;
+            warn(node, io, sim, DiagnosticStatus::LEVEL_OK, "residuals are back: physics plus residual again", counters).await;
+        }
         loop {
             let wait = match inputs.command_at {
                 // Without a residual after `residual.timeout_s`, the physics command alone.
-                Some(at) if !wants_residual || inputs.residual.is_some() || at.elapsed() >= residual_wait => {
-                    inputs.apply(sim, wants_residual, counters)?;
+                Some(at) if !learner_answers || inputs.residual.is_some() || at.elapsed() >= residual_wait => {
+                    if learner_answers && inputs.residual.is_none() {
+                        learner_answers = false;
+                        inputs.residual_seen = false;
+                        let text = format!("no residual within {:.2} s (residual.timeout_s): physics commands alone until the learner answers again", residual_wait.as_secs_f64());
+                        warn(node, io, sim, DiagnosticStatus::LEVEL_WARN, &text, counters).await;
+                    }
+                    inputs.apply(sim, io.residual.is_some(), counters)?;
                     break;
                 }
                 Some(at) => residual_wait.saturating_sub(at.elapsed()).min(resend.saturating_sub(last_send.elapsed())),
@@ -197,12 +215,22 @@ async fn run_lockstep(node: &RosNode, io: &Io, sim: &mut SimCore, p: &SimNodePar
     Ok(())
 }
 
-async fn run_real_time(node: &RosNode, io: &Io, sim: &mut SimCore, counters: &mut Counters) -> anyhow::Result<()> {
-    let period = Duration::from_secs_f64(sim.scenario().dt_s);
-    let mut ticker = tokio::time::interval(period);
+/// Logs `text` and reports it on `/diagnostics` with the counters so far.
+async fn warn(node: &RosNode, io: &Io, sim: &SimCore, level: u8, text: &str, counters: &Counters) {
+    let message = format!("step {}: {text}", sim.step_index());
+    node.log(if level == DiagnosticStatus::LEVEL_OK { LogLevel::Info } else { LogLevel::Warn }, &message);
+    let d = diagnostics::status(&node.args.fully_qualified_name(), sim.stamp(sim.step_index()), level, message, &counters.values());
+    io.diagnostics.async_publish(d).await.ok();
+}
+
+async fn run_real_time(node: &RosNode, io: &Io, sim: &mut SimCore, p: &SimNodeParams, counters: &mut Counters) -> anyhow::Result<()> {
+    let dt_s = sim.scenario().dt_s;
+    let mut ticker = tokio::time::interval(Duration::from_secs_f64(dt_s));
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let wants_residual = io.residual.is_some();
     let mut latest: Option<PlatoonCommand> = None;
+    // Steps in a row without a command.
+    let mut missing = 0u64;
     let mut inputs = StepInputs::default();
     ticker.tick().await;
     while !sim.is_finished() {
@@ -216,14 +244,33 @@ async fn run_real_time(node: &RosNode, io: &Io, sim: &mut SimCore, counters: &mu
                 () = inputs.receive(node, io, sim, counters) => {}
             }
         }
-        if inputs.command.is_none() {
+        if inputs.command.is_some() {
+            if missing > 0 {
+                warn(node, io, sim, DiagnosticStatus::LEVEL_OK, &format!("commands are back after {missing} steps without one"), counters).await;
+            }
+            missing = 0;
+            latest.clone_from(&inputs.command);
+        } else {
             counters.commands_missing += 1;
-            // Documented behaviour: hold the last command received; before any, hold the
-            // speeds the vehicles have.
-            let speeds = latest.as_ref().map_or_else(|| sim.state().vehicles.iter().map(|v| v.speed_mps).collect(), |c| c.speed_command_mps.clone());
-            inputs.command = Some(PlatoonCommand { step: sim.step_index(), speed_command_mps: speeds, ..Default::default() });
+            missing += 1;
+            let missing_s = missing as f64 * dt_s;
+            let speeds: Vec<f64> = sim.state().vehicles.iter().map(|v| v.speed_mps).collect();
+            let command = sim_node::config::command_without_controller(&p.timing, missing_s, latest.as_ref().map(|c| c.speed_command_mps.as_slice()), &speeds);
+            if missing == 1 {
+                warn(node, io, sim, DiagnosticStatus::LEVEL_WARN, &format!("no command: holding the last one for {} s (timing.command_hold_s)", p.timing.command_hold_s), counters).await;
+            }
+            if missing_s > p.timing.command_hold_s {
+                counters.slowing_steps += 1;
+                if (missing - 1) as f64 * dt_s <= p.timing.command_hold_s {
+                    let text = format!("no command for {missing_s:.2} s: ramping every follower's command down at {} m/s^2 (timing.stop_decel_mps2)", p.timing.stop_decel_mps2);
+                    warn(node, io, sim, DiagnosticStatus::LEVEL_WARN, &text, counters).await;
+                }
+            }
+            // Not `latest`: a returning controller's first command replaces this one. A
+            // residual belongs to a physics command, so none goes with this one.
+            inputs.residual = None;
+            inputs.command = Some(PlatoonCommand { step: sim.step_index(), speed_command_mps: command, ..Default::default() });
         }
-        latest.clone_from(&inputs.command);
         inputs.apply(sim, wants_residual, counters)?;
     }
     Ok(())
@@ -282,7 +329,7 @@ async fn main() -> anyhow::Result<()> {
     let started = Instant::now();
     let result = match p.timing.mode {
         TimingMode::Lockstep => run_lockstep(&node, &io, &mut sim, &p, &mut counters).await,
-        TimingMode::RealTime => run_real_time(&node, &io, &mut sim, &mut counters).await,
+        TimingMode::RealTime => run_real_time(&node, &io, &mut sim, &p, &mut counters).await,
     };
     let (level, message) = match &result {
         Ok(()) => (DiagnosticStatus::LEVEL_OK, format!("run complete: {} steps", sim.steps())),
