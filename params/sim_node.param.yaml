@@ -76,7 +76,7 @@ sim_node:
       startup_timeout_s: 60.0
       # Real time: without a command, the last one is held this long; then the followers slow down at `stop_decel_mps2` until commands come again. Range: (0, 60] s.
       command_hold_s: 0.5
-      # Real time: after `command_hold_s` without a command, each follower's command drops by this much per second from its own speed, down to 0, keeping the relative speeds (and so the trends of the gaps) while the platoon slows. Range: (0, 10] m/s^2.
+      # Real time: after `command_hold_s` without a command, each follower's held command ramps down at this rate to 0; all by the same amount, so their differences (and the trends of the gaps) are kept while the platoon slows. Range: (0, 10] m/s^2.
       stop_decel_mps2: 2.0
     residual:
       # Subscribe to `platoon/residual` and apply `physics + residual`.
