@@ -1,0 +1,220 @@
+//! Hostile input, property-tested with a fixed seed and a bounded number of cases: the CDR
+//! decoding of every message type, the parameter YAML loader for every node, the robot
+//! protocol decoder and the CSV scenario loader never panic, and never make one
+//! allocation larger than [`MAX_ALLOCATION`] for inputs of at most a few KiB.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use byteorder::LittleEndian;
+use platoon_msgs::*;
+use proptest::prelude::*;
+use proptest::test_runner::{Config, RngSeed};
+
+/// The largest single allocation any test here may make. Inputs are at most 4 KiB, so
+/// anything near this means a length read from the input was trusted.
+const MAX_ALLOCATION: usize = 16 << 20;
+
+/// The system allocator, remembering the largest request.
+struct Largest;
+
+static LARGEST: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Largest {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        LARGEST.fetch_max(layout.size(), Ordering::Relaxed);
+        // SAFETY: forwarded unchanged to the system allocator.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: `ptr` came from `System.alloc` with this layout.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        LARGEST.fetch_max(new_size, Ordering::Relaxed);
+        // SAFETY: as for `alloc` and `dealloc`.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: Largest = Largest;
+
+fn config(cases: u32) -> Config {
+    Config { cases, rng_seed: RngSeed::Fixed(20261213), failure_persistence: None, ..Config::default() }
+}
+
+fn assert_bounded() {
+    let largest = LARGEST.load(Ordering::Relaxed);
+    assert!(largest > 0 && largest < MAX_ALLOCATION, "an allocation of {largest} bytes");
+}
+
+/// Decodes `bytes` as every message type; errors are fine, panics and huge allocations not.
+fn decode_all(bytes: &[u8]) {
+    macro_rules! each {
+        ($($t:ty),*) => {
+            $(let _ = cdr_encoding::from_bytes::<$t, LittleEndian>(bytes);)*
+        };
+    }
+    each!(Time, Header, Clock, Log, ParameterValue, Parameter, ParameterEvent, KeyValue, DiagnosticStatus, DiagnosticArray, VehicleState, PlatoonState,
+        VehicleReference, PlatoonReference, PlatoonCommand, ResidualCorrection, LearnerStatus);
+}
+
+/// A valid encoding of each message type with some content, to mutate.
+fn samples() -> Vec<Vec<u8>> {
+    let header = Header { stamp: Time { sec: 12, nanosec: 5 }, frame_id: "platoon".into() };
+    let vehicle = VehicleState { id: 1, position_m: 10.0, speed_mps: 20.0, gap_ahead_m: f64::NAN, ..Default::default() };
+    let reference = VehicleReference { id: 1, position_m: vec![1.0, 2.0], speed_mps: vec![3.0, 4.0], acceleration_mps2: vec![0.0, 0.1] };
+    let status = DiagnosticStatus { level: 1, name: "/sim_node".into(), message: "step 3".into(), hardware_id: String::new(), values: vec![KeyValue { key: "k".into(), value: "v".into() }] };
+    let value = ParameterValue { r#type: 3, double_value: 1.5, string_array_value: vec!["a".into()], ..Default::default() };
+    let to = |r: Result<Vec<u8>, _>| r.expect("encodes");
+    vec![
+        to(cdr_encoding::to_vec::<_, LittleEndian>(&PlatoonState { header: header.clone(), step: 7, vehicles: vec![vehicle.clone(), vehicle] })),
+        to(cdr_encoding::to_vec::<_, LittleEndian>(&PlatoonReference { header: header.clone(), step: 7, dt_s: 0.1, leader: reference.clone(), followers: vec![reference] })),
+        to(cdr_encoding::to_vec::<_, LittleEndian>(&PlatoonCommand { header: header.clone(), step: 7, speed_command_mps: vec![1.0, 2.0], ..Default::default() })),
+        to(cdr_encoding::to_vec::<_, LittleEndian>(&ResidualCorrection { header: header.clone(), step: 7, residual_mps: vec![0.5], model_version: 2 })),
+        to(cdr_encoding::to_vec::<_, LittleEndian>(&LearnerStatus { header: header.clone(), reason: "too few samples".into(), ..Default::default() })),
+        to(cdr_encoding::to_vec::<_, LittleEndian>(&DiagnosticArray { header: header.clone(), status: vec![status] })),
+        to(cdr_encoding::to_vec::<_, LittleEndian>(&ParameterEvent {
+            stamp: header.stamp.clone(),
+            node: "/platoon_mpc_node".into(),
+            new_parameters: vec![],
+            changed_parameters: vec![Parameter { name: "weights.speed".into(), value }],
+            deleted_parameters: vec![],
+        })),
+        to(cdr_encoding::to_vec::<_, LittleEndian>(&Log { stamp: header.stamp, level: 20, name: "n".into(), msg: "m".into(), file: "f".into(), function: "g".into(), line: 3 })),
+    ]
+}
+
+#[test]
+fn cdr_decoding_of_every_message_type_survives_random_bytes() {
+    proptest!(config(3000), |(bytes in proptest::collection::vec(any::<u8>(), 0..512))| {
+        decode_all(&bytes);
+    });
+    assert_bounded();
+}
+
+#[test]
+fn cdr_decoding_survives_mutated_valid_messages_and_huge_length_prefixes() {
+    let samples = samples();
+    let n = samples.len();
+    proptest!(config(3000), |(which in 0..n, edits in proptest::collection::vec((any::<usize>(), any::<u8>()), 1..8), cut in any::<usize>())| {
+        let mut bytes = samples[which].clone();
+        for (at, byte) in edits {
+            let i = at % bytes.len();
+            bytes[i] = byte;
+        }
+        bytes.truncate(cut % (bytes.len() + 1));
+        decode_all(&bytes);
+    });
+    // A sequence or string length of nearly 4 G in an otherwise tiny message.
+    for sample in &samples {
+        for i in 0..sample.len().saturating_sub(4) {
+            let mut bytes = sample.clone();
+            bytes[i..i + 4].copy_from_slice(&0xFFFF_FFF0u32.to_le_bytes());
+            decode_all(&bytes);
+        }
+    }
+    assert_bounded();
+}
+
+/// YAML-ish text: keys, values and punctuation of parameter files in random order.
+fn yamlish() -> impl Strategy<Value = String> {
+    let token = prop_oneof![
+        Just("/**:\n".to_owned()),
+        Just("ros__parameters:\n".to_owned()),
+        Just("  ".to_owned()),
+        Just("\n".to_owned()),
+        Just(": ".to_owned()),
+        Just("- ".to_owned()),
+        Just("[".to_owned()),
+        Just("]".to_owned()),
+        Just("{".to_owned()),
+        Just("}".to_owned()),
+        Just(", ".to_owned()),
+        Just("platoon_mpc_node:\n".to_owned()),
+        Just("sim_node:\n".to_owned()),
+        Just("horizon".to_owned()),
+        Just("weights".to_owned()),
+        Just("speed".to_owned()),
+        Just("tau_s".to_owned()),
+        Just("sim".to_owned()),
+        Just("net".to_owned()),
+        Just("hidden_layers".to_owned()),
+        Just(".nan".to_owned()),
+        Just("-.inf".to_owned()),
+        Just("1e308".to_owned()),
+        Just("99999999999999999999".to_owned()),
+        Just("-1".to_owned()),
+        Just("true".to_owned()),
+        Just("~".to_owned()),
+        Just("&a ".to_owned()),
+        Just("*a".to_owned()),
+        Just("!!binary ".to_owned()),
+        "[a-z_]{1,8}",
+        "[0-9.eE+-]{1,6}",
+        "\\PC{1,3}",
+    ];
+    proptest::collection::vec(token, 0..60).prop_map(|t| t.concat())
+}
+
+#[test]
+fn the_parameter_loader_of_every_node_survives_random_yaml() {
+    fn load<T: serde::Serialize + serde::de::DeserializeOwned + Default + schemars::JsonSchema>(node: &str, text: &str) {
+        let mut set = node_runtime::ParamSet::default();
+        if set.add_yaml(Path::new("fuzz.yaml"), text, &format!("/{node}")).is_ok() {
+            if let Ok(params) = set.resolve::<T>(&format!("/{node}"), node_runtime::node::RUNTIME_KEYS) {
+                let _ = node_runtime::schema::check(&params);
+            }
+        }
+    }
+    proptest!(config(1500), |(text in yamlish())| {
+        for node in ["sim_node", "platoon_mpc_node", "/**"] {
+            let text = text.replace("/**", node);
+            load::<sim_node::SimNodeParams>("sim_node", &text);
+            load::<platoon_mpc_node::MpcParams>("platoon_mpc_node", &text);
+            load::<residual_learner_node::LearnerParams>("residual_learner_node", &text);
+            load::<robot_bridge_node::bridge::BridgeParams>("robot_bridge_node", &text);
+            load::<platoon_bag::recorder::RecorderParams>("platoon_recorder", &text);
+        }
+    });
+    assert_bounded();
+}
+
+#[test]
+fn the_robot_protocol_decoder_survives_random_bytes_in_random_chunks() {
+    let frame = robot_bridge_node::protocol::Frame::Heartbeat { seq: 9 }.encode();
+    proptest!(config(2000), |(chunks in proptest::collection::vec(prop_oneof![
+        proptest::collection::vec(any::<u8>(), 0..64),
+        Just(frame.clone()),
+        Just(frame[..frame.len() / 2].to_vec()),
+        Just(b"ZM".to_vec()),
+    ], 0..40))| {
+        let mut decoder = robot_bridge_node::protocol::Decoder::default();
+        for chunk in &chunks {
+            decoder.push(chunk);
+            while decoder.next().is_some() {}
+        }
+        decoder.finish();
+    });
+    assert_bounded();
+}
+
+#[test]
+fn the_csv_scenario_loader_survives_random_text() {
+    let row = prop_oneof![
+        Just("time,v0,v1,v2\n".to_owned()),
+        Just("t,speed_leader,speed_1\n".to_owned()),
+        Just("0.0,20.0,19.5,19.0\n".to_owned()),
+        Just("0.1,nan,inf,-1e400\n".to_owned()),
+        Just(",,,\n".to_owned()),
+        Just("\"0.2\",\"x\"\n".to_owned()),
+        "[0-9.,eE+-]{0,24}\n",
+        "\\PC{0,12}\n",
+    ];
+    proptest!(config(1500), |(rows in proptest::collection::vec(row, 0..30))| {
+        let _ = sim_node::scenario::parse_speed_csv(Path::new("fuzz.csv"), &rows.concat());
+    });
+    assert_bounded();
+}
