@@ -41,7 +41,13 @@ fn sim_reports(bag: &Bag) -> (Vec<(u64, u8, String)>, std::collections::HashMap<
 
 /// Stops the background nodes with SIGINT, and with SIGKILL after 10 s if one hangs.
 const STOP: &str = r#"
-stop() { kill -INT "$@" 2>/dev/null; ( sleep 10; kill -KILL "$@" 2>/dev/null ) & wait "$@"; }
+stop() {
+    kill -INT "$@" 2>/dev/null
+    ( sleep 10; kill -KILL "$@" 2>/dev/null ) >/dev/null 2>&1 &
+    GUARD=$!
+    wait "$@"
+    kill $GUARD 2>/dev/null
+}
 "#;
 
 #[test]
@@ -170,5 +176,137 @@ exit $S
     let commands = bag.decode::<PlatoonCommand>("/platoon/physics_command").unwrap();
     assert!(commands.iter().any(|c| c.step > back.0), "no command after the restart");
     assert!(reports.iter().any(|r| r.2.contains("run complete: 100 steps")), "{reports:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// What `node` reported last on `/diagnostics`, as key-value pairs, and all its messages.
+fn node_reports(bag: &Bag, node: &str) -> (std::collections::HashMap<String, String>, Vec<String>) {
+    let mut values = std::collections::HashMap::new();
+    let mut messages = Vec::new();
+    for d in bag.decode::<DiagnosticArray>("/diagnostics").unwrap() {
+        for s in d.status.iter().filter(|s| s.name == node) {
+            values.extend(s.values.iter().map(|kv| (kv.key.clone(), kv.value.clone())));
+            messages.push(s.message.clone());
+        }
+    }
+    (values, messages)
+}
+
+#[test]
+fn hostile_messages_on_every_input_topic_are_refused_counted_and_never_reach_a_command() {
+    use platoon_bag::{BagWriter, RecordedQos};
+    let dir = scratch("hostile");
+    // Well-formed inputs from an in-process run of the built-in scenario.
+    let config = platoon::config::RunConfig::default();
+    let sim = config.sim().unwrap();
+    let scenario = sim.scenario().clone();
+    let preview = config.sim_params().unwrap().sim.preview_steps;
+    let record = platoon::pipeline::run(sim, config.mpc().unwrap(), None).unwrap();
+    let state = |k: usize| record.states[k].clone();
+    let reference = |k: usize| scenario.reference(k as u64, preview, record.states[k].header.clone());
+    let qos = RecordedQos::of(&node_runtime::TopicKind::Data.qos());
+
+    // The MPC's inputs: steps 5-10 corrupt, step 11 twice, then step 3 again (stale).
+    let mut bag = BagWriter::create(&dir.join("mpc_in.mcap"), 1 << 16).unwrap();
+    let mut t = 0u64;
+    let mut put = |bag: &mut BagWriter, s: &PlatoonState, r: &platoon_msgs::PlatoonReference| {
+        t += 20_000_000;
+        bag.write("/platoon/reference", qos, r, t).unwrap();
+        bag.write("/platoon/state", qos, s, t + 1).unwrap();
+    };
+    for k in 0..30 {
+        let (mut s, mut r) = (state(k), reference(k));
+        match k {
+            5 => s.vehicles[0].position_m = f64::NAN,
+            6 => s.vehicles[1].speed_mps = f64::INFINITY,
+            7 => s.vehicles[2].acceleration_mps2 = 1e300,
+            8 => drop(s.vehicles.pop()),
+            9 => r.followers[0].speed_mps[1] = f64::NAN,
+            10 => r.dt_s = -0.1,
+            _ => {}
+        }
+        put(&mut bag, &s, &r);
+        if k == 11 {
+            put(&mut bag, &s, &r);
+        }
+        if k == 20 {
+            put(&mut bag, &state(3), &reference(3));
+        }
+    }
+    bag.finish().unwrap();
+
+    // The learner's inputs: the run's states and commands; commands 5-7 corrupt, state 8's
+    // measurements not finite.
+    let mut bag = BagWriter::create(&dir.join("learner_in.mcap"), 1 << 16).unwrap();
+    for (k, (s, solution)) in record.states.iter().zip(&record.solutions).enumerate().take(60) {
+        let mut s = s.clone();
+        let mut c = solution.to_msg(s.header.clone());
+        match k {
+            5 => c.speed_command_mps[0] = f64::NAN,
+            6 => drop(c.speed_command_mps.pop()),
+            7 => c.speed_command_mps[1] = f64::NEG_INFINITY,
+            8 => s.vehicles.iter_mut().for_each(|v| v.actuator_speed_mps = f64::NAN),
+            _ => {}
+        }
+        let t = (k as u64 + 1) * 20_000_000;
+        bag.write("/platoon/state", qos, &s, t).unwrap();
+        bag.write("/platoon/physics_command", qos, &c, t + 1).unwrap();
+    }
+    bag.finish().unwrap();
+
+    let script = format!(
+        r#"{STOP}
+"$BIN/platoon_recorder" --ros-args -p output:=mpc_out.mcap -p "topics:=[/platoon/physics_command, /diagnostics]" 2>recorder1.log &
+REC=$!
+"$BIN/platoon_mpc_node" 2>mpc.log &
+MPC=$!
+sleep 1
+"$BIN/platoon" bag play mpc_in.mcap --wait-for-subscribers 20 2>play1.log || exit 31
+sleep 1
+stop $MPC
+stop $REC
+"$BIN/platoon_recorder" --ros-args -p output:=learner_out.mcap -p "topics:=[/platoon/residual, /diagnostics]" 2>recorder2.log &
+REC=$!
+"$BIN/residual_learner_node" 2>learner.log &
+LEARNER=$!
+sleep 1
+"$BIN/platoon" bag play learner_in.mcap --wait-for-subscribers 20 2>play2.log || exit 32
+sleep 1
+stop $LEARNER
+stop $REC
+"#
+    );
+    let logs = ["mpc.log", "learner.log", "play1.log", "play2.log", "recorder1.log", "recorder2.log"];
+    let out = common::isolated_script(86, &format!("cd {}\n{script}", common::quote(dir.to_str().unwrap())));
+    let text: Vec<String> = logs.iter().map(|f| format!("== {f}\n{}", std::fs::read_to_string(dir.join(f)).unwrap_or_default())).collect();
+    assert!(out.status.success(), "exit {:?}\n{}\n{}", out.status.code(), String::from_utf8_lossy(&out.stderr), text.join("\n"));
+
+    // The MPC answered exactly the sound steps (11 twice), with finite commands within the
+    // speed limits, and counted the rest.
+    let bag = Bag::open(&dir.join("mpc_out.mcap")).unwrap();
+    let commands = bag.decode::<PlatoonCommand>("/platoon/physics_command").unwrap();
+    let steps: Vec<u64> = commands.iter().map(|c| c.step).collect();
+    let want: Vec<u64> = (0..5).chain([11]).chain(11..30).collect();
+    assert_eq!(steps, want, "{}", text.join("\n"));
+    let limits = platoon_mpc_node::MpcParams::default();
+    assert!(commands.iter().flat_map(|c| &c.speed_command_mps).all(|v| (limits.speed_min_mps..=limits.speed_max_mps).contains(v)));
+    let (values, messages) = node_reports(&bag, "/platoon_mpc_node");
+    assert_eq!(values.get("invalid_inputs").map(String::as_str), Some("6"), "{messages:?}");
+    assert_eq!(values.get("out_of_order").map(String::as_str), Some("1"), "{messages:?}");
+    for needle in ["contains NaN", "contains inf", "1e300 (beyond ±1e3)", "state has 3 vehicles, reference 4 followers", "dt_s = -0.1", "step 3: refused, older than step"] {
+        assert!(messages.iter().any(|m| m.contains(needle)), "no `{needle}` in {messages:?}");
+    }
+
+    // The learner answered every step but the three with a bad command, always finite and
+    // within its bound.
+    let bag = Bag::open(&dir.join("learner_out.mcap")).unwrap();
+    let residuals = bag.decode::<ResidualCorrection>("/platoon/residual").unwrap();
+    let steps: Vec<u64> = residuals.iter().map(|r| r.step).collect();
+    assert_eq!(steps, (0..60).filter(|k| !(5..=7).contains(k)).collect::<Vec<u64>>(), "{}", text.join("\n"));
+    let bound = residual_learner_node::LearnerParams::default().residual_bound_mps;
+    assert!(residuals.iter().flat_map(|r| &r.residual_mps).all(|r| r.is_finite() && r.abs() <= bound));
+    assert!(residuals.iter().any(|r| r.model_version > 0), "the learner trained despite the bad inputs");
+    let (_, messages) = node_reports(&bag, "/residual_learner_node");
+    assert_eq!(messages.iter().filter(|m| m.contains("physics command does not fit the state")).count(), 3, "{messages:?}");
     std::fs::remove_dir_all(&dir).ok();
 }

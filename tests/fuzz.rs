@@ -119,66 +119,81 @@ fn cdr_decoding_survives_mutated_valid_messages_and_huge_length_prefixes() {
     assert_bounded();
 }
 
-/// YAML-ish text: keys, values and punctuation of parameter files in random order.
-fn yamlish() -> impl Strategy<Value = String> {
-    let token = prop_oneof![
-        Just("/**:\n".to_owned()),
-        Just("ros__parameters:\n".to_owned()),
-        Just("  ".to_owned()),
-        Just("\n".to_owned()),
-        Just(": ".to_owned()),
-        Just("- ".to_owned()),
-        Just("[".to_owned()),
-        Just("]".to_owned()),
-        Just("{".to_owned()),
-        Just("}".to_owned()),
-        Just(", ".to_owned()),
-        Just("platoon_mpc_node:\n".to_owned()),
-        Just("sim_node:\n".to_owned()),
-        Just("horizon".to_owned()),
-        Just("weights".to_owned()),
-        Just("speed".to_owned()),
-        Just("tau_s".to_owned()),
-        Just("sim".to_owned()),
-        Just("net".to_owned()),
-        Just("hidden_layers".to_owned()),
+/// A parameter file for one node: real keys (dotted, as the nodes name them) with random
+/// values of any YAML kind, some keys misspelt; then a few characters anywhere replaced.
+fn parameter_file(node: &'static str, keys: Vec<String>) -> impl Strategy<Value = String> {
+    let value = prop_oneof![
+        any::<f64>().prop_map(|x| format!("{x:?}")),
+        any::<i64>().prop_map(|x| x.to_string()),
         Just(".nan".to_owned()),
         Just("-.inf".to_owned()),
-        Just("1e308".to_owned()),
-        Just("99999999999999999999".to_owned()),
-        Just("-1".to_owned()),
+        Just("1e999".to_owned()),
         Just("true".to_owned()),
         Just("~".to_owned()),
-        Just("&a ".to_owned()),
-        Just("*a".to_owned()),
-        Just("!!binary ".to_owned()),
-        "[a-z_]{1,8}",
-        "[0-9.eE+-]{1,6}",
-        "\\PC{1,3}",
+        Just("[]".to_owned()),
+        Just("[1.0, -2, .inf]".to_owned()),
+        Just("{a: 1}".to_owned()),
+        "\\PC{0,6}".prop_map(|s| format!("{s:?}")),
+        "[a-z_]{1,12}",
     ];
-    proptest::collection::vec(token, 0..60).prop_map(|t| t.concat())
+    let n = keys.len();
+    let entry = (0..n, value, any::<bool>());
+    let edits = proptest::collection::vec((any::<usize>(), "\\PC"), 0..3);
+    (proptest::collection::vec(entry, 0..12), edits).prop_map(move |(entries, edits)| {
+        let mut text = format!("{node}:\n  ros__parameters:\n");
+        for (k, v, misspell) in entries {
+            let key = if misspell { format!("{}x", keys[k]) } else { keys[k].clone() };
+            // Dotted keys are nested maps in a parameter file.
+            let parts: Vec<&str> = key.split('.').collect();
+            for (depth, part) in parts.iter().enumerate() {
+                let indent = "  ".repeat(depth + 2);
+                if depth + 1 == parts.len() {
+                    text += &format!("{indent}{part}: {v}\n");
+                } else {
+                    text += &format!("{indent}{part}:\n");
+                }
+            }
+        }
+        let mut chars: Vec<char> = text.chars().collect();
+        for (at, c) in edits {
+            let i = at % chars.len();
+            chars[i] = c.chars().next().unwrap_or(' ');
+        }
+        chars.into_iter().collect()
+    })
 }
 
 #[test]
-fn the_parameter_loader_of_every_node_survives_random_yaml() {
-    fn load<T: serde::Serialize + serde::de::DeserializeOwned + Default + schemars::JsonSchema>(node: &str, text: &str) {
+fn the_parameter_loader_of_every_node_survives_random_parameter_files() {
+    fn load<T: serde::Serialize + serde::de::DeserializeOwned + Default + schemars::JsonSchema>(node: &str, text: &str) -> (bool, bool) {
         let mut set = node_runtime::ParamSet::default();
-        if set.add_yaml(Path::new("fuzz.yaml"), text, &format!("/{node}")).is_ok() {
-            if let Ok(params) = set.resolve::<T>(&format!("/{node}"), node_runtime::node::RUNTIME_KEYS) {
-                let _ = node_runtime::schema::check(&params);
-            }
+        if set.add_yaml(Path::new("fuzz.yaml"), text, &format!("/{node}")).is_err() {
+            return (false, false);
+        }
+        match set.resolve::<T>(&format!("/{node}"), node_runtime::node::RUNTIME_KEYS) {
+            Ok(params) => (true, node_runtime::schema::check(&params).is_ok()),
+            Err(_) => (true, false),
         }
     }
-    proptest!(config(1500), |(text in yamlish())| {
-        for node in ["sim_node", "platoon_mpc_node", "/**"] {
-            let text = text.replace("/**", node);
-            load::<sim_node::SimNodeParams>("sim_node", &text);
-            load::<platoon_mpc_node::MpcParams>("platoon_mpc_node", &text);
-            load::<residual_learner_node::LearnerParams>("residual_learner_node", &text);
-            load::<robot_bridge_node::bridge::BridgeParams>("robot_bridge_node", &text);
-            load::<platoon_bag::recorder::RecorderParams>("platoon_recorder", &text);
-        }
-    });
+    let checked = std::sync::atomic::AtomicUsize::new(0);
+    for node in platoon::param_docs::NodeParams::all() {
+        let keys: Vec<String> = node.leaves().into_iter().map(|(k, _)| k).collect();
+        let name = node.node;
+        proptest!(config(400), |(text in parameter_file(name, keys.clone()))| {
+            let (parsed, valid) = match name {
+                "sim_node" => load::<sim_node::SimNodeParams>(name, &text),
+                "platoon_mpc_node" => load::<platoon_mpc_node::MpcParams>(name, &text),
+                "residual_learner_node" => load::<residual_learner_node::LearnerParams>(name, &text),
+                "robot_bridge_node" => load::<robot_bridge_node::bridge::BridgeParams>(name, &text),
+                _ => load::<platoon_bag::recorder::RecorderParams>(name, &text),
+            };
+            if parsed && valid {
+                checked.fetch_add(1, Ordering::Relaxed);
+            }
+        });
+    }
+    // The generator reaches the schema checks, not only the YAML parser.
+    assert!(checked.load(Ordering::Relaxed) > 100, "{} files passed every check", checked.load(Ordering::Relaxed));
     assert_bounded();
 }
 

@@ -209,6 +209,15 @@ fn invalid_messages_are_refused_before_the_solver() {
     bad.vehicles[1].speed_mps = f64::NAN;
     let e = MpcInput::from_msgs(&p, &bad, &reference).unwrap_err().to_string();
     assert!(e.contains("state of vehicle 2 contains NaN"), "{e}");
+    // Finite but implausible: a corrupt message, not a measurement.
+    let mut bad = state.clone();
+    bad.vehicles[0].acceleration_mps2 = 1e300;
+    let e = MpcInput::from_msgs(&p, &bad, &reference).unwrap_err().to_string();
+    assert!(e.contains("state of vehicle 1 contains 1e300 (beyond ±1e3)"), "{e}");
+    let mut bad = reference.clone();
+    bad.leader.position_m[2] = -f64::INFINITY;
+    let e = MpcInput::from_msgs(&p, &state, &bad).unwrap_err().to_string();
+    assert!(e.contains("leader reference position contains -inf"), "{e}");
     let mut bad = state.clone();
     bad.vehicles.pop();
     assert!(MpcInput::from_msgs(&p, &bad, &reference).unwrap_err().to_string().contains("state has 1 vehicles"));

@@ -155,9 +155,11 @@ timeout 120 {py} {play} --steps {steps} --out {answers} --residual --timeout 10
 STATUS=$?
 # Ctrl-C ends both nodes cleanly, though sh started them with SIGINT ignored.
 kill -INT $MPC $LEARNER
-( sleep 10; kill -KILL $MPC $LEARNER 2>/dev/null ) &
+( sleep 10; kill -KILL $MPC $LEARNER 2>/dev/null ) >/dev/null 2>&1 &
+GUARD=$!
 wait $MPC; MPC_EXIT=$?
 wait $LEARNER; LEARNER_EXIT=$?
+kill $GUARD 2>/dev/null
 [ $STATUS = 0 ] || exit $STATUS
 [ $MPC_EXIT = 0 ] || exit 41
 [ $LEARNER_EXIT = 0 ] || exit 42

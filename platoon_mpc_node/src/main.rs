@@ -22,6 +22,7 @@ struct Counters {
     invalid_inputs: u64,
     undecodable: u64,
     repeats: u64,
+    out_of_order: u64,
 }
 
 #[tokio::main]
@@ -82,6 +83,16 @@ async fn main() -> anyhow::Result<()> {
             if let Some(cmd) = last.as_ref().filter(|c| c.step == step) {
                 counters.repeats += 1;
                 commands.async_publish(cmd.clone()).await.ok();
+                continue;
+            }
+            // A step older than the last one answered is stale (reordered, or a duplicate of
+            // an old one): refused. Step 0 starts a new run.
+            if let Some(newest) = last.as_ref().map(|c| c.step).filter(|&n| step < n && step != 0) {
+                counters.out_of_order += 1;
+                let msg = format!("step {step}: refused, older than step {newest} already answered");
+                node.log(LogLevel::Warn, &msg);
+                let values = [("out_of_order", counters.out_of_order.to_string())];
+                diag.async_publish(diagnostics::status(&name, state.header.stamp.clone(), DiagnosticStatus::LEVEL_WARN, msg, &values)).await.ok();
                 continue;
             }
             // An accepted parameter change applies from the next state solved.

@@ -273,6 +273,21 @@ pub struct MpcInput {
     pub reference: Vec<ReferenceWindow>,
 }
 
+/// Largest magnitudes taken as measurements or references: beyond them a value is refused
+/// as implausible (a corrupt message) rather than handed to the solver. Positions [m].
+pub const MAX_ABS_POSITION_M: f64 = 1e7;
+/// Speeds [m/s] and accelerations [m/s^2].
+pub const MAX_ABS_RATE: f64 = 1e3;
+
+/// `Err` with the first value of `values` that is not finite or beyond `limit`.
+fn plausible(values: &[f64], limit: f64) -> Result<(), String> {
+    match values.iter().find(|v| !(v.abs() <= limit)) {
+        Some(v) if v.is_finite() => Err(format!("{v:e} (beyond ±{limit:e})")),
+        Some(v) => Err(v.to_string()),
+        None => Ok(()),
+    }
+}
+
 impl MpcInput {
     /// Checks and converts a state and a reference message of the same step.
     pub fn from_msgs(
@@ -299,16 +314,14 @@ impl MpcInput {
             return Err(fail(format!("reference dt_s = {} is not in (0, 10] s", reference.dt_s)));
         }
         let need = params.reference_len();
-        let check_window = |name: String, values: &[f64]| -> Result<Vec<f64>, MpcError> {
+        let check_window = |name: String, values: &[f64], limit: f64| -> Result<Vec<f64>, MpcError> {
             if values.len() < need {
                 return Err(fail(format!("{name} has {} entries, the horizon needs {need}", values.len())));
             }
-            if let Some(v) = values[..need].iter().find(|v| !v.is_finite()) {
-                return Err(fail(format!("{name} contains {v}")));
-            }
+            plausible(&values[..need], limit).map_err(|v| fail(format!("{name} contains {v}")))?;
             Ok(values[..need].to_vec())
         };
-        let leader_position_m = check_window("leader reference position".into(), &reference.leader.position_m)?;
+        let leader_position_m = check_window("leader reference position".into(), &reference.leader.position_m, MAX_ABS_POSITION_M)?;
         let mut out = MpcInput {
             step,
             dt_s: reference.dt_s,
@@ -327,16 +340,15 @@ impl MpcInput {
                 PreviousInput::PhysicsCommand => v.applied_command_mps - v.residual_mps,
                 PreviousInput::ActuatorSpeed => v.actuator_speed_mps,
             };
-            let values = [v.position_m, v.speed_mps, v.acceleration_mps2, prev];
-            if let Some(x) = values.iter().find(|x| !x.is_finite()) {
-                return Err(fail(format!("state of vehicle {id} contains {x}")));
-            }
+            plausible(&[v.position_m], MAX_ABS_POSITION_M)
+                .and_then(|()| plausible(&[v.speed_mps, v.acceleration_mps2, prev], MAX_ABS_RATE))
+                .map_err(|x| fail(format!("state of vehicle {id} contains {x}")))?;
             out.state.push([v.position_m, v.speed_mps, v.acceleration_mps2]);
             out.previous_input_mps.push(prev);
             out.reference.push(ReferenceWindow {
-                position_m: check_window(format!("reference position of vehicle {id}"), &r.position_m)?,
-                speed_mps: check_window(format!("reference speed of vehicle {id}"), &r.speed_mps)?,
-                acceleration_mps2: check_window(format!("reference acceleration of vehicle {id}"), &r.acceleration_mps2)?,
+                position_m: check_window(format!("reference position of vehicle {id}"), &r.position_m, MAX_ABS_POSITION_M)?,
+                speed_mps: check_window(format!("reference speed of vehicle {id}"), &r.speed_mps, MAX_ABS_RATE)?,
+                acceleration_mps2: check_window(format!("reference acceleration of vehicle {id}"), &r.acceleration_mps2, MAX_ABS_RATE)?,
             });
         }
         Ok(out)
