@@ -47,6 +47,31 @@ pub struct Observations {
     pub recorded: Option<std::collections::BTreeMap<String, u64>>,
     /// Why the recording is incomplete, when it is (the run itself went on).
     pub recording_error: Option<String>,
+    /// Memory of each node process at the first state and at the last.
+    pub memory: Vec<NodeMemory>,
+}
+
+/// A node process's memory over a run, from `/proc/PID/status` [KiB].
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct NodeMemory {
+    pub node: String,
+    /// Resident set at the first state.
+    pub start_rss_kib: u64,
+    /// Resident set at the state halfway through the run.
+    pub middle_rss_kib: u64,
+    /// Resident set at the last state.
+    pub end_rss_kib: u64,
+    /// Peak resident set up to the first state.
+    pub start_peak_rss_kib: u64,
+    /// Peak resident set up to the last state.
+    pub end_peak_rss_kib: u64,
+}
+
+/// (VmRSS, VmHWM) of a process [KiB], where /proc has them.
+fn rss_kib(pid: Option<u32>) -> Option<(u64, u64)> {
+    let text = std::fs::read_to_string(format!("/proc/{}/status", pid?)).ok()?;
+    let field = |name: &str| text.lines().find_map(|l| l.strip_prefix(name)?.trim().strip_suffix("kB")?.trim().parse().ok());
+    Some((field("VmRSS:")?, field("VmHWM:")?))
 }
 
 /// Waits for `platoon_recorder` to show it is running (its first `/diagnostics`) or to
@@ -183,6 +208,23 @@ pub async fn run_dds(
     loop {
         tokio::select! {
             Some(Ok((s, _))) = state_stream.next() => {
+                if s.step == 0 || s.step == steps / 2 || s.step + 1 == steps {
+                    let children = [(plant_node, &sim), (MPC_NODE, &mpc)].into_iter().chain(learner.as_ref().map(|l| (LEARNER_NODE, l))).chain(recorder.as_ref().map(|r| (RECORDER_NODE, r)));
+                    for (name, child) in children {
+                        let Some((rss, peak)) = rss_kib(child.id()) else { continue };
+                        let m = match seen.memory.iter_mut().position(|m| m.node == name) {
+                            Some(i) => &mut seen.memory[i],
+                            None => {
+                                seen.memory.push(NodeMemory { node: name.to_owned(), start_rss_kib: rss, start_peak_rss_kib: peak, ..Default::default() });
+                                seen.memory.last_mut().expect("just pushed")
+                            }
+                        };
+                        if s.step == steps / 2 {
+                            m.middle_rss_kib = rss;
+                        }
+                        (m.end_rss_kib, m.end_peak_rss_kib) = (rss, peak);
+                    }
+                }
                 state_msgs.push(s);
             }
             Some(Ok((c, _))) = command_stream.next() => {

@@ -249,6 +249,7 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
                 .collect();
             obj.insert("sim_diagnostics".into(), diag.into());
             obj.insert("clock_ns".into(), seen.clock_ns.clone().into());
+            obj.insert("memory".into(), serde_json::to_value(&seen.memory).expect("memory serializes"));
             if let Some(counts) = &seen.recorded {
                 obj.insert("recorded".into(), serde_json::to_value(counts).expect("counts serialize"));
             }
@@ -275,6 +276,16 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
     );
     if let Some(status) = seen.and_then(|s| s.sim_status.as_ref()) {
         println!("{}: {}", status.name.trim_start_matches('/'), status.message);
+        let value = |k: &str| status.values.iter().find(|kv| kv.key == k).map(|kv| kv.value.clone());
+        if let (Some(p50), Some(p99), Some(max)) = (value("step_time_p50_ms"), value("step_time_p99_ms"), value("step_time_max_ms")) {
+            println!("step time: median {p50} ms, p99 {p99} ms, max {max} ms");
+        }
+    }
+    for m in seen.map_or(&[][..], |s| &s.memory) {
+        println!(
+            "{}: resident {} / {} / {} KiB at the first, middle and last state; peak {} KiB, {} KiB at the first",
+            m.node, m.start_rss_kib, m.middle_rss_kib, m.end_rss_kib, m.end_peak_rss_kib, m.start_peak_rss_kib
+        );
     }
 }
 

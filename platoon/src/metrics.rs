@@ -98,13 +98,7 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
     RunMetrics { total, per_vehicle, first_step: if first == u64::MAX { 0 } else { first }, last_step: last }
 }
 
-/// The `q` quantile (0..=1) of `sorted` by nearest rank; NaN when empty.
-pub fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
-}
+pub use node_runtime::diagnostics::percentile;
 
 /// The paper's Gap: how much lower `best` is than `x`, in percent of `x`.
 pub fn gap_percent(x: f64, best: f64) -> f64 {

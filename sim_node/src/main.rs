@@ -46,6 +46,8 @@ struct Counters {
     residuals_rejected: u64,
     residuals_missing: u64,
     slowing_steps: u64,
+    /// Lockstep: wall time of each step, from publishing the state to applying the command [s].
+    step_times_s: Vec<f64>,
 }
 
 impl Counters {
@@ -62,6 +64,21 @@ impl Counters {
             ("residuals_rejected", self.residuals_rejected.to_string()),
             ("residuals_missing", self.residuals_missing.to_string()),
             ("slowing_steps", self.slowing_steps.to_string()),
+        ]
+    }
+
+    /// Percentiles of the step times, for the final report.
+    fn step_time_values(&self) -> Vec<(&'static str, String)> {
+        if self.step_times_s.is_empty() {
+            return Vec::new();
+        }
+        let mut t = self.step_times_s.clone();
+        t.sort_by(f64::total_cmp);
+        let at = |q: f64| diagnostics::percentile(&t, q) * 1e3;
+        vec![
+            ("step_time_p50_ms", format!("{:.3}", at(0.5))),
+            ("step_time_p99_ms", format!("{:.3}", at(0.99))),
+            ("step_time_max_ms", format!("{:.3}", at(1.0))),
         ]
     }
 }
@@ -188,6 +205,7 @@ async fn run_lockstep(node: &RosNode, io: &Io, sim: &mut SimCore, p: &SimNodePar
                         warn(node, io, sim, DiagnosticStatus::LEVEL_WARN, &text, counters).await;
                     }
                     inputs.apply(sim, io.residual.is_some(), counters)?;
+                    counters.step_times_s.push(started.elapsed().as_secs_f64());
                     break;
                 }
                 Some(at) => residual_wait.saturating_sub(at.elapsed()).min(resend.saturating_sub(last_send.elapsed())),
@@ -336,6 +354,7 @@ async fn main() -> anyhow::Result<()> {
         Err(e) => (DiagnosticStatus::LEVEL_ERROR, format!("run stopped at step {}: {e}", sim.step_index())),
     };
     let mut values = counters.values();
+    values.extend(counters.step_time_values());
     values.push(("wall_time_s", format!("{:.3}", started.elapsed().as_secs_f64())));
     node.log(if result.is_ok() { LogLevel::Info } else { LogLevel::Error }, &message);
     let diag = diagnostics::status(&node.args.fully_qualified_name(), sim.stamp(sim.step_index()), level, message, &values);
