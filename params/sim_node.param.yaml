@@ -78,6 +78,8 @@ sim_node:
       command_hold_s: 0.5
       # Real time: after `command_hold_s` without a command, each follower's held command ramps down at this rate to 0; all by the same amount, so their differences (and the trends of the gaps) are kept while the platoon slows. Range: (0, 10] m/s^2.
       stop_decel_mps2: 2.0
+      # After the last step, keep running this long so that the last messages (the final report on `/diagnostics`) are delivered, resent where the network lost them. Range: [0, 60] s.
+      linger_s: 0.2
     residual:
       # Subscribe to `platoon/residual` and apply `physics + residual`.
       enabled: false

@@ -78,6 +78,10 @@ pub struct TimingParams {
     /// trends of the gaps) are kept while the platoon slows.
     #[schemars(range(max = 10.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s^2"))]
     pub stop_decel_mps2: f64,
+    /// After the last step, keep running this long so that the last messages (the final
+    /// report on `/diagnostics`) are delivered, resent where the network lost them.
+    #[schemars(range(min = 0.0, max = 60.0), extend("x-unit" = "s"))]
+    pub linger_s: f64,
 }
 
 impl Default for TimingParams {
@@ -90,6 +94,7 @@ impl Default for TimingParams {
             startup_timeout_s: 60.0,
             command_hold_s: 0.5,
             stop_decel_mps2: 2.0,
+            linger_s: 0.2,
         }
     }
 }

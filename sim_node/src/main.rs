@@ -359,7 +359,7 @@ async fn main() -> anyhow::Result<()> {
     node.log(if result.is_ok() { LogLevel::Info } else { LogLevel::Error }, &message);
     let diag = diagnostics::status(&node.args.fully_qualified_name(), sim.stamp(sim.step_index()), level, message, &values);
     io.diagnostics.async_publish(diag).await.ok();
-    // Let reliable writers deliver the last messages before the participant goes away.
-    tokio::time::sleep(Duration::from_millis(200)).await;
+    // Let reliable writers deliver (and resend) the last messages before the participant goes away.
+    tokio::time::sleep(Duration::from_secs_f64(p.timing.linger_s)).await;
     result
 }
