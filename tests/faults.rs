@@ -310,3 +310,56 @@ stop $REC
     assert_eq!(messages.iter().filter(|m| m.contains("physics command does not fit the state")).count(), 3, "{messages:?}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn hostile_commands_and_residuals_are_refused_by_the_simulator_which_applies_the_sound_ones() {
+    use platoon_bag::{BagWriter, RecordedQos};
+    let dir = scratch("hostile_sim");
+    let qos = RecordedQos::of(&node_runtime::TopicKind::Data.qos());
+    let followers = 4;
+    // For each of 3 steps: four corrupt commands, two corrupt residuals, then a sound
+    // residual and a sound command, 50 ms apart.
+    let mut bag = BagWriter::create(&dir.join("sim_in.mcap"), 1 << 16).unwrap();
+    let mut t = 0u64;
+    for step in 0..3u64 {
+        let command = |speeds: Vec<f64>| PlatoonCommand { step, speed_command_mps: speeds, ..Default::default() };
+        let residual = |r: Vec<f64>| ResidualCorrection { step, residual_mps: r, ..Default::default() };
+        let mut next = || {
+            t += 50_000_000;
+            t
+        };
+        for speeds in [vec![f64::NAN; followers], vec![20.0; followers - 1], vec![f64::INFINITY; followers], vec![1e300; followers]] {
+            bag.write("/platoon/physics_command", qos, &command(speeds), next()).unwrap();
+        }
+        for r in [vec![f64::NAN; followers], vec![0.5; followers + 1]] {
+            bag.write("/platoon/residual", qos, &residual(r), next()).unwrap();
+        }
+        bag.write("/platoon/residual", qos, &residual(vec![0.5; followers]), next()).unwrap();
+        bag.write("/platoon/physics_command", qos, &command(vec![20.0; followers]), next()).unwrap();
+    }
+    bag.finish().unwrap();
+    let script = format!(
+        r#"{STOP}
+"$BIN/platoon_recorder" --ros-args -p output:=run.mcap -p "topics:=[/platoon/state, /diagnostics]" 2>recorder.log &
+REC=$!
+"$BIN/sim_node" --ros-args -p sim.steps:=3 -p residual.enabled:=true -p timing.wait_for_subscribers:=1 2>sim.log &
+SIM=$!
+"$BIN/platoon" bag play sim_in.mcap --wait-for-subscribers 20 2>play.log || exit 31
+timeout 30 sh -c "while kill -0 $SIM 2>/dev/null; do sleep 0.1; done"
+wait $SIM || exit 32
+stop $REC
+"#
+    );
+    let bag = run(92, &dir, &script, &["sim.log", "play.log", "recorder.log"]);
+    let (reports, counters) = sim_reports(&bag);
+    assert!(reports.iter().any(|r| r.2.contains("run complete: 3 steps")), "{reports:?}");
+    assert_eq!(counters["commands_rejected"], "12", "{counters:?}");
+    assert_eq!(counters["residuals_rejected"], "6", "{counters:?}");
+    // Steps 0 and 1 were applied with the sound command plus the sound residual.
+    let states = bag.decode::<PlatoonState>("/platoon/state").unwrap();
+    for s in states.iter().filter(|s| s.step > 0) {
+        assert!(s.vehicles.iter().all(|v| v.applied_command_mps == 20.5 && v.residual_mps == 0.5), "{s:?}");
+    }
+    assert_eq!(states.iter().filter(|s| s.step > 0).count(), 2);
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -44,13 +44,16 @@ impl Default for SimParams {
     }
 }
 
+/// Largest speed command or residual taken [m/s]; beyond it a message is refused as corrupt.
+pub const MAX_ABS_COMMAND_MPS: f64 = 1e3;
+
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum SimError {
     #[error(transparent)]
     Parameter(#[from] RangeError),
     #[error("command for step {step} has {got} speeds, the platoon has {expected} followers")]
     CommandLength { step: u64, got: usize, expected: usize },
-    #[error("command for step {step}: speed of vehicle {vehicle} is {value}, not a finite number")]
+    #[error("command for step {step}: speed of vehicle {vehicle} is {value:e}, not a number within ±{MAX_ABS_COMMAND_MPS:e} m/s")]
     CommandValue { step: u64, vehicle: usize, value: f64 },
     #[error("the run is complete after {steps} steps")]
     Finished { steps: u64 },
@@ -175,12 +178,13 @@ impl SimCore {
         self.scenario.reference(self.step, self.params.preview_steps, Header { stamp: self.stamp(self.step), frame_id: "platoon".into() })
     }
 
-    /// Whether `speeds` fits the platoon: one finite value per follower.
+    /// Whether `speeds` fits the platoon: one value per follower, finite and within
+    /// ±[`MAX_ABS_COMMAND_MPS`]; anything else is a corrupt message.
     pub fn check_speeds(&self, speeds: &[f64]) -> Result<(), SimError> {
         if speeds.len() != self.vehicles.len() {
             return Err(SimError::CommandLength { step: self.step, got: speeds.len(), expected: self.vehicles.len() });
         }
-        if let Some((vehicle, &value)) = speeds.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        if let Some((vehicle, &value)) = speeds.iter().enumerate().find(|(_, v)| !(v.abs() <= MAX_ABS_COMMAND_MPS)) {
             return Err(SimError::CommandValue { step: self.step, vehicle: vehicle + 1, value });
         }
         Ok(())
