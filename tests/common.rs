@@ -20,6 +20,14 @@ pub fn reference_data() -> Option<PathBuf> {
     }
 }
 
+/// A fresh, empty scratch folder for one test, under the system's temporary folder.
+pub fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("platoon_{name}_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
 /// The folder of the workspace binaries (the test binary lives in `<profile>/deps`).
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().unwrap();

@@ -5,17 +5,10 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use platoon_bag::Bag;
 use platoon_msgs::{DiagnosticArray, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("platoon_faults_{name}_{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 /// Runs `script` in `dir` (in a namespace, domain `domain`) and opens the bag it recorded.
 fn run(domain: u16, dir: &Path, script: &str, logs: &[&str]) -> Bag {
@@ -25,18 +18,24 @@ fn run(domain: u16, dir: &Path, script: &str, logs: &[&str]) -> Bag {
     Bag::open(&dir.join("run.mcap")).unwrap()
 }
 
-/// The simulator's reports: (step, level, message) of each, and its last counters.
-fn sim_reports(bag: &Bag) -> (Vec<(u64, u8, String)>, std::collections::HashMap<String, String>) {
+/// `node`'s reports on `/diagnostics`: (step, level, message) of each, the step read from a
+/// message "step K: ...", and every key-value it reported, the latest of each.
+fn reports(bag: &Bag, node: &str) -> (Vec<(u64, u8, String)>, std::collections::HashMap<String, String>) {
     let mut reports = Vec::new();
-    let mut counters = Default::default();
+    let mut values = std::collections::HashMap::new();
     for d in bag.decode::<DiagnosticArray>("/diagnostics").unwrap() {
-        for s in d.status.iter().filter(|s| s.name == "/sim_node") {
+        for s in d.status.iter().filter(|s| s.name == node) {
             let step = s.message.strip_prefix("step ").and_then(|m| m.split(':').next()).and_then(|k| k.parse().ok()).unwrap_or(u64::MAX);
             reports.push((step, s.level, s.message.clone()));
-            counters = s.values.iter().map(|kv| (kv.key.clone(), kv.value.clone())).collect();
+            values.extend(s.values.iter().map(|kv| (kv.key.clone(), kv.value.clone())));
         }
     }
-    (reports, counters)
+    (reports, values)
+}
+
+/// The first report whose message contains `text`.
+fn find(reports: &[(u64, u8, String)], text: &str) -> (u64, u8, String) {
+    reports.iter().find(|r| r.2.contains(text)).unwrap_or_else(|| panic!("no `{text}` in {reports:?}")).clone()
 }
 
 /// Stops the background nodes with SIGINT, and with SIGKILL after 10 s if one hangs.
@@ -52,7 +51,7 @@ stop() {
 
 #[test]
 fn a_killed_learner_leaves_physics_control_and_a_restarted_one_rejoins_and_retrains() {
-    let dir = scratch("learner");
+    let dir = common::scratch("faults_learner");
     // About 4500 lockstep steps with a 30-step horizon: several seconds, so the kill and the
     // restart land mid-run.
     let script = format!(
@@ -78,11 +77,10 @@ exit $S
 "#
     );
     let bag = run(84, &dir, &script, &["sim.log", "learner1.log", "learner2.log", "mpc.log"]);
-    let (reports, counters) = sim_reports(&bag);
-    let find = |text: &str| reports.iter().find(|r| r.2.contains(text)).unwrap_or_else(|| panic!("no `{text}` in {reports:?}")).clone();
-    let lost = find("physics commands alone until the learner answers again");
-    let back = find("residuals are back");
-    let done = find("run complete");
+    let (reports, counters) = reports(&bag, "/sim_node");
+    let lost = find(&reports, "physics commands alone until the learner answers again");
+    let back = find(&reports, "residuals are back");
+    let done = find(&reports, "run complete");
     assert_eq!(lost.1, 1, "a warning: {lost:?}");
     assert!(lost.0 < back.0, "{reports:?}");
     // Every step from the loss to the return went without, but perhaps the last: the
@@ -115,7 +113,7 @@ exit $S
 
 #[test]
 fn a_killed_mpc_makes_the_vehicles_hold_then_slow_down_and_a_restarted_one_takes_over() {
-    let dir = scratch("mpc");
+    let dir = common::scratch("faults_mpc");
     // Real time: 100 steps of 0.1 s (10 s); the MPC is away from about 3 s to 6.5 s.
     let script = format!(
         r#"{STOP}
@@ -138,11 +136,10 @@ exit $S
 "#
     );
     let bag = run(85, &dir, &script, &["sim.log", "mpc1.log", "mpc2.log", "recorder.log"]);
-    let (reports, counters) = sim_reports(&bag);
-    let find = |text: &str| reports.iter().find(|r| r.2.contains(text)).unwrap_or_else(|| panic!("no `{text}` in {reports:?}")).clone();
-    let hold = find("no command: holding the last one");
-    let slow = find("ramping every follower's command down");
-    let back = find("commands are back");
+    let (reports, counters) = reports(&bag, "/sim_node");
+    let hold = find(&reports, "no command: holding the last one");
+    let slow = find(&reports, "ramping every follower's command down");
+    let back = find(&reports, "commands are back");
     assert!(hold.0 < slow.0 && slow.0 < back.0 && (hold.1, slow.1, back.1) == (1, 1, 0), "{reports:?}");
     // 0.5 s of hold at 0.1 s per step.
     assert_eq!(slow.0 - hold.0, 5, "{reports:?}");
@@ -179,23 +176,10 @@ exit $S
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// What `node` reported last on `/diagnostics`, as key-value pairs, and all its messages.
-fn node_reports(bag: &Bag, node: &str) -> (std::collections::HashMap<String, String>, Vec<String>) {
-    let mut values = std::collections::HashMap::new();
-    let mut messages = Vec::new();
-    for d in bag.decode::<DiagnosticArray>("/diagnostics").unwrap() {
-        for s in d.status.iter().filter(|s| s.name == node) {
-            values.extend(s.values.iter().map(|kv| (kv.key.clone(), kv.value.clone())));
-            messages.push(s.message.clone());
-        }
-    }
-    (values, messages)
-}
-
 #[test]
 fn hostile_messages_on_every_input_topic_are_refused_counted_and_never_reach_a_command() {
     use platoon_bag::{BagWriter, RecordedQos};
-    let dir = scratch("hostile");
+    let dir = common::scratch("faults_hostile");
     // Well-formed inputs from an in-process run of the built-in scenario.
     let config = platoon::config::RunConfig::default();
     let sim = config.sim().unwrap();
@@ -290,7 +274,8 @@ stop $REC
     assert_eq!(steps, want, "{}", text.join("\n"));
     let limits = platoon_mpc_node::MpcParams::default();
     assert!(commands.iter().flat_map(|c| &c.speed_command_mps).all(|v| (limits.speed_min_mps..=limits.speed_max_mps).contains(v)));
-    let (values, messages) = node_reports(&bag, "/platoon_mpc_node");
+    let (mpc_reports, values) = reports(&bag, "/platoon_mpc_node");
+    let messages: Vec<&String> = mpc_reports.iter().map(|r| &r.2).collect();
     assert_eq!(values.get("invalid_inputs").map(String::as_str), Some("6"), "{messages:?}");
     assert_eq!(values.get("out_of_order").map(String::as_str), Some("1"), "{messages:?}");
     for needle in ["contains NaN", "contains inf", "1e300 (beyond ±1e3)", "state has 3 vehicles, reference 4 followers", "dt_s = -0.1", "step 3: refused, older than step"] {
@@ -306,7 +291,8 @@ stop $REC
     let bound = residual_learner_node::LearnerParams::default().residual_bound_mps;
     assert!(residuals.iter().flat_map(|r| &r.residual_mps).all(|r| r.is_finite() && r.abs() <= bound));
     assert!(residuals.iter().any(|r| r.model_version > 0), "the learner trained despite the bad inputs");
-    let (_, messages) = node_reports(&bag, "/residual_learner_node");
+    let (learner_reports, _) = reports(&bag, "/residual_learner_node");
+    let messages: Vec<&String> = learner_reports.iter().map(|r| &r.2).collect();
     assert_eq!(messages.iter().filter(|m| m.contains("physics command does not fit the state")).count(), 3, "{messages:?}");
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -314,7 +300,7 @@ stop $REC
 #[test]
 fn hostile_commands_and_residuals_are_refused_by_the_simulator_which_applies_the_sound_ones() {
     use platoon_bag::{BagWriter, RecordedQos};
-    let dir = scratch("hostile_sim");
+    let dir = common::scratch("faults_hostile_sim");
     let qos = RecordedQos::of(&node_runtime::TopicKind::Data.qos());
     let followers = 4;
     // For each of 3 steps: four corrupt commands, two corrupt residuals, then a sound
@@ -351,7 +337,7 @@ stop $REC
 "#
     );
     let bag = run(92, &dir, &script, &["sim.log", "play.log", "recorder.log"]);
-    let (reports, counters) = sim_reports(&bag);
+    let (reports, counters) = reports(&bag, "/sim_node");
     assert!(reports.iter().any(|r| r.2.contains("run complete: 3 steps")), "{reports:?}");
     assert_eq!(counters["commands_rejected"], "12", "{counters:?}");
     assert_eq!(counters["residuals_rejected"], "6", "{counters:?}");

@@ -5,7 +5,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use platoon_bag::Bag;
 use platoon_msgs::{Clock, DiagnosticArray, LearnerStatus, Log, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage};
@@ -17,13 +17,6 @@ fn python() -> String {
 
 fn script(name: &str) -> String {
     common::quote(common::repo().join("tests/ros2_peer").join(name).to_str().unwrap())
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("platoon_ros2_peer_{name}_{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
 }
 
 /// A topic's messages in the bag as JSON values (field names of the .msg files).
@@ -50,7 +43,7 @@ fn read_json(path: &Path) -> Value {
 
 #[test]
 fn an_rclpy_node_sees_the_graph_reads_parameters_and_decodes_every_message_of_a_run() {
-    let dir = scratch("monitor");
+    let dir = common::scratch("ros2_peer_monitor");
     let (bag, seen) = (dir.join("run.mcap"), dir.join("monitor.json"));
     let text = format!(
         r#"
@@ -127,7 +120,7 @@ wait $MONITOR || exit 32
 
 #[test]
 fn the_mpc_and_learner_nodes_serve_an_rclpy_plant_as_they_served_the_simulator() {
-    let dir = scratch("plant");
+    let dir = common::scratch("ros2_peer_plant");
     // A PERL run of our own simulator, recorded.
     let bag_path = dir.join("run.mcap");
     let run = format!("\"$BIN/platoon\" run --controller perl --record {} >/dev/null", common::quote(bag_path.to_str().unwrap()));

@@ -5,17 +5,10 @@
 mod common;
 
 use std::collections::BTreeSet;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 
 use common::isolated;
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("platoon_tune_{name}_{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 /// `platoon tune` from the repository root, where the space files' paths are relative to.
 fn tune(space: &Path, args: &[&str]) -> Output {
@@ -36,7 +29,7 @@ fn f(row: &std::collections::HashMap<String, String>, key: &str) -> f64 {
 #[test]
 fn a_grid_ranks_the_same_on_any_threads_and_its_best_file_reproduces_its_row_over_dds() {
     let space = common::repo().join("params/tune/mpc_weights.yaml");
-    let (a, b) = (scratch("grid_a"), scratch("grid_b"));
+    let (a, b) = (common::scratch("tune_grid_a"), common::scratch("tune_grid_b"));
     for (dir, jobs) in [(&a, "2"), (&b, "1")] {
         let out = tune(&space, &["--seeds", "1", "--jobs", jobs, "--out", dir.to_str().unwrap()]);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -81,7 +74,7 @@ fn a_grid_ranks_the_same_on_any_threads_and_its_best_file_reproduces_its_row_ove
 
 #[test]
 fn a_latin_hypercube_is_reproducible_and_bad_spaces_stop_before_any_run() {
-    let dir = scratch("lhs");
+    let dir = common::scratch("tune_lhs");
     let write = |name: &str, text: &str| {
         let p = dir.join(name);
         std::fs::write(&p, text).unwrap();
