@@ -1,8 +1,9 @@
-//! Packet loss: every UDP packet into loopback dropped with probability 10% or 30% (nft,
-//! inside a network namespace the test makes; the kernel here has no netem for delay).
-//! Lockstep runs complete with exactly the metrics of the lossless run, reliable delivery
-//! resending what was lost, and the simulator counts the resent states; a real-time run
-//! completes too, counting the steps whose command came late or not at all.
+//! Packet loss and delay inside a network namespace the test makes: every UDP packet into
+//! loopback dropped with probability 10% or 30% (nft), or held a fixed time (an iptables
+//! NFQUEUE rule and `packet_delay`; the kernel here has no netem). Lockstep runs complete with
+//! exactly the metrics of the clean run, reliable delivery resending what was lost, and the
+//! simulator counts the resent states; real-time runs complete too, counting the steps whose
+//! command or residual came late or not at all.
 
 mod common;
 
@@ -73,4 +74,54 @@ fn a_real_time_run_completes_at_30_percent_packet_loss_and_counts_what_came_late
     assert!(count("commands_missing") + count("commands_received") >= 60, "{d}");
     assert!(count("commands_missing") > 0 || count("commands_late") > 0, "30% loss and nothing late: {d}");
     assert!(run["cae_p"].as_f64().unwrap().is_finite());
+}
+
+/// `platoon run args` in a namespace where every UDP packet into loopback is held `ms`
+/// milliseconds (NFQUEUE and `packet_delay`). `None` without root or iptables.
+fn delayed_run(domain: u16, ms: u32, args: &[&str]) -> Option<Value> {
+    if !common::can_unshare() || Command::new("iptables").arg("--version").output().is_err() {
+        eprintln!("note: no root or no iptables: the packet-delay test is skipped");
+        return None;
+    }
+    let args: Vec<String> = args.iter().map(|a| common::quote(a)).collect();
+    let script = format!(
+        r#""$BIN/packet_delay" {ms} &
+DELAY=$!
+iptables -A INPUT -i lo -p udp -j NFQUEUE --queue-num 0 || exit 41
+"$BIN/platoon" run --json {}
+STATUS=$?
+kill $DELAY
+exit $STATUS
+"#,
+        args.join(" ")
+    );
+    let out = common::isolated_script(domain, &script);
+    assert!(out.status.success(), "exit {:?}\n{}", out.status.code(), String::from_utf8_lossy(&out.stderr));
+    Some(serde_json::from_slice(&out.stdout).unwrap())
+}
+
+#[test]
+fn a_20_ms_delay_slows_lockstep_runs_without_changing_them_and_makes_real_time_commands_late() {
+    let args = ["--controller", "perl", "--set", "sim_node.sim.steps=60"];
+    let lossless: Value = serde_json::from_slice(&Command::new(common::bin("platoon")).args(["run", "--json", "--in-process"]).args(args).output().unwrap().stdout).unwrap();
+    let Some(run) = delayed_run(93, 20, &args) else { return };
+    for key in METRICS {
+        assert_eq!(run[key], lossless[key], "{key}");
+    }
+    // A step is three hops (state to the controllers, command to the learner and the
+    // simulator, residual to the simulator), each held 20 ms.
+    let d = &run["sim_diagnostics"];
+    let p50: f64 = d["step_time_p50_ms"].as_str().unwrap().parse().unwrap();
+    assert!(p50 >= 50.0, "a median step of {p50} ms under a 20 ms delay: {d}");
+    eprintln!("20 ms delay, lockstep: {d}");
+
+    // In real time, 0.1 s steps: a 40 ms delay puts the state and the command of a step 80 ms
+    // apart and the residual later still; the simulator counts what misses its step.
+    let rt = ["--controller", "perl", "--set", "sim_node.timing.mode=\"real_time\"", "--set", "sim_node.sim.steps=60"];
+    let Some(run) = delayed_run(94, 40, &rt) else { return };
+    let d = &run["sim_diagnostics"];
+    eprintln!("40 ms delay, real time: {d}");
+    assert_eq!(run["steps"], 60);
+    let count = |k: &str| d[k].as_str().unwrap().parse::<u64>().unwrap();
+    assert!(count("residuals_missing") > 0 || count("commands_late") > 0, "a 40 ms delay and nothing late: {d}");
 }
