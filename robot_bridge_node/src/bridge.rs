@@ -323,9 +323,24 @@ impl BridgeCore {
     }
 }
 
+/// Whether a command or residual fits `robots` robots: one value each, finite and within
+/// ±[`sim_node::core::MAX_ABS_COMMAND_MPS`]; anything else is a corrupt message, refused.
+pub fn sound_speeds(speeds_mps: &[f64], robots: usize) -> bool {
+    speeds_mps.len() == robots && speeds_mps.iter().all(|v| v.abs() <= sim_node::core::MAX_ABS_COMMAND_MPS)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn corrupt_commands_are_not_sound() {
+        assert!(sound_speeds(&[0.3, -0.1], 2));
+        assert!(!sound_speeds(&[0.3], 2));
+        assert!(!sound_speeds(&[0.3, f64::NAN], 2));
+        assert!(!sound_speeds(&[f64::INFINITY, 0.3], 2));
+        assert!(!sound_speeds(&[1e300, 0.3], 2));
+    }
 
     #[test]
     fn equation_29_turns_speeds_into_duties() {

@@ -14,7 +14,7 @@ use futures::StreamExt;
 use node_runtime::node::LogLevel;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, Header, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection};
-use robot_bridge_node::bridge::{duty, BridgeCore, BridgeParams, Odometry};
+use robot_bridge_node::bridge::{duty, sound_speeds, BridgeCore, BridgeParams, Odometry};
 use robot_bridge_node::protocol::{Command, DecodeCounters, Decoder, Frame, MotorMode};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
@@ -116,6 +116,8 @@ struct Counters {
     holds: u64,
     stops: u64,
     stale_states: u64,
+    commands_rejected: u64,
+    residuals_rejected: u64,
 }
 
 struct Robot {
@@ -218,8 +220,12 @@ async fn main() -> anyhow::Result<()> {
             // Without a residual by its timeout, the physics command goes alone.
             let wait_until = if physics.is_some() { deadline.min(tokio::time::Instant::now() + Duration::from_secs_f64(params.residual_timeout_s)) } else { deadline };
             tokio::select! {
-                Some(Ok((c, _))) = command_stream.next() => if c.step == k && c.speed_command_mps.len() == robots.len() { physics = Some(c.speed_command_mps) },
-                Some(Ok((r, _))) = residual_stream.next() => if r.step == k && r.residual_mps.len() == robots.len() { residual = Some(r.residual_mps) },
+                Some(Ok((c, _))) = command_stream.next() => if c.step == k {
+                    if sound_speeds(&c.speed_command_mps, robots.len()) { physics = Some(c.speed_command_mps) } else { counters.commands_rejected += 1 }
+                },
+                Some(Ok((r, _))) = residual_stream.next() => if r.step == k {
+                    if sound_speeds(&r.residual_mps, robots.len()) { residual = Some(r.residual_mps) } else { counters.residuals_rejected += 1 }
+                },
                 _ = tokio::time::sleep_until(wait_until) => break,
             }
         }
@@ -274,6 +280,8 @@ fn status(name: &str, stamp: platoon_msgs::Time, robots: &[Robot], c: &Counters)
         ("holds".into(), c.holds.to_string()),
         ("stops".into(), c.stops.to_string()),
         ("stale_states".into(), c.stale_states.to_string()),
+        ("commands_rejected".into(), c.commands_rejected.to_string()),
+        ("residuals_rejected".into(), c.residuals_rejected.to_string()),
     ];
     let mut down = Vec::new();
     for (i, r) in robots.iter().enumerate() {
