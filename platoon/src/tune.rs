@@ -393,11 +393,15 @@ impl Space {
     /// scenario), so that a bad value stops the search before it starts.
     pub fn check(&self, configs: &[Configuration]) -> anyhow::Result<()> {
         let scenario = self.scenario_list()[0];
+        // The simulation (and its reference file) is built once, unless it is searched too.
+        let tunes_sim = self.parameters.iter().any(|p| p.node == SIM_NODE);
         for (i, config) in configs.iter().enumerate() {
             let mut run = self.run_config(config, scenario);
             self.controller.configure(&mut run);
             let checked = run.align_preview().and_then(|()| {
-                run.sim()?;
+                if i == 0 || tunes_sim {
+                    run.sim()?;
+                }
                 run.mpc()?;
                 if self.controller.learns() {
                     run.learner()?;

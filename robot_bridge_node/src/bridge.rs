@@ -326,7 +326,7 @@ impl BridgeCore {
 /// Whether a command or residual fits `robots` robots: one value each, finite and within
 /// ±[`sim_node::core::MAX_ABS_COMMAND_MPS`]; anything else is a corrupt message, refused.
 pub fn sound_speeds(speeds_mps: &[f64], robots: usize) -> bool {
-    speeds_mps.len() == robots && speeds_mps.iter().all(|v| v.abs() <= sim_node::core::MAX_ABS_COMMAND_MPS)
+    speeds_mps.len() == robots && sim_node::core::implausible_speed(speeds_mps).is_none()
 }
 
 #[cfg(test)]

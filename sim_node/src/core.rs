@@ -47,6 +47,12 @@ impl Default for SimParams {
 /// Largest speed command or residual taken [m/s]; beyond it a message is refused as corrupt.
 pub const MAX_ABS_COMMAND_MPS: f64 = 1e3;
 
+/// The first speed of a command or residual (index, value) that is not finite or beyond
+/// ±[`MAX_ABS_COMMAND_MPS`].
+pub fn implausible_speed(speeds_mps: &[f64]) -> Option<(usize, f64)> {
+    speeds_mps.iter().copied().enumerate().find(|(_, v)| !(v.abs() <= MAX_ABS_COMMAND_MPS))
+}
+
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum SimError {
     #[error(transparent)]
@@ -184,7 +190,7 @@ impl SimCore {
         if speeds.len() != self.vehicles.len() {
             return Err(SimError::CommandLength { step: self.step, got: speeds.len(), expected: self.vehicles.len() });
         }
-        if let Some((vehicle, &value)) = speeds.iter().enumerate().find(|(_, v)| !(v.abs() <= MAX_ABS_COMMAND_MPS)) {
+        if let Some((vehicle, value)) = implausible_speed(speeds) {
             return Err(SimError::CommandValue { step: self.step, vehicle: vehicle + 1, value });
         }
         Ok(())
