@@ -272,7 +272,7 @@ stop $REC
     let steps: Vec<u64> = commands.iter().map(|c| c.step).collect();
     let want: Vec<u64> = (0..5).chain([11]).chain(11..30).collect();
     assert_eq!(steps, want, "{}", text.join("\n"));
-    let limits = platoon_mpc_node::MpcParams::default();
+    let limits = platoon_control::mpc::MpcParams::default();
     assert!(commands.iter().flat_map(|c| &c.speed_command_mps).all(|v| (limits.speed_min_mps..=limits.speed_max_mps).contains(v)));
     let (mpc_reports, values) = reports(&bag, "/platoon_mpc_node");
     let messages: Vec<&String> = mpc_reports.iter().map(|r| &r.2).collect();
@@ -288,7 +288,7 @@ stop $REC
     let residuals = bag.decode::<ResidualCorrection>("/platoon/residual").unwrap();
     let steps: Vec<u64> = residuals.iter().map(|r| r.step).collect();
     assert_eq!(steps, (0..60).filter(|k| !(5..=7).contains(k)).collect::<Vec<u64>>(), "{}", text.join("\n"));
-    let bound = residual_learner_node::LearnerParams::default().residual_bound_mps;
+    let bound = platoon_control::learner::LearnerParams::default().residual_bound_mps;
     assert!(residuals.iter().flat_map(|r| &r.residual_mps).all(|r| r.is_finite() && r.abs() <= bound));
     assert!(residuals.iter().any(|r| r.model_version > 0), "the learner trained despite the bad inputs");
     let (learner_reports, _) = reports(&bag, "/residual_learner_node");

@@ -5,10 +5,10 @@
 mod common;
 
 use platoon::config::{RunConfig, SIM_NODE};
-use platoon::metrics::{evaluate, MetricWindow};
+use platoon_plant::metrics::{evaluate, MetricWindow};
 use platoon::pipeline::run;
 
-fn physics_on_idm_1(error_model: &str) -> Option<platoon::metrics::RunMetrics> {
+fn physics_on_idm_1(error_model: &str) -> Option<platoon_plant::metrics::RunMetrics> {
     let data = common::reference_data()?;
     let repo = common::repo();
     let scenario = repo.join(format!("params/paper/scenario1_{error_model}.yaml"));

@@ -171,7 +171,7 @@ fn the_parameter_loader_of_every_node_survives_random_parameter_files() {
             return (false, false);
         }
         match set.resolve::<T>(&format!("/{node}"), node_runtime::node::RUNTIME_KEYS) {
-            Ok(params) => (true, node_runtime::schema::check(&params).is_ok()),
+            Ok(params) => (true, param_schema::check(&params).is_ok()),
             Err(_) => (true, false),
         }
     }
@@ -181,10 +181,10 @@ fn the_parameter_loader_of_every_node_survives_random_parameter_files() {
         let name = node.node;
         proptest!(config(400), |(text in parameter_file(name, keys.clone()))| {
             let (parsed, valid) = match name {
-                "sim_node" => load::<sim_node::SimNodeParams>(name, &text),
-                "platoon_mpc_node" => load::<platoon_mpc_node::MpcParams>(name, &text),
-                "residual_learner_node" => load::<residual_learner_node::LearnerParams>(name, &text),
-                "robot_bridge_node" => load::<robot_bridge_node::bridge::BridgeParams>(name, &text),
+                "sim_node" => load::<platoon_plant::SimNodeParams>(name, &text),
+                "platoon_mpc_node" => load::<platoon_control::mpc::MpcParams>(name, &text),
+                "residual_learner_node" => load::<platoon_control::learner::LearnerParams>(name, &text),
+                "robot_bridge_node" => load::<platoon_plant::robots::bridge::BridgeParams>(name, &text),
                 _ => load::<platoon_bag::recorder::RecorderParams>(name, &text),
             };
             if parsed && valid {
@@ -199,14 +199,14 @@ fn the_parameter_loader_of_every_node_survives_random_parameter_files() {
 
 #[test]
 fn the_robot_protocol_decoder_survives_random_bytes_in_random_chunks() {
-    let frame = robot_bridge_node::protocol::Frame::Heartbeat { seq: 9 }.encode();
+    let frame = platoon_plant::robots::protocol::Frame::Heartbeat { seq: 9 }.encode();
     proptest!(config(2000), |(chunks in proptest::collection::vec(prop_oneof![
         proptest::collection::vec(any::<u8>(), 0..64),
         Just(frame.clone()),
         Just(frame[..frame.len() / 2].to_vec()),
         Just(b"ZM".to_vec()),
     ], 0..40))| {
-        let mut decoder = robot_bridge_node::protocol::Decoder::default();
+        let mut decoder = platoon_plant::robots::protocol::Decoder::default();
         for chunk in &chunks {
             decoder.push(chunk);
             while decoder.next().is_some() {}
@@ -229,7 +229,7 @@ fn the_csv_scenario_loader_survives_random_text() {
         "\\PC{0,12}\n",
     ];
     proptest!(config(1500), |(rows in proptest::collection::vec(row, 0..30))| {
-        let _ = sim_node::scenario::parse_speed_csv(Path::new("fuzz.csv"), &rows.concat());
+        let _ = platoon_plant::scenario::parse_speed_csv(Path::new("fuzz.csv"), &rows.concat());
     });
     assert_bounded();
 }

@@ -4,8 +4,8 @@
 //! dense pseudo-inverse. Plus active constraints, infeasibility and invalid input.
 
 use nalgebra::{DMatrix, DVector};
-use platoon_mpc_node::{ControlChangeCost, Formulation, MpcCore, MpcInput, MpcParams, PreviousInput};
-use platoon_mpc_node::mpc::ReferenceWindow;
+use platoon_control::mpc::{ControlChangeCost, Formulation, MpcCore, MpcInput, MpcParams, PreviousInput};
+use platoon_control::mpc::ReferenceWindow;
 use platoon_msgs::PlatoonCommand;
 
 const DT: f64 = 0.1;

@@ -5,7 +5,7 @@ mod common;
 
 use std::process::Command;
 
-use sim_node::noise::NumpyLegacyNormal;
+use platoon_plant::noise::NumpyLegacyNormal;
 
 /// The Python with NumPy that `scripts/test` installs into `.venv`, or `PLATOON_PYTHON`.
 fn python() -> String {

@@ -4,8 +4,8 @@
 mod common;
 
 use platoon::config::{RunConfig, LEARNER_NODE, SIM_NODE};
-use platoon::metrics::{evaluate, MetricWindow, RunMetrics};
-use platoon::metrics::ErrorMetrics as RunTotals;
+use platoon_plant::metrics::{evaluate, MetricWindow, RunMetrics};
+use platoon_plant::metrics::ErrorMetrics as RunTotals;
 use platoon::paper_table::{paper_tests, run_all};
 use platoon::sweep::{run_method, Method};
 use platoon::pipeline::run;

@@ -11,7 +11,7 @@ use std::net::TcpStream;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use robot_bridge_node::protocol::{status, Command as MotorCommand, Decoder, Frame, MotorMode, Telemetry};
+use platoon_plant::robots::protocol::{status, Command as MotorCommand, Decoder, Frame, MotorMode, Telemetry};
 
 /// A running emulator and the ports of its robots, by robot id.
 struct Emulator {

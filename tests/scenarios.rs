@@ -5,7 +5,7 @@ mod common;
 
 use std::path::Path;
 
-use sim_node::scenario::{evenly_spaced, idm_speeds, parse_speed_csv, read_speed_csv, IdmParams, Scenario, ScenarioError};
+use platoon_plant::scenario::{evenly_spaced, idm_speeds, parse_speed_csv, read_speed_csv, IdmParams, Scenario, ScenarioError};
 
 fn max_abs_diff(a: &[Vec<f64>], b: &[Vec<f64>]) -> f64 {
     a.iter().zip(b).flat_map(|(x, y)| x.iter().zip(y).map(|(p, q)| (p - q).abs())).fold(0.0, f64::max)

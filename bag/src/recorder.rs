@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use node_runtime::schema::{self, RangeError};
+use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -52,7 +52,7 @@ impl Default for RecorderParams {
 impl RecorderParams {
     /// Every value within its schema's range, and a usable topic selection.
     pub fn validate(&self) -> Result<(), RangeError> {
-        schema::check(self)?;
+        param_schema::check(self)?;
         self.selection(|t| t.to_owned())?;
         Ok(())
     }

@@ -16,7 +16,7 @@ pub trait RosField {
 }
 
 /// A ROS 2 message type with its fully qualified name and `.msg` definition.
-pub trait RosMessage: ros2_client::Message + Clone + Default + std::fmt::Debug {
+pub trait RosMessage: Serialize + serde::de::DeserializeOwned + Clone + Default + std::fmt::Debug + 'static {
     /// Fully qualified type name, e.g. `platoon_msgs/msg/PlatoonState`.
     const TYPE_NAME: &'static str;
     /// Text of the `.msg` file (comments included).
@@ -47,8 +47,6 @@ macro_rules! ros_message {
         $(#[$meta])*
         #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
         pub struct $name { $($(#[$fmeta])* pub $field: $fty),* }
-
-        impl ros2_client::Message for $name {}
 
         impl RosMessage for $name {
             const TYPE_NAME: &'static str = $type_name;

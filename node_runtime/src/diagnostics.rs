@@ -15,11 +15,3 @@ pub fn status(node: &str, stamp: Time, level: u8, message: impl Into<String>, va
         }],
     }
 }
-
-/// The `q` quantile (0..=1) of `sorted` by nearest rank; NaN when empty.
-pub fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
-}

@@ -7,7 +7,6 @@ pub mod pairing;
 pub mod params;
 pub mod qos;
 pub mod raw;
-pub mod schema;
 pub mod stop;
 
 pub use node::{NodeArgs, RosNode};

@@ -7,11 +7,11 @@ use std::collections::BTreeMap;
 use anyhow::{bail, Context as _};
 use platoon_bag::Bag;
 use platoon_msgs::{LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage};
-use residual_learner_node::ResidualLearner;
+use platoon_control::learner::ResidualLearner;
 use serde::Serialize;
-use sim_node::scenario::{Scenario, Track};
+use platoon_plant::scenario::{Scenario, Track};
 
-use crate::metrics::{self, percentile, MetricWindow, RunMetrics};
+use platoon_plant::metrics::{self, percentile, MetricWindow, RunMetrics};
 use crate::pipeline::RunRecord;
 
 /// A run as its bag holds it.
@@ -344,7 +344,7 @@ pub fn render(evals: &[BagEvaluation]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::ErrorMetrics;
+    use platoon_plant::metrics::ErrorMetrics;
 
     #[test]
     fn mses_keep_three_significant_digits_at_any_scale() {

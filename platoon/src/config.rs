@@ -5,10 +5,10 @@ use std::path::PathBuf;
 
 use anyhow::Context as _;
 use node_runtime::{node::RUNTIME_KEYS, params::Source, ParamSet};
-use platoon_mpc_node::{MpcCore, MpcParams};
-use residual_learner_node::{LearnerParams, ResidualLearner};
-use robot_bridge_node::bridge::BridgeParams;
-use sim_node::{SimCore, SimNodeParams};
+use platoon_control::mpc::{MpcCore, MpcParams};
+use platoon_control::learner::{LearnerParams, ResidualLearner};
+use platoon_plant::robots::bridge::BridgeParams;
+use platoon_plant::{SimCore, SimNodeParams};
 
 pub const SIM_NODE: &str = "sim_node";
 pub const MPC_NODE: &str = "platoon_mpc_node";

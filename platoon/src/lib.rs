@@ -3,7 +3,6 @@
 pub mod bag_eval;
 pub mod config;
 pub mod launch;
-pub mod metrics;
 pub mod paper_table;
 pub mod param_docs;
 pub mod param_tool;

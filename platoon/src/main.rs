@@ -6,11 +6,11 @@ use std::time::Instant;
 use anyhow::Context as _;
 use clap::{Parser, Subcommand, ValueEnum};
 use platoon::config::{RunConfig, LEARNER_NODE, SIM_NODE};
-use platoon::metrics::{self, percentile, MetricWindow, RunMetrics};
+use platoon_plant::metrics::{self, percentile, MetricWindow, RunMetrics};
 use platoon::launch::{Observations, Plant};
 use platoon::pipeline::{self, RunRecord};
 use platoon::sweep::{self, Method};
-use robot_bridge_node::emulator::EmulatorConfig;
+use platoon_plant::robots::emulator::EmulatorConfig;
 
 #[derive(Parser)]
 #[command(name = "platoon", version, about = "PERL platoon control: launcher and tools")]

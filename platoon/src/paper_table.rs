@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context as _;
 
 use crate::config::{RunConfig, SIM_NODE};
-use crate::metrics::{gap_percent, ErrorMetrics};
+use platoon_plant::metrics::{gap_percent, ErrorMetrics};
 use crate::sweep::{parallel_map, run_method, METHODS};
 
 /// One of the four tests: a scenario parameter file (reference and error model) and the

@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
-use node_runtime::schema::{allowed, description, schema_of, subschema};
+use param_schema::{allowed, description, schema_of, subschema};
 use schemars::JsonSchema;
 use serde::Serialize;
 use serde_json::Value;
@@ -33,10 +33,10 @@ impl NodeParams {
     /// Every node whose parameters the project documents.
     pub fn all() -> Vec<Self> {
         vec![
-            Self::of::<sim_node::SimNodeParams>(SIM_NODE),
-            Self::of::<platoon_mpc_node::MpcParams>(MPC_NODE),
-            Self::of::<residual_learner_node::LearnerParams>(LEARNER_NODE),
-            Self::of::<robot_bridge_node::bridge::BridgeParams>(BRIDGE_NODE),
+            Self::of::<platoon_plant::SimNodeParams>(SIM_NODE),
+            Self::of::<platoon_control::mpc::MpcParams>(MPC_NODE),
+            Self::of::<platoon_control::learner::LearnerParams>(LEARNER_NODE),
+            Self::of::<platoon_plant::robots::bridge::BridgeParams>(BRIDGE_NODE),
             Self::of::<platoon_bag::recorder::RecorderParams>(RECORDER_NODE),
         ]
     }
@@ -201,11 +201,11 @@ mod tests {
 
     #[test]
     fn the_generated_parameter_files_load_back_to_the_defaults() {
-        loads_back::<sim_node::SimNodeParams>(SIM_NODE);
-        loads_back::<residual_learner_node::LearnerParams>(LEARNER_NODE);
-        loads_back::<robot_bridge_node::bridge::BridgeParams>(BRIDGE_NODE);
+        loads_back::<platoon_plant::SimNodeParams>(SIM_NODE);
+        loads_back::<platoon_control::learner::LearnerParams>(LEARNER_NODE);
+        loads_back::<platoon_plant::robots::bridge::BridgeParams>(BRIDGE_NODE);
         loads_back::<platoon_bag::recorder::RecorderParams>(RECORDER_NODE);
-        let n = loads_back::<platoon_mpc_node::MpcParams>(MPC_NODE);
+        let n = loads_back::<platoon_control::mpc::MpcParams>(MPC_NODE);
         let yaml = n.param_yaml();
         assert!(yaml.contains("    horizon: 5\n") && yaml.contains("Range: [2, 200] steps."), "{yaml}");
         assert!(yaml.contains("    weights:\n      # q1, on position error. Range: [0, 1e6] 1/m^2.\n      position: 0.1\n"), "{yaml}");

@@ -1,13 +1,13 @@
 //! The in-process pipeline: the same cores the nodes run, called directly in lockstep.
 
-use platoon_mpc_node::{MpcCore, MpcInput, MpcSolution};
+use platoon_control::mpc::{MpcCore, MpcInput, MpcSolution};
 use anyhow::bail;
 use platoon_msgs::{Header, LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, Time};
-use robot_bridge_node::bridge::{duty, BridgeCore, BridgeParams, Odometry};
-use robot_bridge_node::emulator::{Emulator, EmulatorConfig};
-use robot_bridge_node::protocol::{Command, MotorMode};
-use residual_learner_node::ResidualLearner;
-use sim_node::SimCore;
+use platoon_plant::robots::bridge::{duty, BridgeCore, BridgeParams, Odometry};
+use platoon_plant::robots::emulator::{Emulator, EmulatorConfig};
+use platoon_plant::robots::protocol::{Command, MotorMode};
+use platoon_control::learner::ResidualLearner;
+use platoon_plant::SimCore;
 
 /// Everything a run produced, in step order.
 #[derive(Debug, Clone, Default)]

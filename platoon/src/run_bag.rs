@@ -7,7 +7,7 @@ use std::path::Path;
 use node_runtime::TopicKind;
 use platoon_bag::{BagError, BagWriter, RecordedQos};
 use platoon_msgs::{PlatoonReference, ResidualCorrection};
-use sim_node::scenario::Scenario;
+use platoon_plant::scenario::Scenario;
 
 use crate::pipeline::RunRecord;
 

@@ -7,7 +7,7 @@ use std::sync::Mutex;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{RunConfig, LEARNER_NODE, SIM_NODE};
-use crate::metrics::{evaluate, ErrorMetrics, MetricWindow};
+use platoon_plant::metrics::{evaluate, ErrorMetrics, MetricWindow};
 use crate::pipeline::run;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]

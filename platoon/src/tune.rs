@@ -19,7 +19,7 @@ use serde::Deserialize;
 use serde_yaml_ng::{Number, Value};
 
 use crate::config::{RunConfig, LEARNER_NODE, MPC_NODE, SIM_NODE};
-use crate::metrics::ErrorMetrics;
+use platoon_plant::metrics::ErrorMetrics;
 use crate::param_docs::NodeParams;
 use crate::sweep::{parallel_map, run_method, Method, RunOutcome};
 
@@ -542,13 +542,13 @@ pub fn best_param_file(space: &Space, config: &Configuration, eval: &Evaluation,
     let mut run = space.run_config(config, None);
     space.controller.configure(&mut run);
     let mut sections: Vec<(NodeParams, NodeParams)> = vec![
-        (NodeParams::with_values(SIM_NODE, &run.sim_params()?), NodeParams::with_values(SIM_NODE, &sim_node::SimNodeParams::default())),
-        (NodeParams::with_values(MPC_NODE, &run.mpc_params()?), NodeParams::with_values(MPC_NODE, &platoon_mpc_node::MpcParams::default())),
+        (NodeParams::with_values(SIM_NODE, &run.sim_params()?), NodeParams::with_values(SIM_NODE, &platoon_plant::SimNodeParams::default())),
+        (NodeParams::with_values(MPC_NODE, &run.mpc_params()?), NodeParams::with_values(MPC_NODE, &platoon_control::mpc::MpcParams::default())),
     ];
     if space.controller.learns() {
         sections.push((
             NodeParams::with_values(LEARNER_NODE, &run.learner_params()?),
-            NodeParams::with_values(LEARNER_NODE, &residual_learner_node::LearnerParams::default()),
+            NodeParams::with_values(LEARNER_NODE, &platoon_control::learner::LearnerParams::default()),
         ));
     }
     let files = |v: &[PathBuf]| v.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" ");

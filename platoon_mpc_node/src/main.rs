@@ -9,7 +9,7 @@ use futures::StreamExt;
 use node_runtime::node::LogLevel;
 use node_runtime::pairing::StepPairs;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
-use platoon_mpc_node::{MpcCore, MpcInput, MpcParams};
+use platoon_control::mpc::{MpcCore, MpcInput, MpcParams};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonReference, PlatoonState};
 
 /// References and states are kept for this many recent steps while their partner arrives.

@@ -8,8 +8,8 @@ use node_runtime::node::LogLevel;
 use node_runtime::pairing::StepPairs;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
-use residual_learner_node::learner::TrainOutcome;
-use residual_learner_node::{LearnerParams, ResidualLearner};
+use platoon_control::learner::TrainOutcome;
+use platoon_control::learner::{LearnerParams, ResidualLearner};
 use tokio::task::JoinHandle;
 
 /// States and commands are kept for this many recent steps while their partner arrives.

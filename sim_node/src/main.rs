@@ -9,9 +9,9 @@ use node_runtime::node::LogLevel;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection};
 use ros2_client::{Publisher, Subscription};
-use sim_node::config::TimingMode;
-use sim_node::scenario::GapWarning;
-use sim_node::{SimCore, SimNodeParams};
+use platoon_plant::config::TimingMode;
+use platoon_plant::scenario::GapWarning;
+use platoon_plant::{SimCore, SimNodeParams};
 
 struct Io {
     clock: Publisher<Clock>,
@@ -74,7 +74,7 @@ impl Counters {
         }
         let mut t = self.step_times_s.clone();
         t.sort_by(f64::total_cmp);
-        let at = |q: f64| diagnostics::percentile(&t, q) * 1e3;
+        let at = |q: f64| platoon_plant::metrics::percentile(&t, q) * 1e3;
         vec![
             ("step_time_p50_ms", format!("{:.3}", at(0.5))),
             ("step_time_p99_ms", format!("{:.3}", at(0.99))),
@@ -273,7 +273,7 @@ async fn run_real_time(node: &RosNode, io: &Io, sim: &mut SimCore, p: &SimNodePa
             missing += 1;
             let missing_s = missing as f64 * dt_s;
             let speeds: Vec<f64> = sim.state().vehicles.iter().map(|v| v.speed_mps).collect();
-            let command = sim_node::config::command_without_controller(&p.timing, missing_s, latest.as_ref().map(|c| c.speed_command_mps.as_slice()), &speeds);
+            let command = platoon_plant::config::command_without_controller(&p.timing, missing_s, latest.as_ref().map(|c| c.speed_command_mps.as_slice()), &speeds);
             if missing == 1 {
                 warn(node, io, sim, DiagnosticStatus::LEVEL_WARN, &format!("no command: holding the last one for {} s (timing.command_hold_s)", p.timing.command_hold_s), counters).await;
             }

@@ -7,8 +7,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context as _;
-use robot_bridge_node::emulator::{Emulator, EmulatorConfig};
-use robot_bridge_node::protocol::{status, DecodeCounters, Decoder, Frame};
+use platoon_plant::robots::emulator::{Emulator, EmulatorConfig};
+use platoon_plant::robots::protocol::{status, DecodeCounters, Decoder, Frame};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 

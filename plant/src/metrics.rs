@@ -3,7 +3,7 @@
 
 use platoon_msgs::PlatoonState;
 use serde::{Deserialize, Serialize};
-use sim_node::scenario::Scenario;
+use crate::scenario::Scenario;
 
 /// Errors of one vehicle, or of the whole platoon (sums for CAE, maxima, means for MSE).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -98,7 +98,13 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
     RunMetrics { total, per_vehicle, first_step: if first == u64::MAX { 0 } else { first }, last_step: last }
 }
 
-pub use node_runtime::diagnostics::percentile;
+/// The `q` quantile (0..=1) of `sorted` by nearest rank; NaN when empty.
+pub fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
 
 /// The paper's Gap: how much lower `best` is than `x`, in percent of `x`.
 pub fn gap_percent(x: f64, best: f64) -> f64 {

@@ -4,8 +4,8 @@
 //!
 //! `cargo bench -p platoon_mpc_node --bench mpc_solve [-- I,N ...]`
 
-use platoon_mpc_node::{Formulation, MpcCore, MpcInput, MpcParams};
-use sim_node::SimNodeParams;
+use platoon_control::mpc::{Formulation, MpcCore, MpcInput, MpcParams};
+use platoon_plant::SimNodeParams;
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * q).round() as usize]

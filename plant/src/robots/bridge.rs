@@ -3,14 +3,14 @@
 //! reference the robots follow around the ring.
 
 use platoon_msgs::VehicleState;
-use node_runtime::schema::{self, RangeError};
+use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use sim_node::plant::MotorModel;
-use sim_node::scenario::{Scenario, ScenarioError};
+use crate::vehicle::MotorModel;
+use crate::scenario::{Scenario, ScenarioError};
 
-use crate::emulator::TrackParams;
-use crate::protocol::{Hello, Telemetry, MAX_DUTY};
+use crate::robots::emulator::TrackParams;
+use crate::robots::protocol::{Hello, Telemetry, MAX_DUTY};
 
 /// The duty command (1/400 of full scale, as the firmware takes it) for `speed_mps`, by
 /// equation (29) with `motor` in mm/s per unit duty and mm/s. The robots never reverse on
@@ -153,7 +153,7 @@ impl BridgeParams {
     /// Every value within its schema's range, and the values that depend on each other
     /// consistent.
     pub fn validate(&self) -> Result<(), RangeError> {
-        schema::check(self)?;
+        param_schema::check(self)?;
         let bad = |key: &str, value: String, allowed: &str| Err(RangeError { key: key.into(), value, allowed: allowed.into() });
         if self.settled_speed_frames > self.speed_window_frames {
             return bad("settled_speed_frames", self.settled_speed_frames.to_string(), "at most speed_window_frames");
@@ -324,9 +324,9 @@ impl BridgeCore {
 }
 
 /// Whether a command or residual fits `robots` robots: one value each, finite and within
-/// ±[`sim_node::core::MAX_ABS_COMMAND_MPS`]; anything else is a corrupt message, refused.
+/// ±[`crate::sim::MAX_ABS_COMMAND_MPS`]; anything else is a corrupt message, refused.
 pub fn sound_speeds(speeds_mps: &[f64], robots: usize) -> bool {
-    speeds_mps.len() == robots && sim_node::core::implausible_speed(speeds_mps).is_none()
+    speeds_mps.len() == robots && crate::sim::implausible_speed(speeds_mps).is_none()
 }
 
 #[cfg(test)]

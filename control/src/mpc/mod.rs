@@ -21,7 +21,7 @@ use clarabel::solver::{
     SupportedConeT,
 };
 use platoon_msgs::{PlatoonCommand, PlatoonReference, PlatoonState};
-use node_runtime::schema::{self, RangeError};
+use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -222,7 +222,7 @@ impl MpcParams {
 
     /// Every value within its schema's range, and the lower bounds below the upper ones.
     pub fn validate(&self) -> Result<(), MpcError> {
-        schema::check(self)?;
+        param_schema::check(self)?;
         let below = |key: &str, value: f64, upper: &str| RangeError { key: key.into(), value: format!("{value:?}"), allowed: format!("less than {upper}") };
         if self.gap_min_m >= self.gap_max_m {
             return Err(below("gap_min_m", self.gap_min_m, "gap_max_m").into());

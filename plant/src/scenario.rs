@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use platoon_msgs::{Header, PlatoonReference, VehicleReference};
-use node_runtime::schema::{self, RangeError};
+use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -306,7 +306,7 @@ impl Default for IdmParams {
 /// rule. This reproduces the sample files `IDM_trajectory_1.csv` (T = 1.6 s) and `_2`
 /// (T = 2.0 s) to their two decimals.
 pub fn idm_speeds(p: &IdmParams) -> Result<Vec<Vec<f64>>, ScenarioError> {
-    schema::check(p).map_err(|e| RangeError { key: format!("idm.{}", e.key), ..e })?;
+    param_schema::check(p).map_err(|e| RangeError { key: format!("idm.{}", e.key), ..e })?;
     let leader_speed = |k: usize| {
         p.leader_base_speed_mps + p.leader_amplitude_mps * (p.leader_frequency_per_step * k as f64).sin()
     };

@@ -7,11 +7,11 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use node_runtime::schema::{self, RangeError};
+use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use crate::protocol::{status, Command, Hello, MotorMode, Telemetry, MAX_DUTY};
+use crate::robots::protocol::{status, Command, Hello, MotorMode, Telemetry, MAX_DUTY};
 
 /// The ring track the robots follow (their line).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -239,7 +239,7 @@ impl EmulatorConfig {
 
     /// Every value within its schema's range, and distinct robot ids.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        schema::check(self)?;
+        param_schema::check(self)?;
         let mut ids: Vec<u8> = self.robots.iter().map(|r| r.id).collect();
         ids.sort_unstable();
         if ids.windows(2).any(|w| w[0] == w[1]) {

@@ -2,12 +2,12 @@
 //! in-process pipeline). It has no clock and no I/O: time is the step index times `dt`.
 
 use platoon_msgs::{Header, PlatoonReference, PlatoonState, Time, VehicleState};
-use node_runtime::schema::{self, RangeError};
+use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::noise::NumpyLegacyNormal;
-use crate::plant::{ErrorModel, MotorModel, VehicleKinematics};
+use crate::vehicle::{ErrorModel, MotorModel, VehicleKinematics};
 use crate::scenario::Scenario;
 
 /// Parameters of the simulation (the `sim_node` parameters that shape the plant).
@@ -86,7 +86,7 @@ fn parameter_error(key: &str, value: impl std::fmt::Debug, allowed: impl Into<St
 
 impl SimCore {
     pub fn new(params: SimParams, scenario: Scenario) -> Result<Self, SimError> {
-        schema::check(&params)?;
+        param_schema::check(&params)?;
         let n = scenario.followers.len();
         let tau_s = match params.tau_s.len() {
             1 => vec![params.tau_s[0]; n],

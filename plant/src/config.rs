@@ -2,11 +2,11 @@
 
 use std::path::Path;
 
-use node_runtime::schema::{self, RangeError};
+use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use crate::core::{SimCore, SimError, SimParams};
+use crate::sim::{SimCore, SimError, SimParams};
 use crate::scenario::{self, GapWarning, IdmParams, Scenario, ScenarioError};
 
 /// Where the reference comes from.
@@ -161,7 +161,7 @@ impl ConfigError {
 
 impl SimNodeParams {
     fn validate(&self) -> Result<(), ConfigError> {
-        Ok(schema::check(self)?)
+        Ok(param_schema::check(self)?)
     }
 
     /// The reference scenario these parameters name.

@@ -16,11 +16,13 @@ use std::collections::VecDeque;
 use std::time::Instant;
 
 use platoon_msgs::{Header, LearnerStatus, PlatoonState};
-use node_runtime::schema::{self, RangeError};
+use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use crate::net::{self, Model, NetParams, Scratch};
+pub mod net;
+
+use self::net::{Model, NetParams, Scratch};
 
 /// What the network learns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
@@ -127,7 +129,7 @@ impl LearnerError {
 impl LearnerParams {
     /// Every value within the range its schema gives.
     pub fn validate(&self) -> Result<(), LearnerError> {
-        Ok(schema::check(self)?)
+        Ok(param_schema::check(self)?)
     }
 }
 

@@ -1,5 +1,5 @@
-//! The Zumo link protocol (PROTOCOL.md): framing, checksums and payloads, with a streaming
-//! decoder that resynchronizes after bad input and counts every frame it drops.
+//! The Zumo link protocol (`robot_bridge_node/PROTOCOL.md`): framing, checksums and
+//! payloads, with a streaming decoder that resynchronizes after bad input and counts every frame it drops.
 
 /// First two bytes of every frame.
 pub const MAGIC: [u8; 2] = [0x5A, 0x55];
