@@ -10,22 +10,12 @@ robot_bridge_node:
     control_period_s: 0.08
     # Watchdog time sent with every command. Range: [50, 5000] ms.
     watchdog_ms: 300
-    # Without a new command the last one is held this long, then the robots are stopped. Range: (0, 60] s.
-    command_hold_s: 0.5
     # A robot whose telemetry is older than this is marked stale. Range: (0, 10] s.
     stale_after_s: 0.25
     # Speed estimates are differences over this many telemetry frames. Range: [1, 50] frames.
     speed_window_frames: 4
     # The speed a robot settled at on its last command (the state's `actuator_speed_mps`, what the learner compares with the command) is the difference over this many of the newest frames, at most speed_window_frames: a Zumo settles within about 40 ms of a new duty, so over a 80 ms period the older frames still show the transient. Range: [1, 50] frames.
     settled_speed_frames: 2
-    # Apply the residual from `platoon/residual` (PERL, NN); the physics command waits up to `residual_timeout_s` for it.
-    residual_enabled: false
-    # Longest wait for the residual after the physics command. Range: (0, 1] s.
-    residual_timeout_s: 0.03
-    # Before the first step: subscribers of the state to wait for. Range: [0, 100].
-    wait_for_subscribers: 1
-    # Longest wait at start for the robots and the subscribers. Range: (0, 3600] s.
-    startup_timeout_s: 30.0
     motor:
       # Speed per unit of motor command, in the paper's units (615.4); the robot bridge reads it in mm/s per unit duty. Range: [1e-9, 1e6].
       alpha: 615.4
@@ -54,3 +44,25 @@ robot_bridge_node:
       initial_backoff_s: 0.1
       # Longest wait between attempts; at least initial_backoff_s. Range: (0, 600] s.
       max_backoff_s: 2.0
+    timing:
+      # `lockstep` (deterministic; the simulator only) or `real_time`. Range: one of lockstep, real_time.
+      mode: "real_time"
+      # Lockstep: give up when no command for the current step comes within this. Range: (0, 3600] s.
+      command_timeout_s: 30.0
+      # Lockstep: publish the state of the current step again after this long without a command, for a controller that joined late. Range: (0, 60] s.
+      resend_period_s: 1.0
+      # Subscribers of the state topic to wait for before the first step. Range: [0, 100].
+      wait_for_subscribers: 1
+      # Longest wait at start for those subscribers (and the robots). Range: (0, 3600] s.
+      startup_timeout_s: 30.0
+      # Real time: without a command, the last one is held this long; then the followers slow down at `stop_decel_mps2` until commands come again. Range: (0, 60] s.
+      command_hold_s: 0.5
+      # Real time: after `command_hold_s` without a command, each follower's held command ramps down at this rate to 0; all by the same amount, so their differences (and the trends of the gaps) are kept while the platoon slows. Range: (0, 10] m/s^2.
+      stop_decel_mps2: 2.0
+      # After the last step, keep running this long so that the last messages (the final report on `/diagnostics`) are delivered, resent where the network lost them. Range: [0, 60] s.
+      linger_s: 0.2
+    residual:
+      # Subscribe to `platoon/residual` and apply `physics + residual`.
+      enabled: false
+      # After the physics command of a step, wait this long for its residual, then apply the physics command alone and count it (in real time, at the latest at the step's deadline). Range: (0, 3600] s.
+      timeout_s: 0.03

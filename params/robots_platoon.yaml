@@ -5,7 +5,8 @@ robot_bridge_node:
     robot_addresses: ["127.0.0.1:47001", "127.0.0.1:47002", "127.0.0.1:47003"]
     robot_start_m: [0.6, 0.3, 0.0]
     control_period_s: 0.08
-    residual_enabled: false
+    residual:
+      enabled: false
     reference:
       target_speed_mps: 0.3
       acceleration_mps2: 0.2

@@ -64,7 +64,7 @@ sim_node:
       # Reference entries published per step (the MPC needs at least its horizon). Range: [1, 1000] steps.
       preview_steps: 6
     timing:
-      # `lockstep` (deterministic) or `real_time`. Range: one of lockstep, real_time.
+      # `lockstep` (deterministic; the simulator only) or `real_time`. Range: one of lockstep, real_time.
       mode: "lockstep"
       # Lockstep: give up when no command for the current step comes within this. Range: (0, 3600] s.
       command_timeout_s: 30.0
@@ -72,7 +72,7 @@ sim_node:
       resend_period_s: 1.0
       # Subscribers of the state topic to wait for before the first step. Range: [0, 100].
       wait_for_subscribers: 1
-      # Longest wait for those subscribers. Range: (0, 3600] s.
+      # Longest wait at start for those subscribers (and the robots). Range: (0, 3600] s.
       startup_timeout_s: 60.0
       # Real time: without a command, the last one is held this long; then the followers slow down at `stop_decel_mps2` until commands come again. Range: (0, 60] s.
       command_hold_s: 0.5
@@ -83,5 +83,5 @@ sim_node:
     residual:
       # Subscribe to `platoon/residual` and apply `physics + residual`.
       enabled: false
-      # Lockstep: after the physics command of a step, wait this long for its residual, then apply the physics command alone and count it. Range: (0, 3600] s.
+      # After the physics command of a step, wait this long for its residual, then apply the physics command alone and count it (in real time, at the latest at the step's deadline). Range: (0, 3600] s.
       timeout_s: 5.0

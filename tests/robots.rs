@@ -231,7 +231,7 @@ E2=$!
 MPC=$!
 "$BIN/platoon_recorder" --ros-args -p output:=run.mcap 2>rec.log &
 REC=$!
-"$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=["127.0.0.1:47101", "127.0.0.1:47102"]' -p 'robot_start_m:=[0.3, 0.0]' -p reference.laps:=0.5 -p wait_for_subscribers:=2 2>bridge.log &
+"$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=["127.0.0.1:47101", "127.0.0.1:47102"]' -p 'robot_start_m:=[0.3, 0.0]' -p reference.laps:=0.5 -p timing.wait_for_subscribers:=2 2>bridge.log &
 BRIDGE=$!
 sleep 4
 kill -KILL $E2

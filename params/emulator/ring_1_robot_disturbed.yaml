@@ -1,6 +1,6 @@
 # zumo_emulator: the robot of ring_1_robot.yaml with the disturbances of stage 2: a rough
 # arc of the ring, a payload after 60 s and a battery drop after 120 s.
-# Fields and units: EmulatorConfig in robot_bridge_node/src/emulator.rs.
+# Fields and units: EmulatorConfig in plant/src/robots/emulator.rs.
 seed: 1
 listen_address: 127.0.0.1
 robots:

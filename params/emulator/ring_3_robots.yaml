@@ -1,5 +1,5 @@
 # zumo_emulator: three Zumo 32U4 robots 0.3 m apart on the 1.10 m ring, undisturbed.
-# Fields and units: EmulatorConfig in robot_bridge_node/src/emulator.rs.
+# Fields and units: EmulatorConfig in plant/src/robots/emulator.rs.
 seed: 1
 listen_address: 127.0.0.1
 robots:

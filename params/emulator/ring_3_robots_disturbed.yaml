@@ -1,6 +1,6 @@
 # zumo_emulator: the three robots of ring_3_robots.yaml with the disturbances of stage 2.
 # A rough arc of the ring (twice the friction), a payload on robot 2 after 60 s and a battery drop on every
-# robot after 120 s. Fields and units: EmulatorConfig in robot_bridge_node/src/emulator.rs.
+# robot after 120 s. Fields and units: EmulatorConfig in plant/src/robots/emulator.rs.
 seed: 1
 listen_address: 127.0.0.1
 robots:

@@ -4,6 +4,7 @@
 //! odometry, the bridge's bookkeeping, an emulator), and what both plants share: the step
 //! arbiter ([`arbiter`]) that decides each step what to apply, and the paper's metrics.
 
+pub mod arbiter;
 pub mod config;
 pub mod metrics;
 pub mod noise;

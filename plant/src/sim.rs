@@ -6,6 +6,7 @@ use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::arbiter::{check_speeds, SpeedsError};
 use crate::noise::NumpyLegacyNormal;
 use crate::vehicle::{ErrorModel, MotorModel, VehicleKinematics};
 use crate::scenario::Scenario;
@@ -44,23 +45,12 @@ impl Default for SimParams {
     }
 }
 
-/// Largest speed command or residual taken [m/s]; beyond it a message is refused as corrupt.
-pub const MAX_ABS_COMMAND_MPS: f64 = 1e3;
-
-/// The first speed of a command or residual (index, value) that is not finite or beyond
-/// ±[`MAX_ABS_COMMAND_MPS`].
-pub fn implausible_speed(speeds_mps: &[f64]) -> Option<(usize, f64)> {
-    speeds_mps.iter().copied().enumerate().find(|(_, v)| !(v.abs() <= MAX_ABS_COMMAND_MPS))
-}
-
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum SimError {
     #[error(transparent)]
     Parameter(#[from] RangeError),
-    #[error("command for step {step} has {got} speeds, the platoon has {expected} followers")]
-    CommandLength { step: u64, got: usize, expected: usize },
-    #[error("command for step {step}: speed of vehicle {vehicle} is {value:e}, not a number within ±{MAX_ABS_COMMAND_MPS:e} m/s")]
-    CommandValue { step: u64, vehicle: usize, value: f64 },
+    #[error("command for step {step}: {source}")]
+    Command { step: u64, source: SpeedsError },
     #[error("the run is complete after {steps} steps")]
     Finished { steps: u64 },
 }
@@ -184,18 +174,6 @@ impl SimCore {
         self.scenario.reference(self.step, self.params.preview_steps, Header { stamp: self.stamp(self.step), frame_id: "platoon".into() })
     }
 
-    /// Whether `speeds` fits the platoon: one value per follower, finite and within
-    /// ±[`MAX_ABS_COMMAND_MPS`]; anything else is a corrupt message.
-    pub fn check_speeds(&self, speeds: &[f64]) -> Result<(), SimError> {
-        if speeds.len() != self.vehicles.len() {
-            return Err(SimError::CommandLength { step: self.step, got: speeds.len(), expected: self.vehicles.len() });
-        }
-        if let Some((vehicle, value)) = implausible_speed(speeds) {
-            return Err(SimError::CommandValue { step: self.step, vehicle: vehicle + 1, value });
-        }
-        Ok(())
-    }
-
     /// Applies `physics + residual` (the residual may be absent) as the speed command of the
     /// current step to every follower and advances one step. An invalid command is refused
     /// and leaves the simulation as it was.
@@ -203,9 +181,9 @@ impl SimCore {
         if self.is_finished() {
             return Err(SimError::Finished { steps: self.steps });
         }
-        self.check_speeds(physics_mps)?;
-        if let Some(r) = residual_mps {
-            self.check_speeds(r)?;
+        let n = self.vehicles.len();
+        for speeds in std::iter::once(physics_mps).chain(residual_mps) {
+            check_speeds(speeds, n).map_err(|source| SimError::Command { step: self.step, source })?;
         }
         let dt = self.scenario.dt_s;
         for (i, &physics) in physics_mps.iter().enumerate() {

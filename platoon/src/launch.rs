@@ -119,11 +119,11 @@ pub enum Plant {
 }
 
 impl Plant {
-    /// The node, its subscriber-count key and its residual switch.
-    fn node(&self) -> (&'static str, &'static str, &'static str) {
+    /// The plant's node.
+    fn node(&self) -> &'static str {
         match self {
-            Plant::Sim => (SIM_NODE, "timing.wait_for_subscribers", "residual.enabled"),
-            Plant::Robots { .. } => (BRIDGE_NODE, "wait_for_subscribers", "residual_enabled"),
+            Plant::Sim => SIM_NODE,
+            Plant::Robots { .. } => BRIDGE_NODE,
         }
     }
 }
@@ -180,13 +180,13 @@ pub async fn run_dds(
         Plant::Robots { emulator: Some(file) } => Some(spawn(EMULATOR, vec![file.display().to_string()])?),
         _ => None,
     };
-    let (plant_node, wait_key, residual_key) = plant.node();
+    let plant_node = plant.node();
     let mut sim_config = config.clone();
     // The plant starts once the controllers and this launcher subscribe to the state.
     let subscribers = 2 + u32::from(with_learner) + u32::from(recorder.is_some()) + external_subscribers;
-    sim_config.set(plant_node, wait_key, &subscribers.to_string());
+    sim_config.set(plant_node, "timing.wait_for_subscribers", &subscribers.to_string());
     if with_learner {
-        sim_config.set(plant_node, residual_key, "true");
+        sim_config.set(plant_node, "residual.enabled", "true");
     }
     let mut sim = spawn(plant_node, node_args(plant_node, &sim_config))?;
     let sim_name = format!("{}/{plant_node}", namespace.trim_end_matches('/'));

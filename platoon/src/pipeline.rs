@@ -2,6 +2,7 @@
 
 use platoon_control::mpc::{MpcCore, MpcInput, MpcSolution};
 use anyhow::bail;
+use platoon_plant::arbiter::{Applied, Decision, ResidualParams, StepArbiter, TimingParams};
 use platoon_msgs::{Header, LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, Time};
 use platoon_plant::robots::bridge::{duty, BridgeCore, BridgeParams, Odometry};
 use platoon_plant::robots::emulator::{Emulator, EmulatorConfig};
@@ -71,15 +72,32 @@ impl Controller {
     }
 }
 
+/// What the plant's step arbiter applies for a step whose command and residual are there at
+/// once, as in-process they always are (virtual time: every offer and poll at `now_s`).
+fn arbitrate(arbiter: &mut StepArbiter, step: u64, now_s: f64, deadline_s: f64, solution: &MpcSolution, residual: Option<Vec<f64>>, speeds_mps: &[f64]) -> anyhow::Result<Applied> {
+    arbiter.begin(step, now_s, deadline_s);
+    arbiter.offer_command(step, solution.speed_command_mps.clone(), solution.fallback, now_s)?;
+    if let Some(r) = residual {
+        arbiter.offer_residual(step, r)?;
+    }
+    match arbiter.poll(now_s, speeds_mps) {
+        Decision::Apply(a) => Ok(a),
+        other => bail!("step {step}: the arbiter did not apply a complete step ({other:?})"),
+    }
+}
+
 /// Runs `sim` to the end with `mpc` as the controller (physics), plus `learner`'s residual
 /// when given (PERL).
 pub fn run(mut sim: SimCore, mpc: MpcCore, learner: Option<ResidualLearner>) -> anyhow::Result<RunRecord> {
+    let residual = ResidualParams { enabled: learner.is_some(), ..ResidualParams::default() };
+    let mut arbiter = StepArbiter::new(TimingParams::default(), residual, sim.scenario().followers.len(), sim.scenario().dt_s)?;
     let mut record = RunRecord::default();
     let mut controller = Controller { mpc, learner };
     while !sim.is_finished() {
         let state = sim.state();
         let (solution, residual) = controller.step(&state, &sim.reference(), &mut record)?;
-        sim.apply(&solution.speed_command_mps, residual.as_deref())?;
+        let applied = arbitrate(&mut arbiter, state.step, 0.0, f64::INFINITY, &solution, residual, &[])?;
+        sim.apply(&applied.physics_mps, applied.residual_mps.as_deref())?;
         record.states.push(state);
         record.solutions.push(solution);
     }
@@ -115,6 +133,8 @@ pub fn run_robots(bridge: &BridgeParams, emulator: EmulatorConfig, mpc: MpcCore,
     telemetry(&mut robots, &mut odometry);
     let mut next_telemetry_s = telemetry_period_s;
     let scenario = bridge.scenario()?;
+    let residual = ResidualParams { enabled: learner.is_some(), ..bridge.residual.clone() };
+    let mut arbiter = StepArbiter::new(bridge.timing.clone(), residual, ids.len(), bridge.control_period_s)?;
     let mut core = BridgeCore::new(&bridge.robot_start_m);
     let mut controller = Controller { mpc, learner };
     let mut record = RunRecord::default();
@@ -124,7 +144,10 @@ pub fn run_robots(bridge: &BridgeParams, emulator: EmulatorConfig, mpc: MpcCore,
         let views: Vec<(Option<&Odometry>, bool)> = odometry.iter().map(|o| (Some(o), true)).collect();
         let state = PlatoonState { header: header.clone(), step: k as u64, vehicles: core.vehicles(&views) };
         let (solution, residual) = controller.step(&state, &scenario.reference(k as u64, bridge.reference.preview_steps, header), &mut record)?;
-        let speeds = core.apply(&solution.speed_command_mps, residual.as_deref());
+        let now_s = k as f64 * dt;
+        let speeds: Vec<f64> = state.vehicles.iter().map(|v| v.speed_mps).collect();
+        let applied = arbitrate(&mut arbiter, k as u64, now_s, now_s + dt, &solution, residual, &speeds)?;
+        let speeds = core.apply(&applied.physics_mps, applied.residual_mps.as_deref());
         for (&id, &speed) in ids.iter().zip(speeds) {
             let d = duty(&bridge.motor, speed);
             robots.command(id, Command { seq: k as u32 + 1, mode: MotorMode::Duty, left: d, right: d, watchdog_ms: bridge.watchdog_ms });

@@ -1,9 +1,11 @@
 //! `robot_bridge_node`: the platoon's plant is a set of Zumo robots on a ring. Every control
 //! period it publishes the platoon state (odometry from each robot's telemetry, the IR gap,
-//! stale flags) and the reference, takes the physics command (plus the residual when
-//! enabled) of that step, turns each speed into a motor duty with equation (29) and sends
-//! it. Each robot has its own connection task, so a slow or lost robot never holds up the
-//! others; a lost robot is reconnected with backoff and marked stale meanwhile.
+//! stale flags) and the reference; the plant's step arbiter, as in `sim_node`, decides what
+//! the period applies (the physics command plus the residual when enabled; without a
+//! command the last one held, then ramped down), and the bridge turns each speed into a
+//! motor duty with equation (29) and sends it. Each robot has its own connection task, so a
+//! slow or lost robot never holds up the others; a lost robot is reconnected with backoff
+//! and marked stale meanwhile.
 //! Run as `robot_bridge_node --ros-args --params-file FILE`.
 
 use std::sync::{Arc, Mutex};
@@ -14,7 +16,8 @@ use futures::StreamExt;
 use node_runtime::node::LogLevel;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, Header, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection};
-use platoon_plant::robots::bridge::{duty, sound_speeds, BridgeCore, BridgeParams, Odometry};
+use platoon_plant::arbiter::{peers_ready, startup_failure, Decision, Peers, StepArbiter, StepCounters};
+use platoon_plant::robots::bridge::{duty, BridgeCore, BridgeParams, Odometry};
 use platoon_plant::robots::protocol::{Command, DecodeCounters, Decoder, Frame, MotorMode};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
@@ -108,18 +111,6 @@ async fn connection_task(address: String, status: Shared, start_m: f64, params: 
     }
 }
 
-#[derive(Debug, Default)]
-struct Counters {
-    commands_applied: u64,
-    periods_without_command: u64,
-    residuals_missing: u64,
-    holds: u64,
-    stops: u64,
-    stale_states: u64,
-    commands_rejected: u64,
-    residuals_rejected: u64,
-}
-
 struct Robot {
     status: Shared,
     commands: mpsc::Sender<Frame>,
@@ -162,24 +153,20 @@ async fn main() -> anyhow::Result<()> {
     node.log(LogLevel::Info, &format!("{} robots, {steps} steps of {} s ({} laps)", robots.len(), params.control_period_s, params.reference.laps));
 
     // Every robot connected and the controllers listening before the first step.
-    let deadline = Instant::now() + Duration::from_secs_f64(params.startup_timeout_s);
+    let deadline = Instant::now() + Duration::from_secs_f64(params.timing.startup_timeout_s);
     loop {
         let connected = robots.iter().filter(|r| r.status.lock().expect("status lock").odometry.is_some()).count();
-        let subscribers = state_pub.get_subscription_count(&node.node);
-        let publishers = commands.get_publisher_count(&node.node);
-        let residual_ok = !params.residual_enabled || residuals.get_publisher_count(&node.node) > 0;
-        let wanted = params.wait_for_subscribers as usize;
-        if connected == robots.len() && subscribers >= wanted && (wanted == 0 || (publishers > 0 && residual_ok)) {
+        let peers = Peers {
+            state_subscribers: state_pub.get_subscription_count(&node.node),
+            command_publishers: commands.get_publisher_count(&node.node),
+            residual_publishers: residuals.get_publisher_count(&node.node),
+        };
+        if connected == robots.len() && peers_ready(&params.timing, &params.residual, &peers) {
             break;
         }
         if Instant::now() >= deadline {
             let errors: Vec<String> = robots.iter().map(|r| r.status.lock().expect("status lock").last_error.clone()).filter(|e| !e.is_empty()).collect();
-            bail!(
-                "startup: {connected} of {} robots connected ({}), {subscribers} of {wanted} state subscribers, {publishers} command publishers after {} s (startup_timeout_s)",
-                robots.len(),
-                errors.join("; "),
-                params.startup_timeout_s
-            );
+            bail!("startup: {connected} of {} robots connected ({}), {}", robots.len(), errors.join("; "), startup_failure(&params.timing, &params.residual, &peers));
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
@@ -189,12 +176,14 @@ async fn main() -> anyhow::Result<()> {
     let mut residual_stream = std::pin::pin!(residuals.async_stream());
     let mut ticker = tokio::time::interval(period);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let mut counters = Counters::default();
+    let mut arbiter = StepArbiter::new(params.timing.clone(), params.residual.clone(), robots.len(), params.control_period_s)?;
+    let mut stale_states = 0u64;
     let mut core = BridgeCore::new(&params.robot_start_m);
-    let mut last_command_at = Instant::now();
     let mut seq = 0u32;
     let stale_after = Duration::from_secs_f64(params.stale_after_s);
     let motor_command = |seq: u32, duty: i16| Frame::Command(Command { seq, mode: MotorMode::Duty, left: duty, right: duty, watchdog_ms: params.watchdog_ms });
+    let origin = Instant::now();
+    let now_s = || origin.elapsed().as_secs_f64();
     for k in 0..steps {
         ticker.tick().await;
         let stamp = node.now();
@@ -204,85 +193,70 @@ async fn main() -> anyhow::Result<()> {
             statuses.iter().map(|s| (s.odometry.as_ref(), s.connected && s.telemetry_at.is_some_and(|t| t.elapsed() <= stale_after))).collect();
         let vehicles = core.vehicles(&views);
         drop(statuses);
-        counters.stale_states += vehicles.iter().filter(|v| v.stale).count() as u64;
+        stale_states += vehicles.iter().filter(|v| v.stale).count() as u64;
+        let speeds: Vec<f64> = vehicles.iter().map(|v| v.speed_mps).collect();
         reference_pub.async_publish(scenario.reference(k, params.reference.preview_steps, header.clone())).await.map_err(|e| anyhow::anyhow!("reference: {e:?}"))?;
         state_pub.async_publish(PlatoonState { header, step: k, vehicles }).await.map_err(|e| anyhow::anyhow!("state: {e:?}"))?;
 
-        // The command of this step, until the next period begins.
-        let deadline = tokio::time::Instant::now() + period.mul_f64(0.9);
-        let mut physics: Option<Vec<f64>> = None;
-        let mut residual: Option<Vec<f64>> = None;
-        loop {
-            let have_all = physics.is_some() && (!params.residual_enabled || residual.is_some());
-            if have_all {
-                break;
+        // The command of this step, until the next period begins (with a tenth of it to
+        // send the duties).
+        let started = now_s();
+        arbiter.begin(k, started, started + 0.9 * params.control_period_s);
+        let applied = loop {
+            match arbiter.poll(now_s(), &speeds) {
+                Decision::Wait { until_s } => {
+                    let until = origin + Duration::from_secs_f64(until_s);
+                    tokio::select! {
+                        Some(msg) = command_stream.next() => match msg {
+                            Ok((c, _)) => if let Err(e) = arbiter.offer_command(c.step, c.speed_command_mps, c.fallback, now_s()) {
+                                node.log(LogLevel::Warn, &e.to_string());
+                            },
+                            Err(_) => arbiter.undecodable_command(),
+                        },
+                        Some(msg) = residual_stream.next() => match msg {
+                            Ok((r, _)) => if let Err(e) = arbiter.offer_residual(r.step, r.residual_mps) {
+                                node.log(LogLevel::Warn, &e.to_string());
+                            },
+                            Err(_) => arbiter.undecodable_residual(),
+                        },
+                        _ = tokio::time::sleep_until(until.into()) => {}
+                    }
+                }
+                Decision::Apply(a) => break a,
+                // Real time neither resends nor gives up (the parameters refuse lockstep).
+                other => bail!("step {k}: {other:?} in real time"),
             }
-            // Without a residual by its timeout, the physics command goes alone.
-            let wait_until = if physics.is_some() { deadline.min(tokio::time::Instant::now() + Duration::from_secs_f64(params.residual_timeout_s)) } else { deadline };
-            tokio::select! {
-                Some(Ok((c, _))) = command_stream.next() => if c.step == k {
-                    if sound_speeds(&c.speed_command_mps, robots.len()) { physics = Some(c.speed_command_mps) } else { counters.commands_rejected += 1 }
-                },
-                Some(Ok((r, _))) = residual_stream.next() => if r.step == k {
-                    if sound_speeds(&r.residual_mps, robots.len()) { residual = Some(r.residual_mps) } else { counters.residuals_rejected += 1 }
-                },
-                _ = tokio::time::sleep_until(wait_until) => break,
-            }
+        };
+        seq = seq.wrapping_add(1);
+        let speeds = core.apply(&applied.physics_mps, applied.residual_mps.as_deref());
+        for (robot, &speed) in robots.iter().zip(speeds) {
+            robot.send(motor_command(seq, duty(&params.motor, speed)));
         }
-        match physics {
-            Some(p) => {
-                if params.residual_enabled && residual.is_none() {
-                    counters.residuals_missing += 1;
-                }
-                seq = seq.wrapping_add(1);
-                let speeds = core.apply(&p, residual.as_deref().filter(|_| params.residual_enabled));
-                for (robot, &speed) in robots.iter().zip(speeds) {
-                    robot.send(motor_command(seq, duty(&params.motor, speed)));
-                }
-                counters.commands_applied += 1;
-                last_command_at = Instant::now();
-            }
-            None => {
-                counters.periods_without_command += 1;
-                seq = seq.wrapping_add(1);
-                if last_command_at.elapsed().as_secs_f64() <= params.command_hold_s {
-                    // Hold the last command: feed the watchdogs.
-                    counters.holds += 1;
-                    robots.iter().for_each(|r| r.send(Frame::Heartbeat { seq }));
-                } else {
-                    counters.stops += 1;
-                    core.stop();
-                    robots.iter().for_each(|r| r.send(motor_command(seq, 0)));
-                }
-            }
+        let notices = arbiter.take_notices();
+        for n in &notices {
+            node.log(if n.warning { LogLevel::Warn } else { LogLevel::Info }, &format!("step {}: {}", n.step, n.text));
         }
-        if k % 25 == 0 || k + 1 == steps {
-            diag.async_publish(status(&name, node.now(), &robots, &counters)).await.ok();
+        if !notices.is_empty() || k % 25 == 0 || k + 1 == steps {
+            diag.async_publish(status(&name, node.now(), &robots, &arbiter.counters, stale_states)).await.ok();
         }
     }
     // The run is over: stop every robot.
     seq = seq.wrapping_add(1);
     robots.iter().for_each(|r| r.send(motor_command(seq, 0)));
     tokio::time::sleep(period).await;
-    diag.async_publish(status(&name, node.now(), &robots, &counters)).await.ok();
-    node.log(LogLevel::Info, &format!("run complete: {steps} steps; {counters:?}"));
-    if counters.commands_applied == 0 {
+    diag.async_publish(status(&name, node.now(), &robots, &arbiter.counters, stale_states)).await.ok();
+    let counters: Vec<String> = arbiter.counters.values().iter().map(|(k, v)| format!("{k} {v}")).collect();
+    node.log(LogLevel::Info, &format!("run complete: {steps} steps; {}, stale_states {stale_states}", counters.join(", ")));
+    tokio::time::sleep(Duration::from_secs_f64(params.timing.linger_s)).await;
+    if arbiter.counters.commands_applied == 0 {
         bail!("no command was applied in {steps} steps: is platoon_mpc_node running?");
     }
     Ok(())
 }
 
-fn status(name: &str, stamp: platoon_msgs::Time, robots: &[Robot], c: &Counters) -> DiagnosticArray {
-    let mut values: Vec<(String, String)> = vec![
-        ("commands_applied".into(), c.commands_applied.to_string()),
-        ("periods_without_command".into(), c.periods_without_command.to_string()),
-        ("residuals_missing".into(), c.residuals_missing.to_string()),
-        ("holds".into(), c.holds.to_string()),
-        ("stops".into(), c.stops.to_string()),
-        ("stale_states".into(), c.stale_states.to_string()),
-        ("commands_rejected".into(), c.commands_rejected.to_string()),
-        ("residuals_rejected".into(), c.residuals_rejected.to_string()),
-    ];
+fn status(name: &str, stamp: platoon_msgs::Time, robots: &[Robot], c: &StepCounters, stale_states: u64) -> DiagnosticArray {
+    let mut values: Vec<(String, String)> = c.values().into_iter().map(|(k, v)| (k.to_owned(), v)).collect();
+    values.push(("stale_states".into(), stale_states.to_string()));
     let mut down = Vec::new();
     for (i, r) in robots.iter().enumerate() {
         let s = r.status.lock().expect("status lock");

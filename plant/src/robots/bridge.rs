@@ -6,6 +6,7 @@ use platoon_msgs::VehicleState;
 use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
+use crate::arbiter::{ResidualParams, TimingMode, TimingParams};
 use crate::vehicle::MotorModel;
 use crate::scenario::{Scenario, ScenarioError};
 
@@ -90,9 +91,6 @@ pub struct BridgeParams {
     /// Watchdog time sent with every command.
     #[schemars(range(min = 50, max = 5000), extend("x-unit" = "ms"))]
     pub watchdog_ms: u16,
-    /// Without a new command the last one is held this long, then the robots are stopped.
-    #[schemars(range(max = 60.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
-    pub command_hold_s: f64,
     /// A robot whose telemetry is older than this is marked stale.
     #[schemars(range(max = 10.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub stale_after_s: f64,
@@ -106,24 +104,17 @@ pub struct BridgeParams {
     /// show the transient.
     #[schemars(range(min = 1, max = 50), extend("x-unit" = "frames"))]
     pub settled_speed_frames: usize,
-    /// Apply the residual from `platoon/residual` (PERL, NN); the physics command waits up
-    /// to `residual_timeout_s` for it.
-    pub residual_enabled: bool,
-    /// Longest wait for the residual after the physics command.
-    #[schemars(range(max = 1.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
-    pub residual_timeout_s: f64,
-    /// Before the first step: subscribers of the state to wait for.
-    #[schemars(range(min = 0, max = 100))]
-    pub wait_for_subscribers: u32,
-    /// Longest wait at start for the robots and the subscribers.
-    #[schemars(range(max = 3600.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
-    pub startup_timeout_s: f64,
     /// Equation (29) for the robots: `motor.alpha` in mm/s per unit duty (the paper:
     /// 615.4) and `motor.beta` in mm/s (the paper: 25).
     pub motor: MotorModel,
     pub track: TrackParams,
     pub reference: ReferenceParams,
     pub reconnect: ReconnectParams,
+    /// Pacing, start-up and what happens when commands stop, as in `sim_node`; the robots
+    /// run in real time only.
+    pub timing: TimingParams,
+    /// The learned residual, as in `sim_node`.
+    pub residual: ResidualParams,
 }
 
 impl Default for BridgeParams {
@@ -133,18 +124,15 @@ impl Default for BridgeParams {
             robot_start_m: vec![0.0],
             control_period_s: 0.08,
             watchdog_ms: 300,
-            command_hold_s: 0.5,
             stale_after_s: 0.25,
             speed_window_frames: 4,
             settled_speed_frames: 2,
-            residual_enabled: false,
-            residual_timeout_s: 0.03,
-            wait_for_subscribers: 1,
-            startup_timeout_s: 30.0,
             motor: MotorModel::default(),
             track: TrackParams::default(),
             reference: ReferenceParams::default(),
             reconnect: ReconnectParams::default(),
+            timing: TimingParams { mode: TimingMode::RealTime, startup_timeout_s: 30.0, ..TimingParams::default() },
+            residual: ResidualParams { enabled: false, timeout_s: 0.03 },
         }
     }
 }
@@ -160,6 +148,9 @@ impl BridgeParams {
         }
         if self.reconnect.max_backoff_s < self.reconnect.initial_backoff_s {
             return bad("reconnect.max_backoff_s", format!("{:?}", self.reconnect.max_backoff_s), "at least reconnect.initial_backoff_s");
+        }
+        if self.timing.mode != TimingMode::RealTime {
+            return bad("timing.mode", "lockstep".into(), "real_time: robots do not wait for their commands");
         }
         if self.robot_addresses.len() != self.robot_start_m.len() {
             return bad("robot_start_m", format!("{:?}", self.robot_start_m), "one start position per entry of robot_addresses");
@@ -323,24 +314,9 @@ impl BridgeCore {
     }
 }
 
-/// Whether a command or residual fits `robots` robots: one value each, finite and within
-/// ±[`crate::sim::MAX_ABS_COMMAND_MPS`]; anything else is a corrupt message, refused.
-pub fn sound_speeds(speeds_mps: &[f64], robots: usize) -> bool {
-    speeds_mps.len() == robots && crate::sim::implausible_speed(speeds_mps).is_none()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn corrupt_commands_are_not_sound() {
-        assert!(sound_speeds(&[0.3, -0.1], 2));
-        assert!(!sound_speeds(&[0.3], 2));
-        assert!(!sound_speeds(&[0.3, f64::NAN], 2));
-        assert!(!sound_speeds(&[f64::INFINITY, 0.3], 2));
-        assert!(!sound_speeds(&[1e300, 0.3], 2));
-    }
 
     #[test]
     fn equation_29_turns_speeds_into_duties() {
@@ -391,5 +367,7 @@ mod tests {
         assert_eq!(bad.validate().unwrap_err().key, "robot_start_m");
         let bad = BridgeParams { robot_addresses: vec!["robot.local".into()], ..Default::default() };
         assert_eq!(bad.validate().unwrap_err().key, "robot_addresses");
+        let bad = BridgeParams { timing: TimingParams { mode: TimingMode::Lockstep, ..p.timing.clone() }, ..p.clone() };
+        assert_eq!(bad.validate().unwrap_err().key, "timing.mode");
     }
 }
