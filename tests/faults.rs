@@ -182,10 +182,11 @@ fn hostile_messages_on_every_input_topic_are_refused_counted_and_never_reach_a_c
     let dir = common::scratch("faults_hostile");
     // Well-formed inputs from an in-process run of the built-in scenario.
     let config = platoon::config::RunConfig::default();
-    let sim = config.sim().unwrap();
+    let params = config.resolve().unwrap();
+    let sim = params.sim().unwrap();
     let scenario = sim.scenario().clone();
-    let preview = config.sim_params().unwrap().sim.preview_steps;
-    let record = platoon::pipeline::run(sim, config.mpc().unwrap(), None).unwrap();
+    let preview = params.sim.sim.preview_steps;
+    let record = platoon::pipeline::run(sim, params.mpc().unwrap(), None).unwrap();
     let state = |k: usize| record.states[k].clone();
     let reference = |k: usize| scenario.reference(k as u64, preview, record.states[k].header.clone());
     let qos = RecordedQos::of(&node_runtime::TopicKind::Data.qos());

@@ -4,7 +4,8 @@
 
 mod common;
 
-use platoon::config::{RunConfig, SIM_NODE};
+use platoon::config::RunConfig;
+use platoon::nodes::SIM_NODE;
 use platoon_plant::metrics::{evaluate, MetricWindow};
 use platoon::pipeline::run;
 
@@ -16,9 +17,10 @@ fn physics_on_idm_1(error_model: &str) -> Option<platoon_plant::metrics::RunMetr
     let csv = data.join("IDM_trajectory_1.csv");
     config.set(SIM_NODE, "scenario.reference_csv", &format!("{:?}", csv.display().to_string()));
     config.set(SIM_NODE, "sim.seed", "1");
-    let sim = config.sim().unwrap();
+    let params = config.resolve().unwrap();
+    let sim = params.sim().unwrap();
     let scenario = sim.scenario().clone();
-    let record = run(sim, config.mpc().unwrap(), None).unwrap();
+    let record = run(sim, params.mpc().unwrap(), None).unwrap();
     assert_eq!(record.states.len(), 295, "the reference code runs T - N = 295 steps");
     assert!(record.solutions.iter().all(|s| !s.fallback), "every QP solves");
     Some(evaluate(&record.states, &scenario, MetricWindow::default()))
@@ -53,8 +55,9 @@ fn same_seed_is_bit_identical_and_another_seed_differs() {
     let run = |seed: &str| {
         let mut config = RunConfig::default();
         config.set(SIM_NODE, "sim.seed", seed);
-        let sim = config.sim().unwrap();
-        let record = run(sim, config.mpc().unwrap(), None).unwrap();
+        let params = config.resolve().unwrap();
+        let sim = params.sim().unwrap();
+        let record = run(sim, params.mpc().unwrap(), None).unwrap();
         record.states.iter().flat_map(|s| s.vehicles.iter().map(|v| v.position_m.to_bits())).collect::<Vec<_>>()
     };
     assert_eq!(run("7"), run("7"));

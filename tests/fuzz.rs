@@ -165,29 +165,13 @@ fn parameter_file(node: &'static str, keys: Vec<String>) -> impl Strategy<Value 
 
 #[test]
 fn the_parameter_loader_of_every_node_survives_random_parameter_files() {
-    fn load<T: serde::Serialize + serde::de::DeserializeOwned + Default + schemars::JsonSchema>(node: &str, text: &str) -> (bool, bool) {
-        let mut set = node_runtime::ParamSet::default();
-        if set.add_yaml(Path::new("fuzz.yaml"), text, &format!("/{node}")).is_err() {
-            return (false, false);
-        }
-        match set.resolve::<T>(&format!("/{node}"), node_runtime::node::RUNTIME_KEYS) {
-            Ok(params) => (true, param_schema::check(&params).is_ok()),
-            Err(_) => (true, false),
-        }
-    }
     let checked = std::sync::atomic::AtomicUsize::new(0);
-    for node in platoon::param_docs::NodeParams::all() {
-        let keys: Vec<String> = node.leaves().into_iter().map(|(k, _)| k).collect();
-        let name = node.node;
+    for node in &platoon::nodes::NODES {
+        let keys: Vec<String> = (node.defaults)(node.name).leaves().into_iter().map(|(k, _)| k).collect();
+        let name = node.name;
         proptest!(config(400), |(text in parameter_file(name, keys.clone()))| {
-            let (parsed, valid) = match name {
-                "sim_node" => load::<platoon_plant::SimNodeParams>(name, &text),
-                "platoon_mpc_node" => load::<platoon_control::mpc::MpcParams>(name, &text),
-                "residual_learner_node" => load::<platoon_control::learner::LearnerParams>(name, &text),
-                "robot_bridge_node" => load::<platoon_plant::robots::bridge::BridgeParams>(name, &text),
-                _ => load::<platoon_bag::recorder::RecorderParams>(name, &text),
-            };
-            if parsed && valid {
+            let mut set = node_runtime::ParamSet::default();
+            if set.add_yaml(Path::new("fuzz.yaml"), &text, &format!("/{name}")).is_ok() && (node.check)(&set, name).is_ok() {
                 checked.fetch_add(1, Ordering::Relaxed);
             }
         });

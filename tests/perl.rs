@@ -3,11 +3,13 @@
 
 mod common;
 
-use platoon::config::{RunConfig, LEARNER_NODE, SIM_NODE};
+use platoon::config::RunConfig;
+use platoon::controllers::Controller;
+use platoon::nodes::{LEARNER_NODE, SIM_NODE};
 use platoon_plant::metrics::{evaluate, MetricWindow, RunMetrics};
 use platoon_plant::metrics::ErrorMetrics as RunTotals;
 use platoon::paper_table::{paper_tests, run_all};
-use platoon::sweep::{run_method, Method};
+use platoon::sweep::run_controller;
 use platoon::pipeline::run;
 
 fn metrics(csv: Option<&std::path::Path>, error_model: &str, perl: bool, seed: u32) -> RunMetrics {
@@ -18,10 +20,11 @@ fn metrics(csv: Option<&std::path::Path>, error_model: &str, perl: bool, seed: u
     config.set(SIM_NODE, "sim.error_model.kind", error_model);
     config.set(SIM_NODE, "sim.seed", &seed.to_string());
     config.set(LEARNER_NODE, "seed", &seed.to_string());
-    let sim = config.sim().unwrap();
+    let params = config.resolve().unwrap();
+    let sim = params.sim().unwrap();
     let scenario = sim.scenario().clone();
-    let learner = perl.then(|| config.learner().unwrap());
-    let record = run(sim, config.mpc().unwrap(), learner).unwrap();
+    let learner = perl.then(|| params.learner().unwrap());
+    let record = run(sim, params.mpc().unwrap(), learner).unwrap();
     evaluate(&record.states, &scenario, MetricWindow::default())
 }
 
@@ -76,9 +79,10 @@ fn with_an_ideal_actuator_perl_stays_close_to_physics() {
 #[test]
 fn perl_and_nn_runs_with_the_same_seed_are_bit_identical() {
     let bits = |m: RunTotals| [m.cae_p, m.cae_v, m.mse_p].map(f64::to_bits);
-    for method in [Method::Perl, Method::Nn] {
-        let run_once = |seed: u32| bits(run_method(&RunConfig::default(), method, seed).unwrap().metrics);
-        assert_eq!(run_once(4), run_once(4), "{method:?}");
-        assert_ne!(run_once(4), run_once(5), "{method:?}");
+    for name in ["perl", "nn"] {
+        let controller = Controller::by_name(name).unwrap();
+        let run_once = |seed: u32| bits(run_controller(&RunConfig::default(), controller, seed).unwrap().metrics);
+        assert_eq!(run_once(4), run_once(4), "{name}");
+        assert_ne!(run_once(4), run_once(5), "{name}");
     }
 }

@@ -2,7 +2,7 @@
 //! formulation, in one run so the ratios are fair. Closed loop on the built-in IDM scenario
 //! (I + 1 vehicles, quadratic actuator error), so the solver sees realistic data.
 //!
-//! `cargo bench -p platoon_mpc_node --bench mpc_solve [-- I,N ...]`
+//! `cargo bench -p platoon_control --bench mpc_solve [-- I,N ...]`
 
 use platoon_control::mpc::{Formulation, MpcCore, MpcInput, MpcParams};
 use platoon_plant::SimNodeParams;

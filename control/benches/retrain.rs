@@ -2,7 +2,7 @@
 //! validation split 0.2) for W samples, and the learner's prediction time per step for 5
 //! vehicles (the fixed-point correction included).
 //!
-//! `cargo bench -p residual_learner_node --bench retrain`
+//! `cargo bench -p platoon_control --bench retrain`
 
 use std::time::Instant;
 

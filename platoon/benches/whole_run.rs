@@ -15,10 +15,10 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
-    let config = RunConfig::default();
+    let params = RunConfig::default().resolve().unwrap();
     let inproc: Vec<f64> = (0..20)
         .map(|_| {
-            let (sim, mpc) = (config.sim().unwrap(), config.mpc().unwrap());
+            let (sim, mpc) = (params.sim().unwrap(), params.mpc().unwrap());
             let t = Instant::now();
             let record = run(sim, mpc, None).unwrap();
             assert_eq!(record.states.len(), 295);

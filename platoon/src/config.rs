@@ -1,22 +1,23 @@
 //! One run's configuration: parameter files and overrides per node, resolved the same way
 //! whether the nodes run as processes (they get `--params-file` and `-p`) or in-process.
+//! [`RunConfig`] is the configuration as given; [`RunConfig::resolve`] reads every file
+//! once and parses every node's parameters into their typed structs ([`RunParams`]), from
+//! which the cores are built.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::Context as _;
-use node_runtime::{node::RUNTIME_KEYS, params::Source, ParamSet};
-use platoon_control::mpc::{MpcCore, MpcParams};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+use node_runtime::{node::RUNTIME_KEYS, params::Source, ParamError, ParamSet};
 use platoon_control::learner::{LearnerParams, ResidualLearner};
+use platoon_control::mpc::{MpcCore, MpcParams};
 use platoon_plant::robots::bridge::BridgeParams;
 use platoon_plant::{SimCore, SimNodeParams};
 
-pub const SIM_NODE: &str = "sim_node";
-pub const MPC_NODE: &str = "platoon_mpc_node";
-pub const LEARNER_NODE: &str = "residual_learner_node";
-pub const RECORDER_NODE: &str = "platoon_recorder";
-pub const BRIDGE_NODE: &str = "robot_bridge_node";
-/// Not a ROS node: the emulated robots the bridge talks to.
-pub const EMULATOR: &str = "zumo_emulator";
+use crate::controllers::Controller;
+use crate::nodes::{BRIDGE_NODE, LEARNER_NODE, MPC_NODE, NODES, SIM_NODE};
 
 #[derive(Debug, Clone, Default)]
 pub struct RunConfig {
@@ -36,15 +37,11 @@ pub struct Override {
 impl RunConfig {
     /// Adds `NODE.KEY=VALUE` (the `--set` syntax).
     pub fn add_set(&mut self, text: &str) -> anyhow::Result<()> {
-        let (lhs, value) = text
-            .split_once('=')
-            .with_context(|| format!("--set `{text}`: expected NODE.PARAM=VALUE"))?;
-        let (node, key) = lhs
-            .split_once('.')
-            .with_context(|| format!("--set `{text}`: expected NODE.PARAM=VALUE, e.g. {MPC_NODE}.horizon=10"))?;
-        let known = [SIM_NODE, MPC_NODE, LEARNER_NODE, BRIDGE_NODE, RECORDER_NODE];
-        if !known.contains(&node) {
-            anyhow::bail!("--set `{text}`: unknown node `{node}` (nodes: {})", known.join(", "));
+        let (lhs, value) = text.split_once('=').with_context(|| format!("--set `{text}`: expected NODE.PARAM=VALUE"))?;
+        let (node, key) = lhs.split_once('.').with_context(|| format!("--set `{text}`: expected NODE.PARAM=VALUE, e.g. {MPC_NODE}.horizon=10"))?;
+        if !NODES.iter().any(|n| n.name == node) {
+            let names: Vec<&str> = NODES.iter().map(|n| n.name).collect();
+            anyhow::bail!("--set `{text}`: unknown node `{node}` (nodes: {})", names.join(", "));
         }
         self.overrides.push(Override { node: node.to_owned(), assignment: format!("{key}:={value}"), origin: Source::CommandLine });
         Ok(())
@@ -57,17 +54,6 @@ impl RunConfig {
     /// [`Self::set`] of a value that came from `origin`.
     pub fn set_from(&mut self, node: &str, key: &str, value: &str, origin: Source) {
         self.overrides.push(Override { node: node.to_owned(), assignment: format!("{key}:={value}"), origin });
-    }
-
-    pub fn param_set(&self, node: &str) -> anyhow::Result<ParamSet> {
-        let mut set = ParamSet::default();
-        for f in &self.param_files {
-            set.add_file(f, &format!("/{node}"))?;
-        }
-        for o in self.overrides.iter().filter(|o| o.node == node) {
-            set.add_assignment_from(&o.assignment, o.origin.clone())?;
-        }
-        Ok(set)
     }
 
     /// The command line that gives `node` these parameters.
@@ -84,59 +70,94 @@ impl RunConfig {
         args
     }
 
-    pub fn sim_params(&self) -> anyhow::Result<SimNodeParams> {
-        Ok(self.param_set(SIM_NODE)?.resolve(&format!("/{SIM_NODE}"), RUNTIME_KEYS)?)
+    /// Every node's parameters, each file read once.
+    pub fn resolve(&self) -> anyhow::Result<RunParams> {
+        let texts = self
+            .param_files
+            .iter()
+            .map(|f| std::fs::read_to_string(f).map(|t| (f, t)).map_err(|e| ParamError::Read { path: f.clone(), message: e.to_string() }))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut sets = BTreeMap::new();
+        for node in NODES.iter().map(|n| n.name) {
+            let mut set = ParamSet::default();
+            for (path, text) in &texts {
+                set.add_yaml(path, text, &format!("/{node}"))?;
+            }
+            for o in self.overrides.iter().filter(|o| o.node == node) {
+                set.add_assignment_from(&o.assignment, o.origin.clone())?;
+            }
+            sets.insert(node, set);
+        }
+        fn resolve<T: Serialize + DeserializeOwned + Default>(sets: &BTreeMap<&str, ParamSet>, node: &str) -> Result<T, ParamError> {
+            sets[node].resolve(&format!("/{node}"), RUNTIME_KEYS)
+        }
+        Ok(RunParams {
+            sim: resolve(&sets, SIM_NODE)?,
+            mpc: resolve(&sets, MPC_NODE)?,
+            learner: resolve(&sets, LEARNER_NODE)?,
+            bridge: resolve(&sets, BRIDGE_NODE)?,
+            sets,
+        })
     }
 
-    pub fn mpc_params(&self) -> anyhow::Result<MpcParams> {
-        Ok(self.param_set(MPC_NODE)?.resolve(&format!("/{MPC_NODE}"), RUNTIME_KEYS)?)
-    }
-
-    /// Makes the simulator publish as many reference entries as the MPC's horizon needs,
+    /// The parameters of a simulator run with `controller`: its settings added, and the
+    /// simulator made to publish as many reference entries as the MPC's horizon needs,
     /// unless `sim.preview_steps` was given, in which case a mismatch is an error here
-    /// rather than at the first step.
-    pub fn align_preview(&mut self) -> anyhow::Result<()> {
-        let need = self.mpc_params()?.reference_len();
-        let set = self.param_set(SIM_NODE)?;
-        let given = self.sim_params()?.sim.preview_steps;
-        if set.origin_of("sim.preview_steps") == "default" {
+    /// rather than at the first step. The added values go into this configuration too, so
+    /// that nodes started from it get them.
+    pub fn prepare(&mut self, controller: &Controller) -> anyhow::Result<RunParams> {
+        controller.configure(self);
+        let mut params = self.resolve()?;
+        let need = params.mpc.reference_len();
+        let origin = params.origin_of(SIM_NODE, "sim.preview_steps");
+        if origin == "default" {
             self.set(SIM_NODE, "sim.preview_steps", &need.to_string());
-        } else if given < need {
+            params.sets.get_mut(SIM_NODE).expect("every node has a set").add_assignment(&format!("sim.preview_steps:={need}"))?;
+            params.sim.sim.preview_steps = need;
+        } else if params.sim.sim.preview_steps < need {
             anyhow::bail!(
-                "{}: {SIM_NODE} sim.preview_steps = {given}, but {MPC_NODE} needs {need} reference entries for its horizon (horizon + 1, or horizon without constrain_terminal_state)",
-                set.origin_of("sim.preview_steps")
+                "{origin}: {SIM_NODE} sim.preview_steps = {}, but {MPC_NODE} needs {need} reference entries for its horizon (horizon + 1, or horizon without constrain_terminal_state)",
+                params.sim.sim.preview_steps
             );
         }
-        Ok(())
+        Ok(params)
+    }
+}
+
+/// Every node's parameters of one run, parsed once; the cores are built from them and their
+/// errors name the file or flag a value came from.
+#[derive(Debug, Clone)]
+pub struct RunParams {
+    pub sim: SimNodeParams,
+    pub mpc: MpcParams,
+    pub learner: LearnerParams,
+    pub bridge: BridgeParams,
+    sets: BTreeMap<&'static str, ParamSet>,
+}
+
+impl RunParams {
+    /// Where `node`'s `key` came from: a file and line, the command line, or `default`.
+    pub fn origin_of(&self, node: &str, key: &str) -> String {
+        self.sets[node].origin_of(key)
     }
 
-    /// The simulation these parameters describe (errors name the file or flag).
+    /// The simulation these parameters describe.
     pub fn sim(&self) -> anyhow::Result<SimCore> {
-        let params = self.sim_params()?;
-        let set = self.param_set(SIM_NODE)?;
-        let (sim, _warnings) = params.build().map_err(|e| set.blame(e.key().as_deref(), format!("{SIM_NODE}: {e}")))?;
+        let (sim, _warnings) = self.sim.build().map_err(|e| self.sets[SIM_NODE].blame(e.key().as_deref(), format!("{SIM_NODE}: {e}")))?;
         Ok(sim)
     }
 
-    /// The robot bridge's parameters, checked.
-    pub fn bridge(&self) -> anyhow::Result<BridgeParams> {
-        let set = self.param_set(BRIDGE_NODE)?;
-        let params: BridgeParams = set.resolve(&format!("/{BRIDGE_NODE}"), RUNTIME_KEYS)?;
-        params.validate().map_err(|e| set.blame(Some(&e.key), &e))?;
-        Ok(params)
-    }
-
-    pub fn learner_params(&self) -> anyhow::Result<LearnerParams> {
-        Ok(self.param_set(LEARNER_NODE)?.resolve(&format!("/{LEARNER_NODE}"), RUNTIME_KEYS)?)
+    pub fn mpc(&self) -> anyhow::Result<MpcCore> {
+        MpcCore::new(self.mpc.clone()).map_err(|e| self.sets[MPC_NODE].blame(e.key(), format!("{MPC_NODE}: {e}")))
     }
 
     pub fn learner(&self) -> anyhow::Result<ResidualLearner> {
-        let set = self.param_set(LEARNER_NODE)?;
-        ResidualLearner::new(self.learner_params()?).map_err(|e| set.blame(e.key(), format!("{LEARNER_NODE}: {e}")))
+        ResidualLearner::new(self.learner.clone()).map_err(|e| self.sets[LEARNER_NODE].blame(e.key(), format!("{LEARNER_NODE}: {e}")))
     }
 
-    pub fn mpc(&self) -> anyhow::Result<MpcCore> {
-        let set = self.param_set(MPC_NODE)?;
-        MpcCore::new(self.mpc_params()?).map_err(|e| set.blame(e.key(), format!("{MPC_NODE}: {e}")))
+    /// The robot bridge's parameters, checked.
+    pub fn bridge(&self) -> anyhow::Result<&BridgeParams> {
+        self.bridge.validate().map_err(|e| self.sets[BRIDGE_NODE].blame(Some(&e.key), &e))?;
+        Ok(&self.bridge)
     }
 }

@@ -12,7 +12,8 @@ use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
 use tokio::process::{Child, Command};
 
-use crate::config::{RunConfig, BRIDGE_NODE, EMULATOR, LEARNER_NODE, MPC_NODE, RECORDER_NODE, SIM_NODE};
+use crate::config::RunConfig;
+use crate::nodes::{BRIDGE_NODE, EMULATOR, LEARNER_NODE, MPC_NODE, RECORDER_NODE, SIM_NODE};
 use crate::pipeline::RunRecord;
 
 /// Where the node binaries are: next to this executable (cargo puts them together).

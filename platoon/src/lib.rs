@@ -2,7 +2,9 @@
 
 pub mod bag_eval;
 pub mod config;
+pub mod controllers;
 pub mod launch;
+pub mod nodes;
 pub mod paper_table;
 pub mod param_docs;
 pub mod param_tool;

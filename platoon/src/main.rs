@@ -5,11 +5,13 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 use clap::{Parser, Subcommand, ValueEnum};
-use platoon::config::{RunConfig, LEARNER_NODE, SIM_NODE};
+use platoon::config::RunConfig;
+use platoon::controllers::Controller;
+use platoon::nodes::{LEARNER_NODE, SIM_NODE};
 use platoon_plant::metrics::{self, percentile, MetricWindow, RunMetrics};
 use platoon::launch::{Observations, Plant};
 use platoon::pipeline::{self, RunRecord};
-use platoon::sweep::{self, Method};
+use platoon::sweep;
 use platoon_plant::robots::emulator::EmulatorConfig;
 
 #[derive(Parser)]
@@ -184,8 +186,9 @@ enum Cmd {
         /// Actuator error model of the simulator.
         #[arg(long, value_enum)]
         error_model: Option<ErrorModel>,
-        #[arg(long, value_enum, default_value = "physics")]
-        controller: Method,
+        /// The controller: the MPC alone, or with a learner (see `platoon::controllers`).
+        #[arg(long, default_value = "physics", value_parser = Controller::value_parser())]
+        controller: &'static Controller,
         /// Seed of the actuator noise and of the learner's initialization and shuffling.
         #[arg(long)]
         seed: Option<u32>,
@@ -358,7 +361,7 @@ fn main() -> anyhow::Result<()> {
                 config.add_set(s)?;
             }
             let bag = platoon::bag_eval::open(&file)?;
-            let r = platoon::bag_eval::replay_learner(&bag, config.learner()?)?;
+            let r = platoon::bag_eval::replay_learner(&bag, config.resolve()?.learner()?)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
@@ -433,35 +436,37 @@ fn main() -> anyhow::Result<()> {
                 config.add_set(s)?;
             }
             // Check everything before anything starts, in either mode.
-            let mpc = config.mpc()?;
-            let (sim, scenario, steps, plant) = match plant {
+            let (params, sim, scenario, steps, plant) = match plant {
                 PlantKind::Sim => {
                     if emulator.is_some() {
                         anyhow::bail!("--emulator serves robots: add --plant robots");
                     }
-                    config.align_preview()?;
-                    let sim = config.sim()?;
+                    let params = config.prepare(controller)?;
+                    let sim = params.sim()?;
                     let (scenario, steps) = (sim.scenario().clone(), sim.steps());
-                    (Some(sim), scenario, steps, Plant::Sim)
+                    (params, Some(sim), scenario, steps, Plant::Sim)
                 }
                 PlantKind::Robots => {
                     if sim_options_given {
                         anyhow::bail!("--plant robots: drop --reference and --error-model (the reference is the bridge's, the errors the robots')");
                     }
-                    let bridge = config.bridge()?;
-                    let need = config.mpc_params()?.reference_len();
+                    controller.configure(&mut config);
+                    let params = config.resolve()?;
+                    let bridge = params.bridge()?;
+                    let need = params.mpc.reference_len();
                     if bridge.reference.preview_steps < need {
                         anyhow::bail!("robot_bridge_node reference.preview_steps = {}, but platoon_mpc_node needs {need} reference entries", bridge.reference.preview_steps);
                     }
                     let emulator = emulator.map(|e| std::fs::canonicalize(&e).map_err(|err| anyhow::anyhow!("--emulator {}: {err}", e.display()))).transpose()?;
-                    (None, bridge.scenario()?, bridge.steps() as u64, Plant::Robots { emulator })
+                    let (scenario, steps) = (bridge.scenario()?, bridge.steps() as u64);
+                    (params, None, scenario, steps, Plant::Robots { emulator })
                 }
             };
+            let mpc = params.mpc()?;
             let started = Instant::now();
-            controller.configure(&mut config);
             let with_learner = controller.learns();
             // Checked here even for DDS runs, so a bad learner parameter stops nothing midway.
-            let learner = if with_learner { Some(config.learner()?) } else { None };
+            let learner = if with_learner { Some(params.learner()?) } else { None };
             let bag = record.map(|p| {
                 let output = p.display().to_string();
                 platoon_bag::recorder::RecorderParams { output, ..Default::default() }.output_path(std::time::SystemTime::now())
@@ -473,12 +478,12 @@ fn main() -> anyhow::Result<()> {
                 (Some(sim), _) if in_process => (pipeline::run(sim, mpc, learner)?, None),
                 (None, Plant::Robots { emulator }) if in_process => {
                     // Without a file, default robots where the bridge expects them.
-                    let bridge = config.bridge()?;
+                    let bridge = params.bridge()?;
                     let robots = match emulator {
                         Some(file) => EmulatorConfig::load(file)?,
                         None => EmulatorConfig::with_robots_at(&bridge.robot_start_m),
                     };
-                    (pipeline::run_robots(&bridge, robots, mpc, learner)?, None)
+                    (pipeline::run_robots(bridge, robots, mpc, learner)?, None)
                 }
                 _ => {
                     drop((mpc, learner));
@@ -491,7 +496,7 @@ fn main() -> anyhow::Result<()> {
             let m = metrics::evaluate(&record.states, &scenario, MetricWindow::default());
             report(&m, &record, wall, seen.as_ref(), json);
             if let (None, Some(path)) = (&seen, &bag) {
-                let counts = platoon::run_bag::write(path, &record, &scenario, config.mpc_params()?.reference_len())?;
+                let counts = platoon::run_bag::write(path, &record, &scenario, params.mpc.reference_len())?;
                 eprintln!("wrote {} ({} messages)", path.display(), counts.values().sum::<u64>());
             }
             if let Some(e) = seen.and_then(|s| s.recording_error) {

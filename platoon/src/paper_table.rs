@@ -1,14 +1,16 @@
 //! `platoon paper-table`: the layout of the paper's Table 2 with this implementation's
-//! numbers: physics, NN and PERL on the four tests over several seeds, in parallel.
+//! numbers: every controller on the four tests over several seeds, in parallel.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 
-use crate::config::{RunConfig, SIM_NODE};
+use crate::config::RunConfig;
+use crate::controllers::CONTROLLERS;
+use crate::nodes::SIM_NODE;
+use crate::sweep::{parallel_map, run_controller};
 use platoon_plant::metrics::{gap_percent, ErrorMetrics};
-use crate::sweep::{parallel_map, run_method, METHODS};
 
 /// One of the four tests: a scenario parameter file (reference and error model) and the
 /// paper's numbers for it.
@@ -19,19 +21,25 @@ pub struct Test {
     pub scenario_file: PathBuf,
     /// Replaces the scenario file's `reference_csv` when given.
     pub reference_csv: Option<PathBuf>,
-    /// The paper's Table 2 values: [CAE_p, CAE_v, MAE_p, MAE_v] for Physics, NN, PERL.
-    pub paper: [[f64; 4]; 3],
+    /// The paper's Table 2 values, [CAE_p, CAE_v, MAE_p, MAE_v], of the controllers it has.
+    pub paper: Vec<(&'static str, [f64; 4])>,
 }
+
+/// The paper's average gaps of PERL to these controllers over the four tests [%]: CAE_p, CAE_v.
+const PAPER_AVERAGE_GAPS: [(&str, [f64; 2]); 2] = [("physics", [58.5, 40.1]), ("nn", [58.4, 47.7])];
+
+/// The controller the gaps are taken to.
+const BEST: &str = "perl";
 
 /// The paper's four tests, from the scenario files in `scenario_dir` (`params/paper`).
 /// Scenario 1 is `IDM_trajectory_1.csv` (the reference code's numbers match it), Scenario 2
 /// the closest sample, `OpenACC_trajectory_1.csv`; `scenario1`/`scenario2` replace them.
 pub fn paper_tests(scenario_dir: &Path, scenario1: Option<&Path>, scenario2: Option<&Path>) -> Vec<Test> {
-    let t = |s: u8, model: &str, paper| Test {
+    let t = |s: u8, model: &str, [physics, nn, perl]: [[f64; 4]; 3]| Test {
         name: format!("Scenario {s} ({model} error)"),
         scenario_file: scenario_dir.join(format!("scenario{s}_{model}.yaml")),
         reference_csv: if s == 1 { scenario1 } else { scenario2 }.map(Path::to_owned),
-        paper,
+        paper: vec![("physics", physics), ("nn", nn), ("perl", perl)],
     };
     vec![
         t(1, "affine", [[3689.0, 268.6, 7.0, 0.6], [2409.0, 200.5, 5.0, 0.5], [1884.0, 154.0, 3.7, 0.5]]),
@@ -51,16 +59,17 @@ pub fn test_config(base: &RunConfig, test: &Test) -> anyhow::Result<RunConfig> {
     Ok(config)
 }
 
-/// `results[test][method][seed]`, computed on `jobs` threads.
+/// `results[test][controller][seed]` for every controller of [`CONTROLLERS`], computed on
+/// `jobs` threads.
 pub fn run_all(base: &RunConfig, tests: &[Test], seeds: &[u32], jobs: usize) -> anyhow::Result<Vec<Vec<Vec<ErrorMetrics>>>> {
     let configs = tests.iter().map(|t| test_config(base, t)).collect::<anyhow::Result<Vec<_>>>()?;
     let work: Vec<(usize, usize, usize)> = (0..tests.len())
-        .flat_map(|t| (0..METHODS.len()).flat_map(move |m| (0..seeds.len()).map(move |s| (t, m, s))))
+        .flat_map(|t| (0..CONTROLLERS.len()).flat_map(move |m| (0..seeds.len()).map(move |s| (t, m, s))))
         .collect();
-    let outcomes = parallel_map(&work, jobs, |&(t, m, s)| run_method(&configs[t], METHODS[m], seeds[s]), |_| ());
-    let mut results = vec![vec![vec![ErrorMetrics::default(); seeds.len()]; METHODS.len()]; tests.len()];
+    let outcomes = parallel_map(&work, jobs, |&(t, m, s)| run_controller(&configs[t], &CONTROLLERS[m], seeds[s]), |_| ());
+    let mut results = vec![vec![vec![ErrorMetrics::default(); seeds.len()]; CONTROLLERS.len()]; tests.len()];
     for (&(t, m, s), outcome) in work.iter().zip(outcomes) {
-        results[t][m][s] = outcome.with_context(|| format!("{}, {}, seed {}", tests[t].name, METHODS[m].name(), seeds[s]))?.metrics;
+        results[t][m][s] = outcome.with_context(|| format!("{}, {}, seed {}", tests[t].name, CONTROLLERS[m].label, seeds[s]))?.metrics;
     }
     Ok(results)
 }
@@ -72,21 +81,33 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
     (mean, var.sqrt())
 }
 
-/// Table 2's rows for one test: (label, per method "ours", per method paper).
-fn rows(test: &Test, results: &[Vec<ErrorMetrics>]) -> Vec<(String, [String; 3], [String; 3])> {
+/// The index of the controller the gaps are taken to.
+fn best() -> usize {
+    CONTROLLERS.iter().position(|c| c.name == BEST).expect("the best controller is declared")
+}
+
+/// Table 2's rows for one test: (label, per controller "ours", per controller the paper's).
+fn rows(test: &Test, results: &[Vec<ErrorMetrics>]) -> Vec<(String, Vec<String>, Vec<String>)> {
     let pick = |e: &ErrorMetrics, i: usize| [e.cae_p, e.cae_v, e.max_e_p, e.max_e_v][i];
     let names = ["CAE_p", "CAE_v", "MAE_p", "MAE_v"];
     let digits = [0, 1, 2, 2];
+    let paper = |name: &str, i: usize| test.paper.iter().find(|(c, _)| *c == name).map(|(_, v)| v[i]);
     let mut out = Vec::new();
     for i in 0..4 {
         let stats: Vec<(f64, f64)> = results.iter().map(|seeds| mean_std(&seeds.iter().map(|e| pick(e, i)).collect::<Vec<_>>())).collect();
         let d = digits[i];
-        let ours = [0, 1, 2].map(|m| format!("{:.d$} ± {:.d$}", stats[m].0, stats[m].1));
-        let paper = [0, 1, 2].map(|m| format!("{}", test.paper[m][i]));
-        out.push((names[i].to_owned(), ours, paper));
-        let perl = stats[2].0;
-        let ours_gap = [0, 1, 2].map(|m| format!("{:.1}", gap_percent(stats[m].0, perl)));
-        let paper_gap = [0, 1, 2].map(|m| format!("{:.1}", gap_percent(test.paper[m][i], test.paper[2][i])));
+        let ours = stats.iter().map(|(mean, std)| format!("{mean:.d$} ± {std:.d$}")).collect();
+        let theirs = CONTROLLERS.iter().map(|c| paper(c.name, i).map_or_else(|| "-".to_owned(), |v| format!("{v}"))).collect();
+        out.push((names[i].to_owned(), ours, theirs));
+        let best = stats[best()].0;
+        let ours_gap = stats.iter().map(|(mean, _)| format!("{:.1}", gap_percent(*mean, best))).collect();
+        let paper_gap = CONTROLLERS
+            .iter()
+            .map(|c| match (paper(c.name, i), paper(BEST, i)) {
+                (Some(x), Some(b)) => format!("{:.1}", gap_percent(x, b)),
+                _ => "-".to_owned(),
+            })
+            .collect();
         out.push((format!("Gap {}", names[i]), ours_gap, paper_gap));
     }
     out
@@ -95,15 +116,18 @@ fn rows(test: &Test, results: &[Vec<ErrorMetrics>]) -> Vec<(String, [String; 3],
 /// The table as Markdown, the per-seed results as CSV, and the headline average gaps.
 pub fn render(tests: &[Test], seeds: &[u32], results: &[Vec<Vec<ErrorMetrics>>]) -> (String, String) {
     let mut md = String::new();
+    let best_label = CONTROLLERS[best()].label;
     writeln!(md, "# Table 2, reproduced\n").unwrap();
-    writeln!(md, "Mean ± standard deviation over seeds {seeds:?}; the paper's value in brackets. Gap = (X - PERL) / X * 100 from the means.\n").unwrap();
+    writeln!(md, "Mean ± standard deviation over seeds {seeds:?}; the paper's value in brackets. Gap = (X - {best_label}) / X * 100 from the means.\n").unwrap();
     for (t, test) in tests.iter().enumerate() {
         let reference = test.reference_csv.as_ref().map_or(String::new(), |csv| format!(" on `{}`", csv.display()));
         writeln!(md, "## {} — `{}`{reference}\n", test.name, test.scenario_file.display()).unwrap();
-        writeln!(md, "| metric | Physics | NN | PERL |").unwrap();
-        writeln!(md, "|---|---|---|---|").unwrap();
+        let labels: Vec<&str> = CONTROLLERS.iter().map(|c| c.label).collect();
+        writeln!(md, "| metric | {} |", labels.join(" | ")).unwrap();
+        writeln!(md, "|---|{}", "---|".repeat(CONTROLLERS.len())).unwrap();
         for (label, ours, paper) in rows(test, &results[t]) {
-            writeln!(md, "| {label} | {} ({}) | {} ({}) | {} ({}) |", ours[0], paper[0], ours[1], paper[1], ours[2], paper[2]).unwrap();
+            let cells: Vec<String> = ours.iter().zip(&paper).map(|(o, p)| format!("{o} ({p})")).collect();
+            writeln!(md, "| {label} | {} |", cells.join(" | ")).unwrap();
         }
         writeln!(md).unwrap();
     }
@@ -112,23 +136,29 @@ pub fn render(tests: &[Test], seeds: &[u32], results: &[Vec<Vec<ErrorMetrics>>])
             .iter()
             .map(|r| {
                 let mean = |k: usize| mean_std(&r[k].iter().map(|e| [e.cae_p, e.cae_v][i]).collect::<Vec<_>>()).0;
-                gap_percent(mean(m), mean(2))
+                gap_percent(mean(m), mean(best()))
             })
             .collect();
         g.iter().sum::<f64>() / g.len() as f64
     };
     writeln!(md, "## Average gaps over the four tests\n").unwrap();
-    writeln!(md, "| PERL vs | CAE_p | CAE_v |").unwrap();
+    writeln!(md, "| {best_label} vs | CAE_p | CAE_v |").unwrap();
     writeln!(md, "|---|---|---|").unwrap();
-    writeln!(md, "| Physics | {:.1}% (paper 58.5%) | {:.1}% (paper 40.1%) |", avg_gap(0, 0), avg_gap(0, 1)).unwrap();
-    writeln!(md, "| NN | {:.1}% (paper 58.4%) | {:.1}% (paper 47.7%) |", avg_gap(1, 0), avg_gap(1, 1)).unwrap();
+    for (m, c) in CONTROLLERS.iter().enumerate().filter(|(m, _)| *m != best()) {
+        let paper = PAPER_AVERAGE_GAPS.iter().find(|(name, _)| *name == c.name).map(|(_, g)| *g);
+        let cell = |i: usize| match paper {
+            Some(g) => format!("{:.1}% (paper {}%)", avg_gap(m, i), g[i]),
+            None => format!("{:.1}%", avg_gap(m, i)),
+        };
+        writeln!(md, "| {} | {} | {} |", c.label, cell(0), cell(1)).unwrap();
+    }
 
     let mut csv = String::from("test,method,seed,cae_p,cae_v,max_e_p,max_e_v,mse_p,mse_v\n");
     for (t, test) in tests.iter().enumerate() {
-        for (m, method) in METHODS.iter().enumerate() {
+        for (m, controller) in CONTROLLERS.iter().enumerate() {
             for (s, seed) in seeds.iter().enumerate() {
                 let e = &results[t][m][s];
-                writeln!(csv, "{},{},{seed},{},{},{},{},{},{}", test.name, method.name(), e.cae_p, e.cae_v, e.max_e_p, e.max_e_v, e.mse_p, e.mse_v).unwrap();
+                writeln!(csv, "{},{},{seed},{},{},{},{},{},{}", test.name, controller.label, e.cae_p, e.cae_v, e.max_e_p, e.max_e_v, e.mse_p, e.mse_v).unwrap();
             }
         }
     }

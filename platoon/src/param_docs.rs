@@ -11,7 +11,7 @@ use schemars::JsonSchema;
 use serde::Serialize;
 use serde_json::Value;
 
-use crate::config::{BRIDGE_NODE, LEARNER_NODE, MPC_NODE, RECORDER_NODE, SIM_NODE};
+use crate::nodes::NODES;
 
 /// One node's parameters: its name, schema and values (the defaults unless given).
 pub struct NodeParams {
@@ -21,7 +21,8 @@ pub struct NodeParams {
 }
 
 impl NodeParams {
-    fn of<T: JsonSchema + Serialize + Default>(node: &'static str) -> Self {
+    /// The node's parameters at their defaults.
+    pub fn of<T: JsonSchema + Serialize + Default>(node: &'static str) -> Self {
         Self::with_values(node, &T::default())
     }
 
@@ -32,13 +33,7 @@ impl NodeParams {
 
     /// Every node whose parameters the project documents.
     pub fn all() -> Vec<Self> {
-        vec![
-            Self::of::<platoon_plant::SimNodeParams>(SIM_NODE),
-            Self::of::<platoon_control::mpc::MpcParams>(MPC_NODE),
-            Self::of::<platoon_control::learner::LearnerParams>(LEARNER_NODE),
-            Self::of::<platoon_plant::robots::bridge::BridgeParams>(BRIDGE_NODE),
-            Self::of::<platoon_bag::recorder::RecorderParams>(RECORDER_NODE),
-        ]
+        NODES.iter().map(|n| (n.defaults)(n.name)).collect()
     }
 
     /// Dotted keys of the leaves, in declaration order, with their values.
@@ -190,6 +185,7 @@ pub fn generate(repo: &Path, check: bool) -> anyhow::Result<Vec<PathBuf>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nodes::{BRIDGE_NODE, LEARNER_NODE, MPC_NODE, RECORDER_NODE, SIM_NODE};
 
     fn loads_back<T: JsonSchema + Serialize + serde::de::DeserializeOwned + Default + PartialEq + std::fmt::Debug>(node: &'static str) -> NodeParams {
         let n = NodeParams::of::<T>(node);

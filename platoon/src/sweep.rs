@@ -4,46 +4,11 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-use serde::{Deserialize, Serialize};
-
-use crate::config::{RunConfig, LEARNER_NODE, SIM_NODE};
+use crate::config::RunConfig;
+use crate::controllers::Controller;
+use crate::nodes::{LEARNER_NODE, SIM_NODE};
 use platoon_plant::metrics::{evaluate, ErrorMetrics, MetricWindow};
 use crate::pipeline::run;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Method {
-    /// The MPC with the physics model alone.
-    Physics,
-    /// The MPC's planned speed turned into the actuator command by a network alone.
-    Nn,
-    /// The MPC plus the online-learned residual correction.
-    Perl,
-}
-
-pub const METHODS: [Method; 3] = [Method::Physics, Method::Nn, Method::Perl];
-
-impl Method {
-    pub fn name(self) -> &'static str {
-        match self {
-            Method::Physics => "Physics",
-            Method::Nn => "NN",
-            Method::Perl => "PERL",
-        }
-    }
-
-    /// Whether the method runs the learner (PERL and NN do; they differ in what it learns).
-    pub fn learns(self) -> bool {
-        self != Method::Physics
-    }
-
-    /// Sets what the method needs beyond the parameter files.
-    pub fn configure(self, config: &mut RunConfig) {
-        if self == Method::Nn {
-            config.set(LEARNER_NODE, "output", "command");
-        }
-    }
-}
 
 /// What one run gives a sweep.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -53,18 +18,17 @@ pub struct RunOutcome {
     pub fallbacks: usize,
 }
 
-/// `config` run in-process with `method`, the simulator's noise and the learner seeded with
-/// `seed`, evaluated over the default metric window.
-pub fn run_method(config: &RunConfig, method: Method, seed: u32) -> anyhow::Result<RunOutcome> {
+/// `config` run in-process with `controller`, the simulator's noise and the learner seeded
+/// with `seed`, evaluated over the default metric window.
+pub fn run_controller(config: &RunConfig, controller: &Controller, seed: u32) -> anyhow::Result<RunOutcome> {
     let mut config = config.clone();
     config.set(SIM_NODE, "sim.seed", &seed.to_string());
     config.set(LEARNER_NODE, "seed", &seed.to_string());
-    method.configure(&mut config);
-    config.align_preview()?;
-    let sim = config.sim()?;
+    let params = config.prepare(controller)?;
+    let sim = params.sim()?;
     let scenario = sim.scenario().clone();
-    let learner = if method.learns() { Some(config.learner()?) } else { None };
-    let record = run(sim, config.mpc()?, learner)?;
+    let learner = if controller.learns() { Some(params.learner()?) } else { None };
+    let record = run(sim, params.mpc()?, learner)?;
     Ok(RunOutcome {
         metrics: evaluate(&record.states, &scenario, MetricWindow::default()).total,
         fallbacks: record.solutions.iter().filter(|s| s.fallback).count(),

@@ -18,10 +18,12 @@ use rand_mt::Mt64;
 use serde::Deserialize;
 use serde_yaml_ng::{Number, Value};
 
-use crate::config::{RunConfig, LEARNER_NODE, MPC_NODE, SIM_NODE};
+use crate::config::RunConfig;
+use crate::controllers::Controller;
+use crate::nodes::{LEARNER_NODE, MPC_NODE, SIM_NODE};
 use platoon_plant::metrics::ErrorMetrics;
 use crate::param_docs::NodeParams;
-use crate::sweep::{parallel_map, run_method, Method, RunOutcome};
+use crate::sweep::{parallel_map, run_controller, RunOutcome};
 
 /// The names the objective and the constraints can use. Over a configuration's runs (every
 /// scenario and seed) `cae_*` and `mse_*` are means, `max_e_*` the largest, `fallbacks` the
@@ -66,8 +68,8 @@ fn default_seed() -> u64 {
     1
 }
 
-fn default_controller() -> Method {
-    Method::Perl
+fn default_controller() -> &'static Controller {
+    Controller::by_name("perl").expect("perl is a controller")
 }
 
 /// The space file as written.
@@ -78,8 +80,8 @@ struct SpaceFile {
     base: Vec<PathBuf>,
     #[serde(default)]
     scenarios: Vec<PathBuf>,
-    #[serde(default = "default_controller")]
-    controller: Method,
+    #[serde(default = "default_controller", deserialize_with = "Controller::deserialize")]
+    controller: &'static Controller,
     #[serde(default)]
     search: Search,
     parameters: serde_yaml_ng::Mapping,
@@ -276,7 +278,7 @@ pub struct Space {
     pub base: Vec<PathBuf>,
     /// Scenario parameter files; empty: the built-in scenario.
     pub scenarios: Vec<PathBuf>,
-    pub controller: Method,
+    pub controller: &'static Controller,
     pub search: Search,
     pub parameters: Vec<Parameter>,
     pub objective: Expr,
@@ -397,14 +399,13 @@ impl Space {
         let tunes_sim = self.parameters.iter().any(|p| p.node == SIM_NODE);
         for (i, config) in configs.iter().enumerate() {
             let mut run = self.run_config(config, scenario);
-            self.controller.configure(&mut run);
-            let checked = run.align_preview().and_then(|()| {
+            let checked = run.prepare(self.controller).and_then(|params| {
                 if i == 0 || tunes_sim {
-                    run.sim()?;
+                    params.sim()?;
                 }
-                run.mpc()?;
+                params.mpc()?;
                 if self.controller.learns() {
-                    run.learner()?;
+                    params.learner()?;
                 }
                 Ok(())
             });
@@ -425,7 +426,7 @@ impl Space {
         let runs: Vec<(usize, usize, u32)> = (0..configs.len())
             .flat_map(|c| (0..scenarios.len()).flat_map(move |s| seeds.iter().map(move |&k| (c, s, k))))
             .collect();
-        let outcomes = parallel_map(&runs, jobs, |&(c, s, k)| run_method(&self.run_config(&configs[c], scenarios[s]), self.controller, k), done);
+        let outcomes = parallel_map(&runs, jobs, |&(c, s, k)| run_controller(&self.run_config(&configs[c], scenarios[s]), self.controller, k), done);
         let per_config = scenarios.len() * seeds.len();
         outcomes.chunks(per_config).map(|runs| self.judge(runs)).collect()
     }
@@ -541,15 +542,13 @@ pub fn table(space: &Space, configs: &[Configuration], evals: &[Evaluation], ord
 pub fn best_param_file(space: &Space, config: &Configuration, eval: &Evaluation, seeds: &[u32]) -> anyhow::Result<String> {
     let mut run = space.run_config(config, None);
     space.controller.configure(&mut run);
+    let params = run.resolve()?;
     let mut sections: Vec<(NodeParams, NodeParams)> = vec![
-        (NodeParams::with_values(SIM_NODE, &run.sim_params()?), NodeParams::with_values(SIM_NODE, &platoon_plant::SimNodeParams::default())),
-        (NodeParams::with_values(MPC_NODE, &run.mpc_params()?), NodeParams::with_values(MPC_NODE, &platoon_control::mpc::MpcParams::default())),
+        (NodeParams::with_values(SIM_NODE, &params.sim), NodeParams::of::<platoon_plant::SimNodeParams>(SIM_NODE)),
+        (NodeParams::with_values(MPC_NODE, &params.mpc), NodeParams::of::<platoon_control::mpc::MpcParams>(MPC_NODE)),
     ];
     if space.controller.learns() {
-        sections.push((
-            NodeParams::with_values(LEARNER_NODE, &run.learner_params()?),
-            NodeParams::with_values(LEARNER_NODE, &platoon_control::learner::LearnerParams::default()),
-        ));
+        sections.push((NodeParams::with_values(LEARNER_NODE, &params.learner), NodeParams::of::<platoon_control::learner::LearnerParams>(LEARNER_NODE)));
     }
     let files = |v: &[PathBuf]| v.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" ");
     let m = &eval.aggregate.metrics;
@@ -561,7 +560,7 @@ pub fn best_param_file(space: &Space, config: &Configuration, eval: &Evaluation,
          # Run it (scenario files after it):\n\
          #   platoon run --params THIS_FILE{} --controller {}\n",
         space.path.display(),
-        space.controller.name(),
+        space.controller.label,
         space.objective.text,
         eval.objective,
         if space.constraints.is_empty() { "none".to_owned() } else { space.constraints.iter().map(|c| c.text.clone()).collect::<Vec<_>>().join(", ") },
@@ -572,7 +571,7 @@ pub fn best_param_file(space: &Space, config: &Configuration, eval: &Evaluation,
         eval.aggregate.fallbacks,
         if space.base.is_empty() { "none".to_owned() } else { files(&space.base) },
         space.scenarios.first().map_or(String::new(), |s| format!(" --params {}", s.display())),
-        serde_json::to_value(space.controller)?.as_str().unwrap_or_default(),
+        space.controller.name,
     );
     for (values, defaults) in &sections {
         let default_of: std::collections::HashMap<String, &Value> = defaults.leaves().into_iter().collect();

@@ -20,12 +20,10 @@ async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
     let (args, set, params) = NodeArgs::load::<LearnerParams>("residual_learner_node", &argv)?;
     let mut learner = ResidualLearner::new(params.clone()).map_err(|e| set.blame(e.key(), &e))?;
-    // A change is checked as `set_params` will take it: on a learner with the current
-    // parameters.
-    let probe = learner.clone();
-    let (mut node, mut live) = RosNode::start_live(args, set, &params, move |next: &LearnerParams| {
-        probe.clone().set_params(next.clone()).map_err(|e| e.to_string())
-    })?;
+    // A change is checked as `set_params` will take it (`output` never changes, so the
+    // start's parameters stand for the current ones).
+    let initial = params.clone();
+    let (mut node, mut live) = RosNode::start_live(args, set, &params, move |next: &LearnerParams| initial.check_change(next).map_err(|e| e.to_string()))?;
     let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
     let commands = node.subscription::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let residuals = node.publisher::<ResidualCorrection>("platoon/residual", TopicKind::Data)?;

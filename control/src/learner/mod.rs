@@ -20,9 +20,11 @@ use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+pub mod estimator;
 pub mod net;
 
-use self::net::{Model, NetParams, Scratch};
+use self::estimator::{estimator_for, Estimator, Sample};
+use self::net::NetParams;
 
 /// What the network learns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
@@ -131,16 +133,25 @@ impl LearnerParams {
     pub fn validate(&self) -> Result<(), LearnerError> {
         Ok(param_schema::check(self)?)
     }
+
+    /// Whether a running learner with these parameters takes `next`: valid, and of the same
+    /// `output` (the samples are of that kind).
+    pub fn check_change(&self, next: &LearnerParams) -> Result<(), LearnerError> {
+        next.validate()?;
+        if next.output != self.output {
+            return Err(RangeError { key: "output".into(), value: format!("{:?}", next.output), allowed: format!("{:?}, as at start (the samples are of that kind)", self.output) }.into());
+        }
+        Ok(())
+    }
 }
 
 /// One retrain, detached from the learner: run it anywhere, then hand the outcome back.
 #[derive(Debug, Clone)]
 pub struct TrainJob {
     pub step: u64,
-    samples: Vec<(Vec<f64>, f64)>,
-    params: NetParams,
-    warm: Option<Model>,
-    current: Option<Model>,
+    samples: Vec<Sample>,
+    /// The estimator in use: what is fitted from (a warm start) and compared with.
+    current: Box<dyn Estimator>,
     output: Output,
     seed: u64,
 }
@@ -149,7 +160,7 @@ pub struct TrainJob {
 #[derive(Debug, Clone)]
 pub struct TrainOutcome {
     step: u64,
-    model: Option<Model>,
+    estimator: Option<Box<dyn Estimator>>,
     report: LearnerStatus,
 }
 
@@ -158,26 +169,25 @@ impl TrainJob {
     /// validation loss is worse than the current model's on the same samples, is rejected.
     /// Without a current model the comparison is with the physics model alone (zero
     /// residual), so nothing is learned where there is nothing to learn.
-    pub fn run(self) -> TrainOutcome {
+    pub fn run(mut self) -> TrainOutcome {
         let started = Instant::now();
-        let trained = net::train(&self.samples, &self.params, self.warm.as_ref(), self.seed);
+        let mut fit = self.current.fit(&self.samples, self.seed);
         let train_time_s = started.elapsed().as_secs_f64();
-        let finite = self.samples.iter().all(|(x, _)| trained.model.predict(x).is_finite());
-        let current_loss = match (&self.current, self.output) {
-            (Some(m), _) => m.mse(&trained.validation),
-            (None, Output::Residual | Output::ReferenceCode) => {
-                trained.validation.iter().map(|(_, y)| y * y).sum::<f64>() / trained.validation.len() as f64
-            }
+        let finite = self.samples.iter().all(|(x, _)| fit.estimator.predict(0, x).is_some_and(f64::is_finite));
+        let has_current = self.current.is_trained();
+        let current_loss = match self.output {
+            _ if has_current => self.current.mse(&fit.validation),
+            Output::Residual | Output::ReferenceCode => fit.validation.iter().map(|(_, y)| y * y).sum::<f64>() / fit.validation.len() as f64,
             // No physics prior to compare a first command model with.
-            (None, Output::Command) => f64::NAN,
+            Output::Command => f64::NAN,
         };
-        let reason = if !finite || !trained.train_loss.is_finite() {
+        let reason = if !finite || !fit.train_loss.is_finite() {
             "non-finite predictions".to_owned()
         } else {
             // NaN (no validation samples) compares false: accepted.
-            let whose = if self.current.is_some() { "the current model's" } else { "the physics model's (zero residual)" };
-            if trained.validation_loss > current_loss {
-                format!("validation loss {:.4e} is worse than {whose} {current_loss:.4e}", trained.validation_loss)
+            let whose = if has_current { "the current model's" } else { "the physics model's (zero residual)" };
+            if fit.validation_loss > current_loss {
+                format!("validation loss {:.4e} is worse than {whose} {current_loss:.4e}", fit.validation_loss)
             } else {
                 String::new()
             }
@@ -190,14 +200,14 @@ impl TrainJob {
                 step: self.step,
                 model_version: 0,
                 samples: self.samples.len() as u32,
-                train_loss: trained.train_loss,
-                validation_loss: trained.validation_loss,
-                epochs: self.params.epochs,
+                train_loss: fit.train_loss,
+                validation_loss: fit.validation_loss,
+                epochs: fit.epochs,
                 train_time_s,
                 accepted,
                 reason,
             },
-            model: accepted.then_some(trained.model),
+            estimator: accepted.then_some(fit.estimator),
         }
     }
 }
@@ -209,8 +219,8 @@ impl TrainJob {
 /// commands the samples barely cover), the root of `g(r) = r + e(u + r)` is bracketed on a
 /// grid over [-bound, bound] and bisected, the root nearest zero winning; with no root, the
 /// grid point with the smallest |g|.
-fn cancel_error(model: &Model, scratch: &mut Scratch, u: f64, speed: f64, last: f64, bound: f64) -> f64 {
-    let mut e = |r: f64| model.predict_with(&[u + r, speed, last], scratch);
+fn cancel_error(mut error: impl FnMut(&[f64]) -> f64, u: f64, speed: f64, last: f64, bound: f64) -> f64 {
+    let mut e = |r: f64| error(&[u + r, speed, last]);
     let mut r = 0.0;
     for _ in 0..FIXED_POINT_ITERATIONS {
         let next = (-e(r)).clamp(-bound, bound);
@@ -267,17 +277,17 @@ struct Previous {
 #[derive(Debug, Clone)]
 pub struct ResidualLearner {
     params: LearnerParams,
-    samples: VecDeque<(Vec<f64>, f64)>,
+    samples: VecDeque<Sample>,
     since_retrain: usize,
     previous: Option<Previous>,
-    model: Option<Model>,
+    estimator: Box<dyn Estimator>,
+    /// Accepted retrains so far: the version of the model in use.
     version: u64,
     /// A retrain's model and the step it applies from.
     pending: Option<(u64, TrainOutcome)>,
     /// A retrain handed out by `observe` and not yet installed: the step it applies from.
     in_flight: Option<u64>,
     retrains_started: u64,
-    scratch: Scratch,
     /// A retrain step skipped for too few samples, reported with the next residual.
     skipped: Option<LearnerStatus>,
     pub counters: LearnerCounters,
@@ -287,16 +297,15 @@ impl ResidualLearner {
     pub fn new(params: LearnerParams) -> Result<Self, LearnerError> {
         params.validate()?;
         Ok(Self {
+            estimator: estimator_for(&params),
             params,
             samples: VecDeque::new(),
             since_retrain: 0,
             previous: None,
-            model: None,
             version: 0,
             pending: None,
             in_flight: None,
             retrains_started: 0,
-            scratch: Scratch::default(),
             skipped: None,
             counters: LearnerCounters::default(),
         })
@@ -305,10 +314,8 @@ impl ResidualLearner {
     /// Takes new parameters, keeping the samples and the model: they apply from the next
     /// step observed. What the samples are (`output`) cannot change in a run.
     pub fn set_params(&mut self, params: LearnerParams) -> Result<(), LearnerError> {
-        params.validate()?;
-        if params.output != self.params.output {
-            return Err(RangeError { key: "output".into(), value: format!("{:?}", params.output), allowed: format!("{:?}, as at start (the samples are of that kind)", self.params.output) }.into());
-        }
+        self.params.check_change(&params)?;
+        self.estimator.configure(&params);
         self.params = params;
         Ok(())
     }
@@ -334,14 +341,16 @@ impl ResidualLearner {
                     continue;
                 }
                 let (q, s) = (v.applied_command_mps, v.actuator_speed_mps);
-                self.samples.push_back(match self.params.output {
+                let sample = match self.params.output {
                     Output::Residual => (vec![q, prev.speed_mps[i], prev.last_mps[i]], s - q),
                     Output::ReferenceCode => {
                         let u = q - v.residual_mps;
                         (vec![u, prev.speed_mps[i]], u - s)
                     }
                     Output::Command => (vec![s, prev.speed_mps[i], prev.last_mps[i]], q),
-                });
+                };
+                self.estimator.observe(i, &sample);
+                self.samples.push_back(sample);
                 self.since_retrain += 1;
             }
             let keep = match self.params.window {
@@ -355,8 +364,8 @@ impl ResidualLearner {
             }
         }
         let k = state.step;
-        let due = k > 0 && k.is_multiple_of(self.params.retrain_every_steps) && self.pending.is_none() && self.in_flight.is_none();
-        let window: Vec<(Vec<f64>, f64)> = match self.params.window {
+        let due = self.estimator.retrains() && k > 0 && k.is_multiple_of(self.params.retrain_every_steps) && self.pending.is_none() && self.in_flight.is_none();
+        let window: Vec<Sample> = match self.params.window {
             Window::SinceRetrain => self.samples.iter().rev().take(self.since_retrain).rev().cloned().collect(),
             _ => self.samples.iter().cloned().collect(),
         };
@@ -384,9 +393,7 @@ impl ResidualLearner {
         Some(TrainJob {
             step: k,
             samples: window,
-            params: self.params.net.clone(),
-            warm: if self.params.warm_start { self.model.clone() } else { None },
-            current: self.model.clone(),
+            current: self.estimator.clone(),
             output: self.params.output,
             seed: self.params.seed.wrapping_add(self.retrains_started),
         })
@@ -415,8 +422,8 @@ impl ResidualLearner {
             if *from <= state.step {
                 let (_, outcome) = self.pending.take().expect("checked");
                 self.counters.retrains += 1;
-                if let Some(model) = outcome.model {
-                    self.model = Some(model);
+                if let Some(estimator) = outcome.estimator {
+                    self.estimator = estimator;
                     self.version += 1;
                 } else {
                     self.counters.rejected += 1;
@@ -435,27 +442,32 @@ impl ResidualLearner {
             })
             .map(|x| if x.is_finite() { x } else { 0.0 })
             .collect();
-        let residual: Vec<f64> = match &self.model {
-            None => vec![0.0; physics_mps.len()],
-            Some(model) => physics_mps
+        let residual: Vec<f64> = if !self.estimator.is_trained() {
+            vec![0.0; physics_mps.len()]
+        } else {
+            let estimator = &mut self.estimator;
+            let counters = &mut self.counters;
+            physics_mps
                 .iter()
                 .zip(&state.vehicles)
                 .zip(&last)
-                .map(|((&u, v), &last)| {
+                .enumerate()
+                .map(|(i, ((&u, v), &last))| {
+                    let mut map = |x: &[f64]| estimator.predict(i, x).unwrap_or(f64::NAN);
                     let r = match output {
-                        Output::Residual => cancel_error(model, &mut self.scratch, u, v.speed_mps, last, bound),
-                        Output::ReferenceCode => model.predict_with(&[u, v.speed_mps], &mut self.scratch),
-                        Output::Command => model.predict_with(&[u, v.speed_mps, last], &mut self.scratch) - u,
+                        Output::Residual => cancel_error(&mut map, u, v.speed_mps, last, bound),
+                        Output::ReferenceCode => map(&[u, v.speed_mps]),
+                        Output::Command => map(&[u, v.speed_mps, last]) - u,
                     };
                     if !r.is_finite() {
                         return 0.0;
                     }
                     if r.abs() >= bound {
-                        self.counters.clamped += 1;
+                        counters.clamped += 1;
                     }
                     r.clamp(-bound, bound)
                 })
-                .collect(),
+                .collect()
         };
         self.previous = Some(Previous {
             step: state.step,
@@ -468,6 +480,8 @@ impl ResidualLearner {
 
 #[cfg(test)]
 mod tests {
+    use super::estimator::NetEstimator;
+    use super::net;
     use super::*;
     use platoon_msgs::VehicleState;
 
@@ -573,11 +587,12 @@ mod tests {
     fn a_model_worse_than_the_current_one_is_rejected() {
         let samples: Vec<(Vec<f64>, f64)> = (0..200).map(|i| { let q = 15.0 + i as f64 * 0.05; (vec![q, q, 0.0], 0.1 * q - 3.0) }).collect();
         let good = net::train(&samples, &NetParams::default(), None, 1).model;
-        let job = TrainJob { step: 40, samples, params: NetParams { epochs: 1, ..NetParams::default() }, warm: None, current: Some(good), output: Output::Residual, seed: 2 };
+        let current = Box::new(NetEstimator::new(NetParams { epochs: 1, ..NetParams::default() }, false, Some(good)));
+        let job = TrainJob { step: 40, samples, current, output: Output::Residual, seed: 2 };
         let outcome = job.run();
         assert!(!outcome.report.accepted);
         assert!(outcome.report.reason.contains("worse than the current model"), "{}", outcome.report.reason);
-        assert!(outcome.model.is_none());
+        assert!(outcome.estimator.is_none());
     }
 
     #[test]

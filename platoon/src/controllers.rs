@@ -1,0 +1,91 @@
+//! The controllers a run can use, declared once: `platoon run --controller`, the columns of
+//! `paper-table`, the `controller:` of a tuning space, and the nodes the launcher (or the
+//! in-process pipeline) runs all come from [`CONTROLLERS`]. A controller is the MPC plus,
+//! optionally, the residual learner with settings of its own; adding one is its learner
+//! module plus one entry here.
+
+use crate::config::RunConfig;
+use crate::nodes::{LEARNER_NODE, MPC_NODE};
+
+#[derive(Debug, PartialEq, Eq)]
+pub struct Controller {
+    /// The name users give (`--controller`, `controller:`).
+    pub name: &'static str,
+    /// How tables label it.
+    pub label: &'static str,
+    pub description: &'static str,
+    /// The nodes it runs besides the plant.
+    pub nodes: &'static [&'static str],
+    /// Parameters it sets after the parameter files: (node, key, value).
+    pub settings: &'static [(&'static str, &'static str, &'static str)],
+}
+
+/// Every controller, in the order tables show them.
+pub const CONTROLLERS: [Controller; 3] = [
+    Controller { name: "physics", label: "Physics", description: "The MPC with the physics model alone.", nodes: &[MPC_NODE], settings: &[] },
+    Controller {
+        name: "nn",
+        label: "NN",
+        description: "The MPC's planned speed turned into the actuator command by a network alone (the paper's NN baseline).",
+        nodes: &[MPC_NODE, LEARNER_NODE],
+        settings: &[(LEARNER_NODE, "output", "command")],
+    },
+    Controller {
+        name: "perl",
+        label: "PERL",
+        description: "The MPC plus the online-learned residual correction (the paper's PERL).",
+        nodes: &[MPC_NODE, LEARNER_NODE],
+        settings: &[],
+    },
+];
+
+impl Controller {
+    /// The controller called `name`.
+    pub fn by_name(name: &str) -> Result<&'static Controller, String> {
+        CONTROLLERS.iter().find(|c| c.name == name).ok_or_else(|| {
+            let names: Vec<&str> = CONTROLLERS.iter().map(|c| c.name).collect();
+            format!("unknown controller `{name}` (controllers: {})", names.join(", "))
+        })
+    }
+
+    /// Whether it runs the residual learner.
+    pub fn learns(&self) -> bool {
+        self.nodes.contains(&LEARNER_NODE)
+    }
+
+    /// Adds its settings to `config`.
+    pub fn configure(&self, config: &mut RunConfig) {
+        for (node, key, value) in self.settings {
+            config.set(node, key, value);
+        }
+    }
+
+    /// `--controller` on the command line: one of the names, each with its description.
+    pub fn value_parser() -> impl clap::builder::TypedValueParser<Value = &'static Controller> {
+        use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser as _};
+        PossibleValuesParser::new(CONTROLLERS.iter().map(|c| PossibleValue::new(c.name).help(c.description)))
+            .map(|name| Controller::by_name(&name).expect("clap admits only the listed names"))
+    }
+
+    /// `controller: NAME` in a file.
+    pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<&'static Controller, D::Error> {
+        let name = <String as serde::Deserialize>::deserialize(d)?;
+        Controller::by_name(&name).map_err(serde::de::Error::custom)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_controller_has_a_unique_name_and_runs_the_mpc() {
+        for (i, c) in CONTROLLERS.iter().enumerate() {
+            assert_eq!(Controller::by_name(c.name), Ok(c));
+            assert!(c.nodes.contains(&MPC_NODE), "{}", c.name);
+            assert!(CONTROLLERS[..i].iter().all(|d| d.name != c.name && d.label != c.label), "{}", c.name);
+            assert!(c.settings.iter().all(|(node, _, _)| c.nodes.contains(node)), "{} sets a node it does not run", c.name);
+        }
+        assert!(Controller::by_name("pid").unwrap_err().contains("physics, nn, perl"));
+    }
+}
