@@ -102,7 +102,7 @@ fn assert_first_commands_match(p: MpcParams, vehicles: usize) {
     for formulation in [Formulation::Sparse, Formulation::Condensed] {
         let mut mpc = MpcCore::new(MpcParams { formulation, ..p.clone() }).unwrap();
         let sol = mpc.solve(&inp).unwrap();
-        assert_eq!(sol.status, PlatoonCommand::STATUS_SOLVED);
+        assert_eq!(sol.status.code(), PlatoonCommand::STATUS_SOLVED);
         assert!(!sol.fallback);
         for (i, (got, want)) in sol.speed_command_mps.iter().zip(&expected).enumerate() {
             assert!((got - want).abs() < 1e-6, "{formulation:?}, vehicle {}: {got} vs dense {want}", i + 1);
@@ -180,7 +180,7 @@ fn an_unrecoverable_gap_gives_the_documented_fallback_not_nan() {
     let mut mpc = MpcCore::new(p.clone()).unwrap();
     let sol = mpc.solve(&inp).unwrap();
     assert!(sol.fallback);
-    assert_eq!(sol.status, PlatoonCommand::STATUS_INFEASIBLE);
+    assert_eq!(sol.status.code(), PlatoonCommand::STATUS_INFEASIBLE);
     assert!(sol.speed_command_mps.iter().all(|c| c.is_finite()));
     assert_eq!(sol.speed_command_mps[1], p.speed_min_mps);
     assert_eq!(sol.speed_command_mps[0], inp.reference[0].speed_mps[1]);

@@ -122,20 +122,13 @@ pub struct BagEvaluation {
     pub truncated: Option<String>,
 }
 
-fn status_name(status: u8) -> String {
-    platoon_msgs::constants(PlatoonCommand::TYPE_NAME)
-        .into_iter()
-        .find(|(_, v)| *v == status)
-        .map_or_else(|| format!("UNKNOWN_{status}"), |(n, _)| n.trim_start_matches("STATUS_").to_lowercase())
-}
-
 pub fn solver_stats(record: &RunRecord) -> SolverStats {
     let mut solve: Vec<f64> = record.solutions.iter().map(|s| s.solve_time_s).collect();
     solve.sort_by(f64::total_cmp);
     let n = record.solutions.len();
     let mut statuses = BTreeMap::new();
     for s in &record.solutions {
-        *statuses.entry(status_name(s.status)).or_default() += 1;
+        *statuses.entry(s.status.name()).or_default() += 1;
     }
     SolverStats {
         commands: n,

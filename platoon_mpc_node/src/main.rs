@@ -112,7 +112,7 @@ async fn main() -> anyhow::Result<()> {
                     let cmd = sol.to_msg(state.header.clone());
                     if sol.fallback {
                         counters.fallbacks += 1;
-                        let msg = format!("step {step}: solver status {}, fallback command applied", sol.status);
+                        let msg = format!("step {step}: solver status {}, fallback command applied", sol.status.name());
                         node.log(LogLevel::Warn, &msg);
                         let d = diagnostics::status(&name, state.header.stamp.clone(), DiagnosticStatus::LEVEL_WARN, msg, &[]);
                         diag.async_publish(d).await.ok();

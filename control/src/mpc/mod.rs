@@ -1,25 +1,14 @@
-//! Sparse QP formulation of the platoon MPC, solved with Clarabel.
-//!
-//! Decision variables, per follower i (blocks in platoon order):
-//! `e[n] = x[n] - x_ref[k+n]` for the predicted states n = 1..=M (position, speed,
-//! acceleration) and `w[n] = u[n] - u_prev` for the inputs n = 0..N-1.
-//! The dynamics of equation (2) are equality constraints, (20)-(22) are inequalities.
-//! In these error coordinates the linear cost is zero and only the right-hand side `b`
-//! changes from step to step, so one Clarabel solver is set up once and reused with
-//! `update_b`. The condensed form of equation (23) (inputs only) is kept as an option; it
-//! updates q and b per step. Why sparse is the default: BENCHMARKS.md.
-//!
-//! Cost, as in equations (19) and (23): `sum_{n=1}^{N-1} sum_i q1 e_p^2 + q2 e_v^2 + q3 e_a^2`
-//! (n = 0 is the measured state, a constant; Omega's last block is zero) plus the
-//! control-change term chosen by [`ControlChangeCost`].
+//! The centralized platoon MPC of the PERL paper (equations 12-28, constraints 20-22) as a
+//! pure library: [`MpcCore::solve`] takes the platoon state and reference and returns the
+//! first speed command of the horizon. The QP itself is formulated in [`qp`], apart from
+//! the solver; a [`QpBackend`] solves it ([`clarabel`], the reference backend). Why the
+//! sparse formulation is the default: BENCHMARKS.md.
+
+pub mod clarabel;
+pub mod qp;
 
 use std::time::Instant;
 
-use clarabel::algebra::CscMatrix;
-use clarabel::solver::{
-    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus,
-    SupportedConeT,
-};
 use platoon_msgs::{PlatoonCommand, PlatoonReference, PlatoonState};
 use param_schema::RangeError;
 use schemars::JsonSchema;
@@ -207,7 +196,7 @@ impl MpcError {
 
 impl MpcParams {
     /// Predicted states carried as variables: x[1..=M].
-    fn predicted_states(&self) -> usize {
+    pub(crate) fn predicted_states(&self) -> usize {
         if self.constrain_terminal_state {
             self.horizon
         } else {
@@ -231,21 +220,6 @@ impl MpcParams {
             return Err(below("speed_min_mps", self.speed_min_mps, "speed_max_mps").into());
         }
         Ok(())
-    }
-
-    fn settings(&self) -> DefaultSettings<f64> {
-        DefaultSettingsBuilder::default()
-            .verbose(false)
-            .max_iter(self.solver.max_iter)
-            .tol_gap_abs(self.solver.tol_gap_abs)
-            .tol_gap_rel(self.solver.tol_gap_rel)
-            .tol_feas(self.solver.tol_feas)
-            .iterative_refinement_enable(self.solver.iterative_refinement)
-            .max_step_fraction(self.solver.max_step_fraction)
-            // Data updates (update_b) are refused once presolve has reshaped the problem.
-            .presolve_enable(false)
-            .build()
-            .expect("validated settings")
     }
 }
 
@@ -361,8 +335,7 @@ pub struct MpcSolution {
     pub step: u64,
     /// First speed command of the horizon per follower [m/s].
     pub speed_command_mps: Vec<f64>,
-    /// One of `PlatoonCommand::STATUS_*`.
-    pub status: u8,
+    pub status: SolveStatus,
     pub iterations: u32,
     /// Wall time of the solve [s].
     pub solve_time_s: f64,
@@ -375,7 +348,7 @@ impl MpcSolution {
         Self {
             step: c.step,
             speed_command_mps: c.speed_command_mps.clone(),
-            status: c.solver_status,
+            status: SolveStatus::from_code(c.solver_status),
             iterations: c.iterations,
             solve_time_s: c.solve_time_s,
             fallback: c.fallback,
@@ -387,7 +360,7 @@ impl MpcSolution {
             header,
             step: self.step,
             speed_command_mps: self.speed_command_mps.clone(),
-            solver_status: self.status,
+            solver_status: self.status.code(),
             iterations: self.iterations,
             solve_time_s: self.solve_time_s,
             fallback: self.fallback,
@@ -395,223 +368,92 @@ impl MpcSolution {
     }
 }
 
-/// Problem shape: I vehicles, M predicted states, N inputs.
-#[derive(Debug, Clone, Copy)]
-struct Shape {
-    formulation: Formulation,
-    vehicles: usize,
-    horizon: usize,
-    states: usize,
+/// How a solve ended; `PlatoonCommand::STATUS_*` on the wire.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum SolveStatus {
+    Solved,
+    /// Solved to reduced accuracy.
+    AlmostSolved,
+    /// The iteration or time limit ended the solve.
+    MaxIterations,
+    /// No command satisfies the constraints.
+    Infeasible,
+    NumericalError,
+    /// The input did not fit the problem (a command never carries it from this core).
+    InvalidInput,
+    /// A code this version does not know, as a message carried it.
+    Unknown(u8),
 }
 
-impl Shape {
-    /// State variables per vehicle: the sparse form's position and speed errors of
-    /// x[2..=M] (x[1]'s are constants).
-    fn state_vars(&self) -> usize {
-        match self.formulation {
-            Formulation::Sparse => 2 * self.states.saturating_sub(1),
-            Formulation::Condensed => 0,
+impl SolveStatus {
+    /// Whether the command may be taken from the solution.
+    pub fn usable(self) -> bool {
+        matches!(self, SolveStatus::Solved | SolveStatus::AlmostSolved)
+    }
+
+    /// The `PlatoonCommand::STATUS_*` code.
+    pub fn code(self) -> u8 {
+        match self {
+            SolveStatus::Solved => PlatoonCommand::STATUS_SOLVED,
+            SolveStatus::AlmostSolved => PlatoonCommand::STATUS_ALMOST_SOLVED,
+            SolveStatus::MaxIterations => PlatoonCommand::STATUS_MAX_ITERATIONS,
+            SolveStatus::Infeasible => PlatoonCommand::STATUS_INFEASIBLE,
+            SolveStatus::NumericalError => PlatoonCommand::STATUS_NUMERICAL_ERROR,
+            SolveStatus::InvalidInput => PlatoonCommand::STATUS_INVALID_INPUT,
+            SolveStatus::Unknown(code) => code,
         }
     }
-    /// Variables of one vehicle, kept together: its inputs, then its states.
-    fn block(&self) -> usize {
-        self.horizon + self.state_vars()
+
+    pub fn from_code(code: u8) -> Self {
+        [
+            SolveStatus::Solved,
+            SolveStatus::AlmostSolved,
+            SolveStatus::MaxIterations,
+            SolveStatus::Infeasible,
+            SolveStatus::NumericalError,
+            SolveStatus::InvalidInput,
+        ]
+        .into_iter()
+        .find(|s| s.code() == code)
+        .unwrap_or(SolveStatus::Unknown(code))
     }
-    fn n_vars(&self) -> usize {
-        self.vehicles * self.block()
-    }
-    /// Input deviation w[n] of vehicle i.
-    fn w(&self, i: usize, n: usize) -> usize {
-        i * self.block() + n
-    }
-}
 
-/// A state-error component: vehicle, predicted step n (0 = measured), component (p, v, a).
-#[derive(Debug, Clone, Copy)]
-struct StateRef {
-    vehicle: usize,
-    step: usize,
-    component: usize,
-}
-
-/// An affine expression `sum coef * x[var] + c` in the QP variables. The terms depend only
-/// on the problem shape; the constant carries the step's data.
-#[derive(Debug, Clone, Default)]
-struct Expr {
-    terms: Vec<(usize, f64)>,
-    c: f64,
-}
-
-impl Expr {
-    fn constant(c: f64) -> Self {
-        Self { terms: Vec::new(), c }
-    }
-    fn var(index: usize) -> Self {
-        Self { terms: vec![(index, 1.0)], c: 0.0 }
-    }
-    /// `sum scale_k * parts_k + c`, with equal variables merged so condensed expressions stay
-    /// at one term per input.
-    fn combine(parts: &[(f64, &Expr)], c: f64) -> Self {
-        let mut terms: Vec<(usize, f64)> = Vec::new();
-        let mut out_c = c;
-        for &(s, e) in parts {
-            if s == 0.0 {
-                continue;
-            }
-            out_c += s * e.c;
-            terms.extend(e.terms.iter().map(|&(v, k)| (v, s * k)));
-        }
-        terms.sort_by_key(|t| t.0);
-        terms.dedup_by(|b, a| {
-            if a.0 == b.0 {
-                a.1 += b.1;
-                true
-            } else {
-                false
-            }
-        });
-        terms.retain(|t| t.1 != 0.0);
-        Self { terms, c: out_c }
-    }
-}
-
-/// The data one step brings: measured state, u_prev and reference of one vehicle.
-struct VehicleData<'a> {
-    x0: [f64; 3],
-    u_prev: f64,
-    reference: Option<&'a ReferenceWindow>,
-}
-
-impl VehicleData<'_> {
-    fn r(&self, n: usize) -> [f64; 3] {
-        self.reference.map_or([0.0; 3], |r| [r.position_m[n], r.speed_mps[n], r.acceleration_mps2[n]])
-    }
-}
-
-/// State errors of all vehicles and steps as expressions, plus the state variables the
-/// sparse form introduces with their defining dynamics (`x[var] = definition`).
-struct Expressions {
-    /// `e[i][n][c]` for n = 0..=M.
-    e: Vec<Vec<[Expr; 3]>>,
-    definitions: Vec<(usize, Expr)>,
-}
-
-impl Expressions {
-    fn at(&self, s: StateRef) -> &Expr {
-        &self.e[s.vehicle][s.step][s.component]
-    }
-}
-
-/// Rolls equation (2) forward in error coordinates,
-/// `e[n+1] = A e[n] + B w[n] + (A r[n] + B u_prev - r[n+1])`, with `e[0]` measured.
-/// Sparse form: position and speed errors that depend on inputs become variables defined by
-/// that equation; the acceleration, `a[n+1] = (dt/tau)(u[n] - v[n])`, is no state of its
-/// own and stays an expression, and x[1]'s position and speed are constants. Condensed
-/// form: everything stays an expression in the inputs.
-fn expressions(shape: &Shape, models: &[Model], data: &[VehicleData]) -> Expressions {
-    let mut definitions = Vec::new();
-    let e = (0..shape.vehicles)
-        .map(|i| {
-            let mut next_var = shape.w(i, 0) + shape.horizon;
-            let (m, d) = (&models[i], &data[i]);
-            let r0 = d.r(0);
-            let mut e: Vec<[Expr; 3]> = vec![[0, 1, 2].map(|c| Expr::constant(d.x0[c] - r0[c]))];
-            for n in 0..shape.states {
-                let (r, r_next) = (d.r(n), d.r(n + 1));
-                let ar = mat_vec(&m.a, &r);
-                let w = Expr::var(shape.w(i, n));
-                let prev = &e[n];
-                let next: [Expr; 3] = [0, 1, 2].map(|c| {
-                    Expr::combine(
-                        &[(m.a[c][0], &prev[0]), (m.a[c][1], &prev[1]), (m.a[c][2], &prev[2]), (m.b[c], &w)],
-                        ar[c] + m.b[c] * d.u_prev - r_next[c],
-                    )
-                });
-                let next = match shape.formulation {
-                    Formulation::Condensed => next,
-                    Formulation::Sparse => {
-                        let [p, v, a] = next;
-                        let mut keep = |x: Expr| {
-                            if x.terms.is_empty() {
-                                x
-                            } else {
-                                let z = next_var;
-                                next_var += 1;
-                                definitions.push((z, x));
-                                Expr::var(z)
-                            }
-                        };
-                        let p = keep(p);
-                        let v = keep(v);
-                        [p, v, a]
-                    }
-                };
-                e.push(next);
-            }
-            e
-        })
-        .collect();
-    Expressions { e, definitions }
-}
-
-/// Discrete model of equation (3) with alpha = 1, beta = 0 (the command is a speed).
-#[derive(Debug, Clone, Copy)]
-struct Model {
-    a: [[f64; 3]; 3],
-    b: [f64; 3],
-}
-
-impl Model {
-    fn new(dt: f64, tau: f64) -> Self {
-        Self { a: [[1.0, dt, dt * dt / 2.0], [0.0, 1.0, dt], [0.0, -dt / tau, 0.0]], b: [0.0, 0.0, dt / tau] }
-    }
-}
-
-fn mat_vec(m: &[[f64; 3]; 3], v: &[f64; 3]) -> [f64; 3] {
-    [0, 1, 2].map(|r| m[r][0] * v[0] + m[r][1] * v[1] + m[r][2] * v[2])
-}
-
-/// The inequality rows `sum coef * e <= bound` in state-error terms, in the order
-/// [`MpcCore::fill_bounds`] writes their bounds.
-fn ineq_rows(shape: &Shape) -> Vec<Vec<(StateRef, f64)>> {
-    let mut rows = Vec::with_capacity(shape.states * shape.vehicles * 6);
-    for step in 1..=shape.states {
-        for i in 0..shape.vehicles {
-            let at = |vehicle, component| StateRef { vehicle, step, component };
-            for c in [1, 2] {
-                rows.push(vec![(at(i, c), 1.0)]);
-                rows.push(vec![(at(i, c), -1.0)]);
-            }
-            // Gap g = c + e_ahead - e_i to the vehicle ahead (e_ahead = 0 for the leader).
-            let (mut lower, mut upper) = (vec![(at(i, 0), 1.0)], vec![(at(i, 0), -1.0)]);
-            if i > 0 {
-                lower.push((at(i - 1, 0), -1.0));
-                upper.push((at(i - 1, 0), 1.0));
-            }
-            rows.push(lower); // g >= d_min
-            rows.push(upper); // g <= d_max
+    /// As reports name it: `solved`, `max_iterations`, ..., `unknown_7`.
+    pub fn name(self) -> String {
+        match self {
+            SolveStatus::Solved => "solved".into(),
+            SolveStatus::AlmostSolved => "almost_solved".into(),
+            SolveStatus::MaxIterations => "max_iterations".into(),
+            SolveStatus::Infeasible => "infeasible".into(),
+            SolveStatus::NumericalError => "numerical_error".into(),
+            SolveStatus::InvalidInput => "invalid_input".into(),
+            SolveStatus::Unknown(code) => format!("unknown_{code}"),
         }
     }
-    rows
 }
 
-/// A solver set up for one problem shape (vehicles, dt), reused while the shape holds.
+/// What a backend returns for one solve.
+#[derive(Debug)]
+pub struct BackendSolution<'a> {
+    pub status: SolveStatus,
+    /// The primal solution (meaningful when the status is usable).
+    pub x: &'a [f64],
+    pub iterations: u32,
+}
+
+/// A QP solver set up for one [`qp::PlatoonQp`] structure; each solve brings the QP with
+/// new data (`q`, `b`).
+pub trait QpBackend: Send {
+    fn solve(&mut self, qp: &qp::PlatoonQp) -> Result<BackendSolution<'_>, MpcError>;
+}
+
+/// The QP of one problem shape with its backend, reused while the shape holds.
 struct Prepared {
-    shape: Shape,
-    dt_s: f64,
-    models: Vec<Model>,
-    /// Inequality rows; those in `constant_rows` involve no variable and are checked
-    /// directly instead of being passed to the solver.
-    rows: Vec<Vec<(StateRef, f64)>>,
-    constant_rows: Vec<bool>,
-    n_eq: usize,
-    solver: DefaultSolver<f64>,
-    bounds: Vec<f64>,
-    q: Vec<f64>,
-    b: Vec<f64>,
+    qp: qp::PlatoonQp,
+    backend: Box<dyn QpBackend>,
 }
 
-/// The MPC: parameters plus the Clarabel solver it keeps between steps.
+/// The MPC: parameters plus the QP and solver it keeps between steps.
 pub struct MpcCore {
     params: MpcParams,
     prepared: Option<Prepared>,
@@ -620,29 +462,6 @@ pub struct MpcCore {
 impl std::fmt::Debug for MpcCore {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("MpcCore").field("params", &self.params).finish_non_exhaustive()
-    }
-}
-
-/// Triplets of a sparse matrix; `upper` keeps only the upper triangle (for P).
-#[derive(Default)]
-struct Triplets {
-    rows: Vec<usize>,
-    cols: Vec<usize>,
-    vals: Vec<f64>,
-    upper: bool,
-}
-
-impl Triplets {
-    fn push(&mut self, r: usize, c: usize, v: f64) {
-        if v != 0.0 {
-            let (r, c) = if self.upper && r > c { (c, r) } else { (r, c) };
-            self.rows.push(r);
-            self.cols.push(c);
-            self.vals.push(v);
-        }
-    }
-    fn build(self, m: usize, n: usize) -> CscMatrix<f64> {
-        CscMatrix::new_from_triplets(m, n, self.rows, self.cols, self.vals)
     }
 }
 
@@ -669,163 +488,10 @@ impl MpcCore {
         }
     }
 
-    /// Steps whose state errors carry cost: 1..N-1 (x[N], if present, has Omega's zero block).
-    fn cost_steps(&self, shape: &Shape) -> std::ops::RangeInclusive<usize> {
-        1..=shape.states.min(self.params.horizon - 1)
-    }
-
     fn prepare(&self, vehicles: usize, dt_s: f64) -> Result<Prepared, MpcError> {
-        let p = &self.params;
-        let shape = Shape { formulation: p.formulation, vehicles, horizon: p.horizon, states: p.predicted_states() };
-        let models: Vec<Model> = self.tau_for(vehicles)?.iter().map(|&tau| Model::new(dt_s, tau)).collect();
-        // Structure only: the constants of these expressions are filled per step.
-        let blank: Vec<VehicleData> =
-            (0..vehicles).map(|_| VehicleData { x0: [0.0; 3], u_prev: 0.0, reference: None }).collect();
-        let ex = expressions(&shape, &models, &blank);
-        let n = shape.n_vars();
-        debug_assert_eq!(ex.definitions.len(), vehicles * shape.state_vars());
-
-        let mut pm = Triplets { upper: true, ..Default::default() };
-        let w = &p.weights;
-        let weight = [w.position, w.speed, w.acceleration];
-        for i in 0..vehicles {
-            for step in self.cost_steps(&shape) {
-                for (component, &qc) in weight.iter().enumerate() {
-                    let e = ex.at(StateRef { vehicle: i, step, component });
-                    for &(a, ka) in &e.terms {
-                        for &(b, kb) in &e.terms {
-                            // Hessian of qc (sum k x)^2 is 2 qc k k'; P keeps its upper triangle.
-                            if a <= b {
-                                pm.push(a, b, 2.0 * qc * ka * kb);
-                            }
-                        }
-                    }
-                }
-            }
-        }
-        let q4 = w.control_change;
-        match p.control_change_cost {
-            ControlChangeCost::SumOfSquares => {
-                for i in 0..vehicles {
-                    for step in 0..p.horizon {
-                        let k = shape.w(i, step);
-                        let last = step + 1 == p.horizon;
-                        pm.push(k, k, if last { 2.0 * q4 } else { 4.0 * q4 });
-                        if !last {
-                            pm.push(k, shape.w(i, step + 1), -2.0 * q4);
-                        }
-                    }
-                }
-            }
-            ControlChangeCost::SquareOfSum => {
-                for i in 0..vehicles {
-                    for j in i..vehicles {
-                        pm.push(shape.w(i, p.horizon - 1), shape.w(j, p.horizon - 1), 2.0 * q4);
-                    }
-                }
-            }
-        }
-        // Keep every diagonal entry present so the KKT pattern does not depend on weights.
-        for k in 0..n {
-            pm.rows.push(k);
-            pm.cols.push(k);
-            pm.vals.push(0.0);
-        }
-        let pmat = pm.build(n, n);
-
-        let rows = ineq_rows(&shape);
-        let constant_rows: Vec<bool> =
-            rows.iter().map(|terms| terms.iter().all(|&(s, _)| ex.at(s).terms.is_empty())).collect();
-        let n_eq = ex.definitions.len();
-        let n_ineq = constant_rows.iter().filter(|c| !**c).count();
-        let mut am = Triplets::default();
-        for (row, (z, def)) in ex.definitions.iter().enumerate() {
-            am.push(row, *z, 1.0);
-            for &(v, k) in &def.terms {
-                am.push(row, v, -k);
-            }
-        }
-        let solver_rows = rows.iter().zip(&constant_rows).filter(|(_, c)| !**c).map(|(t, _)| t);
-        for (row, terms) in (n_eq..).zip(solver_rows) {
-            for &(s, coef) in terms {
-                for &(v, k) in &ex.at(s).terms {
-                    am.push(row, v, coef * k);
-                }
-            }
-        }
-        let m = n_eq + n_ineq;
-        let amat = am.build(m, n);
-        let cones = [SupportedConeT::ZeroConeT(n_eq), SupportedConeT::NonnegativeConeT(n_ineq)];
-        let q = vec![0.0; n];
-        // Placeholders: the real q and b are written before every solve.
-        let b = vec![1.0; m];
-        let solver = DefaultSolver::new(&pmat, &q, &amat, &b, &cones, p.settings())
-            .map_err(|e| MpcError::Setup(e.to_string()))?;
-        let bounds = vec![0.0; rows.len()];
-        Ok(Prepared { shape, dt_s, models, rows, constant_rows, n_eq, solver, bounds, q, b })
-    }
-
-    /// Bounds of the inequality rows in state-error terms, in [`ineq_rows`] order.
-    fn fill_bounds(params: &MpcParams, shape: &Shape, input: &MpcInput, out: &mut [f64]) {
-        let p = params;
-        let mut row = 0;
-        for step in 1..=shape.states {
-            for i in 0..shape.vehicles {
-                let r = &input.reference[i];
-                let ahead = if i == 0 { input.leader_position_m[step] } else { input.reference[i - 1].position_m[step] };
-                let gap = ahead - r.position_m[step];
-                out[row..row + 6].copy_from_slice(&[
-                    p.speed_max_mps - r.speed_mps[step],
-                    r.speed_mps[step] - p.speed_min_mps,
-                    p.accel_max_mps2 - r.acceleration_mps2[step],
-                    r.acceleration_mps2[step] - p.accel_min_mps2,
-                    gap - p.gap_min_m,
-                    p.gap_max_m - gap,
-                ]);
-                row += 6;
-            }
-        }
-    }
-
-    /// Writes q and b for one input. Returns false when a row without variables (a bound on
-    /// x[1]'s position or speed, which no input can move) is violated: then no command
-    /// can satisfy the constraints.
-    fn fill(&self, prep: &mut Prepared, input: &MpcInput) -> bool {
-        let shape = prep.shape;
-        let data: Vec<VehicleData> = (0..shape.vehicles)
-            .map(|i| VehicleData { x0: input.state[i], u_prev: input.previous_input_mps[i], reference: Some(&input.reference[i]) })
-            .collect();
-        let ex = expressions(&shape, &prep.models, &data);
-        for (row, (_, def)) in ex.definitions.iter().enumerate() {
-            prep.b[row] = def.c;
-        }
-        Self::fill_bounds(&self.params, &shape, input, &mut prep.bounds);
-        let mut feasible = true;
-        let mut row = prep.n_eq;
-        for ((terms, &bound), &constant) in prep.rows.iter().zip(&prep.bounds).zip(&prep.constant_rows) {
-            let slack = bound - terms.iter().map(|&(s, coef)| coef * ex.at(s).c).sum::<f64>();
-            if constant {
-                feasible &= slack >= -1e-9;
-            } else {
-                prep.b[row] = slack;
-                row += 1;
-            }
-        }
-        // q = 2 q_c * c * d(e)/dx for every cost term.
-        prep.q.iter_mut().for_each(|x| *x = 0.0);
-        let w = &self.params.weights;
-        let weight = [w.position, w.speed, w.acceleration];
-        for i in 0..shape.vehicles {
-            for step in self.cost_steps(&shape) {
-                for (component, &qc) in weight.iter().enumerate() {
-                    let e = ex.at(StateRef { vehicle: i, step, component });
-                    for &(v, k) in &e.terms {
-                        prep.q[v] += 2.0 * qc * e.c * k;
-                    }
-                }
-            }
-        }
-        feasible
+        let qp = qp::PlatoonQp::new(&self.params, &self.tau_for(vehicles)?, dt_s);
+        let backend = Box::new(clarabel::ClarabelBackend::new(&qp, &self.params.solver)?);
+        Ok(Prepared { qp, backend })
     }
 
     /// The documented fallback, used when the QP has no usable solution: each follower is
@@ -854,47 +520,24 @@ impl MpcCore {
             && input.previous_input_mps.len() == vehicles
             && input.reference.len() == vehicles
             && input.leader_position_m.len() >= need
-            && input.reference.iter().all(|r| {
-                r.position_m.len() >= need && r.speed_mps.len() >= need && r.acceleration_mps2.len() >= need
-            });
+            && input.reference.iter().all(|r| r.position_m.len() >= need && r.speed_mps.len() >= need && r.acceleration_mps2.len() >= need);
         if !shape_ok {
-            return Err(MpcError::Input {
-                step: input.step,
-                message: format!("input shape does not fit {vehicles} vehicles and {need} reference entries"),
-            });
+            return Err(MpcError::Input { step: input.step, message: format!("input shape does not fit {vehicles} vehicles and {need} reference entries") });
         }
-        let reuse = matches!(&self.prepared, Some(p) if p.shape.vehicles == vehicles && p.dt_s == input.dt_s);
+        let reuse = matches!(&self.prepared, Some(p) if p.qp.vehicles() == vehicles && p.qp.dt_s == input.dt_s);
         if !reuse {
             self.prepared = Some(self.prepare(vehicles, input.dt_s)?);
         }
-        let mut prep = self.prepared.take().expect("prepared above");
+        let prep = self.prepared.as_mut().expect("prepared above");
         let start = Instant::now();
-        let feasible = self.fill(&mut prep, input);
-        let result = if feasible {
-            prep.solver.update_q(&prep.q).map_err(|e| MpcError::Setup(e.to_string()))?;
-            prep.solver.update_b(&prep.b).map_err(|e| MpcError::Setup(e.to_string()))?;
-            prep.solver.solve();
-            let sol = &prep.solver.solution;
-            let status = match sol.status {
-                SolverStatus::Solved => PlatoonCommand::STATUS_SOLVED,
-                SolverStatus::AlmostSolved => PlatoonCommand::STATUS_ALMOST_SOLVED,
-                SolverStatus::MaxIterations | SolverStatus::MaxTime => PlatoonCommand::STATUS_MAX_ITERATIONS,
-                SolverStatus::PrimalInfeasible
-                | SolverStatus::DualInfeasible
-                | SolverStatus::AlmostPrimalInfeasible
-                | SolverStatus::AlmostDualInfeasible => PlatoonCommand::STATUS_INFEASIBLE,
-                _ => PlatoonCommand::STATUS_NUMERICAL_ERROR,
-            };
-            let command: Vec<f64> =
-                (0..vehicles).map(|i| sol.x[prep.shape.w(i, 0)] + input.previous_input_mps[i]).collect();
-            (status, command, sol.iterations)
+        let (status, command, iterations) = if prep.qp.fill(&self.params, input) {
+            let sol = prep.backend.solve(&prep.qp)?;
+            (sol.status, prep.qp.first_commands(sol.x, &input.previous_input_mps), sol.iterations)
         } else {
-            (PlatoonCommand::STATUS_INFEASIBLE, Vec::new(), 0)
+            (SolveStatus::Infeasible, Vec::new(), 0)
         };
         let solve_time_s = start.elapsed().as_secs_f64();
-        self.prepared = Some(prep);
-        let (status, command, iterations) = result;
-        let usable = status <= PlatoonCommand::STATUS_ALMOST_SOLVED && command.iter().all(|c| c.is_finite());
+        let usable = status.usable() && command.iter().all(|c| c.is_finite());
         Ok(MpcSolution {
             step: input.step,
             speed_command_mps: if usable { command } else { self.fallback(input) },
@@ -903,5 +546,25 @@ impl MpcCore {
             solve_time_s,
             fallback: !usable,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use platoon_msgs::RosMessage;
+
+    #[test]
+    fn every_status_has_its_message_code_and_back() {
+        let constants = platoon_msgs::constants(PlatoonCommand::TYPE_NAME);
+        assert_eq!(constants.len(), 6);
+        for (name, code) in constants {
+            let status = SolveStatus::from_code(code);
+            assert_eq!(status.code(), code);
+            assert_eq!(format!("STATUS_{}", status.name().to_uppercase()), name);
+        }
+        assert_eq!(SolveStatus::from_code(9), SolveStatus::Unknown(9));
+        assert!(SolveStatus::Solved.usable() && SolveStatus::AlmostSolved.usable());
+        assert!(!SolveStatus::MaxIterations.usable() && !SolveStatus::Infeasible.usable() && !SolveStatus::Unknown(9).usable());
     }
 }

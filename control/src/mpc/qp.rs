@@ -1,0 +1,426 @@
+//! The platoon MPC as a quadratic program, apart from any solver:
+//! `minimize 1/2 x' P x + q' x  subject to  A x + s = b, s in {0}^n_eq x R+^n_ineq`.
+//!
+//! Decision variables, per follower i (blocks in platoon order):
+//! `e[n] = x[n] - x_ref[k+n]` for the predicted states n = 1..=M (position, speed,
+//! acceleration) and `w[n] = u[n] - u_prev` for the inputs n = 0..N-1.
+//! The dynamics of equation (2) are equality constraints, (20)-(22) are inequalities.
+//! In these error coordinates the linear cost is zero in the sparse form and only the
+//! right-hand side `b` changes from step to step, so a backend is set up once per problem
+//! shape and reused with new data. The condensed form of equation (23) (inputs only) is
+//! kept as an option; it changes q and b per step.
+//!
+//! Cost, as in equations (19) and (23): `sum_{n=1}^{N-1} sum_i q1 e_p^2 + q2 e_v^2 + q3 e_a^2`
+//! (n = 0 is the measured state, a constant; Omega's last block is zero) plus the
+//! control-change term chosen by [`ControlChangeCost`].
+
+use super::{ControlChangeCost, Formulation, MpcInput, MpcParams, ReferenceWindow};
+
+/// Problem shape: I vehicles, M predicted states, N inputs.
+#[derive(Debug, Clone, Copy)]
+struct Shape {
+    formulation: Formulation,
+    vehicles: usize,
+    horizon: usize,
+    states: usize,
+}
+
+impl Shape {
+    /// State variables per vehicle: the sparse form's position and speed errors of
+    /// x[2..=M] (x[1]'s are constants).
+    fn state_vars(&self) -> usize {
+        match self.formulation {
+            Formulation::Sparse => 2 * self.states.saturating_sub(1),
+            Formulation::Condensed => 0,
+        }
+    }
+    /// Variables of one vehicle, kept together: its inputs, then its states.
+    fn block(&self) -> usize {
+        self.horizon + self.state_vars()
+    }
+    fn n_vars(&self) -> usize {
+        self.vehicles * self.block()
+    }
+    /// Input deviation w[n] of vehicle i.
+    fn w(&self, i: usize, n: usize) -> usize {
+        i * self.block() + n
+    }
+}
+
+/// A state-error component: vehicle, predicted step n (0 = measured), component (p, v, a).
+#[derive(Debug, Clone, Copy)]
+struct StateRef {
+    vehicle: usize,
+    step: usize,
+    component: usize,
+}
+
+/// An affine expression `sum coef * x[var] + c` in the QP variables. The terms depend only
+/// on the problem shape; the constant carries the step's data.
+#[derive(Debug, Clone, Default)]
+struct Expr {
+    terms: Vec<(usize, f64)>,
+    c: f64,
+}
+
+impl Expr {
+    fn constant(c: f64) -> Self {
+        Self { terms: Vec::new(), c }
+    }
+    fn var(index: usize) -> Self {
+        Self { terms: vec![(index, 1.0)], c: 0.0 }
+    }
+    /// `sum scale_k * parts_k + c`, with equal variables merged so condensed expressions stay
+    /// at one term per input.
+    fn combine(parts: &[(f64, &Expr)], c: f64) -> Self {
+        let mut terms: Vec<(usize, f64)> = Vec::new();
+        let mut out_c = c;
+        for &(s, e) in parts {
+            if s == 0.0 {
+                continue;
+            }
+            out_c += s * e.c;
+            terms.extend(e.terms.iter().map(|&(v, k)| (v, s * k)));
+        }
+        terms.sort_by_key(|t| t.0);
+        terms.dedup_by(|b, a| {
+            if a.0 == b.0 {
+                a.1 += b.1;
+                true
+            } else {
+                false
+            }
+        });
+        terms.retain(|t| t.1 != 0.0);
+        Self { terms, c: out_c }
+    }
+}
+
+/// The data one step brings: measured state, u_prev and reference of one vehicle.
+struct VehicleData<'a> {
+    x0: [f64; 3],
+    u_prev: f64,
+    reference: Option<&'a ReferenceWindow>,
+}
+
+impl VehicleData<'_> {
+    fn r(&self, n: usize) -> [f64; 3] {
+        self.reference.map_or([0.0; 3], |r| [r.position_m[n], r.speed_mps[n], r.acceleration_mps2[n]])
+    }
+}
+
+/// State errors of all vehicles and steps as expressions, plus the state variables the
+/// sparse form introduces with their defining dynamics (`x[var] = definition`).
+struct Expressions {
+    /// `e[i][n][c]` for n = 0..=M.
+    e: Vec<Vec<[Expr; 3]>>,
+    definitions: Vec<(usize, Expr)>,
+}
+
+impl Expressions {
+    fn at(&self, s: StateRef) -> &Expr {
+        &self.e[s.vehicle][s.step][s.component]
+    }
+}
+
+/// Rolls equation (2) forward in error coordinates,
+/// `e[n+1] = A e[n] + B w[n] + (A r[n] + B u_prev - r[n+1])`, with `e[0]` measured.
+/// Sparse form: position and speed errors that depend on inputs become variables defined by
+/// that equation; the acceleration, `a[n+1] = (dt/tau)(u[n] - v[n])`, is no state of its
+/// own and stays an expression, and x[1]'s position and speed are constants. Condensed
+/// form: everything stays an expression in the inputs.
+fn expressions(shape: &Shape, models: &[Model], data: &[VehicleData]) -> Expressions {
+    let mut definitions = Vec::new();
+    let e = (0..shape.vehicles)
+        .map(|i| {
+            let mut next_var = shape.w(i, 0) + shape.horizon;
+            let (m, d) = (&models[i], &data[i]);
+            let r0 = d.r(0);
+            let mut e: Vec<[Expr; 3]> = vec![[0, 1, 2].map(|c| Expr::constant(d.x0[c] - r0[c]))];
+            for n in 0..shape.states {
+                let (r, r_next) = (d.r(n), d.r(n + 1));
+                let ar = mat_vec(&m.a, &r);
+                let w = Expr::var(shape.w(i, n));
+                let prev = &e[n];
+                let next: [Expr; 3] = [0, 1, 2].map(|c| {
+                    Expr::combine(
+                        &[(m.a[c][0], &prev[0]), (m.a[c][1], &prev[1]), (m.a[c][2], &prev[2]), (m.b[c], &w)],
+                        ar[c] + m.b[c] * d.u_prev - r_next[c],
+                    )
+                });
+                let next = match shape.formulation {
+                    Formulation::Condensed => next,
+                    Formulation::Sparse => {
+                        let [p, v, a] = next;
+                        let mut keep = |x: Expr| {
+                            if x.terms.is_empty() {
+                                x
+                            } else {
+                                let z = next_var;
+                                next_var += 1;
+                                definitions.push((z, x));
+                                Expr::var(z)
+                            }
+                        };
+                        let p = keep(p);
+                        let v = keep(v);
+                        [p, v, a]
+                    }
+                };
+                e.push(next);
+            }
+            e
+        })
+        .collect();
+    Expressions { e, definitions }
+}
+
+/// Discrete model of equation (3) with alpha = 1, beta = 0 (the command is a speed).
+#[derive(Debug, Clone, Copy)]
+struct Model {
+    a: [[f64; 3]; 3],
+    b: [f64; 3],
+}
+
+impl Model {
+    fn new(dt: f64, tau: f64) -> Self {
+        Self { a: [[1.0, dt, dt * dt / 2.0], [0.0, 1.0, dt], [0.0, -dt / tau, 0.0]], b: [0.0, 0.0, dt / tau] }
+    }
+}
+
+fn mat_vec(m: &[[f64; 3]; 3], v: &[f64; 3]) -> [f64; 3] {
+    [0, 1, 2].map(|r| m[r][0] * v[0] + m[r][1] * v[1] + m[r][2] * v[2])
+}
+
+/// The inequality rows `sum coef * e <= bound` in state-error terms, in the order
+/// [`fill_bounds`] writes their bounds.
+fn ineq_rows(shape: &Shape) -> Vec<Vec<(StateRef, f64)>> {
+    let mut rows = Vec::with_capacity(shape.states * shape.vehicles * 6);
+    for step in 1..=shape.states {
+        for i in 0..shape.vehicles {
+            let at = |vehicle, component| StateRef { vehicle, step, component };
+            for c in [1, 2] {
+                rows.push(vec![(at(i, c), 1.0)]);
+                rows.push(vec![(at(i, c), -1.0)]);
+            }
+            // Gap g = c + e_ahead - e_i to the vehicle ahead (e_ahead = 0 for the leader).
+            let (mut lower, mut upper) = (vec![(at(i, 0), 1.0)], vec![(at(i, 0), -1.0)]);
+            if i > 0 {
+                lower.push((at(i - 1, 0), -1.0));
+                upper.push((at(i - 1, 0), 1.0));
+            }
+            rows.push(lower); // g >= d_min
+            rows.push(upper); // g <= d_max
+        }
+    }
+    rows
+}
+
+/// A sparse matrix as triplets (duplicates add up); `upper` keeps only the upper triangle
+/// (for P).
+#[derive(Debug, Clone, Default)]
+pub struct Triplets {
+    pub rows: Vec<usize>,
+    pub cols: Vec<usize>,
+    pub vals: Vec<f64>,
+    upper: bool,
+    /// Rows and columns.
+    pub shape: (usize, usize),
+}
+
+impl Triplets {
+    fn push(&mut self, r: usize, c: usize, v: f64) {
+        if v != 0.0 {
+            let (r, c) = if self.upper && r > c { (c, r) } else { (r, c) };
+            self.rows.push(r);
+            self.cols.push(c);
+            self.vals.push(v);
+        }
+    }
+}
+
+/// The QP of one problem shape (vehicles, dt): its structure, fixed while the shape holds,
+/// and the data of the current step (`q`, `b`), written by [`PlatoonQp::fill`].
+#[derive(Debug, Clone)]
+pub struct PlatoonQp {
+    shape: Shape,
+    pub dt_s: f64,
+    models: Vec<Model>,
+    /// Inequality rows; those in `constant_rows` involve no variable and are checked
+    /// directly instead of being passed to the solver.
+    rows: Vec<Vec<(StateRef, f64)>>,
+    constant_rows: Vec<bool>,
+    bounds: Vec<f64>,
+    /// Rows of `a` that are equalities (the first ones); the rest are `A x <= b`.
+    pub n_eq: usize,
+    pub n_ineq: usize,
+    /// Upper triangle of the Hessian, every diagonal entry present.
+    pub p: Triplets,
+    pub a: Triplets,
+    pub q: Vec<f64>,
+    pub b: Vec<f64>,
+}
+
+impl PlatoonQp {
+    /// The QP of `params` for vehicles with the lag time constants `tau_s`, stepped every `dt_s`.
+    pub fn new(params: &MpcParams, tau_s: &[f64], dt_s: f64) -> Self {
+        let p = params;
+        let vehicles = tau_s.len();
+        let shape = Shape { formulation: p.formulation, vehicles, horizon: p.horizon, states: p.predicted_states() };
+        let models: Vec<Model> = tau_s.iter().map(|&tau| Model::new(dt_s, tau)).collect();
+        // Structure only: the constants of these expressions are filled per step.
+        let blank: Vec<VehicleData> = (0..vehicles).map(|_| VehicleData { x0: [0.0; 3], u_prev: 0.0, reference: None }).collect();
+        let ex = expressions(&shape, &models, &blank);
+        let n = shape.n_vars();
+        debug_assert_eq!(ex.definitions.len(), vehicles * shape.state_vars());
+
+        let mut pm = Triplets { upper: true, shape: (n, n), ..Default::default() };
+        let w = &p.weights;
+        let weight = [w.position, w.speed, w.acceleration];
+        for i in 0..vehicles {
+            for step in cost_steps(p, &shape) {
+                for (component, &qc) in weight.iter().enumerate() {
+                    let e = ex.at(StateRef { vehicle: i, step, component });
+                    for &(a, ka) in &e.terms {
+                        for &(b, kb) in &e.terms {
+                            // Hessian of qc (sum k x)^2 is 2 qc k k'; P keeps its upper triangle.
+                            if a <= b {
+                                pm.push(a, b, 2.0 * qc * ka * kb);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let q4 = w.control_change;
+        match p.control_change_cost {
+            ControlChangeCost::SumOfSquares => {
+                for i in 0..vehicles {
+                    for step in 0..p.horizon {
+                        let k = shape.w(i, step);
+                        let last = step + 1 == p.horizon;
+                        pm.push(k, k, if last { 2.0 * q4 } else { 4.0 * q4 });
+                        if !last {
+                            pm.push(k, shape.w(i, step + 1), -2.0 * q4);
+                        }
+                    }
+                }
+            }
+            ControlChangeCost::SquareOfSum => {
+                for i in 0..vehicles {
+                    for j in i..vehicles {
+                        pm.push(shape.w(i, p.horizon - 1), shape.w(j, p.horizon - 1), 2.0 * q4);
+                    }
+                }
+            }
+        }
+        // Keep every diagonal entry present so the KKT pattern does not depend on weights.
+        for k in 0..n {
+            pm.rows.push(k);
+            pm.cols.push(k);
+            pm.vals.push(0.0);
+        }
+
+        let rows = ineq_rows(&shape);
+        let constant_rows: Vec<bool> = rows.iter().map(|terms| terms.iter().all(|&(s, _)| ex.at(s).terms.is_empty())).collect();
+        let n_eq = ex.definitions.len();
+        let n_ineq = constant_rows.iter().filter(|c| !**c).count();
+        let m = n_eq + n_ineq;
+        let mut am = Triplets { shape: (m, n), ..Default::default() };
+        for (row, (z, def)) in ex.definitions.iter().enumerate() {
+            am.push(row, *z, 1.0);
+            for &(v, k) in &def.terms {
+                am.push(row, v, -k);
+            }
+        }
+        let solver_rows = rows.iter().zip(&constant_rows).filter(|(_, c)| !**c).map(|(t, _)| t);
+        for (row, terms) in (n_eq..).zip(solver_rows) {
+            for &(s, coef) in terms {
+                for &(v, k) in &ex.at(s).terms {
+                    am.push(row, v, coef * k);
+                }
+            }
+        }
+        let bounds = vec![0.0; rows.len()];
+        // Placeholders: the real q and b are written before every solve.
+        Self { shape, dt_s, models, rows, constant_rows, bounds, n_eq, n_ineq, p: pm, a: am, q: vec![0.0; n], b: vec![1.0; m] }
+    }
+
+    /// The number of vehicles.
+    pub fn vehicles(&self) -> usize {
+        self.shape.vehicles
+    }
+
+    /// Writes q and b for one input. Returns false when a row without variables (a bound on
+    /// x[1]'s position or speed, which no input can move) is violated: then no command
+    /// can satisfy the constraints.
+    pub fn fill(&mut self, params: &MpcParams, input: &MpcInput) -> bool {
+        let shape = self.shape;
+        let data: Vec<VehicleData> = (0..shape.vehicles)
+            .map(|i| VehicleData { x0: input.state[i], u_prev: input.previous_input_mps[i], reference: Some(&input.reference[i]) })
+            .collect();
+        let ex = expressions(&shape, &self.models, &data);
+        for (row, (_, def)) in ex.definitions.iter().enumerate() {
+            self.b[row] = def.c;
+        }
+        fill_bounds(params, &shape, input, &mut self.bounds);
+        let mut feasible = true;
+        let mut row = self.n_eq;
+        for ((terms, &bound), &constant) in self.rows.iter().zip(&self.bounds).zip(&self.constant_rows) {
+            let slack = bound - terms.iter().map(|&(s, coef)| coef * ex.at(s).c).sum::<f64>();
+            if constant {
+                feasible &= slack >= -1e-9;
+            } else {
+                self.b[row] = slack;
+                row += 1;
+            }
+        }
+        // q = 2 q_c * c * d(e)/dx for every cost term.
+        self.q.iter_mut().for_each(|x| *x = 0.0);
+        let w = &params.weights;
+        let weight = [w.position, w.speed, w.acceleration];
+        for i in 0..shape.vehicles {
+            for step in cost_steps(params, &shape) {
+                for (component, &qc) in weight.iter().enumerate() {
+                    let e = ex.at(StateRef { vehicle: i, step, component });
+                    for &(v, k) in &e.terms {
+                        self.q[v] += 2.0 * qc * e.c * k;
+                    }
+                }
+            }
+        }
+        feasible
+    }
+
+    /// The first speed command of each vehicle in a solution `x`: `w[0] + u_prev`.
+    pub fn first_commands(&self, x: &[f64], previous_input_mps: &[f64]) -> Vec<f64> {
+        (0..self.shape.vehicles).map(|i| x[self.shape.w(i, 0)] + previous_input_mps[i]).collect()
+    }
+}
+
+/// Steps whose state errors carry cost: 1..N-1 (x[N], if present, has Omega's zero block).
+fn cost_steps(params: &MpcParams, shape: &Shape) -> std::ops::RangeInclusive<usize> {
+    1..=shape.states.min(params.horizon - 1)
+}
+
+/// Bounds of the inequality rows in state-error terms, in [`ineq_rows`] order.
+fn fill_bounds(params: &MpcParams, shape: &Shape, input: &MpcInput, out: &mut [f64]) {
+    let p = params;
+    let mut row = 0;
+    for step in 1..=shape.states {
+        for i in 0..shape.vehicles {
+            let r = &input.reference[i];
+            let ahead = if i == 0 { input.leader_position_m[step] } else { input.reference[i - 1].position_m[step] };
+            let gap = ahead - r.position_m[step];
+            out[row..row + 6].copy_from_slice(&[
+                p.speed_max_mps - r.speed_mps[step],
+                r.speed_mps[step] - p.speed_min_mps,
+                p.accel_max_mps2 - r.acceleration_mps2[step],
+                r.acceleration_mps2[step] - p.accel_min_mps2,
+                gap - p.gap_min_m,
+                p.gap_max_m - gap,
+            ]);
+            row += 6;
+        }
+    }
+}
