@@ -7,23 +7,14 @@
 mod common;
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use common::{isolated, isolated_script, quote};
 use platoon_bag::Bag;
 use serde_json::Value;
 
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("platoon-bag-{name}-{}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
-fn python() -> String {
-    std::env::var("PLATOON_PYTHON").unwrap_or_else(|_| common::repo().join(".venv/bin/python").display().to_string())
-}
 
 fn platoon(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(common::bin("platoon")).args(args).output().unwrap();
@@ -42,7 +33,7 @@ fn messages_by_topic(path: &Path) -> BTreeMap<String, Vec<(u64, Vec<u8>)>> {
 
 #[test]
 fn a_recorded_run_decodes_with_both_python_readers() {
-    let dir = temp_dir("decode");
+    let dir = common::scratch("decode");
     let bag = dir.join("run.mcap");
     let args = ["run", "--controller", "perl", "--set", "sim_node.sim.steps=30", "--record", bag.to_str().unwrap(), "--json"];
     let out = isolated(71, &common::bin("platoon"), &args);
@@ -102,7 +93,7 @@ with AnyReader([Path(path)]) as r:
 assert decoded == total, (decoded, total)
 print("ok", total)
 "#;
-    let out = Command::new(python()).args(["-c", script, bag.to_str().unwrap()]).output().expect("python from scripts/test's .venv");
+    let out = Command::new(common::python()).args(["-c", script, bag.to_str().unwrap()]).output().expect("python from scripts/test's .venv");
     assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
 
     // `platoon bag info` reads the same counts back from the bag's summary.
@@ -171,7 +162,7 @@ print("ok", total)
 
 #[test]
 fn record_play_record_keeps_every_message_byte_for_byte_and_a_killed_recorder_leaves_a_readable_bag() {
-    let dir = temp_dir("replay");
+    let dir = common::scratch("replay");
     let (a, b, c, d, e) = (dir.join("a.mcap"), dir.join("b.mcap"), dir.join("c.mcap"), dir.join("d.mcap"), dir.join("e.mcap"));
     let [a_q, b_q, c_q, d_q, e_q] = [&a, &b, &c, &d, &e].map(|p| quote(p.to_str().unwrap()));
     // A: a PERL run. B: a standalone recorder while A plays in lockstep (rate 0, each
@@ -255,7 +246,7 @@ wait $REC || exit 18
     assert!(ok && text.contains("Unfinished:"), "{text}{err}");
     // The Python MCAP stream reader reads the same messages before the unfinished chunk.
     let script = "import sys\nfrom mcap.stream_reader import StreamReader\nfrom mcap.records import Message\nn = 0\ntry:\n    for r in StreamReader(open(sys.argv[1], 'rb')).records:\n        n += isinstance(r, Message)\nexcept Exception:\n    pass\nprint(n)\n";
-    let out = Command::new(python()).args(["-c", script, c.to_str().unwrap()]).output().unwrap();
+    let out = Command::new(common::python()).args(["-c", script, c.to_str().unwrap()]).output().unwrap();
     let n: usize = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap_or_else(|_| panic!("{}", String::from_utf8_lossy(&out.stderr)));
     assert_eq!(n, killed.messages.len());
     std::fs::remove_dir_all(&dir).ok();
@@ -271,12 +262,12 @@ fn an_unwritable_bag_is_refused_before_the_run_and_a_full_disk_stops_only_the_re
     assert!(!ok && err.contains("/proc/no/such/dir"), "{err}");
 
     // A disk that fills up mid-run: a 24 KiB tmpfs in a mount namespace of this test.
-    let as_root = Command::new("id").arg("-u").output().map(|o| o.stdout == b"0\n").unwrap_or(false);
+    let as_root = common::is_root();
     if !as_root {
-        eprintln!("note: not root, so no private tmpfs: the full-disk case is skipped");
+        common::skip("not root, so no private tmpfs: the full-disk case is not tried");
         return;
     }
-    let dir = temp_dir("full");
+    let dir = common::scratch("full");
     let small = dir.join("small");
     std::fs::create_dir_all(&small).unwrap();
     let script = format!(

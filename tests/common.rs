@@ -9,15 +9,29 @@ pub fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_owned()
 }
 
+/// Says that the calling test cannot run here, and why, where `cargo test` shows it: the
+/// harness hides what a passing test prints with `eprintln!`, not what it writes to stderr.
+pub fn skip(reason: &str) {
+    use std::io::Write;
+    let test = std::thread::current().name().unwrap_or("a test").to_owned();
+    let _ = writeln!(std::io::stderr(), "skipped: {test}: {reason}");
+}
+
 /// `../shared/data/perl_reference` beside the repository, when it exists.
 pub fn reference_data() -> Option<PathBuf> {
     let dir = repo().parent()?.join("shared/data/perl_reference");
     if dir.is_dir() {
         Some(dir)
     } else {
-        eprintln!("note: {} is absent; tests against the paper's sample files are skipped", dir.display());
+        skip(&format!("{} (the paper's sample trajectories) is absent", dir.display()));
         None
     }
+}
+
+/// The Python with NumPy, the MCAP readers and rclpy that `scripts/test` installs into
+/// `.venv`, or `PLATOON_PYTHON`.
+pub fn python() -> String {
+    std::env::var("PLATOON_PYTHON").unwrap_or_else(|_| repo().join(".venv/bin/python").display().to_string())
 }
 
 /// A fresh, empty scratch folder for one test, under the system's temporary folder.
@@ -45,10 +59,14 @@ pub fn rel(a: f64, b: f64) -> f64 {
     (a - b).abs() / b.abs()
 }
 
+/// Whether this process runs as root.
+pub fn is_root() -> bool {
+    Command::new("id").arg("-u").output().map(|o| o.stdout == b"0\n").unwrap_or(false)
+}
+
 /// Whether this process may make network namespaces: root, with `unshare`.
 pub fn can_unshare() -> bool {
-    let as_root = Command::new("id").arg("-u").output().map(|o| o.stdout == b"0\n").unwrap_or(false);
-    as_root && Command::new("unshare").arg("--version").output().is_ok()
+    is_root() && Command::new("unshare").arg("--version").output().is_ok()
 }
 
 /// A shell script inside a fresh network namespace when possible, in ROS domain `domain`;
@@ -75,7 +93,7 @@ pub fn isolated_script(domain: u16, script: &str) -> Output {
 /// made (not root): multicast discovery never runs outside one.
 pub fn isolated_lan_script(domain: u16, script: &str) -> Option<Output> {
     if !can_unshare() {
-        eprintln!("note: not root, so no network namespace: the multicast test is skipped");
+        skip("not root, so no network namespace with multicast");
         return None;
     }
     let setup = "ip link set lo up || exit 1\n\

@@ -18,9 +18,11 @@ fn run(domain: u16, dir: &Path, script: &str, logs: &[&str]) -> Bag {
     Bag::open(&dir.join("run.mcap")).unwrap()
 }
 
+type Reports = (Vec<(u64, u8, String)>, std::collections::HashMap<String, String>);
+
 /// `node`'s reports on `/diagnostics`: (step, level, message) of each, the step read from a
 /// message "step K: ...", and every key-value it reported, the latest of each.
-fn reports(bag: &Bag, node: &str) -> (Vec<(u64, u8, String)>, std::collections::HashMap<String, String>) {
+fn reports(bag: &Bag, node: &str) -> Reports {
     let mut reports = Vec::new();
     let mut values = std::collections::HashMap::new();
     for d in bag.decode::<DiagnosticArray>("/diagnostics").unwrap() {

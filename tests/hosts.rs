@@ -46,7 +46,7 @@ exit $SIM
 #[test]
 fn a_run_split_over_two_hosts_gives_the_metrics_of_one_host() {
     if !common::can_unshare() {
-        eprintln!("note: not root, so no network namespaces: the two-host test is skipped");
+        common::skip("not root, so no network namespaces for two hosts");
         return;
     }
     let dir = std::env::temp_dir().join(format!("platoon_hosts_{}", std::process::id()));

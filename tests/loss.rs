@@ -15,7 +15,7 @@ use serde_json::Value;
 /// the number of packets dropped. `None` without root or nft.
 fn lossy_run(domain: u16, percent: u32, args: &[&str]) -> Option<(Value, u64)> {
     if !common::can_unshare() || Command::new("nft").arg("--version").output().is_err() {
-        eprintln!("note: no root or no nft: the packet-loss test is skipped");
+        common::skip("no root or no nft, so no packet loss in a namespace");
         return None;
     }
     let args: Vec<String> = args.iter().map(|a| common::quote(a)).collect();
@@ -80,7 +80,7 @@ fn a_real_time_run_completes_at_30_percent_packet_loss_and_counts_what_came_late
 /// milliseconds (NFQUEUE and `packet_delay`). `None` without root or iptables.
 fn delayed_run(domain: u16, ms: u32, args: &[&str]) -> Option<Value> {
     if !common::can_unshare() || Command::new("iptables").arg("--version").output().is_err() {
-        eprintln!("note: no root or no iptables: the packet-delay test is skipped");
+        common::skip("no root or no iptables, so no packet delay in a namespace");
         return None;
     }
     let args: Vec<String> = args.iter().map(|a| common::quote(a)).collect();

@@ -7,19 +7,15 @@ use std::process::Command;
 
 use platoon_plant::noise::NumpyLegacyNormal;
 
-/// The Python with NumPy that `scripts/test` installs into `.venv`, or `PLATOON_PYTHON`.
-fn python() -> String {
-    std::env::var("PLATOON_PYTHON").unwrap_or_else(|_| common::repo().join(".venv/bin/python").display().to_string())
-}
 
 fn numpy_draws(seed: u32, n: usize, std: f64) -> Vec<f64> {
     let script = format!(
         "import numpy as np\nnp.random.seed({seed})\nfor x in np.random.normal(0, {std}, {n}): print(repr(float(x)))"
     );
-    let out = Command::new(python())
+    let out = Command::new(common::python())
         .args(["-c", &script])
         .output()
-        .unwrap_or_else(|e| panic!("cannot run {}: {e} (scripts/test sets up .venv with NumPy)", python()));
+        .unwrap_or_else(|e| panic!("cannot run {}: {e} (scripts/test sets up .venv with NumPy)", common::python()));
     assert!(out.status.success(), "python failed: {}", String::from_utf8_lossy(&out.stderr));
     String::from_utf8(out.stdout).unwrap().lines().map(|l| l.parse().unwrap()).collect()
 }

@@ -72,7 +72,7 @@ impl Link {
                 Ok(n) => self.decoder.push(&buf[..n]),
                 Err(_) => {}
             }
-            while let Some(f) = self.decoder.next() {
+            for f in self.decoder.by_ref() {
                 out.extend(f.ok());
             }
         }
@@ -99,13 +99,6 @@ impl Link {
     }
 }
 
-/// A fresh, empty folder for one test's files.
-fn scratch_dir(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("platoon-{name}-{}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 const ONE_ROBOT: &str = "seed: 3\nrobots:\n  - {id: 4, port: 0, start_m: 0.0}\n";
 
@@ -216,7 +209,7 @@ fn a_robot_stops_when_its_connection_drops_and_accepts_the_next_one() {
 /// talking TCP to the robots. Robot 2's emulator is killed mid-run and started again.
 #[test]
 fn the_bridge_drives_the_robots_and_a_restarted_robot_rejoins() {
-    let dir = scratch_dir("bridge");
+    let dir = common::scratch("bridge");
     std::fs::write(dir.join("e1.yaml"), "robots:\n  - {id: 1, port: 47101, start_m: 0.3}\n").unwrap();
     std::fs::write(dir.join("e2.yaml"), "robots:\n  - {id: 2, port: 47102, start_m: 0.0}\n").unwrap();
     let params = common::repo().join("params/robots_platoon.yaml");
@@ -276,7 +269,7 @@ exit $STATUS
     assert!(after > 0.5, "robot 2 drove {after} m after rejoining");
     // The bridge reported the second connection of robot 2.
     let diags = bag.decode::<platoon_msgs::DiagnosticArray>("/diagnostics").unwrap();
-    let bridge = diags.iter().flat_map(|d| &d.status).filter(|s| s.name == "/robot_bridge_node").last().expect("bridge diagnostics");
+    let bridge = diags.iter().flat_map(|d| &d.status).rfind(|s| s.name == "/robot_bridge_node").expect("bridge diagnostics");
     let value = |k: &str| bridge.values.iter().find(|v| v.key == k).map(|v| v.value.clone()).unwrap_or_default();
     assert_eq!(value("robot2.connections"), "2", "{bridge:?}");
     assert_eq!(value("robot1.connections"), "1");
@@ -287,7 +280,7 @@ exit $STATUS
 /// robots to their firmware watchdog, which stops the motors.
 #[test]
 fn the_watchdog_stops_a_robot_whose_bridge_hangs() {
-    let dir = scratch_dir("hang");
+    let dir = common::scratch("hang");
     std::fs::write(dir.join("e.yaml"), "robots:\n  - {id: 1, port: 47201, start_m: 0.0}\n").unwrap();
     let params = common::repo().join("params/robots_platoon.yaml");
     let script = format!(
@@ -320,7 +313,7 @@ grep -q "motors stopped" e.log || exit 32
 /// measures the robots against the bridge's reference.
 #[test]
 fn platoon_run_drives_emulated_robots() {
-    let dir = scratch_dir("launch-robots");
+    let dir = common::scratch("launch-robots");
     let emulator = dir.join("ring.yaml");
     std::fs::write(&emulator, "robots:\n  - {id: 1, port: 47001, start_m: 0.6}\n  - {id: 2, port: 47002, start_m: 0.3}\n  - {id: 3, port: 47003, start_m: 0.0}\n").unwrap();
     let params = common::repo().join("params/robots_platoon.yaml");

@@ -11,9 +11,6 @@ use platoon_bag::Bag;
 use platoon_msgs::{Clock, DiagnosticArray, LearnerStatus, Log, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage};
 use serde_json::Value;
 
-fn python() -> String {
-    std::env::var("PLATOON_PYTHON").unwrap_or_else(|_| common::repo().join(".venv/bin/python").display().to_string())
-}
 
 fn script(name: &str) -> String {
     common::quote(common::repo().join("tests/ros2_peer").join(name).to_str().unwrap())
@@ -52,7 +49,7 @@ MONITOR=$!
 "$BIN/platoon" run --controller perl --external-subscribers 1 --record {bag} >/dev/null || exit 31
 wait $MONITOR || exit 32
 "#,
-        py = common::quote(&python()),
+        py = common::quote(&common::python()),
         monitor = script("monitor.py"),
         seen = common::quote(seen.to_str().unwrap()),
         bag = common::quote(bag.to_str().unwrap()),
@@ -158,7 +155,7 @@ kill $GUARD 2>/dev/null
 [ $LEARNER_EXIT = 0 ] || exit 42
 "#,
         dir = common::quote(dir.to_str().unwrap()),
-        py = common::quote(&python()),
+        py = common::quote(&common::python()),
         play = script("play_plant.py"),
         steps = common::quote(steps_file.to_str().unwrap()),
         answers = common::quote(answers.to_str().unwrap()),

@@ -5,11 +5,8 @@
 //! `cargo bench -p platoon_control --bench mpc_solve [-- I,N ...]`
 
 use platoon_control::mpc::{Formulation, MpcCore, MpcInput, MpcParams};
+use platoon_plant::metrics::percentile;
 use platoon_plant::SimNodeParams;
-
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
-}
 
 /// Solve times [s] of a closed-loop run of `steps` steps.
 fn run(followers: usize, horizon: usize, formulation: Formulation, steps: u64) -> (Vec<f64>, f64) {

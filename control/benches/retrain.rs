@@ -6,6 +6,8 @@
 
 use std::time::Instant;
 
+use platoon_plant::metrics::percentile;
+
 use platoon_msgs::{PlatoonState, VehicleState};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -26,9 +28,10 @@ fn samples(n: usize, seed: u64) -> Vec<(Vec<f64>, f64)> {
         .collect()
 }
 
+/// The median of `v`, as the other tables take it.
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+    percentile(&v, 0.5)
 }
 
 fn main() {

@@ -40,7 +40,7 @@ pub fn check_speeds(speeds_mps: &[f64], followers: usize) -> Result<(), SpeedsEr
     if speeds_mps.len() != followers {
         return Err(SpeedsError::Length { got: speeds_mps.len(), expected: followers });
     }
-    match speeds_mps.iter().copied().enumerate().find(|(_, v)| !(v.abs() <= MAX_ABS_COMMAND_MPS)) {
+    match speeds_mps.iter().copied().enumerate().find(|(_, v)| v.is_nan() || v.abs() > MAX_ABS_COMMAND_MPS) {
         Some((i, value)) => Err(SpeedsError::Value { vehicle: i + 1, value }),
         None => Ok(()),
     }

@@ -6,12 +6,15 @@
 use std::process::Command;
 use std::time::Instant;
 
+use platoon_plant::metrics::percentile;
+
 use platoon::config::RunConfig;
 use platoon::pipeline::run;
 
+/// The median of `v`, as the other tables take it.
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+    percentile(&v, 0.5)
 }
 
 fn main() {

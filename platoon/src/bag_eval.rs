@@ -291,8 +291,10 @@ pub fn render(evals: &[BagEvaluation]) -> String {
     };
     row("", evals.iter().map(name).collect());
     row("steps", evals.iter().map(|e| e.steps.to_string()).collect());
-    let (one, two): (fn(f64) -> String, fn(f64) -> String) = (|x| format!("{x:.1}"), |x| format!("{x:.2}"));
-    let totals: [(&str, fn(&metrics::ErrorMetrics) -> f64, fn(f64) -> String); 6] = [
+    type Format = fn(f64) -> String;
+    type Metric = fn(&metrics::ErrorMetrics) -> f64;
+    let (one, two): (Format, Format) = (|x| format!("{x:.1}"), |x| format!("{x:.2}"));
+    let totals: [(&str, Metric, Format); 6] = [
         ("CAE_p [m]", |m| m.cae_p, one),
         ("CAE_v [m/s]", |m| m.cae_v, one),
         ("MAE_p (max|e_p|) [m]", |m| m.max_e_p, two),

@@ -56,7 +56,7 @@ async fn run_connection(stream: TcpStream, status: &Shared, start_m: f64, params
                 Ok(n) => {
                     decoder.push(&buf[..n]);
                     let mut s = status.lock().expect("status lock");
-                    while let Some(frame) = decoder.next() {
+                    for frame in decoder.by_ref() {
                         match frame {
                             Ok(Frame::Hello(h)) => {
                                 // A robot that rebooted counts from zero where it stands.

@@ -255,7 +255,7 @@ pub const MAX_ABS_RATE: f64 = 1e3;
 
 /// `Err` with the first value of `values` that is not finite or beyond `limit`.
 fn plausible(values: &[f64], limit: f64) -> Result<(), String> {
-    match values.iter().find(|v| !(v.abs() <= limit)) {
+    match values.iter().find(|v| v.is_nan() || v.abs() > limit) {
         Some(v) if v.is_finite() => Err(format!("{v:e} (beyond ±{limit:e})")),
         Some(v) => Err(v.to_string()),
         None => Ok(()),

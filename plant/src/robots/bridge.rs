@@ -17,7 +17,7 @@ use crate::robots::protocol::{Hello, Telemetry, MAX_DUTY};
 /// equation (29) with `motor` in mm/s per unit duty and mm/s. The robots never reverse on
 /// the ring: zero or negative speeds give zero duty.
 pub fn duty(motor: &MotorModel, speed_mps: f64) -> i16 {
-    if !(speed_mps > 0.0) {
+    if speed_mps.is_nan() || speed_mps <= 0.0 {
         return 0;
     }
     let u = motor.to_motor(speed_mps * 1000.0);

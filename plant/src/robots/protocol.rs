@@ -265,19 +265,24 @@ pub struct Decoder {
     pub counters: DecodeCounters,
 }
 
-impl Decoder {
-    pub fn push(&mut self, bytes: &[u8]) {
-        self.buf.extend_from_slice(bytes);
-    }
+/// The frames (and dropped input) of the bytes pushed so far; `None` when more bytes are
+/// needed, after which pushing more continues the stream.
+impl Iterator for Decoder {
+    type Item = Result<Frame, FrameError>;
 
-    /// The next frame or dropped input; `None` when more bytes are needed.
-    pub fn next(&mut self) -> Option<Result<Frame, FrameError>> {
+    fn next(&mut self) -> Option<Self::Item> {
         let r = self.step()?;
         match &r {
             Ok(_) => self.counters.frames += 1,
             Err(e) => self.counters.count(e),
         }
         Some(r)
+    }
+}
+
+impl Decoder {
+    pub fn push(&mut self, bytes: &[u8]) {
+        self.buf.extend_from_slice(bytes);
     }
 
     /// At the end of the stream: a partial frame left over.
@@ -365,7 +370,7 @@ mod tests {
         let mut d = Decoder::default();
         d.push(bytes);
         let (mut ok, mut bad) = (Vec::new(), Vec::new());
-        while let Some(r) = d.next() {
+        for r in d.by_ref() {
             match r {
                 Ok(f) => ok.push(f),
                 Err(e) => bad.push(e),
@@ -383,7 +388,7 @@ mod tests {
         let mut got = Vec::new();
         for b in &bytes {
             d.push(std::slice::from_ref(b));
-            while let Some(r) = d.next() {
+            for r in d.by_ref() {
                 got.push(r.unwrap());
             }
         }

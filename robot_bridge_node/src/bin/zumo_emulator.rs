@@ -37,7 +37,7 @@ async fn serve(emulator: Shared, id: u8, stream: TcpStream, period: Duration, to
             n = rx.read(&mut buf) => {
                 let n = match n { Ok(0) => break Ok(()), Ok(n) => n, Err(e) => break Err(e.into()) };
                 decoder.push(&buf[..n]);
-                while let Some(frame) = decoder.next() {
+                for frame in decoder.by_ref() {
                     let mut e = emulator.lock().expect("emulator lock");
                     match frame {
                         Ok(Frame::Command(c)) => e.command(id, c),
