@@ -14,8 +14,6 @@ use common::{isolated, isolated_script, quote};
 use platoon_bag::Bag;
 use serde_json::Value;
 
-
-
 fn platoon(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(common::bin("platoon")).args(args).output().unwrap();
     (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())

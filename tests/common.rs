@@ -81,9 +81,7 @@ pub fn isolated_script(domain: u16, script: &str) -> Output {
         c.args(["-c", script]);
         c
     };
-    cmd.env("ROS_DOMAIN_ID", domain.to_string())
-        .env("BIN", bin_dir())
-        .env_remove(node_runtime::node::DDS_INTERFACES_ENV);
+    cmd.env("ROS_DOMAIN_ID", domain.to_string()).env("BIN", bin_dir()).env_remove(node_runtime::node::DDS_INTERFACES_ENV);
     cmd.output().expect("run")
 }
 
@@ -124,4 +122,3 @@ pub fn isolated(domain: u16, program: &std::path::Path, args: &[&str]) -> Output
     }
     isolated_script(domain, &script)
 }
-

@@ -100,13 +100,8 @@ exit $S
     assert!(done.2.contains("run complete"), "{done:?}");
 
     // The restarted learner trained models of its own: its versions start again at 1.
-    let retrains: Vec<(u64, u64)> = bag
-        .decode::<LearnerStatus>("/platoon/learner_status")
-        .unwrap()
-        .iter()
-        .filter(|s| s.accepted)
-        .map(|s| (s.step, s.model_version))
-        .collect();
+    let retrains: Vec<(u64, u64)> =
+        bag.decode::<LearnerStatus>("/platoon/learner_status").unwrap().iter().filter(|s| s.accepted).map(|s| (s.step, s.model_version)).collect();
     assert!(retrains.iter().any(|&(k, v)| k > back.0 && v == 1), "no retrain after the restart: {retrains:?}");
     let residuals = bag.decode::<ResidualCorrection>("/platoon/residual").unwrap();
     assert!(residuals.iter().any(|r| r.step > back.0 && r.model_version >= 1), "the restarted learner's model was not used");
@@ -166,7 +161,13 @@ exit $S
     // The plant answers a command through a lag of about tau / dt steps (1.5 s here): the
     // speeds come down, by less than the commands.
     for (start, end) in at(slow.0).vehicles.iter().zip(&at(back.0).vehicles) {
-        assert!(end.speed_mps < start.speed_mps - 0.5, "follower {} from {} to {} m/s without a controller {reports:?}", start.id, start.speed_mps, end.speed_mps);
+        assert!(
+            end.speed_mps < start.speed_mps - 0.5,
+            "follower {} from {} to {} m/s without a controller {reports:?}",
+            start.id,
+            start.speed_mps,
+            end.speed_mps
+        );
     }
     for s in &states {
         assert!(s.vehicles.windows(2).all(|w| w[0].position_m > w[1].position_m), "step {}: vehicles out of order", s.step);
@@ -281,7 +282,14 @@ stop $REC
     let messages: Vec<&String> = mpc_reports.iter().map(|r| &r.2).collect();
     assert_eq!(values.get("invalid_inputs").map(String::as_str), Some("6"), "{messages:?}");
     assert_eq!(values.get("out_of_order").map(String::as_str), Some("1"), "{messages:?}");
-    for needle in ["contains NaN", "contains inf", "1e300 (beyond ±1e3)", "state has 3 vehicles, reference 4 followers", "dt_s = -0.1", "step 3: refused, older than step"] {
+    for needle in [
+        "contains NaN",
+        "contains inf",
+        "1e300 (beyond ±1e3)",
+        "state has 3 vehicles, reference 4 followers",
+        "dt_s = -0.1",
+        "step 3: refused, older than step",
+    ] {
         assert!(messages.iter().any(|m| m.contains(needle)), "no `{needle}` in {messages:?}");
     }
 

@@ -6,8 +6,8 @@ mod common;
 
 use platoon::config::RunConfig;
 use platoon::nodes::SIM_NODE;
-use platoon_plant::metrics::{evaluate, MetricWindow};
 use platoon::pipeline::run;
+use platoon_plant::metrics::{evaluate, MetricWindow};
 
 fn physics_on_idm_1(error_model: &str) -> Option<platoon_plant::metrics::RunMetrics> {
     let data = common::reference_data()?;

@@ -57,8 +57,25 @@ fn decode_all(bytes: &[u8]) {
             $(let _ = cdr_encoding::from_bytes::<$t, LittleEndian>(bytes);)*
         };
     }
-    each!(Time, Header, Clock, Log, ParameterValue, Parameter, ParameterEvent, KeyValue, DiagnosticStatus, DiagnosticArray, VehicleState, PlatoonState,
-        VehicleReference, PlatoonReference, PlatoonCommand, ResidualCorrection, LearnerStatus);
+    each!(
+        Time,
+        Header,
+        Clock,
+        Log,
+        ParameterValue,
+        Parameter,
+        ParameterEvent,
+        KeyValue,
+        DiagnosticStatus,
+        DiagnosticArray,
+        VehicleState,
+        PlatoonState,
+        VehicleReference,
+        PlatoonReference,
+        PlatoonCommand,
+        ResidualCorrection,
+        LearnerStatus
+    );
 }
 
 /// A valid encoding of each message type with some content, to mutate.
@@ -66,13 +83,30 @@ fn samples() -> Vec<Vec<u8>> {
     let header = Header { stamp: Time { sec: 12, nanosec: 5 }, frame_id: "platoon".into() };
     let vehicle = VehicleState { id: 1, position_m: 10.0, speed_mps: 20.0, gap_ahead_m: f64::NAN, ..Default::default() };
     let reference = VehicleReference { id: 1, position_m: vec![1.0, 2.0], speed_mps: vec![3.0, 4.0], acceleration_mps2: vec![0.0, 0.1] };
-    let status = DiagnosticStatus { level: 1, name: "/sim_node".into(), message: "step 3".into(), hardware_id: String::new(), values: vec![KeyValue { key: "k".into(), value: "v".into() }] };
+    let status = DiagnosticStatus {
+        level: 1,
+        name: "/sim_node".into(),
+        message: "step 3".into(),
+        hardware_id: String::new(),
+        values: vec![KeyValue { key: "k".into(), value: "v".into() }],
+    };
     let value = ParameterValue { r#type: 3, double_value: 1.5, string_array_value: vec!["a".into()], ..Default::default() };
     let to = |r: Result<Vec<u8>, _>| r.expect("encodes");
     vec![
         to(cdr_encoding::to_vec::<_, LittleEndian>(&PlatoonState { header: header.clone(), step: 7, vehicles: vec![vehicle.clone(), vehicle] })),
-        to(cdr_encoding::to_vec::<_, LittleEndian>(&PlatoonReference { header: header.clone(), step: 7, dt_s: 0.1, leader: reference.clone(), followers: vec![reference] })),
-        to(cdr_encoding::to_vec::<_, LittleEndian>(&PlatoonCommand { header: header.clone(), step: 7, speed_command_mps: vec![1.0, 2.0], ..Default::default() })),
+        to(cdr_encoding::to_vec::<_, LittleEndian>(&PlatoonReference {
+            header: header.clone(),
+            step: 7,
+            dt_s: 0.1,
+            leader: reference.clone(),
+            followers: vec![reference],
+        })),
+        to(cdr_encoding::to_vec::<_, LittleEndian>(&PlatoonCommand {
+            header: header.clone(),
+            step: 7,
+            speed_command_mps: vec![1.0, 2.0],
+            ..Default::default()
+        })),
         to(cdr_encoding::to_vec::<_, LittleEndian>(&ResidualCorrection { header: header.clone(), step: 7, residual_mps: vec![0.5], model_version: 2 })),
         to(cdr_encoding::to_vec::<_, LittleEndian>(&LearnerStatus { header: header.clone(), reason: "too few samples".into(), ..Default::default() })),
         to(cdr_encoding::to_vec::<_, LittleEndian>(&DiagnosticArray { header: header.clone(), status: vec![status] })),
@@ -83,7 +117,15 @@ fn samples() -> Vec<Vec<u8>> {
             changed_parameters: vec![Parameter { name: "weights.speed".into(), value }],
             deleted_parameters: vec![],
         })),
-        to(cdr_encoding::to_vec::<_, LittleEndian>(&Log { stamp: header.stamp, level: 20, name: "n".into(), msg: "m".into(), file: "f".into(), function: "g".into(), line: 3 })),
+        to(cdr_encoding::to_vec::<_, LittleEndian>(&Log {
+            stamp: header.stamp,
+            level: 20,
+            name: "n".into(),
+            msg: "m".into(),
+            file: "f".into(),
+            function: "g".into(),
+            line: 3,
+        })),
     ]
 }
 

@@ -19,7 +19,15 @@ fn a_100_vehicle_platoon_runs_3000_lockstep_steps_over_dds_without_loss_in_flat_
     assert_eq!(run["steps"], 3000);
     let d = &run["sim_diagnostics"];
     // Every reliable message arrived once, in time: no resend, no missing command or residual.
-    for (key, want) in [("commands_received", "3000"), ("residuals_received", "3000"), ("state_resends", "0"), ("commands_missing", "0"), ("residuals_missing", "0"), ("commands_rejected", "0"), ("residuals_rejected", "0")] {
+    for (key, want) in [
+        ("commands_received", "3000"),
+        ("residuals_received", "3000"),
+        ("state_resends", "0"),
+        ("commands_missing", "0"),
+        ("residuals_missing", "0"),
+        ("commands_rejected", "0"),
+        ("residuals_rejected", "0"),
+    ] {
         assert_eq!(d[key], want, "{key}: {d}");
     }
     eprintln!("step time: median {} ms, p99 {} ms, max {} ms", d["step_time_p50_ms"], d["step_time_p99_ms"], d["step_time_max_ms"]);
@@ -58,7 +66,12 @@ exit $FAILED
     for k in 0..10 {
         let dds: Value = serde_json::from_str(&std::fs::read_to_string(dir.join(format!("run_{k}.json"))).unwrap()).unwrap();
         let seed = (k + 1).to_string();
-        let alone = json(&std::process::Command::new(common::bin("platoon")).args(["run", "--json", "--in-process", "--controller", "perl", "--seed", &seed]).output().unwrap());
+        let alone = json(
+            &std::process::Command::new(common::bin("platoon"))
+                .args(["run", "--json", "--in-process", "--controller", "perl", "--seed", &seed])
+                .output()
+                .unwrap(),
+        );
         for key in ["steps", "cae_p", "cae_v", "max_e_p", "max_e_v", "mse_p", "mse_v", "per_vehicle"] {
             assert_eq!(dds[key], alone[key], "platoon {k}: {key}");
         }

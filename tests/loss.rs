@@ -63,7 +63,8 @@ fn lockstep_runs_lose_nothing_at_10_and_30_percent_packet_loss() {
 
 #[test]
 fn a_real_time_run_completes_at_30_percent_packet_loss_and_counts_what_came_late() {
-    let args = ["--controller", "physics", "--set", "sim_node.timing.mode=\"real_time\"", "--set", "sim_node.sim.steps=60", "--set", "sim_node.timing.linger_s=5"];
+    let args =
+        ["--controller", "physics", "--set", "sim_node.timing.mode=\"real_time\"", "--set", "sim_node.sim.steps=60", "--set", "sim_node.timing.linger_s=5"];
     let Some((run, dropped)) = lossy_run(91, 30, &args) else { return };
     assert!(dropped > 0);
     let d = &run["sim_diagnostics"];
@@ -103,7 +104,8 @@ exit $STATUS
 #[test]
 fn a_20_ms_delay_slows_lockstep_runs_without_changing_them_and_makes_real_time_commands_late() {
     let args = ["--controller", "perl", "--set", "sim_node.sim.steps=60"];
-    let lossless: Value = serde_json::from_slice(&Command::new(common::bin("platoon")).args(["run", "--json", "--in-process"]).args(args).output().unwrap().stdout).unwrap();
+    let lossless: Value =
+        serde_json::from_slice(&Command::new(common::bin("platoon")).args(["run", "--json", "--in-process"]).args(args).output().unwrap().stdout).unwrap();
     let Some(run) = delayed_run(93, 20, &args) else { return };
     for key in METRICS {
         assert_eq!(run[key], lossless[key], "{key}");

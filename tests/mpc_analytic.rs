@@ -4,8 +4,8 @@
 //! dense pseudo-inverse. Plus active constraints, infeasibility and invalid input.
 
 use nalgebra::{DMatrix, DVector};
-use platoon_control::mpc::{ControlChangeCost, Formulation, MpcCore, MpcInput, MpcParams, PreviousInput};
 use platoon_control::mpc::ReferenceWindow;
+use platoon_control::mpc::{ControlChangeCost, Formulation, MpcCore, MpcInput, MpcParams, PreviousInput};
 use platoon_msgs::PlatoonCommand;
 
 const DT: f64 = 0.1;
@@ -15,7 +15,13 @@ fn input(n: usize, len: usize) -> MpcInput {
     let mut inp = MpcInput { step: 0, dt_s: DT, ..Default::default() };
     let lead_speed = |k: usize| 20.0 + 0.8 * (0.4 * k as f64).sin();
     let mut p = 30.0 * n as f64;
-    inp.leader_position_m = (0..len).map(|k| { let x = p; p += lead_speed(k) * DT; x }).collect();
+    inp.leader_position_m = (0..len)
+        .map(|k| {
+            let x = p;
+            p += lead_speed(k) * DT;
+            x
+        })
+        .collect();
     for i in 0..n {
         let offset = 30.0 * (n - 1 - i) as f64;
         let speed: Vec<f64> = (0..len).map(|k| 20.0 + 0.5 * (0.3 * k as f64 + i as f64).cos()).collect();
@@ -75,7 +81,11 @@ fn dense_minimizer(p: &MpcParams, inp: &MpcInput) -> Vec<f64> {
     let f = |u: &DVector<f64>| objective(p, inp, u.as_slice());
     let zero = DVector::zeros(n);
     let f0 = f(&zero);
-    let unit = |i: usize| { let mut e = DVector::zeros(n); e[i] = 1.0; e };
+    let unit = |i: usize| {
+        let mut e = DVector::zeros(n);
+        e[i] = 1.0;
+        e
+    };
     let fi: Vec<f64> = (0..n).map(|i| f(&unit(i))).collect();
     let mut hess = DMatrix::zeros(n, n);
     let mut grad = DVector::zeros(n);
@@ -197,12 +207,7 @@ fn invalid_messages_are_refused_before_the_solver() {
     reference.leader.position_m = vec![100.0; 6];
     for id in 1..=2u32 {
         state.vehicles.push(platoon_msgs::VehicleState { id, position_m: 50.0 - 20.0 * id as f64, speed_mps: 20.0, ..Default::default() });
-        reference.followers.push(platoon_msgs::VehicleReference {
-            id,
-            position_m: vec![0.0; 6],
-            speed_mps: vec![20.0; 6],
-            acceleration_mps2: vec![0.0; 6],
-        });
+        reference.followers.push(platoon_msgs::VehicleReference { id, position_m: vec![0.0; 6], speed_mps: vec![20.0; 6], acceleration_mps2: vec![0.0; 6] });
     }
     assert!(MpcInput::from_msgs(&p, &state, &reference).is_ok());
     let mut bad = state.clone();

@@ -103,7 +103,11 @@ fn bad_parameter_files_are_refused_with_file_key_value_and_range() {
     let err = refused("sim_node", "sim_node:\n  ros__parameters:\n    sim:\n      tau_s: [-1.0]\n", &["tau_s", "-1.0", "(0, 100] s"]);
     assert!(err.contains("FILE:4: parameter sim.tau_s = -1.0"), "the line of the key: {err}");
     refused("sim_node", "/**:\n  ros__parameters:\n    sim:\n      sead: 3\n", &["unknown parameter `sim.sead`", "did you mean `sim.seed`"]);
-    refused("sim_node", "sim_node:\n  ros__parameters:\n    sim:\n      error_model:\n        kind: cubic\n", &["sim.error_model.kind", "cubic", "none", "quadratic"]);
+    refused(
+        "sim_node",
+        "sim_node:\n  ros__parameters:\n    sim:\n      error_model:\n        kind: cubic\n",
+        &["sim.error_model.kind", "cubic", "none", "quadratic"],
+    );
     refused("platoon_mpc_node", "platoon_mpc_node:\n  ros__parameters:\n    horizon: 500\n", &["horizon = 500", "[2, 200]"]);
     refused("platoon_mpc_node", "platoon_mpc_node:\n  ros__parameters:\n    weights: {speed: fast}\n", &["weights.speed", "expected a number"]);
     refused("platoon_mpc_node", "platoon_mpc_node:\n  ros__parameters:\n    horizon: [5,\n", &["YAML syntax error", "line"]);
@@ -138,7 +142,14 @@ fn parameters_are_declared_and_readable_through_the_parameter_services() {
     let out = isolated_script(67, script);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
-    for line in ["sim.seed: Integer(42)", "sim.tau_s: DoubleArray([0.15])", "timing.mode: String(\"lockstep\")", "horizon: Integer(7)", "weights.speed: Double(2.5)", "control_change_cost: String(\"sum_of_squares\")"] {
+    for line in [
+        "sim.seed: Integer(42)",
+        "sim.tau_s: DoubleArray([0.15])",
+        "timing.mode: String(\"lockstep\")",
+        "horizon: Integer(7)",
+        "weights.speed: Double(2.5)",
+        "control_change_cost: String(\"sum_of_squares\")",
+    ] {
         assert!(text.lines().any(|l| l == line), "`{line}` missing from:\n{text}");
     }
 }

@@ -7,11 +7,8 @@ use std::process::Command;
 
 use platoon_plant::noise::NumpyLegacyNormal;
 
-
 fn numpy_draws(seed: u32, n: usize, std: f64) -> Vec<f64> {
-    let script = format!(
-        "import numpy as np\nnp.random.seed({seed})\nfor x in np.random.normal(0, {std}, {n}): print(repr(float(x)))"
-    );
+    let script = format!("import numpy as np\nnp.random.seed({seed})\nfor x in np.random.normal(0, {std}, {n}): print(repr(float(x)))");
     let out = Command::new(common::python())
         .args(["-c", &script])
         .output()

@@ -67,7 +67,9 @@ fn a_weight_set_mid_run_changes_the_commands_from_a_defined_step() {
 fn a_weight_set_mid_run_by_rclpy_changes_the_commands_from_a_defined_step() {
     let python = std::env::var("PLATOON_PYTHON").unwrap_or_else(|_| common::repo().join(".venv/bin/python").display().to_string());
     let client = common::repo().join("tests/ros2_peer/set_parameter.py");
-    let set = |value: &str, timeout: u32| format!("{} {} /platoon_mpc_node weights.speed {value} --timeout {timeout}", common::quote(&python), common::quote(client.to_str().unwrap()));
+    let set = |value: &str, timeout: u32| {
+        format!("{} {} /platoon_mpc_node weights.speed {value} --timeout {timeout}", common::quote(&python), common::quote(client.to_str().unwrap()))
+    };
     let refusals = [(set("10000000.0", 10), vec!["refused weights.speed", "weights.speed = 10000000.0", "[0, 1e6]"])];
     weight_set_mid_run("rclpy", &refusals, &set("20.0", 20), |script| common::isolated_lan_script(79, script));
 }

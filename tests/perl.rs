@@ -6,11 +6,11 @@ mod common;
 use platoon::config::RunConfig;
 use platoon::controllers::Controller;
 use platoon::nodes::{LEARNER_NODE, SIM_NODE};
-use platoon_plant::metrics::{evaluate, MetricWindow, RunMetrics};
-use platoon_plant::metrics::ErrorMetrics as RunTotals;
 use platoon::paper_table::{paper_tests, run_all};
-use platoon::sweep::run_controller;
 use platoon::pipeline::run;
+use platoon::sweep::run_controller;
+use platoon_plant::metrics::ErrorMetrics as RunTotals;
+use platoon_plant::metrics::{evaluate, MetricWindow, RunMetrics};
 
 fn metrics(csv: Option<&std::path::Path>, error_model: &str, perl: bool, seed: u32) -> RunMetrics {
     let mut config = RunConfig { param_files: vec![common::repo().join("params/reference_code.yaml")], overrides: vec![] };

@@ -99,7 +99,6 @@ impl Link {
     }
 }
 
-
 const ONE_ROBOT: &str = "seed: 3\nrobots:\n  - {id: 4, port: 0, start_m: 0.0}\n";
 
 #[test]
@@ -315,9 +314,24 @@ grep -q "motors stopped" e.log || exit 32
 fn platoon_run_drives_emulated_robots() {
     let dir = common::scratch("launch-robots");
     let emulator = dir.join("ring.yaml");
-    std::fs::write(&emulator, "robots:\n  - {id: 1, port: 47001, start_m: 0.6}\n  - {id: 2, port: 47002, start_m: 0.3}\n  - {id: 3, port: 47003, start_m: 0.0}\n").unwrap();
+    std::fs::write(
+        &emulator,
+        "robots:\n  - {id: 1, port: 47001, start_m: 0.6}\n  - {id: 2, port: 47002, start_m: 0.3}\n  - {id: 3, port: 47003, start_m: 0.0}\n",
+    )
+    .unwrap();
     let params = common::repo().join("params/robots_platoon.yaml");
-    let args = ["run", "--plant", "robots", "--emulator", emulator.to_str().unwrap(), "--params", params.to_str().unwrap(), "--set", "robot_bridge_node.reference.laps=0.2", "--json"];
+    let args = [
+        "run",
+        "--plant",
+        "robots",
+        "--emulator",
+        emulator.to_str().unwrap(),
+        "--params",
+        params.to_str().unwrap(),
+        "--set",
+        "robot_bridge_node.reference.laps=0.2",
+        "--json",
+    ];
     let out = common::isolated(76, &common::bin("platoon"), &args);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let run: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();

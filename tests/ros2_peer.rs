@@ -11,7 +11,6 @@ use platoon_bag::Bag;
 use platoon_msgs::{Clock, DiagnosticArray, LearnerStatus, Log, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage};
 use serde_json::Value;
 
-
 fn script(name: &str) -> String {
     common::quote(common::repo().join("tests/ros2_peer").join(name).to_str().unwrap())
 }

@@ -40,9 +40,11 @@ fn a_grid_ranks_the_same_on_any_threads_and_its_best_file_reproduces_its_row_ove
 
     // The 3 x 3 grid: position in log steps from 0.03 to 0.3 (the middle is their geometric
     // mean), speed as listed.
-    let got: BTreeSet<(String, String)> = rows.iter().map(|r| (r["platoon_mpc_node.weights.position"].clone(), r["platoon_mpc_node.weights.speed"].clone())).collect();
+    let got: BTreeSet<(String, String)> =
+        rows.iter().map(|r| (r["platoon_mpc_node.weights.position"].clone(), r["platoon_mpc_node.weights.speed"].clone())).collect();
     let middle = format!("{:.11e}", (0.03f64 * 0.3).sqrt()).parse::<f64>().unwrap().to_string();
-    let want: BTreeSet<(String, String)> = ["0.03", middle.as_str(), "0.3"].iter().flat_map(|p| ["0.5", "1.0", "2.0"].map(|s| (p.to_string(), s.to_owned()))).collect();
+    let want: BTreeSet<(String, String)> =
+        ["0.03", middle.as_str(), "0.3"].iter().flat_map(|p| ["0.5", "1.0", "2.0"].map(|s| (p.to_string(), s.to_owned()))).collect();
     assert_eq!(got, want);
     assert_eq!(rows.iter().map(|r| r["configuration"].parse::<usize>().unwrap()).collect::<BTreeSet<_>>(), (1..=9).collect());
 
@@ -119,7 +121,10 @@ fn a_latin_hypercube_is_reproducible_and_bad_spaces_stop_before_any_run() {
 
     // Every configuration runs, none meets the constraint: all results, no best file.
     let out_dir = dir.join("none_out");
-    let o = tune(&write("none.yaml", &(grid("  platoon_mpc_node.weights.speed: [1.0, 2.0]") + "constraints: [cae_p < 0]\n")), &["--out", out_dir.to_str().unwrap()]);
+    let o = tune(
+        &write("none.yaml", &(grid("  platoon_mpc_node.weights.speed: [1.0, 2.0]") + "constraints: [cae_p < 0]\n")),
+        &["--out", out_dir.to_str().unwrap()],
+    );
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("no configuration satisfies the constraints"));
     assert_eq!(rows(&std::fs::read_to_string(out_dir.join("results.csv")).unwrap()).len(), 2);

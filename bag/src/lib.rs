@@ -29,7 +29,24 @@ pub enum BagError {
 /// Types a `.msg` text refers to, as full names (`pkg/msg/Type`).
 fn dependencies(own_package: &str, text: &str) -> Vec<String> {
     let primitive = |t: &str| {
-        matches!(t, "bool" | "byte" | "char" | "float32" | "float64" | "int8" | "uint8" | "int16" | "uint16" | "int32" | "uint32" | "int64" | "uint64" | "string" | "wstring")
+        matches!(
+            t,
+            "bool"
+                | "byte"
+                | "char"
+                | "float32"
+                | "float64"
+                | "int8"
+                | "uint8"
+                | "int16"
+                | "uint16"
+                | "int32"
+                | "uint32"
+                | "int64"
+                | "uint64"
+                | "string"
+                | "wstring"
+        )
     };
     text.lines()
         .filter_map(|l| l.split('#').next().map(str::trim).filter(|l| !l.is_empty()))
@@ -155,7 +172,8 @@ impl BagWriter {
             .chunk_size(Some(chunk_size))
             .create(BufWriter::new(file))
             .map_err(|e| write_error(path, e))?;
-        let mut this = Self { path: path.to_owned(), mcap, schemas: BTreeMap::new(), channels: BTreeMap::new(), sequence: 0, unflushed: 0, counts: BTreeMap::new() };
+        let mut this =
+            Self { path: path.to_owned(), mcap, schemas: BTreeMap::new(), channels: BTreeMap::new(), sequence: 0, unflushed: 0, counts: BTreeMap::new() };
         // The header reaches the disk now, so an unwritable file fails here, not mid-run.
         this.mcap.flush().map_err(|e| this.write_err(e))?;
         Ok(this)
@@ -208,7 +226,10 @@ impl BagWriter {
     /// at its stamp (the log time for a message without one) [ns].
     pub fn write<M: RosMessage + serde::Serialize>(&mut self, topic: &str, qos: RecordedQos, msg: &M, log_time_ns: u64) -> Result<(), BagError> {
         let mut data = vec![0, 1, 0, 0];
-        data.extend(cdr_encoding::to_vec::<M, byteorder::LittleEndian>(msg).map_err(|e| BagError::Write { path: self.path.clone(), message: format!("{topic}: cannot encode {}: {e}", M::TYPE_NAME) })?);
+        data.extend(
+            cdr_encoding::to_vec::<M, byteorder::LittleEndian>(msg)
+                .map_err(|e| BagError::Write { path: self.path.clone(), message: format!("{topic}: cannot encode {}: {e}", M::TYPE_NAME) })?,
+        );
         let stamp = stamp_ns(M::TYPE_NAME, &data).unwrap_or(log_time_ns);
         self.write_raw(topic, M::TYPE_NAME, qos, &data, log_time_ns, stamp)
     }
@@ -341,7 +362,11 @@ pub fn info(path: &Path) -> Result<BagInfo, BagError> {
             .channels
             .iter()
             .enumerate()
-            .map(|(i, c)| TopicInfo { topic: c.topic.clone(), type_name: c.type_name.clone(), count: bag.messages.iter().filter(|m| m.channel == i).count() as u64 })
+            .map(|(i, c)| TopicInfo {
+                topic: c.topic.clone(),
+                type_name: c.type_name.clone(),
+                count: bag.messages.iter().filter(|m| m.channel == i).count() as u64,
+            })
             .collect();
         topics.sort_by(|a, b| a.topic.cmp(&b.topic));
         let times = || bag.messages.iter().map(|m| m.log_time_ns);
@@ -403,8 +428,8 @@ impl Bag {
         if !bytes.starts_with(mcap::MAGIC) {
             return Err(err("not an MCAP file (it does not start with the MCAP magic bytes)".into()));
         }
-        let stream = mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
-            .map_err(|e| err(format!("not an MCAP file: {e}")))?;
+        let stream =
+            mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into()).map_err(|e| err(format!("not an MCAP file: {e}")))?;
         let mut bag = Bag { path: path.to_owned(), channels: Vec::new(), messages: Vec::new(), truncated: None };
         let mut index: BTreeMap<u16, usize> = BTreeMap::new();
         for m in stream {
@@ -461,9 +486,7 @@ impl Bag {
             .filter(|m| m.channel == channel)
             .enumerate()
             .map(|(i, m)| match m.data.get(..4) {
-                Some([0, 1, 0, 0]) => cdr_encoding::from_bytes::<M, byteorder::LittleEndian>(&m.data[4..])
-                    .map(|(v, _)| v)
-                    .map_err(|e| bad(i, e.to_string())),
+                Some([0, 1, 0, 0]) => cdr_encoding::from_bytes::<M, byteorder::LittleEndian>(&m.data[4..]).map(|(v, _)| v).map_err(|e| bad(i, e.to_string())),
                 _ => Err(bad(i, "no little-endian CDR header 00 01 00 00".into())),
             })
             .collect()

@@ -54,13 +54,15 @@ fn main() {
     for (i, n) in sizes {
         for f in [Formulation::Sparse, Formulation::Condensed] {
             // Bounded work per row: fewer steps for the big problems.
-            let steps = if i * n >= 2000 { 30 } else if i * n >= 400 { 100 } else { 300 };
+            let steps = if i * n >= 2000 {
+                30
+            } else if i * n >= 400 {
+                100
+            } else {
+                300
+            };
             let (t, it) = run(i, n, f, steps);
-            println!(
-                "| {i} | {n} | {f:?} | {steps} | {:.1} us | {:.1} us | {it:.1} |",
-                percentile(&t, 0.5) * 1e6,
-                percentile(&t, 0.99) * 1e6
-            );
+            println!("| {i} | {n} | {f:?} | {steps} | {:.1} us | {:.1} us | {it:.1} |", percentile(&t, 0.5) * 1e6, percentile(&t, 0.99) * 1e6);
         }
     }
 }

@@ -8,11 +8,11 @@ use std::time::Instant;
 
 use platoon_plant::metrics::percentile;
 
+use platoon_control::learner::net::{self, NetParams};
+use platoon_control::learner::{LearnerParams, ResidualLearner};
 use platoon_msgs::{PlatoonState, VehicleState};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use platoon_control::learner::net::{self, NetParams};
-use platoon_control::learner::{LearnerParams, ResidualLearner};
 
 /// Samples of the quadratic actuator error with N(0, 1) noise, as the simulator makes them.
 fn samples(n: usize, seed: u64) -> Vec<(Vec<f64>, f64)> {

@@ -351,13 +351,7 @@ pub fn constants(type_name: &str) -> Vec<(&'static str, u8)> {
             ("STATUS_NUMERICAL_ERROR", PlatoonCommand::STATUS_NUMERICAL_ERROR),
             ("STATUS_INVALID_INPUT", PlatoonCommand::STATUS_INVALID_INPUT),
         ],
-        "rcl_interfaces/msg/Log" => vec![
-            ("DEBUG", Log::DEBUG),
-            ("INFO", Log::INFO),
-            ("WARN", Log::WARN),
-            ("ERROR", Log::ERROR),
-            ("FATAL", Log::FATAL),
-        ],
+        "rcl_interfaces/msg/Log" => vec![("DEBUG", Log::DEBUG), ("INFO", Log::INFO), ("WARN", Log::WARN), ("ERROR", Log::ERROR), ("FATAL", Log::FATAL)],
         "diagnostic_msgs/msg/DiagnosticStatus" => vec![
             ("OK", DiagnosticStatus::LEVEL_OK),
             ("WARN", DiagnosticStatus::LEVEL_WARN),
@@ -375,7 +369,24 @@ pub fn definition_of(type_name: &str) -> Option<&'static str> {
             [$((<$t>::TYPE_NAME, <$t>::DEFINITION)),*]
         };
     }
-    let all = table!(Time, Header, Clock, Log, ParameterValue, Parameter, ParameterEvent, KeyValue, DiagnosticStatus, DiagnosticArray, VehicleState, PlatoonState,
-        VehicleReference, PlatoonReference, PlatoonCommand, ResidualCorrection, LearnerStatus);
+    let all = table!(
+        Time,
+        Header,
+        Clock,
+        Log,
+        ParameterValue,
+        Parameter,
+        ParameterEvent,
+        KeyValue,
+        DiagnosticStatus,
+        DiagnosticArray,
+        VehicleState,
+        PlatoonState,
+        VehicleReference,
+        PlatoonReference,
+        PlatoonCommand,
+        ResidualCorrection,
+        LearnerStatus
+    );
     all.iter().find(|(n, _)| *n == type_name).map(|(_, d)| *d)
 }

@@ -25,8 +25,7 @@ fn parse(text: &str, own_package: &str) -> Parsed {
             Some(rest) if rest.is_empty() || rest == "[]" => format!("uint8{rest}"),
             _ => ty.to_string(),
         };
-        let is_primitive = ty.trim_end_matches("[]").chars().next().unwrap().is_lowercase()
-            && !ty.contains('/');
+        let is_primitive = ty.trim_end_matches("[]").chars().next().unwrap().is_lowercase() && !ty.contains('/');
         if !is_primitive && !ty.contains('/') {
             ty = format!("{own_package}/{ty}");
         }
@@ -42,13 +41,9 @@ fn parse(text: &str, own_package: &str) -> Parsed {
 fn check<T: RosMessage>() {
     let package = T::TYPE_NAME.split('/').next().unwrap();
     let parsed = parse(T::DEFINITION, package);
-    let rust: Vec<(String, String)> =
-        T::fields().into_iter().map(|(n, t)| (n.to_string(), t)).collect();
+    let rust: Vec<(String, String)> = T::fields().into_iter().map(|(n, t)| (n.to_string(), t)).collect();
     assert_eq!(rust, parsed.fields, "fields of {}", T::TYPE_NAME);
-    let rust_consts: Vec<(String, String)> = constants(T::TYPE_NAME)
-        .into_iter()
-        .map(|(n, v)| (n.to_string(), v.to_string()))
-        .collect();
+    let rust_consts: Vec<(String, String)> = constants(T::TYPE_NAME).into_iter().map(|(n, v)| (n.to_string(), v.to_string())).collect();
     assert_eq!(rust_consts, parsed.constants, "constants of {}", T::TYPE_NAME);
 }
 
@@ -80,10 +75,7 @@ fn standard_types_match_their_definitions() {
 #[test]
 fn every_msg_file_of_the_package_has_a_rust_type_and_is_built_by_cmake() {
     let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/msg");
-    let mut files: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().into_string().unwrap())
-        .collect();
+    let mut files: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
     files.sort();
     let mut known: Vec<String> = [
         VehicleState::TYPE_NAME,
@@ -99,8 +91,7 @@ fn every_msg_file_of_the_package_has_a_rust_type_and_is_built_by_cmake() {
     .collect();
     known.sort();
     assert_eq!(files, known);
-    let cmake = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/CMakeLists.txt"))
-        .unwrap();
+    let cmake = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/CMakeLists.txt")).unwrap();
     for f in &files {
         assert!(cmake.contains(&format!("\"msg/{f}\"")), "{f} missing from CMakeLists.txt");
     }

@@ -8,12 +8,9 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::{bail, Context as _};
 use platoon_msgs::{Clock, RosMessage, Time};
-use ros2_client::{
-    Context, RosoutRaw, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, Publisher,
-    QosProfile, Subscription,
-};
-use rustdds::DomainParticipantBuilder;
 pub use ros2_client::ros2::LogLevel;
+use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, Publisher, QosProfile, RosoutRaw, Subscription};
+use rustdds::DomainParticipantBuilder;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use serde_json::Value;
@@ -49,8 +46,7 @@ pub struct NodeArgs {
 impl NodeArgs {
     /// Parses `argv` (program name first) as `ros2 run` passes it.
     pub fn parse(default_name: &str, argv: &[String]) -> anyhow::Result<Self> {
-        let (ros, other) = ros2args::parse_ros2_args(argv)
-            .map_err(|e| anyhow::anyhow!("invalid --ros-args: {e}"))?;
+        let (ros, other) = ros2args::parse_ros2_args(argv).map_err(|e| anyhow::anyhow!("invalid --ros-args: {e}"))?;
         let mut name = default_name.to_owned();
         let mut namespace = "/".to_owned();
         // `__node` and `__ns` are remappings of the node itself and come first.
@@ -65,8 +61,7 @@ impl NodeArgs {
         if !namespace.starts_with('/') {
             namespace = format!("/{namespace}");
         }
-        ros2args::validate_namespace(&namespace)
-            .map_err(|e| anyhow::anyhow!("namespace `{namespace}`: {e}"))?;
+        ros2args::validate_namespace(&namespace).map_err(|e| anyhow::anyhow!("namespace `{namespace}`: {e}"))?;
         let remaps = ros
             .remap_rules
             .iter()
@@ -79,14 +74,7 @@ impl NodeArgs {
             .filter(|p| p.node_name.as_deref().is_none_or(|n| n == name))
             .map(|p| format!("{}:={}", p.name, yaml_text(&p.value)))
             .collect();
-        Ok(Self {
-            name,
-            namespace,
-            remaps,
-            param_files: ros.param_files.clone(),
-            param_assignments,
-            other: other.into_iter().skip(1).collect(),
-        })
+        Ok(Self { name, namespace, remaps, param_files: ros.param_files.clone(), param_assignments, other: other.into_iter().skip(1).collect() })
     }
 
     /// Parses `argv` and resolves the node's typed parameters `T` from its parameter files
@@ -126,11 +114,7 @@ impl NodeArgs {
     /// (a rule matches when its `from` resolves to the same name).
     pub fn resolve_topic(&self, topic: &str) -> String {
         let absolute = self.in_namespace(topic);
-        self.remaps
-            .iter()
-            .find(|(from, _)| self.in_namespace(from) == absolute)
-            .map(|(_, to)| self.in_namespace(to))
-            .unwrap_or(absolute)
+        self.remaps.iter().find(|(from, _)| self.in_namespace(from) == absolute).map(|(_, to)| self.in_namespace(to)).unwrap_or(absolute)
     }
 
     fn in_namespace(&self, name: &str) -> String {
@@ -303,14 +287,10 @@ impl RosNode {
             options = options.declare_parameter(&key, value);
         }
         let mut node = context
-            .new_node(
-                NodeName::new(&args.namespace, &args.name).map_err(|e| anyhow::anyhow!("node name: {e:?}"))?,
-                options,
-            )
+            .new_node(NodeName::new(&args.namespace, &args.name).map_err(|e| anyhow::anyhow!("node name: {e:?}"))?, options)
             .context("cannot create the node")?;
         if use_sim_time {
-            node.set_parameter("use_sim_time", ParameterValue::Boolean(true))
-                .map_err(|e| anyhow::anyhow!("use_sim_time: {e}"))?;
+            node.set_parameter("use_sim_time", ParameterValue::Boolean(true)).map_err(|e| anyhow::anyhow!("use_sim_time: {e}"))?;
         }
         running.store(true, Ordering::Relaxed);
         let spinner = node.spinner().context("cannot start the node's spinner")?;
@@ -365,11 +345,7 @@ impl RosNode {
         let qos = kind.qos();
         let t = self
             .node
-            .create_topic(
-                &Name::parse(&name).map_err(|e| anyhow::anyhow!("topic `{name}`: {e:?}"))?,
-                MessageTypeName::new(package, ty),
-                &qos,
-            )
+            .create_topic(&Name::parse(&name).map_err(|e| anyhow::anyhow!("topic `{name}`: {e:?}"))?, MessageTypeName::new(package, ty), &qos)
             .with_context(|| format!("cannot create topic {name}"))?;
         Ok((t, qos))
     }
@@ -379,11 +355,7 @@ impl RosNode {
         self.node.create_publisher(&t, Some(qos)).with_context(|| format!("cannot publish on {topic}"))
     }
 
-    pub fn subscription<M: RosMessage + DeserializeOwned + 'static>(
-        &mut self,
-        topic: &str,
-        kind: TopicKind,
-    ) -> anyhow::Result<Subscription<M>> {
+    pub fn subscription<M: RosMessage + DeserializeOwned + 'static>(&mut self, topic: &str, kind: TopicKind) -> anyhow::Result<Subscription<M>> {
         let (t, qos) = self.topic::<M>(topic, kind)?;
         self.node.create_subscription(&t, Some(qos)).with_context(|| format!("cannot subscribe to {topic}"))
     }
@@ -402,9 +374,7 @@ impl RosNode {
         let t = self.raw_topic(topic, ros_type, qos)?;
         let policies = rustdds::QosPolicies::from(qos);
         let subscriber = self.context.domain_participant().create_subscriber(&policies)?;
-        subscriber
-            .create_simple_datareader_no_key(&t, Some(policies))
-            .with_context(|| format!("cannot subscribe to {topic}"))
+        subscriber.create_simple_datareader_no_key(&t, Some(policies)).with_context(|| format!("cannot subscribe to {topic}"))
     }
 
     /// A publisher on the absolute `topic` that sends serialized messages as they are.
@@ -412,9 +382,7 @@ impl RosNode {
         let t = self.raw_topic(topic, ros_type, qos)?;
         let policies = rustdds::QosPolicies::from(qos);
         let publisher = self.context.domain_participant().create_publisher(&policies)?;
-        publisher
-            .create_datawriter_no_key(&t, Some(policies))
-            .with_context(|| format!("cannot publish on {topic}"))
+        publisher.create_datawriter_no_key(&t, Some(policies)).with_context(|| format!("cannot publish on {topic}"))
     }
 }
 
@@ -473,15 +441,11 @@ pub fn ros_parameters(params: &impl Serialize) -> Vec<(String, ParameterValue)> 
             Value::Number(n) if n.is_f64() => ParameterValue::Double(n.as_f64().unwrap_or_default()),
             Value::Number(n) => ParameterValue::Integer(n.as_i64().unwrap_or(i64::MAX)),
             Value::String(s) => ParameterValue::String(s.clone()),
-            Value::Array(a) if a.iter().all(Value::is_boolean) && !a.is_empty() => {
-                ParameterValue::BooleanArray(a.iter().filter_map(Value::as_bool).collect())
-            }
+            Value::Array(a) if a.iter().all(Value::is_boolean) && !a.is_empty() => ParameterValue::BooleanArray(a.iter().filter_map(Value::as_bool).collect()),
             Value::Array(a) if a.iter().all(|x| x.is_i64() || x.is_u64()) && !a.is_empty() => {
                 ParameterValue::IntegerArray(a.iter().filter_map(Value::as_i64).collect())
             }
-            Value::Array(a) if a.iter().all(Value::is_number) => {
-                ParameterValue::DoubleArray(a.iter().filter_map(Value::as_f64).collect())
-            }
+            Value::Array(a) if a.iter().all(Value::is_number) => ParameterValue::DoubleArray(a.iter().filter_map(Value::as_f64).collect()),
             Value::Array(a) => ParameterValue::StringArray(a.iter().map(|x| x.to_string()).collect()),
             Value::Null => return,
         };
@@ -503,7 +467,8 @@ mod tests {
 
     #[test]
     fn namespace_node_name_and_remaps_resolve_topics() {
-        let a = args(&["--ros-args", "-r", "__ns:=/p1", "-r", "__node:=sim_a", "-r", "platoon/state:=/other/state", "-p", "sim.seed:=4", "-p", "other_node:x:=1"]);
+        let a =
+            args(&["--ros-args", "-r", "__ns:=/p1", "-r", "__node:=sim_a", "-r", "platoon/state:=/other/state", "-p", "sim.seed:=4", "-p", "other_node:x:=1"]);
         assert_eq!(a.fully_qualified_name(), "/p1/sim_a");
         assert_eq!(a.resolve_topic("platoon/state"), "/other/state");
         assert_eq!(a.resolve_topic("platoon/reference"), "/p1/platoon/reference");

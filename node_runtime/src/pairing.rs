@@ -34,10 +34,7 @@ impl<A, B> StepPairs<A, B> {
     /// Every complete pair, oldest step first, removed from the store.
     pub fn take_ready(&mut self) -> Vec<(u64, A, B)> {
         let ready: Vec<u64> = self.a.keys().copied().filter(|k| self.b.contains_key(k)).collect();
-        ready
-            .into_iter()
-            .map(|k| (k, self.a.remove(&k).expect("listed"), self.b.remove(&k).expect("listed")))
-            .collect()
+        ready.into_iter().map(|k| (k, self.a.remove(&k).expect("listed"), self.b.remove(&k).expect("listed"))).collect()
     }
 }
 

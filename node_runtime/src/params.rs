@@ -19,7 +19,10 @@ use serde_json::Value;
 #[derive(Debug, Clone, PartialEq)]
 pub enum Source {
     /// A parameter file, and the line of the key where it is known.
-    File { path: PathBuf, line: Option<usize> },
+    File {
+        path: PathBuf,
+        line: Option<usize>,
+    },
     CommandLine,
     /// A `set_parameters` request to the running node.
     Service,
@@ -73,11 +76,7 @@ impl ParamSet {
 
     /// Where the value in force for `key` came from: a file, the command line, or the default.
     pub fn origin_of(&self, key: &str) -> String {
-        self.values
-            .iter()
-            .rev()
-            .find(|v| v.key == key || v.key.starts_with(&format!("{key}.")))
-            .map_or_else(|| "default".to_owned(), |v| v.source.to_string())
+        self.values.iter().rev().find(|v| v.key == key || v.key.starts_with(&format!("{key}."))).map_or_else(|| "default".to_owned(), |v| v.source.to_string())
     }
 
     /// An error about parameter `key` (if it is about one), prefixed with where that
@@ -97,14 +96,12 @@ impl ParamSet {
     /// Adds the values of a parameter file that apply to the node `node_fqn`
     /// (e.g. `/sim_node` or `/ns/sim_node`).
     pub fn add_file(&mut self, path: &Path, node_fqn: &str) -> Result<(), ParamError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ParamError::Read { path: path.to_owned(), message: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| ParamError::Read { path: path.to_owned(), message: e.to_string() })?;
         self.add_yaml(path, &text, node_fqn)
     }
 
     pub fn add_yaml(&mut self, path: &Path, text: &str, node_fqn: &str) -> Result<(), ParamError> {
-        let doc: Value = serde_yaml_ng::from_str(text)
-            .map_err(|e| ParamError::Syntax { path: path.to_owned(), message: e.to_string() })?;
+        let doc: Value = serde_yaml_ng::from_str(text).map_err(|e| ParamError::Syntax { path: path.to_owned(), message: e.to_string() })?;
         let layout = |message: String| ParamError::Layout { path: path.to_owned(), message };
         let root = match doc {
             Value::Null => return Ok(()),
@@ -136,11 +133,7 @@ impl ParamSet {
 
     /// [`Self::add_assignment`] of an assignment that came from `origin`, which errors name.
     pub fn add_assignment_from(&mut self, text: &str, origin: Source) -> Result<(), ParamError> {
-        let fail = |message: &str| ParamError::Assignment {
-            origin: origin.clone(),
-            text: text.to_owned(),
-            message: message.to_owned(),
-        };
+        let fail = |message: &str| ParamError::Assignment { origin: origin.clone(), text: text.to_owned(), message: message.to_owned() };
         let (key, raw) = text.split_once(":=").ok_or_else(|| fail("expected `name:=value`"))?;
         if key.is_empty() {
             return Err(fail("empty parameter name"));
@@ -181,12 +174,7 @@ impl ParamSet {
                     suggestion: suggest(&v.key, known.keys()),
                 });
             };
-            let invalid = |message: String| ParamError::Invalid {
-                origin: v.source.clone(),
-                key: v.key.clone(),
-                value: v.value.to_string(),
-                message,
-            };
+            let invalid = |message: String| ParamError::Invalid { origin: v.source.clone(), key: v.key.clone(), value: v.value.to_string(), message };
             if !same_kind(default, &v.value) {
                 return Err(invalid(format!("expected {}", describe_kind(default))));
             }
@@ -237,8 +225,13 @@ pub fn key_lines(text: &str) -> BTreeMap<Vec<String>, usize> {
 
     enum Frame {
         /// A mapping at `path`, with the key whose value comes next.
-        Map { path: Vec<String>, key: Option<String> },
-        Seq { path: Vec<String> },
+        Map {
+            path: Vec<String>,
+            key: Option<String>,
+        },
+        Seq {
+            path: Vec<String>,
+        },
     }
     #[derive(Default)]
     struct Lines {
@@ -330,12 +323,8 @@ fn set_path(tree: &mut Value, key: &str, value: Value) -> Value {
 
 fn same_kind(default: &Value, given: &Value) -> bool {
     match (default, given) {
-        (Value::Number(_), Value::Number(_))
-        | (Value::Bool(_), Value::Bool(_))
-        | (Value::String(_), Value::String(_)) => true,
-        (Value::Array(d), Value::Array(g)) => {
-            g.is_empty() || d.first().is_none_or(|d0| g.iter().all(|x| same_kind(d0, x)))
-        }
+        (Value::Number(_), Value::Number(_)) | (Value::Bool(_), Value::Bool(_)) | (Value::String(_), Value::String(_)) => true,
+        (Value::Array(d), Value::Array(g)) => g.is_empty() || d.first().is_none_or(|d0| g.iter().all(|x| same_kind(d0, x))),
         _ => false,
     }
 }

@@ -7,8 +7,8 @@
 //! - `/clock`: best effort, keep last 1, as ROS 2 publishes it.
 //! - `/diagnostics`: reliable, volatile, keep last 10 (the ROS 2 default profile).
 
-use ros2_client::qos::{Durability, History, Reliability, WhenFull};
 use platoon_msgs::{Clock, DiagnosticArray, LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage};
+use ros2_client::qos::{Durability, History, Reliability, WhenFull};
 use ros2_client::QosProfile;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -31,12 +31,7 @@ impl TopicKind {
             TopicKind::Latched => (reliable, Durability::TransientLocal, 1),
             TopicKind::Clock => (Reliability::BestEffort, Durability::Volatile, 1),
         };
-        QosProfile {
-            reliability,
-            durability,
-            history: History::KeepLast { depth },
-            ..QosProfile::publisher_default()
-        }
+        QosProfile { reliability, durability, history: History::KeepLast { depth }, ..QosProfile::publisher_default() }
     }
 }
 

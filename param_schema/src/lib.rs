@@ -130,9 +130,7 @@ pub fn allowed(field: &Value, root: &Value) -> Option<String> {
         };
     }
     // (bound, whether it is inclusive)
-    let bound = |inclusive: &str, exclusive: &str| {
-        field.get(exclusive).map(|v| (number(v), false)).or_else(|| field.get(inclusive).map(|v| (number(v), true)))
-    };
+    let bound = |inclusive: &str, exclusive: &str| field.get(exclusive).map(|v| (number(v), false)).or_else(|| field.get(inclusive).map(|v| (number(v), true)));
     let (lo, hi) = (bound("minimum", "exclusiveMinimum"), bound("maximum", "exclusiveMaximum"));
     if lo.is_none() && hi.is_none() {
         return None;

@@ -248,11 +248,7 @@ impl StepCounters {
         let mut t = self.step_times_s.clone();
         t.sort_by(f64::total_cmp);
         let at = |q: f64| crate::metrics::percentile(&t, q) * 1e3;
-        vec![
-            ("step_time_p50_ms", format!("{:.3}", at(0.5))),
-            ("step_time_p99_ms", format!("{:.3}", at(0.99))),
-            ("step_time_max_ms", format!("{:.3}", at(1.0))),
-        ]
+        vec![("step_time_p50_ms", format!("{:.3}", at(0.5))), ("step_time_p99_ms", format!("{:.3}", at(0.99))), ("step_time_max_ms", format!("{:.3}", at(1.0)))]
     }
 }
 
@@ -418,7 +414,10 @@ impl StepArbiter {
                 if self.learner_answers && self.inputs.residual_mps.is_none() {
                     self.learner_answers = false;
                     self.residual_seen = false;
-                    let text = format!("no residual within {:.2} s (residual.timeout_s): physics commands alone until the learner answers again", self.residual.timeout_s);
+                    let text = format!(
+                        "no residual within {:.2} s (residual.timeout_s): physics commands alone until the learner answers again",
+                        self.residual.timeout_s
+                    );
                     self.notice(true, text);
                 }
                 return Decision::Apply(self.apply(now_s, false));
@@ -429,7 +428,10 @@ impl StepArbiter {
             return Decision::Wait { until_s: residual_due.min(resend_at) };
         }
         if now_s - self.started_s >= self.timing.command_timeout_s {
-            return Decision::GiveUp(format!("no valid command for step {} within {:.1} s (timing.command_timeout_s)", self.step, self.timing.command_timeout_s));
+            return Decision::GiveUp(format!(
+                "no valid command for step {} within {:.1} s (timing.command_timeout_s)",
+                self.step, self.timing.command_timeout_s
+            ));
         }
         if now_s >= resend_at {
             return self.resend(now_s);
@@ -471,7 +473,10 @@ impl StepArbiter {
         if missing_s > hold_s {
             self.counters.slowing_steps += 1;
             if (self.missing - 1) as f64 * self.period_s <= hold_s {
-                let text = format!("no command for {missing_s:.2} s: ramping every follower's command down at {} m/s^2 (timing.stop_decel_mps2)", self.timing.stop_decel_mps2);
+                let text = format!(
+                    "no command for {missing_s:.2} s: ramping every follower's command down at {} m/s^2 (timing.stop_decel_mps2)",
+                    self.timing.stop_decel_mps2
+                );
                 self.notice(true, text);
             }
         }
@@ -613,7 +618,11 @@ mod tests {
         assert!(peers_ready(&t, &off, &p));
         assert!(!peers_ready(&t, &on, &p));
         assert!(!peers_ready(&t, &off, &Peers { state_subscribers: 1, ..p }));
-        assert!(peers_ready(&TimingParams { wait_for_subscribers: 0, ..t.clone() }, &on, &Peers { state_subscribers: 0, command_publishers: 0, residual_publishers: 0 }));
+        assert!(peers_ready(
+            &TimingParams { wait_for_subscribers: 0, ..t.clone() },
+            &on,
+            &Peers { state_subscribers: 0, command_publishers: 0, residual_publishers: 0 }
+        ));
         assert_eq!(startup_failure(&t, &on, &p), "2 of 2 state subscribers, 1 command publishers, 0 residual publishers after 60 s (timing.startup_timeout_s)");
     }
 }

@@ -7,8 +7,8 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::arbiter::{ResidualParams, TimingParams};
-use crate::sim::{SimCore, SimError, SimParams};
 use crate::scenario::{self, GapWarning, IdmParams, Scenario, ScenarioError};
+use crate::sim::{SimCore, SimError, SimParams};
 
 /// Where the reference comes from.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -31,13 +31,7 @@ pub struct ScenarioParams {
 
 impl Default for ScenarioParams {
     fn default() -> Self {
-        Self {
-            reference_csv: String::new(),
-            initial_gap_m: 20.0,
-            idm: IdmParams::default(),
-            check_gap_min_m: 5.0,
-            check_gap_max_m: 80.0,
-        }
+        Self { reference_csv: String::new(), initial_gap_m: 20.0, idm: IdmParams::default(), check_gap_min_m: 5.0, check_gap_max_m: 80.0 }
     }
 }
 

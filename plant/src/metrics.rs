@@ -1,9 +1,9 @@
 //! The paper's metrics: cumulative absolute error (CAE), maximum absolute error (the paper's
 //! "MAE") and mean squared error of position and speed against the reference.
 
+use crate::scenario::Scenario;
 use platoon_msgs::PlatoonState;
 use serde::{Deserialize, Serialize};
-use crate::scenario::Scenario;
 
 /// Errors of one vehicle, or of the whole platoon (sums for CAE, maxima, means for MSE).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]

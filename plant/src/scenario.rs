@@ -3,8 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
-use platoon_msgs::{Header, PlatoonReference, VehicleReference};
 use param_schema::RangeError;
+use platoon_msgs::{Header, PlatoonReference, VehicleReference};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -59,11 +59,7 @@ pub struct GapWarning {
 
 impl std::fmt::Display for GapWarning {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "reference gap between vehicle {} and {} is {:.3} m at step {}, outside the MPC's gap bounds",
-            self.ahead, self.behind, self.gap_m, self.step
-        )
+        write!(f, "reference gap between vehicle {} and {} is {:.3} m at step {}, outside the MPC's gap bounds", self.ahead, self.behind, self.gap_m, self.step)
     }
 }
 
@@ -71,12 +67,7 @@ impl Scenario {
     /// Builds a scenario from speed profiles (`speeds[0]` is the leader): positions by the
     /// trapezoid rule from `initial_positions_m`, accelerations by forward difference with
     /// the last one 0, as the reference implementation does.
-    pub fn from_speeds(
-        source: String,
-        dt_s: f64,
-        speeds: Vec<Vec<f64>>,
-        initial_positions_m: &[f64],
-    ) -> Result<Self, ScenarioError> {
+    pub fn from_speeds(source: String, dt_s: f64, speeds: Vec<Vec<f64>>, initial_positions_m: &[f64]) -> Result<Self, ScenarioError> {
         if initial_positions_m.len() != speeds.len() {
             return Err(RangeError {
                 key: "initial_positions_m".into(),
@@ -85,11 +76,7 @@ impl Scenario {
             }
             .into());
         }
-        let mut tracks: Vec<Track> = speeds
-            .into_iter()
-            .zip(initial_positions_m)
-            .map(|(v, &p0)| track_from_speed(v, p0, dt_s))
-            .collect();
+        let mut tracks: Vec<Track> = speeds.into_iter().zip(initial_positions_m).map(|(v, &p0)| track_from_speed(v, p0, dt_s)).collect();
         let leader = tracks.remove(0);
         Ok(Self { source, dt_s, leader, followers: tracks })
     }
@@ -157,8 +144,7 @@ fn track_from_speed(speed_mps: Vec<f64>, p0: f64, dt_s: f64) -> Track {
         p += dt_s * (w[0] + w[1]) / 2.0;
         position_m.push(p);
     }
-    let mut acceleration_mps2: Vec<f64> =
-        speed_mps.windows(2).map(|w| (w[1] - w[0]) / dt_s).collect();
+    let mut acceleration_mps2: Vec<f64> = speed_mps.windows(2).map(|w| (w[1] - w[0]) / dt_s).collect();
     acceleration_mps2.push(0.0);
     Track { position_m, speed_mps, acceleration_mps2 }
 }
@@ -172,26 +158,19 @@ pub fn evenly_spaced(followers: usize, gap_m: f64) -> Vec<f64> {
 /// (`Speed1,...` also accepted), speeds in m/s, a constant time step.
 /// Returns the time step [s] and the speed columns (leader first).
 pub fn read_speed_csv(path: &Path) -> Result<(f64, Vec<Vec<f64>>), ScenarioError> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|source| ScenarioError::Io { path: path.to_owned(), source })?;
+    let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Io { path: path.to_owned(), source })?;
     parse_speed_csv(path, &text)
 }
 
 pub fn parse_speed_csv(path: &Path, text: &str) -> Result<(f64, Vec<Vec<f64>>), ScenarioError> {
-    let csv_err = |e: csv::Error| ScenarioError::Csv {
-        path: path.to_owned(),
-        line: e.position().map_or(0, |p| p.line()),
-        message: e.to_string(),
-    };
+    let csv_err = |e: csv::Error| ScenarioError::Csv { path: path.to_owned(), line: e.position().map_or(0, |p| p.line()), message: e.to_string() };
     let mut reader = csv::ReaderBuilder::new().trim(csv::Trim::All).from_reader(text.as_bytes());
     let header: Vec<String> = reader.headers().map_err(csv_err)?.iter().map(str::to_owned).collect();
     let speed_index = |h: &str| {
         let rest = h.strip_prefix("Speed")?;
         rest.strip_prefix('_').unwrap_or(rest).parse::<usize>().ok()
     };
-    let ok = header.len() >= 3
-        && header[0] == "Time"
-        && header[1..].iter().enumerate().all(|(i, h)| speed_index(h) == Some(i + 1));
+    let ok = header.len() >= 3 && header[0] == "Time" && header[1..].iter().enumerate().all(|(i, h)| speed_index(h) == Some(i + 1));
     if !ok {
         return Err(ScenarioError::Header { path: path.to_owned(), header: header.join(",") });
     }
@@ -201,13 +180,11 @@ pub fn parse_speed_csv(path: &Path, text: &str) -> Result<(f64, Vec<Vec<f64>>), 
         let record = record.map_err(csv_err)?;
         let line = record.position().map_or(0, |p| p.line());
         for (j, field) in record.iter().enumerate() {
-            let value: f64 = field.parse().ok().filter(|v: &f64| v.is_finite()).ok_or_else(|| {
-                ScenarioError::Value {
-                    path: path.to_owned(),
-                    line,
-                    column: header[j].clone(),
-                    value: field.to_owned(),
-                }
+            let value: f64 = field.parse().ok().filter(|v: &f64| v.is_finite()).ok_or_else(|| ScenarioError::Value {
+                path: path.to_owned(),
+                line,
+                column: header[j].clone(),
+                value: field.to_owned(),
             })?;
             if j == 0 {
                 times.push((line, value));
@@ -217,11 +194,7 @@ pub fn parse_speed_csv(path: &Path, text: &str) -> Result<(f64, Vec<Vec<f64>>), 
         }
     }
     if times.len() < 2 {
-        return Err(ScenarioError::TooShort {
-            source_name: path.display().to_string(),
-            rows: times.len(),
-            needed: 2,
-        });
+        return Err(ScenarioError::TooShort { source_name: path.display().to_string(), rows: times.len(), needed: 2 });
     }
     let first_dt_s = times[1].1 - times[0].1;
     for w in times.windows(2) {
@@ -307,9 +280,7 @@ impl Default for IdmParams {
 /// (T = 2.0 s) to their two decimals.
 pub fn idm_speeds(p: &IdmParams) -> Result<Vec<Vec<f64>>, ScenarioError> {
     param_schema::check(p).map_err(|e| RangeError { key: format!("idm.{}", e.key), ..e })?;
-    let leader_speed = |k: usize| {
-        p.leader_base_speed_mps + p.leader_amplitude_mps * (p.leader_frequency_per_step * k as f64).sin()
-    };
+    let leader_speed = |k: usize| p.leader_base_speed_mps + p.leader_amplitude_mps * (p.leader_frequency_per_step * k as f64).sin();
     let v_start = p.leader_base_speed_mps;
     let desired_gap = |v: f64, dv: f64| {
         p.jam_distance_m
@@ -329,10 +300,7 @@ pub fn idm_speeds(p: &IdmParams) -> Result<Vec<Vec<f64>>, ScenarioError> {
         new_v[0] = leader_speed(k + 1);
         for i in 1..p.vehicles {
             let s = x[i - 1] - x[i];
-            let accel = p.max_acceleration_mps2
-                * (1.0
-                    - (v[i] / p.desired_speed_mps).powf(p.exponent)
-                    - (desired_gap(v[i], v[i] - v[i - 1]) / s).powi(2));
+            let accel = p.max_acceleration_mps2 * (1.0 - (v[i] / p.desired_speed_mps).powf(p.exponent) - (desired_gap(v[i], v[i] - v[i - 1]) / s).powi(2));
             new_v[i] = v[i] + accel * p.dt_s;
         }
         for i in 0..p.vehicles {

@@ -1,15 +1,15 @@
 //! [`SimCore`]: one platoon simulation, stepped by whoever owns it (the node or the
 //! in-process pipeline). It has no clock and no I/O: time is the step index times `dt`.
 
-use platoon_msgs::{Header, PlatoonReference, PlatoonState, Time, VehicleState};
 use param_schema::RangeError;
+use platoon_msgs::{Header, PlatoonReference, PlatoonState, Time, VehicleState};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::arbiter::{check_speeds, SpeedsError};
 use crate::noise::NumpyLegacyNormal;
-use crate::vehicle::{ErrorModel, MotorModel, VehicleKinematics};
 use crate::scenario::Scenario;
+use crate::vehicle::{ErrorModel, MotorModel, VehicleKinematics};
 
 /// Parameters of the simulation (the `sim_node` parameters that shape the plant).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -34,14 +34,7 @@ pub struct SimParams {
 
 impl Default for SimParams {
     fn default() -> Self {
-        Self {
-            tau_s: vec![0.15],
-            error_model: ErrorModel::default(),
-            motor: MotorModel::default(),
-            seed: 1,
-            steps: 0,
-            preview_steps: 6,
-        }
+        Self { tau_s: vec![0.15], error_model: ErrorModel::default(), motor: MotorModel::default(), seed: 1, steps: 0, preview_steps: 6 }
     }
 }
 
@@ -81,13 +74,7 @@ impl SimCore {
         let tau_s = match params.tau_s.len() {
             1 => vec![params.tau_s[0]; n],
             len if len == n => params.tau_s.clone(),
-            _ => {
-                return Err(parameter_error(
-                    "tau_s",
-                    &params.tau_s,
-                    format!("one value, or one per follower ({n})"),
-                ))
-            }
+            _ => return Err(parameter_error("tau_s", &params.tau_s, format!("one value, or one per follower ({n})"))),
         };
         let available = scenario.len().saturating_sub(params.preview_steps) as u64;
         let steps = if params.steps == 0 { available } else { params.steps };
@@ -101,11 +88,7 @@ impl SimCore {
         let vehicles = scenario
             .followers
             .iter()
-            .map(|t| VehicleKinematics {
-                position_m: t.position_m[0],
-                speed_mps: t.speed_mps[0],
-                acceleration_mps2: t.acceleration_mps2[0],
-            })
+            .map(|t| VehicleKinematics { position_m: t.position_m[0], speed_mps: t.speed_mps[0], acceleration_mps2: t.acceleration_mps2[0] })
             .collect();
         let start_speed: Vec<f64> = scenario.followers.iter().map(|t| t.speed_mps[0]).collect();
         Ok(Self {

@@ -18,9 +18,7 @@ impl VehicleKinematics {
     /// `a' = (dt/tau)(s - v)`, where `s` is the speed the actuator produced [m/s].
     pub fn step(&self, actuator_speed_mps: f64, dt_s: f64, tau_s: f64) -> Self {
         Self {
-            position_m: self.position_m
-                + self.speed_mps * dt_s
-                + self.acceleration_mps2 * dt_s * dt_s / 2.0,
+            position_m: self.position_m + self.speed_mps * dt_s + self.acceleration_mps2 * dt_s * dt_s / 2.0,
             speed_mps: self.speed_mps + self.acceleration_mps2 * dt_s,
             acceleration_mps2: dt_s / tau_s * (actuator_speed_mps - self.speed_mps),
         }
@@ -73,13 +71,7 @@ pub struct ErrorModel {
 
 impl Default for ErrorModel {
     fn default() -> Self {
-        Self {
-            kind: ErrorModelKind::Quadratic,
-            affine_gain: 1.1,
-            quadratic_coefficient: 0.01,
-            offset_mps: -3.0,
-            noise_std_mps: 1.0,
-        }
+        Self { kind: ErrorModelKind::Quadratic, affine_gain: 1.1, quadratic_coefficient: 0.01, offset_mps: -3.0, noise_std_mps: 1.0 }
     }
 }
 
@@ -89,14 +81,8 @@ impl ErrorModel {
     pub fn apply(&self, q: f64, noise: &mut NumpyLegacyNormal) -> f64 {
         match self.kind {
             ErrorModelKind::None => q,
-            ErrorModelKind::Affine => {
-                self.affine_gain * q + self.offset_mps + noise.normal(0.0, self.noise_std_mps)
-            }
-            ErrorModelKind::Quadratic => {
-                q + self.quadratic_coefficient * q * q
-                    + self.offset_mps
-                    + noise.normal(0.0, self.noise_std_mps)
-            }
+            ErrorModelKind::Affine => self.affine_gain * q + self.offset_mps + noise.normal(0.0, self.noise_std_mps),
+            ErrorModelKind::Quadratic => q + self.quadratic_coefficient * q * q + self.offset_mps + noise.normal(0.0, self.noise_std_mps),
         }
     }
 }

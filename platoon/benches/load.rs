@@ -36,9 +36,7 @@ fn json(out: Output) -> Value {
 
 fn row(name: &str, wall_s: f64, run: &Value) {
     let d = &run["sim_diagnostics"];
-    let mib = |node: &str, key: &str| {
-        run["memory"].as_array().unwrap().iter().find(|m| m["node"] == node).map_or(0.0, |m| m[key].as_f64().unwrap() / 1024.0)
-    };
+    let mib = |node: &str, key: &str| run["memory"].as_array().unwrap().iter().find(|m| m["node"] == node).map_or(0.0, |m| m[key].as_f64().unwrap() / 1024.0);
     println!(
         "| {name} | {} | {wall_s:.1} s | {} / {} / {} ms | {} | {:.0} / {:.0} / {:.0} | {:.0} / {:.0} / {:.0} |",
         run["steps"],

@@ -6,13 +6,13 @@ use std::collections::BTreeMap;
 
 use anyhow::{bail, Context as _};
 use platoon_bag::Bag;
-use platoon_msgs::{LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage};
 use platoon_control::learner::ResidualLearner;
-use serde::Serialize;
+use platoon_msgs::{LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage};
 use platoon_plant::scenario::{Scenario, Track};
+use serde::Serialize;
 
-use platoon_plant::metrics::{self, percentile, MetricWindow, RunMetrics};
 use crate::pipeline::RunRecord;
+use platoon_plant::metrics::{self, percentile, MetricWindow, RunMetrics};
 
 /// A run as its bag holds it.
 #[derive(Debug, Clone)]
@@ -50,7 +50,9 @@ impl RecordedRun {
         let residual_by_step = residuals.iter().map(|r| (r.step, r.residual_mps.clone())).collect();
         let command_by_step = commands.iter().map(|c| (c.step, c.speed_command_mps.clone())).collect();
         let record = RunRecord::from_messages(states, commands, residuals, statuses);
-        if let Some(s) = record.states.iter().find(|s| s.step as usize >= scenario.len() || !scenario.followers.iter().all(|f| f.position_m[s.step as usize].is_finite())) {
+        if let Some(s) =
+            record.states.iter().find(|s| s.step as usize >= scenario.len() || !scenario.followers.iter().all(|f| f.position_m[s.step as usize].is_finite()))
+        {
             bail!("{}: the reference of step {} is not in the bag", bag.path.display(), s.step);
         }
         Ok(Self { record, scenario, residual_by_step, command_by_step })

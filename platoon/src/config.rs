@@ -8,13 +8,13 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::Context as _;
-use serde::de::DeserializeOwned;
-use serde::Serialize;
 use node_runtime::{node::RUNTIME_KEYS, params::Source, ParamError, ParamSet};
 use platoon_control::learner::{LearnerParams, ResidualLearner};
 use platoon_control::mpc::{MpcCore, MpcParams};
 use platoon_plant::robots::bridge::BridgeParams;
 use platoon_plant::{SimCore, SimNodeParams};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
 
 use crate::controllers::Controller;
 use crate::nodes::{BRIDGE_NODE, LEARNER_NODE, MPC_NODE, NODES, SIM_NODE};

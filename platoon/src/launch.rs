@@ -7,9 +7,9 @@ use std::time::Duration;
 
 use anyhow::{bail, Context as _};
 use futures::StreamExt;
-use ros2_client::Log;
 use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
+use ros2_client::Log;
 use tokio::process::{Child, Command};
 
 use crate::config::RunConfig;
@@ -27,12 +27,7 @@ fn node_binary(name: &str) -> anyhow::Result<PathBuf> {
 }
 
 fn spawn(name: &str, args: Vec<String>) -> anyhow::Result<Child> {
-    Command::new(node_binary(name)?)
-        .args(args)
-        .stdin(Stdio::null())
-        .kill_on_drop(true)
-        .spawn()
-        .with_context(|| format!("cannot start {name}"))
+    Command::new(node_binary(name)?).args(args).stdin(Stdio::null()).kill_on_drop(true).spawn().with_context(|| format!("cannot start {name}"))
 }
 
 /// What the launcher saw besides the run record.
@@ -168,7 +163,12 @@ pub async fn run_dds(
             let mut args = node_args(RECORDER_NODE, config);
             // The simulator is the clock: log times are simulation times.
             let sim_time = *plant == Plant::Sim;
-            args.extend(["-p".to_owned(), format!("output:={}", serde_json::to_string(&path.display().to_string())?), "-p".to_owned(), format!("use_sim_time:={sim_time}")]);
+            args.extend([
+                "-p".to_owned(),
+                format!("output:={}", serde_json::to_string(&path.display().to_string())?),
+                "-p".to_owned(),
+                format!("use_sim_time:={sim_time}"),
+            ]);
             let mut child = spawn(RECORDER_NODE, args)?;
             wait_for_recorder(&mut child, &mut diag_stream, &recorder_name).await?;
             Some(child)

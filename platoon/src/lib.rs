@@ -10,7 +10,7 @@ pub mod param_docs;
 pub mod param_tool;
 pub mod pipeline;
 pub mod play;
+pub mod plot;
 pub mod run_bag;
 pub mod sweep;
 pub mod tune;
-pub mod plot;

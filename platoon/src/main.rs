@@ -7,11 +7,11 @@ use anyhow::Context as _;
 use clap::{Parser, Subcommand, ValueEnum};
 use platoon::config::RunConfig;
 use platoon::controllers::Controller;
-use platoon::nodes::{LEARNER_NODE, SIM_NODE};
-use platoon_plant::metrics::{self, percentile, MetricWindow, RunMetrics};
 use platoon::launch::{Observations, Plant};
+use platoon::nodes::{LEARNER_NODE, SIM_NODE};
 use platoon::pipeline::{self, RunRecord};
 use platoon::sweep;
+use platoon_plant::metrics::{self, percentile, MetricWindow, RunMetrics};
 use platoon_plant::robots::emulator::EmulatorConfig;
 
 #[derive(Parser)]
@@ -245,11 +245,8 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
             .collect();
         obj.insert("retrains".into(), retrains.into());
         if let Some(seen) = seen {
-            let diag: serde_json::Map<String, serde_json::Value> = seen
-                .sim_status
-                .iter()
-                .flat_map(|s| s.values.iter().map(|kv| (kv.key.clone(), kv.value.clone().into())))
-                .collect();
+            let diag: serde_json::Map<String, serde_json::Value> =
+                seen.sim_status.iter().flat_map(|s| s.values.iter().map(|kv| (kv.key.clone(), kv.value.clone().into()))).collect();
             obj.insert("sim_diagnostics".into(), diag.into());
             obj.insert("clock_ns".into(), seen.clock_ns.clone().into());
             obj.insert("memory".into(), serde_json::to_value(&seen.memory).expect("memory serializes"));
@@ -272,11 +269,7 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
         row(format!("{}", i + 1), e);
     }
     row("total".into(), &m.total);
-    println!(
-        "MPC solve time: median {:.0} us, p99 {:.0} us; fallback commands: {fallbacks}",
-        percentile(&solve, 0.5) * 1e6,
-        percentile(&solve, 0.99) * 1e6
-    );
+    println!("MPC solve time: median {:.0} us, p99 {:.0} us; fallback commands: {fallbacks}", percentile(&solve, 0.5) * 1e6, percentile(&solve, 0.99) * 1e6);
     if let Some(status) = seen.and_then(|s| s.sim_status.as_ref()) {
         println!("{}: {}", status.name.trim_start_matches('/'), status.message);
         let value = |k: &str| status.values.iter().find(|kv| kv.key == k).map(|kv| kv.value.clone());
@@ -334,10 +327,7 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Cmd::Bag(BagCmd::Eval { files, json }) => {
-            let evals = files
-                .iter()
-                .map(|f| platoon::bag_eval::open(f).and_then(|b| platoon::bag_eval::evaluate(&b)))
-                .collect::<anyhow::Result<Vec<_>>>()?;
+            let evals = files.iter().map(|f| platoon::bag_eval::open(f).and_then(|b| platoon::bag_eval::evaluate(&b))).collect::<anyhow::Result<Vec<_>>>()?;
             if json {
                 println!("{}", serde_json::to_string(&evals)?);
             } else {
@@ -365,12 +355,21 @@ fn main() -> anyhow::Result<()> {
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
-                println!("{}: {} vehicle-steps replayed, {} retrains ({} accepted)", r.file, r.samples, r.retrains.len(), r.retrains.iter().filter(|s| s.accepted).count());
+                println!(
+                    "{}: {} vehicle-steps replayed, {} retrains ({} accepted)",
+                    r.file,
+                    r.samples,
+                    r.retrains.len(),
+                    r.retrains.iter().filter(|s| s.accepted).count()
+                );
                 println!("MSE against the realized residual [(m/s)^2]:");
                 println!("  replayed learner   {:.6}", r.mse_replayed_vs_realized);
                 println!("  recorded residual  {:.6}", r.mse_recorded_vs_realized);
                 println!("  no correction      {:.6}", r.mse_zero_vs_realized);
-                println!("replayed vs recorded residual: MSE {:.3e} (m/s)^2, max |diff| {:.3e} m/s", r.mse_replayed_vs_recorded, r.max_abs_replayed_vs_recorded);
+                println!(
+                    "replayed vs recorded residual: MSE {:.3e} (m/s)^2, max |diff| {:.3e} m/s",
+                    r.mse_replayed_vs_recorded, r.max_abs_replayed_vs_recorded
+                );
             }
         }
         Cmd::PaperTable { seeds, out, scenario1, scenario2, params, jobs } => {
@@ -455,9 +454,13 @@ fn main() -> anyhow::Result<()> {
                     let bridge = params.bridge()?;
                     let need = params.mpc.reference_len();
                     if bridge.reference.preview_steps < need {
-                        anyhow::bail!("robot_bridge_node reference.preview_steps = {}, but platoon_mpc_node needs {need} reference entries", bridge.reference.preview_steps);
+                        anyhow::bail!(
+                            "robot_bridge_node reference.preview_steps = {}, but platoon_mpc_node needs {need} reference entries",
+                            bridge.reference.preview_steps
+                        );
                     }
-                    let emulator = emulator.map(|e| std::fs::canonicalize(&e).map_err(|err| anyhow::anyhow!("--emulator {}: {err}", e.display()))).transpose()?;
+                    let emulator =
+                        emulator.map(|e| std::fs::canonicalize(&e).map_err(|err| anyhow::anyhow!("--emulator {}: {err}", e.display()))).transpose()?;
                     let (scenario, steps) = (bridge.scenario()?, bridge.steps() as u64);
                     (params, None, scenario, steps, Plant::Robots { emulator })
                 }
@@ -488,7 +491,8 @@ fn main() -> anyhow::Result<()> {
                 _ => {
                     drop((mpc, learner));
                     let rt = tokio::runtime::Runtime::new()?;
-                    let (record, seen) = rt.block_on(platoon::launch::run_dds(&config, &plant, steps, &namespace, with_learner, bag.as_deref(), external_subscribers))?;
+                    let (record, seen) =
+                        rt.block_on(platoon::launch::run_dds(&config, &plant, steps, &namespace, with_learner, bag.as_deref(), external_subscribers))?;
                     (record, Some(seen))
                 }
             };
@@ -522,9 +526,8 @@ fn tune(path: &Path, seeds: u32, jobs: usize, out: Option<PathBuf>, top: usize) 
         space.scenarios.len().max(1),
         seed_list.len()
     );
-    let bar = indicatif::ProgressBar::new(runs as u64).with_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs, {elapsed} elapsed, about {eta} left").expect("a valid template"),
-    );
+    let bar = indicatif::ProgressBar::new(runs as u64)
+        .with_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs, {elapsed} elapsed, about {eta} left").expect("a valid template"));
     let started = Instant::now();
     let evals = space.evaluate(&configs, &seed_list, jobs, |n| bar.set_position(n as u64));
     bar.finish_and_clear();
@@ -540,11 +543,7 @@ fn tune(path: &Path, seeds: u32, jobs: usize, out: Option<PathBuf>, top: usize) 
     };
     write("results.csv", &tune::csv(&space, &configs, &evals, &order)?)?;
     write("table.md", &table)?;
-    eprintln!(
-        "{runs} runs in {elapsed:.1} s ({:.2} configurations/s); every result in {}",
-        configs.len() as f64 / elapsed,
-        dir.join("results.csv").display()
-    );
+    eprintln!("{runs} runs in {elapsed:.1} s ({:.2} configurations/s); every result in {}", configs.len() as f64 / elapsed, dir.join("results.csv").display());
     let best = order[0];
     if evals[best].error.is_some() || !evals[best].feasible {
         anyhow::bail!("no configuration satisfies the constraints and runs (see {})", dir.join("results.csv").display());

@@ -63,9 +63,8 @@ pub fn test_config(base: &RunConfig, test: &Test) -> anyhow::Result<RunConfig> {
 /// `jobs` threads.
 pub fn run_all(base: &RunConfig, tests: &[Test], seeds: &[u32], jobs: usize) -> anyhow::Result<Vec<Vec<Vec<ErrorMetrics>>>> {
     let configs = tests.iter().map(|t| test_config(base, t)).collect::<anyhow::Result<Vec<_>>>()?;
-    let work: Vec<(usize, usize, usize)> = (0..tests.len())
-        .flat_map(|t| (0..CONTROLLERS.len()).flat_map(move |m| (0..seeds.len()).map(move |s| (t, m, s))))
-        .collect();
+    let work: Vec<(usize, usize, usize)> =
+        (0..tests.len()).flat_map(|t| (0..CONTROLLERS.len()).flat_map(move |m| (0..seeds.len()).map(move |s| (t, m, s)))).collect();
     let outcomes = parallel_map(&work, jobs, |&(t, m, s)| run_controller(&configs[t], &CONTROLLERS[m], seeds[s]), |_| ());
     let mut results = vec![vec![vec![ErrorMetrics::default(); seeds.len()]; CONTROLLERS.len()]; tests.len()];
     for (&(t, m, s), outcome) in work.iter().zip(outcomes) {
@@ -118,7 +117,8 @@ pub fn render(tests: &[Test], seeds: &[u32], results: &[Vec<Vec<ErrorMetrics>>])
     let mut md = String::new();
     let best_label = CONTROLLERS[best()].label;
     writeln!(md, "# Table 2, reproduced\n").unwrap();
-    writeln!(md, "Mean ± standard deviation over seeds {seeds:?}; the paper's value in brackets. Gap = (X - {best_label}) / X * 100 from the means.\n").unwrap();
+    writeln!(md, "Mean ± standard deviation over seeds {seeds:?}; the paper's value in brackets. Gap = (X - {best_label}) / X * 100 from the means.\n")
+        .unwrap();
     for (t, test) in tests.iter().enumerate() {
         let reference = test.reference_csv.as_ref().map_or(String::new(), |csv| format!(" on `{}`", csv.display()));
         writeln!(md, "## {} — `{}`{reference}\n", test.name, test.scenario_file.display()).unwrap();

@@ -6,9 +6,9 @@ use std::time::Duration;
 
 use anyhow::{bail, Context as _};
 use node_runtime::{NodeArgs, ParamSet, RosNode};
+use ros2_client::parameters::Parameter;
 use ros2_client::parameters::ParameterValue;
 use ros2_client::qos::History;
-use ros2_client::parameters::Parameter;
 use ros2_client::rcl_interfaces::{
     GetParametersRequest, GetParametersResponse, ListParametersRequest, ListParametersResponse, SetParametersRequest, SetParametersResponse,
 };
@@ -71,10 +71,13 @@ pub async fn set(target: &str, name: &str, value: &str, timeout: Duration) -> an
         let given = given.clone();
         async move {
             // A parameter keeps its type: `20` for a double parameter means 20.0.
-            let current: GetParametersResponse = call(&mut node, target, "get_parameters", "GetParameters", GetParametersRequest { names: vec![name.to_owned()] }).await?;
+            let current: GetParametersResponse =
+                call(&mut node, target, "get_parameters", "GetParameters", GetParametersRequest { names: vec![name.to_owned()] }).await?;
             let value = match (current.values.into_iter().next().map(ParameterValue::from), given) {
                 (Some(ParameterValue::Double(_)), ParameterValue::Integer(i)) => ParameterValue::Double(i as f64),
-                (Some(ParameterValue::DoubleArray(_)), ParameterValue::IntegerArray(a)) => ParameterValue::DoubleArray(a.into_iter().map(|i| i as f64).collect()),
+                (Some(ParameterValue::DoubleArray(_)), ParameterValue::IntegerArray(a)) => {
+                    ParameterValue::DoubleArray(a.into_iter().map(|i| i as f64).collect())
+                }
                 (_, v) => v,
             };
             let request = SetParametersRequest { parameter: vec![Parameter { name: name.to_owned(), value }.into()] };

@@ -1,13 +1,13 @@
 //! The in-process pipeline: the same cores the nodes run, called directly in lockstep.
 
-use platoon_control::mpc::{MpcCore, MpcInput, MpcSolution};
 use anyhow::bail;
-use platoon_plant::arbiter::{Applied, Decision, ResidualParams, StepArbiter, TimingParams};
+use platoon_control::learner::ResidualLearner;
+use platoon_control::mpc::{MpcCore, MpcInput, MpcSolution};
 use platoon_msgs::{Header, LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, Time};
+use platoon_plant::arbiter::{Applied, Decision, ResidualParams, StepArbiter, TimingParams};
 use platoon_plant::robots::bridge::{duty, BridgeCore, BridgeParams, Odometry};
 use platoon_plant::robots::emulator::{Emulator, EmulatorConfig};
 use platoon_plant::robots::protocol::{Command, MotorMode};
-use platoon_control::learner::ResidualLearner;
 use platoon_plant::SimCore;
 
 /// Everything a run produced, in step order.
@@ -29,7 +29,12 @@ impl RunRecord {
     /// The record of messages as a subscriber received them: states, commands and
     /// residuals sorted by step, each step once (a resend repeats a step); retrain reports
     /// as they came.
-    pub fn from_messages(mut states: Vec<PlatoonState>, mut commands: Vec<PlatoonCommand>, mut residuals: Vec<ResidualCorrection>, retrains: Vec<LearnerStatus>) -> Self {
+    pub fn from_messages(
+        mut states: Vec<PlatoonState>,
+        mut commands: Vec<PlatoonCommand>,
+        mut residuals: Vec<ResidualCorrection>,
+        retrains: Vec<LearnerStatus>,
+    ) -> Self {
         states.sort_by_key(|s| s.step);
         states.dedup_by_key(|s| s.step);
         commands.sort_by_key(|c| c.step);
@@ -74,7 +79,15 @@ impl Controller {
 
 /// What the plant's step arbiter applies for a step whose command and residual are there at
 /// once, as in-process they always are (virtual time: every offer and poll at `now_s`).
-fn arbitrate(arbiter: &mut StepArbiter, step: u64, now_s: f64, deadline_s: f64, solution: &MpcSolution, residual: Option<Vec<f64>>, speeds_mps: &[f64]) -> anyhow::Result<Applied> {
+fn arbitrate(
+    arbiter: &mut StepArbiter,
+    step: u64,
+    now_s: f64,
+    deadline_s: f64,
+    solution: &MpcSolution,
+    residual: Option<Vec<f64>>,
+    speeds_mps: &[f64],
+) -> anyhow::Result<Applied> {
     arbiter.begin(step, now_s, deadline_s);
     arbiter.offer_command(step, solution.speed_command_mps.clone(), solution.fallback, now_s)?;
     if let Some(r) = residual {

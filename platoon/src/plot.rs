@@ -70,11 +70,8 @@ where
         let finite: Vec<(f64, f64)> = s.points.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
         let style = s.color.stroke_width(2);
         let legend_color = s.color;
-        let drawn = if s.dashed {
-            chart.draw_series(DashedLineSeries::new(finite, 8, 6, style))?
-        } else {
-            chart.draw_series(LineSeries::new(finite, style))?
-        };
+        let drawn =
+            if s.dashed { chart.draw_series(DashedLineSeries::new(finite, 8, 6, style))? } else { chart.draw_series(LineSeries::new(finite, style))? };
         drawn.label(&s.label).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], legend_color.stroke_width(2)));
     }
     chart
@@ -147,8 +144,18 @@ struct Quantity {
 fn position_and_speed(run: &RecordedRun) -> [Quantity; 2] {
     let f = &run.scenario.followers;
     [
-        Quantity { name: "position", value_label: "position [m]", error_label: "position error [m]", data: per_vehicle(run, |v| v.position_m, |i, k| f[i].position_m[k]) },
-        Quantity { name: "speed", value_label: "speed [m/s]", error_label: "speed error [m/s]", data: per_vehicle(run, |v| v.speed_mps, |i, k| f[i].speed_mps[k]) },
+        Quantity {
+            name: "position",
+            value_label: "position [m]",
+            error_label: "position error [m]",
+            data: per_vehicle(run, |v| v.position_m, |i, k| f[i].position_m[k]),
+        },
+        Quantity {
+            name: "speed",
+            value_label: "speed [m/s]",
+            error_label: "speed error [m/s]",
+            data: per_vehicle(run, |v| v.speed_mps, |i, k| f[i].speed_mps[k]),
+        },
     ]
 }
 

@@ -28,7 +28,12 @@ pub fn write(path: &Path, record: &RunRecord, scenario: &Scenario, preview_steps
             bag.write("/platoon/physics_command", data, &solution.to_msg(header.clone()), t)?;
         }
         if let (Some(residual), Some(&model_version)) = (record.residuals.get(k), record.model_versions.get(k)) {
-            bag.write("/platoon/residual", data, &ResidualCorrection { header: header.clone(), step: state.step, residual_mps: residual.clone(), model_version }, t)?;
+            bag.write(
+                "/platoon/residual",
+                data,
+                &ResidualCorrection { header: header.clone(), step: state.step, residual_mps: residual.clone(), model_version },
+                t,
+            )?;
         }
         while let Some(r) = retrains.next_if(|r| r.header.stamp.to_nanos().max(0) as u64 <= t) {
             bag.write("/platoon/learner_status", latched, r, t)?;

@@ -7,8 +7,8 @@ use std::sync::Mutex;
 use crate::config::RunConfig;
 use crate::controllers::Controller;
 use crate::nodes::{LEARNER_NODE, SIM_NODE};
-use platoon_plant::metrics::{evaluate, ErrorMetrics, MetricWindow};
 use crate::pipeline::run;
+use platoon_plant::metrics::{evaluate, ErrorMetrics, MetricWindow};
 
 /// What one run gives a sweep.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]

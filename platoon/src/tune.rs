@@ -12,8 +12,8 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context as _};
-use node_runtime::params::{key_lines, Source};
 use evalexpr::{build_operator_tree, ContextWithMutableVariables, DefaultNumericTypes, HashMapContext, Node};
+use node_runtime::params::{key_lines, Source};
 use rand_mt::Mt64;
 use serde::Deserialize;
 use serde_yaml_ng::{Number, Value};
@@ -21,9 +21,9 @@ use serde_yaml_ng::{Number, Value};
 use crate::config::RunConfig;
 use crate::controllers::Controller;
 use crate::nodes::{LEARNER_NODE, MPC_NODE, SIM_NODE};
-use platoon_plant::metrics::ErrorMetrics;
 use crate::param_docs::NodeParams;
 use crate::sweep::{parallel_map, run_controller, RunOutcome};
+use platoon_plant::metrics::ErrorMetrics;
 
 /// The names the objective and the constraints can use. Over a configuration's runs (every
 /// scenario and seed) `cae_*` and `mse_*` are means, `max_e_*` the largest, `fallbacks` the
@@ -149,7 +149,13 @@ impl Dimension {
                         let x = if log { (min.ln() + q * (max.ln() - min.ln())).exp() } else { min + q * (max - min) };
                         // The ends exactly as written, inner points to 12 significant digits:
                         // 10, not the 10.000000000000002 of exp(ln(1) + (ln(100) - ln(1)) / 2).
-                        let x = if i == 0 { min } else if i + 1 == n { max } else { format!("{x:.11e}").parse().expect("a formatted float") };
+                        let x = if i == 0 {
+                            min
+                        } else if i + 1 == n {
+                            max
+                        } else {
+                            format!("{x:.11e}").parse().expect("a formatted float")
+                        };
                         number(x, integer)
                     })
                     .collect();
@@ -322,7 +328,16 @@ impl Space {
             .enumerate()
             .map(|(i, c)| Expr::parse(c, true).map_err(|e| anyhow::anyhow!("{file}: constraints[{i}] {e}")))
             .collect::<anyhow::Result<Vec<_>>>()?;
-        let space = Self { path: path.to_owned(), base: raw.base, scenarios: raw.scenarios, controller: raw.controller, search: raw.search, parameters, objective, constraints };
+        let space = Self {
+            path: path.to_owned(),
+            base: raw.base,
+            scenarios: raw.scenarios,
+            controller: raw.controller,
+            search: raw.search,
+            parameters,
+            objective,
+            constraints,
+        };
         if space.search.method != SearchMethod::Grid && space.search.budget.unwrap_or(0) == 0 {
             bail!("{file}: search.budget: random and lhs search need the number of configurations to draw (at least 1)");
         }
@@ -423,9 +438,8 @@ impl Space {
     /// the number of runs finished.
     pub fn evaluate(&self, configs: &[Configuration], seeds: &[u32], jobs: usize, done: impl Fn(usize) + Sync) -> Vec<Evaluation> {
         let scenarios = self.scenario_list();
-        let runs: Vec<(usize, usize, u32)> = (0..configs.len())
-            .flat_map(|c| (0..scenarios.len()).flat_map(move |s| seeds.iter().map(move |&k| (c, s, k))))
-            .collect();
+        let runs: Vec<(usize, usize, u32)> =
+            (0..configs.len()).flat_map(|c| (0..scenarios.len()).flat_map(move |s| seeds.iter().map(move |&k| (c, s, k)))).collect();
         let outcomes = parallel_map(&runs, jobs, |&(c, s, k)| run_controller(&self.run_config(&configs[c], scenarios[s]), self.controller, k), done);
         let per_config = scenarios.len() * seeds.len();
         outcomes.chunks(per_config).map(|runs| self.judge(runs)).collect()
@@ -531,7 +545,8 @@ pub fn table(space: &Space, configs: &[Configuration], evals: &[Evaluation], ord
             Some(err) => format!("failed: {}", err.lines().next().unwrap_or_default()),
             None => (if e.feasible { "yes" } else { "no" }).to_owned(),
         };
-        writeln!(md, " {:.6} | {feasible} | {:.1} | {:.2} | {:.3} | {:.3} | {} |", e.objective, m.cae_p, m.cae_v, m.max_e_p, m.max_e_v, e.aggregate.fallbacks).unwrap();
+        writeln!(md, " {:.6} | {feasible} | {:.1} | {:.2} | {:.3} | {:.3} | {} |", e.objective, m.cae_p, m.cae_v, m.max_e_p, m.max_e_v, e.aggregate.fallbacks)
+            .unwrap();
     }
     md
 }
@@ -579,7 +594,8 @@ pub fn best_param_file(space: &Space, config: &Configuration, eval: &Evaluation,
         if changed.is_empty() {
             continue;
         }
-        let tuned = |key: &str| space.parameters.iter().find(|p| p.node == values.node && p.key == key).map(|p| format!("Tuned over {}.", p.dimension.describe()));
+        let tuned =
+            |key: &str| space.parameters.iter().find(|p| p.node == values.node && p.key == key).map(|p| format!("Tuned over {}.", p.dimension.describe()));
         out += &values.section(|k| changed.iter().any(|c| c == k), tuned);
     }
     Ok(out)
@@ -595,7 +611,10 @@ mod tests {
 
     #[test]
     fn a_grid_visits_every_combination_with_the_last_parameter_fastest() {
-        let s = space("parameters:\n  platoon_mpc_node.horizon: [5, 10]\n  platoon_mpc_node.weights.speed: {min: 1, max: 100, steps: 3, log: true}\nobjective: cae_p\n").unwrap();
+        let s = space(
+            "parameters:\n  platoon_mpc_node.horizon: [5, 10]\n  platoon_mpc_node.weights.speed: {min: 1, max: 100, steps: 3, log: true}\nobjective: cae_p\n",
+        )
+        .unwrap();
         let configs = s.configurations().unwrap();
         let text: Vec<String> = configs.iter().map(|c| s.summary(c)).collect();
         assert_eq!(text.len(), 6);
@@ -644,7 +663,13 @@ mod tests {
         assert!(e.contains("constraints[0]") && e.contains("true or false"), "{e}");
         let e = err("search: {method: lhs}\nparameters:\n  platoon_mpc_node.horizon: [5]\nobjective: cae_p\n");
         assert!(e.contains("search.budget"), "{e}");
-        let e = format!("{:#}", space("search: {method: grid}\nparameters:\n  platoon_mpc_node.horizon: {min: 2, max: 9}\nobjective: cae_p\n").unwrap().configurations().unwrap_err());
+        let e = format!(
+            "{:#}",
+            space("search: {method: grid}\nparameters:\n  platoon_mpc_node.horizon: {min: 2, max: 9}\nobjective: cae_p\n")
+                .unwrap()
+                .configurations()
+                .unwrap_err()
+        );
         assert!(e.contains("a grid needs a list or a range with steps"), "{e}");
         let e = err("parameters:\n  platoon_mpc_node.horizon: [5]\nobjective: cae_p\nseeds: 3\n");
         assert!(e.contains("seeds") && e.contains("line 4"), "{e}");
@@ -652,7 +677,12 @@ mod tests {
 
     #[test]
     fn ranking_puts_feasible_then_infeasible_then_failed_and_keeps_ties_in_order() {
-        let e = |objective: f64, feasible: bool, error: bool| Evaluation { aggregate: RunOutcome::default(), objective, feasible, error: error.then(|| "x".into()) };
+        let e = |objective: f64, feasible: bool, error: bool| Evaluation {
+            aggregate: RunOutcome::default(),
+            objective,
+            feasible,
+            error: error.then(|| "x".into()),
+        };
         let evals = [e(3.0, true, false), e(1.0, false, false), e(f64::NAN, false, true), e(2.0, true, false), e(f64::NAN, true, false), e(2.0, true, false)];
         assert_eq!(ranking(&evals), vec![3, 5, 0, 4, 1, 2]);
     }

@@ -7,9 +7,9 @@ use futures::StreamExt;
 use node_runtime::node::LogLevel;
 use node_runtime::pairing::StepPairs;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
-use platoon_msgs::{DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
 use platoon_control::learner::TrainOutcome;
 use platoon_control::learner::{LearnerParams, ResidualLearner};
+use platoon_msgs::{DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
 use tokio::task::JoinHandle;
 
 /// States and commands are kept for this many recent steps while their partner arrives.
@@ -66,7 +66,11 @@ async fn main() -> anyhow::Result<()> {
                 node.log(LogLevel::Info, &text);
             }
             if command.speed_command_mps.len() != state.vehicles.len() || command.speed_command_mps.iter().any(|c| !c.is_finite()) {
-                let msg = format!("step {step}: physics command does not fit the state ({} values for {} vehicles)", command.speed_command_mps.len(), state.vehicles.len());
+                let msg = format!(
+                    "step {step}: physics command does not fit the state ({} values for {} vehicles)",
+                    command.speed_command_mps.len(),
+                    state.vehicles.len()
+                );
                 node.log(LogLevel::Warn, &msg);
                 diag.async_publish(diagnostics::status(&name, state.header.stamp.clone(), DiagnosticStatus::LEVEL_WARN, msg, &[])).await.ok();
                 continue;

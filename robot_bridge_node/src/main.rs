@@ -166,7 +166,12 @@ async fn main() -> anyhow::Result<()> {
         }
         if Instant::now() >= deadline {
             let errors: Vec<String> = robots.iter().map(|r| r.status.lock().expect("status lock").last_error.clone()).filter(|e| !e.is_empty()).collect();
-            bail!("startup: {connected} of {} robots connected ({}), {}", robots.len(), errors.join("; "), startup_failure(&params.timing, &params.residual, &peers));
+            bail!(
+                "startup: {connected} of {} robots connected ({}), {}",
+                robots.len(),
+                errors.join("; "),
+                startup_failure(&params.timing, &params.residual, &peers)
+            );
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
@@ -195,7 +200,10 @@ async fn main() -> anyhow::Result<()> {
         drop(statuses);
         stale_states += vehicles.iter().filter(|v| v.stale).count() as u64;
         let speeds: Vec<f64> = vehicles.iter().map(|v| v.speed_mps).collect();
-        reference_pub.async_publish(scenario.reference(k, params.reference.preview_steps, header.clone())).await.map_err(|e| anyhow::anyhow!("reference: {e:?}"))?;
+        reference_pub
+            .async_publish(scenario.reference(k, params.reference.preview_steps, header.clone()))
+            .await
+            .map_err(|e| anyhow::anyhow!("reference: {e:?}"))?;
         state_pub.async_publish(PlatoonState { header, step: k, vehicles }).await.map_err(|e| anyhow::anyhow!("state: {e:?}"))?;
 
         // The command of this step, until the next period begins (with a tenth of it to
@@ -268,7 +276,11 @@ fn status(name: &str, stamp: platoon_msgs::Time, robots: &[Robot], c: &StepCount
         values.push((format!("robot{id}.connections"), s.connections.to_string()));
         values.push((format!("robot{id}.dropped_commands"), s.dropped_commands.to_string()));
         values.push((format!("robot{id}.frames"), s.decode.frames.to_string()));
-        values.push((format!("robot{id}.bad_frames"), (s.decode.bad_checksum + s.decode.bad_length + s.decode.bad_field + s.decode.oversized + s.decode.unknown_kind + s.decode.unknown_version).to_string()));
+        values.push((
+            format!("robot{id}.bad_frames"),
+            (s.decode.bad_checksum + s.decode.bad_length + s.decode.bad_field + s.decode.oversized + s.decode.unknown_kind + s.decode.unknown_version)
+                .to_string(),
+        ));
         values.push((format!("robot{id}.last_error"), s.last_error.clone()));
     }
     let (level, message) = if down.is_empty() {

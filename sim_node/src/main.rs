@@ -170,7 +170,14 @@ async fn main() -> anyhow::Result<()> {
     wait_for_peers(&io, &node, &p).await?;
     node.log(
         LogLevel::Info,
-        &format!("{} followers, {} steps of {} s from {}, {:?}", sim.scenario().followers.len(), sim.steps(), sim.scenario().dt_s, sim.scenario().source, p.timing.mode),
+        &format!(
+            "{} followers, {} steps of {} s from {}, {:?}",
+            sim.scenario().followers.len(),
+            sim.steps(),
+            sim.scenario().dt_s,
+            sim.scenario().source,
+            p.timing.mode
+        ),
     );
     let started = Instant::now();
     let result = run(&node, &io, &mut sim, &mut arbiter).await;

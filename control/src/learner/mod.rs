@@ -15,8 +15,8 @@
 use std::collections::VecDeque;
 use std::time::Instant;
 
-use platoon_msgs::{Header, LearnerStatus, PlatoonState};
 use param_schema::RangeError;
+use platoon_msgs::{Header, LearnerStatus, PlatoonState};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -139,7 +139,12 @@ impl LearnerParams {
     pub fn check_change(&self, next: &LearnerParams) -> Result<(), LearnerError> {
         next.validate()?;
         if next.output != self.output {
-            return Err(RangeError { key: "output".into(), value: format!("{:?}", next.output), allowed: format!("{:?}, as at start (the samples are of that kind)", self.output) }.into());
+            return Err(RangeError {
+                key: "output".into(),
+                value: format!("{:?}", next.output),
+                allowed: format!("{:?}, as at start (the samples are of that kind)", self.output),
+            }
+            .into());
         }
         Ok(())
     }
@@ -469,11 +474,7 @@ impl ResidualLearner {
                 })
                 .collect()
         };
-        self.previous = Some(Previous {
-            step: state.step,
-            speed_mps: state.vehicles.iter().map(|v| v.speed_mps).collect(),
-            last_mps: last,
-        });
+        self.previous = Some(Previous { step: state.step, speed_mps: state.vehicles.iter().map(|v| v.speed_mps).collect(), last_mps: last });
         (residual, report)
     }
 }
@@ -585,7 +586,12 @@ mod tests {
 
     #[test]
     fn a_model_worse_than_the_current_one_is_rejected() {
-        let samples: Vec<(Vec<f64>, f64)> = (0..200).map(|i| { let q = 15.0 + i as f64 * 0.05; (vec![q, q, 0.0], 0.1 * q - 3.0) }).collect();
+        let samples: Vec<(Vec<f64>, f64)> = (0..200)
+            .map(|i| {
+                let q = 15.0 + i as f64 * 0.05;
+                (vec![q, q, 0.0], 0.1 * q - 3.0)
+            })
+            .collect();
         let good = net::train(&samples, &NetParams::default(), None, 1).model;
         let current = Box::new(NetEstimator::new(NetParams { epochs: 1, ..NetParams::default() }, false, Some(good)));
         let job = TrainJob { step: 40, samples, current, output: Output::Residual, seed: 2 };

@@ -93,7 +93,18 @@ impl Scaler {
             }
         }
         // Without a floor, a constant column keeps unit scale rather than dividing by zero.
-        let std = var.iter().map(|v| if *v > 1e-12 { v.sqrt().max(min_std) } else if min_std > 0.0 { min_std } else { 1.0 }).collect();
+        let std = var
+            .iter()
+            .map(|v| {
+                if *v > 1e-12 {
+                    v.sqrt().max(min_std)
+                } else if min_std > 0.0 {
+                    min_std
+                } else {
+                    1.0
+                }
+            })
+            .collect();
         Self { mean, std }
     }
 }
@@ -285,11 +296,8 @@ impl Workspace {
                     }
                     if li > 0 {
                         // Through the ReLU of the layer below: zero where it was inactive.
-                        lower[li][j] = if xj > 0.0 {
-                            layer.w[j * layer.outputs..(j + 1) * layer.outputs].iter().zip(d_out).map(|(w, d)| w * d).sum()
-                        } else {
-                            0.0
-                        };
+                        lower[li][j] =
+                            if xj > 0.0 { layer.w[j * layer.outputs..(j + 1) * layer.outputs].iter().zip(d_out).map(|(w, d)| w * d).sum() } else { 0.0 };
                     }
                 }
             }
@@ -318,10 +326,8 @@ pub fn train(samples: &[(Vec<f64>, f64)], params: &NetParams, warm: Option<&Mode
         }
     };
     // Standardized copies of the training samples.
-    let xs: Vec<Vec<f64>> = fit
-        .iter()
-        .map(|(x, _)| x.iter().zip(&model.x_scale.mean).zip(&model.x_scale.std).map(|((x, m), s)| (x - m) / s).collect())
-        .collect();
+    let xs: Vec<Vec<f64>> =
+        fit.iter().map(|(x, _)| x.iter().zip(&model.x_scale.mean).zip(&model.x_scale.std).map(|((x, m), s)| (x - m) / s).collect()).collect();
     let ys: Vec<f64> = fit.iter().map(|(_, y)| (y - model.y_scale.mean[0]) / model.y_scale.std[0]).collect();
 
     let n_layers = model.layers.len();

@@ -50,7 +50,9 @@ impl QpBackend for ClarabelBackend {
             SolverStatus::Solved => SolveStatus::Solved,
             SolverStatus::AlmostSolved => SolveStatus::AlmostSolved,
             SolverStatus::MaxIterations | SolverStatus::MaxTime => SolveStatus::MaxIterations,
-            SolverStatus::PrimalInfeasible | SolverStatus::DualInfeasible | SolverStatus::AlmostPrimalInfeasible | SolverStatus::AlmostDualInfeasible => SolveStatus::Infeasible,
+            SolverStatus::PrimalInfeasible | SolverStatus::DualInfeasible | SolverStatus::AlmostPrimalInfeasible | SolverStatus::AlmostDualInfeasible => {
+                SolveStatus::Infeasible
+            }
             _ => SolveStatus::NumericalError,
         };
         Ok(BackendSolution { status, x: &sol.x, iterations: sol.iterations })

@@ -9,8 +9,8 @@ pub mod qp;
 
 use std::time::Instant;
 
-use platoon_msgs::{PlatoonCommand, PlatoonReference, PlatoonState};
 use param_schema::RangeError;
+use platoon_msgs::{PlatoonCommand, PlatoonReference, PlatoonState};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -98,14 +98,7 @@ pub struct SolverParams {
 
 impl Default for SolverParams {
     fn default() -> Self {
-        Self {
-            max_iter: 100,
-            tol_gap_abs: 1e-8,
-            tol_gap_rel: 1e-8,
-            tol_feas: 1e-8,
-            iterative_refinement: false,
-            max_step_fraction: 0.999,
-        }
+        Self { max_iter: 100, tol_gap_abs: 1e-8, tol_gap_rel: 1e-8, tol_feas: 1e-8, iterative_refinement: false, max_step_fraction: 0.999 }
     }
 }
 
@@ -264,11 +257,7 @@ fn plausible(values: &[f64], limit: f64) -> Result<(), String> {
 
 impl MpcInput {
     /// Checks and converts a state and a reference message of the same step.
-    pub fn from_msgs(
-        params: &MpcParams,
-        state: &PlatoonState,
-        reference: &PlatoonReference,
-    ) -> Result<Self, MpcError> {
+    pub fn from_msgs(params: &MpcParams, state: &PlatoonState, reference: &PlatoonReference) -> Result<Self, MpcError> {
         let step = state.step;
         let fail = |message: String| MpcError::Input { step, message };
         if reference.step != state.step {
@@ -278,11 +267,7 @@ impl MpcInput {
             return Err(fail("the state has no vehicles".into()));
         }
         if reference.followers.len() != state.vehicles.len() {
-            return Err(fail(format!(
-                "state has {} vehicles, reference {} followers",
-                state.vehicles.len(),
-                reference.followers.len()
-            )));
+            return Err(fail(format!("state has {} vehicles, reference {} followers", state.vehicles.len(), reference.followers.len())));
         }
         if !(reference.dt_s.is_finite() && reference.dt_s > 0.0 && reference.dt_s <= 10.0) {
             return Err(fail(format!("reference dt_s = {} is not in (0, 10] s", reference.dt_s)));
@@ -296,19 +281,11 @@ impl MpcInput {
             Ok(values[..need].to_vec())
         };
         let leader_position_m = check_window("leader reference position".into(), &reference.leader.position_m, MAX_ABS_POSITION_M)?;
-        let mut out = MpcInput {
-            step,
-            dt_s: reference.dt_s,
-            leader_position_m,
-            ..Default::default()
-        };
+        let mut out = MpcInput { step, dt_s: reference.dt_s, leader_position_m, ..Default::default() };
         for (i, (v, r)) in state.vehicles.iter().zip(&reference.followers).enumerate() {
             let id = i + 1;
             if v.id as usize != id || r.id as usize != id {
-                return Err(fail(format!(
-                    "vehicle {} has state id {} and reference id {} (ids must be 1..I in order)",
-                    id, v.id, r.id
-                )));
+                return Err(fail(format!("vehicle {} has state id {} and reference id {} (ids must be 1..I in order)", id, v.id, r.id)));
             }
             let prev = match params.previous_input {
                 PreviousInput::PhysicsCommand => v.applied_command_mps - v.residual_mps,

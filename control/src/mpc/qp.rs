@@ -143,10 +143,7 @@ fn expressions(shape: &Shape, models: &[Model], data: &[VehicleData]) -> Express
                 let w = Expr::var(shape.w(i, n));
                 let prev = &e[n];
                 let next: [Expr; 3] = [0, 1, 2].map(|c| {
-                    Expr::combine(
-                        &[(m.a[c][0], &prev[0]), (m.a[c][1], &prev[1]), (m.a[c][2], &prev[2]), (m.b[c], &w)],
-                        ar[c] + m.b[c] * d.u_prev - r_next[c],
-                    )
+                    Expr::combine(&[(m.a[c][0], &prev[0]), (m.a[c][1], &prev[1]), (m.a[c][2], &prev[2]), (m.b[c], &w)], ar[c] + m.b[c] * d.u_prev - r_next[c])
                 });
                 let next = match shape.formulation {
                     Formulation::Condensed => next,

@@ -2,13 +2,13 @@
 //! the speed-to-duty map of equation (29), odometry from encoder telemetry, and the
 //! reference the robots follow around the ring.
 
-use platoon_msgs::VehicleState;
+use crate::arbiter::{ResidualParams, TimingMode, TimingParams};
+use crate::scenario::{Scenario, ScenarioError};
+use crate::vehicle::MotorModel;
 use param_schema::RangeError;
+use platoon_msgs::VehicleState;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use crate::arbiter::{ResidualParams, TimingMode, TimingParams};
-use crate::vehicle::MotorModel;
-use crate::scenario::{Scenario, ScenarioError};
 
 use crate::robots::emulator::TrackParams;
 use crate::robots::protocol::{Hello, Telemetry, MAX_DUTY};
@@ -339,7 +339,16 @@ mod tests {
             let t = f64::from(k) * 0.02;
             let s = 0.25 * t + 0.25 * t * t;
             let counts = (s / per_count).floor() as i32;
-            o.update(&Telemetry { seq: k, time_ms: k * 20, left_counts: counts, right_counts: counts, ir_distance_mm: 95, battery_mv: 5000, status: 0, ack_seq: 0 });
+            o.update(&Telemetry {
+                seq: k,
+                time_ms: k * 20,
+                left_counts: counts,
+                right_counts: counts,
+                ir_distance_mm: 95,
+                battery_mv: 5000,
+                status: 0,
+                ack_seq: 0,
+            });
         }
         // At t = 1 s: speed 0.75 m/s (the window's centre lags 40 ms: 0.73), position 1.5 + 0.5;
         // the acceleration is constant.

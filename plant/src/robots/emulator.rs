@@ -4,10 +4,10 @@
 //! scheduled disturbances, and the firmware's watchdog and speed loop. Pure and seeded: the
 //! same configuration, seed and command sequence give the same telemetry.
 
+use param_schema::RangeError;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -460,7 +460,11 @@ impl Emulator {
             let drive = force - viscous;
             let accel = if r.speed_mps == 0.0 {
                 // Static friction holds a robot at rest until the drive exceeds it.
-                if drive.abs() <= coulomb { 0.0 } else { (drive - coulomb * drive.signum()) / mass }
+                if drive.abs() <= coulomb {
+                    0.0
+                } else {
+                    (drive - coulomb * drive.signum()) / mass
+                }
             } else {
                 (drive - coulomb * r.speed_mps.signum()) / mass
             };
@@ -479,12 +483,8 @@ impl Emulator {
         let length = self.config.track.length_m();
         // Gap to the nearest robot ahead along the ring, front to rear.
         let me = &self.robots[i];
-        let gap = self
-            .robots
-            .iter()
-            .filter(|o| o.id != id)
-            .map(|o| (o.position_m - me.position_m).rem_euclid(length) - z.length_m)
-            .fold(f64::INFINITY, f64::min);
+        let gap =
+            self.robots.iter().filter(|o| o.id != id).map(|o| (o.position_m - me.position_m).rem_euclid(length) - z.length_m).fold(f64::INFINITY, f64::min);
         let ir = &z.ir;
         let noisy = gap + Normal::new(0.0, ir.noise_std_m.max(0.0)).map_or(0.0, |n| n.sample(&mut self.noise));
         let ir_distance_mm = if (ir.min_m..=ir.max_m).contains(&gap) { (noisy.clamp(ir.min_m, ir.max_m) * 1000.0).round() as u16 } else { 0 };
@@ -594,7 +594,10 @@ mod tests {
     fn disturbances_slow_the_robot() {
         let mut free = emulator(vec![]);
         drive(&mut free, 300, 4.0);
-        let mut heavy = emulator(vec![Disturbance::Payload { at_s: 0.0, extra_kg: 0.3, robot: None }, Disturbance::FrictionPatch { start_m: 0.0, end_m: 10.0, factor: 6.0 }]);
+        let mut heavy = emulator(vec![
+            Disturbance::Payload { at_s: 0.0, extra_kg: 0.3, robot: None },
+            Disturbance::FrictionPatch { start_m: 0.0, end_m: 10.0, factor: 6.0 },
+        ]);
         drive(&mut heavy, 300, 4.0);
         let mut weak = emulator(vec![Disturbance::BatteryDrop { at_s: 1.0, drop_v: 1.0, robot: Some(1) }]);
         drive(&mut weak, 300, 4.0);
@@ -605,10 +608,8 @@ mod tests {
 
     #[test]
     fn encoders_and_ir_report_what_the_robots_do() {
-        let cfg = EmulatorConfig {
-            robots: vec![RobotSpec { id: 1, port: 1, start_m: 0.0 }, RobotSpec { id: 2, port: 2, start_m: 0.18 }],
-            ..Default::default()
-        };
+        let cfg =
+            EmulatorConfig { robots: vec![RobotSpec { id: 1, port: 1, start_m: 0.0 }, RobotSpec { id: 2, port: 2, start_m: 0.18 }], ..Default::default() };
         let mut e = Emulator::new(cfg).unwrap();
         e.set_connected(1, true);
         drive(&mut e, 250, 1.0);
@@ -629,7 +630,11 @@ mod tests {
     #[test]
     fn the_same_seed_gives_the_same_telemetry() {
         let run = || {
-            let mut e = Emulator::new(EmulatorConfig { robots: vec![RobotSpec { id: 1, port: 1, start_m: 0.0 }, RobotSpec { id: 2, port: 2, start_m: 0.2 }], ..Default::default() }).unwrap();
+            let mut e = Emulator::new(EmulatorConfig {
+                robots: vec![RobotSpec { id: 1, port: 1, start_m: 0.0 }, RobotSpec { id: 2, port: 2, start_m: 0.2 }],
+                ..Default::default()
+            })
+            .unwrap();
             e.set_connected(1, true);
             let mut out = Vec::new();
             for k in 0..50 {

@@ -360,7 +360,16 @@ mod tests {
     fn frames() -> Vec<Frame> {
         vec![
             Frame::Hello(Hello { robot_id: 2, firmware_version: 7, counts_per_rev_x100: 90972, wheel_diameter_um: 39000 }),
-            Frame::Telemetry(Telemetry { seq: 9, time_ms: 1234, left_counts: -5, right_counts: 70000, ir_distance_mm: 120, battery_mv: 4800, status: status::LOW_BATTERY, ack_seq: 8 }),
+            Frame::Telemetry(Telemetry {
+                seq: 9,
+                time_ms: 1234,
+                left_counts: -5,
+                right_counts: 70000,
+                ir_distance_mm: 120,
+                battery_mv: 4800,
+                status: status::LOW_BATTERY,
+                ack_seq: 8,
+            }),
             Frame::Command(Command { seq: u32::MAX, mode: MotorMode::Duty, left: -400, right: 400, watchdog_ms: 300 }),
             Frame::Heartbeat { seq: 3 },
         ]
