@@ -56,6 +56,13 @@ impl RunConfig {
         self.overrides.push(Override { node: node.to_owned(), assignment: format!("{key}:={value}"), origin });
     }
 
+    /// Adds `controller`'s settings.
+    pub fn add_controller(&mut self, controller: &Controller) {
+        for (node, key, value) in controller.settings {
+            self.set(node, key, value);
+        }
+    }
+
     /// The command line that gives `node` these parameters.
     pub fn node_args(&self, node: &str) -> Vec<String> {
         let mut args = vec!["--ros-args".to_owned()];
@@ -106,7 +113,7 @@ impl RunConfig {
     /// rather than at the first step. The added values go into this configuration too, so
     /// that nodes started from it get them.
     pub fn prepare(&mut self, controller: &Controller) -> anyhow::Result<RunParams> {
-        controller.configure(self);
+        self.add_controller(controller);
         let mut params = self.resolve()?;
         let need = params.mpc.reference_len();
         let origin = params.origin_of(SIM_NODE, "sim.preview_steps");

@@ -4,7 +4,6 @@
 //! optionally, the residual learner with settings of its own; adding one is its learner
 //! module plus one entry here.
 
-use crate::config::RunConfig;
 use crate::nodes::{LEARNER_NODE, MPC_NODE};
 
 #[derive(Debug, PartialEq, Eq)]
@@ -51,13 +50,6 @@ impl Controller {
     /// Whether it runs the residual learner.
     pub fn learns(&self) -> bool {
         self.nodes.contains(&LEARNER_NODE)
-    }
-
-    /// Adds its settings to `config`.
-    pub fn configure(&self, config: &mut RunConfig) {
-        for (node, key, value) in self.settings {
-            config.set(node, key, value);
-        }
     }
 
     /// `--controller` on the command line: one of the names, each with its description.

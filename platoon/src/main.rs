@@ -449,7 +449,7 @@ fn main() -> anyhow::Result<()> {
                     if sim_options_given {
                         anyhow::bail!("--plant robots: drop --reference and --error-model (the reference is the bridge's, the errors the robots')");
                     }
-                    controller.configure(&mut config);
+                    config.add_controller(controller);
                     let params = config.resolve()?;
                     let bridge = params.bridge()?;
                     let need = params.mpc.reference_len();

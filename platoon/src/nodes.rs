@@ -7,8 +7,6 @@ use schemars::JsonSchema;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
-use crate::param_docs::NodeParams;
-
 pub const SIM_NODE: &str = "sim_node";
 pub const MPC_NODE: &str = "platoon_mpc_node";
 pub const LEARNER_NODE: &str = "residual_learner_node";
@@ -20,11 +18,17 @@ pub const EMULATOR: &str = "zumo_emulator";
 /// A node and its parameter struct.
 pub struct NodeSpec {
     pub name: &'static str,
-    /// The node's parameters at their defaults, with their schema (docs, parameter file).
-    pub defaults: fn(&'static str) -> NodeParams,
+    /// The JSON Schema of the node's parameters (docs, parameter file).
+    pub schema: fn() -> serde_json::Value,
+    /// The node's parameters at their defaults.
+    pub defaults: fn() -> serde_yaml_ng::Value,
     /// Resolves a parameter set of the node into its struct and checks it against the
     /// schema, as the node does at start.
     pub check: fn(&ParamSet, &str) -> anyhow::Result<()>,
+}
+
+fn defaults<T: Serialize + Default>() -> serde_yaml_ng::Value {
+    serde_yaml_ng::to_value(T::default()).expect("parameters serialize")
 }
 
 fn check<T: Serialize + DeserializeOwned + JsonSchema + Default>(set: &ParamSet, node: &str) -> anyhow::Result<()> {
@@ -32,19 +36,17 @@ fn check<T: Serialize + DeserializeOwned + JsonSchema + Default>(set: &ParamSet,
     Ok(param_schema::check(&params)?)
 }
 
+impl NodeSpec {
+    const fn of<T: Serialize + DeserializeOwned + JsonSchema + Default>(name: &'static str) -> Self {
+        Self { name, schema: param_schema::schema_of::<T>, defaults: defaults::<T>, check: check::<T> }
+    }
+}
+
 /// Every node whose parameters the project documents.
 pub const NODES: [NodeSpec; 5] = [
-    NodeSpec { name: SIM_NODE, defaults: NodeParams::of::<platoon_plant::SimNodeParams>, check: check::<platoon_plant::SimNodeParams> },
-    NodeSpec { name: MPC_NODE, defaults: NodeParams::of::<platoon_control::mpc::MpcParams>, check: check::<platoon_control::mpc::MpcParams> },
-    NodeSpec {
-        name: LEARNER_NODE,
-        defaults: NodeParams::of::<platoon_control::learner::LearnerParams>,
-        check: check::<platoon_control::learner::LearnerParams>,
-    },
-    NodeSpec {
-        name: BRIDGE_NODE,
-        defaults: NodeParams::of::<platoon_plant::robots::bridge::BridgeParams>,
-        check: check::<platoon_plant::robots::bridge::BridgeParams>,
-    },
-    NodeSpec { name: RECORDER_NODE, defaults: NodeParams::of::<platoon_bag::recorder::RecorderParams>, check: check::<platoon_bag::recorder::RecorderParams> },
+    NodeSpec::of::<platoon_plant::SimNodeParams>(SIM_NODE),
+    NodeSpec::of::<platoon_control::mpc::MpcParams>(MPC_NODE),
+    NodeSpec::of::<platoon_control::learner::LearnerParams>(LEARNER_NODE),
+    NodeSpec::of::<platoon_plant::robots::bridge::BridgeParams>(BRIDGE_NODE),
+    NodeSpec::of::<platoon_bag::recorder::RecorderParams>(RECORDER_NODE),
 ];

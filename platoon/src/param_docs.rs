@@ -33,7 +33,7 @@ impl NodeParams {
 
     /// Every node whose parameters the project documents.
     pub fn all() -> Vec<Self> {
-        NODES.iter().map(|n| (n.defaults)(n.name)).collect()
+        NODES.iter().map(|n| Self { node: n.name, schema: (n.schema)(), values: (n.defaults)() }).collect()
     }
 
     /// Dotted keys of the leaves, in declaration order, with their values.

@@ -556,7 +556,7 @@ pub fn table(space: &Space, configs: &[Configuration], evals: &[Evaluation], ord
 /// each with its description, range and, when tuned, what was searched.
 pub fn best_param_file(space: &Space, config: &Configuration, eval: &Evaluation, seeds: &[u32]) -> anyhow::Result<String> {
     let mut run = space.run_config(config, None);
-    space.controller.configure(&mut run);
+    run.add_controller(space.controller);
     let params = run.resolve()?;
     let mut sections: Vec<(NodeParams, NodeParams)> = vec![
         (NodeParams::with_values(SIM_NODE, &params.sim), NodeParams::of::<platoon_plant::SimNodeParams>(SIM_NODE)),
