@@ -6,14 +6,15 @@ use std::process::Stdio;
 use std::time::Duration;
 
 use anyhow::{bail, Context as _};
-use futures::StreamExt;
+use futures::{FutureExt as _, StreamExt};
 use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
 use ros2_client::Log;
 use tokio::process::{Child, Command};
 
 use crate::config::RunConfig;
-use crate::nodes::{BRIDGE_NODE, EMULATOR, LEARNER_NODE, MPC_NODE, RECORDER_NODE, SIM_NODE};
+use crate::controllers::Controller;
+use crate::nodes::{BRIDGE_NODE, EMULATOR, RECORDER_NODE, SIM_NODE};
 use crate::pipeline::RunRecord;
 
 /// Where the node binaries are: next to this executable (cargo puts them together).
@@ -126,8 +127,8 @@ impl Plant {
 
 /// Runs the configured scenario over DDS and returns what the launcher saw. All nodes,
 /// the launcher's own included, run in `namespace`.
-/// With `with_learner` (PERL or NN), `residual_learner_node` runs too and the simulator
-/// applies its residual.
+/// The nodes of `controller` run beside the plant; with the residual learner among them the
+/// plant applies its residual.
 /// With `bag_path`, `platoon_recorder` runs too and writes every topic to that MCAP bag; a
 /// recording that fails midway is reported in [`Observations::recording_error`].
 /// The plant also waits for `external_subscribers` subscribers of the state from outside.
@@ -136,7 +137,7 @@ pub async fn run_dds(
     plant: &Plant,
     steps: u64,
     namespace: &str,
-    with_learner: bool,
+    controller: &Controller,
     bag_path: Option<&Path>,
     external_subscribers: u32,
 ) -> anyhow::Result<(RunRecord, Observations)> {
@@ -175,8 +176,10 @@ pub async fn run_dds(
         }
         None => None,
     };
-    let mut mpc = spawn(MPC_NODE, node_args(MPC_NODE, config))?;
-    let mut learner = if with_learner { Some(spawn(LEARNER_NODE, node_args(LEARNER_NODE, config))?) } else { None };
+    let mut controllers = Vec::new();
+    for &name in controller.nodes {
+        controllers.push((name, spawn(name, node_args(name, config))?));
+    }
     let _emulator = match plant {
         Plant::Robots { emulator: Some(file) } => Some(spawn(EMULATOR, vec![file.display().to_string()])?),
         _ => None,
@@ -184,9 +187,9 @@ pub async fn run_dds(
     let plant_node = plant.node();
     let mut sim_config = config.clone();
     // The plant starts once the controllers and this launcher subscribe to the state.
-    let subscribers = 2 + u32::from(with_learner) + u32::from(recorder.is_some()) + external_subscribers;
+    let subscribers = 1 + controllers.len() as u32 + u32::from(recorder.is_some()) + external_subscribers;
     sim_config.set(plant_node, "timing.wait_for_subscribers", &subscribers.to_string());
-    if with_learner {
+    if controller.learns() {
         sim_config.set(plant_node, "residual.enabled", "true");
     }
     let mut sim = spawn(plant_node, node_args(plant_node, &sim_config))?;
@@ -210,7 +213,7 @@ pub async fn run_dds(
         tokio::select! {
             Some(Ok((s, _))) = state_stream.next() => {
                 if s.step == 0 || s.step == steps / 2 || s.step + 1 == steps {
-                    let children = [(plant_node, &sim), (MPC_NODE, &mpc)].into_iter().chain(learner.as_ref().map(|l| (LEARNER_NODE, l))).chain(recorder.as_ref().map(|r| (RECORDER_NODE, r)));
+                    let children = std::iter::once((plant_node, &sim)).chain(controllers.iter().map(|(name, c)| (*name, c))).chain(recorder.as_ref().map(|r| (RECORDER_NODE, r)));
                     for (name, child) in children {
                         let Some((rss, peak)) = rss_kib(child.id()) else { continue };
                         let m = match seen.memory.iter_mut().position(|m| m.node == name) {
@@ -255,9 +258,8 @@ pub async fn run_dds(
                 seen.recording_error = Some(format!("{RECORDER_NODE} exited during the run ({})", status?));
                 recorder = None;
             }
-            status = mpc.wait() => bail!("{MPC_NODE} exited during the run ({})", status?),
-            Some(status) = async { match learner.as_mut() { Some(l) => Some(l.wait().await), None => std::future::pending().await } } => {
-                bail!("{LEARNER_NODE} exited during the run ({})", status?)
+            (status, i) = futures::future::select_all(controllers.iter_mut().map(|(_, c)| Box::pin(c.wait()))).map(|(status, i, _)| (status, i)) => {
+                bail!("{} exited during the run ({})", controllers[i].0, status?)
             }
             _ = &mut drain => break,
         }
@@ -269,7 +271,7 @@ pub async fn run_dds(
             Err(e) => seen.recording_error = Some(e),
         }
     }
-    for child in std::iter::once(&mut mpc).chain(learner.as_mut()) {
+    for (_, child) in &mut controllers {
         child.start_kill().ok();
         child.wait().await.ok();
     }

@@ -492,7 +492,7 @@ fn main() -> anyhow::Result<()> {
                     drop((mpc, learner));
                     let rt = tokio::runtime::Runtime::new()?;
                     let (record, seen) =
-                        rt.block_on(platoon::launch::run_dds(&config, &plant, steps, &namespace, with_learner, bag.as_deref(), external_subscribers))?;
+                        rt.block_on(platoon::launch::run_dds(&config, &plant, steps, &namespace, controller, bag.as_deref(), external_subscribers))?;
                     (record, Some(seen))
                 }
             };
