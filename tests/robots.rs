@@ -275,6 +275,80 @@ exit $STATUS
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// The MPC killed mid-run (SIGKILL) and started again: the bridge's step arbiter, the same
+/// as the simulator's, holds the last command for `timing.command_hold_s`, then ramps it
+/// down at `timing.stop_decel_mps2` to a stop, and takes the restarted MPC's commands.
+#[test]
+fn without_the_mpc_the_bridge_holds_then_ramps_the_robots_down_and_recovers() {
+    let dir = common::scratch("bridge-mpc-lost");
+    std::fs::write(dir.join("e.yaml"), "robots:\n  - {id: 1, port: 47111, start_m: 0.0}\n").unwrap();
+    let params = common::repo().join("params/robots_platoon.yaml");
+    let script = format!(
+        r#"
+cd {dir}
+"$BIN/zumo_emulator" e.yaml 2>e.log &
+E=$!
+"$BIN/platoon_mpc_node" --ros-args --params-file {params} 2>mpc.log &
+MPC=$!
+"$BIN/platoon_recorder" --ros-args -p output:=run.mcap 2>rec.log &
+REC=$!
+"$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=["127.0.0.1:47111"]' -p 'robot_start_m:=[0.0]' -p reference.laps:=0.4 -p timing.wait_for_subscribers:=2 2>bridge.log &
+BRIDGE=$!
+sleep 4
+kill -KILL $MPC
+wait $MPC
+sleep 1.5
+"$BIN/platoon_mpc_node" --ros-args --params-file {params} 2>mpc2.log &
+MPC=$!
+wait $BRIDGE
+STATUS=$?
+kill -INT $REC
+wait $REC
+kill $MPC $E
+exit $STATUS
+"#,
+        dir = common::quote(dir.to_str().unwrap()),
+        params = common::quote(params.to_str().unwrap())
+    );
+    let out = common::isolated_script(73, &script);
+    let log = std::fs::read_to_string(dir.join("bridge.log")).unwrap_or_default();
+    assert!(out.status.success(), "bridge failed:\n{log}\n{}", String::from_utf8_lossy(&out.stderr));
+    let bag = platoon_bag::Bag::open(&dir.join("run.mcap")).unwrap();
+    let states = bag.decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap();
+    let command_steps: std::collections::BTreeSet<u64> =
+        bag.decode::<platoon_msgs::PlatoonCommand>("/platoon/physics_command").unwrap().iter().map(|c| c.step).collect();
+    // The command the robot was told at step k, as the state of step k + 1 reports it.
+    let told = |k: usize| states[k + 1].vehicles[0].applied_command_mps;
+    let gap: Vec<usize> = (20..states.len() - 1).filter(|&k| !command_steps.contains(&(k as u64))).collect();
+    assert!(gap.len() >= 12, "{} steps without a command: {gap:?}", gap.len());
+    let (first, last) = (gap[0], *gap.last().unwrap());
+    assert_eq!(gap.len(), last - first + 1, "one outage: {gap:?}");
+    // Held for command_hold_s = 0.5 s (6 periods of 80 ms), then ramped down at 2 m/s^2 for
+    // the time past the hold, to 0.
+    let held = told(first - 1);
+    assert!(held > 0.2, "cruising before the outage: {held} m/s");
+    for k in first..first + 6 {
+        assert_eq!(told(k), held, "step {k} holds");
+    }
+    for k in first + 6..=last {
+        let missing_s = (k + 1 - first) as f64 * 0.08;
+        let want = (held - 2.0 * (missing_s - 0.5)).max(0.0);
+        assert!((told(k) - want).abs() < 1e-9, "step {k}: told {} m/s, the ramp gives {want}", told(k));
+    }
+    assert_eq!(told(last), 0.0, "ramped down to a stop before the MPC came back");
+    let speed = |k: usize| states[k].vehicles[0].speed_mps;
+    assert!(speed(last + 1) < 0.05, "the robot stopped: {} m/s", speed(last + 1));
+    // The restarted MPC drives the robot again.
+    assert!(states.len() > last + 30 && speed(states.len() - 1) > 0.2, "{} m/s at the end", speed(states.len() - 1));
+    let diags = bag.decode::<platoon_msgs::DiagnosticArray>("/diagnostics").unwrap();
+    let bridge = diags.iter().flat_map(|d| &d.status).rfind(|s| s.name == "/robot_bridge_node").expect("bridge diagnostics");
+    let value = |k: &str| bridge.values.iter().find(|v| v.key == k).map_or(0, |v| v.value.parse::<usize>().unwrap());
+    assert_eq!(value("commands_missing"), gap.len(), "{bridge:?}");
+    assert_eq!(value("slowing_steps"), gap.len() - 6, "{bridge:?}");
+    assert!(log.contains("ramping every follower's command down") && log.contains("commands are back"), "{log}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// A bridge that hangs (SIGSTOP: its connections stay open, its commands stop) leaves the
 /// robots to their firmware watchdog, which stops the motors.
 #[test]

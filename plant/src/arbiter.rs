@@ -181,14 +181,25 @@ pub enum Decision {
     GiveUp(String),
 }
 
+/// Where the speeds a step applies come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    /// The physics command of the step (plus its residual when one came).
+    Controller,
+    /// Real time, no command: the last one held (`timing.command_hold_s`).
+    Hold,
+    /// Real time, no command for longer: the held command ramped down (`timing.stop_decel_mps2`).
+    RampDown,
+}
+
 /// The speeds a step applies: `physics + residual`, or, without a command in real time, a
-/// substitute (`substitute`, no residual).
+/// held or ramped-down command (no residual).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Applied {
     pub step: u64,
     pub physics_mps: Vec<f64>,
     pub residual_mps: Option<Vec<f64>>,
-    pub substitute: bool,
+    pub source: Source,
 }
 
 /// A change worth telling the user, with the severity of a log line.
@@ -420,7 +431,7 @@ impl StepArbiter {
                     );
                     self.notice(true, text);
                 }
-                return Decision::Apply(self.apply(now_s, false));
+                return Decision::Apply(self.apply(now_s, Source::Controller));
             }
             if now_s >= resend_at {
                 return self.resend(now_s);
@@ -455,7 +466,7 @@ impl StepArbiter {
                 }
                 self.missing = 0;
                 self.latest_mps.clone_from(&self.inputs.physics_mps);
-                return Decision::Apply(self.apply(now_s, false));
+                return Decision::Apply(self.apply(now_s, Source::Controller));
             }
             return Decision::Wait { until_s: residual_due };
         }
@@ -470,7 +481,8 @@ impl StepArbiter {
         if self.missing == 1 {
             self.notice(true, format!("no command: holding the last one for {hold_s} s (timing.command_hold_s)"));
         }
-        if missing_s > hold_s {
+        let source = if missing_s > hold_s { Source::RampDown } else { Source::Hold };
+        if source == Source::RampDown {
             self.counters.slowing_steps += 1;
             if (self.missing - 1) as f64 * self.period_s <= hold_s {
                 let text = format!(
@@ -483,19 +495,19 @@ impl StepArbiter {
         // Not `latest`: a returning controller's first command replaces this one. A residual
         // belongs to a physics command, so none goes with this one.
         self.inputs = StepInputs { physics_mps: Some(command), ..StepInputs::default() };
-        Decision::Apply(self.apply(now_s, true))
+        Decision::Apply(self.apply(now_s, source))
     }
 
     /// Takes the step's inputs as applied, counting what was missing.
-    fn apply(&mut self, now_s: f64, substitute: bool) -> Applied {
+    fn apply(&mut self, now_s: f64, source: Source) -> Applied {
         let inputs = std::mem::take(&mut self.inputs);
         if self.residual.enabled && inputs.residual_mps.is_none() {
             self.counters.residuals_missing += 1;
         }
         self.counters.fallback_commands += u64::from(inputs.fallback);
-        self.counters.commands_applied += u64::from(!substitute);
+        self.counters.commands_applied += u64::from(source == Source::Controller);
         self.counters.step_times_s.push(now_s - self.started_s);
-        Applied { step: self.step, physics_mps: inputs.physics_mps.expect("a command to apply"), residual_mps: inputs.residual_mps, substitute }
+        Applied { step: self.step, physics_mps: inputs.physics_mps.expect("a command to apply"), residual_mps: inputs.residual_mps, source }
     }
 }
 
@@ -579,16 +591,19 @@ mod tests {
         assert_eq!(applied(a.poll(0.01, &[9.0, 9.0])).physics_mps, vec![10.0, 8.0]);
         // Held for 0.5 s (5 periods), then 2 m/s^2, that is 0.2 m/s per period.
         let mut commands = Vec::new();
+        let mut sources = Vec::new();
         for k in 1..=8u64 {
             let t = k as f64 * 0.1;
             a.begin(k, t, t + 0.1);
             assert_eq!(a.poll(t, &[9.0, 9.0]), Decision::Wait { until_s: t + 0.1 });
             let step = applied(a.poll(t + 0.1, &[9.0, 9.0]));
-            assert!(step.substitute && step.residual_mps.is_none());
+            assert!(step.residual_mps.is_none());
             commands.push(step.physics_mps[0]);
+            sources.push(step.source);
         }
         let want = [10.0, 10.0, 10.0, 10.0, 10.0, 9.8, 9.6, 9.4];
         assert!(commands.iter().zip(want).all(|(c, w)| (c - w).abs() < 1e-9), "{commands:?}");
+        assert_eq!(sources, [[Source::Hold; 5].as_slice(), &[Source::RampDown; 3]].concat());
         assert_eq!((a.counters.commands_missing, a.counters.slowing_steps, a.counters.commands_applied), (8, 3, 1));
         let notices = a.take_notices();
         assert_eq!(notices.len(), 2, "{notices:?}");
