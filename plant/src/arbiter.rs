@@ -328,11 +328,6 @@ impl StepArbiter {
         &self.timing
     }
 
-    /// Whether the steps apply a residual.
-    pub fn wants_residual(&self) -> bool {
-        self.residual.enabled
-    }
-
     /// Step `step` begins: its state was published at `now_s`. In real time it is applied
     /// at `deadline_s` at the latest.
     pub fn begin(&mut self, step: u64, now_s: f64, deadline_s: f64) {

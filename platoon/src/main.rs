@@ -186,7 +186,7 @@ enum Cmd {
         /// Actuator error model of the simulator.
         #[arg(long, value_enum)]
         error_model: Option<ErrorModel>,
-        /// The controller: the MPC alone, or with a learner (see `platoon::controllers`).
+        /// The controller: the MPC alone, or with a learner.
         #[arg(long, default_value = "physics", value_parser = Controller::value_parser())]
         controller: &'static Controller,
         /// Seed of the actuator noise and of the learner's initialization and shuffling.

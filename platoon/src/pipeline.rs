@@ -52,12 +52,12 @@ impl RunRecord {
 }
 
 /// The controller side of a step: the MPC, plus the learner's residual when there is one.
-struct Controller {
+struct Cores {
     mpc: MpcCore,
     learner: Option<ResidualLearner>,
 }
 
-impl Controller {
+impl Cores {
     /// The physics solution and the residual (none without a learner) for `state`.
     fn step(&mut self, state: &PlatoonState, reference: &PlatoonReference, record: &mut RunRecord) -> anyhow::Result<(MpcSolution, Option<Vec<f64>>)> {
         let input = MpcInput::from_msgs(self.mpc.params(), state, reference)?;
@@ -105,7 +105,7 @@ pub fn run(mut sim: SimCore, mpc: MpcCore, learner: Option<ResidualLearner>) -> 
     let residual = ResidualParams { enabled: learner.is_some(), ..ResidualParams::default() };
     let mut arbiter = StepArbiter::new(TimingParams::default(), residual, sim.scenario().followers.len(), sim.scenario().dt_s)?;
     let mut record = RunRecord::default();
-    let mut controller = Controller { mpc, learner };
+    let mut controller = Cores { mpc, learner };
     while !sim.is_finished() {
         let state = sim.state();
         let (solution, residual) = controller.step(&state, &sim.reference(), &mut record)?;
@@ -149,7 +149,7 @@ pub fn run_robots(bridge: &BridgeParams, emulator: EmulatorConfig, mpc: MpcCore,
     let residual = ResidualParams { enabled: learner.is_some(), ..bridge.residual.clone() };
     let mut arbiter = StepArbiter::new(bridge.timing.clone(), residual, ids.len(), bridge.control_period_s)?;
     let mut core = BridgeCore::new(&bridge.robot_start_m);
-    let mut controller = Controller { mpc, learner };
+    let mut controller = Cores { mpc, learner };
     let mut record = RunRecord::default();
     let dt = bridge.control_period_s;
     for k in 0..bridge.steps() {

@@ -7,8 +7,7 @@ use futures::StreamExt;
 use node_runtime::node::LogLevel;
 use node_runtime::pairing::StepPairs;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
-use platoon_control::learner::TrainOutcome;
-use platoon_control::learner::{LearnerParams, ResidualLearner};
+use platoon_control::learner::{LearnerParams, ResidualLearner, TrainOutcome};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
 use tokio::task::JoinHandle;
 

@@ -8,6 +8,9 @@
 //! the target). The correction for step k is the `r` that cancels the predicted error of
 //! the command `u_k + r`: `r = -e(u_k + r, v_k, r_{k-1})`, found by fixed-point iteration.
 //!
+//! The learned map is an [`estimator::Estimator`]: the network ([`net`]) as the paper has it,
+//! and beside it any estimator that learns from the same samples.
+//!
 //! Retraining is a [`TrainJob`], a pure function of its inputs, so a node can run it on
 //! another thread; the model it produces is used from a defined step on (`swap_delay_steps`
 //! after the step that started it), which keeps lockstep runs deterministic.
