@@ -1,5 +1,6 @@
 //! The paper's metrics: cumulative absolute error (CAE), maximum absolute error (the paper's
-//! "MAE") and mean squared error of position and speed against the reference.
+//! "MAE") and mean squared error of position and speed against the reference; and the gaps
+//! the followers kept to the vehicle ahead, with the collisions (gap <= 0).
 
 use crate::scenario::Scenario;
 use platoon_msgs::PlatoonState;
@@ -31,6 +32,45 @@ pub struct RunMetrics {
     /// Steps the errors were taken over, first and last (inclusive).
     pub first_step: u64,
     pub last_step: u64,
+    /// Smallest gap of any follower to the vehicle ahead (the leader on its reference) over
+    /// every step [m]; NaN when a position was not a number.
+    pub min_gap_m: f64,
+    /// Follower-steps whose gap was 0 or less: the follower at or past the vehicle ahead.
+    pub collisions: u64,
+}
+
+/// The smallest gap to the vehicle ahead and the collisions (gap <= 0) over the steps seen.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GapWatch {
+    /// [m]; NaN once a position was not a number (an unreadable position is no safe gap).
+    pub min_gap_m: f64,
+    /// Follower-steps at or past the vehicle ahead.
+    pub collisions: u64,
+}
+
+impl Default for GapWatch {
+    fn default() -> Self {
+        Self { min_gap_m: f64::INFINITY, collisions: 0 }
+    }
+}
+
+impl GapWatch {
+    /// Takes in one step: the leader's position and the followers' [m]; returns the
+    /// collisions of this step.
+    pub fn observe(&mut self, leader_m: f64, positions_m: &[f64]) -> u64 {
+        let before = self.collisions;
+        for gap in gaps_m(leader_m, positions_m) {
+            self.min_gap_m = if gap.is_nan() || self.min_gap_m.is_nan() { f64::NAN } else { self.min_gap_m.min(gap) };
+            self.collisions += u64::from(gap.is_nan() || gap <= 0.0);
+        }
+        self.collisions - before
+    }
+}
+
+/// The gap of each follower to the vehicle ahead [m]: `leader_m` (the leader's position)
+/// minus the first follower's position, then each follower's predecessor's minus its own.
+pub fn gaps_m(leader_m: f64, positions_m: &[f64]) -> impl Iterator<Item = f64> + '_ {
+    std::iter::once(leader_m).chain(positions_m.iter().copied()).zip(positions_m).map(|(ahead, own)| ahead - own)
 }
 
 /// Which steps count. The reference implementation skips the first two steps.
@@ -55,9 +95,15 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
     let mut first = u64::MAX;
     let mut last = 0;
     let mut seen = std::collections::BTreeSet::new();
+    let mut gaps = GapWatch::default();
     for s in states {
         let k = s.step as usize;
-        if s.step < window.first_step || k >= scenario.len() || !seen.insert(s.step) {
+        if k >= scenario.len() || !seen.insert(s.step) {
+            continue;
+        }
+        let positions: Vec<f64> = s.vehicles.iter().map(|v| v.position_m).collect();
+        gaps.observe(scenario.leader.position_m[k], &positions);
+        if s.step < window.first_step {
             continue;
         }
         first = first.min(s.step);
@@ -95,7 +141,14 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
         total.mse_p /= n_total as f64;
         total.mse_v /= n_total as f64;
     }
-    RunMetrics { total, per_vehicle, first_step: if first == u64::MAX { 0 } else { first }, last_step: last }
+    RunMetrics {
+        total,
+        per_vehicle,
+        first_step: if first == u64::MAX { 0 } else { first },
+        last_step: last,
+        min_gap_m: gaps.min_gap_m,
+        collisions: gaps.collisions,
+    }
 }
 
 /// The `q` quantile (0..=1) of `sorted` by nearest rank; NaN when empty.
@@ -109,4 +162,20 @@ pub fn percentile(sorted: &[f64], q: f64) -> f64 {
 /// The paper's Gap: how much lower `best` is than `x`, in percent of `x`.
 pub fn gap_percent(x: f64, best: f64) -> f64 {
     (x - best) / x * 100.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gaps_are_taken_to_the_vehicle_ahead_and_collisions_counted() {
+        assert_eq!(gaps_m(100.0, &[80.0, 70.0, 71.0]).collect::<Vec<_>>(), vec![20.0, 10.0, -1.0]);
+        let mut w = GapWatch::default();
+        assert_eq!(w.observe(100.0, &[80.0, 70.0]), 0);
+        assert_eq!(w.observe(100.0, &[100.0, 101.0]), 2, "touching counts, and so does passing");
+        assert_eq!((w.min_gap_m, w.collisions), (-1.0, 2));
+        assert_eq!(w.observe(100.0, &[f64::NAN, 50.0]), 2, "a position that is not a number is no safe gap");
+        assert!(w.min_gap_m.is_nan());
+    }
 }

@@ -7,6 +7,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::arbiter::{check_speeds, SpeedsError};
+use crate::metrics::GapWatch;
 use crate::noise::NumpyLegacyNormal;
 use crate::scenario::Scenario;
 use crate::vehicle::{ErrorModel, MotorModel, VehicleKinematics};
@@ -61,6 +62,7 @@ pub struct SimCore {
     noise: NumpyLegacyNormal,
     step: u64,
     steps: u64,
+    gaps: GapWatch,
 }
 
 fn parameter_error(key: &str, value: impl std::fmt::Debug, allowed: impl Into<String>) -> SimError {
@@ -102,6 +104,7 @@ impl SimCore {
             scenario,
             step: 0,
             steps,
+            gaps: GapWatch::default(),
         })
     }
 
@@ -117,6 +120,11 @@ impl SimCore {
     /// Index of the current step (the state not yet acted on).
     pub fn step_index(&self) -> u64 {
         self.step
+    }
+
+    /// The smallest gap and the collisions of the states so far.
+    pub fn gaps(&self) -> GapWatch {
+        self.gaps
     }
 
     pub fn is_finished(&self) -> bool {
@@ -181,6 +189,11 @@ impl SimCore {
             self.residual_mps[i] = residual;
         }
         self.step += 1;
+        // The states of the run (the one after the last step is never published).
+        if !self.is_finished() {
+            let positions: Vec<f64> = self.vehicles.iter().map(|v| v.position_m).collect();
+            self.gaps.observe(self.scenario.leader.position_m[self.step as usize], &positions);
+        }
         Ok(())
     }
 }

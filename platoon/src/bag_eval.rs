@@ -315,6 +315,8 @@ pub fn render(evals: &[BagEvaluation]) -> String {
             row(&label, evals.iter().map(|e| format!("{:.1}", metrics::gap_percent(pick(&e.metrics.total), best))).collect());
         }
     }
+    row("min gap [m]", evals.iter().map(|e| format!("{:.2}", e.metrics.min_gap_m)).collect());
+    row("collisions (gap <= 0)", evals.iter().map(|e| e.metrics.collisions.to_string()).collect());
     let vehicles = evals.iter().map(|e| e.metrics.per_vehicle.len()).max().unwrap_or(0);
     // Per vehicle: CAE as Table 2 reports it, MSE as Table 4 does.
     for i in 0..vehicles {
@@ -357,7 +359,7 @@ mod tests {
         BagEvaluation {
             file: file.into(),
             steps: 100,
-            metrics: RunMetrics { total, per_vehicle: vec![total], first_step: 2, last_step: 99 },
+            metrics: RunMetrics { total, per_vehicle: vec![total], first_step: 2, last_step: 99, min_gap_m: 4.0, collisions: 0 },
             solver: solver_stats(&RunRecord::default()),
             learner: None,
             truncated: None,

@@ -269,6 +269,7 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
         row(format!("{}", i + 1), e);
     }
     row("total".into(), &m.total);
+    println!("min gap to the vehicle ahead: {:.2} m; collisions (gap <= 0): {}", m.min_gap_m, m.collisions);
     println!("MPC solve time: median {:.0} us, p99 {:.0} us; fallback commands: {fallbacks}", percentile(&solve, 0.5) * 1e6, percentile(&solve, 0.99) * 1e6);
     if let Some(status) = seen.and_then(|s| s.sim_status.as_ref()) {
         println!("{}: {}", status.name.trim_start_matches('/'), status.message);
@@ -502,6 +503,9 @@ fn main() -> anyhow::Result<()> {
             if let (None, Some(path)) = (&seen, &bag) {
                 let counts = platoon::run_bag::write(path, &record, &scenario, params.mpc.reference_len())?;
                 eprintln!("wrote {} ({} messages)", path.display(), counts.values().sum::<u64>());
+            }
+            if m.collisions > 0 {
+                anyhow::bail!("{} follower-steps at or past the vehicle ahead (gap <= 0; min gap {:.2} m): the run collided", m.collisions, m.min_gap_m);
             }
             if let Some(e) = seen.and_then(|s| s.recording_error) {
                 anyhow::bail!("the run completed but its recording is incomplete: {e}");

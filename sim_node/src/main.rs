@@ -107,7 +107,20 @@ async fn run(node: &RosNode, io: &Io, sim: &mut SimCore, arbiter: &mut StepArbit
                 // controllers answer a repeated state with their cached reply.
                 Decision::Resend => publish_step(node, io, sim).await?,
                 Decision::Apply(a) => {
+                    let before = sim.gaps().collisions;
                     sim.apply(&a.physics_mps, a.residual_mps.as_deref())?;
+                    if before == 0 && sim.gaps().collisions > 0 {
+                        let text = format!("step {}: a follower is at or past the vehicle ahead (gap <= 0): a collision", sim.step_index());
+                        node.log(LogLevel::Error, &text);
+                        let d = diagnostics::status(
+                            &node.args.fully_qualified_name(),
+                            sim.stamp(sim.step_index()),
+                            DiagnosticStatus::LEVEL_ERROR,
+                            text,
+                            &arbiter.counters.values(),
+                        );
+                        io.diagnostics.async_publish(d).await.ok();
+                    }
                     break;
                 }
                 Decision::GiveUp(reason) => bail!(reason),
@@ -182,12 +195,18 @@ async fn main() -> anyhow::Result<()> {
     let started = Instant::now();
     let result = run(&node, &io, &mut sim, &mut arbiter).await;
     let (level, message) = match &result {
+        Ok(()) if sim.gaps().collisions > 0 => {
+            (DiagnosticStatus::LEVEL_ERROR, format!("run complete: {} steps, {} follower-steps in collision", sim.steps(), sim.gaps().collisions))
+        }
         Ok(()) => (DiagnosticStatus::LEVEL_OK, format!("run complete: {} steps", sim.steps())),
         Err(e) => (DiagnosticStatus::LEVEL_ERROR, format!("run stopped at step {}: {e}", sim.step_index())),
     };
     let mut values = arbiter.counters.values();
     values.extend(arbiter.counters.step_time_values());
     values.push(("wall_time_s", format!("{:.3}", started.elapsed().as_secs_f64())));
+    let gaps = sim.gaps();
+    values.push(("min_gap_m", format!("{:.3}", gaps.min_gap_m)));
+    values.push(("collisions", gaps.collisions.to_string()));
     node.log(if result.is_ok() { LogLevel::Info } else { LogLevel::Error }, &message);
     let diag = diagnostics::status(&node.args.fully_qualified_name(), sim.stamp(sim.step_index()), level, message, &values);
     io.diagnostics.async_publish(diag).await.ok();
