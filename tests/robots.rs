@@ -203,49 +203,62 @@ fn a_robot_stops_when_its_connection_drops_and_accepts_the_next_one() {
     assert_eq!(one.last_telemetry(Duration::from_millis(60)).left_counts, 0);
 }
 
+/// The whole chain as separate processes over DDS in ROS domain `domain`: one
+/// `zumo_emulator` per robot (`E1`, `E2`, ... in the script; robot i at `port`, starting at
+/// `start_m`), `platoon_mpc_node` (`MPC`), `platoon_recorder` and `robot_bridge_node` driving
+/// `laps` laps; `fault` is shell text run while the bridge drives. Returns the recording.
+fn bridge_chain(domain: u16, dir: &std::path::Path, robots: &[(u16, f64)], laps: f64, fault: &str) -> platoon_bag::Bag {
+    let params = common::quote(common::repo().join("params/robots_platoon.yaml").to_str().unwrap());
+    let mut script = format!("cd {}\n", common::quote(dir.to_str().unwrap()));
+    let mut emulators = Vec::new();
+    for (i, (port, start_m)) in robots.iter().enumerate() {
+        let id = i + 1;
+        std::fs::write(dir.join(format!("e{id}.yaml")), format!("robots:\n  - {{id: {id}, port: {port}, start_m: {start_m}}}\n")).unwrap();
+        script += &format!("\"$BIN/zumo_emulator\" e{id}.yaml 2>e{id}.log &\nE{id}=$!\n");
+        emulators.push(format!("$E{id}"));
+    }
+    let addresses: Vec<String> = robots.iter().map(|(port, _)| format!("\"127.0.0.1:{port}\"")).collect();
+    let starts: Vec<String> = robots.iter().map(|(_, start)| format!("{start:?}")).collect();
+    script += &format!(
+        r#""$BIN/platoon_mpc_node" --ros-args --params-file {params} 2>mpc.log &
+MPC=$!
+"$BIN/platoon_recorder" --ros-args -p output:=run.mcap 2>rec.log &
+REC=$!
+"$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=[{}]' -p 'robot_start_m:=[{}]' -p reference.laps:={laps:?} -p timing.wait_for_subscribers:=2 2>bridge.log &
+BRIDGE=$!
+{fault}
+wait $BRIDGE
+STATUS=$?
+kill -INT $REC
+wait $REC
+kill $MPC {}
+exit $STATUS
+"#,
+        addresses.join(", "),
+        starts.join(", "),
+        emulators.join(" ")
+    );
+    let out = common::isolated_script(domain, &script);
+    let log = std::fs::read_to_string(dir.join("bridge.log")).unwrap_or_default();
+    assert!(out.status.success(), "bridge failed:\n{log}\n{}", String::from_utf8_lossy(&out.stderr));
+    platoon_bag::Bag::open(&dir.join("run.mcap")).unwrap()
+}
+
+/// The robot bridge's last report on `/diagnostics` in `bag`.
+fn last_bridge_report(bag: &platoon_bag::Bag) -> platoon_msgs::DiagnosticStatus {
+    let diags = bag.decode::<platoon_msgs::DiagnosticArray>("/diagnostics").unwrap();
+    diags.into_iter().flat_map(|d| d.status).rfind(|s| s.name == "/robot_bridge_node").expect("bridge diagnostics")
+}
+
 /// The whole chain as separate processes: two emulated robots (one emulator process each),
 /// `platoon_mpc_node`, `platoon_recorder` and `robot_bridge_node` over DDS, the bridge
 /// talking TCP to the robots. Robot 2's emulator is killed mid-run and started again.
 #[test]
 fn the_bridge_drives_the_robots_and_a_restarted_robot_rejoins() {
     let dir = common::scratch("bridge");
-    std::fs::write(dir.join("e1.yaml"), "robots:\n  - {id: 1, port: 47101, start_m: 0.3}\n").unwrap();
-    std::fs::write(dir.join("e2.yaml"), "robots:\n  - {id: 2, port: 47102, start_m: 0.0}\n").unwrap();
-    let params = common::repo().join("params/robots_platoon.yaml");
-    let script = format!(
-        r#"
-cd {dir}
-"$BIN/zumo_emulator" e1.yaml 2>e1.log &
-E1=$!
-"$BIN/zumo_emulator" e2.yaml 2>e2.log &
-E2=$!
-"$BIN/platoon_mpc_node" --ros-args --params-file {params} 2>mpc.log &
-MPC=$!
-"$BIN/platoon_recorder" --ros-args -p output:=run.mcap 2>rec.log &
-REC=$!
-"$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=["127.0.0.1:47101", "127.0.0.1:47102"]' -p 'robot_start_m:=[0.3, 0.0]' -p reference.laps:=0.5 -p timing.wait_for_subscribers:=2 2>bridge.log &
-BRIDGE=$!
-sleep 4
-kill -KILL $E2
-wait $E2
-sleep 1.5
-"$BIN/zumo_emulator" e2.yaml 2>e2b.log &
-E2=$!
-wait $BRIDGE
-STATUS=$?
-kill -INT $REC
-wait $REC
-kill $MPC $E1 $E2
-exit $STATUS
-"#,
-        dir = common::quote(dir.to_str().unwrap()),
-        params = common::quote(params.to_str().unwrap())
-    );
-    let out = common::isolated_script(74, &script);
-    let log = std::fs::read_to_string(dir.join("bridge.log")).unwrap_or_default();
-    assert!(out.status.success(), "bridge failed:\n{log}\n{}", String::from_utf8_lossy(&out.stderr));
-
-    let bag = platoon_bag::Bag::open(&dir.join("run.mcap")).unwrap();
+    // Robot 2's emulator is killed and started again while the bridge drives.
+    let fault = "sleep 4\nkill -KILL $E2\nwait $E2\nsleep 1.5\n\"$BIN/zumo_emulator\" e2.yaml 2>e2b.log &\nE2=$!";
+    let bag = bridge_chain(74, &dir, &[(47101, 0.3), (47102, 0.0)], 0.5, fault);
     let states = bag.decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap();
     let commands = bag.decode::<platoon_msgs::PlatoonCommand>("/platoon/physics_command").unwrap();
     assert!(states.len() > 100 && states.iter().enumerate().all(|(k, s)| s.step == k as u64), "{} states", states.len());
@@ -267,8 +280,7 @@ exit $STATUS
     let after = robot(states.last().unwrap(), 1).position_m - robot(&states[last], 1).position_m;
     assert!(after > 0.5, "robot 2 drove {after} m after rejoining");
     // The bridge reported the second connection of robot 2.
-    let diags = bag.decode::<platoon_msgs::DiagnosticArray>("/diagnostics").unwrap();
-    let bridge = diags.iter().flat_map(|d| &d.status).rfind(|s| s.name == "/robot_bridge_node").expect("bridge diagnostics");
+    let bridge = last_bridge_report(&bag);
     let value = |k: &str| bridge.values.iter().find(|v| v.key == k).map(|v| v.value.clone()).unwrap_or_default();
     assert_eq!(value("robot2.connections"), "2", "{bridge:?}");
     assert_eq!(value("robot1.connections"), "1");
@@ -281,39 +293,9 @@ exit $STATUS
 #[test]
 fn without_the_mpc_the_bridge_holds_then_ramps_the_robots_down_and_recovers() {
     let dir = common::scratch("bridge-mpc-lost");
-    std::fs::write(dir.join("e.yaml"), "robots:\n  - {id: 1, port: 47111, start_m: 0.0}\n").unwrap();
-    let params = common::repo().join("params/robots_platoon.yaml");
-    let script = format!(
-        r#"
-cd {dir}
-"$BIN/zumo_emulator" e.yaml 2>e.log &
-E=$!
-"$BIN/platoon_mpc_node" --ros-args --params-file {params} 2>mpc.log &
-MPC=$!
-"$BIN/platoon_recorder" --ros-args -p output:=run.mcap 2>rec.log &
-REC=$!
-"$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=["127.0.0.1:47111"]' -p 'robot_start_m:=[0.0]' -p reference.laps:=0.4 -p timing.wait_for_subscribers:=2 2>bridge.log &
-BRIDGE=$!
-sleep 4
-kill -KILL $MPC
-wait $MPC
-sleep 1.5
-"$BIN/platoon_mpc_node" --ros-args --params-file {params} 2>mpc2.log &
-MPC=$!
-wait $BRIDGE
-STATUS=$?
-kill -INT $REC
-wait $REC
-kill $MPC $E
-exit $STATUS
-"#,
-        dir = common::quote(dir.to_str().unwrap()),
-        params = common::quote(params.to_str().unwrap())
-    );
-    let out = common::isolated_script(73, &script);
-    let log = std::fs::read_to_string(dir.join("bridge.log")).unwrap_or_default();
-    assert!(out.status.success(), "bridge failed:\n{log}\n{}", String::from_utf8_lossy(&out.stderr));
-    let bag = platoon_bag::Bag::open(&dir.join("run.mcap")).unwrap();
+    let params = common::quote(common::repo().join("params/robots_platoon.yaml").to_str().unwrap());
+    let fault = format!("sleep 4\nkill -KILL $MPC\nwait $MPC\nsleep 1.5\n\"$BIN/platoon_mpc_node\" --ros-args --params-file {params} 2>mpc2.log &\nMPC=$!");
+    let bag = bridge_chain(73, &dir, &[(47111, 0.0)], 0.4, &fault);
     let states = bag.decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap();
     let command_steps: std::collections::BTreeSet<u64> =
         bag.decode::<platoon_msgs::PlatoonCommand>("/platoon/physics_command").unwrap().iter().map(|c| c.step).collect();
@@ -343,11 +325,11 @@ exit $STATUS
     assert!(speed(last + 1) < 0.05, "the robot stopped: {} m/s", speed(last + 1));
     // The restarted MPC drives the robot again.
     assert!(states.len() > last + 30 && speed(states.len() - 1) > 0.2, "{} m/s at the end", speed(states.len() - 1));
-    let diags = bag.decode::<platoon_msgs::DiagnosticArray>("/diagnostics").unwrap();
-    let bridge = diags.iter().flat_map(|d| &d.status).rfind(|s| s.name == "/robot_bridge_node").expect("bridge diagnostics");
+    let bridge = last_bridge_report(&bag);
     let value = |k: &str| bridge.values.iter().find(|v| v.key == k).map_or(0, |v| v.value.parse::<usize>().unwrap());
     assert!(value("commands_missing") >= gap.len(), "{bridge:?}");
     assert!(value("slowing_steps") >= gap.len() - 6, "{bridge:?}");
+    let log = std::fs::read_to_string(dir.join("bridge.log")).unwrap();
     assert!(log.contains("ramping every follower's command down") && log.contains("commands are back"), "{log}");
     std::fs::remove_dir_all(&dir).ok();
 }
