@@ -57,25 +57,7 @@ fn decode_all(bytes: &[u8]) {
             $(let _ = cdr_encoding::from_bytes::<$t, LittleEndian>(bytes);)*
         };
     }
-    each!(
-        Time,
-        Header,
-        Clock,
-        Log,
-        ParameterValue,
-        Parameter,
-        ParameterEvent,
-        KeyValue,
-        DiagnosticStatus,
-        DiagnosticArray,
-        VehicleState,
-        PlatoonState,
-        VehicleReference,
-        PlatoonReference,
-        PlatoonCommand,
-        ResidualCorrection,
-        LearnerStatus
-    );
+    platoon_msgs::for_all_messages!(each);
 }
 
 /// A valid encoding of each message type with some content, to mutate.

@@ -362,6 +362,33 @@ pub fn constants(type_name: &str) -> Vec<(&'static str, u8)> {
     }
 }
 
+/// Calls macro `$m` with every message type this crate defines, as a comma-separated list
+/// of type paths, so that a table or a test over all of them stays complete.
+#[macro_export]
+macro_rules! for_all_messages {
+    ($m:ident) => {
+        $m!(
+            $crate::Time,
+            $crate::Header,
+            $crate::Clock,
+            $crate::Log,
+            $crate::ParameterValue,
+            $crate::Parameter,
+            $crate::ParameterEvent,
+            $crate::KeyValue,
+            $crate::DiagnosticStatus,
+            $crate::DiagnosticArray,
+            $crate::VehicleState,
+            $crate::PlatoonState,
+            $crate::VehicleReference,
+            $crate::PlatoonReference,
+            $crate::PlatoonCommand,
+            $crate::ResidualCorrection,
+            $crate::LearnerStatus
+        )
+    };
+}
+
 /// The `.msg` text of every type this crate defines, by full name (`pkg/msg/Type`).
 pub fn definition_of(type_name: &str) -> Option<&'static str> {
     macro_rules! table {
@@ -369,24 +396,6 @@ pub fn definition_of(type_name: &str) -> Option<&'static str> {
             [$((<$t>::TYPE_NAME, <$t>::DEFINITION)),*]
         };
     }
-    let all = table!(
-        Time,
-        Header,
-        Clock,
-        Log,
-        ParameterValue,
-        Parameter,
-        ParameterEvent,
-        KeyValue,
-        DiagnosticStatus,
-        DiagnosticArray,
-        VehicleState,
-        PlatoonState,
-        VehicleReference,
-        PlatoonReference,
-        PlatoonCommand,
-        ResidualCorrection,
-        LearnerStatus
-    );
+    let all = for_all_messages!(table);
     all.iter().find(|(n, _)| *n == type_name).map(|(_, d)| *d)
 }
