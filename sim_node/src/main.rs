@@ -75,9 +75,10 @@ async fn run(node: &RosNode, io: &Io, sim: &mut SimCore, arbiter: &mut StepArbit
             f64::INFINITY
         };
         arbiter.begin(sim.step_index(), now_s(), deadline);
+        // What a held command starts from before any came (real time only); fixed within a step.
+        let speeds: Vec<f64> = if real_time { sim.state().vehicles.iter().map(|v| v.speed_mps).collect() } else { Vec::new() };
         loop {
             report_notices(node, io, sim, arbiter).await;
-            let speeds: Vec<f64> = if real_time { sim.state().vehicles.iter().map(|v| v.speed_mps).collect() } else { Vec::new() };
             match arbiter.poll(now_s(), &speeds) {
                 Decision::Wait { until_s } => {
                     let until = origin + Duration::from_secs_f64(until_s.min(now_s() + 3600.0));
