@@ -48,3 +48,14 @@ platoon_mpc_node:
       iterative_refinement: false
       # Fraction of the step to the cone boundary taken per iteration. Clarabel's default is 0.99; 0.999 saves 15-18% of the iterations on these QPs with the same commands to 1e-8 m/s (BENCHMARKS.md). Range: [0.9, 0.9999].
       max_step_fraction: 0.999
+    relaxation:
+      # Solve the relaxed problem before falling back (false: the fallback at once).
+      enabled: true
+      # Price of a speed above v_max, per m/s and step. Range: [0, 1e9] 1/(m/s).
+      speed_max_penalty: 100000.0
+      # Price of the gap below d_min, per m and step. Range: [0, 1e9] 1/m.
+      gap_min_penalty: 10000.0
+      # Price of a speed below v_min, per m/s and step. Range: [0, 1e9] 1/(m/s).
+      speed_min_penalty: 100.0
+      # Price of the gap above d_max, per m and step. Range: [0, 1e9] 1/m.
+      gap_max_penalty: 1.0

@@ -20,6 +20,8 @@ residual_learner_node:
     min_samples: 20
     # Seed of initialization and shuffling; retrain n uses seed + n. Range: >= 0.
     seed: 1
+    # Evaluate the learned map only inside the range each feature had in the samples it learned from, at the nearest value in range outside it: the correction is held at the edge of what was seen, not extrapolated (a network or a polynomial fitted at cruise says nothing about a hard brake). False: the map as it is everywhere (the paper).
+    hold_outside_samples: true
     net:
       # ReLU units per hidden layer, at most 8 layers. Range: at most 8 entries, each in [1, 4096] units.
       hidden_layers: [64]

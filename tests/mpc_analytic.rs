@@ -1,7 +1,8 @@
 //! The MPC against solutions computed independently of its sparse QP: the objective of
 //! equation (19) written as a plain function of the absolute commands, its Hessian and
 //! gradient taken from that function (exact for a quadratic), and the minimizer from a
-//! dense pseudo-inverse. Plus active constraints, infeasibility and invalid input.
+//! dense pseudo-inverse. Plus active constraints, infeasibility (the relaxed problem and
+//! the fallback) and invalid input.
 
 use nalgebra::{DMatrix, DVector};
 use platoon_control::mpc::ReferenceWindow;
@@ -180,23 +181,96 @@ fn an_active_speed_limit_holds_in_the_prediction() {
     assert!(free.speed_command_mps[0] > sol.speed_command_mps[0] + 0.1);
 }
 
-#[test]
-fn an_unrecoverable_gap_gives_the_documented_fallback_not_nan() {
-    let p = paper_params();
-    let mut inp = input(2, p.horizon + 1);
-    // Follower 2 sits 1 m behind follower 1 and is faster: x[1] is fixed, its gap < d_min.
+/// Follower 2 sits 1 m behind follower 1 and is 5.4 m/s faster: x[1] is fixed, its gap
+/// below d_min, so no command satisfies the hard constraints.
+fn unrecoverable_gap() -> MpcInput {
+    let mut inp = input(2, paper_params().horizon + 1);
     inp.state[1][0] = inp.state[0][0] - 1.0;
     inp.state[1][1] = 25.0;
+    inp
+}
+
+#[test]
+fn an_unrecoverable_gap_is_solved_relaxed_braking_at_the_acceleration_limit() {
+    let p = paper_params();
     let mut mpc = MpcCore::new(p.clone()).unwrap();
-    let sol = mpc.solve(&inp).unwrap();
-    assert!(sol.fallback);
-    assert_eq!(sol.status.code(), PlatoonCommand::STATUS_INFEASIBLE);
-    assert!(sol.speed_command_mps.iter().all(|c| c.is_finite()));
-    assert_eq!(sol.speed_command_mps[1], p.speed_min_mps);
-    assert_eq!(sol.speed_command_mps[0], inp.reference[0].speed_mps[1]);
+    let sol = mpc.solve(&unrecoverable_gap()).unwrap();
+    assert!(!sol.fallback);
+    assert_eq!(sol.status.code(), PlatoonCommand::STATUS_RELAXED);
+    // The gap's price outweighs every other term: follower 2 brakes as hard as a_min lets
+    // the lag model brake, a = (dt/tau)(u - v) = a_min.
+    let hardest = 25.0 + p.accel_min_mps2 * p.tau_s[0] / DT;
+    assert!((sol.speed_command_mps[1] - hardest).abs() < 1e-4, "{:?}", sol.speed_command_mps);
     // The solver recovers on the next feasible input.
     let ok = mpc.solve(&input(2, p.horizon + 1)).unwrap();
-    assert!(!ok.fallback);
+    assert_eq!(ok.status.code(), PlatoonCommand::STATUS_SOLVED);
+}
+
+#[test]
+fn where_the_hard_problem_is_feasible_the_relaxed_one_gives_its_solution() {
+    use platoon_control::mpc::{clarabel::ClarabelBackend, qp::PlatoonQp, QpBackend, SolverParams, RELAXED_MAX_STEP_FRACTION};
+    for formulation in [Formulation::Sparse, Formulation::Condensed] {
+        let p = MpcParams { formulation, ..paper_params() };
+        let inp = input(3, p.horizon + 1);
+        let hard = MpcCore::new(p.clone()).unwrap().solve(&inp).unwrap();
+        assert_eq!(hard.status.code(), PlatoonCommand::STATUS_SOLVED);
+        let mut qp = PlatoonQp::new(&p, &[p.tau_s[0]; 3], DT, true);
+        assert!(qp.fill(&p, &inp));
+        let solver = SolverParams { max_step_fraction: RELAXED_MAX_STEP_FRACTION, ..p.solver };
+        let mut backend = ClarabelBackend::new(&qp, &solver).unwrap();
+        let sol = backend.solve(&qp).unwrap();
+        assert!(sol.status.usable(), "{formulation:?}: {:?} after {} iterations", sol.status, sol.iterations);
+        let relaxed = qp.first_commands(sol.x, &inp.previous_input_mps);
+        for (a, b) in relaxed.iter().zip(&hard.speed_command_mps) {
+            assert!((a - b).abs() < 1e-6, "{formulation:?}: {relaxed:?} vs {:?}", hard.speed_command_mps);
+        }
+    }
+}
+
+#[test]
+fn without_relaxation_the_fallback_keeps_a_stoppable_speed_within_the_acceleration_limits() {
+    let mut p = paper_params();
+    p.relaxation.enabled = false;
+    let inp = unrecoverable_gap();
+    let sol = MpcCore::new(p.clone()).unwrap().solve(&inp).unwrap();
+    assert!(sol.fallback);
+    assert_eq!(sol.status.code(), PlatoonCommand::STATUS_INFEASIBLE);
+    // Follower 2: the speed v from which, reacting 2 dt late and braking at a_min, it stops
+    // d_min behind follower 1 braking at a_min from its speed.
+    let decel = -p.accel_min_mps2;
+    let (gap, ahead) = (inp.state[0][0] - inp.state[1][0], inp.state[0][1]);
+    let v = sol.speed_command_mps[1];
+    assert!(v < inp.state[1][1] && v > 0.0, "{v}");
+    let residual = 2.0 * DT * v + v * v / (2.0 * decel) - (gap - p.gap_min_m + ahead * ahead / (2.0 * decel));
+    assert!(residual.abs() < 1e-9, "{residual}");
+    // Follower 1, far behind the leader: its reference speed of the next step.
+    assert_eq!(sol.speed_command_mps[0], inp.reference[0].speed_mps[1]);
+}
+
+#[test]
+fn a_follower_closing_on_a_standing_vehicle_slows_below_v_min_without_relaxation() {
+    // The leader stands 7.5 m ahead; the follower does 5 m/s = v_min and its reference stops.
+    let mut p = paper_params();
+    p.relaxation.enabled = false;
+    let len = p.horizon + 1;
+    let inp = MpcInput {
+        step: 0,
+        dt_s: DT,
+        state: vec![[0.0, 5.0, 0.0]],
+        previous_input_mps: vec![5.0],
+        leader_position_m: vec![7.5; len],
+        reference: vec![ReferenceWindow { position_m: vec![-20.0; len], speed_mps: vec![0.0; len], acceleration_mps2: vec![0.0; len] }],
+    };
+    // At 5 m/s it could not stop (2 dt v + v^2/(2A) = 3.5 m > 2.5 m of room): the lower
+    // speed bound gives way, the hard problem stays feasible and the follower brakes.
+    let sol = MpcCore::new(p.clone()).unwrap().solve(&inp).unwrap();
+    assert_eq!(sol.status.code(), PlatoonCommand::STATUS_SOLVED, "{sol:?}");
+    assert!(sol.speed_command_mps[0] < 1.0, "{:?}", sol.speed_command_mps);
+    // With room to stop from v_min, v_min holds as the paper has it.
+    let far = MpcInput { leader_position_m: vec![30.0; len], ..inp };
+    let sol = MpcCore::new(p).unwrap().solve(&far).unwrap();
+    assert_eq!(sol.status.code(), PlatoonCommand::STATUS_SOLVED);
+    assert!(sol.speed_command_mps[0] >= 5.0 - 1e-6, "{:?}", sol.speed_command_mps);
 }
 
 #[test]

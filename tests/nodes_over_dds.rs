@@ -181,11 +181,17 @@ fn use_sim_time_stamps_rosout_with_clock_time_and_wall_time_otherwise() {
 }
 
 #[test]
-fn an_infeasible_mpc_falls_back_safely_and_reports_it() {
-    // d_max = 10 m below the 20 m reference gaps: no command can satisfy the constraints.
-    let run = run_json(69, &["--set", "platoon_mpc_node.gap_max_m=10.0", "--set", "platoon_mpc_node.gap_min_m=2.0", "--set", "sim_node.sim.steps=20"]);
-    assert_eq!(run["steps"], 20);
-    assert_eq!(run["fallbacks"], 20);
+fn an_infeasible_mpc_solves_relaxed_or_falls_back_and_reports_it() {
+    // d_max = 10 m below the 20 m reference gaps: no command satisfies the hard constraints.
+    let infeasible = ["--set", "platoon_mpc_node.gap_max_m=10.0", "--set", "platoon_mpc_node.gap_min_m=2.0", "--set", "sim_node.sim.steps=20"];
+    let run = run_json(69, &infeasible);
+    assert_eq!((run["steps"].as_u64(), run["relaxed"].as_u64(), run["fallbacks"].as_u64()), (Some(20), Some(20), Some(0)), "{run}");
+    assert_eq!(run["sim_diagnostics"]["fallback_commands"], "0");
+    // Without the relaxed problem: the fallback, counted by the MPC and by the simulator.
+    let mut args = infeasible.to_vec();
+    args.extend(["--set", "platoon_mpc_node.relaxation.enabled=false"]);
+    let run = run_json(69, &args);
+    assert_eq!((run["relaxed"].as_u64(), run["fallbacks"].as_u64()), (Some(0), Some(20)), "{run}");
     assert_eq!(run["sim_diagnostics"]["fallback_commands"], "20");
     assert!(run["cae_p"].as_f64().unwrap().is_finite());
 }

@@ -1,8 +1,11 @@
-//! Gaps and collisions: every run measures the smallest gap of any follower to the vehicle
-//! ahead and counts the follower-steps at or past it (gap <= 0). A run with a collision
-//! fails, whatever else it reports; the simulator reports it on `/diagnostics`, `bag eval`
-//! in its table. The scenario: the leader brakes from 20 m/s at 2 m/s^2 to a stop and stays,
-//! which the MPC, bounded below by v_min = 5 m/s, cannot follow.
+//! Gaps and collisions. Every controller, on a leader braking to a stop, braking at the
+//! acceleration limit, and stop-and-go, keeps within 1 m of d_min and never collides: the
+//! MPC's lower speed bound v_min gives way where the follower could not stop from it, the
+//! relaxed problem gives way on speed before the gap, and the learned corrections are held
+//! at the edge of what they were trained on. Every run measures the smallest gap of any
+//! follower to the vehicle ahead and counts the follower-steps at or past it (gap <= 0); a
+//! run with a collision fails, whatever else it reports. To see that, a run whose MPC plans
+//! with 1 m/s^2 of braking follows a leader braking at 2 m/s^2.
 
 mod common;
 
@@ -10,18 +13,37 @@ use std::process::Command;
 
 use serde_json::Value;
 
-/// The braking leader's reference (every vehicle's reference speed the same): 5 s at
-/// 20 m/s, 10 s braking at 2 m/s^2, 15 s standing.
-fn braking_reference(dir: &std::path::Path) -> std::path::PathBuf {
+/// A reference CSV of `steps` rows at 10 Hz whose every vehicle drives `speed(t)`.
+fn reference(dir: &std::path::Path, name: &str, steps: u32, speed: impl Fn(f64) -> f64) -> std::path::PathBuf {
     let mut csv = String::from("Time,Speed_1,Speed_2,Speed_3,Speed_4,Speed_5\n");
-    for k in 0..300 {
+    for k in 0..steps {
         let t = f64::from(k) * 0.1;
-        let v = if t < 5.0 { 20.0 } else { (20.0 - 2.0 * (t - 5.0)).max(0.0) };
+        let v = speed(t);
         csv += &format!("{t:.1},{v},{v},{v},{v},{v}\n");
     }
-    let path = dir.join("braking.csv");
+    let path = dir.join(format!("{name}.csv"));
     std::fs::write(&path, csv).unwrap();
     path
+}
+
+/// 5 s at 20 m/s, braking at `decel` to a stop, standing.
+fn braking(dir: &std::path::Path, name: &str, decel: f64, steps: u32) -> std::path::PathBuf {
+    reference(dir, name, steps, |t| if t < 5.0 { 20.0 } else { (20.0 - decel * (t - 5.0)).max(0.0) })
+}
+
+/// Cycles of 25 s: 3 s at 15 m/s, braking at 2 m/s^2 to a stop, standing until 15 s,
+/// speeding up at 1.5 m/s^2.
+fn stop_and_go(dir: &std::path::Path) -> std::path::PathBuf {
+    reference(dir, "stop_and_go", 600, |t| {
+        let c = t % 25.0;
+        if c < 3.0 {
+            15.0
+        } else if c < 15.0 {
+            (15.0 - 2.0 * (c - 3.0)).max(0.0)
+        } else {
+            (1.5 * (c - 15.0)).min(15.0)
+        }
+    })
 }
 
 /// The gaps of a run recomputed from its recorded states: (smallest, follower-steps <= 0).
@@ -43,10 +65,10 @@ fn gaps_of(bag: &std::path::Path, leader_m: impl Fn(u64) -> f64) -> (f64, u64) {
 #[test]
 fn a_run_that_collides_fails_and_says_so_in_process_over_dds_and_in_its_bag() {
     let dir = common::scratch("safety");
-    let csv = braking_reference(&dir);
+    let csv = braking(&dir, "braking", 2.0, 300);
     let bag = dir.join("braking.mcap");
     let run = |extra: &[&str]| {
-        let mut args = vec!["run", "--reference", csv.to_str().unwrap(), "--json"];
+        let mut args = vec!["run", "--reference", csv.to_str().unwrap(), "--json", "--set", "platoon_mpc_node.accel_min_mps2=-1.0"];
         args.extend(extra);
         common::isolated(68, &common::bin("platoon"), &args)
     };
@@ -85,12 +107,46 @@ fn a_run_that_collides_fails_and_says_so_in_process_over_dds_and_in_its_bag() {
 }
 
 #[test]
-fn the_paper_controllers_keep_their_distance_on_the_built_in_scenario() {
-    for controller in ["physics", "nn", "perl"] {
-        let out = Command::new(common::bin("platoon")).args(["run", "--in-process", "--controller", controller, "--json"]).output().unwrap();
-        assert!(out.status.success(), "{controller}: {}", String::from_utf8_lossy(&out.stderr));
+fn every_controller_keeps_its_distance_braking_to_a_stop_at_the_limit_and_in_stop_and_go() {
+    let dir = common::scratch("safety_scenarios");
+    let scenarios = [
+        ("braking at 2 m/s^2 to a stop", braking(&dir, "braking", 2.0, 300)),
+        ("braking at a_min = 5 m/s^2", braking(&dir, "limit", 5.0, 300)),
+        ("stop-and-go", stop_and_go(&dir)),
+    ];
+    let gap_min_m = platoon_control::mpc::MpcParams::default().gap_min_m;
+    let reference_code = common::repo().join("params/reference_code.yaml");
+    let mut failures = Vec::new();
+    for (scenario, csv) in &scenarios {
+        for profile in [None, Some(reference_code.to_str().unwrap())] {
+            for controller in &platoon::controllers::CONTROLLERS {
+                let mut args = vec!["run", "--in-process", "--json", "--reference", csv.to_str().unwrap(), "--controller", controller.name];
+                args.extend(profile.iter().flat_map(|p| ["--params", p]));
+                let out = Command::new(common::bin("platoon")).args(&args).output().unwrap();
+                let m: Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+                let (collisions, min_gap) = (m["collisions"].as_u64(), m["min_gap_m"].as_f64().unwrap_or(f64::NAN));
+                let what = format!(
+                    "{} on {scenario}{}: collisions {collisions:?}, min gap {min_gap:.2} m",
+                    controller.name,
+                    if profile.is_some() { " (reference code)" } else { "" }
+                );
+                if !out.status.success() || collisions != Some(0) || min_gap.is_nan() || min_gap < gap_min_m - 1.0 {
+                    failures.push(format!("{what}: {}", String::from_utf8_lossy(&out.stderr).lines().next().unwrap_or_default()));
+                }
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn the_controllers_keep_their_distance_on_the_built_in_scenario() {
+    for controller in &platoon::controllers::CONTROLLERS {
+        let out = Command::new(common::bin("platoon")).args(["run", "--in-process", "--controller", controller.name, "--json"]).output().unwrap();
+        assert!(out.status.success(), "{}: {}", controller.name, String::from_utf8_lossy(&out.stderr));
         let m: Value = serde_json::from_slice(&out.stdout).unwrap();
-        assert_eq!(m["collisions"], 0, "{controller}: {m}");
-        assert!(m["min_gap_m"].as_f64().unwrap() > 2.0, "{controller}: {m}");
+        assert_eq!(m["collisions"], 0, "{}: {m}", controller.name);
+        assert!(m["min_gap_m"].as_f64().unwrap() > 2.0, "{}: {m}", controller.name);
     }
 }

@@ -6,6 +6,8 @@ uint8 STATUS_MAX_ITERATIONS=2
 uint8 STATUS_INFEASIBLE=3
 uint8 STATUS_NUMERICAL_ERROR=4
 uint8 STATUS_INVALID_INPUT=5
+# The hard problem was infeasible; solved with its speed and gap bounds made soft.
+uint8 STATUS_RELAXED=6
 
 std_msgs/Header header
 # Control step index this command is for.

@@ -306,6 +306,8 @@ impl PlatoonCommand {
     pub const STATUS_INFEASIBLE: u8 = 3;
     pub const STATUS_NUMERICAL_ERROR: u8 = 4;
     pub const STATUS_INVALID_INPUT: u8 = 5;
+    /// Solved with the speed and gap bounds made soft (the hard problem was infeasible).
+    pub const STATUS_RELAXED: u8 = 6;
 }
 
 ros_message! {
@@ -350,6 +352,7 @@ pub fn constants(type_name: &str) -> Vec<(&'static str, u8)> {
             ("STATUS_INFEASIBLE", PlatoonCommand::STATUS_INFEASIBLE),
             ("STATUS_NUMERICAL_ERROR", PlatoonCommand::STATUS_NUMERICAL_ERROR),
             ("STATUS_INVALID_INPUT", PlatoonCommand::STATUS_INVALID_INPUT),
+            ("STATUS_RELAXED", PlatoonCommand::STATUS_RELAXED),
         ],
         "rcl_interfaces/msg/Log" => vec![("DEBUG", Log::DEBUG), ("INFO", Log::INFO), ("WARN", Log::WARN), ("ERROR", Log::ERROR), ("FATAL", Log::FATAL)],
         "diagnostic_msgs/msg/DiagnosticStatus" => vec![

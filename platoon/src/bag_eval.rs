@@ -7,6 +7,7 @@ use std::collections::BTreeMap;
 use anyhow::{bail, Context as _};
 use platoon_bag::Bag;
 use platoon_control::learner::ResidualLearner;
+use platoon_control::mpc::SolveStatus;
 use platoon_msgs::{LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage};
 use platoon_plant::scenario::{Scenario, Track};
 use serde::Serialize;
@@ -92,6 +93,8 @@ pub struct SolverStats {
     pub solve_time_p99_s: f64,
     pub mean_iterations: f64,
     pub fallbacks: usize,
+    /// Commands of the relaxed problem (the hard one was infeasible).
+    pub relaxed: usize,
     /// Commands per solver status (`STATUS_*` of PlatoonCommand).
     pub statuses: BTreeMap<String, usize>,
 }
@@ -138,6 +141,7 @@ pub fn solver_stats(record: &RunRecord) -> SolverStats {
         solve_time_p99_s: percentile(&solve, 0.99),
         mean_iterations: record.solutions.iter().map(|s| f64::from(s.iterations)).sum::<f64>() / n.max(1) as f64,
         fallbacks: record.solutions.iter().filter(|s| s.fallback).count(),
+        relaxed: record.solutions.iter().filter(|s| s.status == SolveStatus::Relaxed).count(),
         statuses,
     }
 }
@@ -328,6 +332,7 @@ pub fn render(evals: &[BagEvaluation]) -> String {
     row("solve median [us]", evals.iter().map(|e| format!("{:.0}", e.solver.solve_time_median_s * 1e6)).collect());
     row("solve p99 [us]", evals.iter().map(|e| format!("{:.0}", e.solver.solve_time_p99_s * 1e6)).collect());
     row("solver iterations", evals.iter().map(|e| format!("{:.1}", e.solver.mean_iterations)).collect());
+    row("relaxed solves", evals.iter().map(|e| e.solver.relaxed.to_string()).collect());
     row("fallback commands", evals.iter().map(|e| e.solver.fallbacks.to_string()).collect());
     let learner = |f: fn(&LearnerStats) -> String| evals.iter().map(|e| e.learner.as_ref().map_or_else(|| "-".into(), f)).collect::<Vec<_>>();
     row("retrains (accepted)", learner(|l| format!("{} ({})", l.retrains, l.accepted)));

@@ -11,7 +11,7 @@ use platoon::launch::{Observations, Plant};
 use platoon::nodes::{LEARNER_NODE, SIM_NODE};
 use platoon::pipeline::{self, RunRecord};
 use platoon::sweep;
-use platoon_plant::metrics::{self, percentile, MetricWindow, RunMetrics};
+use platoon_plant::metrics::{self, MetricWindow, RunMetrics};
 use platoon_plant::robots::emulator::EmulatorConfig;
 
 #[derive(Parser)]
@@ -223,18 +223,17 @@ enum Cmd {
 
 fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observations>, json: bool) {
     let mode = if seen.is_some() { "dds" } else { "in-process" };
-    let mut solve: Vec<f64> = record.solutions.iter().map(|s| s.solve_time_s).collect();
-    solve.sort_by(f64::total_cmp);
-    let fallbacks = record.solutions.iter().filter(|s| s.fallback).count();
+    let solver = platoon::bag_eval::solver_stats(record);
     if json {
         let mut v = serde_json::to_value(m).expect("metrics serialize");
         let obj = v.as_object_mut().expect("object");
         obj.insert("steps".into(), record.states.len().into());
         obj.insert("mode".into(), mode.into());
         obj.insert("wall_time_s".into(), wall_s.into());
-        obj.insert("solve_time_median_s".into(), percentile(&solve, 0.5).into());
-        obj.insert("solve_time_p99_s".into(), percentile(&solve, 0.99).into());
-        obj.insert("fallbacks".into(), fallbacks.into());
+        obj.insert("solve_time_median_s".into(), solver.solve_time_median_s.into());
+        obj.insert("solve_time_p99_s".into(), solver.solve_time_p99_s.into());
+        obj.insert("fallbacks".into(), solver.fallbacks.into());
+        obj.insert("relaxed".into(), solver.relaxed.into());
         let retrains: Vec<serde_json::Value> = record
             .retrains
             .iter()
@@ -270,7 +269,13 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
     }
     row("total".into(), &m.total);
     println!("min gap to the vehicle ahead: {:.2} m; collisions (gap <= 0): {}", m.min_gap_m, m.collisions);
-    println!("MPC solve time: median {:.0} us, p99 {:.0} us; fallback commands: {fallbacks}", percentile(&solve, 0.5) * 1e6, percentile(&solve, 0.99) * 1e6);
+    println!(
+        "MPC solve time: median {:.0} us, p99 {:.0} us; relaxed solves: {}; fallback commands: {}",
+        solver.solve_time_median_s * 1e6,
+        solver.solve_time_p99_s * 1e6,
+        solver.relaxed,
+        solver.fallbacks
+    );
     if let Some(status) = seen.and_then(|s| s.sim_status.as_ref()) {
         println!("{}: {}", status.name.trim_start_matches('/'), status.message);
         let value = |k: &str| status.values.iter().find(|kv| kv.key == k).map(|kv| kv.value.clone());

@@ -9,7 +9,7 @@ use futures::StreamExt;
 use node_runtime::node::LogLevel;
 use node_runtime::pairing::StepPairs;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
-use platoon_control::mpc::{MpcCore, MpcInput, MpcParams};
+use platoon_control::mpc::{MpcCore, MpcInput, MpcParams, SolveStatus};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonReference, PlatoonState};
 
 /// References and states are kept for this many recent steps while their partner arrives.
@@ -18,6 +18,8 @@ const PENDING_STEPS: usize = 64;
 #[derive(Debug, Default)]
 struct Counters {
     solved: u64,
+    /// Solved by the relaxed problem (counted in `solved` too).
+    relaxed: u64,
     fallbacks: u64,
     invalid_inputs: u64,
     undecodable: u64,
@@ -118,6 +120,7 @@ async fn main() -> anyhow::Result<()> {
                         diag.async_publish(d).await.ok();
                     } else {
                         counters.solved += 1;
+                        counters.relaxed += u64::from(sol.status == SolveStatus::Relaxed);
                     }
                     commands.async_publish(cmd.clone()).await.map_err(|e| anyhow::anyhow!("{e:?}")).context("publish command")?;
                     last = Some(cmd);

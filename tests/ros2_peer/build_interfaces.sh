@@ -9,10 +9,10 @@ BUILD=$2
 SRC=$(cd "$(dirname "$0")/../../msgs" && pwd)
 PY=$VENV/bin/python
 # The wheels' exported CMake files name the Python and NumPy headers of the machine that
-# built them; point them at this venv's.
+# built them; point them at this venv's (none left to patch on a rebuild).
 INC=$("$PY" -c "import sysconfig; print(sysconfig.get_paths()['include'])")
 NP=$("$PY" -c "import numpy; print(numpy.get_include())")
-grep -rl "/opt/python/cp311-cp311" --include=*.cmake "$VENV/share" | while read -r f; do
+{ grep -rl "/opt/python/cp311-cp311" --include=*.cmake "$VENV/share" || true; } | while read -r f; do
     sed -i "s#/opt/python/cp311-cp311/include/python3.11#$INC#g; s#/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include#$NP#g" "$f"
 done
 export AMENT_PREFIX_PATH=$VENV PATH=$VENV/bin:$PATH

@@ -97,6 +97,12 @@ pub struct LearnerParams {
     pub min_samples: usize,
     /// Seed of initialization and shuffling; retrain n uses seed + n.
     pub seed: u64,
+    /// Evaluate the learned map only inside the range each feature had in the samples it
+    /// learned from, at the nearest value in range outside it: the correction is held at
+    /// the edge of what was seen, not extrapolated (a network or a polynomial fitted at
+    /// cruise says nothing about a hard brake). False: the map as it is everywhere (the
+    /// paper).
+    pub hold_outside_samples: bool,
     pub net: NetParams,
 }
 
@@ -112,6 +118,7 @@ impl Default for LearnerParams {
             residual_bound_mps: 5.0,
             min_samples: 20,
             seed: 1,
+            hold_outside_samples: true,
             net: NetParams::default(),
         }
     }
@@ -168,8 +175,36 @@ pub struct TrainJob {
 #[derive(Debug, Clone)]
 pub struct TrainOutcome {
     step: u64,
-    estimator: Option<Box<dyn Estimator>>,
+    /// The accepted estimator and the range of the samples it learned from.
+    estimator: Option<(Box<dyn Estimator>, FeatureRange)>,
     report: LearnerStatus,
+}
+
+/// Per feature, the smallest and largest value of the samples a map learned from (empty:
+/// none yet, nothing is held).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct FeatureRange(Vec<(f64, f64)>);
+
+impl FeatureRange {
+    pub fn of(samples: &[Sample]) -> Self {
+        let mut range = Self::default();
+        samples.iter().for_each(|(x, _)| range.extend(x));
+        range
+    }
+
+    pub fn extend(&mut self, x: &[f64]) {
+        if self.0.is_empty() {
+            self.0 = x.iter().map(|&v| (v, v)).collect();
+        }
+        for ((lo, hi), &v) in self.0.iter_mut().zip(x) {
+            (*lo, *hi) = (lo.min(v), hi.max(v));
+        }
+    }
+
+    /// `x` with each feature moved to the nearest value in range.
+    pub fn clamp(&self, x: &[f64]) -> Vec<f64> {
+        x.iter().enumerate().map(|(i, &v)| self.0.get(i).map_or(v, |&(lo, hi)| v.clamp(lo, hi))).collect()
+    }
 }
 
 impl TrainJob {
@@ -215,7 +250,7 @@ impl TrainJob {
                 accepted,
                 reason,
             },
-            estimator: accepted.then_some(fit.estimator),
+            estimator: accepted.then(|| (fit.estimator, FeatureRange::of(&self.samples))),
         }
     }
 }
@@ -289,6 +324,8 @@ pub struct ResidualLearner {
     since_retrain: usize,
     previous: Option<Previous>,
     estimator: Box<dyn Estimator>,
+    /// The range of the samples the estimator learned from.
+    range: FeatureRange,
     /// Accepted retrains so far: the version of the model in use.
     version: u64,
     /// A retrain's model and the step it applies from.
@@ -306,6 +343,7 @@ impl ResidualLearner {
         params.validate()?;
         Ok(Self {
             estimator: estimator_for(&params),
+            range: FeatureRange::default(),
             params,
             samples: VecDeque::new(),
             since_retrain: 0,
@@ -358,6 +396,9 @@ impl ResidualLearner {
                     Output::Command => (vec![s, prev.speed_mps[i], prev.last_mps[i]], q),
                 };
                 self.estimator.observe(i, &sample);
+                if !self.estimator.retrains() {
+                    self.range.extend(&sample.0);
+                }
                 self.samples.push_back(sample);
                 self.since_retrain += 1;
             }
@@ -430,8 +471,9 @@ impl ResidualLearner {
             if *from <= state.step {
                 let (_, outcome) = self.pending.take().expect("checked");
                 self.counters.retrains += 1;
-                if let Some(estimator) = outcome.estimator {
+                if let Some((estimator, range)) = outcome.estimator {
                     self.estimator = estimator;
+                    self.range = range;
                     self.version += 1;
                 } else {
                     self.counters.rejected += 1;
@@ -455,17 +497,21 @@ impl ResidualLearner {
         } else {
             let estimator = &mut self.estimator;
             let counters = &mut self.counters;
+            let range = self.params.hold_outside_samples.then_some(&self.range);
+            let held = |x: &[f64]| range.map_or_else(|| x.to_vec(), |r| r.clamp(x));
             physics_mps
                 .iter()
                 .zip(&state.vehicles)
                 .zip(&last)
                 .enumerate()
                 .map(|(i, ((&u, v), &last))| {
-                    let mut map = |x: &[f64]| estimator.predict(i, x).unwrap_or(f64::NAN);
+                    let mut map = |x: &[f64]| estimator.predict(i, &held(x)).unwrap_or(f64::NAN);
                     let r = match output {
                         Output::Residual => cancel_error(&mut map, u, v.speed_mps, last, bound),
                         Output::ReferenceCode => map(&[u, v.speed_mps]),
-                        Output::Command => map(&[u, v.speed_mps, last]) - u,
+                        // The command less the desired speed it was evaluated at: held, the
+                        // correction of the nearest desired speed seen.
+                        Output::Command => map(&[u, v.speed_mps, last]) - held(&[u])[0],
                     };
                     if !r.is_finite() {
                         return 0.0;

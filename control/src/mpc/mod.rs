@@ -102,6 +102,39 @@ impl Default for SolverParams {
     }
 }
 
+/// The relaxed problem, solved when the hard one has no usable solution (infeasible, or
+/// the solver failed): every speed bound (21) and gap bound (20) of every follower and
+/// predicted step gets a slack, priced per unit of violation; the acceleration bounds (22)
+/// stay hard (some command always meets them). The prices rank what gives way first: the
+/// gap above d_max, then the speed above v_min, then the gap below d_min, and v_max last,
+/// so a follower slows below v_min, down to a stop, rather than close in on the vehicle
+/// ahead, and never speeds to make room. Where the hard problem is feasible the default
+/// prices change nothing (they exceed its multipliers).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct RelaxationParams {
+    /// Solve the relaxed problem before falling back (false: the fallback at once).
+    pub enabled: bool,
+    /// Price of a speed above v_max, per m/s and step.
+    #[schemars(range(min = 0.0, max = 1e9), extend("x-unit" = "1/(m/s)"))]
+    pub speed_max_penalty: f64,
+    /// Price of the gap below d_min, per m and step.
+    #[schemars(range(min = 0.0, max = 1e9), extend("x-unit" = "1/m"))]
+    pub gap_min_penalty: f64,
+    /// Price of a speed below v_min, per m/s and step.
+    #[schemars(range(min = 0.0, max = 1e9), extend("x-unit" = "1/(m/s)"))]
+    pub speed_min_penalty: f64,
+    /// Price of the gap above d_max, per m and step.
+    #[schemars(range(min = 0.0, max = 1e9), extend("x-unit" = "1/m"))]
+    pub gap_max_penalty: f64,
+}
+
+impl Default for RelaxationParams {
+    fn default() -> Self {
+        Self { enabled: true, speed_max_penalty: 1e5, gap_min_penalty: 1e4, speed_min_penalty: 1e2, gap_max_penalty: 1.0 }
+    }
+}
+
 /// Parameters of the MPC. Defaults follow the paper's equations; `params/reference_code.yaml`
 /// selects the reference implementation's variants.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -144,6 +177,7 @@ pub struct MpcParams {
     /// QP formulation: `sparse` or `condensed` (BENCHMARKS.md: why sparse is the default).
     pub formulation: Formulation,
     pub solver: SolverParams,
+    pub relaxation: RelaxationParams,
 }
 
 impl Default for MpcParams {
@@ -163,6 +197,7 @@ impl Default for MpcParams {
             accel_max_mps2: 5.0,
             formulation: Formulation::Sparse,
             solver: SolverParams::default(),
+            relaxation: RelaxationParams::default(),
         }
     }
 }
@@ -256,6 +291,27 @@ fn plausible(values: &[f64], limit: f64) -> Result<(), String> {
 }
 
 impl MpcInput {
+    /// The largest speed [m/s] from which follower `i`, braking at a_min after a reaction
+    /// time of two control periods (the lag model's speed answers a command two periods
+    /// later), stops d_min behind the vehicle ahead were that vehicle to brake at a_min from
+    /// now on: `2 dt v + v^2/(2A) = gap - d_min + v_ahead^2/(2A)`, A = -a_min.
+    /// Where it is below v_min, the lower speed bound of the hard problem becomes 0 (v_min
+    /// if that is lower): the follower may slow down to a stop to keep its distance.
+    /// Infinite when a_min = 0 (no braking to plan with).
+    pub fn stoppable_speed_mps(&self, params: &MpcParams, i: usize) -> f64 {
+        let decel = -params.accel_min_mps2;
+        if decel <= 0.0 {
+            return f64::INFINITY;
+        }
+        let (ahead_m, ahead_mps) = match i {
+            0 => (self.leader_position_m[0], (self.leader_position_m[1] - self.leader_position_m[0]) / self.dt_s),
+            _ => (self.state[i - 1][0], self.state[i - 1][1]),
+        };
+        let room = 2.0 * decel * (ahead_m - self.state[i][0] - params.gap_min_m) + ahead_mps.max(0.0).powi(2);
+        let reaction = 2.0 * decel * self.dt_s;
+        (reaction.mul_add(reaction, room).max(0.0).sqrt() - reaction).max(0.0)
+    }
+
     /// Checks and converts a state and a reference message of the same step.
     pub fn from_msgs(params: &MpcParams, state: &PlatoonState, reference: &PlatoonReference) -> Result<Self, MpcError> {
         let step = state.step;
@@ -316,7 +372,7 @@ pub struct MpcSolution {
     pub iterations: u32,
     /// Wall time of the solve [s].
     pub solve_time_s: f64,
-    /// The command is the fallback of [`MpcCore::fallback`].
+    /// The command is the fallback (neither the hard nor the relaxed problem solved).
     pub fallback: bool,
 }
 
@@ -358,6 +414,8 @@ pub enum SolveStatus {
     NumericalError,
     /// The input did not fit the problem (a command never carries it from this core).
     InvalidInput,
+    /// The hard problem was infeasible; the relaxed one ([`RelaxationParams`]) solved.
+    Relaxed,
     /// A code this version does not know, as a message carried it.
     Unknown(u8),
 }
@@ -365,7 +423,7 @@ pub enum SolveStatus {
 impl SolveStatus {
     /// Whether the command may be taken from the solution.
     pub fn usable(self) -> bool {
-        matches!(self, SolveStatus::Solved | SolveStatus::AlmostSolved)
+        matches!(self, SolveStatus::Solved | SolveStatus::AlmostSolved | SolveStatus::Relaxed)
     }
 
     /// The `PlatoonCommand::STATUS_*` code.
@@ -377,6 +435,7 @@ impl SolveStatus {
             SolveStatus::Infeasible => PlatoonCommand::STATUS_INFEASIBLE,
             SolveStatus::NumericalError => PlatoonCommand::STATUS_NUMERICAL_ERROR,
             SolveStatus::InvalidInput => PlatoonCommand::STATUS_INVALID_INPUT,
+            SolveStatus::Relaxed => PlatoonCommand::STATUS_RELAXED,
             SolveStatus::Unknown(code) => code,
         }
     }
@@ -389,6 +448,7 @@ impl SolveStatus {
             SolveStatus::Infeasible,
             SolveStatus::NumericalError,
             SolveStatus::InvalidInput,
+            SolveStatus::Relaxed,
         ]
         .into_iter()
         .find(|s| s.code() == code)
@@ -404,6 +464,7 @@ impl SolveStatus {
             SolveStatus::Infeasible => "infeasible".into(),
             SolveStatus::NumericalError => "numerical_error".into(),
             SolveStatus::InvalidInput => "invalid_input".into(),
+            SolveStatus::Relaxed => "relaxed".into(),
             SolveStatus::Unknown(code) => format!("unknown_{code}"),
         }
     }
@@ -424,13 +485,48 @@ pub trait QpBackend: Send {
     fn solve(&mut self, qp: &qp::PlatoonQp) -> Result<BackendSolution<'_>, MpcError>;
 }
 
-/// The QP of one problem shape with its backend, reused while the shape holds.
-struct Prepared {
+/// The largest step fraction the relaxed problem is solved with (Clarabel's default).
+pub const RELAXED_MAX_STEP_FRACTION: f64 = 0.99;
+
+/// A QP with its backend, reused while the problem shape holds.
+struct Stage {
     qp: qp::PlatoonQp,
     backend: Box<dyn QpBackend>,
 }
 
-/// The MPC: parameters plus the QP and solver it keeps between steps.
+impl Stage {
+    fn new(params: &MpcParams, tau_s: &[f64], dt_s: f64, relaxed: bool) -> Result<Self, MpcError> {
+        let qp = qp::PlatoonQp::new(params, tau_s, dt_s, relaxed);
+        let mut solver = params.solver;
+        if relaxed {
+            // Steps closer to the boundary than Clarabel's default stall on the slacks'
+            // linear prices (measured: 100 iterations without convergence at 0.999).
+            solver.max_step_fraction = solver.max_step_fraction.min(RELAXED_MAX_STEP_FRACTION);
+        }
+        let backend = Box::new(clarabel::ClarabelBackend::new(&qp, &solver)?);
+        Ok(Self { qp, backend })
+    }
+
+    /// The status and, when usable, the first commands, with the iterations used.
+    fn solve(&mut self, params: &MpcParams, input: &MpcInput) -> Result<(SolveStatus, Option<Vec<f64>>, u32), MpcError> {
+        if !self.qp.fill(params, input) {
+            return Ok((SolveStatus::Infeasible, None, 0));
+        }
+        let sol = self.backend.solve(&self.qp)?;
+        let command = self.qp.first_commands(sol.x, &input.previous_input_mps);
+        let usable = sol.status.usable() && command.iter().all(|c| c.is_finite());
+        Ok((sol.status, usable.then_some(command), sol.iterations))
+    }
+}
+
+/// The hard problem of one shape and, once it was needed, the relaxed one.
+struct Prepared {
+    tau_s: Vec<f64>,
+    hard: Stage,
+    relaxed: Option<Stage>,
+}
+
+/// The MPC: parameters plus the QPs and solvers it keeps between steps.
 pub struct MpcCore {
     params: MpcParams,
     prepared: Option<Prepared>,
@@ -465,31 +561,25 @@ impl MpcCore {
         }
     }
 
-    fn prepare(&self, vehicles: usize, dt_s: f64) -> Result<Prepared, MpcError> {
-        let qp = qp::PlatoonQp::new(&self.params, &self.tau_for(vehicles)?, dt_s);
-        let backend = Box::new(clarabel::ClarabelBackend::new(&qp, &self.params.solver)?);
-        Ok(Prepared { qp, backend })
-    }
-
-    /// The documented fallback, used when the QP has no usable solution: each follower is
-    /// commanded its reference speed of the next step, clamped to [v_min, v_max], or v_min
-    /// when its measured gap to the vehicle ahead is already below d_min.
-    pub fn fallback(&self, input: &MpcInput) -> Vec<f64> {
-        let p = &self.params;
+    /// The documented fallback, used when neither the hard nor the relaxed problem has a
+    /// usable solution. Each follower is commanded its reference speed of the next step
+    /// within [v_min, v_max], but never more than [`MpcInput::stoppable_speed_mps`], and
+    /// changed from its measured speed no faster than [a_min, a_max] allow through the lag
+    /// model (`a = (dt/tau)(u - v)`).
+    fn fallback(p: &MpcParams, input: &MpcInput, tau_s: &[f64]) -> Vec<f64> {
         (0..input.state.len())
             .map(|i| {
-                let ahead = if i == 0 { input.leader_position_m[0] } else { input.state[i - 1][0] };
-                if ahead - input.state[i][0] < p.gap_min_m {
-                    p.speed_min_mps
-                } else {
-                    input.reference[i].speed_mps[1].clamp(p.speed_min_mps, p.speed_max_mps)
-                }
+                let target = input.reference[i].speed_mps[1].clamp(p.speed_min_mps, p.speed_max_mps).min(input.stoppable_speed_mps(p, i));
+                let speed = input.state[i][1];
+                let lag = tau_s[i] / input.dt_s;
+                target.clamp(speed + p.accel_min_mps2 * lag, speed + p.accel_max_mps2 * lag)
             })
             .collect()
     }
 
-    /// Solves one step. Errors only for an input whose shape does not fit the parameters;
-    /// a failed solve returns the fallback with its status.
+    /// Solves one step: the hard problem, then the relaxed one if the hard one has no
+    /// usable solution, then the fallback. Errors only for an input whose shape does not
+    /// fit the parameters.
     pub fn solve(&mut self, input: &MpcInput) -> Result<MpcSolution, MpcError> {
         let vehicles = input.state.len();
         let need = self.params.reference_len();
@@ -501,27 +591,34 @@ impl MpcCore {
         if !shape_ok {
             return Err(MpcError::Input { step: input.step, message: format!("input shape does not fit {vehicles} vehicles and {need} reference entries") });
         }
-        let reuse = matches!(&self.prepared, Some(p) if p.qp.vehicles() == vehicles && p.qp.dt_s == input.dt_s);
+        let reuse = matches!(&self.prepared, Some(p) if p.hard.qp.vehicles() == vehicles && p.hard.qp.dt_s == input.dt_s);
         if !reuse {
-            self.prepared = Some(self.prepare(vehicles, input.dt_s)?);
+            let tau_s = self.tau_for(vehicles)?;
+            let hard = Stage::new(&self.params, &tau_s, input.dt_s, false)?;
+            self.prepared = Some(Prepared { tau_s, hard, relaxed: None });
         }
         let prep = self.prepared.as_mut().expect("prepared above");
         let start = Instant::now();
-        let (status, command, iterations) = if prep.qp.fill(&self.params, input) {
-            let sol = prep.backend.solve(&prep.qp)?;
-            (sol.status, prep.qp.first_commands(sol.x, &input.previous_input_mps), sol.iterations)
-        } else {
-            (SolveStatus::Infeasible, Vec::new(), 0)
-        };
+        let (mut status, mut command, mut iterations) = prep.hard.solve(&self.params, input)?;
+        if command.is_none() && self.params.relaxation.enabled {
+            if prep.relaxed.is_none() {
+                prep.relaxed = Some(Stage::new(&self.params, &prep.tau_s, input.dt_s, true)?);
+            }
+            let (_, relaxed, more) = prep.relaxed.as_mut().expect("prepared above").solve(&self.params, input)?;
+            iterations += more;
+            if relaxed.is_some() {
+                (status, command) = (SolveStatus::Relaxed, relaxed);
+            }
+        }
         let solve_time_s = start.elapsed().as_secs_f64();
-        let usable = status.usable() && command.iter().all(|c| c.is_finite());
+        let fallback = command.is_none();
         Ok(MpcSolution {
             step: input.step,
-            speed_command_mps: if usable { command } else { self.fallback(input) },
+            speed_command_mps: command.unwrap_or_else(|| Self::fallback(&self.params, input, &prep.tau_s)),
             status,
             iterations,
             solve_time_s,
-            fallback: !usable,
+            fallback,
         })
     }
 }
@@ -534,14 +631,14 @@ mod tests {
     #[test]
     fn every_status_has_its_message_code_and_back() {
         let constants = platoon_msgs::constants(PlatoonCommand::TYPE_NAME);
-        assert_eq!(constants.len(), 6);
+        assert_eq!(constants.len(), 7);
         for (name, code) in constants {
             let status = SolveStatus::from_code(code);
             assert_eq!(status.code(), code);
             assert_eq!(format!("STATUS_{}", status.name().to_uppercase()), name);
         }
         assert_eq!(SolveStatus::from_code(9), SolveStatus::Unknown(9));
-        assert!(SolveStatus::Solved.usable() && SolveStatus::AlmostSolved.usable());
+        assert!(SolveStatus::Solved.usable() && SolveStatus::AlmostSolved.usable() && SolveStatus::Relaxed.usable());
         assert!(!SolveStatus::MaxIterations.usable() && !SolveStatus::Infeasible.usable() && !SolveStatus::Unknown(9).usable());
     }
 }

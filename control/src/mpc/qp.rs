@@ -10,6 +10,11 @@
 //! shape and reused with new data. The condensed form of equation (23) (inputs only) is
 //! kept as an option; it changes q and b per step.
 //!
+//! A relaxed problem (solved when the hard one has no usable solution) gives each speed
+//! bound (21) and gap bound (20) of every vehicle and predicted step a nonnegative slack
+//! with a linear price (an exact penalty: the violations are summed over the horizon, so
+//! every step's counts).
+//!
 //! Cost, as in equations (19) and (23): `sum_{n=1}^{N-1} sum_i q1 e_p^2 + q2 e_v^2 + q3 e_a^2`
 //! (n = 0 is the measured state, a constant; Omega's last block is zero) plus the
 //! control-change term chosen by [`ControlChangeCost`].
@@ -23,7 +28,18 @@ struct Shape {
     vehicles: usize,
     horizon: usize,
     states: usize,
+    /// The relaxed problem: [`SLACKS`] slack variables per vehicle and predicted step,
+    /// after all vehicle blocks.
+    relaxed: bool,
 }
+
+/// The slacks of a relaxed problem, per vehicle and predicted step: speed below v_max,
+/// above v_min, gap above d_min, below d_max ([`super::RelaxationParams`]).
+const SLACKS: usize = 4;
+const SPEED_MAX: usize = 0;
+const SPEED_MIN: usize = 1;
+const GAP_MIN: usize = 2;
+const GAP_MAX: usize = 3;
 
 impl Shape {
     /// State variables per vehicle: the sparse form's position and speed errors of
@@ -39,7 +55,11 @@ impl Shape {
         self.horizon + self.state_vars()
     }
     fn n_vars(&self) -> usize {
-        self.vehicles * self.block()
+        self.vehicles * self.block() + if self.relaxed { SLACKS * self.vehicles * self.states } else { 0 }
+    }
+    /// Slack `kind` of vehicle i at predicted step `step` (1..=M), if the problem is relaxed.
+    fn slack(&self, i: usize, step: usize, kind: usize) -> Option<usize> {
+        self.relaxed.then(|| self.vehicles * self.block() + SLACKS * ((step - 1) * self.vehicles + i) + kind)
     }
     /// Input deviation w[n] of vehicle i.
     fn w(&self, i: usize, n: usize) -> usize {
@@ -189,26 +209,38 @@ fn mat_vec(m: &[[f64; 3]; 3], v: &[f64; 3]) -> [f64; 3] {
     [0, 1, 2].map(|r| m[r][0] * v[0] + m[r][1] * v[1] + m[r][2] * v[2])
 }
 
-/// The inequality rows `sum coef * e <= bound` in state-error terms, in the order
-/// [`fill_bounds`] writes their bounds.
-fn ineq_rows(shape: &Shape) -> Vec<Vec<(StateRef, f64)>> {
-    let mut rows = Vec::with_capacity(shape.states * shape.vehicles * 6);
+/// An inequality row `sum coef * e - slack <= bound` in state-error terms.
+#[derive(Debug, Clone)]
+struct Row {
+    terms: Vec<(StateRef, f64)>,
+    slack: Option<usize>,
+}
+
+/// The inequality rows in the order [`fill_bounds`] writes their bounds; a relaxed problem
+/// adds `-slack <= 0` for each slack at the end.
+fn ineq_rows(shape: &Shape) -> Vec<Row> {
+    let mut rows = Vec::with_capacity((shape.states * 6 + SLACKS) * shape.vehicles);
     for step in 1..=shape.states {
         for i in 0..shape.vehicles {
             let at = |vehicle, component| StateRef { vehicle, step, component };
-            for c in [1, 2] {
-                rows.push(vec![(at(i, c), 1.0)]);
-                rows.push(vec![(at(i, c), -1.0)]);
-            }
+            rows.push(Row { terms: vec![(at(i, 1), 1.0)], slack: shape.slack(i, step, SPEED_MAX) });
+            rows.push(Row { terms: vec![(at(i, 1), -1.0)], slack: shape.slack(i, step, SPEED_MIN) });
+            rows.push(Row { terms: vec![(at(i, 2), 1.0)], slack: None });
+            rows.push(Row { terms: vec![(at(i, 2), -1.0)], slack: None });
             // Gap g = c + e_ahead - e_i to the vehicle ahead (e_ahead = 0 for the leader).
             let (mut lower, mut upper) = (vec![(at(i, 0), 1.0)], vec![(at(i, 0), -1.0)]);
             if i > 0 {
                 lower.push((at(i - 1, 0), -1.0));
                 upper.push((at(i - 1, 0), 1.0));
             }
-            rows.push(lower); // g >= d_min
-            rows.push(upper); // g <= d_max
+            // g >= d_min, g <= d_max.
+            rows.push(Row { terms: lower, slack: shape.slack(i, step, GAP_MIN) });
+            rows.push(Row { terms: upper, slack: shape.slack(i, step, GAP_MAX) });
         }
+    }
+    if shape.relaxed {
+        let slacks = shape.vehicles * shape.block()..shape.n_vars();
+        rows.extend(slacks.map(|v| Row { terms: Vec::new(), slack: Some(v) }));
     }
     rows
 }
@@ -245,9 +277,11 @@ pub struct PlatoonQp {
     models: Vec<Model>,
     /// Inequality rows; those in `constant_rows` involve no variable and are checked
     /// directly instead of being passed to the solver.
-    rows: Vec<Vec<(StateRef, f64)>>,
+    rows: Vec<Row>,
     constant_rows: Vec<bool>,
     bounds: Vec<f64>,
+    /// Linear cost of each slack kind (relaxed problems).
+    penalties: [f64; SLACKS],
     /// Rows of `a` that are equalities (the first ones); the rest are `A x <= b`.
     pub n_eq: usize,
     pub n_ineq: usize,
@@ -259,11 +293,12 @@ pub struct PlatoonQp {
 }
 
 impl PlatoonQp {
-    /// The QP of `params` for vehicles with the lag time constants `tau_s`, stepped every `dt_s`.
-    pub fn new(params: &MpcParams, tau_s: &[f64], dt_s: f64) -> Self {
+    /// The QP of `params` for vehicles with the lag time constants `tau_s`, stepped every
+    /// `dt_s`; `relaxed` gives the speed and gap bounds slacks ([`super::RelaxationParams`]).
+    pub fn new(params: &MpcParams, tau_s: &[f64], dt_s: f64, relaxed: bool) -> Self {
         let p = params;
         let vehicles = tau_s.len();
-        let shape = Shape { formulation: p.formulation, vehicles, horizon: p.horizon, states: p.predicted_states() };
+        let shape = Shape { formulation: p.formulation, vehicles, horizon: p.horizon, states: p.predicted_states(), relaxed };
         let models: Vec<Model> = tau_s.iter().map(|&tau| Model::new(dt_s, tau)).collect();
         // Structure only: the constants of these expressions are filled per step.
         let blank: Vec<VehicleData> = (0..vehicles).map(|_| VehicleData { x0: [0.0; 3], u_prev: 0.0, reference: None }).collect();
@@ -319,7 +354,7 @@ impl PlatoonQp {
         }
 
         let rows = ineq_rows(&shape);
-        let constant_rows: Vec<bool> = rows.iter().map(|terms| terms.iter().all(|&(s, _)| ex.at(s).terms.is_empty())).collect();
+        let constant_rows: Vec<bool> = rows.iter().map(|r| r.slack.is_none() && r.terms.iter().all(|&(s, _)| ex.at(s).terms.is_empty())).collect();
         let n_eq = ex.definitions.len();
         let n_ineq = constant_rows.iter().filter(|c| !**c).count();
         let m = n_eq + n_ineq;
@@ -331,16 +366,21 @@ impl PlatoonQp {
             }
         }
         let solver_rows = rows.iter().zip(&constant_rows).filter(|(_, c)| !**c).map(|(t, _)| t);
-        for (row, terms) in (n_eq..).zip(solver_rows) {
-            for &(s, coef) in terms {
+        for (row, r) in (n_eq..).zip(solver_rows) {
+            for &(s, coef) in &r.terms {
                 for &(v, k) in &ex.at(s).terms {
                     am.push(row, v, coef * k);
                 }
             }
+            if let Some(slack) = r.slack {
+                am.push(row, slack, -1.0);
+            }
         }
         let bounds = vec![0.0; rows.len()];
+        let r = &p.relaxation;
+        let penalties = [r.speed_max_penalty, r.speed_min_penalty, r.gap_min_penalty, r.gap_max_penalty];
         // Placeholders: the real q and b are written before every solve.
-        Self { shape, dt_s, models, rows, constant_rows, bounds, n_eq, n_ineq, p: pm, a: am, q: vec![0.0; n], b: vec![1.0; m] }
+        Self { shape, dt_s, models, rows, constant_rows, bounds, penalties, n_eq, n_ineq, p: pm, a: am, q: vec![0.0; n], b: vec![1.0; m] }
     }
 
     /// The number of vehicles.
@@ -363,8 +403,8 @@ impl PlatoonQp {
         fill_bounds(params, &shape, input, &mut self.bounds);
         let mut feasible = true;
         let mut row = self.n_eq;
-        for ((terms, &bound), &constant) in self.rows.iter().zip(&self.bounds).zip(&self.constant_rows) {
-            let slack = bound - terms.iter().map(|&(s, coef)| coef * ex.at(s).c).sum::<f64>();
+        for ((r, &bound), &constant) in self.rows.iter().zip(&self.bounds).zip(&self.constant_rows) {
+            let slack = bound - r.terms.iter().map(|&(s, coef)| coef * ex.at(s).c).sum::<f64>();
             if constant {
                 feasible &= slack >= -1e-9;
             } else {
@@ -372,8 +412,17 @@ impl PlatoonQp {
                 row += 1;
             }
         }
-        // q = 2 q_c * c * d(e)/dx for every cost term.
+        // q = 2 q_c * c * d(e)/dx for every cost term, and the slacks' prices.
         self.q.iter_mut().for_each(|x| *x = 0.0);
+        for step in 1..=shape.states {
+            for i in 0..shape.vehicles {
+                for (kind, &price) in self.penalties.iter().enumerate() {
+                    if let Some(v) = shape.slack(i, step, kind) {
+                        self.q[v] = price;
+                    }
+                }
+            }
+        }
         let w = &params.weights;
         let weight = [w.position, w.speed, w.acceleration];
         for i in 0..shape.vehicles {
@@ -403,15 +452,18 @@ fn cost_steps(params: &MpcParams, shape: &Shape) -> std::ops::RangeInclusive<usi
 /// Bounds of the inequality rows in state-error terms, in [`ineq_rows`] order.
 fn fill_bounds(params: &MpcParams, shape: &Shape, input: &MpcInput, out: &mut [f64]) {
     let p = params;
+    // v_min gives way, down to a stop, where a follower could not stop behind the vehicle
+    // ahead from it.
+    let speed_min: Vec<f64> =
+        (0..shape.vehicles).map(|i| if input.stoppable_speed_mps(p, i) < p.speed_min_mps { p.speed_min_mps.min(0.0) } else { p.speed_min_mps }).collect();
     let mut row = 0;
     for step in 1..=shape.states {
-        for i in 0..shape.vehicles {
-            let r = &input.reference[i];
+        for (i, (r, speed_min)) in input.reference.iter().zip(&speed_min).enumerate() {
             let ahead = if i == 0 { input.leader_position_m[step] } else { input.reference[i - 1].position_m[step] };
             let gap = ahead - r.position_m[step];
             out[row..row + 6].copy_from_slice(&[
                 p.speed_max_mps - r.speed_mps[step],
-                r.speed_mps[step] - p.speed_min_mps,
+                r.speed_mps[step] - speed_min,
                 p.accel_max_mps2 - r.acceleration_mps2[step],
                 r.acceleration_mps2[step] - p.accel_min_mps2,
                 gap - p.gap_min_m,
