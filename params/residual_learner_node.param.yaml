@@ -4,6 +4,10 @@ residual_learner_node:
   ros__parameters:
     # `residual` (PERL), `reference_code` (the published code's learner) or `command` (the NN baseline). Range: one of residual, reference_code, command.
     output: "residual"
+    # What learns the map: `net` (the paper), `rls`, `observer` or `oracle`. Range: one of net, rls, observer, oracle.
+    estimator: "net"
+    # Adds this times the map's error on the newest sample (target less the map's value there, per vehicle) to the map: 1 makes the correction cancel what the map missed a step ago, bias and noise alike, so the position error stops random-walking; 0 is the paper. Range: [0, 2].
+    feedback_gain: 0.0
     # Cth: retrain every this many steps (5 on the robots). Range: [1, 100000] steps.
     retrain_every_steps: 20
     # Which samples a retrain uses: all, the last `window_samples`, or those since the previous retrain. Range: one of all, last, since_retrain.
@@ -20,7 +24,7 @@ residual_learner_node:
     min_samples: 20
     # Seed of initialization and shuffling; retrain n uses seed + n. Range: >= 0.
     seed: 1
-    # Evaluate the learned map only inside the range each feature had in the samples it learned from, at the nearest value in range outside it: the correction is held at the edge of what was seen, not extrapolated (a network or a polynomial fitted at cruise says nothing about a hard brake). False: the map as it is everywhere (the paper).
+    # Evaluate the learned map only inside the range each feature had in the samples it learned from (widened by what the estimator trusts beyond them: nothing for the network, `rls.extrapolation_mps` for least squares), at the nearest value in range outside it: the correction is held at the edge of what was seen, not extrapolated (a network fitted at cruise says nothing about a hard brake). False: the map as it is everywhere (the paper).
     hold_outside_samples: true
     net:
       # ReLU units per hidden layer, at most 8 layers. Range: at most 8 entries, each in [1, 4096] units.
@@ -43,3 +47,26 @@ residual_learner_node:
       standardize: true
       # Inputs are divided by at least this when standardized: a column the samples barely vary in (a robot cruising at one speed) would otherwise put a small departure many standard deviations out, where the network extrapolates wildly. 0: no floor, only a constant column keeps unit scale (the simulations). Range: [0, 100] m/s.
       min_input_std: 0.0
+    rls:
+      # Degree of the polynomial in the command: 0 a bias, 1 affine, 2 quadratic. Range: [0, 4].
+      degree: 2
+      # Forgetting factor lambda: a sample n steps old weighs lambda^n (1: never forget). Range: [0.5, 1].
+      forgetting: 0.995
+      # Initial covariance: the prior's variance of each coefficient [(m/s)^2]. Range: [1e-6, 1e9].
+      initial_covariance: 0.3
+      # Largest trace of the covariance: beyond it forgetting pauses, so that a command held constant (no excitation) does not wind the covariance up. Range: [1e-6, 1e12].
+      max_covariance_trace: 10000.0
+      # One map for all vehicles, learned from all their samples (their actuators alike), instead of one per vehicle.
+      pooled: false
+      # How far beyond the commands it learned from the polynomial is trusted before it is held (`hold_outside_samples`) [m/s]: a low-degree polynomial extrapolates smoothly a little way, and the feedback's noise keeps the newest commands at the edge. Range: [0, 100] m/s.
+      extrapolation_mps: 2.0
+    observer:
+      # Filter gain: the weight of the newest error (1: the last error alone). Range: (0, 1].
+      gain: 0.7
+    oracle:
+      # c1.
+      gain: 1.0
+      # c2 [1/(m/s)].
+      quadratic: 0.0
+      # c0 [m/s].
+      offset_mps: 0.0

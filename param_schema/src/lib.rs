@@ -22,6 +22,15 @@ pub fn schema_of<T: JsonSchema>() -> Value {
     serde_json::to_value(schemars::schema_for!(T)).expect("schemas serialize")
 }
 
+/// A value as a parameter file spells it (`net`, `5.0`), for messages.
+pub fn spelled<T: Serialize>(value: &T) -> String {
+    match serde_json::to_value(value) {
+        Ok(Value::String(s)) => s,
+        Ok(v) => v.to_string(),
+        Err(e) => e.to_string(),
+    }
+}
+
 /// The first value of `params` that its schema refuses.
 pub fn check<T: Serialize + JsonSchema>(params: &T) -> Result<(), RangeError> {
     let schema = schema_of::<T>();

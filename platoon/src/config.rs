@@ -12,6 +12,7 @@ use node_runtime::{node::RUNTIME_KEYS, params::Source, ParamError, ParamSet};
 use platoon_control::learner::{LearnerParams, ResidualLearner};
 use platoon_control::mpc::{MpcCore, MpcParams};
 use platoon_plant::robots::bridge::BridgeParams;
+use platoon_plant::vehicle::{ErrorModel, ErrorModelKind};
 use platoon_plant::{SimCore, SimNodeParams};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
@@ -56,11 +57,15 @@ impl RunConfig {
         self.overrides.push(Override { node: node.to_owned(), assignment: format!("{key}:={value}"), origin });
     }
 
-    /// Adds `controller`'s settings.
+    /// Adds `controller`'s settings, after the files and before the overrides given so far
+    /// (`--set` tunes a controller's own settings).
     pub fn add_controller(&mut self, controller: &Controller) {
-        for (node, key, value) in controller.settings {
-            self.set(node, key, value);
-        }
+        let settings = controller.settings.iter().map(|(node, key, value)| Override {
+            node: (*node).to_owned(),
+            assignment: format!("{key}:={value}"),
+            origin: Source::CommandLine,
+        });
+        self.overrides.splice(0..0, settings);
     }
 
     /// The command line that gives `node` these parameters.
@@ -114,6 +119,11 @@ impl RunConfig {
     /// that nodes started from it get them.
     pub fn prepare(&mut self, controller: &Controller) -> anyhow::Result<RunParams> {
         self.add_controller(controller);
+        if controller.oracle {
+            for (key, value) in oracle_settings(&self.resolve()?.sim.sim.error_model) {
+                self.set(LEARNER_NODE, key, &value.to_string());
+            }
+        }
         let mut params = self.resolve()?;
         let need = params.mpc.reference_len();
         let origin = params.origin_of(SIM_NODE, "sim.preview_steps");
@@ -129,6 +139,17 @@ impl RunConfig {
         }
         Ok(params)
     }
+}
+
+/// The learner's `oracle.*` for the simulator's error model: its map without the noise.
+fn oracle_settings(m: &ErrorModel) -> [(&'static str, f64); 3] {
+    let (gain, quadratic) = match m.kind {
+        ErrorModelKind::None => (1.0, 0.0),
+        ErrorModelKind::Affine => (m.affine_gain, 0.0),
+        ErrorModelKind::Quadratic => (1.0, m.quadratic_coefficient),
+    };
+    let offset = if m.kind == ErrorModelKind::None { 0.0 } else { m.offset_mps };
+    [("oracle.gain", gain), ("oracle.quadratic", quadratic), ("oracle.offset_mps", offset)]
 }
 
 /// Every node's parameters of one run, parsed once; the cores are built from them and their

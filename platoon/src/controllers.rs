@@ -17,17 +17,21 @@ pub struct Controller {
     pub nodes: &'static [&'static str],
     /// Parameters it sets after the parameter files: (node, key, value).
     pub settings: &'static [(&'static str, &'static str, &'static str)],
+    /// Reads the simulator's true error map, which the launcher copies into the learner's
+    /// `oracle.*`: a reference line, simulator runs only.
+    pub oracle: bool,
 }
 
 /// Every controller, in the order tables show them.
-pub const CONTROLLERS: [Controller; 3] = [
-    Controller { name: "physics", label: "Physics", description: "The MPC with the physics model alone.", nodes: &[MPC_NODE], settings: &[] },
+pub const CONTROLLERS: [Controller; 7] = [
+    Controller { name: "physics", label: "Physics", description: "The MPC with the physics model alone.", nodes: &[MPC_NODE], settings: &[], oracle: false },
     Controller {
         name: "nn",
         label: "NN",
         description: "The MPC's planned speed turned into the actuator command by a network alone (the paper's NN baseline).",
         nodes: &[MPC_NODE, LEARNER_NODE],
         settings: &[(LEARNER_NODE, "output", "command")],
+        oracle: false,
     },
     Controller {
         name: "perl",
@@ -35,6 +39,39 @@ pub const CONTROLLERS: [Controller; 3] = [
         description: "The MPC plus the online-learned residual correction (the paper's PERL).",
         nodes: &[MPC_NODE, LEARNER_NODE],
         settings: &[],
+        oracle: false,
+    },
+    Controller {
+        name: "rls",
+        label: "RLS",
+        description: "The MPC plus a residual map learned by recursive least squares (quadratic in the command, forgetting 0.995).",
+        nodes: &[MPC_NODE, LEARNER_NODE],
+        settings: &[(LEARNER_NODE, "estimator", "rls")],
+        oracle: false,
+    },
+    Controller {
+        name: "observer",
+        label: "Observer",
+        description: "The MPC plus a disturbance observer: the actuator's bias, exponentially filtered (gain 0.7).",
+        nodes: &[MPC_NODE, LEARNER_NODE],
+        settings: &[(LEARNER_NODE, "estimator", "observer")],
+        oracle: false,
+    },
+    Controller {
+        name: "offset_free",
+        label: "Offset-free",
+        description: "The recommended one: an RLS residual map, one for the platoon, plus feedback of its newest error (gain 1), so the correction cancels what the map missed a step ago.",
+        nodes: &[MPC_NODE, LEARNER_NODE],
+        settings: &[(LEARNER_NODE, "estimator", "rls"), (LEARNER_NODE, "rls.pooled", "true"), (LEARNER_NODE, "feedback_gain", "1.0")],
+        oracle: false,
+    },
+    Controller {
+        name: "oracle",
+        label: "Oracle",
+        description: "Reference line, simulator only: the MPC plus the simulator's true error map without its noise.",
+        nodes: &[MPC_NODE, LEARNER_NODE],
+        settings: &[(LEARNER_NODE, "estimator", "oracle")],
+        oracle: true,
     },
 ];
 

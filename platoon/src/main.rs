@@ -389,7 +389,11 @@ fn main() -> anyhow::Result<()> {
                 .context("a paper test did not run (the scenario files expect ../shared/data/perl_reference; or give --scenario1/--scenario2)")?;
             let (md, csv) = platoon::paper_table::render(&tests, &seed_list, &results);
             println!("{md}");
-            eprintln!("{} runs in {:.1} s on {jobs} threads", tests.len() * 3 * seed_list.len(), started.elapsed().as_secs_f64());
+            eprintln!(
+                "{} runs in {:.1} s on {jobs} threads",
+                tests.len() * platoon::controllers::CONTROLLERS.len() * seed_list.len(),
+                started.elapsed().as_secs_f64()
+            );
             if let Some(dir) = out {
                 std::fs::create_dir_all(&dir)?;
                 std::fs::write(dir.join("table.md"), &md)?;
@@ -454,6 +458,9 @@ fn main() -> anyhow::Result<()> {
                 PlantKind::Robots => {
                     if sim_options_given {
                         anyhow::bail!("--plant robots: drop --reference and --error-model (the reference is the bridge's, the errors the robots')");
+                    }
+                    if controller.oracle {
+                        anyhow::bail!("--controller {} reads the simulator's error map: simulator runs only", controller.name);
                     }
                     config.add_controller(controller);
                     let params = config.resolve()?;

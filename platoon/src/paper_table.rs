@@ -31,6 +31,9 @@ const PAPER_AVERAGE_GAPS: [(&str, [f64; 2]); 2] = [("physics", [58.5, 40.1]), ("
 /// The controller the gaps are taken to.
 const BEST: &str = "perl";
 
+/// The reference line every controller's ratio is taken to.
+const ORACLE: &str = "oracle";
+
 /// The paper's four tests, from the scenario files in `scenario_dir` (`params/paper`).
 /// Scenario 1 is `IDM_trajectory_1.csv` (the reference code's numbers match it), Scenario 2
 /// the closest sample, `OpenACC_trajectory_1.csv`; `scenario1`/`scenario2` replace them.
@@ -108,6 +111,10 @@ fn rows(test: &Test, results: &[Vec<ErrorMetrics>]) -> Vec<(String, Vec<String>,
             })
             .collect();
         out.push((format!("Gap {}", names[i]), ours_gap, paper_gap));
+        if let Some(oracle) = CONTROLLERS.iter().position(|c| c.name == ORACLE).filter(|_| i < 2) {
+            let ratio = stats.iter().map(|(mean, _)| format!("{:.2}", mean / stats[oracle].0)).collect();
+            out.push((format!("{} / oracle", names[i]), ratio, vec!["-".to_owned(); CONTROLLERS.len()]));
+        }
     }
     out
 }
@@ -119,6 +126,14 @@ pub fn render(tests: &[Test], seeds: &[u32], results: &[Vec<Vec<ErrorMetrics>>])
     writeln!(md, "# Table 2, reproduced\n").unwrap();
     writeln!(md, "Mean ± standard deviation over seeds {seeds:?}; the paper's value in brackets. Gap = (X - {best_label}) / X * 100 from the means.\n")
         .unwrap();
+    writeln!(
+        md,
+        "The oracle is a reference line, not a controller: the simulator's true actuator map without its noise, so what a perfect map gives \
+         without feedback. No causal corrector removes the noise itself: fed back with gain 1 even the oracle's map leaves CAE_v about 65 and \
+         CAE_p about 10 on Scenario 1 (README, \"Controllers\"). On Scenario 2 the reference gap falls below d_min, so the gap constraint \
+         itself forces position error.\n"
+    )
+    .unwrap();
     for (t, test) in tests.iter().enumerate() {
         let reference = test.reference_csv.as_ref().map_or(String::new(), |csv| format!(" on `{}`", csv.display()));
         writeln!(md, "## {} — `{}`{reference}\n", test.name, test.scenario_file.display()).unwrap();
@@ -126,7 +141,7 @@ pub fn render(tests: &[Test], seeds: &[u32], results: &[Vec<Vec<ErrorMetrics>>])
         writeln!(md, "| metric | {} |", labels.join(" | ")).unwrap();
         writeln!(md, "|---|{}", "---|".repeat(CONTROLLERS.len())).unwrap();
         for (label, ours, paper) in rows(test, &results[t]) {
-            let cells: Vec<String> = ours.iter().zip(&paper).map(|(o, p)| format!("{o} ({p})")).collect();
+            let cells: Vec<String> = ours.iter().zip(&paper).map(|(o, p)| if p == "-" { o.clone() } else { format!("{o} ({p})") }).collect();
             writeln!(md, "| {label} | {} |", cells.join(" | ")).unwrap();
         }
         writeln!(md).unwrap();

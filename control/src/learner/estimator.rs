@@ -2,12 +2,13 @@
 //! samples (what they are depends on its `output`), keeps the retrain window, schedules the
 //! retrains and turns the learned map into a correction; an [`Estimator`] only learns the
 //! map from a sample's features to its target and evaluates it. The network
-//! ([`NetEstimator`]) learns by retraining on the window; a recursive estimator (least
-//! squares, a disturbance observer) would learn in [`Estimator::observe`] and need no
-//! retrain.
+//! ([`NetEstimator`]) learns by retraining on the window; the recursive estimators of
+//! [`super::recursive`] (least squares, a disturbance observer, the oracle) learn in
+//! [`Estimator::observe`] and need no retrain.
 
 use super::net::{self, Model, NetParams, Scratch};
-use super::LearnerParams;
+use super::recursive::{ObserverEstimator, OracleEstimator, RlsEstimator};
+use super::{EstimatorKind, LearnerParams};
 
 /// One training sample: the features of one vehicle at one step, and the target.
 pub type Sample = (Vec<f64>, f64);
@@ -27,8 +28,18 @@ pub trait Estimator: std::fmt::Debug + Send {
     }
 
     /// A successor fitted to `window` (oldest first) with `seed`. Pure, so a node runs it
-    /// on another thread.
-    fn fit(&self, window: &[Sample], seed: u64) -> Fit;
+    /// on another thread. One that learns in `observe` has learned every sample already:
+    /// its successor is itself.
+    fn fit(&self, _window: &[Sample], _seed: u64) -> Fit {
+        Fit { estimator: self.clone_box(), train_loss: f64::NAN, validation_loss: f64::NAN, validation: Vec::new(), epochs: 0 }
+    }
+
+    /// How far beyond the range of its samples the map is trusted before it is held
+    /// (`hold_outside_samples`), in feature units (m/s): 0 for a network, infinite for a
+    /// map exact everywhere.
+    fn extrapolation(&self) -> f64 {
+        0.0
+    }
 
     /// Whether anything is learned yet.
     fn is_trained(&self) -> bool;
@@ -74,7 +85,12 @@ pub struct Fit {
 
 /// The estimator for `params`, with nothing learned.
 pub fn estimator_for(params: &LearnerParams) -> Box<dyn Estimator> {
-    Box::new(NetEstimator::new(params.net.clone(), params.warm_start, None))
+    match params.estimator {
+        EstimatorKind::Net => Box::new(NetEstimator::new(params.net.clone(), params.warm_start, None)),
+        EstimatorKind::Rls => Box::new(RlsEstimator::new(params.rls)),
+        EstimatorKind::Observer => Box::new(ObserverEstimator::new(params.observer)),
+        EstimatorKind::Oracle => Box::new(OracleEstimator::new(params.oracle)),
+    }
 }
 
 /// The paper's estimator: a small network ([`net`]) retrained on the window.

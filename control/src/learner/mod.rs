@@ -25,9 +25,11 @@ use serde::{Deserialize, Serialize};
 
 pub mod estimator;
 pub mod net;
+pub mod recursive;
 
 use self::estimator::{estimator_for, Estimator, Sample};
 use self::net::NetParams;
+use self::recursive::{ObserverParams, OracleParams, RlsParams};
 
 /// What the network learns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
@@ -45,6 +47,21 @@ pub enum Output {
     /// produced the achieved speed taken as the desired one. Until its first model the
     /// planned speed is the command.
     Command,
+}
+
+/// What learns the map from a sample's features to its target.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum EstimatorKind {
+    /// The paper's network (`net`), retrained on the window every `retrain_every_steps`.
+    Net,
+    /// Recursive least squares on a polynomial in the command (`rls`), every sample.
+    Rls,
+    /// A disturbance observer: a filtered bias (`observer`), every sample; `output: residual`.
+    Observer,
+    /// The simulator's true error map without its noise (`oracle`): a reference line, not a
+    /// controller; `output: residual`.
+    Oracle,
 }
 
 /// Iterations of the fixed point `r = -e(u + r)` at most.
@@ -75,6 +92,14 @@ pub struct LearnerParams {
     /// `residual` (PERL), `reference_code` (the published code's learner) or `command`
     /// (the NN baseline).
     pub output: Output,
+    /// What learns the map: `net` (the paper), `rls`, `observer` or `oracle`.
+    pub estimator: EstimatorKind,
+    /// Adds this times the map's error on the newest sample (target less the map's value
+    /// there, per vehicle) to the map: 1 makes the correction cancel what the map missed a
+    /// step ago, bias and noise alike, so the position error stops random-walking; 0 is the
+    /// paper.
+    #[schemars(range(min = 0.0, max = 2.0))]
+    pub feedback_gain: f64,
     /// Cth: retrain every this many steps (5 on the robots).
     #[schemars(range(min = 1, max = 100000), extend("x-unit" = "steps"))]
     pub retrain_every_steps: u64,
@@ -98,18 +123,24 @@ pub struct LearnerParams {
     /// Seed of initialization and shuffling; retrain n uses seed + n.
     pub seed: u64,
     /// Evaluate the learned map only inside the range each feature had in the samples it
-    /// learned from, at the nearest value in range outside it: the correction is held at
-    /// the edge of what was seen, not extrapolated (a network or a polynomial fitted at
-    /// cruise says nothing about a hard brake). False: the map as it is everywhere (the
-    /// paper).
+    /// learned from (widened by what the estimator trusts beyond them: nothing for the
+    /// network, `rls.extrapolation_mps` for least squares), at the nearest value in range
+    /// outside it: the correction is held at the edge of what was seen, not extrapolated (a
+    /// network fitted at cruise says nothing about a hard brake). False: the map as it is
+    /// everywhere (the paper).
     pub hold_outside_samples: bool,
     pub net: NetParams,
+    pub rls: RlsParams,
+    pub observer: ObserverParams,
+    pub oracle: OracleParams,
 }
 
 impl Default for LearnerParams {
     fn default() -> Self {
         Self {
             output: Output::Residual,
+            estimator: EstimatorKind::Net,
+            feedback_gain: 0.0,
             retrain_every_steps: 20,
             window: Window::Last,
             window_samples: 400,
@@ -120,6 +151,9 @@ impl Default for LearnerParams {
             seed: 1,
             hold_outside_samples: true,
             net: NetParams::default(),
+            rls: RlsParams::default(),
+            observer: ObserverParams::default(),
+            oracle: OracleParams::default(),
         }
     }
 }
@@ -139,24 +173,36 @@ impl LearnerError {
 }
 
 impl LearnerParams {
-    /// Every value within the range its schema gives.
+    /// Every value within the range its schema gives; the observer and the oracle model
+    /// the actuator's error, so they take `output: residual` only.
     pub fn validate(&self) -> Result<(), LearnerError> {
-        Ok(param_schema::check(self)?)
-    }
-
-    /// Whether a running learner with these parameters takes `next`: valid, and of the same
-    /// `output` (the samples are of that kind).
-    pub fn check_change(&self, next: &LearnerParams) -> Result<(), LearnerError> {
-        next.validate()?;
-        if next.output != self.output {
+        param_schema::check(self)?;
+        if matches!(self.estimator, EstimatorKind::Observer | EstimatorKind::Oracle) && self.output != Output::Residual {
             return Err(RangeError {
-                key: "output".into(),
-                value: format!("{:?}", next.output),
-                allowed: format!("{:?}, as at start (the samples are of that kind)", self.output),
+                key: "estimator".into(),
+                value: param_schema::spelled(&self.estimator),
+                allowed: format!(
+                    "net or rls with output {} (observer and oracle model the actuator's error: output residual)",
+                    param_schema::spelled(&self.output)
+                ),
             }
             .into());
         }
         Ok(())
+    }
+
+    /// Whether a running learner with these parameters takes `next`: valid, and of the same
+    /// `output` and `estimator` (the samples and the learned state are of that kind).
+    pub fn check_change(&self, next: &LearnerParams) -> Result<(), LearnerError> {
+        next.validate()?;
+        let fixed = |key: &str, now: String, then: String| -> Result<(), LearnerError> {
+            if now == then {
+                return Ok(());
+            }
+            Err(RangeError { key: key.into(), value: now, allowed: format!("{then}, as at start (the samples and what is learned are of that kind)") }.into())
+        };
+        fixed("output", param_schema::spelled(&next.output), param_schema::spelled(&self.output))?;
+        fixed("estimator", param_schema::spelled(&next.estimator), param_schema::spelled(&self.estimator))
     }
 }
 
@@ -201,9 +247,9 @@ impl FeatureRange {
         }
     }
 
-    /// `x` with each feature moved to the nearest value in range.
-    pub fn clamp(&self, x: &[f64]) -> Vec<f64> {
-        x.iter().enumerate().map(|(i, &v)| self.0.get(i).map_or(v, |&(lo, hi)| v.clamp(lo, hi))).collect()
+    /// `x` with each feature moved to the nearest value in the range widened by `margin`.
+    pub fn clamp(&self, x: &[f64], margin: f64) -> Vec<f64> {
+        x.iter().enumerate().map(|(i, &v)| self.0.get(i).map_or(v, |&(lo, hi)| v.clamp(lo - margin, hi + margin))).collect()
     }
 }
 
@@ -326,6 +372,9 @@ pub struct ResidualLearner {
     estimator: Box<dyn Estimator>,
     /// The range of the samples the estimator learned from.
     range: FeatureRange,
+    /// Each vehicle's newest sample (none when its last state was unusable), for
+    /// `feedback_gain`.
+    newest: Vec<Option<Sample>>,
     /// Accepted retrains so far: the version of the model in use.
     version: u64,
     /// A retrain's model and the step it applies from.
@@ -344,6 +393,7 @@ impl ResidualLearner {
         Ok(Self {
             estimator: estimator_for(&params),
             range: FeatureRange::default(),
+            newest: Vec::new(),
             params,
             samples: VecDeque::new(),
             since_retrain: 0,
@@ -381,9 +431,11 @@ impl ResidualLearner {
     /// step it applies from.
     pub fn observe(&mut self, state: &PlatoonState) -> Option<TrainJob> {
         if let Some(prev) = self.previous.as_ref().filter(|p| p.step + 1 == state.step && p.speed_mps.len() == state.vehicles.len()) {
+            self.newest.resize(state.vehicles.len(), None);
             for (i, v) in state.vehicles.iter().enumerate() {
                 let values = [v.actuator_speed_mps, v.applied_command_mps, prev.speed_mps[i], prev.last_mps[i]];
                 if v.stale || values.iter().any(|x| !x.is_finite()) {
+                    self.newest[i] = None;
                     continue;
                 }
                 let (q, s) = (v.applied_command_mps, v.actuator_speed_mps);
@@ -399,6 +451,7 @@ impl ResidualLearner {
                 if !self.estimator.retrains() {
                     self.range.extend(&sample.0);
                 }
+                self.newest[i] = Some(sample.clone());
                 self.samples.push_back(sample);
                 self.since_retrain += 1;
             }
@@ -495,17 +548,23 @@ impl ResidualLearner {
         let residual: Vec<f64> = if !self.estimator.is_trained() {
             vec![0.0; physics_mps.len()]
         } else {
+            let (range, margin) = (self.params.hold_outside_samples.then_some(&self.range), self.estimator.extrapolation());
+            let held = |x: &[f64]| range.map_or_else(|| x.to_vec(), |r| r.clamp(x, margin));
             let estimator = &mut self.estimator;
             let counters = &mut self.counters;
-            let range = self.params.hold_outside_samples.then_some(&self.range);
-            let held = |x: &[f64]| range.map_or_else(|| x.to_vec(), |r| r.clamp(x));
+            let (gain, newest) = (self.params.feedback_gain, &self.newest);
             physics_mps
                 .iter()
                 .zip(&state.vehicles)
                 .zip(&last)
                 .enumerate()
                 .map(|(i, ((&u, v), &last))| {
-                    let mut map = |x: &[f64]| estimator.predict(i, &held(x)).unwrap_or(f64::NAN);
+                    // The map's error on the newest sample, fed back.
+                    let feedback = match newest.get(i) {
+                        Some(Some((x, y))) if gain != 0.0 => estimator.predict(i, &held(x)).map(|p| gain * (y - p)).filter(|f| f.is_finite()).unwrap_or(0.0),
+                        _ => 0.0,
+                    };
+                    let mut map = |x: &[f64]| estimator.predict(i, &held(x)).unwrap_or(f64::NAN) + feedback;
                     let r = match output {
                         Output::Residual => cancel_error(&mut map, u, v.speed_mps, last, bound),
                         Output::ReferenceCode => map(&[u, v.speed_mps]),
@@ -542,8 +601,16 @@ mod tests {
     }
 
     fn drive_actuator(params: LearnerParams, steps: u64, actuator: impl Fn(f64) -> f64) -> (ResidualLearner, PlatoonState) {
+        let (learner, state, _) = drive_trace(params, steps, |_, q| actuator(q));
+        (learner, state)
+    }
+
+    /// As [`drive_actuator`] with an actuator of step k and command q, also returning what
+    /// was asked and produced at every step, (u_k, s_k).
+    fn drive_trace(params: LearnerParams, steps: u64, mut actuator: impl FnMut(u64, f64) -> f64) -> (ResidualLearner, PlatoonState, Vec<(f64, f64)>) {
         let mut learner = ResidualLearner::new(params).unwrap();
         let mut state = PlatoonState { step: 0, vehicles: vec![VehicleState { id: 1, speed_mps: 20.0, ..Default::default() }], ..Default::default() };
+        let mut trace = Vec::new();
         for k in 0..steps {
             state.step = k;
             if let Some(job) = learner.observe(&state) {
@@ -555,11 +622,87 @@ mod tests {
             let v = &mut state.vehicles[0];
             v.applied_command_mps = q;
             v.residual_mps = r[0];
-            v.actuator_speed_mps = actuator(q);
+            v.actuator_speed_mps = actuator(k, q);
             v.speed_mps = 0.8 * v.speed_mps + 0.2 * v.actuator_speed_mps;
+            trace.push((u, v.actuator_speed_mps));
         }
         state.step = steps;
-        (learner, state)
+        (learner, state, trace)
+    }
+
+    fn recursive(estimator: EstimatorKind) -> LearnerParams {
+        LearnerParams { estimator, ..LearnerParams::default() }
+    }
+
+    #[test]
+    fn least_squares_learns_a_quadratic_actuator_and_the_correction_inverts_it() {
+        let actuator = |q: f64| q + 0.01 * q * q - 3.0;
+        let mut params = recursive(EstimatorKind::Rls);
+        params.rls.forgetting = 1.0;
+        params.rls.initial_covariance = 1e3;
+        let (mut learner, state, trace) = drive_trace(params, 400, |_, q| actuator(q));
+        // No retrains: it learns every sample as it comes.
+        assert_eq!(learner.counters.retrains, 0);
+        assert!(learner.model_version() == 0 && learner.estimator.is_trained());
+        // Exact data in its feature space: the last 100 steps produce what was asked.
+        for (u, s) in &trace[300..] {
+            assert!((s - u).abs() < 5e-3, "asked {u}, produced {s}");
+        }
+        // Within the commands it saw (15..25 m/s less the correction), and 2 m/s beyond.
+        for u in [14.0, 18.0, 21.5] {
+            let q = u + learner.residual(&state, &[u]).0[0];
+            assert!((actuator(q) - u).abs() < 5e-3, "u {u}: q {q}");
+        }
+    }
+
+    #[test]
+    fn the_observer_filters_the_bias_with_its_gain() {
+        // The bias is -3 m/s up to step 50, then -1.
+        let mut params = recursive(EstimatorKind::Observer);
+        params.observer.gain = 0.25;
+        let bias = |k: u64| if k < 50 { -3.0 } else { -1.0 };
+        let (_, _, trace) = drive_trace(params, 60, |k, q| q + bias(k));
+        // Step 0 has nothing learned; from step 1 the first error is the estimate, exact.
+        assert!((trace[0].1 - trace[0].0 + 3.0).abs() < 1e-12);
+        assert!(trace[1..50].iter().all(|(u, s)| (s - u).abs() < 1e-9));
+        // After the jump the estimate closes (1 - gain)^n of the step n samples later: the
+        // sample of step 50 enters at step 51.
+        for (n, (u, s)) in trace[51..].iter().enumerate() {
+            let estimate = -1.0 - 2.0 * 0.75f64.powi(n as i32 + 1);
+            assert!(((s - u) - (-1.0 - estimate)).abs() < 1e-9, "step {}: {}", 51 + n, s - u);
+        }
+    }
+
+    #[test]
+    fn an_exact_map_with_unit_feedback_leaves_only_the_change_of_the_noise() {
+        // The oracle's map of 1.1 q - 3 plus noise n_k: with the map's newest error fed back,
+        // the speed produced is the one asked plus n_k - n_(k-1), whose sum telescopes (to
+        // the fixed point's tolerance).
+        let noise = |k: u64| 0.8 * (1.7 * k as f64).sin();
+        let mut params = recursive(EstimatorKind::Oracle);
+        params.oracle = OracleParams { gain: 1.1, quadratic: 0.0, offset_mps: -3.0 };
+        params.feedback_gain = 1.0;
+        let (_, _, trace) = drive_trace(params.clone(), 100, |k, q| 1.1 * q - 3.0 + noise(k));
+        for (k, (u, s)) in trace.iter().enumerate().skip(1) {
+            let k = k as u64;
+            assert!((s - u - (noise(k) - noise(k - 1))).abs() < 1e-5, "step {k}: {}", s - u);
+        }
+        // Without feedback the noise itself remains.
+        params.feedback_gain = 0.0;
+        let (_, _, trace) = drive_trace(params, 100, |k, q| 1.1 * q - 3.0 + noise(k));
+        assert!(trace.iter().enumerate().skip(1).all(|(k, (u, s))| (s - u - noise(k as u64)).abs() < 1e-5));
+    }
+
+    #[test]
+    fn the_observer_and_the_oracle_take_the_residual_output_only() {
+        for estimator in [EstimatorKind::Observer, EstimatorKind::Oracle] {
+            let e = LearnerParams { estimator, output: Output::Command, ..LearnerParams::default() }.validate().unwrap_err().to_string();
+            assert!(e.contains("estimator") && e.contains("output residual"), "{e}");
+        }
+        assert!(LearnerParams { estimator: EstimatorKind::Rls, output: Output::ReferenceCode, ..LearnerParams::default() }.validate().is_ok());
+        let running = LearnerParams::default();
+        let e = running.check_change(&recursive(EstimatorKind::Rls)).unwrap_err().to_string();
+        assert!(e.contains("estimator") && e.contains("net, as at start"), "{e}");
     }
 
     #[test]
