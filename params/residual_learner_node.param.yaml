@@ -54,8 +54,6 @@ residual_learner_node:
       forgetting: 0.995
       # Initial covariance: the prior's variance of each coefficient [(m/s)^2]. Range: [1e-6, 1e9].
       initial_covariance: 0.3
-      # Largest trace of the covariance: beyond it forgetting pauses, so that a command held constant (no excitation) does not wind the covariance up. Range: [1e-6, 1e12].
-      max_covariance_trace: 10000.0
       # One map for all vehicles, learned from all their samples (their actuators alike), instead of one per vehicle.
       pooled: false
       # How far beyond the commands it learned from the polynomial is trusted before it is held (`hold_outside_samples`) [m/s]: a low-degree polynomial extrapolates smoothly a little way, and the feedback's noise keeps the newest commands at the edge. Range: [0, 100] m/s.

@@ -63,6 +63,8 @@ sim_node:
       steps: 0
       # Reference entries published per step (the MPC needs at least its horizon). Range: [1, 1000] steps.
       preview_steps: 6
+      # d_min the gaps are counted against (`below_gap_min`): the MPC's, which `platoon run` copies here unless given. Range: [0, 1000] m.
+      gap_min_m: 5.0
     timing:
       # `lockstep` (deterministic; the simulator only) or `real_time`. Range: one of lockstep, real_time.
       mode: "lockstep"

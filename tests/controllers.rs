@@ -1,6 +1,7 @@
 //! The correctors beside the paper's PERL on its four tests (reference-code physics, seeds
-//! 1-5): the offset-free correction meets its floors, and the oracle, which knows the
-//! actuator's map exactly, gives the same errors whatever the error model.
+//! 1-5): the offset-free correction meets its floors, PERL's largest speed error is no
+//! larger than physics's, and the oracle, which knows the actuator's map exactly, gives the
+//! same errors whatever the error model.
 
 mod common;
 
@@ -26,13 +27,13 @@ fn smallest(runs: &[ErrorMetrics], f: fn(&ErrorMetrics) -> f64) -> f64 {
 }
 
 #[test]
-fn offset_free_meets_its_floors_and_the_oracle_is_blind_to_the_error_model() {
+fn offset_free_meets_its_floors_perl_bounds_its_speed_error_and_the_oracle_is_blind_to_the_error_model() {
     let Some(data) = common::reference_data() else { return };
     let base = RunConfig { param_files: vec![common::repo().join("params/reference_code.yaml")], overrides: vec![] };
     let (idm, openacc) = (data.join("IDM_trajectory_1.csv"), data.join("OpenACC_trajectory_1.csv"));
     let tests = paper_tests(&common::repo().join("params/paper"), Some(&idm), Some(&openacc));
     let results = run_all(&base, &tests, &[1, 2, 3, 4, 5], 2).unwrap();
-    let (physics, offset_free, oracle) = (index("physics"), index("offset_free"), index("oracle"));
+    let (physics, perl, offset_free, oracle) = (index("physics"), index("perl"), index("offset_free"), index("oracle"));
     for (t, test) in tests.iter().enumerate() {
         let r = &results[t];
         // OpenACC_trajectory_1's reference gap falls below d_min: the gap constraint itself
@@ -44,6 +45,8 @@ fn offset_free_meets_its_floors_and_the_oracle_is_blind_to_the_error_model() {
             let (ours, theirs) = (largest(&r[offset_free], f), smallest(&r[physics], f));
             assert!(ours < theirs, "{}: offset_free's largest {what} {ours:.3} is not below physics's smallest {theirs:.3}", test.name);
         }
+        let (ours, theirs) = (mean(&r[perl], |e| e.max_e_v), mean(&r[physics], |e| e.max_e_v));
+        assert!(ours <= theirs, "{}: PERL's mean max|e_v| {ours:.3} is above physics's {theirs:.3}", test.name);
     }
     // Same noise, an exact map: the affine and the quadratic test of a scenario give the
     // oracle the same run.

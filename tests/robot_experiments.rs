@@ -1,7 +1,8 @@
 //! Section 5's experiments on emulated Zumo robots, in virtual time (`platoon run --plant
 //! robots --in-process`) with the repository's parameter files: a single robot and the
 //! 3-robot platoon, 10 laps each, with the disturbances of stage 2. The floor of Table 4:
-//! PERL has the lowest speed and position MSE of the three controllers for every robot.
+//! PERL has lower speed and position MSE than physics and NN for every robot; and the
+//! offset-free correction lower than PERL's.
 
 mod common;
 
@@ -33,6 +34,7 @@ fn check_floor(params: &[&str], emulator: &str, robots: usize) {
     let (physics, physics_run) = run(params, emulator, "physics");
     let (nn, _) = run(params, emulator, "nn");
     let (perl, perl_run) = run(params, emulator, "perl");
+    let (offset_free, _) = run(params, emulator, "offset_free");
     // 10 laps of the 7.07 m ring at 0.3 m/s after the ramp: about 237 s of 80 ms steps.
     assert_eq!(perl_run["steps"], 2955, "{perl_run}");
     assert_eq!(perl.len(), robots);
@@ -42,6 +44,7 @@ fn check_floor(params: &[&str], emulator: &str, robots: usize) {
         let table = format!("robot {}: physics {:?}, nn {:?}, perl {:?}", i + 1, physics[i], nn[i], perl[i]);
         assert!(perl[i].0 < physics[i].0 && perl[i].0 < nn[i].0, "speed MSE, {table}");
         assert!(perl[i].1 < physics[i].1 && perl[i].1 < nn[i].1, "position MSE, {table}");
+        assert!(offset_free[i].0 < perl[i].0 && offset_free[i].1 < perl[i].1, "offset_free {:?}, {table}", offset_free[i]);
     }
     // The disturbances cost the fixed physical model its position: the rough arc and the
     // payload slow it, and it lags its reference by tens of centimetres.
@@ -63,11 +66,11 @@ fn check_floor(params: &[&str], emulator: &str, robots: usize) {
 }
 
 #[test]
-fn a_disturbed_single_robot_is_tracked_best_by_perl() {
+fn a_disturbed_single_robot_is_tracked_better_by_perl_than_physics_and_nn_and_best_offset_free() {
     check_floor(&["params/robots_platoon.yaml", "params/robots_single.yaml"], "params/emulator/ring_1_robot_disturbed.yaml", 1);
 }
 
 #[test]
-fn a_disturbed_robot_platoon_is_tracked_best_by_perl_for_every_robot() {
+fn a_disturbed_robot_platoon_is_tracked_better_by_perl_than_physics_and_nn_and_best_offset_free_for_every_robot() {
     check_floor(&["params/robots_platoon.yaml"], "params/emulator/ring_3_robots_disturbed.yaml", 3);
 }

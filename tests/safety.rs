@@ -46,20 +46,22 @@ fn stop_and_go(dir: &std::path::Path) -> std::path::PathBuf {
     })
 }
 
-/// The gaps of a run recomputed from its recorded states: (smallest, follower-steps <= 0).
-fn gaps_of(bag: &std::path::Path, leader_m: impl Fn(u64) -> f64) -> (f64, u64) {
+/// The gaps of a run recomputed from its recorded states: (smallest, follower-steps <= 0,
+/// follower-steps below `gap_min_m`).
+fn gaps_of(bag: &std::path::Path, leader_m: impl Fn(u64) -> f64, gap_min_m: f64) -> (f64, u64, u64) {
     let states = platoon_bag::Bag::open(bag).unwrap().decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap();
-    let (mut min, mut collisions) = (f64::INFINITY, 0);
+    let (mut min, mut collisions, mut below) = (f64::INFINITY, 0, 0);
     for s in &states {
         let mut ahead = leader_m(s.step);
         for v in &s.vehicles {
             let gap = ahead - v.position_m;
             min = min.min(gap);
             collisions += u64::from(gap <= 0.0);
+            below += u64::from(gap < gap_min_m);
             ahead = v.position_m;
         }
     }
-    (min, collisions)
+    (min, collisions, below)
 }
 
 #[test]
@@ -87,8 +89,12 @@ fn a_run_that_collides_fails_and_says_so_in_process_over_dds_and_in_its_bag() {
         let t = step as f64 * 0.1;
         80.0 + if t < 5.0 { 20.0 * t } else { 100.0 + 20.0 * (t - 5.0).min(10.0) - (t - 5.0).min(10.0).powi(2) }
     };
-    let (min, count) = gaps_of(&bag, leader_m);
-    assert_eq!(count, collisions);
+    // The gaps below d_min are counted against the MPC's d_min (5 m by default).
+    let below = m["below_gap_min"].as_u64().unwrap();
+    assert_eq!(m["gap_min_m"], 5.0);
+    let (min, count, count_below) = gaps_of(&bag, leader_m, 5.0);
+    assert_eq!((count, count_below), (collisions, below));
+    assert!(below > collisions, "{m}");
     assert!((min - min_gap).abs() < 1e-6, "{min} vs {min_gap}");
 
     // bag eval shows them.
@@ -96,6 +102,8 @@ fn a_run_that_collides_fails_and_says_so_in_process_over_dds_and_in_its_bag() {
     let table = String::from_utf8_lossy(&eval.stdout);
     let row = table.lines().find(|l| l.starts_with("collisions")).unwrap_or_default();
     assert!(row.trim_end().ends_with(&collisions.to_string()), "{table}");
+    let row = table.lines().find(|l| l.starts_with("below d_min")).unwrap_or_default();
+    assert!(row.contains(&format!("{below} (d_min 5 m)")), "{table}");
 
     // Over DDS: the same metrics, and the simulator's own count on /diagnostics.
     let dds = run(&[]);
@@ -103,6 +111,7 @@ fn a_run_that_collides_fails_and_says_so_in_process_over_dds_and_in_its_bag() {
     let d: Value = serde_json::from_slice(&dds.stdout).unwrap();
     assert_eq!((d["collisions"].as_u64(), d["min_gap_m"].as_f64()), (Some(collisions), Some(min_gap)));
     assert_eq!(d["sim_diagnostics"]["collisions"], collisions.to_string(), "{}", d["sim_diagnostics"]);
+    assert_eq!((d["below_gap_min"].as_u64(), d["sim_diagnostics"]["below_gap_min"].as_str()), (Some(below), Some(below.to_string().as_str())));
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -1,6 +1,7 @@
 //! The paper's metrics: cumulative absolute error (CAE), maximum absolute error (the paper's
 //! "MAE") and mean squared error of position and speed against the reference; and the gaps
-//! the followers kept to the vehicle ahead, with the collisions (gap <= 0).
+//! the followers kept to the vehicle ahead, with the collisions (gap <= 0) and the gaps below
+//! d_min.
 
 use crate::scenario::Scenario;
 use platoon_msgs::PlatoonState;
@@ -37,24 +38,42 @@ pub struct RunMetrics {
     pub min_gap_m: f64,
     /// Follower-steps whose gap was 0 or less: the follower at or past the vehicle ahead.
     pub collisions: u64,
+    /// Follower-steps whose gap was below `gap_min_m`, the collisions among them.
+    pub below_gap_min: u64,
+    /// The d_min `below_gap_min` counts against [m].
+    pub gap_min_m: f64,
 }
 
-/// The smallest gap to the vehicle ahead and the collisions (gap <= 0) over the steps seen.
+/// The gap below which a follower counts as too close when nothing else is said: the MPC's
+/// default d_min [m].
+pub const DEFAULT_GAP_MIN_M: f64 = 5.0;
+
+/// The smallest gap to the vehicle ahead, the collisions (gap <= 0) and the gaps below d_min
+/// over the steps seen.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GapWatch {
     /// [m]; NaN once a position was not a number (an unreadable position is no safe gap).
     pub min_gap_m: f64,
     /// Follower-steps at or past the vehicle ahead.
     pub collisions: u64,
+    /// Follower-steps closer than `gap_min_m` (or not a number).
+    pub below_gap_min: u64,
+    /// d_min [m].
+    pub gap_min_m: f64,
 }
 
 impl Default for GapWatch {
     fn default() -> Self {
-        Self { min_gap_m: f64::INFINITY, collisions: 0 }
+        Self::new(DEFAULT_GAP_MIN_M)
     }
 }
 
 impl GapWatch {
+    /// Counting gaps below `gap_min_m` [m].
+    pub fn new(gap_min_m: f64) -> Self {
+        Self { min_gap_m: f64::INFINITY, collisions: 0, below_gap_min: 0, gap_min_m }
+    }
+
     /// Takes in one step: the leader's position and the followers' [m]; returns the
     /// collisions of this step.
     pub fn observe(&mut self, leader_m: f64, positions_m: &[f64]) -> u64 {
@@ -62,6 +81,7 @@ impl GapWatch {
         for gap in gaps_m(leader_m, positions_m) {
             self.min_gap_m = if gap.is_nan() || self.min_gap_m.is_nan() { f64::NAN } else { self.min_gap_m.min(gap) };
             self.collisions += u64::from(gap.is_nan() || gap <= 0.0);
+            self.below_gap_min += u64::from(gap.is_nan() || gap < self.gap_min_m);
         }
         self.collisions - before
     }
@@ -73,16 +93,19 @@ pub fn gaps_m(leader_m: f64, positions_m: &[f64]) -> impl Iterator<Item = f64> +
     std::iter::once(leader_m).chain(positions_m.iter().copied()).zip(positions_m).map(|(ahead, own)| ahead - own)
 }
 
-/// Which steps count. The reference implementation skips the first two steps.
+/// Which steps the errors count (the reference implementation skips the first two), and the
+/// d_min the gaps are held to.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct MetricWindow {
     /// First step whose error counts [-].
     pub first_step: u64,
+    /// Gaps below this count in `below_gap_min` [m].
+    pub gap_min_m: f64,
 }
 
 impl Default for MetricWindow {
     fn default() -> Self {
-        Self { first_step: 2 }
+        Self { first_step: 2, gap_min_m: DEFAULT_GAP_MIN_M }
     }
 }
 
@@ -95,7 +118,7 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
     let mut first = u64::MAX;
     let mut last = 0;
     let mut seen = std::collections::BTreeSet::new();
-    let mut gaps = GapWatch::default();
+    let mut gaps = GapWatch::new(window.gap_min_m);
     for s in states {
         let k = s.step as usize;
         if k >= scenario.len() || !seen.insert(s.step) {
@@ -148,6 +171,8 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
         last_step: last,
         min_gap_m: gaps.min_gap_m,
         collisions: gaps.collisions,
+        below_gap_min: gaps.below_gap_min,
+        gap_min_m: gaps.gap_min_m,
     }
 }
 
@@ -171,10 +196,11 @@ mod tests {
     #[test]
     fn gaps_are_taken_to_the_vehicle_ahead_and_collisions_counted() {
         assert_eq!(gaps_m(100.0, &[80.0, 70.0, 71.0]).collect::<Vec<_>>(), vec![20.0, 10.0, -1.0]);
-        let mut w = GapWatch::default();
+        let mut w = GapWatch::new(12.0);
         assert_eq!(w.observe(100.0, &[80.0, 70.0]), 0);
+        assert_eq!(w.below_gap_min, 1, "10 m < 12 m");
         assert_eq!(w.observe(100.0, &[100.0, 101.0]), 2, "touching counts, and so does passing");
-        assert_eq!((w.min_gap_m, w.collisions), (-1.0, 2));
+        assert_eq!((w.min_gap_m, w.collisions, w.below_gap_min), (-1.0, 2, 3));
         assert_eq!(w.observe(100.0, &[f64::NAN, 50.0]), 2, "a position that is not a number is no safe gap");
         assert!(w.min_gap_m.is_nan());
     }

@@ -31,11 +31,23 @@ pub struct SimParams {
     /// Reference entries published per step (the MPC needs at least its horizon).
     #[schemars(range(min = 1, max = 1000), extend("x-unit" = "steps"))]
     pub preview_steps: usize,
+    /// d_min the gaps are counted against (`below_gap_min`): the MPC's, which `platoon run`
+    /// copies here unless given.
+    #[schemars(range(min = 0.0, max = 1000.0), extend("x-unit" = "m"))]
+    pub gap_min_m: f64,
 }
 
 impl Default for SimParams {
     fn default() -> Self {
-        Self { tau_s: vec![0.15], error_model: ErrorModel::default(), motor: MotorModel::default(), seed: 1, steps: 0, preview_steps: 6 }
+        Self {
+            tau_s: vec![0.15],
+            error_model: ErrorModel::default(),
+            motor: MotorModel::default(),
+            seed: 1,
+            steps: 0,
+            preview_steps: 6,
+            gap_min_m: crate::metrics::DEFAULT_GAP_MIN_M,
+        }
     }
 }
 
@@ -72,6 +84,7 @@ fn parameter_error(key: &str, value: impl std::fmt::Debug, allowed: impl Into<St
 impl SimCore {
     pub fn new(params: SimParams, scenario: Scenario) -> Result<Self, SimError> {
         param_schema::check(&params)?;
+        let gap_min_m = params.gap_min_m;
         let n = scenario.followers.len();
         let tau_s = match params.tau_s.len() {
             1 => vec![params.tau_s[0]; n],
@@ -104,7 +117,7 @@ impl SimCore {
             scenario,
             step: 0,
             steps,
-            gaps: GapWatch::default(),
+            gaps: GapWatch::new(gap_min_m),
         })
     }
 
@@ -122,7 +135,7 @@ impl SimCore {
         self.step
     }
 
-    /// The smallest gap and the collisions of the states so far.
+    /// The smallest gap, the collisions and the gaps below d_min of the states so far.
     pub fn gaps(&self) -> GapWatch {
         self.gaps
     }

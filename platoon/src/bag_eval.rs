@@ -166,12 +166,12 @@ fn learner_stats(record: &RunRecord) -> Option<LearnerStats> {
 }
 
 /// The metrics a run printed, from its bag.
-pub fn evaluate(bag: &Bag) -> anyhow::Result<BagEvaluation> {
+pub fn evaluate(bag: &Bag, window: MetricWindow) -> anyhow::Result<BagEvaluation> {
     let run = RecordedRun::from_bag(bag)?;
     Ok(BagEvaluation {
         file: bag.path.display().to_string(),
         steps: run.record.states.len(),
-        metrics: metrics::evaluate(&run.record.states, &run.scenario, MetricWindow::default()),
+        metrics: metrics::evaluate(&run.record.states, &run.scenario, window),
         solver: solver_stats(&run.record),
         learner: learner_stats(&run.record),
         truncated: bag.truncated.clone(),
@@ -320,6 +320,7 @@ pub fn render(evals: &[BagEvaluation]) -> String {
         }
     }
     row("min gap [m]", evals.iter().map(|e| format!("{:.2}", e.metrics.min_gap_m)).collect());
+    row("below d_min", evals.iter().map(|e| format!("{} (d_min {} m)", e.metrics.below_gap_min, e.metrics.gap_min_m)).collect());
     row("collisions (gap <= 0)", evals.iter().map(|e| e.metrics.collisions.to_string()).collect());
     let vehicles = evals.iter().map(|e| e.metrics.per_vehicle.len()).max().unwrap_or(0);
     // Per vehicle: CAE as Table 2 reports it, MSE as Table 4 does.
@@ -364,7 +365,16 @@ mod tests {
         BagEvaluation {
             file: file.into(),
             steps: 100,
-            metrics: RunMetrics { total, per_vehicle: vec![total], first_step: 2, last_step: 99, min_gap_m: 4.0, collisions: 0 },
+            metrics: RunMetrics {
+                total,
+                per_vehicle: vec![total],
+                first_step: 2,
+                last_step: 99,
+                min_gap_m: 4.0,
+                collisions: 0,
+                below_gap_min: 1,
+                gap_min_m: 5.0,
+            },
             solver: solver_stats(&RunRecord::default()),
             learner: None,
             truncated: None,

@@ -125,6 +125,12 @@ impl RunConfig {
             }
         }
         let mut params = self.resolve()?;
+        if params.origin_of(SIM_NODE, "sim.gap_min_m") == "default" {
+            let d_min = params.mpc.gap_min_m;
+            self.set(SIM_NODE, "sim.gap_min_m", &format!("{d_min:?}"));
+            params.sets.get_mut(SIM_NODE).expect("every node has a set").add_assignment(&format!("sim.gap_min_m:={d_min:?}"))?;
+            params.sim.sim.gap_min_m = d_min;
+        }
         let need = params.mpc.reference_len();
         let origin = params.origin_of(SIM_NODE, "sim.preview_steps");
         if origin == "default" {

@@ -101,6 +101,9 @@ enum BagCmd {
         files: Vec<PathBuf>,
         #[arg(long)]
         json: bool,
+        /// d_min the gaps are counted against [m] (the MPC's default; robots use their own).
+        #[arg(long, value_name = "M", default_value_t = platoon_plant::metrics::DEFAULT_GAP_MIN_M)]
+        gap_min: f64,
     },
     /// PNG and SVG figures of recorded runs: trajectories, errors, residual and losses,
     /// and one comparing the bags.
@@ -268,7 +271,10 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
         row(format!("{}", i + 1), e);
     }
     row("total".into(), &m.total);
-    println!("min gap to the vehicle ahead: {:.2} m; collisions (gap <= 0): {}", m.min_gap_m, m.collisions);
+    println!(
+        "min gap to the vehicle ahead: {:.2} m; below d_min = {} m: {}; collisions (gap <= 0): {}",
+        m.min_gap_m, m.gap_min_m, m.below_gap_min, m.collisions
+    );
     println!(
         "MPC solve time: median {:.0} us, p99 {:.0} us; relaxed solves: {}; fallback commands: {}",
         solver.solve_time_median_s * 1e6,
@@ -332,8 +338,10 @@ fn main() -> anyhow::Result<()> {
                 eprintln!("{topic}: {} messages published, {} dropped", n(&counts.published), n(&counts.dropped));
             }
         }
-        Cmd::Bag(BagCmd::Eval { files, json }) => {
-            let evals = files.iter().map(|f| platoon::bag_eval::open(f).and_then(|b| platoon::bag_eval::evaluate(&b))).collect::<anyhow::Result<Vec<_>>>()?;
+        Cmd::Bag(BagCmd::Eval { files, json, gap_min }) => {
+            let window = MetricWindow { gap_min_m: gap_min, ..MetricWindow::default() };
+            let evals =
+                files.iter().map(|f| platoon::bag_eval::open(f).and_then(|b| platoon::bag_eval::evaluate(&b, window))).collect::<anyhow::Result<Vec<_>>>()?;
             if json {
                 println!("{}", serde_json::to_string(&evals)?);
             } else {
@@ -510,7 +518,8 @@ fn main() -> anyhow::Result<()> {
                 }
             };
             let wall = started.elapsed().as_secs_f64();
-            let m = metrics::evaluate(&record.states, &scenario, MetricWindow::default());
+            let window = MetricWindow { gap_min_m: params.mpc.gap_min_m, ..MetricWindow::default() };
+            let m = metrics::evaluate(&record.states, &scenario, window);
             report(&m, &record, wall, seen.as_ref(), json);
             if let (None, Some(path)) = (&seen, &bag) {
                 let counts = platoon::run_bag::write(path, &record, &scenario, params.mpc.reference_len())?;

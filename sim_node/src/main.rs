@@ -208,6 +208,7 @@ async fn main() -> anyhow::Result<()> {
     let gaps = sim.gaps();
     values.push(("min_gap_m", format!("{:.3}", gaps.min_gap_m)));
     values.push(("collisions", gaps.collisions.to_string()));
+    values.push(("below_gap_min", gaps.below_gap_min.to_string()));
     node.log(if result.is_ok() { LogLevel::Info } else { LogLevel::Error }, &message);
     let diag = diagnostics::status(&node.args.fully_qualified_name(), sim.stamp(sim.step_index()), level, message, &values);
     io.diagnostics.async_publish(diag).await.ok();

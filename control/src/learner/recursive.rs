@@ -27,10 +27,6 @@ pub struct RlsParams {
     /// Initial covariance: the prior's variance of each coefficient [(m/s)^2].
     #[schemars(range(min = 1e-6, max = 1e9))]
     pub initial_covariance: f64,
-    /// Largest trace of the covariance: beyond it forgetting pauses, so that a command held
-    /// constant (no excitation) does not wind the covariance up.
-    #[schemars(range(min = 1e-6, max = 1e12))]
-    pub max_covariance_trace: f64,
     /// One map for all vehicles, learned from all their samples (their actuators alike),
     /// instead of one per vehicle.
     pub pooled: bool,
@@ -43,7 +39,7 @@ pub struct RlsParams {
 
 impl Default for RlsParams {
     fn default() -> Self {
-        Self { degree: 2, forgetting: 0.995, initial_covariance: 0.3, max_covariance_trace: 1e4, pooled: false, extrapolation_mps: 2.0 }
+        Self { degree: 2, forgetting: 0.995, initial_covariance: 0.3, pooled: false, extrapolation_mps: 2.0 }
     }
 }
 
@@ -107,7 +103,11 @@ impl Estimator for RlsEstimator {
         let map = self.map_of(vehicle);
         let rls = slot(&mut self.vehicles, map).get_or_insert_with(|| Rls { theta: DVector::zeros(n), p: DMatrix::identity(n, n) * p0 });
         let phi = features(self.params.degree, x[0]);
-        let lambda = if rls.p.trace() > self.params.max_covariance_trace { 1.0 } else { self.params.forgetting };
+        // Forgetting pauses while the covariance is as wide as the prior's: a command held
+        // nearly constant (a robot cruising) excites no slope, and forgetting alone would
+        // wind the slope's variance up until noise drives it (measured on the robots: speed
+        // MSE 71 against 57 (mm/s)^2).
+        let lambda = if rls.p.trace() >= p0 * n as f64 { 1.0 } else { self.params.forgetting };
         let pphi = &rls.p * &phi;
         let gain = &pphi / (lambda + phi.dot(&pphi));
         let error = y - phi.dot(&rls.theta);
