@@ -197,8 +197,8 @@ fn an_infeasible_mpc_solves_relaxed_or_falls_back_and_reports_it() {
 }
 
 #[test]
-fn perl_and_nn_give_bit_identical_metrics_in_process_and_over_dds() {
-    for controller in ["perl", "nn"] {
+fn every_learning_controller_gives_bit_identical_metrics_in_process_and_over_dds() {
+    for controller in ["perl", "nn", "offset_free", "oracle"] {
         let args = ["--controller", controller, "--error-model", "affine", "--set", "sim_node.sim.steps=120"];
         let dds = run_json(70, &args);
         let mut with_flag = args.to_vec();
@@ -210,7 +210,9 @@ fn perl_and_nn_give_bit_identical_metrics_in_process_and_over_dds() {
         let received: u64 = d["residuals_received"].as_str().unwrap().parse().unwrap();
         assert!(received >= 120, "{controller}: {d}");
         assert_eq!(d["residuals_missing"], "0");
-        // Retrains at steps 20, 40, ..., 100 take effect one step later, each reported.
-        assert_eq!(dds["retrains"].as_array().unwrap().len(), 5, "{controller}: {}", dds["retrains"]);
+        // Networks: retrains at steps 20, 40, ..., 100 take effect one step later, each
+        // reported; the recursive estimators learn every sample and never retrain.
+        let retrains = if ["perl", "nn"].contains(&controller) { 5 } else { 0 };
+        assert_eq!(dds["retrains"].as_array().unwrap().len(), retrains, "{controller}: {}", dds["retrains"]);
     }
 }
