@@ -1,6 +1,6 @@
 //! Retrain time of the default network (3 inputs, 64 ReLU, 1 output; 100 epochs, batch 32,
 //! validation split 0.2) for W samples, and the learner's prediction time per step for 5
-//! vehicles (the fixed-point correction included).
+//! vehicles (the fixed-point correction included), with each estimator.
 //!
 //! `cargo bench -p platoon_control --bench retrain`
 
@@ -9,7 +9,7 @@ use std::time::Instant;
 use platoon_plant::metrics::percentile;
 
 use platoon_control::learner::net::{self, NetParams};
-use platoon_control::learner::{LearnerParams, ResidualLearner};
+use platoon_control::learner::{EstimatorKind, LearnerParams, ResidualLearner};
 use platoon_msgs::{PlatoonState, VehicleState};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -51,8 +51,28 @@ fn main() {
         println!("| {w} | {:.2} ms | {:.2} ms | {runs} |", median(times) * 1e3, min * 1e3);
     }
 
-    // Prediction: one step of the learner for 5 vehicles with a trained model.
-    let mut learner = ResidualLearner::new(LearnerParams { min_samples: 2, ..LearnerParams::default() }).unwrap();
+    // Prediction: one step of the learner for 5 vehicles with what it learned from 40 steps.
+    println!();
+    println!("| prediction | per step, 5 vehicles |");
+    println!("|---|---|");
+    let offset_free = {
+        let mut p = LearnerParams { estimator: EstimatorKind::Rls, feedback_gain: 1.0, ..LearnerParams::default() };
+        p.rls.pooled = true;
+        p
+    };
+    for (name, params) in [
+        ("net (perl): fixed point of the learned error, <= 20 evaluations per vehicle", LearnerParams::default()),
+        ("rls", LearnerParams { estimator: EstimatorKind::Rls, ..LearnerParams::default() }),
+        ("rls, one map, feedback 1 (offset_free)", offset_free),
+        ("observer", LearnerParams { estimator: EstimatorKind::Observer, ..LearnerParams::default() }),
+    ] {
+        println!("| {name} | {:.2} us |", prediction_s(LearnerParams { min_samples: 2, ..params }) * 1e6);
+    }
+}
+
+/// Seconds per `ResidualLearner::residual` call for 5 vehicles after 40 steps of learning.
+fn prediction_s(params: LearnerParams) -> f64 {
+    let mut learner = ResidualLearner::new(params).unwrap();
     let vehicles: Vec<VehicleState> = (1..=5).map(|id| VehicleState { id, speed_mps: 20.0, ..Default::default() }).collect();
     let mut state = PlatoonState { vehicles, ..Default::default() };
     for k in 0..=40 {
@@ -66,7 +86,6 @@ fn main() {
         }
         learner.residual(&state, &[20.0; 5]);
     }
-    assert!(learner.model_version() > 0);
     let physics = [19.0, 20.0, 21.0, 22.0, 23.0];
     let n = 20_000;
     let t = Instant::now();
@@ -74,10 +93,6 @@ fn main() {
     for _ in 0..n {
         sink += learner.residual(&state, &physics).0[0];
     }
-    let per_step = t.elapsed().as_secs_f64() / n as f64;
-    assert!(sink.is_finite());
-    println!();
-    println!("| prediction | per step, 5 vehicles |");
-    println!("|---|---|");
-    println!("| residual (fixed point of the learned error, <= 20 evaluations per vehicle) | {:.2} us |", per_step * 1e6);
+    assert!(sink.is_finite() && sink != 0.0, "something was learned");
+    t.elapsed().as_secs_f64() / n as f64
 }

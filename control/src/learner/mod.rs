@@ -247,9 +247,41 @@ impl FeatureRange {
         }
     }
 
-    /// `x` with each feature moved to the nearest value in the range widened by `margin`.
-    pub fn clamp(&self, x: &[f64], margin: f64) -> Vec<f64> {
-        x.iter().enumerate().map(|(i, &v)| self.0.get(i).map_or(v, |&(lo, hi)| v.clamp(lo - margin, hi + margin))).collect()
+    /// `x` with each feature moved to the nearest value in the range widened by `margin`,
+    /// on the stack: predictions allocate nothing.
+    pub fn clamp(&self, x: &[f64], margin: f64) -> Features {
+        let mut out = Features::of(x);
+        for (v, &(lo, hi)) in out.values.iter_mut().zip(&self.0) {
+            *v = v.clamp(lo - margin, hi + margin);
+        }
+        out
+    }
+}
+
+/// The most features a sample has (PERL's three).
+const MAX_FEATURES: usize = 3;
+
+/// A feature vector held in place ([`FeatureRange::clamp`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Features {
+    values: [f64; MAX_FEATURES],
+    len: usize,
+}
+
+impl Features {
+    pub fn of(x: &[f64]) -> Self {
+        debug_assert!(x.len() <= MAX_FEATURES, "{} features", x.len());
+        let mut values = [0.0; MAX_FEATURES];
+        let len = x.len().min(MAX_FEATURES);
+        values[..len].copy_from_slice(&x[..len]);
+        Self { values, len }
+    }
+}
+
+impl std::ops::Deref for Features {
+    type Target = [f64];
+    fn deref(&self) -> &[f64] {
+        &self.values[..self.len]
     }
 }
 
@@ -549,7 +581,7 @@ impl ResidualLearner {
             vec![0.0; physics_mps.len()]
         } else {
             let (range, margin) = (self.params.hold_outside_samples.then_some(&self.range), self.estimator.extrapolation());
-            let held = |x: &[f64]| range.map_or_else(|| x.to_vec(), |r| r.clamp(x, margin));
+            let held = |x: &[f64]| range.map_or_else(|| Features::of(x), |r| r.clamp(x, margin));
             let estimator = &mut self.estimator;
             let counters = &mut self.counters;
             let (gain, newest) = (self.params.feedback_gain, &self.newest);

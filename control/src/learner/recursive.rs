@@ -129,7 +129,9 @@ impl Estimator for RlsEstimator {
 
     fn predict(&mut self, vehicle: usize, x: &[f64]) -> Option<f64> {
         let rls = self.vehicles.get(self.map_of(vehicle))?.as_ref()?;
-        Some(features(self.params.degree, x[0]).dot(&rls.theta))
+        // The polynomial by Horner's rule: no feature vector to allocate per prediction.
+        let q = x[0] / RLS_SCALE_MPS;
+        Some(rls.theta.iter().rev().fold(0.0, |acc, c| acc * q + c))
     }
 
     fn clone_box(&self) -> Box<dyn Estimator> {
