@@ -35,8 +35,8 @@ residual_learner_node:
   ros__parameters:
     # residual: PERL; command: the NN baseline (no physics prior).
     output: residual
-    # Cth: retrain every 20 steps (2 s in simulation; 5 on the robots).
-    retrain_every_steps: 20
+    # Cth: retrain every 5 steps, as the paper's Table 3 has it (0.5 s in simulation).
+    retrain_every_steps: 5
     window: last
     window_samples: 400
     warm_start: false
@@ -49,7 +49,9 @@ residual_learner_node:
       learning_rate: 0.001
       beta1: 0.9
       beta2: 0.999
-      epochs: 100
+      # 25 passes per retrain (Table 3: 100): at Cth = 5 the same training per second as
+      # 100 at Cth = 20, and PERL within 1.4x the oracle's CAE_p (README, "Controllers").
+      epochs: 25
       batch_size: 32
       validation_split: 0.2
       standardize: true

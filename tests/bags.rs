@@ -77,8 +77,8 @@ assert all(v.speed_mps == 20.0 for v in states[0].vehicles)
 assert states[5].header.stamp.sec == 0 and states[5].header.stamp.nanosec == 500000000
 assert len(commands) == 30 and all(len(c.speed_command_mps) == 4 and c.solver_status == 0 for c in commands)
 assert all(math.isfinite(x) for c in commands for x in c.speed_command_mps)
-# The first model comes from the retrain at step 20 and is used from step 21.
-assert [r.model_version for r in residuals][:21] == [0] * 21 and residuals[-1].model_version >= 1
+# The first model comes from the retrain at step 5 (Cth) and is used from step 6.
+assert [r.model_version for r in residuals][:6] == [0] * 6 and residuals[-1].model_version >= 1
 # What the state reports as applied equals what was commanded plus the residual.
 for k in range(29):
     for i, v in enumerate(states[k + 1].vehicles):

@@ -1,7 +1,8 @@
 //! The correctors beside the paper's PERL on its four tests (reference-code physics, seeds
-//! 1-5): the offset-free correction meets its floors, PERL's largest speed error is no
-//! larger than physics's, and the oracle, which knows the actuator's map exactly, gives the
-//! same errors whatever the error model.
+//! 1-5): the offset-free correction meets its floors, PERL stays near the oracle with a
+//! bounded seed-to-seed spread and a largest speed error no larger than physics's, and the
+//! oracle, which knows the actuator's map exactly, gives the same errors whatever the error
+//! model.
 
 mod common;
 
@@ -27,7 +28,7 @@ fn smallest(runs: &[ErrorMetrics], f: fn(&ErrorMetrics) -> f64) -> f64 {
 }
 
 #[test]
-fn offset_free_meets_its_floors_perl_bounds_its_speed_error_and_the_oracle_is_blind_to_the_error_model() {
+fn offset_free_and_perl_meet_their_floors_and_the_oracle_is_blind_to_the_error_model() {
     let Some(data) = common::reference_data() else { return };
     let base = RunConfig { param_files: vec![common::repo().join("params/reference_code.yaml")], overrides: vec![] };
     let (idm, openacc) = (data.join("IDM_trajectory_1.csv"), data.join("OpenACC_trajectory_1.csv"));
@@ -47,6 +48,14 @@ fn offset_free_meets_its_floors_perl_bounds_its_speed_error_and_the_oracle_is_bl
         }
         let (ours, theirs) = (mean(&r[perl], |e| e.max_e_v), mean(&r[physics], |e| e.max_e_v));
         assert!(ours <= theirs, "{}: PERL's mean max|e_v| {ours:.3} is above physics's {theirs:.3}", test.name);
+        // PERL within 1.5x of the oracle's CAE_p and 1.2x its CAE_v, its seed-to-seed
+        // standard deviation at most 30% of its mean.
+        let ratio = |f: fn(&ErrorMetrics) -> f64| mean(&r[perl], f) / mean(&r[oracle], f);
+        let (p, v) = (ratio(|e| e.cae_p), ratio(|e| e.cae_v));
+        assert!(p <= 1.5 && v <= 1.2, "{}: PERL / oracle CAE_p {p:.2}, CAE_v {v:.2}", test.name);
+        let m = mean(&r[perl], |e| e.cae_p);
+        let std = (r[perl].iter().map(|e| (e.cae_p - m).powi(2)).sum::<f64>() / (r[perl].len() - 1) as f64).sqrt();
+        assert!(std <= 0.3 * m, "{}: PERL's CAE_p {m:.1} ± {std:.1}", test.name);
     }
     // Same noise, an exact map: the affine and the quadratic test of a scenario give the
     // oracle the same run.

@@ -210,9 +210,14 @@ fn every_learning_controller_gives_bit_identical_metrics_in_process_and_over_dds
         let received: u64 = d["residuals_received"].as_str().unwrap().parse().unwrap();
         assert!(received >= 120, "{controller}: {d}");
         assert_eq!(d["residuals_missing"], "0");
-        // Networks: retrains at steps 20, 40, ..., 100 take effect one step later, each
-        // reported; the recursive estimators learn every sample and never retrain.
-        let retrains = if ["perl", "nn"].contains(&controller) { 5 } else { 0 };
+        // Networks: retrains every Cth steps (PERL 5, NN 20) up to step 115, each taking
+        // effect one step later and reported; the recursive estimators learn every sample
+        // and never retrain.
+        let retrains = match controller {
+            "perl" => 23,
+            "nn" => 5,
+            _ => 0,
+        };
         assert_eq!(dds["retrains"].as_array().unwrap().len(), retrains, "{controller}: {}", dds["retrains"]);
     }
 }

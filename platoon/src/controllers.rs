@@ -30,7 +30,10 @@ pub const CONTROLLERS: [Controller; 7] = [
         label: "NN",
         description: "The MPC's planned speed turned into the actuator command by a network alone (the paper's NN baseline).",
         nodes: &[MPC_NODE, LEARNER_NODE],
-        settings: &[(LEARNER_NODE, "output", "command")],
+        // The schedule it was built with, Cth 20 and 100 epochs: retrained more often (Cth 5,
+        // with 25 or 100 epochs) the network learning the whole command keeps too little
+        // braking to stop behind a leader braking at a_min (tests/safety.rs).
+        settings: &[(LEARNER_NODE, "output", "command"), (LEARNER_NODE, "retrain_every_steps", "20"), (LEARNER_NODE, "net.epochs", "100")],
         oracle: false,
     },
     Controller {

@@ -100,7 +100,8 @@ pub struct LearnerParams {
     /// paper.
     #[schemars(range(min = 0.0, max = 2.0))]
     pub feedback_gain: f64,
-    /// Cth: retrain every this many steps (5 on the robots).
+    /// Cth: retrain every this many steps (5, the paper's Table 3; its code retrains every
+    /// 20).
     #[schemars(range(min = 1, max = 100000), extend("x-unit" = "steps"))]
     pub retrain_every_steps: u64,
     /// Which samples a retrain uses: all, the last `window_samples`, or those since the
@@ -141,7 +142,7 @@ impl Default for LearnerParams {
             output: Output::Residual,
             estimator: EstimatorKind::Net,
             feedback_gain: 0.0,
-            retrain_every_steps: 20,
+            retrain_every_steps: 5,
             window: Window::Last,
             window_samples: 400,
             warm_start: false,
