@@ -28,6 +28,21 @@ pub fn reference_data() -> Option<PathBuf> {
     }
 }
 
+/// Metrics `[test][controller][seed]`.
+pub type PaperResults = Vec<Vec<Vec<platoon_plant::metrics::ErrorMetrics>>>;
+
+/// The paper's four tests (reference-code physics, the shared trajectories) and every
+/// controller's metrics on them over seeds 1-5; `None` (and the test skipped) without the
+/// trajectories.
+pub fn paper_table() -> Option<(Vec<platoon::paper_table::Test>, PaperResults)> {
+    let data = reference_data()?;
+    let base = platoon::config::RunConfig { param_files: vec![repo().join("params/reference_code.yaml")], overrides: vec![] };
+    let (idm, openacc) = (data.join("IDM_trajectory_1.csv"), data.join("OpenACC_trajectory_1.csv"));
+    let tests = platoon::paper_table::paper_tests(&repo().join("params/paper"), Some(&idm), Some(&openacc));
+    let results = platoon::paper_table::run_all(&base, &tests, &[1, 2, 3, 4, 5], 2).unwrap();
+    Some((tests, results))
+}
+
 /// The Python with NumPy, the MCAP readers and rclpy that `scripts/test` installs into
 /// `.venv`, or `PLATOON_PYTHON`.
 pub fn python() -> String {

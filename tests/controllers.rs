@@ -6,9 +6,7 @@
 
 mod common;
 
-use platoon::config::RunConfig;
 use platoon::controllers::CONTROLLERS;
-use platoon::paper_table::{paper_tests, run_all};
 use platoon_plant::metrics::ErrorMetrics;
 
 fn index(name: &str) -> usize {
@@ -29,11 +27,7 @@ fn smallest(runs: &[ErrorMetrics], f: fn(&ErrorMetrics) -> f64) -> f64 {
 
 #[test]
 fn offset_free_and_perl_meet_their_floors_and_the_oracle_is_blind_to_the_error_model() {
-    let Some(data) = common::reference_data() else { return };
-    let base = RunConfig { param_files: vec![common::repo().join("params/reference_code.yaml")], overrides: vec![] };
-    let (idm, openacc) = (data.join("IDM_trajectory_1.csv"), data.join("OpenACC_trajectory_1.csv"));
-    let tests = paper_tests(&common::repo().join("params/paper"), Some(&idm), Some(&openacc));
-    let results = run_all(&base, &tests, &[1, 2, 3, 4, 5], 2).unwrap();
+    let Some((tests, results)) = common::paper_table() else { return };
     let (physics, perl, offset_free, oracle) = (index("physics"), index("perl"), index("offset_free"), index("oracle"));
     for (t, test) in tests.iter().enumerate() {
         let r = &results[t];

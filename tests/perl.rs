@@ -6,7 +6,6 @@ mod common;
 use platoon::config::RunConfig;
 use platoon::controllers::Controller;
 use platoon::nodes::{LEARNER_NODE, SIM_NODE};
-use platoon::paper_table::{paper_tests, run_all};
 use platoon::pipeline::run;
 use platoon::sweep::run_controller;
 use platoon_plant::metrics::ErrorMetrics as RunTotals;
@@ -34,12 +33,7 @@ fn gap(x: f64, perl: f64) -> f64 {
 
 #[test]
 fn table_2_perl_beats_physics_and_nn_in_every_test_by_at_least_the_papers_average_gaps() {
-    let Some(data) = common::reference_data() else { return };
-    let base = RunConfig { param_files: vec![common::repo().join("params/reference_code.yaml")], overrides: vec![] };
-    let (idm, openacc) = (data.join("IDM_trajectory_1.csv"), data.join("OpenACC_trajectory_1.csv"));
-    let tests = paper_tests(&common::repo().join("params/paper"), Some(&idm), Some(&openacc));
-    let seeds = [1, 2, 3, 4, 5];
-    let results = run_all(&base, &tests, &seeds, 2).unwrap();
+    let Some((tests, results)) = common::paper_table() else { return };
     let mean = |v: &[RunTotals], f: fn(&RunTotals) -> f64| v.iter().map(f).sum::<f64>() / v.len() as f64;
     let (mut gaps, mut gaps_nn) = (vec![], vec![]);
     for (t, test) in tests.iter().enumerate() {
