@@ -9,6 +9,7 @@ use std::path::PathBuf;
 
 use anyhow::Context as _;
 use node_runtime::{node::RUNTIME_KEYS, params::Source, ParamError, ParamSet};
+use platoon_control::learner::recursive::OracleParams;
 use platoon_control::learner::{LearnerParams, ResidualLearner};
 use platoon_control::mpc::{MpcCore, MpcParams};
 use platoon_plant::robots::bridge::BridgeParams;
@@ -119,23 +120,23 @@ impl RunConfig {
     /// that nodes started from it get them.
     pub fn prepare(&mut self, controller: &Controller) -> anyhow::Result<RunParams> {
         self.add_controller(controller);
-        if controller.oracle {
-            for (key, value) in oracle_settings(&self.resolve()?.sim.sim.error_model) {
-                self.set(LEARNER_NODE, key, &value.to_string());
-            }
-        }
         let mut params = self.resolve()?;
+        if controller.oracle {
+            let oracle = oracle_of(&params.sim.sim.error_model);
+            self.derive(&mut params, LEARNER_NODE, "oracle.gain", oracle.gain)?;
+            self.derive(&mut params, LEARNER_NODE, "oracle.quadratic", oracle.quadratic)?;
+            self.derive(&mut params, LEARNER_NODE, "oracle.offset_mps", oracle.offset_mps)?;
+            params.learner.oracle = oracle;
+        }
         if params.origin_of(SIM_NODE, "sim.gap_min_m") == "default" {
             let d_min = params.mpc.gap_min_m;
-            self.set(SIM_NODE, "sim.gap_min_m", &format!("{d_min:?}"));
-            params.sets.get_mut(SIM_NODE).expect("every node has a set").add_assignment(&format!("sim.gap_min_m:={d_min:?}"))?;
+            self.derive(&mut params, SIM_NODE, "sim.gap_min_m", d_min)?;
             params.sim.sim.gap_min_m = d_min;
         }
         let need = params.mpc.reference_len();
         let origin = params.origin_of(SIM_NODE, "sim.preview_steps");
         if origin == "default" {
-            self.set(SIM_NODE, "sim.preview_steps", &need.to_string());
-            params.sets.get_mut(SIM_NODE).expect("every node has a set").add_assignment(&format!("sim.preview_steps:={need}"))?;
+            self.derive(&mut params, SIM_NODE, "sim.preview_steps", need)?;
             params.sim.sim.preview_steps = need;
         } else if params.sim.sim.preview_steps < need {
             anyhow::bail!(
@@ -145,17 +146,25 @@ impl RunConfig {
         }
         Ok(params)
     }
+
+    /// Sets `node`'s `key` to a value the launcher derived, in this configuration (so the
+    /// nodes started from it get it) and in `params`' record of where values came from; the
+    /// caller puts it in the typed struct.
+    fn derive(&mut self, params: &mut RunParams, node: &str, key: &str, value: impl std::fmt::Debug) -> anyhow::Result<()> {
+        let value = format!("{value:?}");
+        self.set(node, key, &value);
+        params.sets.get_mut(node).expect("every node has a set").add_assignment(&format!("{key}:={value}"))?;
+        Ok(())
+    }
 }
 
 /// The learner's `oracle.*` for the simulator's error model: its map without the noise.
-fn oracle_settings(m: &ErrorModel) -> [(&'static str, f64); 3] {
-    let (gain, quadratic) = match m.kind {
-        ErrorModelKind::None => (1.0, 0.0),
-        ErrorModelKind::Affine => (m.affine_gain, 0.0),
-        ErrorModelKind::Quadratic => (1.0, m.quadratic_coefficient),
-    };
-    let offset = if m.kind == ErrorModelKind::None { 0.0 } else { m.offset_mps };
-    [("oracle.gain", gain), ("oracle.quadratic", quadratic), ("oracle.offset_mps", offset)]
+fn oracle_of(m: &ErrorModel) -> OracleParams {
+    match m.kind {
+        ErrorModelKind::None => OracleParams::default(),
+        ErrorModelKind::Affine => OracleParams { gain: m.affine_gain, quadratic: 0.0, offset_mps: m.offset_mps },
+        ErrorModelKind::Quadratic => OracleParams { gain: 1.0, quadratic: m.quadratic_coefficient, offset_mps: m.offset_mps },
+    }
 }
 
 /// Every node's parameters of one run, parsed once; the cores are built from them and their

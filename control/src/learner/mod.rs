@@ -405,8 +405,8 @@ pub struct ResidualLearner {
     estimator: Box<dyn Estimator>,
     /// The range of the samples the estimator learned from.
     range: FeatureRange,
-    /// Each vehicle's newest sample (none when its last state was unusable), for
-    /// `feedback_gain`.
+    /// Each vehicle's newest sample, for `feedback_gain` (none when its last state was
+    /// unusable, or without feedback).
     newest: Vec<Option<Sample>>,
     /// Accepted retrains so far: the version of the model in use.
     version: u64,
@@ -484,7 +484,8 @@ impl ResidualLearner {
                 if !self.estimator.retrains() {
                     self.range.extend(&sample.0);
                 }
-                self.newest[i] = Some(sample.clone());
+                // Kept only while fed back: no copy per step otherwise.
+                self.newest[i] = (self.params.feedback_gain != 0.0).then(|| sample.clone());
                 self.samples.push_back(sample);
                 self.since_retrain += 1;
             }
