@@ -201,6 +201,9 @@ fn an_unrecoverable_gap_is_solved_relaxed_braking_at_the_acceleration_limit() {
     // the lag model brake, a = (dt/tau)(u - v) = a_min.
     let hardest = 25.0 + p.accel_min_mps2 * p.tau_s[0] / DT;
     assert!((sol.speed_command_mps[1] - hardest).abs() < 1e-4, "{:?}", sol.speed_command_mps);
+    // So the command flags it full braking, and only it: the plant applies no positive
+    // learned residual there.
+    assert_eq!(sol.full_braking, [false, true]);
     // The solver recovers on the next feasible input.
     let ok = mpc.solve(&input(2, p.horizon + 1)).unwrap();
     assert_eq!(ok.status.code(), PlatoonCommand::STATUS_SOLVED);
@@ -214,6 +217,7 @@ fn where_the_hard_problem_is_feasible_the_relaxed_one_gives_its_solution() {
         let inp = input(3, p.horizon + 1);
         let hard = MpcCore::new(p.clone()).unwrap().solve(&inp).unwrap();
         assert_eq!(hard.status.code(), PlatoonCommand::STATUS_SOLVED);
+        assert_eq!(hard.full_braking, [false; 3]);
         let mut qp = PlatoonQp::new(&p, &[p.tau_s[0]; 3], DT, true);
         assert!(qp.fill(&p, &inp));
         let solver = SolverParams { max_step_fraction: RELAXED_MAX_STEP_FRACTION, ..p.solver };
@@ -245,6 +249,16 @@ fn without_relaxation_the_fallback_keeps_a_stoppable_speed_within_the_accelerati
     assert!(residual.abs() < 1e-9, "{residual}");
     // Follower 1, far behind the leader: its reference speed of the next step.
     assert_eq!(sol.speed_command_mps[0], inp.reference[0].speed_mps[1]);
+    assert_eq!(sol.full_braking, [false, false]);
+
+    // 10 m/s faster still, follower 2 cannot slow to that speed within a_min: the fallback
+    // brakes at a_min, and says so.
+    let mut faster = inp.clone();
+    faster.state[1][1] += 10.0;
+    let sol = MpcCore::new(p.clone()).unwrap().solve(&faster).unwrap();
+    let hardest = faster.state[1][1] + p.accel_min_mps2 * p.tau_s[0] / DT;
+    assert!(sol.fallback && (sol.speed_command_mps[1] - hardest).abs() < 1e-9, "{:?}", sol.speed_command_mps);
+    assert_eq!(sol.full_braking, [false, true]);
 }
 
 #[test]

@@ -1,8 +1,9 @@
 //! Gaps and collisions. Every controller, on a leader braking to a stop, braking at the
 //! acceleration limit, and stop-and-go, keeps within 1 m of d_min and never collides: the
 //! MPC's lower speed bound v_min gives way where the follower could not stop from it, the
-//! relaxed problem gives way on speed before the gap, and the learned corrections are held
-//! at the edge of what they were trained on. Every run measures the smallest gap of any
+//! relaxed problem gives way on speed before the gap, the learned corrections are held at
+//! the edge of what they were trained on, and none is applied where it would weaken braking
+//! at a_min. Every run measures the smallest gap of any
 //! follower to the vehicle ahead and counts the follower-steps at or past it (gap <= 0); a
 //! run with a collision fails, whatever else it reports. To see that, a run whose MPC plans
 //! with 1 m/s^2 of braking follows a leader braking at 2 m/s^2.
@@ -125,18 +126,23 @@ fn every_controller_keeps_its_distance_braking_to_a_stop_at_the_limit_and_in_sto
     ];
     let gap_min_m = platoon_control::mpc::MpcParams::default().gap_min_m;
     let reference_code = common::repo().join("params/reference_code.yaml");
+    // Every controller as shipped, and the NN baseline retrained every 5 steps, whose
+    // network undid braking at a_min before the plant stopped applying positive residuals
+    // there (50 follower-steps into the leader).
+    let mut runs: Vec<(String, Vec<&str>)> = platoon::controllers::CONTROLLERS.iter().map(|c| (c.name.to_string(), vec!["--controller", c.name])).collect();
+    runs.push(("nn retrained every 5 steps".into(), vec!["--controller", "nn", "--set", "residual_learner_node.retrain_every_steps=5"]));
     let mut failures = Vec::new();
     for (scenario, csv) in &scenarios {
         for profile in [None, Some(reference_code.to_str().unwrap())] {
-            for controller in &platoon::controllers::CONTROLLERS {
-                let mut args = vec!["run", "--in-process", "--json", "--reference", csv.to_str().unwrap(), "--controller", controller.name];
+            for (name, controller) in &runs {
+                let mut args = vec!["run", "--in-process", "--json", "--reference", csv.to_str().unwrap()];
+                args.extend(controller);
                 args.extend(profile.iter().flat_map(|p| ["--params", p]));
                 let out = Command::new(common::bin("platoon")).args(&args).output().unwrap();
                 let m: Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
                 let (collisions, min_gap) = (m["collisions"].as_u64(), m["min_gap_m"].as_f64().unwrap_or(f64::NAN));
                 let what = format!(
-                    "{} on {scenario}{}: collisions {collisions:?}, min gap {min_gap:.2} m",
-                    controller.name,
+                    "{name} on {scenario}{}: collisions {collisions:?}, min gap {min_gap:.2} m",
                     if profile.is_some() { " (reference code)" } else { "" }
                 );
                 if !out.status.success() || collisions != Some(0) || min_gap.is_nan() || min_gap < gap_min_m - 1.0 {
@@ -146,6 +152,64 @@ fn every_controller_keeps_its_distance_braking_to_a_stop_at_the_limit_and_in_sto
         }
     }
     assert!(failures.is_empty(), "{failures:#?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn where_the_mpc_brakes_at_a_min_no_learned_correction_weakens_the_braking() {
+    // The NN baseline retrained every 5 steps behind a leader braking at a_min, recorded:
+    // from the bag, every follower-step whose command brakes at a_min through the MPC's lag
+    // model is flagged, and there the plant applied no positive residual although the
+    // network asked for one.
+    let dir = common::scratch("safety_full_braking");
+    let csv = braking(&dir, "limit", 5.0, 300);
+    let bag = dir.join("nn.mcap");
+    let reference_code = common::repo().join("params/reference_code.yaml");
+    let args = [
+        "run",
+        "--in-process",
+        "--json",
+        "--reference",
+        csv.to_str().unwrap(),
+        "--params",
+        reference_code.to_str().unwrap(),
+        "--controller",
+        "nn",
+        "--set",
+        "residual_learner_node.retrain_every_steps=5",
+        "--record",
+        bag.to_str().unwrap(),
+    ];
+    let out = Command::new(common::bin("platoon")).args(args).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let m: Value = serde_json::from_slice(&out.stdout).unwrap();
+
+    let b = platoon_bag::Bag::open(&bag).unwrap();
+    let states = b.decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap();
+    let commands = b.decode::<platoon_msgs::PlatoonCommand>("/platoon/physics_command").unwrap();
+    let residuals = b.decode::<platoon_msgs::ResidualCorrection>("/platoon/residual").unwrap();
+    let mpc = platoon_control::mpc::MpcParams::default();
+    let lag = mpc.tau_s[0] / 0.1;
+    let (mut flagged, mut held_back) = (0, 0);
+    for ((c, r), (now, next)) in commands.iter().zip(&residuals).zip(states.iter().zip(&states[1..])) {
+        assert_eq!((c.step, r.step, now.step, next.step), (now.step, now.step, now.step, now.step + 1));
+        for (i, v) in now.vehicles.iter().enumerate() {
+            let at_limit = c.speed_command_mps[i] - v.speed_mps <= mpc.accel_min_mps2 * lag * 0.999;
+            assert_eq!(c.full_braking[i], at_limit, "step {} follower {}", c.step, i + 1);
+            let applied = next.vehicles[i].residual_mps;
+            if at_limit {
+                flagged += 1;
+                assert!(applied <= 0.0, "step {} follower {}: residual {applied} applied under full braking", c.step, i + 1);
+                held_back += u64::from(r.residual_mps[i] > 0.0);
+            } else {
+                assert_eq!(applied, r.residual_mps[i], "step {} follower {}", c.step, i + 1);
+            }
+        }
+    }
+    assert_eq!(m["full_braking"], flagged, "{m}");
+    assert!(held_back > 50, "{flagged} flagged, {held_back} held back");
+    assert_eq!(m["collisions"], 0, "{m}");
+    assert!(m["min_gap_m"].as_f64().unwrap() > mpc.gap_min_m - 1.0, "{m}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -22,3 +22,8 @@ uint32 iterations
 float64 solve_time_s
 # True when the commands are the fallback (the solve failed or the input was invalid).
 bool fallback
+# Per follower, in platoon order: true where the command brakes at the MPC's deceleration
+# limit a_min (through its lag model, (dt/tau)(u - v) = a_min), solved, relaxed or fallback.
+# There the plant applies a learned residual only where it lowers the command: no learned
+# correction weakens braking the MPC needs. Empty: false for all.
+bool[] full_braking

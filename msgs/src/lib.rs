@@ -285,6 +285,9 @@ ros_message! {
         pub solve_time_s: f64,
         /// The commands are the documented fallback, not a solution.
         pub fallback: bool,
+        /// Per follower: the command brakes at the MPC's a_min; the plant then applies
+        /// only a residual that lowers the command. Empty: false for all.
+        pub full_braking: Vec<bool>,
     }
 }
 

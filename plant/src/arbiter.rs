@@ -19,6 +19,7 @@
 //!   follower's held command ramps down at `timing.stop_decel_mps2` to a stop.
 
 use param_schema::RangeError;
+use platoon_msgs::PlatoonCommand;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -32,6 +33,8 @@ pub enum SpeedsError {
     Length { got: usize, expected: usize },
     #[error("the speed of vehicle {vehicle} is {value:e}, not a number within ±{MAX_ABS_COMMAND_MPS:e} m/s")]
     Value { vehicle: usize, value: f64 },
+    #[error("full_braking has {got} entries for {expected} followers (none, or one each)")]
+    FullBraking { got: usize, expected: usize },
 }
 
 /// Whether `speeds_mps` fits `followers` vehicles: one value each, finite and within
@@ -224,6 +227,8 @@ pub struct StepCounters {
     pub residuals_received: u64,
     pub residuals_rejected: u64,
     pub residuals_missing: u64,
+    /// Follower-steps whose positive residual was not applied: the MPC braked at its limit.
+    pub residuals_capped: u64,
     pub slowing_steps: u64,
     /// Time of each step from its beginning to its command being applied [s].
     pub step_times_s: Vec<f64>,
@@ -244,6 +249,7 @@ impl StepCounters {
             ("residuals_received", self.residuals_received),
             ("residuals_rejected", self.residuals_rejected),
             ("residuals_missing", self.residuals_missing),
+            ("residuals_capped", self.residuals_capped),
             ("slowing_steps", self.slowing_steps),
         ]
         .into_iter()
@@ -268,6 +274,8 @@ impl StepCounters {
 struct StepInputs {
     physics_mps: Option<Vec<f64>>,
     fallback: bool,
+    /// The command's `full_braking` (empty: none).
+    full_braking: Vec<bool>,
     command_at_s: f64,
     residual_mps: Option<Vec<f64>>,
 }
@@ -351,8 +359,9 @@ impl StepArbiter {
         self.notices.push(Notice { warning, step: self.step, text });
     }
 
-    /// A physics command for `step`, taken if it is the first sound one of the current step.
-    pub fn offer_command(&mut self, step: u64, speeds_mps: Vec<f64>, fallback: bool, now_s: f64) -> Result<(), Refused> {
+    /// A physics command, taken if it is the first sound one of the current step.
+    pub fn offer_command(&mut self, command: PlatoonCommand, now_s: f64) -> Result<(), Refused> {
+        let PlatoonCommand { step, speed_command_mps: speeds_mps, fallback, full_braking, .. } = command;
         self.counters.commands_received += 1;
         if step < self.step {
             self.counters.commands_late += 1;
@@ -364,12 +373,18 @@ impl StepArbiter {
         if self.inputs.physics_mps.is_some() {
             return Ok(());
         }
-        if let Err(source) = check_speeds(&speeds_mps, self.followers) {
+        let flags = match full_braking.len() {
+            0 => Ok(()),
+            n if n == self.followers => Ok(()),
+            got => Err(SpeedsError::FullBraking { got, expected: self.followers }),
+        };
+        if let Err(source) = check_speeds(&speeds_mps, self.followers).and(flags) {
             self.counters.commands_rejected += 1;
             return Err(Refused { what: "command", step, source });
         }
         self.inputs.physics_mps = Some(speeds_mps);
         self.inputs.fallback = fallback;
+        self.inputs.full_braking = full_braking;
         self.inputs.command_at_s = now_s;
         Ok(())
     }
@@ -502,7 +517,17 @@ impl StepArbiter {
         self.counters.fallback_commands += u64::from(inputs.fallback);
         self.counters.commands_applied += u64::from(source == Source::Controller);
         self.counters.step_times_s.push(now_s - self.started_s);
-        Applied { step: self.step, physics_mps: inputs.physics_mps.expect("a command to apply"), residual_mps: inputs.residual_mps, source }
+        let mut residual_mps = inputs.residual_mps;
+        // Where the MPC brakes at its limit, a learned correction may deepen the braking,
+        // never weaken it: the network of the NN baseline, trained on a few steps, otherwise
+        // kept followers from stopping behind a leader braking at a_min (tests/safety.rs).
+        for (r, &braking) in residual_mps.iter_mut().flatten().zip(&inputs.full_braking) {
+            if braking && *r > 0.0 {
+                *r = 0.0;
+                self.counters.residuals_capped += 1;
+            }
+        }
+        Applied { step: self.step, physics_mps: inputs.physics_mps.expect("a command to apply"), residual_mps, source }
     }
 }
 
@@ -513,6 +538,10 @@ mod tests {
     fn arbiter(mode: TimingMode, residual: bool) -> StepArbiter {
         let timing = TimingParams { mode, command_hold_s: 0.5, stop_decel_mps2: 2.0, resend_period_s: 1.0, command_timeout_s: 30.0, ..Default::default() };
         StepArbiter::new(timing, ResidualParams { enabled: residual, timeout_s: 0.2 }, 2, 0.1).unwrap()
+    }
+
+    fn command(step: u64, speeds_mps: Vec<f64>, fallback: bool) -> PlatoonCommand {
+        PlatoonCommand { step, speed_command_mps: speeds_mps, fallback, ..Default::default() }
     }
 
     fn applied(d: Decision) -> Applied {
@@ -541,10 +570,10 @@ mod tests {
         assert_eq!(a.poll(0.0, &[]), Decision::Wait { until_s: 1.0 });
         assert_eq!(a.poll(1.0, &[]), Decision::Resend);
         // A command of another step is counted, not taken; a corrupt one is refused.
-        a.offer_command(1, vec![20.0, 20.0], false, 1.1).unwrap();
-        let refused = a.offer_command(0, vec![20.0, f64::NAN], false, 1.1).unwrap_err();
+        a.offer_command(command(1, vec![20.0, 20.0], false), 1.1).unwrap();
+        let refused = a.offer_command(command(0, vec![20.0, f64::NAN], false), 1.1).unwrap_err();
         assert_eq!(refused.to_string(), "rejected command for step 0: the speed of vehicle 2 is NaN, not a number within ±1e3 m/s");
-        a.offer_command(0, vec![20.0, 21.0], true, 1.2).unwrap();
+        a.offer_command(command(0, vec![20.0, 21.0], true), 1.2).unwrap();
         // Up to residual.timeout_s for the residual.
         assert_eq!(a.poll(1.3, &[]), Decision::Wait { until_s: 1.2 + 0.2 });
         a.offer_residual(0, vec![0.5, -0.5]).unwrap();
@@ -558,22 +587,45 @@ mod tests {
     }
 
     #[test]
+    fn where_the_mpc_brakes_at_its_limit_only_a_residual_that_lowers_the_command_is_applied() {
+        let mut a = arbiter(TimingMode::Lockstep, true);
+        let braking = |step, flags: Vec<bool>| PlatoonCommand { full_braking: flags, ..command(step, vec![12.0, 13.0], false) };
+        for (step, flags, residual, expected) in [
+            (0, vec![true, false], [2.0, 2.0], [0.0, 2.0]),
+            (1, vec![true, true], [-1.5, 0.5], [-1.5, 0.0]),
+            // None given: nothing is held back.
+            (2, vec![], [2.0, 2.0], [2.0, 2.0]),
+        ] {
+            a.begin(step, 0.0, f64::INFINITY);
+            a.offer_command(braking(step, flags), 0.0).unwrap();
+            a.offer_residual(step, residual.to_vec()).unwrap();
+            let applied = applied(a.poll(0.0, &[]));
+            assert_eq!((applied.physics_mps, applied.residual_mps), (vec![12.0, 13.0], Some(expected.to_vec())));
+        }
+        assert_eq!(a.counters.residuals_capped, 2);
+        // Flags that do not fit the platoon make the command corrupt.
+        a.begin(3, 0.0, f64::INFINITY);
+        let refused = a.offer_command(braking(3, vec![true]), 0.0).unwrap_err();
+        assert_eq!(refused.to_string(), "rejected command for step 3: full_braking has 1 entries for 2 followers (none, or one each)");
+    }
+
+    #[test]
     fn lockstep_stops_waiting_for_a_silent_learner_until_it_answers_again() {
         let mut a = arbiter(TimingMode::Lockstep, true);
         a.begin(0, 0.0, f64::INFINITY);
-        a.offer_command(0, vec![20.0, 20.0], false, 0.0).unwrap();
+        a.offer_command(command(0, vec![20.0, 20.0], false), 0.0).unwrap();
         assert!(matches!(a.poll(0.1, &[]), Decision::Wait { .. }));
         assert_eq!(applied(a.poll(0.2, &[])).residual_mps, None);
         assert!(a.take_notices()[0].text.contains("no residual within 0.20 s"));
         // The next step goes on without waiting.
         a.begin(1, 0.3, f64::INFINITY);
-        a.offer_command(1, vec![20.0, 20.0], false, 0.3).unwrap();
+        a.offer_command(command(1, vec![20.0, 20.0], false), 0.3).unwrap();
         assert_eq!(applied(a.poll(0.3, &[])).residual_mps, None);
         // A residual of any step shows the learner is back: the step after waits again.
         a.offer_residual(1, vec![0.0, 0.0]).unwrap();
         a.begin(2, 0.4, f64::INFINITY);
         assert_eq!(a.take_notices()[0].text, "residuals are back: physics plus residual again");
-        a.offer_command(2, vec![20.0, 20.0], false, 0.4).unwrap();
+        a.offer_command(command(2, vec![20.0, 20.0], false), 0.4).unwrap();
         assert!(matches!(a.poll(0.4, &[]), Decision::Wait { .. }));
         assert_eq!(a.counters.residuals_missing, 2);
     }
@@ -582,7 +634,7 @@ mod tests {
     fn real_time_holds_the_last_command_then_ramps_it_down_and_takes_a_returning_one() {
         let mut a = arbiter(TimingMode::RealTime, false);
         a.begin(0, 0.0, 0.1);
-        a.offer_command(0, vec![10.0, 8.0], false, 0.01).unwrap();
+        a.offer_command(command(0, vec![10.0, 8.0], false), 0.01).unwrap();
         assert_eq!(applied(a.poll(0.01, &[9.0, 9.0])).physics_mps, vec![10.0, 8.0]);
         // Held for 0.5 s (5 periods), then 2 m/s^2, that is 0.2 m/s per period.
         let mut commands = Vec::new();
@@ -603,7 +655,7 @@ mod tests {
         let notices = a.take_notices();
         assert_eq!(notices.len(), 2, "{notices:?}");
         a.begin(9, 0.9, 1.0);
-        a.offer_command(9, vec![7.0, 7.0], false, 0.95).unwrap();
+        a.offer_command(command(9, vec![7.0, 7.0], false), 0.95).unwrap();
         assert_eq!(applied(a.poll(0.95, &[9.0, 9.0])).physics_mps, vec![7.0, 7.0]);
         assert_eq!(a.take_notices()[0].text, "commands are back after 8 steps without one");
     }
@@ -612,7 +664,7 @@ mod tests {
     fn real_time_waits_for_the_residual_until_its_timeout_or_the_deadline() {
         let mut a = arbiter(TimingMode::RealTime, true);
         a.begin(0, 0.0, 0.1);
-        a.offer_command(0, vec![10.0, 8.0], false, 0.05).unwrap();
+        a.offer_command(command(0, vec![10.0, 8.0], false), 0.05).unwrap();
         // The timeout (0.25 s) is past the deadline: the deadline decides.
         assert_eq!(a.poll(0.05, &[]), Decision::Wait { until_s: 0.1 });
         let step = applied(a.poll(0.1, &[]));

@@ -95,6 +95,9 @@ pub struct SolverStats {
     pub fallbacks: usize,
     /// Commands of the relaxed problem (the hard one was infeasible).
     pub relaxed: usize,
+    /// Follower-steps commanded to brake at a_min, where the plant applies only a residual
+    /// that lowers the command (`PlatoonCommand.full_braking`).
+    pub full_braking: usize,
     /// Commands per solver status (`STATUS_*` of PlatoonCommand).
     pub statuses: BTreeMap<String, usize>,
 }
@@ -142,6 +145,7 @@ pub fn solver_stats(record: &RunRecord) -> SolverStats {
         mean_iterations: record.solutions.iter().map(|s| f64::from(s.iterations)).sum::<f64>() / n.max(1) as f64,
         fallbacks: record.solutions.iter().filter(|s| s.fallback).count(),
         relaxed: record.solutions.iter().filter(|s| s.status == SolveStatus::Relaxed).count(),
+        full_braking: record.solutions.iter().map(|s| s.full_braking.iter().filter(|&&b| b).count()).sum(),
         statuses,
     }
 }
@@ -334,6 +338,7 @@ pub fn render(evals: &[BagEvaluation]) -> String {
     row("solve p99 [us]", evals.iter().map(|e| format!("{:.0}", e.solver.solve_time_p99_s * 1e6)).collect());
     row("solver iterations", evals.iter().map(|e| format!("{:.1}", e.solver.mean_iterations)).collect());
     row("relaxed solves", evals.iter().map(|e| e.solver.relaxed.to_string()).collect());
+    row("full braking", evals.iter().map(|e| e.solver.full_braking.to_string()).collect());
     row("fallback commands", evals.iter().map(|e| e.solver.fallbacks.to_string()).collect());
     let learner = |f: fn(&LearnerStats) -> String| evals.iter().map(|e| e.learner.as_ref().map_or_else(|| "-".into(), f)).collect::<Vec<_>>();
     row("retrains (accepted)", learner(|l| format!("{} ({})", l.retrains, l.accepted)));

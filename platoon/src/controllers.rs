@@ -30,9 +30,9 @@ pub const CONTROLLERS: [Controller; 7] = [
         label: "NN",
         description: "The MPC's planned speed turned into the actuator command by a network alone (the paper's NN baseline).",
         nodes: &[MPC_NODE, LEARNER_NODE],
-        // The schedule it was built with, Cth 20 and 100 epochs: retrained more often (Cth 5,
-        // with 25 or 100 epochs) the network learning the whole command keeps too little
-        // braking to stop behind a leader braking at a_min (tests/safety.rs).
+        // The schedule it was built and measured with, Cth 20 and 100 epochs. Retrained every
+        // 5 steps, the network learning the whole command undid braking at a_min until the
+        // plant stopped applying positive residuals there (tests/safety.rs runs it too).
         settings: &[(LEARNER_NODE, "output", "command"), (LEARNER_NODE, "retrain_every_steps", "20"), (LEARNER_NODE, "net.epochs", "100")],
         oracle: false,
     },

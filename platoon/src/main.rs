@@ -237,6 +237,7 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
         obj.insert("solve_time_p99_s".into(), solver.solve_time_p99_s.into());
         obj.insert("fallbacks".into(), solver.fallbacks.into());
         obj.insert("relaxed".into(), solver.relaxed.into());
+        obj.insert("full_braking".into(), solver.full_braking.into());
         let retrains: Vec<serde_json::Value> = record
             .retrains
             .iter()
@@ -276,11 +277,12 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
         m.min_gap_m, m.gap_min_m, m.below_gap_min, m.collisions
     );
     println!(
-        "MPC solve time: median {:.0} us, p99 {:.0} us; relaxed solves: {}; fallback commands: {}",
+        "MPC solve time: median {:.0} us, p99 {:.0} us; relaxed solves: {}; fallback commands: {}; full braking: {} follower-steps",
         solver.solve_time_median_s * 1e6,
         solver.solve_time_p99_s * 1e6,
         solver.relaxed,
-        solver.fallbacks
+        solver.fallbacks,
+        solver.full_braking
     );
     if let Some(status) = seen.and_then(|s| s.sim_status.as_ref()) {
         println!("{}: {}", status.name.trim_start_matches('/'), status.message);

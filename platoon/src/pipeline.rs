@@ -89,7 +89,7 @@ fn arbitrate(
     speeds_mps: &[f64],
 ) -> anyhow::Result<Applied> {
     arbiter.begin(step, now_s, deadline_s);
-    arbiter.offer_command(step, solution.speed_command_mps.clone(), solution.fallback, now_s)?;
+    arbiter.offer_command(solution.to_msg(Header::default()), now_s)?;
     if let Some(r) = residual {
         arbiter.offer_residual(step, r)?;
     }

@@ -216,7 +216,7 @@ async fn main() -> anyhow::Result<()> {
                     let until = origin + Duration::from_secs_f64(until_s);
                     tokio::select! {
                         Some(msg) = command_stream.next() => match msg {
-                            Ok((c, _)) => if let Err(e) = arbiter.offer_command(c.step, c.speed_command_mps, c.fallback, now_s()) {
+                            Ok((c, _)) => if let Err(e) = arbiter.offer_command(c, now_s()) {
                                 node.log(LogLevel::Warn, &e.to_string());
                             },
                             Err(_) => arbiter.undecodable_command(),

@@ -84,7 +84,7 @@ async fn run(node: &RosNode, io: &Io, sim: &mut SimCore, arbiter: &mut StepArbit
                     let until = origin + Duration::from_secs_f64(until_s.min(now_s() + 3600.0));
                     tokio::select! {
                         msg = io.command.async_take() => match msg {
-                            Ok((c, _)) => if let Err(e) = arbiter.offer_command(c.step, c.speed_command_mps, c.fallback, now_s()) {
+                            Ok((c, _)) => if let Err(e) = arbiter.offer_command(c, now_s()) {
                                 node.log(LogLevel::Warn, &e.to_string());
                             },
                             Err(e) => {

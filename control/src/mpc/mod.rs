@@ -374,7 +374,15 @@ pub struct MpcSolution {
     pub solve_time_s: f64,
     /// The command is the fallback (neither the hard nor the relaxed problem solved).
     pub fallback: bool,
+    /// Per follower: the command brakes at a_min through the lag model, `(dt/tau)(u - v)`
+    /// within [`FULL_BRAKING_TOLERANCE`] of it, whether solved, relaxed or the fallback. The
+    /// plant then applies only a learned residual that lowers the command.
+    pub full_braking: Vec<bool>,
 }
+
+/// How close to a_min (as a fraction of |a_min|) the first planned acceleration counts as
+/// braking at the limit: the interior-point solution lies just inside the bound.
+pub const FULL_BRAKING_TOLERANCE: f64 = 1e-3;
 
 impl MpcSolution {
     pub fn from_msg(c: &PlatoonCommand) -> Self {
@@ -385,6 +393,7 @@ impl MpcSolution {
             iterations: c.iterations,
             solve_time_s: c.solve_time_s,
             fallback: c.fallback,
+            full_braking: c.full_braking.clone(),
         }
     }
 
@@ -397,6 +406,7 @@ impl MpcSolution {
             iterations: self.iterations,
             solve_time_s: self.solve_time_s,
             fallback: self.fallback,
+            full_braking: self.full_braking.clone(),
         }
     }
 }
@@ -612,14 +622,11 @@ impl MpcCore {
         }
         let solve_time_s = start.elapsed().as_secs_f64();
         let fallback = command.is_none();
-        Ok(MpcSolution {
-            step: input.step,
-            speed_command_mps: command.unwrap_or_else(|| Self::fallback(&self.params, input, &prep.tau_s)),
-            status,
-            iterations,
-            solve_time_s,
-            fallback,
-        })
+        let speed_command_mps = command.unwrap_or_else(|| Self::fallback(&self.params, input, &prep.tau_s));
+        let limit_mps2 = self.params.accel_min_mps2 * (1.0 - FULL_BRAKING_TOLERANCE);
+        let full_braking =
+            speed_command_mps.iter().zip(&input.state).zip(&prep.tau_s).map(|((u, x), tau)| input.dt_s / tau * (u - x[1]) <= limit_mps2).collect();
+        Ok(MpcSolution { step: input.step, speed_command_mps, status, iterations, solve_time_s, fallback, full_braking })
     }
 }
 
