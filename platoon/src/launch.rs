@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use anyhow::{bail, Context as _};
 use futures::{FutureExt as _, StreamExt};
+use node_runtime::stop::{Stop, StopSignals};
 use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
 use ros2_client::Log;
@@ -27,8 +28,95 @@ fn node_binary(name: &str) -> anyhow::Result<PathBuf> {
     Ok(path)
 }
 
-fn spawn(name: &str, args: Vec<String>) -> anyhow::Result<Child> {
-    Command::new(node_binary(name)?).args(args).stdin(Stdio::null()).kill_on_drop(true).spawn().with_context(|| format!("cannot start {name}"))
+/// Starts a node process that dies with the launcher: it gets SIGTERM when the launcher
+/// ends, even by SIGKILL (the parent-death signal), and is killed if dropped. It runs in a
+/// process group of its own, so that Ctrl-C at the terminal (or `timeout`, which signals
+/// its whole group) reaches the launcher alone, which then stops the nodes in order.
+fn spawn(name: &str, args: Vec<String>, stderr: Stdio) -> anyhow::Result<Child> {
+    let mut command = Command::new(node_binary(name)?);
+    command.args(args).stdin(Stdio::null()).stderr(stderr).kill_on_drop(true).process_group(0);
+    let launcher = nix::unistd::getpid();
+    // SAFETY: the closure runs in the child between fork and exec and calls only prctl,
+    // sigaction and getppid, all async-signal-safe.
+    unsafe {
+        command.pre_exec(move || {
+            use nix::sys::signal::{signal, SigHandler, Signal};
+            // A launcher started in the background of a script ignores SIGINT, and an ignored
+            // signal stays ignored across exec: the nodes must stop on it all the same.
+            signal(Signal::SIGINT, SigHandler::SigDfl)?;
+            nix::sys::prctl::set_pdeathsig(Signal::SIGTERM)?;
+            // The launcher may have died before the signal was armed.
+            if nix::unistd::getppid() != launcher {
+                return Err(std::io::Error::other("the launcher is gone"));
+            }
+            Ok(())
+        });
+    }
+    command.spawn().with_context(|| format!("cannot start {name}"))
+}
+
+/// How long a node has after SIGINT before it is killed [s].
+const STOP_GRACE_S: u64 = 5;
+
+/// Stops node processes as Ctrl-C stops ROS 2 nodes: SIGINT to each, then SIGKILL to those
+/// still running after [`STOP_GRACE_S`].
+async fn stop_nodes(children: &mut [(&'static str, &mut Child)]) {
+    for (_, child) in children.iter() {
+        if let Some(pid) = child.id() {
+            nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), nix::sys::signal::Signal::SIGINT).ok();
+        }
+    }
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(STOP_GRACE_S);
+    for (name, child) in children.iter_mut() {
+        if tokio::time::timeout_at(deadline, child.wait()).await.is_err() {
+            eprintln!("[platoon] {name} did not stop within {STOP_GRACE_S} s of SIGINT: killed");
+            child.start_kill().ok();
+            child.wait().await.ok();
+        }
+    }
+}
+
+/// Starts `zumo_emulator` with `file` and waits until each of its robots listens, passing
+/// its messages on; returns it with the addresses it listens on, in robot order. An
+/// emulator that exits first (a port in use, a bad file) fails the run with its reason.
+async fn start_emulator(file: &Path) -> anyhow::Result<(Child, Vec<String>)> {
+    use tokio::io::AsyncBufReadExt as _;
+    let robots = platoon_plant::robots::emulator::EmulatorConfig::load(file)?.robots.len();
+    let mut child = spawn(EMULATOR, vec![file.display().to_string()], Stdio::piped())?;
+    let mut lines = tokio::io::BufReader::new(child.stderr.take().context("the emulator's stderr")?).lines();
+    // What it says besides its own log lines: anyhow's error and causes, when it fails.
+    let (mut addresses, mut error, mut backtrace) = (Vec::new(), Vec::new(), false);
+    let deadline = tokio::time::sleep(Duration::from_secs(30));
+    tokio::pin!(deadline);
+    while addresses.len() < robots {
+        tokio::select! {
+            line = lines.next_line() => match line? {
+                Some(line) => {
+                    eprintln!("{line}");
+                    if let Some(address) = line.split(" listening on ").nth(1) {
+                        addresses.push(address.trim().to_owned());
+                    }
+                    let text = line.trim().trim_start_matches("Error:").trim();
+                    backtrace |= text == "Stack backtrace:";
+                    if !backtrace && !line.starts_with('[') && !text.is_empty() && text != "Caused by:" {
+                        error.push(text.to_owned());
+                    }
+                }
+                None => {
+                    let status = child.wait().await?;
+                    bail!("{EMULATOR} {} exited before its robots listened ({status}): {}", file.display(), error.join(": "));
+                }
+            },
+            _ = &mut deadline => bail!("{EMULATOR} {}: {} of {robots} robots listening after 30 s", file.display(), addresses.len()),
+        }
+    }
+    // Its later messages (connections, counters) go on to this terminal.
+    tokio::spawn(async move {
+        while let Ok(Some(line)) = lines.next_line().await {
+            eprintln!("{line}");
+        }
+    });
+    Ok((child, addresses))
 }
 
 /// What the launcher saw besides the run record.
@@ -46,6 +134,8 @@ pub struct Observations {
     pub recording_error: Option<String>,
     /// Memory of each node process at the first state and at the last.
     pub memory: Vec<NodeMemory>,
+    /// The signal that stopped the run before its end: the record is partial.
+    pub stopped_by: Option<Stop>,
 }
 
 /// A node process's memory over a run, from `/proc/PID/status` [KiB].
@@ -141,6 +231,8 @@ pub async fn run_dds(
     bag_path: Option<&Path>,
     external_subscribers: u32,
 ) -> anyhow::Result<(RunRecord, Observations)> {
+    // From the start, so that a signal during start-up is not lost.
+    let mut stop = StopSignals::new()?;
     let ns_remap = format!("__ns:={namespace}");
     let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_launcher", "-r", &ns_remap].map(String::from).into();
     let mut node = RosNode::start(NodeArgs::parse("platoon_launcher", &argv)?, ParamSet::default(), &())?;
@@ -170,7 +262,7 @@ pub async fn run_dds(
                 "-p".to_owned(),
                 format!("use_sim_time:={sim_time}"),
             ]);
-            let mut child = spawn(RECORDER_NODE, args)?;
+            let mut child = spawn(RECORDER_NODE, args, Stdio::inherit())?;
             wait_for_recorder(&mut child, &mut diag_stream, &recorder_name).await?;
             Some(child)
         }
@@ -178,21 +270,26 @@ pub async fn run_dds(
     };
     let mut controllers = Vec::new();
     for &name in controller.nodes {
-        controllers.push((name, spawn(name, node_args(name, config))?));
+        controllers.push((name, spawn(name, node_args(name, config), Stdio::inherit())?));
     }
-    let _emulator = match plant {
-        Plant::Robots { emulator: Some(file) } => Some(spawn(EMULATOR, vec![file.display().to_string()])?),
-        _ => None,
-    };
     let plant_node = plant.node();
     let mut sim_config = config.clone();
+    let mut emulator = match plant {
+        Plant::Robots { emulator: Some(file) } => {
+            let (child, addresses) = start_emulator(file).await?;
+            // The bridge connects where this emulator listens.
+            sim_config.set(plant_node, "robot_addresses", &serde_json::to_string(&addresses)?);
+            Some(child)
+        }
+        _ => None,
+    };
     // The plant starts once the controllers and this launcher subscribe to the state.
     let subscribers = 1 + controllers.len() as u32 + u32::from(recorder.is_some()) + external_subscribers;
     sim_config.set(plant_node, "timing.wait_for_subscribers", &subscribers.to_string());
     if controller.learns() {
         sim_config.set(plant_node, "residual.enabled", "true");
     }
-    let mut sim = spawn(plant_node, node_args(plant_node, &sim_config))?;
+    let mut sim = spawn(plant_node, node_args(plant_node, &sim_config), Stdio::inherit())?;
     let sim_name = format!("{}/{plant_node}", namespace.trim_end_matches('/'));
 
     let (mut state_msgs, mut retrains) = (Vec::new(), Vec::new());
@@ -261,8 +358,31 @@ pub async fn run_dds(
             (status, i) = futures::future::select_all(controllers.iter_mut().map(|(_, c)| Box::pin(c.wait()))).map(|(status, i, _)| (status, i)) => {
                 bail!("{} exited during the run ({})", controllers[i].0, status?)
             }
+            Some(status) = async { match emulator.as_mut() { Some(e) => Some(e.wait().await), None => std::future::pending().await } } => {
+                bail!("{EMULATOR} exited during the run ({}); see its messages above", status?)
+            }
+            signal = stop.recv(), if seen.stopped_by.is_none() => {
+                // The plant first, then what it sent is taken in as at a normal end.
+                seen.stopped_by = Some(signal);
+                eprintln!("[platoon] {}: stopping the run after {} states", signal.name(), state_msgs.len());
+                if sim_exit.is_none() {
+                    stop_nodes(std::slice::from_mut(&mut (plant_node, &mut sim))).await;
+                }
+            }
             _ = &mut drain => break,
         }
+    }
+    if seen.stopped_by.is_some() {
+        let mut nodes: Vec<(&'static str, &mut Child)> = controllers.iter_mut().map(|(name, c)| (*name, c)).collect();
+        nodes.extend(emulator.as_mut().map(|e| (EMULATOR, e)));
+        stop_nodes(&mut nodes).await;
+        if let (Some(child), Some(path)) = (recorder.take(), bag_path) {
+            match stop_recorder(child, path).await {
+                Ok(counts) => seen.recorded = Some(counts),
+                Err(e) => seen.recording_error = Some(e),
+            }
+        }
+        return Ok((RunRecord::from_messages(state_msgs, solutions, residual_msgs, retrains), seen));
     }
     let status = sim_exit.expect("drain starts at the simulator's exit");
     if let (Some(child), Some(path)) = (recorder.take(), bag_path) {
@@ -271,10 +391,9 @@ pub async fn run_dds(
             Err(e) => seen.recording_error = Some(e),
         }
     }
-    for (_, child) in &mut controllers {
-        child.start_kill().ok();
-        child.wait().await.ok();
-    }
+    let mut nodes: Vec<(&'static str, &mut Child)> = controllers.iter_mut().map(|(name, c)| (*name, c)).collect();
+    nodes.extend(emulator.as_mut().map(|e| (EMULATOR, e)));
+    stop_nodes(&mut nodes).await;
     if !status.success() {
         bail!("{plant_node} failed ({status})");
     }

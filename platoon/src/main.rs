@@ -247,6 +247,10 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
             })
             .collect();
         obj.insert("retrains".into(), retrains.into());
+        if let Some(signal) = seen.and_then(|s| s.stopped_by) {
+            obj.insert("partial".into(), true.into());
+            obj.insert("stopped_by".into(), signal.name().into());
+        }
         if let Some(seen) = seen {
             let diag: serde_json::Map<String, serde_json::Value> =
                 seen.sim_status.iter().flat_map(|s| s.values.iter().map(|kv| (kv.key.clone(), kv.value.clone().into()))).collect();
@@ -262,6 +266,9 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
         }
         println!("{v}");
         return;
+    }
+    if let Some(signal) = seen.and_then(|s| s.stopped_by) {
+        println!("partial run: stopped by {} after {} steps; the metrics cover those", signal.name(), record.states.len());
     }
     println!("{mode} run: {} steps in {wall_s:.3} s; errors over steps {}..={}", record.states.len(), m.first_step, m.last_step);
     println!("{:<8} {:>10} {:>10} {:>9} {:>9} {:>10} {:>10}", "vehicle", "CAE_p [m]", "CAE_v[m/s]", "max|e_p|", "max|e_v|", "MSE_p", "MSE_v");
@@ -484,6 +491,16 @@ fn main() -> anyhow::Result<()> {
                     }
                     let emulator =
                         emulator.map(|e| std::fs::canonicalize(&e).map_err(|err| anyhow::anyhow!("--emulator {}: {err}", e.display()))).transpose()?;
+                    if let Some(file) = &emulator {
+                        let robots = EmulatorConfig::load(file)?.robots.len();
+                        if robots != bridge.robot_start_m.len() {
+                            anyhow::bail!(
+                                "--emulator {} serves {robots} robots, but robot_bridge_node drives {} (robot_start_m)",
+                                file.display(),
+                                bridge.robot_start_m.len()
+                            );
+                        }
+                    }
                     let (scenario, steps) = (bridge.scenario()?, bridge.steps() as u64);
                     (params, None, scenario, steps, Plant::Robots { emulator })
                 }
@@ -529,6 +546,13 @@ fn main() -> anyhow::Result<()> {
             }
             if m.collisions > 0 {
                 anyhow::bail!("{} follower-steps at or past the vehicle ahead (gap <= 0; min gap {:.2} m): the run collided", m.collisions, m.min_gap_m);
+            }
+            if let Some(signal) = seen.as_ref().and_then(|s| s.stopped_by) {
+                if let Some(e) = seen.and_then(|s| s.recording_error) {
+                    eprintln!("the recording is incomplete: {e}");
+                }
+                eprintln!("stopped by {}: {} of {steps} steps", signal.name(), record.states.len());
+                std::process::exit(signal.exit_code());
             }
             if let Some(e) = seen.and_then(|s| s.recording_error) {
                 anyhow::bail!("the run completed but its recording is incomplete: {e}");
