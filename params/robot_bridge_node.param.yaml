@@ -38,7 +38,7 @@ robot_bridge_node:
       # Steps of reference preview published with each state. Range: [1, 1000] steps.
       preview_steps: 6
     reconnect:
-      # Longest wait for a TCP connection. Range: (0, 60] s.
+      # Longest wait for a TCP connection, and then for the robot's HELLO on it (a port held by something else that stays silent is let go, with that reason). Range: (0, 60] s.
       connect_timeout_s: 1.0
       # First wait after a failure, doubled up to the maximum. Range: (0, 60] s.
       initial_backoff_s: 0.1

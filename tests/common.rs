@@ -137,3 +137,8 @@ pub fn isolated(domain: u16, program: &std::path::Path, args: &[&str]) -> Output
     }
     isolated_script(domain, &script)
 }
+
+/// The rest of the line of `text` that starts with `key`, trimmed (empty without one).
+pub fn field<'a>(text: &'a str, key: &str) -> &'a str {
+    text.lines().find_map(|l| l.strip_prefix(key)).map(str::trim).unwrap_or_default()
+}

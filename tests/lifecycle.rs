@@ -38,11 +38,6 @@ fn script(domain: u16, name: &str, script: &str) -> (String, std::path::PathBuf)
     (stdout, dir)
 }
 
-/// The value after `key ` on its line of `text`.
-fn field<'a>(text: &'a str, key: &str) -> &'a str {
-    text.lines().find_map(|l| l.strip_prefix(key)).map(str::trim).unwrap_or_default()
-}
-
 /// A long simulated run (20000 steps of PERL, recorded) stopped by `signal` once it steps.
 fn stop_a_run_with(domain: u16, signal: &str) -> (String, std::path::PathBuf) {
     let body = format!(
@@ -67,9 +62,9 @@ fn sigint_and_sigterm_stop_the_run_close_the_bag_and_print_partial_metrics() {
     for (domain, signal, code) in [(100, "INT", "130"), (101, "TERM", "143")] {
         let (report, dir) = stop_a_run_with(domain, signal);
         let err = std::fs::read_to_string(dir.join("err")).unwrap_or_default();
-        assert_eq!(field(&report, "nodes"), "platoon_mpc_nod platoon_recorde residual_learne sim_node", "{report}");
-        assert_eq!(field(&report, "exit"), code, "{report}\n{err}");
-        assert_eq!(field(&report, "left"), "", "SIG{signal} left nodes running: {report}");
+        assert_eq!(common::field(&report, "nodes"), "platoon_mpc_nod platoon_recorde residual_learne sim_node", "{report}");
+        assert_eq!(common::field(&report, "exit"), code, "{report}\n{err}");
+        assert_eq!(common::field(&report, "left"), "", "SIG{signal} left nodes running: {report}");
         // Partial metrics, marked, over the steps run; the bag holds exactly those steps.
         let out = std::fs::read_to_string(dir.join("out")).unwrap();
         let line = out.lines().find(|l| l.starts_with("partial run: stopped by SIG")).unwrap_or_else(|| panic!("{out}\n{err}"));
@@ -89,8 +84,8 @@ fn sigint_and_sigterm_stop_the_run_close_the_bag_and_print_partial_metrics() {
 #[test]
 fn after_sigkill_the_nodes_go_too_and_timeout_leaves_nothing_running() {
     let (report, dir) = stop_a_run_with(102, "KILL");
-    assert_eq!(field(&report, "exit"), "137", "{report}");
-    assert_eq!(field(&report, "left"), "", "SIGKILL left nodes running: {report}");
+    assert_eq!(common::field(&report, "exit"), "137", "{report}");
+    assert_eq!(common::field(&report, "left"), "", "SIGKILL left nodes running: {report}");
     // The recorder, told by the parent-death signal, closed the bag.
     let eval = std::process::Command::new(common::bin("platoon")).args(["bag", "eval"]).arg(dir.join("run.mcap")).output().unwrap();
     assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
@@ -106,8 +101,8 @@ settle
 echo "left $(left | tr '\n' ' ')"
 "#,
     );
-    assert_eq!(field(&report, "exit"), "124", "{report}");
-    assert_eq!(field(&report, "left"), "", "timeout left nodes running: {report}");
+    assert_eq!(common::field(&report, "exit"), "124", "{report}");
+    assert_eq!(common::field(&report, "left"), "", "timeout left nodes running: {report}");
     assert!(std::fs::read_to_string(dir.join("out")).unwrap().contains("partial run: stopped by SIGTERM"));
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -156,17 +151,17 @@ echo "left $(left | tr '\n' ' ')"
     );
     let (report, dir) = script(104, "lifecycle_robots", &body);
     let busy = std::fs::read_to_string(dir.join("busy")).unwrap();
-    assert_eq!(field(&report, "busy_exit"), "1", "{report}\n{busy}");
+    assert_eq!(common::field(&report, "busy_exit"), "1", "{report}\n{busy}");
     assert!(busy.contains("cannot listen on 127.0.0.1:47001") && busy.contains("Address already in use"), "{busy}");
-    let busy_ms: u64 = field(&report, "busy_ms").parse().unwrap();
+    let busy_ms: u64 = common::field(&report, "busy_ms").parse().unwrap();
     assert!(busy_ms < 10_000, "the run went on for {busy_ms} ms against the port's squatter");
     let short_err = std::fs::read_to_string(dir.join("short.err")).unwrap();
-    assert_eq!(field(&report, "short_exit"), "0", "{report}\n{short_err}");
+    assert_eq!(common::field(&report, "short_exit"), "0", "{report}\n{short_err}");
     let m: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("short.json")).unwrap()).unwrap();
     assert!(m["steps"].as_u64().unwrap() > 10, "{m}");
     assert!(short_err.contains("listening on 127.0.0.1:47101") && short_err.contains("connection from"), "{short_err}");
-    assert_eq!(field(&report, "nodes"), "platoon_mpc_nod residual_learne robot_bridge_no zumo_emulator", "{report}");
-    assert_eq!(field(&report, "exit"), "130", "{report}");
-    assert_eq!(field(&report, "left"), "", "SIGINT left robot-run nodes running: {report}");
+    assert_eq!(common::field(&report, "nodes"), "platoon_mpc_nod residual_learne robot_bridge_no zumo_emulator", "{report}");
+    assert_eq!(common::field(&report, "exit"), "130", "{report}");
+    assert_eq!(common::field(&report, "left"), "", "SIGINT left robot-run nodes running: {report}");
     std::fs::remove_dir_all(&dir).ok();
 }

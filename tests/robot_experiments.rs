@@ -2,8 +2,8 @@
 //! robots --in-process`) with the repository's parameter files: a single robot and the
 //! 3-robot platoon, 10 laps each, with the disturbances of stage 2. The floor of Table 4:
 //! PERL has lower speed and position MSE than physics and NN for every robot; and the
-//! offset-free correction lower than PERL's, in virtual time and over DDS and TCP in real
-//! time.
+//! offset-free correction lower than PERL's (over DDS and TCP in real time:
+//! `tests/robots_real_time.rs`).
 
 mod common;
 
@@ -74,45 +74,4 @@ fn a_disturbed_single_robot_is_tracked_better_by_perl_than_physics_and_nn_and_be
 #[test]
 fn a_disturbed_robot_platoon_is_tracked_better_by_perl_than_physics_and_nn_and_best_offset_free_for_every_robot() {
     check_floor(&["params/robots_platoon.yaml"], "params/emulator/ring_3_robots_disturbed.yaml", 3);
-}
-
-#[test]
-fn over_dds_and_tcp_in_real_time_offset_free_tracks_every_robot_better_than_perl() {
-    // The disturbed platoon, 10 laps (237 s of real time): both runs at once, each in its
-    // own network namespace and domain.
-    let repo = common::repo();
-    let (params, emulator) = (repo.join("params/robots_platoon.yaml"), repo.join("params/emulator/ring_3_robots_disturbed.yaml"));
-    let run = |domain: u16, controller: &'static str| {
-        let (params, emulator) = (params.clone(), emulator.clone());
-        std::thread::spawn(move || {
-            let args = [
-                "run",
-                "--plant",
-                "robots",
-                "--json",
-                "--controller",
-                controller,
-                "--params",
-                params.to_str().unwrap(),
-                "--emulator",
-                emulator.to_str().unwrap(),
-            ];
-            let out = common::isolated(domain, &common::bin("platoon"), &args);
-            assert!(out.status.success(), "{controller}: {}", String::from_utf8_lossy(&out.stderr));
-            serde_json::from_slice::<Value>(&out.stdout).unwrap()
-        })
-    };
-    let (perl, offset_free) = (run(83, "perl"), run(84, "offset_free"));
-    let (perl, offset_free) = (perl.join().unwrap(), offset_free.join().unwrap());
-    let mse = |v: &Value| -> Vec<(f64, f64)> {
-        v["per_vehicle"].as_array().unwrap().iter().map(|r| (r["mse_v"].as_f64().unwrap(), r["mse_p"].as_f64().unwrap())).collect()
-    };
-    for run in [&perl, &offset_free] {
-        assert_eq!(run["sim_diagnostics"]["commands_applied"], "2955", "every command applied: {}", run["sim_diagnostics"]);
-    }
-    let (p, o) = (mse(&perl), mse(&offset_free));
-    assert_eq!(p.len(), 3);
-    for i in 0..3 {
-        assert!(o[i].0 < p[i].0 && o[i].1 < p[i].1, "robot {}: offset_free {:?}, perl {:?}", i + 1, o[i], p[i]);
-    }
 }

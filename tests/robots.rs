@@ -1,8 +1,9 @@
 //! The Zumo emulator as a separate process over TCP on loopback, driven by a client speaking
 //! PROTOCOL.md: a robot drives when commanded, its watchdog stops it when commands stop,
-//! hostile frames are dropped while the robot keeps serving, and a robot accepts a new
-//! connection after one closes. Then the bridge node drives emulated robots over DDS and
-//! TCP, and a robot that restarts mid-run rejoins.
+//! hostile frames are dropped while the robot keeps serving, a robot accepts a new
+//! connection after one closes, and a newer one takes over from one that holds it. Then the
+//! bridge node drives emulated robots over DDS and TCP, a robot that restarts mid-run
+//! rejoins, and a port that never says HELLO is let go, with that reason.
 
 mod common;
 
@@ -201,6 +202,49 @@ fn a_robot_stops_when_its_connection_drops_and_accepts_the_next_one() {
     let mut one = Link::connect(port(1));
     one.receive(Duration::from_millis(50));
     assert_eq!(one.last_telemetry(Duration::from_millis(60)).left_counts, 0);
+}
+
+#[test]
+fn a_newer_connection_takes_over_the_robot_from_one_that_never_speaks() {
+    let emulator = start_emulator(ONE_ROBOT);
+    let port = emulator.ports[0].1;
+    let mut silent = Link::connect(port);
+    assert!(matches!(silent.receive(Duration::from_millis(100)).first(), Some(Frame::Hello(_))));
+    // A PC connecting while that one holds the robot is served at once...
+    let mut pc = Link::connect(port);
+    assert!(matches!(pc.receive(Duration::from_millis(100)).first(), Some(Frame::Hello(h)) if h.robot_id == 4));
+    // ...the old connection is closed...
+    silent.stream.set_read_timeout(Some(Duration::from_millis(500))).unwrap();
+    let mut buf = [0u8; 4096];
+    let closed = (0..20).any(|_| matches!(silent.stream.read(&mut buf), Ok(0) | Err(_)));
+    assert!(closed, "the connection taken over stays open");
+    // ...and the robot drives for the new one.
+    for k in 0..10 {
+        pc.duty(k, 300);
+        pc.receive(Duration::from_millis(80));
+    }
+    assert!(pc.last_telemetry(Duration::from_millis(60)).left_counts > 0);
+}
+
+#[test]
+fn the_bridge_lets_go_of_a_port_that_accepts_but_never_says_hello_and_says_why() {
+    let script = format!(
+        r#"python3 -c "import socket,time; s=socket.socket(); s.bind(('127.0.0.1',47001)); s.listen(); c=s.accept(); time.sleep(30)" > /dev/null 2>&1 &
+squatter=$!
+sleep 0.5
+{} run --plant robots --params {} --params {} --set robot_bridge_node.timing.startup_timeout_s=3 --set robot_bridge_node.robot_addresses=[127.0.0.1:47001] --set robot_bridge_node.robot_start_m=[0.0]
+code=$?
+kill $squatter
+exit $code
+"#,
+        common::quote(common::bin("platoon").to_str().unwrap()),
+        common::quote(common::repo().join("params/robots_platoon.yaml").to_str().unwrap()),
+        common::quote(common::repo().join("params/robots_single.yaml").to_str().unwrap()),
+    );
+    let out = common::isolated_script(105, &script);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("0 of 1 robots connected (connected, but no HELLO within 1 s (reconnect.connect_timeout_s)"), "{err}");
 }
 
 /// The whole chain as separate processes over DDS in ROS domain `domain`: one

@@ -8,6 +8,7 @@ pub mod params;
 pub mod qos;
 pub mod raw;
 pub mod stop;
+pub mod writers;
 
 pub use node::{NodeArgs, RosNode};
 pub use params::{ParamError, ParamSet};

@@ -41,6 +41,8 @@ pub struct NodeArgs {
     pub param_assignments: Vec<String>,
     /// Arguments outside `--ros-args`.
     pub other: Vec<String>,
+    /// The DDS domain; `None`: `ROS_DOMAIN_ID` ([`domain_id`]).
+    pub domain: Option<u16>,
 }
 
 impl NodeArgs {
@@ -74,7 +76,7 @@ impl NodeArgs {
             .filter(|p| p.node_name.as_deref().is_none_or(|n| n == name))
             .map(|p| format!("{}:={}", p.name, yaml_text(&p.value)))
             .collect();
-        Ok(Self { name, namespace, remaps, param_files: ros.param_files.clone(), param_assignments, other: other.into_iter().skip(1).collect() })
+        Ok(Self { name, namespace, remaps, param_files: ros.param_files.clone(), param_assignments, other: other.into_iter().skip(1).collect(), domain: None })
     }
 
     /// Parses `argv` and resolves the node's typed parameters `T` from its parameter files
@@ -272,7 +274,7 @@ impl RosNode {
             Some(Value::Bool(b)) => *b,
             Some(v) => bail!("parameter `use_sim_time` = {v}: expected true or false"),
         };
-        let domain = domain_id()?;
+        let domain = args.domain.map_or_else(domain_id, Ok)?;
         let mut builder = DomainParticipantBuilder::new(domain);
         if let Some(addrs) = dds_interfaces(&params)? {
             builder = builder.with_only_networks(addrs);

@@ -229,6 +229,9 @@ pub struct StepCounters {
     pub residuals_missing: u64,
     /// Follower-steps whose positive residual was not applied: the MPC braked at its limit.
     pub residuals_capped: u64,
+    /// Commands and residuals refused as another publisher's than the node's own
+    /// (`node_runtime::writers`).
+    pub foreign_messages: u64,
     pub slowing_steps: u64,
     /// Time of each step from its beginning to its command being applied [s].
     pub step_times_s: Vec<f64>,
@@ -250,6 +253,7 @@ impl StepCounters {
             ("residuals_rejected", self.residuals_rejected),
             ("residuals_missing", self.residuals_missing),
             ("residuals_capped", self.residuals_capped),
+            ("foreign_messages", self.foreign_messages),
             ("slowing_steps", self.slowing_steps),
         ]
         .into_iter()

@@ -32,9 +32,9 @@ fn node_binary(name: &str) -> anyhow::Result<PathBuf> {
 /// ends, even by SIGKILL (the parent-death signal), and is killed if dropped. It runs in a
 /// process group of its own, so that Ctrl-C at the terminal (or `timeout`, which signals
 /// its whole group) reaches the launcher alone, which then stops the nodes in order.
-fn spawn(name: &str, args: Vec<String>, stderr: Stdio) -> anyhow::Result<Child> {
+fn spawn(name: &str, args: Vec<String>, stderr: Stdio, domain: u16) -> anyhow::Result<Child> {
     let mut command = Command::new(node_binary(name)?);
-    command.args(args).stdin(Stdio::null()).stderr(stderr).kill_on_drop(true).process_group(0);
+    command.args(args).env("ROS_DOMAIN_ID", domain.to_string()).stdin(Stdio::null()).stderr(stderr).kill_on_drop(true).process_group(0);
     let launcher = nix::unistd::getpid();
     // SAFETY: the closure runs in the child between fork and exec and calls only prctl,
     // sigaction and getppid, all async-signal-safe.
@@ -79,10 +79,10 @@ async fn stop_nodes(children: &mut [(&'static str, &mut Child)]) {
 /// Starts `zumo_emulator` with `file` and waits until each of its robots listens, passing
 /// its messages on; returns it with the addresses it listens on, in robot order. An
 /// emulator that exits first (a port in use, a bad file) fails the run with its reason.
-async fn start_emulator(file: &Path) -> anyhow::Result<(Child, Vec<String>)> {
+async fn start_emulator(file: &Path, domain: u16) -> anyhow::Result<(Child, Vec<String>)> {
     use tokio::io::AsyncBufReadExt as _;
     let robots = platoon_plant::robots::emulator::EmulatorConfig::load(file)?.robots.len();
-    let mut child = spawn(EMULATOR, vec![file.display().to_string()], Stdio::piped())?;
+    let mut child = spawn(EMULATOR, vec![file.display().to_string()], Stdio::piped(), domain)?;
     let mut lines = tokio::io::BufReader::new(child.stderr.take().context("the emulator's stderr")?).lines();
     // What it says besides its own log lines: anyhow's error and causes, when it fails.
     let (mut addresses, mut error, mut backtrace) = (Vec::new(), Vec::new(), false);
@@ -117,6 +117,79 @@ async fn start_emulator(file: &Path) -> anyhow::Result<(Child, Vec<String>)> {
         }
     });
     Ok((child, addresses))
+}
+
+/// The topics a plant and its controllers publish, relative to the run's namespace: a
+/// publisher of one of them already in the domain belongs to another run.
+const RUN_TOPICS: [&str; 4] = ["platoon/state", "platoon/reference", "platoon/physics_command", "platoon/residual"];
+
+/// How long the launcher listens for such publishers before it starts its nodes [ms]: five
+/// times what discovering one takes here (about 200 ms from the launcher's start).
+const FOREIGN_WINDOW_MS: u64 = 1000;
+
+/// The lock file that a run holds on (domain, namespace) for its lifetime, so that runs on
+/// this machine never share both; the kernel releases it when the launcher ends, however.
+/// Per network namespace: runs in different ones cannot reach each other over loopback.
+fn lock_path(domain: u16, namespace: &str) -> PathBuf {
+    let netns = std::fs::read_link("/proc/self/ns/net").map(|l| l.display().to_string().replace(|c: char| !c.is_ascii_digit(), "")).unwrap_or_default();
+    std::env::temp_dir().join(format!("platoon-run-net{netns}-domain{domain}{}.lock", namespace.replace('/', "_")))
+}
+
+/// The publishers of [`RUN_TOPICS`] in `namespace` that `node` discovers within
+/// [`FOREIGN_WINDOW_MS`], as "topic (N)"; empty when there are none.
+async fn foreign_publishers(node: &RosNode, namespace: &str) -> Vec<String> {
+    let prefix = namespace.trim_end_matches('/');
+    let deadline = tokio::time::Instant::now() + Duration::from_millis(FOREIGN_WINDOW_MS);
+    loop {
+        let found: Vec<String> = RUN_TOPICS
+            .iter()
+            .map(|t| format!("{prefix}/{t}"))
+            .filter_map(|t| match node.node.publisher_count(&t) {
+                0 => None,
+                n => Some(format!("{t} ({n})")),
+            })
+            .collect();
+        if !found.is_empty() || tokio::time::Instant::now() >= deadline {
+            return found;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// The domain of a run and the launcher's node in it. With `ROS_DOMAIN_ID` set, that domain,
+/// or an error if another run (of this machine, or any publisher of the run's topics) is in
+/// it under `namespace`; unset, the first domain from 0 on that has none.
+async fn claim_domain(args: &NodeArgs, namespace: &str) -> anyhow::Result<(RosNode, u16, nix::fcntl::Flock<std::fs::File>)> {
+    use nix::fcntl::{Flock, FlockArg};
+    let explicit = std::env::var("ROS_DOMAIN_ID").is_ok_and(|v| !v.trim().is_empty());
+    let first = node_runtime::node::domain_id()?;
+    let last = if explicit { first } else { 232 };
+    for domain in first..=last {
+        let path = lock_path(domain, namespace);
+        let file =
+            std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+        let lock = match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
+            Ok(lock) => lock,
+            Err((_, nix::errno::Errno::EWOULDBLOCK)) if explicit => {
+                bail!("ROS_DOMAIN_ID={domain}: another platoon run of this machine is in namespace {namespace} (it holds {}); give another --namespace, or leave ROS_DOMAIN_ID unset to take a free domain", path.display())
+            }
+            Err((_, nix::errno::Errno::EWOULDBLOCK)) => continue,
+            Err((_, e)) => bail!("cannot lock {}: {e}", path.display()),
+        };
+        let node = RosNode::start(NodeArgs { domain: Some(domain), ..args.clone() }, ParamSet::default(), &())?;
+        let foreign = foreign_publishers(&node, namespace).await;
+        if foreign.is_empty() {
+            return Ok((node, domain, lock));
+        }
+        if explicit {
+            bail!(
+                "ROS_DOMAIN_ID={domain}: namespace {namespace} already has publishers of {}: another run, or nodes started by hand; give another --namespace, or leave ROS_DOMAIN_ID unset to take a free domain",
+                foreign.join(", ")
+            );
+        }
+        eprintln!("[platoon] domain {domain} has publishers of {}: trying the next domain", foreign.join(", "));
+    }
+    bail!("no DDS domain in {first}..={last} is free of other platoon runs in namespace {namespace}")
 }
 
 /// What the launcher saw besides the run record.
@@ -235,7 +308,9 @@ pub async fn run_dds(
     let mut stop = StopSignals::new()?;
     let ns_remap = format!("__ns:={namespace}");
     let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_launcher", "-r", &ns_remap].map(String::from).into();
-    let mut node = RosNode::start(NodeArgs::parse("platoon_launcher", &argv)?, ParamSet::default(), &())?;
+    let (mut node, domain, _domain_lock) = claim_domain(&NodeArgs::parse("platoon_launcher", &argv)?, namespace).await?;
+    eprintln!("[platoon] DDS domain {domain}, namespace {namespace} (ROS_DOMAIN_ID={domain} to join the run)");
+    let spawn = |name: &str, args: Vec<String>, stderr: Stdio| spawn(name, args, stderr, domain);
     let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
     let commands = node.subscription::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let diagnostics = node.subscription::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
@@ -276,7 +351,7 @@ pub async fn run_dds(
     let mut sim_config = config.clone();
     let mut emulator = match plant {
         Plant::Robots { emulator: Some(file) } => {
-            let (child, addresses) = start_emulator(file).await?;
+            let (child, addresses) = start_emulator(file, domain).await?;
             // The bridge connects where this emulator listens.
             sim_config.set(plant_node, "robot_addresses", &serde_json::to_string(&addresses)?);
             Some(child)

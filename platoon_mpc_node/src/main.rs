@@ -8,6 +8,7 @@ use anyhow::Context as _;
 use futures::StreamExt;
 use node_runtime::node::LogLevel;
 use node_runtime::pairing::StepPairs;
+use node_runtime::writers::WriterPin;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_control::mpc::{MpcCore, MpcInput, MpcParams, SolveStatus};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonReference, PlatoonState};
@@ -25,6 +26,8 @@ struct Counters {
     undecodable: u64,
     repeats: u64,
     out_of_order: u64,
+    /// States and references of another publisher than the node's plant, refused.
+    foreign: u64,
 }
 
 #[tokio::main]
@@ -64,9 +67,11 @@ async fn main() -> anyhow::Result<()> {
     let mut stop = node_runtime::stop::StopSignals::new()?;
     let mut state_stream = std::pin::pin!(states.async_stream());
     let mut ref_stream = std::pin::pin!(references.async_stream());
+    let (mut states_from, mut references_from) = (WriterPin::new("platoon/state"), WriterPin::new("platoon/reference"));
     loop {
         tokio::select! {
             Some(msg) = ref_stream.next() => match msg {
+                Ok((_, info)) if !references_from.admit(&node, &info) => counters.foreign += 1,
                 Ok((r, _)) => {
                     preview.store(r.preview_len(), Ordering::Relaxed);
                     pending.insert_b(r.step, r);
@@ -74,6 +79,7 @@ async fn main() -> anyhow::Result<()> {
                 Err(e) => { counters.undecodable += 1; node.log(LogLevel::Warn, &format!("undecodable reference: {e:?}")); }
             },
             Some(msg) = state_stream.next() => match msg {
+                Ok((_, info)) if !states_from.admit(&node, &info) => counters.foreign += 1,
                 Ok((s, _)) => pending.insert_a(s.step, s),
                 Err(e) => { counters.undecodable += 1; node.log(LogLevel::Warn, &format!("undecodable state: {e:?}")); }
             },

@@ -6,6 +6,7 @@
 use futures::StreamExt;
 use node_runtime::node::LogLevel;
 use node_runtime::pairing::StepPairs;
+use node_runtime::writers::WriterPin;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_control::learner::{LearnerParams, ResidualLearner, TrainOutcome};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
@@ -39,13 +40,17 @@ async fn main() -> anyhow::Result<()> {
     let mut stop = node_runtime::stop::StopSignals::new()?;
     let mut state_stream = std::pin::pin!(states.async_stream());
     let mut command_stream = std::pin::pin!(commands.async_stream());
+    // Another run's states and commands in this domain and namespace are refused.
+    let (mut states_from, mut commands_from) = (WriterPin::new("platoon/state"), WriterPin::new("platoon/physics_command"));
     loop {
         tokio::select! {
             Some(msg) = state_stream.next() => match msg {
+                Ok((_, info)) if !states_from.admit(&node, &info) => {}
                 Ok((s, _)) => pending.insert_a(s.step, s),
                 Err(e) => node.log(LogLevel::Warn, &format!("undecodable state: {e:?}")),
             },
             Some(msg) = command_stream.next() => match msg {
+                Ok((_, info)) if !commands_from.admit(&node, &info) => {}
                 Ok((c, _)) => pending.insert_b(c.step, c),
                 Err(e) => node.log(LogLevel::Warn, &format!("undecodable command: {e:?}")),
             },

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context as _};
 use futures::StreamExt;
 use node_runtime::node::LogLevel;
+use node_runtime::writers::WriterPin;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, Header, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection};
 use platoon_plant::arbiter::{peers_ready, startup_failure, Decision, Peers, StepArbiter, StepCounters};
@@ -48,8 +49,15 @@ async fn run_connection(stream: TcpStream, status: &Shared, start_m: f64, params
     let (mut rx, mut tx) = stream.into_split();
     let mut decoder = Decoder::default();
     let mut buf = [0u8; 1024];
+    let hello_within = Duration::from_secs_f64(params.reconnect.connect_timeout_s);
+    let hello_deadline = tokio::time::sleep(hello_within);
+    tokio::pin!(hello_deadline);
+    let mut greeted = false;
     let reason = loop {
         tokio::select! {
+            _ = &mut hello_deadline, if !greeted => {
+                break format!("connected, but no HELLO within {} s (reconnect.connect_timeout_s): not a robot, or another client holds it", hello_within.as_secs_f64());
+            }
             n = rx.read(&mut buf) => match n {
                 Ok(0) => break "the robot closed the connection".to_owned(),
                 Err(e) => break e.to_string(),
@@ -63,6 +71,7 @@ async fn run_connection(stream: TcpStream, status: &Shared, start_m: f64, params
                                 let here = s.odometry.as_ref().map_or(start_m, |o| o.position_m);
                                 s.odometry = Some(Odometry::new(&h, here, params.speed_window_frames, params.settled_speed_frames));
                                 s.connected = true;
+                                greeted = true;
                             }
                             Ok(Frame::Telemetry(t)) => {
                                 if let Some(o) = s.odometry.as_mut() {
@@ -179,6 +188,7 @@ async fn main() -> anyhow::Result<()> {
     let period = Duration::from_secs_f64(params.control_period_s);
     let mut command_stream = std::pin::pin!(commands.async_stream());
     let mut residual_stream = std::pin::pin!(residuals.async_stream());
+    let (mut commands_from, mut residuals_from) = (WriterPin::new("platoon/physics_command"), WriterPin::new("platoon/residual"));
     let mut ticker = tokio::time::interval(period);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut arbiter = StepArbiter::new(params.timing.clone(), params.residual.clone(), robots.len(), params.control_period_s)?;
@@ -216,12 +226,14 @@ async fn main() -> anyhow::Result<()> {
                     let until = origin + Duration::from_secs_f64(until_s);
                     tokio::select! {
                         Some(msg) = command_stream.next() => match msg {
+                            Ok((_, info)) if !commands_from.admit(&node, &info) => arbiter.counters.foreign_messages += 1,
                             Ok((c, _)) => if let Err(e) = arbiter.offer_command(c, now_s()) {
                                 node.log(LogLevel::Warn, &e.to_string());
                             },
                             Err(_) => arbiter.undecodable_command(),
                         },
                         Some(msg) = residual_stream.next() => match msg {
+                            Ok((_, info)) if !residuals_from.admit(&node, &info) => arbiter.counters.foreign_messages += 1,
                             Ok((r, _)) => if let Err(e) = arbiter.offer_residual(r.step, r.residual_mps) {
                                 node.log(LogLevel::Warn, &e.to_string());
                             },

@@ -7,12 +7,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::bail;
 use node_runtime::node::LogLevel;
+use node_runtime::writers::WriterPin;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection};
 use platoon_plant::arbiter::{peers_ready, startup_failure, Decision, Peers, StepArbiter, TimingMode};
 use platoon_plant::scenario::GapWarning;
 use platoon_plant::{SimCore, SimNodeParams};
-use ros2_client::{Publisher, Subscription};
+use ros2_client::{MessageInfo, Publisher, Subscription};
 
 struct Io {
     clock: Publisher<Clock>,
@@ -25,9 +26,9 @@ struct Io {
 }
 
 impl Io {
-    async fn next_residual(&self) -> Option<Result<ResidualCorrection, String>> {
+    async fn next_residual(&self) -> Option<Result<(ResidualCorrection, MessageInfo), String>> {
         match &self.residual {
-            Some(sub) => Some(sub.async_take().await.map(|(r, _)| r).map_err(|e| format!("{e:?}"))),
+            Some(sub) => Some(sub.async_take().await.map_err(|e| format!("{e:?}"))),
             None => std::future::pending().await,
         }
     }
@@ -63,6 +64,7 @@ async fn run(node: &RosNode, io: &Io, sim: &mut SimCore, arbiter: &mut StepArbit
     let period = Duration::from_secs_f64(sim.scenario().dt_s);
     let real_time = arbiter.timing().mode == TimingMode::RealTime;
     let mut tick = tokio::time::Instant::now();
+    let (mut commands_from, mut residuals_from) = (WriterPin::new("platoon/physics_command"), WriterPin::new("platoon/residual"));
     while !sim.is_finished() {
         publish_step(node, io, sim).await?;
         let deadline = if real_time {
@@ -84,6 +86,7 @@ async fn run(node: &RosNode, io: &Io, sim: &mut SimCore, arbiter: &mut StepArbit
                     let until = origin + Duration::from_secs_f64(until_s.min(now_s() + 3600.0));
                     tokio::select! {
                         msg = io.command.async_take() => match msg {
+                            Ok((_, info)) if !commands_from.admit(node, &info) => arbiter.counters.foreign_messages += 1,
                             Ok((c, _)) => if let Err(e) = arbiter.offer_command(c, now_s()) {
                                 node.log(LogLevel::Warn, &e.to_string());
                             },
@@ -93,7 +96,8 @@ async fn run(node: &RosNode, io: &Io, sim: &mut SimCore, arbiter: &mut StepArbit
                             }
                         },
                         Some(msg) = io.next_residual() => match msg {
-                            Ok(r) => if let Err(e) = arbiter.offer_residual(r.step, r.residual_mps) {
+                            Ok((_, info)) if !residuals_from.admit(node, &info) => arbiter.counters.foreign_messages += 1,
+                            Ok((r, _)) => if let Err(e) = arbiter.offer_residual(r.step, r.residual_mps) {
                                 node.log(LogLevel::Warn, &e.to_string());
                             },
                             Err(e) => {

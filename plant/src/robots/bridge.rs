@@ -56,7 +56,8 @@ impl Default for ReferenceParams {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ReconnectParams {
-    /// Longest wait for a TCP connection.
+    /// Longest wait for a TCP connection, and then for the robot's HELLO on it (a port
+    /// held by something else that stays silent is let go, with that reason).
     #[schemars(range(max = 60.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub connect_timeout_s: f64,
     /// First wait after a failure, doubled up to the maximum.

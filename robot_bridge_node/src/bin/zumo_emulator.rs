@@ -85,12 +85,24 @@ async fn main() -> anyhow::Result<()> {
         eprintln!("[zumo_emulator] robot {} listening on {}", robot.id, listener.local_addr()?);
         let (shared, totals, id) = (shared.clone(), totals.clone(), robot.id);
         tokio::spawn(async move {
-            // One PC at a time, as the ESP8266 serves it; a second waits for the first to go.
+            // One PC at a time, as the ESP8266 serves it; a newer connection takes over, so
+            // that a client gone silent (or a PC that reconnects) does not hold the robot.
+            let mut served: Option<(std::net::SocketAddr, tokio::task::JoinHandle<()>)> = None;
             while let Ok((stream, peer)) = listener.accept().await {
-                eprintln!("[zumo_emulator] robot {id}: connection from {peer}");
-                if let Err(e) = serve(shared.clone(), id, stream, period, totals.clone()).await {
-                    eprintln!("[zumo_emulator] robot {id}: {e}");
+                if let Some((old, task)) = served.take().filter(|(_, task)| !task.is_finished()) {
+                    task.abort();
+                    shared.lock().expect("emulator lock").set_connected(id, false);
+                    eprintln!("[zumo_emulator] robot {id}: connection from {peer} takes over from {old}, which is closed");
+                } else {
+                    eprintln!("[zumo_emulator] robot {id}: connection from {peer}");
                 }
+                let (shared, totals) = (shared.clone(), totals.clone());
+                let task = tokio::spawn(async move {
+                    if let Err(e) = serve(shared, id, stream, period, totals).await {
+                        eprintln!("[zumo_emulator] robot {id}: {e}");
+                    }
+                });
+                served = Some((peer, task));
             }
         });
     }

@@ -1,0 +1,138 @@
+//! Runs never mix. Without `ROS_DOMAIN_ID` the launcher takes the first DDS domain that no
+//! other run of this machine holds (a lock per domain and namespace) and in which nothing
+//! publishes the run's topics, and says which; with it, the launcher refuses a domain and
+//! namespace another run or hand-started nodes already use. Each test runs in a network
+//! namespace of its own.
+
+mod common;
+
+use serde_json::Value;
+
+/// Runs `script` in its own network namespace with `ROS_DOMAIN_ID` unset unless the script
+/// sets it, `$DIR` a scratch folder; returns stdout and the folder.
+fn script(name: &str, body: &str) -> (String, std::path::PathBuf) {
+    let dir = common::scratch(name);
+    // The helper's domain is the one the script may ask for explicitly.
+    let out = common::isolated_script(0, &format!("DIR={}\nunset ROS_DOMAIN_ID\n{body}", common::quote(dir.to_str().unwrap())));
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    (stdout, dir)
+}
+
+fn json(dir: &std::path::Path, file: &str) -> Value {
+    let text = std::fs::read_to_string(dir.join(file)).unwrap_or_default();
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{file}: {e}: {text}"))
+}
+
+/// The metrics a run prints that must not depend on what else runs.
+fn metrics(m: &Value) -> Vec<Value> {
+    ["cae_p", "cae_v", "max_e_p", "max_e_v", "mse_p", "mse_v", "min_gap_m", "steps"].iter().map(|k| m[k].clone()).collect()
+}
+
+/// The solo result of seed `seed` with `args`, in one process (bit-identical to the same
+/// run over DDS, which `tests/nodes_over_dds.rs` checks).
+fn solo(seed: u32, args: &[&str]) -> Value {
+    let out =
+        std::process::Command::new(common::bin("platoon")).args(["run", "--in-process", "--json", "--seed", &seed.to_string()]).args(args).output().unwrap();
+    assert!(out.status.success());
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn three_concurrent_runs_each_give_their_solo_metrics_in_domains_of_their_own() {
+    let (report, dir) = script(
+        "isolation_three",
+        r#"
+for s in 1 2 3; do
+  "$BIN/platoon" run --seed $s --json > "$DIR/run$s.json" 2> "$DIR/run$s.err" &
+done
+wait
+for s in 1 2 3; do echo "domain$s $(grep -o 'DDS domain [0-9]*' "$DIR/run$s.err" | head -1)"; done
+"#,
+    );
+    let mut domains = Vec::new();
+    for seed in 1..=3 {
+        let m = json(&dir, &format!("run{seed}.json"));
+        assert_eq!(metrics(&m), metrics(&solo(seed, &[])), "seed {seed} differs from its solo run");
+        domains.push(report.lines().find_map(|l| l.strip_prefix(&format!("domain{seed} DDS domain "))).unwrap_or_else(|| panic!("{report}")).to_owned());
+    }
+    domains.sort();
+    assert_eq!(domains, ["0", "1", "2"], "{report}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_shared_domain_is_refused_unless_the_namespace_differs_and_hand_started_nodes_are_avoided() {
+    let (report, dir) = script(
+        "isolation_shared",
+        r#"
+export ROS_DOMAIN_ID=7
+"$BIN/platoon" run --seed 1 --set sim_node.scenario.idm.rows=3000 --json > "$DIR/long.json" 2> "$DIR/long.err" &
+long=$!
+for i in $(seq 100); do grep -q "DDS domain" "$DIR/long.err" && break; sleep 0.1; done
+# The same domain and namespace: refused at once.
+"$BIN/platoon" run --seed 2 --json > /dev/null 2> "$DIR/same.err"
+echo "same_exit $?"
+# Another namespace in the same domain: both platoons run, each its own.
+"$BIN/platoon" run --seed 2 --namespace /second --json > "$DIR/second.json" 2> "$DIR/second.err"
+echo "second_exit $?"
+wait $long
+echo "long_exit $?"
+# A sim_node started by hand in domain 0: an explicit ROS_DOMAIN_ID=0 is refused, naming
+# its topics; without ROS_DOMAIN_ID the run takes domain 1.
+ROS_DOMAIN_ID=0 "$BIN/sim_node" --ros-args -p scenario.idm.rows:=100000 > /dev/null 2>&1 &
+stray=$!
+sleep 1
+ROS_DOMAIN_ID=0 "$BIN/platoon" run --json > /dev/null 2> "$DIR/stray.err"
+echo "stray_exit $?"
+env -u ROS_DOMAIN_ID "$BIN/platoon" run --seed 3 --json > "$DIR/avoid.json" 2> "$DIR/avoid.err"
+echo "avoid_exit $?"
+kill $stray
+"#,
+    );
+    let err = |f: &str| std::fs::read_to_string(dir.join(f)).unwrap_or_default();
+    assert_eq!(common::field(&report, "same_exit"), "1", "{report}");
+    assert!(err("same.err").contains("ROS_DOMAIN_ID=7: another platoon run of this machine is in namespace /"), "{}", err("same.err"));
+    assert_eq!(common::field(&report, "second_exit"), "0", "{report}\n{}", err("second.err"));
+    assert_eq!(common::field(&report, "long_exit"), "0", "{report}\n{}", err("long.err"));
+    assert_eq!(metrics(&json(&dir, "second.json")), metrics(&solo(2, &[])), "the second platoon mixed with the first");
+    assert_eq!(metrics(&json(&dir, "long.json")), metrics(&solo(1, &["--set", "sim_node.scenario.idm.rows=3000"])), "the first platoon mixed with the second");
+    assert!(err("stray.err").contains("ROS_DOMAIN_ID=0: namespace / already has publishers of /platoon/state (1)"), "{}", err("stray.err"));
+    assert_eq!(common::field(&report, "stray_exit"), "1", "{report}");
+    assert_eq!(common::field(&report, "avoid_exit"), "0", "{report}\n{}", err("avoid.err"));
+    assert!(err("avoid.err").contains("[platoon] DDS domain 1,"), "{}", err("avoid.err"));
+    assert_eq!(metrics(&json(&dir, "avoid.json")), metrics(&solo(3, &[])), "the run mixed with the hand-started sim_node");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_sim_node_started_by_hand_mid_run_is_refused_and_the_run_keeps_its_metrics() {
+    let (report, dir) = script(
+        "isolation_mid_run",
+        r#"
+export ROS_DOMAIN_ID=9
+"$BIN/platoon" run --controller perl --seed 1 --set sim_node.scenario.idm.rows=3000 --json > "$DIR/run.json" 2> "$DIR/run.err" &
+run=$!
+for i in $(seq 100); do grep -q "steps of 0.1 s" "$DIR/run.err" && break; sleep 0.1; done
+"$BIN/sim_node" --ros-args -p scenario.idm.rows:=100000 > /dev/null 2> "$DIR/stray.err" &
+stray=$!
+wait $run
+echo "run_exit $?"
+kill $stray
+"#,
+    );
+    let err = std::fs::read_to_string(dir.join("run.err")).unwrap_or_default();
+    assert_eq!(common::field(&report, "run_exit"), "0", "{report}\n{err}");
+    let m = json(&dir, "run.json");
+    assert_eq!(
+        metrics(&m),
+        metrics(&solo(1, &["--controller", "perl", "--set", "sim_node.scenario.idm.rows=3000"])),
+        "the stray sim_node's states reached the run"
+    );
+    // The MPC and the learner said whom they refused.
+    let warned = |node: &str| {
+        m["rosout"].as_array().unwrap().iter().any(|r| r["name"] == node && r["msg"].as_str().unwrap_or_default().contains("platoon/state: a second publisher"))
+    };
+    assert!(warned("platoon_mpc_node") && warned("residual_learner_node"), "{}", m["rosout"]);
+    std::fs::remove_dir_all(&dir).ok();
+}
