@@ -136,3 +136,40 @@ kill $stray
     assert!(warned("platoon_mpc_node") && warned("residual_learner_node"), "{}", m["rosout"]);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn with_isolate_network_no_socket_of_the_run_is_in_the_callers_network_namespace() {
+    if !common::can_unshare() {
+        common::skip("not root: no network namespace to look into");
+        return;
+    }
+    let (report, dir) = script(
+        "isolation_network",
+        r#"
+sockets() { ss -lunpH | grep -E '"(platoon|sim_node|platoon_mpc_nod|platoon_recorde)"' | awk '{print $4}' | sort | uniq -c | tr '\n' ' '; }
+for mode in plain isolated unprivileged; do
+  case $mode in
+    plain) run="$BIN/platoon run";;
+    isolated) run="$BIN/platoon run --isolate-network";;
+    unprivileged) run="setpriv --reuid=65534 --regid=65534 --clear-groups $BIN/platoon run --isolate-network";;
+  esac
+  (cd "$DIR" && $run --set sim_node.scenario.idm.rows=3000 --json > "$DIR/$mode.json" 2> "$DIR/$mode.err") &
+  for i in $(seq 100); do grep -q "steps of 0.1 s" "$DIR/$mode.err" 2>/dev/null && break; sleep 0.1; done
+  echo "$mode $(sockets)"
+  wait
+done
+"#,
+    );
+    // By default DDS listens on every address of the caller's namespace (RustDDS binds the
+    // wildcard address); isolated, nothing of the run is there, with or without privilege.
+    let plain = common::field(&report, "plain");
+    assert!(plain.contains("0.0.0.0:"), "{report}");
+    assert_eq!(common::field(&report, "isolated"), "", "{report}");
+    let solo = metrics(&solo(1, &["--set", "sim_node.scenario.idm.rows=3000"]));
+    assert_eq!(metrics(&json(&dir, "isolated.json")), solo, "{}", std::fs::read_to_string(dir.join("isolated.err")).unwrap_or_default());
+    if std::process::Command::new("setpriv").arg("--version").output().is_ok() {
+        assert_eq!(common::field(&report, "unprivileged"), "", "{report}");
+        assert_eq!(metrics(&json(&dir, "unprivileged.json")), solo, "{}", std::fs::read_to_string(dir.join("unprivileged.err")).unwrap_or_default());
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

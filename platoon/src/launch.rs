@@ -192,6 +192,49 @@ async fn claim_domain(args: &NodeArgs, namespace: &str) -> anyhow::Result<(RosNo
     bail!("no DDS domain in {first}..={last} is free of other platoon runs in namespace {namespace}")
 }
 
+/// Moves this process into a network namespace of its own whose only interface is
+/// loopback, brought up: a user namespace first where the process lacks the privilege.
+/// Call it before any thread starts, so that every thread and child is in it.
+pub fn isolate_network() -> anyhow::Result<()> {
+    use nix::sched::{unshare, CloneFlags};
+    let (uid, gid) = (nix::unistd::getuid(), nix::unistd::getgid());
+    if unshare(CloneFlags::CLONE_NEWNET).is_err() {
+        unshare(CloneFlags::CLONE_NEWUSER | CloneFlags::CLONE_NEWNET)
+            .context("--isolate-network: this system allows neither network nor user namespaces here")?;
+        // The same user inside, with the namespace's capabilities (to bring loopback up).
+        std::fs::write("/proc/self/setgroups", "deny").context("--isolate-network: /proc/self/setgroups")?;
+        std::fs::write("/proc/self/uid_map", format!("{uid} {uid} 1")).context("--isolate-network: /proc/self/uid_map")?;
+        std::fs::write("/proc/self/gid_map", format!("{gid} {gid} 1")).context("--isolate-network: /proc/self/gid_map")?;
+    }
+    loopback_up().context("--isolate-network: cannot bring loopback up")
+}
+
+/// `ip link set lo up` as two ioctls: no crate of the registries does only this.
+fn loopback_up() -> std::io::Result<()> {
+    // SAFETY: a plain datagram socket and an ifreq naming "lo", as netdevice(7) documents.
+    unsafe {
+        let fd = libc::socket(libc::AF_INET, libc::SOCK_DGRAM | libc::SOCK_CLOEXEC, 0);
+        if fd < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        let mut req: libc::ifreq = std::mem::zeroed();
+        for (dst, src) in req.ifr_name.iter_mut().zip(b"lo") {
+            *dst = *src as libc::c_char;
+        }
+        let mut result = libc::ioctl(fd, libc::SIOCGIFFLAGS, &mut req);
+        if result == 0 {
+            req.ifr_ifru.ifru_flags |= (libc::IFF_UP | libc::IFF_RUNNING) as libc::c_short;
+            result = libc::ioctl(fd, libc::SIOCSIFFLAGS, &req);
+        }
+        let error = std::io::Error::last_os_error();
+        libc::close(fd);
+        if result < 0 {
+            return Err(error);
+        }
+    }
+    Ok(())
+}
+
 /// What the launcher saw besides the run record.
 #[derive(Debug, Clone, Default)]
 pub struct Observations {

@@ -218,6 +218,11 @@ enum Cmd {
         /// monitor, say) before the first step, so that they see every step (DDS runs only).
         #[arg(long, value_name = "N", default_value_t = 0)]
         external_subscribers: u32,
+        /// Run the launcher and its nodes in a network namespace of their own with only
+        /// loopback (DDS runs): nothing outside the run can reach their sockets, which DDS
+        /// binds to every address; nothing outside sees the run either.
+        #[arg(long)]
+        isolate_network: bool,
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
@@ -439,7 +444,22 @@ fn main() -> anyhow::Result<()> {
                 println!("{name}: {value:?}");
             }
         }
-        Cmd::Run { params, set, reference, error_model, controller, seed, plant, emulator, in_process, record, namespace, external_subscribers, json } => {
+        Cmd::Run {
+            params,
+            set,
+            reference,
+            error_model,
+            controller,
+            seed,
+            plant,
+            emulator,
+            in_process,
+            record,
+            namespace,
+            external_subscribers,
+            isolate_network,
+            json,
+        } => {
             let mut config = RunConfig { param_files: params, overrides: Vec::new() };
             let sim_options_given = reference.is_some() || error_model.is_some();
             if let Some(r) = reference {
@@ -530,6 +550,10 @@ fn main() -> anyhow::Result<()> {
                 }
                 _ => {
                     drop((mpc, learner));
+                    if isolate_network {
+                        // Before any thread starts: threads and nodes then all live in it.
+                        platoon::launch::isolate_network()?;
+                    }
                     let rt = tokio::runtime::Runtime::new()?;
                     let (record, seen) =
                         rt.block_on(platoon::launch::run_dds(&config, &plant, steps, &namespace, controller, bag.as_deref(), external_subscribers))?;
