@@ -229,7 +229,8 @@ wait $REC || exit 18
 
     // C has no summary; its completed chunks hold the first messages of A, unchanged.
     let killed = Bag::open(&c).unwrap();
-    assert!(killed.truncated.is_some());
+    // Killed between two chunks or inside one: unfinished or truncated, never corrupt.
+    assert!(matches!(killed.finding, Some(platoon_bag::Finding::Unfinished(_) | platoon_bag::Finding::Truncated(_))), "{:?}", killed.finding);
     let states = killed.decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap();
     assert!(states.len() >= 5 && states.len() < 40, "{} states survived", states.len());
     assert!(states.iter().enumerate().all(|(k, s)| s.step == k as u64));
@@ -240,8 +241,11 @@ wait $REC || exit 18
         let mut of_a = recorded[topic].iter();
         assert!(msgs.iter().all(|m| of_a.any(|a| a == m)), "{topic}");
     }
-    let (ok, text, err) = platoon(&["bag", "info", c.to_str().unwrap()]);
-    assert!(ok && text.contains("Unfinished:"), "{text}{err}");
+    let info = Command::new(common::bin("platoon")).args(["bag", "info", c.to_str().unwrap()]).output().unwrap();
+    let text = String::from_utf8_lossy(&info.stdout);
+    let code = killed.finding.as_ref().map(platoon_bag::Finding::exit_code);
+    assert_eq!(info.status.code(), code, "{text}");
+    assert!(text.contains(&format!("Finding:   {}", killed.finding.unwrap())), "{text}");
     // The Python MCAP stream reader reads the same messages before the unfinished chunk.
     let script = "import sys\nfrom mcap.stream_reader import StreamReader\nfrom mcap.records import Message\nn = 0\ntry:\n    for r in StreamReader(open(sys.argv[1], 'rb')).records:\n        n += isinstance(r, Message)\nexcept Exception:\n    pass\nprint(n)\n";
     let out = Command::new(common::python()).args(["-c", script, c.to_str().unwrap()]).output().unwrap();
@@ -279,5 +283,61 @@ fn an_unwritable_bag_is_refused_before_the_run_and_a_full_disk_stops_only_the_re
     // The run itself completed and printed its metrics.
     let run: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
     assert_eq!(run["steps"], 295);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn corrupt_truncated_and_unfinished_bags_are_told_apart_with_their_exit_codes() {
+    let dir = common::scratch("bags_integrity");
+    let good = dir.join("good.mcap");
+    let (ok, _, err) = platoon(&["run", "--in-process", "--record", good.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let bytes = std::fs::read(&good).unwrap();
+    // One byte changed inside a chunk (a third into the file, past the header records).
+    let mut flipped = bytes.clone();
+    flipped[bytes.len() / 3] ^= 0xff;
+    std::fs::write(dir.join("corrupt.mcap"), &flipped).unwrap();
+    // Cut off inside a record.
+    std::fs::write(dir.join("cut.mcap"), &bytes[..bytes.len() * 6 / 10]).unwrap();
+    // Whole records without summary and footer: a recording never closed.
+    let mut writer = platoon_bag::BagWriter::create(&dir.join("open.mcap"), 1 << 16).unwrap();
+    let qos = platoon_bag::RecordedQos { reliable: true, transient_local: false, depth: 10 };
+    writer.write("/platoon/state", qos, &platoon_msgs::PlatoonState::default(), 1).unwrap();
+    writer.flush().unwrap();
+    // Sound records, but a state whose bytes are no PlatoonState.
+    let mut writer = platoon_bag::BagWriter::create(&dir.join("garbage.mcap"), 1 << 16).unwrap();
+    writer.write_raw("/platoon/state", "platoon_msgs/msg/PlatoonState", qos, &[0, 1, 0, 0, 7], 1, 1).unwrap();
+    writer.finish().unwrap();
+    let code = |args: &[&str]| {
+        let out = Command::new(common::bin("platoon")).args(args).output().unwrap();
+        (out.status.code(), String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr))
+    };
+    let path = |name: &str| dir.join(name).display().to_string();
+
+    // Corrupt: refused by every tool, exit 5, naming the checksum.
+    for tool in [&["bag", "eval"][..], &["bag", "info"], &["bag", "plot", "--out", dir.to_str().unwrap()], &["bag", "play"]] {
+        let (status, text) = code(&[tool, &[path("corrupt.mcap").as_str()]].concat());
+        assert_eq!(status, Some(5), "{tool:?}: {text}");
+        assert!(text.contains("corrupt: unreadable after") && text.contains("CRC"), "{tool:?}: {text}");
+    }
+    // Truncated: evaluated as far as it goes, marked, exit 4; unfinished: exit 3.
+    let (status, text) = code(&["bag", "eval", &path("cut.mcap")]);
+    assert_eq!(status, Some(4), "{text}");
+    assert!(text.contains("truncated: the file ends inside a record"), "{text}");
+    let (status, text) = code(&["bag", "info", &path("open.mcap")]);
+    assert_eq!(status, Some(3), "{text}");
+    assert!(text.contains("Finding:   unfinished: no footer after 1 messages"), "{text}");
+    // A shorter bag is not ranked against a whole one unless asked.
+    let (status, text) = code(&["bag", "eval", &path("good.mcap"), &path("cut.mcap")]);
+    assert_eq!(status, Some(1), "{text}");
+    assert!(text.contains("the bags differ in length") && text.contains("295 steps"), "{text}");
+    let (status, _) = code(&["bag", "eval", "--allow-different-lengths", &path("good.mcap"), &path("cut.mcap")]);
+    assert_eq!(status, Some(4));
+    let (status, text) = code(&["bag", "eval", &path("good.mcap")]);
+    assert_eq!(status, Some(0), "{text}");
+    // Undecodable bytes of a known type are not played (refused before any DDS starts).
+    let (status, text) = code(&["bag", "play", &path("garbage.mcap")]);
+    assert_eq!(status, Some(1), "{text}");
+    assert!(text.contains("/platoon/state: message 0 is not a valid platoon_msgs/msg/PlatoonState"), "{text}");
     std::fs::remove_dir_all(&dir).ok();
 }

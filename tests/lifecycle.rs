@@ -76,7 +76,7 @@ fn sigint_and_sigterm_stop_the_run_close_the_bag_and_print_partial_metrics() {
         let e: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
         let bag = if e.is_array() { e[0].clone() } else { e };
         assert_eq!(bag["steps"].as_u64(), Some(steps as u64), "{bag}");
-        assert!(bag["truncated"].is_null(), "the bag was not closed: {bag}");
+        assert!(bag["finding"].is_null(), "the bag was not closed: {bag}");
         std::fs::remove_dir_all(&dir).ok();
     }
 }

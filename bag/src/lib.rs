@@ -12,6 +12,47 @@ use std::path::{Path, PathBuf};
 
 use platoon_msgs::RosMessage;
 
+/// What is wrong with a bag that does not read to its end: three findings, each with the
+/// exit code the tools end with.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[serde(tag = "kind", content = "reason", rename_all = "snake_case")]
+pub enum Finding {
+    /// It ends after a whole record without its summary and footer: a recording that was
+    /// not closed (its recorder killed). What it holds is sound.
+    Unfinished(String),
+    /// It ends inside a record: cut off.
+    Truncated(String),
+    /// A checksum does not match, or a record cannot be read where the file goes on or
+    /// ends as a closed bag does: its contents cannot be trusted.
+    Corrupt(String),
+}
+
+impl Finding {
+    /// 3 unfinished, 4 truncated, 5 corrupt (0 is a sound, closed bag).
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            Finding::Unfinished(_) => 3,
+            Finding::Truncated(_) => 4,
+            Finding::Corrupt(_) => 5,
+        }
+    }
+
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Finding::Unfinished(_) => "unfinished",
+            Finding::Truncated(_) => "truncated",
+            Finding::Corrupt(_) => "corrupt",
+        }
+    }
+}
+
+impl std::fmt::Display for Finding {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (Finding::Unfinished(reason) | Finding::Truncated(reason) | Finding::Corrupt(reason)) = self;
+        write!(f, "{}: {reason}", self.kind())
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum BagError {
     #[error("{path}: cannot create the bag: {source}")]
@@ -316,10 +357,10 @@ mod tests {
         // What a recorder killed now leaves: whole records, no footer.
         let cut = Bag::open(&path).unwrap();
         assert_eq!(cut.messages.len(), 3);
-        assert!(cut.truncated.as_deref().is_some_and(|t| t.contains("no footer after 3 messages")), "{:?}", cut.truncated);
+        assert!(matches!(&cut.finding, Some(Finding::Unfinished(t)) if t.contains("no footer after 3 messages")), "{:?}", cut.finding);
         writer.finish().unwrap();
         let whole = Bag::open(&path).unwrap();
-        assert_eq!((whole.messages.len(), whole.truncated), (3, None));
+        assert_eq!((whole.messages.len(), whole.finding), (3, None));
         std::fs::remove_file(&path).ok();
     }
 }
@@ -340,8 +381,8 @@ pub struct BagInfo {
     pub start_ns: u64,
     pub end_ns: u64,
     pub topics: Vec<TopicInfo>,
-    /// For an unfinished recording: where reading stopped.
-    pub truncated: Option<String>,
+    /// Why the bag does not read to its end, if it does not.
+    pub finding: Option<Finding>,
 }
 
 impl BagInfo {
@@ -350,46 +391,33 @@ impl BagInfo {
     }
 }
 
-/// Reads the summary section of a finished bag, or scans an unfinished one (a recorder
-/// that was killed) up to its last complete chunk.
+/// What a bag holds, from reading every message (checksums verified): a summary section is
+/// not trusted over the records it summarizes.
 pub fn info(path: &Path) -> Result<BagInfo, BagError> {
-    let err = |message: String| BagError::Write { path: path.to_owned(), message };
-    let bytes = std::fs::read(path).map_err(|source| BagError::Read { path: path.to_owned(), source })?;
-    let summary = mcap::Summary::read(&bytes).ok().flatten();
-    let Some(stats) = summary.as_ref().and_then(|s| s.stats.clone()) else {
-        let bag = Bag::open(path)?;
-        let mut topics: Vec<TopicInfo> = bag
-            .channels
-            .iter()
-            .enumerate()
-            .map(|(i, c)| TopicInfo {
-                topic: c.topic.clone(),
-                type_name: c.type_name.clone(),
-                count: bag.messages.iter().filter(|m| m.channel == i).count() as u64,
-            })
-            .collect();
-        topics.sort_by(|a, b| a.topic.cmp(&b.topic));
-        let times = || bag.messages.iter().map(|m| m.log_time_ns);
-        return Ok(BagInfo {
-            messages: bag.messages.len() as u64,
-            start_ns: times().min().unwrap_or(0),
-            end_ns: times().max().unwrap_or(0),
-            topics,
-            truncated: Some(bag.truncated.unwrap_or_else(|| "no summary section: an unfinished recording".into())),
-        });
-    };
-    let summary = summary.ok_or_else(|| err("no summary".into()))?;
-    let mut topics: Vec<TopicInfo> = summary
+    let bag = Bag::open(path)?;
+    let mut topics: Vec<TopicInfo> = bag
         .channels
         .iter()
-        .map(|(id, ch)| TopicInfo {
-            topic: ch.topic.clone(),
-            type_name: ch.schema.as_ref().map_or_else(String::new, |s| s.name.clone()),
-            count: stats.channel_message_counts.get(id).copied().unwrap_or(0),
+        .enumerate()
+        .map(|(i, c)| TopicInfo {
+            topic: c.topic.clone(),
+            type_name: c.type_name.clone(),
+            count: bag.messages.iter().filter(|m| m.channel == i).count() as u64,
         })
         .collect();
     topics.sort_by(|a, b| a.topic.cmp(&b.topic));
-    Ok(BagInfo { messages: stats.message_count, start_ns: stats.message_start_time, end_ns: stats.message_end_time, topics, truncated: None })
+    let times = || bag.messages.iter().map(|m| m.log_time_ns);
+    Ok(BagInfo { messages: bag.messages.len() as u64, start_ns: times().min().unwrap_or(0), end_ns: times().max().unwrap_or(0), topics, finding: bag.finding })
+}
+
+/// Whether the records of `bytes`, read whole without looking into chunks, stop short: the
+/// file was cut inside its last record (a read error within records that are whole is
+/// damage instead).
+fn ends_inside_a_record(bytes: &[u8]) -> bool {
+    match mcap::read::LinearReader::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into()) {
+        Ok(mut records) => records.any(|r| r.is_err()),
+        Err(_) => true,
+    }
 }
 
 /// One channel of a bag.
@@ -417,8 +445,8 @@ pub struct Bag {
     pub path: PathBuf,
     pub channels: Vec<BagChannel>,
     pub messages: Vec<BagMessage>,
-    /// Why reading stopped early, for an unfinished recording.
-    pub truncated: Option<String>,
+    /// Why it does not read to its end, if it does not: the messages are those before.
+    pub finding: Option<Finding>,
 }
 
 impl Bag {
@@ -428,15 +456,22 @@ impl Bag {
         if !bytes.starts_with(mcap::MAGIC) {
             return Err(err("not an MCAP file (it does not start with the MCAP magic bytes)".into()));
         }
-        let stream =
-            mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into()).map_err(|e| err(format!("not an MCAP file: {e}")))?;
-        let mut bag = Bag { path: path.to_owned(), channels: Vec::new(), messages: Vec::new(), truncated: None };
+        let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
+        let stream = mcap::MessageStream::new_with_options(&bytes, options).map_err(|e| err(format!("not an MCAP file: {e}")))?;
+        let closed = bytes.len() >= 2 * mcap::MAGIC.len() && bytes.ends_with(mcap::MAGIC);
+        let mut bag = Bag { path: path.to_owned(), channels: Vec::new(), messages: Vec::new(), finding: None };
         let mut index: BTreeMap<u16, usize> = BTreeMap::new();
         for m in stream {
             let m = match m {
                 Ok(m) => m,
                 Err(e) => {
-                    bag.truncated = Some(format!("unreadable after {} messages ({e}): an unfinished recording", bag.messages.len()));
+                    let after = bag.messages.len();
+                    let checksum = matches!(e, mcap::McapError::BadChunkCrc { .. } | mcap::McapError::BadDataCrc { .. });
+                    bag.finding = Some(if !closed && !checksum && ends_inside_a_record(&bytes) {
+                        Finding::Truncated(format!("the file ends inside a record after {after} messages ({e})"))
+                    } else {
+                        Finding::Corrupt(format!("unreadable after {after} messages: {e}"))
+                    });
                     break;
                 }
             };
@@ -457,8 +492,8 @@ impl Bag {
         }
         // A recorder killed between two chunks leaves a file of whole records: the stream
         // reads cleanly, and only the missing end magic tells it is unfinished.
-        if bag.truncated.is_none() && (bytes.len() < 2 * mcap::MAGIC.len() || !bytes.ends_with(mcap::MAGIC)) {
-            bag.truncated = Some(format!("no footer after {} messages: an unfinished recording", bag.messages.len()));
+        if bag.finding.is_none() && !closed {
+            bag.finding = Some(Finding::Unfinished(format!("no footer after {} messages: a recording not closed", bag.messages.len())));
         }
         Ok(bag)
     }

@@ -109,6 +109,16 @@ impl Default for MetricWindow {
     }
 }
 
+/// The larger of two errors, NaN if either is: `f64::max` would drop a NaN error (a NaN
+/// position) and report the others' maximum as if all were measured.
+fn max_nan(a: f64, b: f64) -> f64 {
+    if a.is_nan() || b.is_nan() {
+        f64::NAN
+    } else {
+        a.max(b)
+    }
+}
+
 /// Computes the metrics from the states of a run (one per step, any order, duplicates
 /// ignored by step) against the scenario reference.
 pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWindow) -> RunMetrics {
@@ -139,8 +149,8 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
             let m = &mut per_vehicle[i];
             m.cae_p += ep;
             m.cae_v += ev;
-            m.max_e_p = m.max_e_p.max(ep);
-            m.max_e_v = m.max_e_v.max(ev);
+            m.max_e_p = max_nan(m.max_e_p, ep);
+            m.max_e_v = max_nan(m.max_e_v, ev);
             m.mse_p += ep * ep;
             m.mse_v += ev * ev;
             counts[i] += 1;
@@ -151,8 +161,8 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
     for (m, &n) in per_vehicle.iter_mut().zip(&counts) {
         total.cae_p += m.cae_p;
         total.cae_v += m.cae_v;
-        total.max_e_p = total.max_e_p.max(m.max_e_p);
-        total.max_e_v = total.max_e_v.max(m.max_e_v);
+        total.max_e_p = max_nan(total.max_e_p, m.max_e_p);
+        total.max_e_v = max_nan(total.max_e_v, m.max_e_v);
         total.mse_p += m.mse_p;
         total.mse_v += m.mse_v;
         if n > 0 {
@@ -203,5 +213,27 @@ mod tests {
         assert_eq!((w.min_gap_m, w.collisions, w.below_gap_min), (-1.0, 2, 3));
         assert_eq!(w.observe(100.0, &[f64::NAN, 50.0]), 2, "a position that is not a number is no safe gap");
         assert!(w.min_gap_m.is_nan());
+    }
+
+    #[test]
+    fn a_position_that_is_not_a_number_makes_every_metric_it_enters_nan() {
+        use crate::scenario::Track;
+        use platoon_msgs::VehicleState;
+        let track = |start: f64| Track { position_m: vec![start, start + 1.0, start + 2.0], speed_mps: vec![10.0; 3], acceleration_mps2: vec![0.0; 3] };
+        let scenario = Scenario { source: "test".into(), dt_s: 0.1, leader: track(40.0), followers: vec![track(20.0), track(0.0)] };
+        let state = |step: u64, first_m: f64| PlatoonState {
+            step,
+            vehicles: vec![
+                VehicleState { id: 1, position_m: first_m, speed_mps: 10.0, ..Default::default() },
+                VehicleState { id: 2, position_m: step as f64 + 0.5, speed_mps: 10.0, ..Default::default() },
+            ],
+            ..Default::default()
+        };
+        let m = evaluate(&[state(0, 20.0), state(1, f64::NAN), state(2, 22.0)], &scenario, MetricWindow { first_step: 0, ..Default::default() });
+        let first = &m.per_vehicle[0];
+        assert!(first.cae_p.is_nan() && first.max_e_p.is_nan() && first.mse_p.is_nan(), "{first:?}");
+        assert!(m.total.max_e_p.is_nan() && m.total.cae_p.is_nan());
+        // The other follower's errors stay its own.
+        assert_eq!((m.per_vehicle[1].max_e_p, m.per_vehicle[1].cae_p), (0.5, 1.5));
     }
 }

@@ -126,8 +126,9 @@ pub struct BagEvaluation {
     pub metrics: RunMetrics,
     pub solver: SolverStats,
     pub learner: Option<LearnerStats>,
-    /// Set for an unfinished recording: why reading stopped.
-    pub truncated: Option<String>,
+    /// Why the bag does not read to its end (unfinished or truncated: the metrics are those
+    /// of what it holds).
+    pub finding: Option<platoon_bag::Finding>,
 }
 
 pub fn solver_stats(record: &RunRecord) -> SolverStats {
@@ -178,7 +179,7 @@ pub fn evaluate(bag: &Bag, window: MetricWindow) -> anyhow::Result<BagEvaluation
         metrics: metrics::evaluate(&run.record.states, &run.scenario, window),
         solver: solver_stats(&run.record),
         learner: learner_stats(&run.record),
-        truncated: bag.truncated.clone(),
+        finding: bag.finding.clone(),
     })
 }
 
@@ -267,13 +268,29 @@ pub fn replay_learner(bag: &Bag, mut learner: ResidualLearner) -> anyhow::Result
     })
 }
 
-/// Loads a bag for the tools, naming the file in errors.
+/// A bag the tools refuse: its contents cannot be trusted.
+#[derive(Debug, thiserror::Error)]
+#[error("{path}: {finding}")]
+pub struct CorruptBag {
+    pub path: String,
+    pub finding: platoon_bag::Finding,
+}
+
+/// Loads a bag for the tools, naming the file in errors: a corrupt one is refused
+/// ([`CorruptBag`]), an unfinished or truncated one is read as far as it goes, with a warning.
 pub fn open(path: &std::path::Path) -> anyhow::Result<Bag> {
     let bag = Bag::open(path).with_context(|| format!("cannot read the bag {}", path.display()))?;
-    if let Some(t) = &bag.truncated {
-        eprintln!("warning: {}: {t}", path.display());
+    match &bag.finding {
+        Some(f @ platoon_bag::Finding::Corrupt(_)) => return Err(CorruptBag { path: path.display().to_string(), finding: f.clone() }.into()),
+        Some(f) => eprintln!("warning: {}: {f}", path.display()),
+        None => {}
     }
     Ok(bag)
+}
+
+/// The exit code for what the tools found in `findings`: the gravest one's, 0 for none.
+pub fn exit_code<'a>(findings: impl IntoIterator<Item = Option<&'a platoon_bag::Finding>>) -> i32 {
+    findings.into_iter().flatten().map(platoon_bag::Finding::exit_code).max().unwrap_or(0)
 }
 
 /// `x` in fixed point with `SIGNIFICANT` significant digits (0.0305, 0.0000612).
@@ -345,8 +362,8 @@ pub fn render(evals: &[BagEvaluation]) -> String {
     row("last val. loss", learner(|l| format!("{:.3e}", l.last_validation_loss)));
     row("mean train time [ms]", learner(|l| format!("{:.2}", l.mean_train_time_s * 1e3)));
     row("residual RMS [m/s]", learner(|l| format!("{:.4}", l.residual_rms_mps)));
-    for e in evals.iter().filter(|e| e.truncated.is_some()) {
-        writeln!(out, "note: {}: {}", e.file, e.truncated.as_deref().unwrap_or_default()).unwrap();
+    for e in evals.iter().filter(|e| e.finding.is_some()) {
+        writeln!(out, "note: {}: {}", e.file, e.finding.as_ref().map(ToString::to_string).unwrap_or_default()).unwrap();
     }
     out
 }
@@ -382,7 +399,7 @@ mod tests {
             },
             solver: solver_stats(&RunRecord::default()),
             learner: None,
-            truncated: None,
+            finding: None,
         }
     }
 

@@ -104,6 +104,10 @@ enum BagCmd {
         /// d_min the gaps are counted against [m] (the MPC's default; robots use their own).
         #[arg(long, value_name = "M", default_value_t = platoon_plant::metrics::DEFAULT_GAP_MIN_M)]
         gap_min: f64,
+        /// Compare bags of different lengths (by default refused: a shorter run's errors are
+        /// summed over fewer steps).
+        #[arg(long)]
+        allow_different_lengths: bool,
     },
     /// PNG and SVG figures of recorded runs: trajectories, errors, residual and losses,
     /// and one comparing the bags.
@@ -311,7 +315,24 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
     }
 }
 
+/// Ends a bag command with `code` (a [`platoon_bag::Finding`]'s) where it is not 0.
+fn finish(code: i32) {
+    if code != 0 {
+        std::process::exit(code);
+    }
+}
+
 fn main() -> anyhow::Result<()> {
+    // A corrupt bag ends the tools with its finding's code, not the generic 1.
+    run().inspect_err(|e| {
+        if let Some(corrupt) = e.downcast_ref::<platoon::bag_eval::CorruptBag>() {
+            eprintln!("Error: {e:?}");
+            std::process::exit(corrupt.finding.exit_code());
+        }
+    })
+}
+
+fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Cmd::Bag(BagCmd::Info { file }) => {
@@ -322,14 +343,15 @@ fn main() -> anyhow::Result<()> {
             println!("Start:     {:.3} s", info.start_ns as f64 / 1e9);
             println!("End:       {:.3} s", info.end_ns as f64 / 1e9);
             println!("Messages:  {}", info.messages);
-            if let Some(t) = &info.truncated {
-                println!("Unfinished: {t}");
+            if let Some(f) = &info.finding {
+                println!("Finding:   {f}");
             }
             println!("Topics:");
             for t in &info.topics {
                 let rate = if d > 0.0 { format!("{:.1} Hz", t.count as f64 / d) } else { "-".into() };
                 println!("  {:<32} {:<40} {:>7} msgs  {rate}", t.topic, t.type_name, t.count);
             }
+            finish(platoon::bag_eval::exit_code([info.finding.as_ref()]));
         }
         Cmd::Bag(BagCmd::Play { file, rate, clock, topics, remap, repeat, wait_for_subscribers }) => {
             let bag = platoon::bag_eval::open(&file)?;
@@ -351,16 +373,25 @@ fn main() -> anyhow::Result<()> {
                 let n = |m: &std::collections::BTreeMap<String, u64>| m.get(topic).copied().unwrap_or(0);
                 eprintln!("{topic}: {} messages published, {} dropped", n(&counts.published), n(&counts.dropped));
             }
+            finish(platoon::bag_eval::exit_code([bag.finding.as_ref()]));
         }
-        Cmd::Bag(BagCmd::Eval { files, json, gap_min }) => {
+        Cmd::Bag(BagCmd::Eval { files, json, gap_min, allow_different_lengths }) => {
             let window = MetricWindow { gap_min_m: gap_min, ..MetricWindow::default() };
             let evals =
                 files.iter().map(|f| platoon::bag_eval::open(f).and_then(|b| platoon::bag_eval::evaluate(&b, window))).collect::<anyhow::Result<Vec<_>>>()?;
+            if !allow_different_lengths && evals.iter().any(|e| e.steps != evals[0].steps) {
+                let lengths: Vec<String> = evals.iter().map(|e| format!("{}: {} steps", e.file, e.steps)).collect();
+                anyhow::bail!(
+                    "the bags differ in length ({}), so their metrics do not compare; --allow-different-lengths compares them anyway",
+                    lengths.join(", ")
+                );
+            }
             if json {
                 println!("{}", serde_json::to_string(&evals)?);
             } else {
                 print!("{}", platoon::bag_eval::render(&evals));
             }
+            finish(platoon::bag_eval::exit_code(evals.iter().map(|e| e.finding.as_ref())));
         }
         Cmd::Bag(BagCmd::Plot { files, out }) => {
             let mut runs = Vec::new();

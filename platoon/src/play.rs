@@ -68,10 +68,37 @@ const ACK_TIMEOUT: Duration = Duration::from_secs(10);
 const TAIL_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Plays `bag` until its end (or forever with `repeat`; Ctrl-C stops).
-pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
-    if !(opts.rate >= 0.0 && opts.rate.is_finite()) {
-        bail!("--rate {}: must be 0 (as fast as acknowledged) or a positive factor", opts.rate);
+/// The slowest and fastest playback factors: slower, a second of the bag would outlast any
+/// timer (a Duration overflows); faster, any rate is as fast as acknowledged.
+const MIN_RATE: f64 = 1e-6;
+const MAX_RATE: f64 = 1e6;
+
+/// Every message of the types this project defines decodes as its type: a player does not
+/// send bytes that its subscribers would refuse.
+fn check_decodable(bag: &Bag) -> anyhow::Result<()> {
+    use platoon_msgs::{LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage};
+    for c in &bag.channels {
+        let t = c.type_name.as_str();
+        if t == PlatoonState::TYPE_NAME {
+            bag.decode::<PlatoonState>(&c.topic)?;
+        } else if t == PlatoonReference::TYPE_NAME {
+            bag.decode::<PlatoonReference>(&c.topic)?;
+        } else if t == PlatoonCommand::TYPE_NAME {
+            bag.decode::<PlatoonCommand>(&c.topic)?;
+        } else if t == ResidualCorrection::TYPE_NAME {
+            bag.decode::<ResidualCorrection>(&c.topic)?;
+        } else if t == LearnerStatus::TYPE_NAME {
+            bag.decode::<LearnerStatus>(&c.topic)?;
+        }
     }
+    Ok(())
+}
+
+pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
+    if !(opts.rate == 0.0 || (MIN_RATE..=MAX_RATE).contains(&opts.rate)) {
+        bail!("--rate {}: must be 0 (as fast as acknowledged) or a factor in [{MIN_RATE:e}, {MAX_RATE:e}]", opts.rate);
+    }
+    check_decodable(bag)?;
     for t in &opts.topics {
         if bag.channel_of(t).is_none() {
             let have: Vec<&str> = bag.channels.iter().map(|c| c.topic.as_str()).collect();
