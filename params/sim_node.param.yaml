@@ -24,9 +24,9 @@ sim_node:
         jam_distance_1_m: 0.0
         # Number of vehicles, leader included. Range: >= 2.
         vehicles: 5
-        # Number of rows generated. Range: >= 2.
+        # Number of rows generated (a million rows are 28 hours at 0.1 s). Range: [2, 1e6].
         rows: 301
-        # Control period. Range: > 0 s.
+        # Control period (as a reference file's, [`MIN_DT_S`, `MAX_DT_S`]). Range: [0.001, 10] s.
         dt_s: 0.1
         # Leader speed `base + amplitude * sin(frequency * k)`: base. Range: > 0 m/s.
         leader_base_speed_mps: 20.0

@@ -335,6 +335,10 @@ fn corrupt_truncated_and_unfinished_bags_are_told_apart_with_their_exit_codes() 
     assert_eq!(status, Some(4));
     let (status, text) = code(&["bag", "eval", &path("good.mcap")]);
     assert_eq!(status, Some(0), "{text}");
+    // A rate that would overflow the player's timers.
+    let (status, text) = code(&["bag", "play", "--rate", "1e-300", &path("good.mcap")]);
+    assert_eq!(status, Some(1), "{text}");
+    assert!(text.contains("--rate 1e-300: must be 0 (as fast as acknowledged) or a factor in [1e-6, 1e6]"), "{text}");
     // Undecodable bytes of a known type are not played (refused before any DDS starts).
     let (status, text) = code(&["bag", "play", &path("garbage.mcap")]);
     assert_eq!(status, Some(1), "{text}");

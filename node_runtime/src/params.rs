@@ -45,13 +45,15 @@ pub enum ParamError {
     Read { path: PathBuf, message: String },
     #[error("{path}: YAML syntax error: {message}")]
     Syntax { path: PathBuf, message: String },
+    #[error("{path}:{second}: `{key}` is given twice in one mapping, also at line {first}: which one was meant is not known")]
+    Duplicate { path: PathBuf, key: String, first: usize, second: usize },
     #[error("{path}: {message} (expected `node_name:` or `/**:` keys holding `ros__parameters:`)")]
     Layout { path: PathBuf, message: String },
-    #[error("{origin}: unknown parameter `{key}` for node {node}{suggestion}")]
+    #[error("{origin}: unknown parameter `{}` for node {node}{suggestion}", param_schema::shown(.key))]
     Unknown { origin: Source, node: String, key: String, suggestion: String },
-    #[error("{origin}: parameter `{key}` = {value}: {message}")]
+    #[error("{origin}: parameter `{}` = {}: {}", param_schema::shown(.key), param_schema::shown(.value), param_schema::shown_quotes(.message))]
     Invalid { origin: Source, key: String, value: String, message: String },
-    #[error("{origin}: bad `-p` assignment `{text}`: {message}")]
+    #[error("{origin}: bad `-p` assignment `{}`: {}", param_schema::shown(.text), param_schema::shown_quotes(.message))]
     Assignment { origin: Source, text: String, message: String },
 }
 
@@ -101,6 +103,7 @@ impl ParamSet {
     }
 
     pub fn add_yaml(&mut self, path: &Path, text: &str, node_fqn: &str) -> Result<(), ParamError> {
+        check_nesting(text).map_err(|message| ParamError::Syntax { path: path.to_owned(), message })?;
         let doc: Value = serde_yaml_ng::from_str(text).map_err(|e| ParamError::Syntax { path: path.to_owned(), message: e.to_string() })?;
         let layout = |message: String| ParamError::Layout { path: path.to_owned(), message };
         let root = match doc {
@@ -110,7 +113,10 @@ impl ParamSet {
         };
         let mut found = Vec::new();
         collect_node_sections(&root, "", &[], &mut found).map_err(layout)?;
-        let lines = key_lines(text);
+        let (lines, duplicates) = keys_and_duplicates(text);
+        if let Some((key, first, second)) = duplicates.into_iter().next() {
+            return Err(ParamError::Duplicate { path: path.to_owned(), key: key.join("."), first, second });
+        }
         for (pattern, section, params) in found {
             if node_matches(&pattern, node_fqn) {
                 let mut flat = Vec::new();
@@ -217,9 +223,54 @@ fn collect_node_sections<'a>(
     Ok(())
 }
 
+/// Deepest nesting of flow collections (`[`, `{`) a parameter file may have. The YAML
+/// parser reaches its own recursion limit only after tens of seconds on a few hundred
+/// kilobytes of brackets, so they are counted first, outside quotes and comments.
+pub const MAX_FLOW_DEPTH: usize = 64;
+
+fn check_nesting(text: &str) -> Result<(), String> {
+    let mut depth = 0usize;
+    let mut quote: Option<char> = None;
+    for (n, line) in text.lines().enumerate() {
+        let mut chars = line.chars();
+        let mut previous = ' ';
+        while let Some(c) = chars.next() {
+            match quote {
+                Some('"') if c == '\\' => {
+                    chars.next();
+                }
+                Some(q) if c == q => quote = None,
+                Some(_) => {}
+                None => match c {
+                    // A quote opens a quoted scalar only where one can begin.
+                    '"' | '\'' if previous.is_whitespace() || "[{,:".contains(previous) => quote = Some(c),
+                    '#' if previous.is_whitespace() => break,
+                    '[' | '{' => {
+                        depth += 1;
+                        if depth > MAX_FLOW_DEPTH {
+                            return Err(format!("line {}: collections nested deeper than {MAX_FLOW_DEPTH} levels", n + 1));
+                        }
+                    }
+                    ']' | '}' => depth = depth.saturating_sub(1),
+                    _ => {}
+                },
+            }
+            previous = c;
+        }
+    }
+    Ok(())
+}
+
 /// The line (1-based) of every mapping key of a YAML text, by its path of keys. serde's YAML
 /// values keep no positions, so the text is read again with yaml-rust2's marked events.
 pub fn key_lines(text: &str) -> BTreeMap<Vec<String>, usize> {
+    keys_and_duplicates(text).0
+}
+
+/// [`key_lines`], and every key given twice in one mapping: (path, first line, second line).
+/// Items of a sequence are told apart by their index.
+#[allow(clippy::type_complexity)]
+fn keys_and_duplicates(text: &str) -> (BTreeMap<Vec<String>, usize>, Vec<(Vec<String>, usize, usize)>) {
     use yaml_rust2::parser::{Event, MarkedEventReceiver, Parser};
     use yaml_rust2::scanner::Marker;
 
@@ -231,12 +282,14 @@ pub fn key_lines(text: &str) -> BTreeMap<Vec<String>, usize> {
         },
         Seq {
             path: Vec<String>,
+            next: usize,
         },
     }
     #[derive(Default)]
     struct Lines {
         stack: Vec<Frame>,
         lines: BTreeMap<Vec<String>, usize>,
+        duplicates: Vec<(Vec<String>, usize, usize)>,
     }
     impl Lines {
         /// The path of a value starting here; a mapping's pending key is consumed.
@@ -247,7 +300,12 @@ pub fn key_lines(text: &str) -> BTreeMap<Vec<String>, usize> {
                     p.extend(key.take());
                     p
                 }
-                Some(Frame::Seq { path }) => path.clone(),
+                Some(Frame::Seq { path, next }) => {
+                    let mut p = path.clone();
+                    p.push(next.to_string());
+                    *next += 1;
+                    p
+                }
                 None => Vec::new(),
             }
         }
@@ -261,7 +319,7 @@ pub fn key_lines(text: &str) -> BTreeMap<Vec<String>, usize> {
                 }
                 Event::SequenceStart(..) => {
                     let path = self.value_path();
-                    self.stack.push(Frame::Seq { path });
+                    self.stack.push(Frame::Seq { path, next: 0 });
                 }
                 Event::MappingEnd | Event::SequenceEnd => {
                     self.stack.pop();
@@ -271,7 +329,9 @@ pub fn key_lines(text: &str) -> BTreeMap<Vec<String>, usize> {
                         if key.is_none() {
                             let mut at = path.clone();
                             at.push(value.clone());
-                            self.lines.insert(at, mark.line());
+                            if let Some(first) = self.lines.insert(at.clone(), mark.line()) {
+                                self.duplicates.push((at, first, mark.line()));
+                            }
                             *key = Some(value);
                             return;
                         }
@@ -288,7 +348,7 @@ pub fn key_lines(text: &str) -> BTreeMap<Vec<String>, usize> {
     let mut lines = Lines::default();
     // A syntax error was reported by the serde parse already; lines are a courtesy.
     Parser::new_from_str(text).load(&mut lines, false).ok();
-    lines.lines
+    (lines.lines, lines.duplicates)
 }
 
 /// Full names (`node` is `/node`, as rcl reads it) and the wildcards `*` and `/**`.

@@ -7,9 +7,34 @@ use schemars::JsonSchema;
 use serde::Serialize;
 use serde_json::Value;
 
+/// Longest piece of a user's input an error message repeats [characters].
+pub const SHOWN_CHARS: usize = 120;
+
+/// `text` as an error message may repeat it: control characters escaped (a message must not
+/// move the terminal's cursor or ring its bell), and cut after [`SHOWN_CHARS`] characters
+/// with the full length said.
+pub fn shown(text: &str) -> String {
+    let mut out = shown_all(&text.chars().take(SHOWN_CHARS).collect::<String>());
+    if text.chars().nth(SHOWN_CHARS).is_some() {
+        out += &format!("... ({} bytes in all)", text.len());
+    }
+    out
+}
+
+/// A message that quotes input between backticks (as serde's do), each quote [`shown`] and
+/// control characters escaped throughout.
+pub fn shown_quotes(message: &str) -> String {
+    message.split('`').enumerate().map(|(i, part)| if i % 2 == 1 { shown(part) } else { shown_all(part) }).collect::<Vec<_>>().join("`")
+}
+
+/// `text` with its control characters escaped, whole.
+fn shown_all(text: &str) -> String {
+    text.chars().flat_map(|c| if c.is_control() { c.escape_default().collect::<Vec<_>>() } else { vec![c] }).collect()
+}
+
 /// A value outside what its schema allows.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("parameter {key} = {value} is out of range: {allowed}")]
+#[error("parameter {} = {} is out of range: {allowed}", shown(.key), shown(.value))]
 pub struct RangeError {
     /// Dotted path of the parameter, e.g. `weights.position`.
     pub key: String,

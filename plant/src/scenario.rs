@@ -33,12 +33,16 @@ pub enum ScenarioError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: line {line}: {message}")]
     Csv { path: PathBuf, line: u64, message: String },
-    #[error("{path}: header must be `Time,Speed_1,...` (or `Speed1,...`) with a leader and at least one follower, found `{header}`")]
+    #[error("{path}: header must be `Time,Speed_1,...` (or `Speed1,...`) with a leader and at least one follower, found `{}`", param_schema::shown(.header))]
     Header { path: PathBuf, header: String },
-    #[error("{path}: line {line}, column `{column}`: value `{value}` is not a finite number")]
+    #[error("{path}: line {line}, column `{column}`: value `{}` is not a finite number", param_schema::shown(.value))]
     Value { path: PathBuf, line: u64, column: String, value: String },
     #[error("{path}: line {line}: time step {dt_s} s differs from the first step {first_dt_s} s (the control period must be constant)")]
     TimeStep { path: PathBuf, line: u64, dt_s: f64, first_dt_s: f64 },
+    #[error("{path}: line {line}: time {time_s} s does not follow {previous_s} s: the Time column must increase")]
+    TimeOrder { path: PathBuf, line: u64, time_s: f64, previous_s: f64 },
+    #[error("{path}: the time step {dt_s:e} s is outside [{MIN_DT_S}, {MAX_DT_S}] s")]
+    Period { path: PathBuf, dt_s: f64 },
     #[error("{source_name}: {rows} rows, at least {needed} needed")]
     TooShort { source_name: String, rows: usize, needed: usize },
     #[error("{source_name}: infeasible reference: vehicle {ahead} and vehicle {behind} overlap at step {step} (t = {time_s:.1} s, gap {gap_m:.3} m); change the initial gaps or the speed profiles")]
@@ -133,6 +137,25 @@ impl Scenario {
         }
         Ok(warnings)
     }
+
+    /// Where a follower's reference speed leaves `[v_min, v_max]`, which the MPC can then not
+    /// follow: one line per such follower (its steps outside, the first with its speed).
+    pub fn speeds_outside(&self, v_min_mps: f64, v_max_mps: f64) -> Vec<String> {
+        self.followers
+            .iter()
+            .enumerate()
+            .filter_map(|(i, t)| {
+                let outside: Vec<(usize, f64)> = t.speed_mps.iter().copied().enumerate().filter(|(_, v)| *v < v_min_mps || *v > v_max_mps).collect();
+                let &(first, speed) = outside.first()?;
+                Some(format!(
+                    "vehicle {}: reference speed outside [{v_min_mps}, {v_max_mps}] m/s at {} of {} steps (first at step {first}: {speed:.2} m/s)",
+                    i + 1,
+                    outside.len(),
+                    self.len()
+                ))
+            })
+            .collect()
+    }
 }
 
 fn track_from_speed(speed_mps: Vec<f64>, p0: f64, dt_s: f64) -> Track {
@@ -153,6 +176,11 @@ fn track_from_speed(speed_mps: Vec<f64>, p0: f64, dt_s: f64) -> Track {
 pub fn evenly_spaced(followers: usize, gap_m: f64) -> Vec<f64> {
     (0..=followers).rev().map(|i| i as f64 * gap_m).collect()
 }
+
+/// The control periods a reference may have [s]: below a millisecond no step of the
+/// pipeline keeps up (and the MPC's model degenerates); above 10 s the MPC refuses it.
+pub const MIN_DT_S: f64 = 1e-3;
+pub const MAX_DT_S: f64 = 10.0;
 
 /// Speed profiles of a reference CSV in the sample format: `Time,Speed_1,...,Speed_n`
 /// (`Speed1,...` also accepted), speeds in m/s, a constant time step.
@@ -196,7 +224,13 @@ pub fn parse_speed_csv(path: &Path, text: &str) -> Result<(f64, Vec<Vec<f64>>), 
     if times.len() < 2 {
         return Err(ScenarioError::TooShort { source_name: path.display().to_string(), rows: times.len(), needed: 2 });
     }
+    if let Some(w) = times.windows(2).find(|w| w[1].1 <= w[0].1) {
+        return Err(ScenarioError::TimeOrder { path: path.to_owned(), line: w[1].0, time_s: w[1].1, previous_s: w[0].1 });
+    }
     let first_dt_s = times[1].1 - times[0].1;
+    if !(MIN_DT_S..=MAX_DT_S).contains(&first_dt_s) {
+        return Err(ScenarioError::Period { path: path.to_owned(), dt_s: first_dt_s });
+    }
     for w in times.windows(2) {
         let dt_s = w[1].1 - w[0].1;
         // The sample files write times such as 0.30000000000000004: allow rounding noise.
@@ -237,11 +271,11 @@ pub struct IdmParams {
     /// Number of vehicles, leader included.
     #[schemars(range(min = 2))]
     pub vehicles: usize,
-    /// Number of rows generated.
-    #[schemars(range(min = 2))]
+    /// Number of rows generated (a million rows are 28 hours at 0.1 s).
+    #[schemars(range(min = 2, max = 1_000_000))]
     pub rows: usize,
-    /// Control period.
-    #[schemars(extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
+    /// Control period (as a reference file's, [`MIN_DT_S`, `MAX_DT_S`]).
+    #[schemars(range(min = 0.001, max = 10.0), extend("x-unit" = "s"))]
     pub dt_s: f64,
     /// Leader speed `base + amplitude * sin(frequency * k)`: base.
     #[schemars(extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s"))]

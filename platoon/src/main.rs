@@ -556,6 +556,17 @@ fn run() -> anyhow::Result<()> {
                     (params, None, scenario, steps, Plant::Robots { emulator })
                 }
             };
+            let metric_from = MetricWindow::default().first_step;
+            if steps <= metric_from {
+                anyhow::bail!(
+                    "{}: {steps} steps, but the metrics count from step {metric_from}: give a longer reference ({} rows less the preview)",
+                    scenario.source,
+                    scenario.len()
+                );
+            }
+            for w in scenario.speeds_outside(params.mpc.speed_min_mps, params.mpc.speed_max_mps) {
+                eprintln!("warning: {}: {w}: the MPC keeps its speed bounds, so it cannot follow it there", scenario.source);
+            }
             let mpc = params.mpc()?;
             let started = Instant::now();
             let with_learner = controller.learns();

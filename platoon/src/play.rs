@@ -96,7 +96,7 @@ fn check_decodable(bag: &Bag) -> anyhow::Result<()> {
 
 pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
     if !(opts.rate == 0.0 || (MIN_RATE..=MAX_RATE).contains(&opts.rate)) {
-        bail!("--rate {}: must be 0 (as fast as acknowledged) or a factor in [{MIN_RATE:e}, {MAX_RATE:e}]", opts.rate);
+        bail!("--rate {:e}: must be 0 (as fast as acknowledged) or a factor in [{MIN_RATE:e}, {MAX_RATE:e}]", opts.rate);
     }
     check_decodable(bag)?;
     for t in &opts.topics {
