@@ -67,7 +67,7 @@ fn a_shared_domain_is_refused_unless_the_namespace_differs_and_hand_started_node
         "isolation_shared",
         r#"
 export ROS_DOMAIN_ID=7
-"$BIN/platoon" run --seed 1 --set sim_node.scenario.idm.rows=3000 --json > "$DIR/long.json" 2> "$DIR/long.err" &
+"$BIN/platoon" run --seed 1 --set sim_node.scenario.idm.rows=3000 --record "$DIR/long.mcap" --json > "$DIR/long.json" 2> "$DIR/long.err" &
 long=$!
 for i in $(seq 100); do grep -q "DDS domain" "$DIR/long.err" && break; sleep 0.1; done
 # The same domain and namespace: refused at once.
@@ -97,6 +97,10 @@ kill $stray
     assert_eq!(common::field(&report, "long_exit"), "0", "{report}\n{}", err("long.err"));
     assert_eq!(metrics(&json(&dir, "second.json")), metrics(&solo(2, &[])), "the second platoon mixed with the first");
     assert_eq!(metrics(&json(&dir, "long.json")), metrics(&solo(1, &["--set", "sim_node.scenario.idm.rows=3000"])), "the first platoon mixed with the second");
+    // The first run's bag holds its own topics, none of the second platoon's.
+    let bag = platoon_bag::Bag::open(&dir.join("long.mcap")).unwrap();
+    let topics: Vec<&str> = bag.channels.iter().map(|c| c.topic.as_str()).collect();
+    assert!(topics.contains(&"/platoon/state") && !topics.iter().any(|t| t.starts_with("/second")), "{topics:?}");
     assert!(err("stray.err").contains("ROS_DOMAIN_ID=0: namespace / already has publishers of /platoon/state (1)"), "{}", err("stray.err"));
     assert_eq!(common::field(&report, "stray_exit"), "1", "{report}");
     assert_eq!(common::field(&report, "avoid_exit"), "0", "{report}\n{}", err("avoid.err"));

@@ -374,11 +374,16 @@ pub async fn run_dds(
             let mut args = node_args(RECORDER_NODE, config);
             // The simulator is the clock: log times are simulation times.
             let sim_time = *plant == Plant::Sim;
+            // The run's own topics and the global ones: a platoon under another namespace in
+            // the same domain is another run.
+            let own = format!("^({}/platoon/.*|/clock|/diagnostics|/rosout|/parameter_events)$", namespace.trim_end_matches('/'));
             args.extend([
                 "-p".to_owned(),
                 format!("output:={}", serde_json::to_string(&path.display().to_string())?),
                 "-p".to_owned(),
                 format!("use_sim_time:={sim_time}"),
+                "-p".to_owned(),
+                format!("topic_regex:={}", serde_json::to_string(&own)?),
             ]);
             let mut child = spawn(RECORDER_NODE, args, Stdio::inherit())?;
             wait_for_recorder(&mut child, &mut diag_stream, &recorder_name).await?;
