@@ -495,32 +495,24 @@ pub async fn run_dds(
             _ = &mut drain => break,
         }
     }
-    if seen.stopped_by.is_some() {
-        let mut nodes: Vec<(&'static str, &mut Child)> = controllers.iter_mut().map(|(name, c)| (*name, c)).collect();
-        nodes.extend(emulator.as_mut().map(|e| (EMULATOR, e)));
-        stop_nodes(&mut nodes).await;
-        if let (Some(child), Some(path)) = (recorder.take(), bag_path) {
-            match stop_recorder(child, path).await {
-                Ok(counts) => seen.recorded = Some(counts),
-                Err(e) => seen.recording_error = Some(e),
-            }
-        }
-        return Ok((RunRecord::from_messages(state_msgs, solutions, residual_msgs, retrains), seen));
-    }
-    let status = sim_exit.expect("drain starts at the simulator's exit");
+    // The recorder last, so that it keeps what the others still send.
+    let mut nodes: Vec<(&'static str, &mut Child)> = controllers.iter_mut().map(|(name, c)| (*name, c)).collect();
+    nodes.extend(emulator.as_mut().map(|e| (EMULATOR, e)));
+    stop_nodes(&mut nodes).await;
     if let (Some(child), Some(path)) = (recorder.take(), bag_path) {
         match stop_recorder(child, path).await {
             Ok(counts) => seen.recorded = Some(counts),
             Err(e) => seen.recording_error = Some(e),
         }
     }
-    let mut nodes: Vec<(&'static str, &mut Child)> = controllers.iter_mut().map(|(name, c)| (*name, c)).collect();
-    nodes.extend(emulator.as_mut().map(|e| (EMULATOR, e)));
-    stop_nodes(&mut nodes).await;
+    let record = RunRecord::from_messages(state_msgs, solutions, residual_msgs, retrains);
+    if seen.stopped_by.is_some() {
+        return Ok((record, seen));
+    }
+    let status = sim_exit.expect("drain starts at the simulator's exit");
     if !status.success() {
         bail!("{plant_node} failed ({status})");
     }
-    let record = RunRecord::from_messages(state_msgs, solutions, residual_msgs, retrains);
     if record.states.len() as u64 != steps {
         bail!("the launcher saw {} of {steps} states", record.states.len());
     }
