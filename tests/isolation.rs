@@ -39,7 +39,7 @@ fn solo(seed: u32, args: &[&str]) -> Value {
 }
 
 #[test]
-fn three_concurrent_runs_each_give_their_solo_metrics_in_domains_of_their_own() {
+fn three_concurrent_runs_each_give_their_solo_metrics_in_domains_or_namespaces_of_their_own() {
     let (report, dir) = script(
         "isolation_three",
         r#"
@@ -48,12 +48,18 @@ for s in 1 2 3; do
 done
 wait
 for s in 1 2 3; do echo "domain$s $(grep -o 'DDS domain [0-9]*' "$DIR/run$s.err" | head -1)"; done
+# Three platoons in one explicit domain, each under a namespace of its own.
+for s in 1 2 3; do
+  ROS_DOMAIN_ID=5 "$BIN/platoon" run --seed $s --namespace /platoon$s --json > "$DIR/ns$s.json" 2> "$DIR/ns$s.err" &
+done
+wait
 "#,
     );
     let mut domains = Vec::new();
     for seed in 1..=3 {
         let m = json(&dir, &format!("run{seed}.json"));
         assert_eq!(metrics(&m), metrics(&solo(seed, &[])), "seed {seed} differs from its solo run");
+        assert_eq!(metrics(&json(&dir, &format!("ns{seed}.json"))), metrics(&solo(seed, &[])), "seed {seed} under /platoon{seed} in domain 5");
         domains.push(report.lines().find_map(|l| l.strip_prefix(&format!("domain{seed} DDS domain "))).unwrap_or_else(|| panic!("{report}")).to_owned());
     }
     domains.sort();
@@ -151,6 +157,26 @@ fn with_isolate_network_no_socket_of_the_run_is_in_the_callers_network_namespace
         "isolation_network",
         r#"
 sockets() { ss -lunpH | grep -E '"(platoon|sim_node|platoon_mpc_nod|platoon_recorde)"' | awk '{print $4}' | sort | uniq -c | tr '\n' ' '; }
+# Another host: a namespace behind a veth pair, from which UDP goes to 10.78.0.1, the DDS
+# discovery port of domain 0's first participant (7410). A closed port answers with ICMP,
+# which a connected UDP socket reports as refused.
+unshare -n sleep 60 &
+host=$!
+sleep 0.2
+ip link add v0 type veth peer name v1 && ip link set v1 netns $host && ip addr add 10.78.0.1/24 dev v0 && ip link set v0 up || exit 1
+nsenter -t $host -n sh -c 'ip addr add 10.78.0.2/24 dev v1 && ip link set v1 up' || exit 1
+probe() {
+  nsenter -t $host -n python3 -c "
+import socket, time
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.connect(('10.78.0.1', 7410))
+try:
+    for _ in range(5):
+        s.send(b'probe'); time.sleep(0.1)
+    print('reached')
+except ConnectionRefusedError:
+    print('refused')"
+}
 for mode in plain isolated unprivileged; do
   case $mode in
     plain) run="$BIN/platoon run";;
@@ -158,21 +184,27 @@ for mode in plain isolated unprivileged; do
     unprivileged) run="setpriv --reuid=65534 --regid=65534 --clear-groups $BIN/platoon run --isolate-network";;
   esac
   (cd "$DIR" && $run --set sim_node.scenario.idm.rows=3000 --json > "$DIR/$mode.json" 2> "$DIR/$mode.err") &
+  run=$!
   for i in $(seq 100); do grep -q "steps of 0.1 s" "$DIR/$mode.err" 2>/dev/null && break; sleep 0.1; done
   echo "$mode $(sockets)"
-  wait
+  echo "probe_$mode $(probe)"
+  wait $run
 done
+kill $host
 "#,
     );
     // By default DDS listens on every address of the caller's namespace (RustDDS binds the
     // wildcard address); isolated, nothing of the run is there, with or without privilege.
     let plain = common::field(&report, "plain");
     assert!(plain.contains("0.0.0.0:"), "{report}");
+    assert_eq!(common::field(&report, "probe_plain"), "reached", "{report}");
+    assert_eq!(common::field(&report, "probe_isolated"), "refused", "{report}");
     assert_eq!(common::field(&report, "isolated"), "", "{report}");
     let solo = metrics(&solo(1, &["--set", "sim_node.scenario.idm.rows=3000"]));
     assert_eq!(metrics(&json(&dir, "isolated.json")), solo, "{}", std::fs::read_to_string(dir.join("isolated.err")).unwrap_or_default());
     if std::process::Command::new("setpriv").arg("--version").output().is_ok() {
         assert_eq!(common::field(&report, "unprivileged"), "", "{report}");
+        assert_eq!(common::field(&report, "probe_unprivileged"), "refused", "{report}");
         assert_eq!(metrics(&json(&dir, "unprivileged.json")), solo, "{}", std::fs::read_to_string(dir.join("unprivileged.err")).unwrap_or_default());
     }
     std::fs::remove_dir_all(&dir).ok();
