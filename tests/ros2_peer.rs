@@ -107,7 +107,11 @@ wait $MONITOR || exit 32
     assert!(sorted(diagnostics.clone()) == sorted(recorded), "rclpy's diagnostics differ from the recorded ones");
     assert!(diagnostics.iter().any(|d| d["status"][0]["message"] == "run complete: 295 steps"), "{diagnostics:?}");
     let (logs, recorded) = (got("/rosout"), bag_json::<Log>(&bag, "/rosout"));
-    assert!(recorded.iter().filter(|l| l["name"] != "platoon_recorder").all(|l| logs.contains(l)), "rclpy missed /rosout entries");
+    // Nor what the nodes log as they are stopped after the run, when the monitor has gone.
+    let stamp = |l: &Value| (l["stamp"]["sec"].as_i64(), l["stamp"]["nanosec"].as_i64());
+    let complete = recorded.iter().find(|l| l["msg"].as_str().is_some_and(|m| m.starts_with("run complete"))).map(stamp).expect("the simulator's last log");
+    let missed: Vec<&Value> = recorded.iter().filter(|l| l["name"] != "platoon_recorder" && stamp(l) <= complete && !logs.contains(l)).collect();
+    assert!(missed.is_empty(), "rclpy missed /rosout entries: {missed:?}");
     assert!(logs.iter().filter(|l| l["name"] != "ros2_monitor").all(|l| recorded.contains(l)), "rclpy's /rosout entries differ from the recorded ones");
     // QoS as documented: /clock is best effort, so a reliable subscriber never matches it.
     assert_eq!(got("/clock reliable").len(), 0);
