@@ -142,3 +142,7 @@ pub fn isolated(domain: u16, program: &std::path::Path, args: &[&str]) -> Output
 pub fn field<'a>(text: &'a str, key: &str) -> &'a str {
     text.lines().find_map(|l| l.strip_prefix(key)).map(str::trim).unwrap_or_default()
 }
+
+/// Shell function for test scripts: `wait_for PATTERN FILE` returns once FILE holds a line
+/// matching PATTERN, or after 30 s.
+pub const WAIT_FOR: &str = r#"wait_for() { for i in $(seq 300); do grep -q "$1" "$2" 2>/dev/null && return; sleep 0.1; done; }"#;

@@ -13,7 +13,7 @@ use serde_json::Value;
 fn script(name: &str, body: &str) -> (String, std::path::PathBuf) {
     let dir = common::scratch(name);
     // The helper's domain is the one the script may ask for explicitly.
-    let out = common::isolated_script(0, &format!("DIR={}\nunset ROS_DOMAIN_ID\n{body}", common::quote(dir.to_str().unwrap())));
+    let out = common::isolated_script(0, &format!("DIR={}\nunset ROS_DOMAIN_ID\n{}\n{body}", common::quote(dir.to_str().unwrap()), common::WAIT_FOR));
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     (stdout, dir)
@@ -75,7 +75,7 @@ fn a_shared_domain_is_refused_unless_the_namespace_differs_and_hand_started_node
 export ROS_DOMAIN_ID=7
 "$BIN/platoon" run --seed 1 --set sim_node.scenario.idm.rows=3000 --record "$DIR/long.mcap" --json > "$DIR/long.json" 2> "$DIR/long.err" &
 long=$!
-for i in $(seq 100); do grep -q "DDS domain" "$DIR/long.err" && break; sleep 0.1; done
+wait_for "DDS domain" "$DIR/long.err"
 # The same domain and namespace: refused at once.
 "$BIN/platoon" run --seed 2 --json > /dev/null 2> "$DIR/same.err"
 echo "same_exit $?"
@@ -123,7 +123,7 @@ fn a_sim_node_started_by_hand_mid_run_is_refused_and_the_run_keeps_its_metrics()
 export ROS_DOMAIN_ID=9
 "$BIN/platoon" run --controller perl --seed 1 --set sim_node.scenario.idm.rows=3000 --json > "$DIR/run.json" 2> "$DIR/run.err" &
 run=$!
-for i in $(seq 100); do grep -q "steps of 0.1 s" "$DIR/run.err" && break; sleep 0.1; done
+wait_for "steps of 0.1 s" "$DIR/run.err"
 "$BIN/sim_node" --ros-args -p scenario.idm.rows:=100000 > /dev/null 2> "$DIR/stray.err" &
 stray=$!
 wait $run
@@ -185,7 +185,7 @@ for mode in plain isolated unprivileged; do
   esac
   (cd "$DIR" && $run --set sim_node.scenario.idm.rows=3000 --json > "$DIR/$mode.json" 2> "$DIR/$mode.err") &
   run=$!
-  for i in $(seq 100); do grep -q "steps of 0.1 s" "$DIR/$mode.err" 2>/dev/null && break; sleep 0.1; done
+  wait_for "steps of 0.1 s" "$DIR/$mode.err"
   echo "$mode $(sockets)"
   echo "probe_$mode $(probe)"
   wait $run

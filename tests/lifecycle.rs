@@ -8,8 +8,7 @@
 mod common;
 
 /// Shell functions for the scripts below: `left` prints the node processes of this ROS
-/// domain still running (after `settle`, which waits up to 10 s for them to go), `started`
-/// waits until the plant has said it runs.
+/// domain still running (after `settle`, which waits up to 10 s for them to go).
 const HELPERS: &str = r#"
 left() {
   for p in /proc/[0-9]*; do
@@ -23,16 +22,13 @@ left() {
 settle() {
   for i in $(seq 100); do [ -z "$(left)" ] && return; sleep 0.1; done
 }
-started() {
-  for i in $(seq 300); do grep -q "$1" "$DIR/err" 2>/dev/null && return; sleep 0.1; done
-}
 "#;
 
 /// Runs `script` (after [`HELPERS`]) in its own network namespace and domain, with `$DIR`
 /// a scratch folder; returns its stdout and the folder.
 fn script(domain: u16, name: &str, script: &str) -> (String, std::path::PathBuf) {
     let dir = common::scratch(name);
-    let out = common::isolated_script(domain, &format!("DIR={}\n{HELPERS}\n{script}", common::quote(dir.to_str().unwrap())));
+    let out = common::isolated_script(domain, &format!("DIR={}\n{HELPERS}\n{}\n{script}", common::quote(dir.to_str().unwrap()), common::WAIT_FOR));
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     (stdout, dir)
@@ -44,7 +40,7 @@ fn stop_a_run_with(domain: u16, signal: &str) -> (String, std::path::PathBuf) {
         r#"
 "$BIN/platoon" run --controller perl --set sim_node.scenario.idm.rows=20000 --record "$DIR/run.mcap" > "$DIR/out" 2> "$DIR/err" &
 launcher=$!
-started "steps of 0.1 s"
+wait_for "steps of 0.1 s" "$DIR/err"
 sleep 1
 echo "nodes $(left | grep -v '^platoon$' | sort | tr '\n' ' ')"
 kill -{signal} $launcher
@@ -138,7 +134,7 @@ echo "short_exit $?"
 # A long run stopped by SIGINT: the bridge and the emulator stop with the rest.
 "$BIN/platoon" run {params} --controller perl --emulator "$DIR/other_port.yaml" > "$DIR/out" 2> "$DIR/err" &
 launcher=$!
-started "robots connected"
+wait_for "robots connected" "$DIR/err"
 sleep 1
 echo "nodes $(left | grep -v '^platoon$' | sort | tr '\n' ' ')"
 kill -INT $launcher
