@@ -9,7 +9,7 @@ use std::process::Command;
 
 /// `platoon run --in-process ARGS...`: (exit success, stdout, stderr).
 fn run(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(common::bin("platoon")).args(["run", "--in-process"]).args(args).output().unwrap();
+    let out = Command::new(common::bin("platoon")).args(["run", "--no-record", "--in-process"]).args(args).output().unwrap();
     (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
 

@@ -36,7 +36,7 @@ pub type PaperResults = Vec<Vec<Vec<platoon_plant::metrics::ErrorMetrics>>>;
 /// trajectories.
 pub fn paper_table() -> Option<(Vec<platoon::paper_table::Test>, PaperResults)> {
     let data = reference_data()?;
-    let base = platoon::config::RunConfig { param_files: vec![repo().join("params/reference_code.yaml")], overrides: vec![] };
+    let base = platoon::config::RunConfig { param_files: vec![repo().join("params/reference_code.yaml")], ..Default::default() };
     let (idm, openacc) = (data.join("IDM_trajectory_1.csv"), data.join("OpenACC_trajectory_1.csv"));
     let tests = platoon::paper_table::paper_tests(&repo().join("params/paper"), Some(&idm), Some(&openacc));
     let results = platoon::paper_table::run_all(&base, &tests, &[1, 2, 3, 4, 5], 2).unwrap();

@@ -13,7 +13,7 @@ fn physics_on_idm_1(error_model: &str) -> Option<platoon_plant::metrics::RunMetr
     let data = common::reference_data()?;
     let repo = common::repo();
     let scenario = repo.join(format!("params/paper/scenario1_{error_model}.yaml"));
-    let mut config = RunConfig { param_files: vec![repo.join("params/reference_code.yaml"), scenario], overrides: vec![] };
+    let mut config = RunConfig { param_files: vec![repo.join("params/reference_code.yaml"), scenario], ..Default::default() };
     let csv = data.join("IDM_trajectory_1.csv");
     config.set(SIM_NODE, "scenario.reference_csv", &format!("{:?}", csv.display().to_string()));
     config.set(SIM_NODE, "sim.seed", "1");

@@ -190,7 +190,7 @@ fn parameter_file(node: &'static str, keys: Vec<String>) -> impl Strategy<Value 
 #[test]
 fn the_parameter_loader_of_every_node_survives_random_parameter_files() {
     let checked = std::sync::atomic::AtomicUsize::new(0);
-    for (node, params) in platoon::nodes::NODES.iter().zip(platoon::param_docs::NodeParams::all()) {
+    for (node, params) in platoon::nodes::NODES.iter().zip(platoon::param_docs::all()) {
         let keys: Vec<String> = params.leaves().into_iter().map(|(k, _)| k).collect();
         let name = node.name;
         proptest!(config(400), |(text in parameter_file(name, keys.clone()))| {

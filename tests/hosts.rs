@@ -76,7 +76,7 @@ fn a_run_split_over_two_hosts_gives_the_metrics_of_one_host() {
     };
     let bag = dir.join("run.mcap");
     let split = json(&["bag", "eval", bag.to_str().unwrap(), "--json"]);
-    let one = json(&["run", "--in-process", "--controller", "perl", "--json"]);
+    let one = json(&["run", "--no-record", "--in-process", "--controller", "perl", "--json"]);
     for key in ["steps", "cae_p", "cae_v", "max_e_p", "max_e_v", "mse_p", "mse_v", "per_vehicle"] {
         assert_eq!(split[0][key], one[key], "{key}");
     }

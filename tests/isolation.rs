@@ -33,7 +33,7 @@ fn metrics(m: &Value) -> Vec<Value> {
 /// run over DDS, which `tests/nodes_over_dds.rs` checks).
 fn solo(seed: u32, args: &[&str]) -> Value {
     let out =
-        std::process::Command::new(common::bin("platoon")).args(["run", "--in-process", "--json", "--seed", &seed.to_string()]).args(args).output().unwrap();
+        std::process::Command::new(common::bin("platoon")).args(["run", "--no-record", "--in-process", "--json", "--seed", &seed.to_string()]).args(args).output().unwrap();
     assert!(out.status.success());
     serde_json::from_slice(&out.stdout).unwrap()
 }
@@ -44,13 +44,13 @@ fn three_concurrent_runs_each_give_their_solo_metrics_in_domains_or_namespaces_o
         "isolation_three",
         r#"
 for s in 1 2 3; do
-  "$BIN/platoon" run --seed $s --json > "$DIR/run$s.json" 2> "$DIR/run$s.err" &
+  "$BIN/platoon" run --no-record --seed $s --json > "$DIR/run$s.json" 2> "$DIR/run$s.err" &
 done
 wait
 for s in 1 2 3; do echo "domain$s $(grep -o 'DDS domain [0-9]*' "$DIR/run$s.err" | head -1)"; done
 # Three platoons in one explicit domain, each under a namespace of its own.
 for s in 1 2 3; do
-  ROS_DOMAIN_ID=5 "$BIN/platoon" run --seed $s --namespace /platoon$s --json > "$DIR/ns$s.json" 2> "$DIR/ns$s.err" &
+  ROS_DOMAIN_ID=5 "$BIN/platoon" run --no-record --seed $s --namespace /platoon$s --json > "$DIR/ns$s.json" 2> "$DIR/ns$s.err" &
 done
 wait
 "#,
@@ -77,10 +77,10 @@ export ROS_DOMAIN_ID=7
 long=$!
 wait_for "DDS domain" "$DIR/long.err"
 # The same domain and namespace: refused at once.
-"$BIN/platoon" run --seed 2 --json > /dev/null 2> "$DIR/same.err"
+"$BIN/platoon" run --no-record --seed 2 --json > /dev/null 2> "$DIR/same.err"
 echo "same_exit $?"
 # Another namespace in the same domain: both platoons run, each its own.
-"$BIN/platoon" run --seed 2 --namespace /second --json > "$DIR/second.json" 2> "$DIR/second.err"
+"$BIN/platoon" run --no-record --seed 2 --namespace /second --json > "$DIR/second.json" 2> "$DIR/second.err"
 echo "second_exit $?"
 wait $long
 echo "long_exit $?"
@@ -89,9 +89,9 @@ echo "long_exit $?"
 ROS_DOMAIN_ID=0 "$BIN/sim_node" --ros-args -p scenario.idm.rows:=100000 > /dev/null 2>&1 &
 stray=$!
 sleep 1
-ROS_DOMAIN_ID=0 "$BIN/platoon" run --json > /dev/null 2> "$DIR/stray.err"
+ROS_DOMAIN_ID=0 "$BIN/platoon" run --no-record --json > /dev/null 2> "$DIR/stray.err"
 echo "stray_exit $?"
-env -u ROS_DOMAIN_ID "$BIN/platoon" run --seed 3 --json > "$DIR/avoid.json" 2> "$DIR/avoid.err"
+env -u ROS_DOMAIN_ID "$BIN/platoon" run --no-record --seed 3 --json > "$DIR/avoid.json" 2> "$DIR/avoid.err"
 echo "avoid_exit $?"
 kill $stray
 "#,
@@ -110,7 +110,7 @@ kill $stray
     assert!(err("stray.err").contains("ROS_DOMAIN_ID=0: namespace / already has publishers of /platoon/state (1)"), "{}", err("stray.err"));
     assert_eq!(common::field(&report, "stray_exit"), "1", "{report}");
     assert_eq!(common::field(&report, "avoid_exit"), "0", "{report}\n{}", err("avoid.err"));
-    assert!(err("avoid.err").contains("[platoon] DDS domain 1,"), "{}", err("avoid.err"));
+    assert!(err("avoid.err").contains("[launch]: DDS domain 1,"), "{}", err("avoid.err"));
     assert_eq!(metrics(&json(&dir, "avoid.json")), metrics(&solo(3, &[])), "the run mixed with the hand-started sim_node");
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -121,7 +121,7 @@ fn a_sim_node_started_by_hand_mid_run_is_refused_and_the_run_keeps_its_metrics()
         "isolation_mid_run",
         r#"
 export ROS_DOMAIN_ID=9
-"$BIN/platoon" run --controller perl --seed 1 --set sim_node.scenario.idm.rows=3000 --json > "$DIR/run.json" 2> "$DIR/run.err" &
+"$BIN/platoon" run --no-record --controller perl --seed 1 --set sim_node.scenario.idm.rows=3000 --json > "$DIR/run.json" 2> "$DIR/run.err" &
 run=$!
 wait_for "steps of 0.1 s" "$DIR/run.err"
 "$BIN/sim_node" --ros-args -p scenario.idm.rows:=100000 > /dev/null 2> "$DIR/stray.err" &
@@ -180,8 +180,8 @@ except ConnectionRefusedError:
 for mode in plain isolated unprivileged; do
   case $mode in
     plain) run="$BIN/platoon run";;
-    isolated) run="$BIN/platoon run --isolate-network";;
-    unprivileged) run="setpriv --reuid=65534 --regid=65534 --clear-groups $BIN/platoon run --isolate-network";;
+    isolated) run="$BIN/platoon run --no-record --isolate-network";;
+    unprivileged) run="setpriv --reuid=65534 --regid=65534 --clear-groups $BIN/platoon run --no-record --isolate-network";;
   esac
   (cd "$DIR" && $run --set sim_node.scenario.idm.rows=3000 --json > "$DIR/$mode.json" 2> "$DIR/$mode.err") &
   run=$!

@@ -91,7 +91,7 @@ fn after_sigkill_the_nodes_go_too_and_timeout_leaves_nothing_running() {
         103,
         "lifecycle_timeout",
         r#"
-timeout 3 "$BIN/platoon" run --set sim_node.scenario.idm.rows=20000 > "$DIR/out" 2> "$DIR/err"
+timeout 3 "$BIN/platoon" run --no-record --set sim_node.scenario.idm.rows=20000 > "$DIR/out" 2> "$DIR/err"
 echo "exit $?"
 settle
 echo "left $(left | tr '\n' ' ')"
@@ -123,16 +123,16 @@ python3 -c "import socket,time; s=socket.socket(); s.bind(('127.0.0.1',47001)); 
 squatter=$!
 sleep 0.5
 start=$(date +%s%N)
-"$BIN/platoon" run {params} --emulator "$DIR/other_port.yaml" --set robot_bridge_node.reference.laps=0.2 > /dev/null 2> "$DIR/busy"
+"$BIN/platoon" run --no-record {params} --emulator "$DIR/other_port.yaml" --set robot_bridge_node.reference.laps=0.2 > /dev/null 2> "$DIR/busy"
 echo "busy_exit $?"
 echo "busy_ms $(( ($(date +%s%N) - start) / 1000000 ))"
 kill $squatter
 # On a port of its own, the bridge finds it; the bridge's own addresses say 47001.
 sed -i 's/47001/47101/' "$DIR/other_port.yaml"
-"$BIN/platoon" run {params} --emulator "$DIR/other_port.yaml" --set robot_bridge_node.reference.laps=0.2 --json > "$DIR/short.json" 2> "$DIR/short.err"
+"$BIN/platoon" run --no-record {params} --emulator "$DIR/other_port.yaml" --set robot_bridge_node.reference.laps=0.2 --json > "$DIR/short.json" 2> "$DIR/short.err"
 echo "short_exit $?"
 # A long run stopped by SIGINT: the bridge and the emulator stop with the rest.
-"$BIN/platoon" run {params} --controller perl --emulator "$DIR/other_port.yaml" > "$DIR/out" 2> "$DIR/err" &
+"$BIN/platoon" run --no-record {params} --controller perl --emulator "$DIR/other_port.yaml" > "$DIR/out" 2> "$DIR/err" &
 launcher=$!
 wait_for "robots connected" "$DIR/err"
 sleep 1

@@ -14,7 +14,7 @@ fn json(out: &std::process::Output) -> Value {
 
 #[test]
 fn a_100_vehicle_platoon_runs_3000_lockstep_steps_over_dds_without_loss_in_flat_memory() {
-    let args = ["run", "--json", "--controller", "perl", "--set", "sim_node.scenario.idm.vehicles=101", "--set", "sim_node.scenario.idm.rows=3006"];
+    let args = ["run", "--no-record", "--json", "--controller", "perl", "--set", "sim_node.scenario.idm.vehicles=101", "--set", "sim_node.scenario.idm.rows=3006"];
     let run = json(&common::isolated(87, &common::bin("platoon"), &args));
     assert_eq!(run["steps"], 3000);
     let d = &run["sim_diagnostics"];
@@ -51,7 +51,7 @@ fn ten_platoons_in_parallel_domains_each_give_the_metrics_of_their_run_alone() {
         r#"cd {}
 PIDS=""
 for k in 0 1 2 3 4 5 6 7 8 9; do
-    ROS_DOMAIN_ID=$((100 + k)) "$BIN/platoon" run --json --controller perl --seed $((k + 1)) > run_$k.json 2> run_$k.log &
+    ROS_DOMAIN_ID=$((100 + k)) "$BIN/platoon" run --no-record --json --controller perl --seed $((k + 1)) > run_$k.json 2> run_$k.log &
     PIDS="$PIDS $!"
 done
 FAILED=0
@@ -68,7 +68,7 @@ exit $FAILED
         let seed = (k + 1).to_string();
         let alone = json(
             &std::process::Command::new(common::bin("platoon"))
-                .args(["run", "--json", "--in-process", "--controller", "perl", "--seed", &seed])
+                .args(["run", "--no-record", "--json", "--in-process", "--controller", "perl", "--seed", &seed])
                 .output()
                 .unwrap(),
         );

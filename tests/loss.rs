@@ -23,7 +23,7 @@ fn lossy_run(domain: u16, percent: u32, args: &[&str]) -> Option<(Value, u64)> {
         r#"nft add table inet loss || exit 41
 nft add chain inet loss in '{{ type filter hook input priority 0; }}' || exit 42
 nft add rule inet loss in meta l4proto udp numgen random mod 100 lt {percent} counter drop || exit 43
-"$BIN/platoon" run --json {} || exit 44
+"$BIN/platoon" run --no-record --json {} || exit 44
 nft list ruleset >&2
 "#,
         args.join(" ")
@@ -40,7 +40,7 @@ const METRICS: [&str; 8] = ["steps", "cae_p", "cae_v", "max_e_p", "max_e_v", "ms
 #[test]
 fn lockstep_runs_lose_nothing_at_10_and_30_percent_packet_loss() {
     let args = ["--controller", "perl", "--set", "sim_node.sim.steps=60", "--set", "sim_node.timing.linger_s=5"];
-    let mut alone = vec!["run", "--json", "--in-process"];
+    let mut alone = vec!["run", "--no-record", "--json", "--in-process"];
     alone.extend(&args[..4]);
     let lossless: Value = serde_json::from_slice(&Command::new(common::bin("platoon")).args(&alone).output().unwrap().stdout).unwrap();
     let runs: Vec<_> = std::thread::scope(|s| {
@@ -89,7 +89,7 @@ fn delayed_run(domain: u16, ms: u32, args: &[&str]) -> Option<Value> {
         r#""$BIN/packet_delay" {ms} &
 DELAY=$!
 iptables -A INPUT -i lo -p udp -j NFQUEUE --queue-num 0 || exit 41
-"$BIN/platoon" run --json {}
+"$BIN/platoon" run --no-record --json {}
 STATUS=$?
 kill $DELAY
 exit $STATUS
@@ -105,7 +105,7 @@ exit $STATUS
 fn a_20_ms_delay_slows_lockstep_runs_without_changing_them_and_makes_real_time_commands_late() {
     let args = ["--controller", "perl", "--set", "sim_node.sim.steps=60"];
     let lossless: Value =
-        serde_json::from_slice(&Command::new(common::bin("platoon")).args(["run", "--json", "--in-process"]).args(args).output().unwrap().stdout).unwrap();
+        serde_json::from_slice(&Command::new(common::bin("platoon")).args(["run", "--no-record", "--json", "--in-process"]).args(args).output().unwrap().stdout).unwrap();
     let Some(run) = delayed_run(93, 20, &args) else { return };
     for key in METRICS {
         assert_eq!(run[key], lossless[key], "{key}");

@@ -11,7 +11,7 @@ use common::{isolated, isolated_script};
 use serde_json::Value;
 
 fn run_json(domain: u16, args: &[&str]) -> Value {
-    let mut all = vec!["run", "--json"];
+    let mut all = vec!["run", "--no-record", "--json"];
     all.extend_from_slice(args);
     let out = isolated(domain, &common::bin("platoon"), &all);
     assert!(out.status.success(), "platoon {all:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
@@ -115,17 +115,17 @@ fn bad_parameter_files_are_refused_with_file_key_value_and_range() {
 
 #[test]
 fn the_launcher_refuses_bad_input_before_starting_anything() {
-    let out = isolated(66, &common::bin("platoon"), &["run", "--set", "platoon_mpc_node.horizon=1"]);
+    let out = isolated(66, &common::bin("platoon"), &["run", "--no-record", "--set", "platoon_mpc_node.horizon=1"]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("command line") && err.contains("horizon = 1") && err.contains("[2, 200]"), "{err}");
-    let out = isolated(66, &common::bin("platoon"), &["run", "--reference", "/nonexistent.csv"]);
+    let out = isolated(66, &common::bin("platoon"), &["run", "--no-record", "--reference", "/nonexistent.csv"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.csv: cannot read"));
-    let out = isolated(66, &common::bin("platoon"), &["run", "--set", "nonode.x=1"]);
+    let out = isolated(66, &common::bin("platoon"), &["run", "--no-record", "--set", "nonode.x=1"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown node `nonode`"));
     // A preview too short for the horizon is caught before the run; unset, it follows it.
-    let out = isolated(66, &common::bin("platoon"), &["run", "--set", "platoon_mpc_node.horizon=10", "--set", "sim_node.sim.preview_steps=8"]);
+    let out = isolated(66, &common::bin("platoon"), &["run", "--no-record", "--set", "platoon_mpc_node.horizon=10", "--set", "sim_node.sim.preview_steps=8"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("needs 11 reference entries"), "{}", String::from_utf8_lossy(&out.stderr));
     let run = run_json(66, &["--in-process", "--set", "platoon_mpc_node.horizon=10", "--set", "sim_node.sim.steps=20"]);

@@ -133,3 +133,50 @@ cat refused.txt >&2
     assert_eq!(changes, [("weights.speed".to_owned(), 3, 20.0)], "{events:?}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The `ros2 param` verbs on a running node: `dump` writes a parameter file that loads back
+/// to the parameters the node was started with, `get` prints one value with its type (or
+/// alone), `list` prints YAML values, and `load` applies what the node accepts and names
+/// what it refuses, failing then.
+#[test]
+fn param_get_list_dump_and_load_work_on_a_running_node() {
+    let dir = common::scratch("param_verbs");
+    std::fs::write(dir.join("load.yaml"), "/platoon_mpc_node:\n  ros__parameters:\n    weights:\n      speed: 20\n      position: -1.0\n").unwrap();
+    let script = format!(
+        r#"cd {dir}
+"$BIN/platoon" run --no-record --set sim_node.scenario.idm.rows=4507 --set platoon_mpc_node.horizon=30 --set platoon_mpc_node.weights.position=0.25 > run.out 2> run.err &
+RUN=$!
+"$BIN/platoon" param dump /platoon_mpc_node > dump.yaml || exit 31
+"$BIN/platoon" param get /platoon_mpc_node horizon > get.txt || exit 32
+"$BIN/platoon" param get /platoon_mpc_node weights.position --hide-type >> get.txt || exit 33
+"$BIN/platoon" param get /platoon_mpc_node no.such.parameter 2> missing.err && exit 34
+"$BIN/platoon" param list /sim_node > list.txt || exit 35
+"$BIN/platoon" param load /platoon_mpc_node load.yaml > load.out 2> load.err && exit 36
+wait $RUN || exit 37
+"#,
+        dir = common::quote(dir.to_str().unwrap())
+    );
+    let out = common::isolated_script(89, &script);
+    let read = |name: &str| std::fs::read_to_string(dir.join(name)).unwrap_or_default();
+    assert!(out.status.success(), "exit {:?}\n{}\n{}", out.status.code(), String::from_utf8_lossy(&out.stderr), read("run.err"));
+
+    let mut set = node_runtime::ParamSet::default();
+    set.add_file(&dir.join("dump.yaml"), "/platoon_mpc_node").unwrap();
+    let dumped: platoon_control::mpc::MpcParams = set.resolve("/platoon_mpc_node", node_runtime::node::RUNTIME_KEYS).unwrap();
+    let mut started = platoon_control::mpc::MpcParams { horizon: 30, ..Default::default() };
+    started.weights.position = 0.25;
+    assert_eq!(dumped, started, "{}", read("dump.yaml"));
+    assert!(read("dump.yaml").starts_with("/platoon_mpc_node:\n  ros__parameters:\n"), "{}", read("dump.yaml"));
+
+    assert_eq!(read("get.txt"), "Integer value is: 30\n0.25\n");
+    assert!(read("missing.err").contains("no parameter `no.such.parameter`"), "{}", read("missing.err"));
+    let list = read("list.txt");
+    assert!(list.lines().any(|l| l == "scenario.idm.rows: 4507") && list.lines().any(|l| l == "timing.mode: \"lockstep\""), "{list}");
+    assert!(!list.contains("Double(") && !list.contains("Integer("), "{list}");
+
+    let load = read("load.out");
+    assert!(load.contains("Set parameter weights.speed successful"), "{load}");
+    assert!(load.contains("Set parameter weights.position failed: parameter weights.position = -1.0 is out of range: [0, 1e6]"), "{load}");
+    assert!(read("load.err").contains("refused 1 of 2 parameters"), "{}", read("load.err"));
+    std::fs::remove_dir_all(&dir).ok();
+}

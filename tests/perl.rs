@@ -12,7 +12,7 @@ use platoon_plant::metrics::ErrorMetrics as RunTotals;
 use platoon_plant::metrics::{evaluate, MetricWindow, RunMetrics};
 
 fn metrics(csv: Option<&std::path::Path>, error_model: &str, perl: bool, seed: u32) -> RunMetrics {
-    let mut config = RunConfig { param_files: vec![common::repo().join("params/reference_code.yaml")], overrides: vec![] };
+    let mut config = RunConfig { param_files: vec![common::repo().join("params/reference_code.yaml")], ..Default::default() };
     if let Some(csv) = csv {
         config.set(SIM_NODE, "scenario.reference_csv", &format!("{:?}", csv.display().to_string()));
     }

@@ -20,6 +20,9 @@ fn run_with(params: &[&str], emulator: &str, controller: &str, extra: &[&str]) -
     let repo = common::repo();
     let mut args: Vec<String> = ["run", "--plant", "robots", "--in-process", "--json", "--controller", controller].map(String::from).into();
     args.extend(extra.iter().map(|a| a.to_string()));
+    if !extra.contains(&"--record") {
+        args.push("--no-record".into());
+    }
     for p in params {
         args.extend(["--params".into(), repo.join(p).display().to_string()]);
     }

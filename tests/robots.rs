@@ -38,8 +38,8 @@ fn start_emulator(yaml: &str) -> Emulator {
     let mut ports = Vec::new();
     while ports.len() < robots {
         let line = lines.next().expect("emulator output").unwrap();
-        // "[zumo_emulator] robot 1 listening on 127.0.0.1:40123"
-        if let Some(rest) = line.strip_prefix("[zumo_emulator] robot ") {
+        // "[INFO] [1765000000.123456789] [zumo_emulator]: robot 1 listening on 127.0.0.1:40123"
+        if let Some(rest) = line.split_once("[zumo_emulator]: robot ").map(|(_, r)| r).filter(|r| r.contains(" listening on ")) {
             let (id, addr) = rest.split_once(" listening on ").unwrap();
             ports.push((id.parse().unwrap(), addr.rsplit(':').next().unwrap().parse().unwrap()));
         }
@@ -425,6 +425,7 @@ fn platoon_run_drives_emulated_robots() {
     let params = common::repo().join("params/robots_platoon.yaml");
     let args = [
         "run",
+        "--no-record",
         "--plant",
         "robots",
         "--emulator",
@@ -454,7 +455,7 @@ fn platoon_run_drives_emulated_robots() {
     let virtual_time: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!((virtual_time["steps"].clone(), virtual_time["mode"].clone()), (69.into(), "in-process".into()));
     assert!((virtual_time["max_e_p"].as_f64().unwrap() - run["max_e_p"].as_f64().unwrap()).abs() < 0.05, "{virtual_time} vs {run}");
-    let refused = Command::new(common::bin("platoon")).args(["run", "--plant", "robots", "--in-process", "--reference", "x.csv"]).output().unwrap();
+    let refused = Command::new(common::bin("platoon")).args(["run", "--no-record", "--plant", "robots", "--in-process", "--reference", "x.csv"]).output().unwrap();
     assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("drop --reference"));
     std::fs::remove_dir_all(&dir).ok();
 }

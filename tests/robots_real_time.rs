@@ -18,6 +18,7 @@ fn over_dds_and_tcp_in_real_time_offset_free_tracks_every_robot_better_than_perl
         std::thread::spawn(move || {
             let args = [
                 "run",
+                "--no-record",
                 "--plant",
                 "robots",
                 "--json",

@@ -107,7 +107,7 @@ fn a_run_that_collides_fails_and_says_so_in_process_over_dds_and_in_its_bag() {
     assert!(row.contains(&format!("{below} (d_min 5 m)")), "{table}");
 
     // Over DDS: the same metrics, and the simulator's own count on /diagnostics.
-    let dds = run(&[]);
+    let dds = run(&["--no-record"]);
     assert!(!dds.status.success());
     let d: Value = serde_json::from_slice(&dds.stdout).unwrap();
     assert_eq!((d["collisions"].as_u64(), d["min_gap_m"].as_f64()), (Some(collisions), Some(min_gap)));
@@ -135,7 +135,7 @@ fn every_controller_keeps_its_distance_braking_to_a_stop_at_the_limit_and_in_sto
     for (scenario, csv) in &scenarios {
         for profile in [None, Some(reference_code.to_str().unwrap())] {
             for (name, controller) in &runs {
-                let mut args = vec!["run", "--in-process", "--json", "--reference", csv.to_str().unwrap()];
+                let mut args = vec!["run", "--no-record", "--in-process", "--json", "--reference", csv.to_str().unwrap()];
                 args.extend(controller);
                 args.extend(profile.iter().flat_map(|p| ["--params", p]));
                 let out = Command::new(common::bin("platoon")).args(&args).output().unwrap();
@@ -216,7 +216,7 @@ fn where_the_mpc_brakes_at_a_min_no_learned_correction_weakens_the_braking() {
 #[test]
 fn the_controllers_keep_their_distance_on_the_built_in_scenario() {
     for controller in &platoon::controllers::CONTROLLERS {
-        let out = Command::new(common::bin("platoon")).args(["run", "--in-process", "--controller", controller.name, "--json"]).output().unwrap();
+        let out = Command::new(common::bin("platoon")).args(["run", "--no-record", "--in-process", "--controller", controller.name, "--json"]).output().unwrap();
         assert!(out.status.success(), "{}: {}", controller.name, String::from_utf8_lossy(&out.stderr));
         let m: Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(m["collisions"], 0, "{}: {m}", controller.name);

@@ -57,6 +57,8 @@ impl std::fmt::Display for Finding {
 pub enum BagError {
     #[error("{path}: cannot create the bag: {source}")]
     Create { path: PathBuf, source: std::io::Error },
+    #[error("{path}: the bag exists already; give another name, or allow overwriting it")]
+    Exists { path: PathBuf },
     #[error("{path}: cannot read: {source}")]
     Read { path: PathBuf, source: std::io::Error },
     #[error("{path}: {message}")]
@@ -203,9 +205,16 @@ pub struct BagWriter {
 
 impl BagWriter {
     /// Creates `path`; `chunk_size` bytes of messages are compressed and written per chunk,
-    /// so a writer killed mid-run leaves every completed chunk readable.
-    pub fn create(path: &Path, chunk_size: u64) -> Result<Self, BagError> {
-        let file = File::create(path).map_err(|source| BagError::Create { path: path.to_owned(), source })?;
+    /// so a writer killed mid-run leaves every completed chunk readable. An existing file is
+    /// refused unless `overwrite` (as `ros2 bag record` refuses an existing bag).
+    pub fn create(path: &Path, chunk_size: u64, overwrite: bool) -> Result<Self, BagError> {
+        let file = std::fs::OpenOptions::new().write(true).create_new(!overwrite).create(overwrite).truncate(overwrite).open(path).map_err(|source| {
+            if source.kind() == std::io::ErrorKind::AlreadyExists {
+                BagError::Exists { path: path.to_owned() }
+            } else {
+                BagError::Create { path: path.to_owned(), source }
+            }
+        })?;
         let mcap = mcap::WriteOptions::new()
             .profile("ros2")
             .library("platoon_bag")
@@ -347,7 +356,7 @@ mod tests {
     #[test]
     fn a_bag_cut_between_two_chunks_is_read_as_unfinished() {
         let path = std::env::temp_dir().join(format!("platoon_bag_cut_{}.mcap", std::process::id()));
-        let mut writer = BagWriter::create(&path, 1 << 16).unwrap();
+        let mut writer = BagWriter::create(&path, 1 << 16, false).unwrap();
         let clock = [&[0u8, 1, 0, 0][..], &1i32.to_le_bytes(), &0u32.to_le_bytes()].concat();
         let qos = RecordedQos { reliable: true, transient_local: false, depth: 10 };
         for _ in 0..3 {

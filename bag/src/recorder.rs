@@ -11,8 +11,11 @@ use serde::{Deserialize, Serialize};
 #[serde(default, deny_unknown_fields)]
 pub struct RecorderParams {
     /// Bag file to write; empty writes `bags/run_<UTC date>_<time>.mcap` (the folder is
-    /// created).
+    /// created; `_2`, `_3`, ... are added where that name is taken).
     pub output: String,
+    /// Replace an existing bag at `output`; by default it is refused, as `ros2 bag record`
+    /// refuses one.
+    pub overwrite: bool,
     /// Topics to record (names resolved in the node's namespace); empty records every topic
     /// whose message definition is known.
     pub topics: Vec<String>,
@@ -39,6 +42,7 @@ impl Default for RecorderParams {
     fn default() -> Self {
         Self {
             output: String::new(),
+            overwrite: false,
             topics: Vec::new(),
             topic_regex: String::new(),
             chunk_size_bytes: 256 * 1024,
@@ -70,11 +74,15 @@ impl RecorderParams {
         Ok(Selection { topics: self.topics.iter().map(|t| resolve(t)).collect(), regex })
     }
 
-    /// The bag to write: `output`, or a new name under `bags/` stamped with `now`.
+    /// The bag to write: `output`, or the first free name under `bags/` stamped with `now`.
     pub fn output_path(&self, now: std::time::SystemTime) -> PathBuf {
         if self.output.is_empty() {
             let stamp: String = humantime::format_rfc3339_seconds(now).to_string().chars().filter(|c| c.is_ascii_digit() || *c == 'T').collect();
-            PathBuf::from("bags").join(format!("run_{}.mcap", stamp.replace('T', "_")))
+            let stamp = stamp.replace('T', "_");
+            (1..)
+                .map(|n| PathBuf::from("bags").join(if n == 1 { format!("run_{stamp}.mcap") } else { format!("run_{stamp}_{n}.mcap") }))
+                .find(|p| !p.exists())
+                .expect("some name is free")
         } else {
             PathBuf::from(&self.output)
         }

@@ -2,6 +2,7 @@
 //! typed structs, loopback-only DDS by default, QoS per topic kind, and diagnostics.
 
 pub mod diagnostics;
+pub mod log;
 pub mod node;
 pub mod pairing;
 pub mod params;

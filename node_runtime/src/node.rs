@@ -8,13 +8,14 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::{bail, Context as _};
 use platoon_msgs::{Clock, RosMessage, Time};
-pub use ros2_client::ros2::LogLevel;
+pub use crate::log::LogLevel;
 use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, Publisher, QosProfile, RosoutRaw, Subscription};
 use rustdds::DomainParticipantBuilder;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use serde_json::Value;
 
+use crate::log::{logger_name, LogConfig, Throttle};
 use crate::params::{ParamError, ParamSet};
 use crate::qos::TopicKind;
 
@@ -39,11 +40,15 @@ pub struct NodeArgs {
     pub param_files: Vec<PathBuf>,
     /// `name:=value` texts of `-p`, in order.
     pub param_assignments: Vec<String>,
-    /// Arguments outside `--ros-args`.
-    pub other: Vec<String>,
     /// The DDS domain; `None`: `ROS_DOMAIN_ID` ([`domain_id`]).
     pub domain: Option<u16>,
+    /// Level and outputs of the node's log (`--log-level`, `--disable-*-logs`).
+    pub log: LogConfig,
 }
+
+/// The usage line every node shares; `--help` prints it after the node's own text.
+const USAGE: &str = "[--ros-args [--params-file FILE]... [-p NAME:=VALUE]... [-r FROM:=TO]... [-r __node:=NAME] [-r __ns:=NAMESPACE]
+        [--log-level [LOGGER:=]debug|info|warn|error|fatal] [--disable-stdout-logs] [--disable-rosout-logs]]";
 
 impl NodeArgs {
     /// Parses `argv` (program name first) as `ros2 run` passes it.
@@ -76,15 +81,26 @@ impl NodeArgs {
             .filter(|p| p.node_name.as_deref().is_none_or(|n| n == name))
             .map(|p| format!("{}:={}", p.name, yaml_text(&p.value)))
             .collect();
-        Ok(Self { name, namespace, remaps, param_files: ros.param_files.clone(), param_assignments, other: other.into_iter().skip(1).collect(), domain: None })
+        if let Some(arg) = other.get(1) {
+            bail!("unexpected argument `{}` (node arguments go after --ros-args; --help lists them)", param_schema::shown(arg));
+        }
+        let log = LogConfig::from_ros_args(&ros, &logger_name(&namespace, &name), &name);
+        Ok(Self { name, namespace, remaps, param_files: ros.param_files.clone(), param_assignments, domain: None, log })
     }
 
     /// Parses `argv` and resolves the node's typed parameters `T` from its parameter files
-    /// and `-p` assignments (the runtime's own keys left out).
-    pub fn load<T>(default_name: &str, argv: &[String]) -> anyhow::Result<(Self, ParamSet, T)>
+    /// and `-p` assignments (the runtime's own keys left out). With `-h` or `--help` (before
+    /// `--ros-args`) it prints `about`, the usage and every parameter with its default,
+    /// unit and range, and exits with 0, before any DDS.
+    pub fn load<T>(default_name: &'static str, about: &str, argv: &[String]) -> anyhow::Result<(Self, ParamSet, T)>
     where
-        T: Serialize + DeserializeOwned + Default,
+        T: Serialize + DeserializeOwned + Default + schemars::JsonSchema,
     {
+        if argv.iter().skip(1).take_while(|a| *a != "--ros-args").any(|a| a == "-h" || a == "--help") {
+            let params = param_schema::docs::NodeParams::of::<T>(default_name);
+            print!("{default_name}: {about}\n\nUsage: {default_name} {USAGE}\n\nParameters:\n{}", params.help());
+            std::process::exit(0);
+        }
         let args = Self::parse(default_name, argv)?;
         let set = args.param_set()?;
         let params = set.resolve(&args.fully_qualified_name(), RUNTIME_KEYS)?;
@@ -188,6 +204,9 @@ pub struct RosNode {
     pub node: Node,
     /// Latest `/clock` time [ns] under `use_sim_time` (0 before the first message).
     sim_time_ns: Arc<AtomicI64>,
+    /// The node's logger name (`p1.sim_node`), as ROS 2 names it.
+    logger: String,
+    throttle: Throttle,
 }
 
 impl RosNode {
@@ -281,7 +300,7 @@ impl RosNode {
         }
         let participant = builder.build().context("cannot create the DDS participant")?;
         let context = Context::from_domain_participant(participant).context("cannot create the ROS 2 context")?;
-        let mut options = NodeOptions::new().enable_rosout(true).parameter_validator(validator);
+        let mut options = NodeOptions::new().enable_rosout(args.log.rosout).parameter_validator(validator);
         if let Some(action) = set_action {
             options = options.parameter_set_action(action);
         }
@@ -296,13 +315,14 @@ impl RosNode {
         }
         running.store(true, Ordering::Relaxed);
         let spinner = node.spinner().context("cannot start the node's spinner")?;
-        let who = args.fully_qualified_name();
+        let logger = logger_name(&args.namespace, &args.name);
+        let who = logger.clone();
         tokio::spawn(async move {
             if let Err(e) = spinner.spin().await {
-                eprintln!("[{who}] ROS 2 spinner stopped (parameter services, graph): {e:?}");
+                crate::log::console(LogLevel::Error, &who, &format!("the ROS 2 spinner stopped (parameter services, graph): {e}"));
             }
         });
-        let mut this = Self { args, use_sim_time, context, node, sim_time_ns: Arc::new(AtomicI64::new(0)) };
+        let mut this = Self { args, use_sim_time, context, node, sim_time_ns: Arc::new(AtomicI64::new(0)), logger, throttle: Throttle::default() };
         if use_sim_time {
             let clock = this.subscription::<Clock>("/clock", TopicKind::Clock)?;
             let sim_time_ns = this.sim_time_ns.clone();
@@ -315,6 +335,11 @@ impl RosNode {
             });
         }
         Ok(this)
+    }
+
+    /// The node's logger name (`p1.sim_node`), as ROS 2 names it.
+    pub fn logger(&self) -> &str {
+        &self.logger
     }
 
     /// For the node that publishes `/clock` itself (its own messages never reach it):
@@ -334,11 +359,32 @@ impl RosNode {
         }
     }
 
-    /// Logs to `/rosout` (stamped with [`RosNode::now`]) and to standard error.
+    /// Logs to `/rosout` (stamped with [`RosNode::now`]) and to standard error in the ROS 2
+    /// console format, where `--log-level` and the `--disable-*-logs` flags let it.
     pub fn log(&self, level: LogLevel, message: &str) {
-        eprintln!("[{level:?}] [{}]: {message}", self.args.fully_qualified_name());
-        let stamp = ros2_client::builtin_interfaces::Time::from_nanos(self.now().to_nanos());
-        self.node.rosout_raw(stamp, level, self.node.base_name(), message, file!(), "", line!());
+        if !self.args.log.enabled(level) {
+            return;
+        }
+        if self.args.log.console {
+            crate::log::console(level, &self.logger, message);
+        }
+        if self.args.log.rosout {
+            let stamp = ros2_client::builtin_interfaces::Time::from_nanos(self.now().to_nanos());
+            self.node.rosout_raw(stamp, level, &self.logger, message, file!(), "", line!());
+        }
+    }
+
+    /// Logs messages of one kind (`key`) at most once per `period_s` of the node's time
+    /// [s], as `RCLCPP_WARN_THROTTLE`; a message that passes says how many were held back.
+    pub fn log_throttled(&self, level: LogLevel, key: &str, period_s: f64, message: &str) {
+        if !self.args.log.enabled(level) {
+            return;
+        }
+        match self.throttle.pass(key, self.now().to_nanos(), (period_s * 1e9) as i64) {
+            Some(0) => self.log(level, message),
+            Some(held) => self.log(level, &format!("{message} ({held} more like it since the last)")),
+            None => {}
+        }
     }
 
     fn topic<M: RosMessage>(&mut self, topic: &str, kind: TopicKind) -> anyhow::Result<(rustdds::Topic, QosProfile)> {
@@ -413,8 +459,9 @@ impl<T: Clone> LiveParams<T> {
     }
 }
 
-/// A ROS 2 parameter value as the value of a parameter file.
-fn json_of(v: &ParameterValue) -> Option<Value> {
+/// A ROS 2 parameter value as the value of a parameter file (`None`: not set, or a byte
+/// array, which no parameter file here holds).
+pub fn json_of(v: &ParameterValue) -> Option<Value> {
     Some(match v {
         ParameterValue::Boolean(b) => Value::Bool(*b),
         ParameterValue::Integer(i) => Value::from(*i),

@@ -3,6 +3,8 @@
 //! [`check`] validates values against that schema; `platoon param schema` writes it out as
 //! JSON Schema, the defaults as a parameter file, and the README's tables from it.
 
+pub mod docs;
+
 use schemars::JsonSchema;
 use serde::Serialize;
 use serde_json::Value;

@@ -26,6 +26,8 @@ pub struct RunConfig {
     pub param_files: Vec<PathBuf>,
     /// Applied after the files, in order.
     pub overrides: Vec<Override>,
+    /// `--log-level` values every node is given (`warn`, `sim_node:=debug`).
+    pub log_levels: Vec<String>,
 }
 
 /// One node's `key:=value`, and where it came from (errors name it).
@@ -72,6 +74,9 @@ impl RunConfig {
     /// The command line that gives `node` these parameters.
     pub fn node_args(&self, node: &str) -> Vec<String> {
         let mut args = vec!["--ros-args".to_owned()];
+        for level in &self.log_levels {
+            args.extend(["--log-level".to_owned(), level.clone()]);
+        }
         for f in &self.param_files {
             args.push("--params-file".into());
             args.push(f.display().to_string());

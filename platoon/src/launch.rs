@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use anyhow::{bail, Context as _};
 use futures::{FutureExt as _, StreamExt};
+use node_runtime::log::LogLevel;
 use node_runtime::stop::{Stop, StopSignals};
 use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
@@ -58,6 +59,12 @@ fn spawn(name: &str, args: Vec<String>, stderr: Stdio, domain: u16) -> anyhow::R
 /// How long a node has after SIGINT before it is killed [s].
 const STOP_GRACE_S: u64 = 5;
 
+/// A line of the launcher's own, in the ROS 2 console format under the name `launch`, as
+/// `ros2 launch` logs.
+fn log(level: LogLevel, message: &str) {
+    node_runtime::log::console(level, "launch", message);
+}
+
 /// Stops node processes as Ctrl-C stops ROS 2 nodes: SIGINT to each, then SIGKILL to those
 /// still running after [`STOP_GRACE_S`].
 async fn stop_nodes(children: &mut [(&'static str, &mut Child)]) {
@@ -69,7 +76,7 @@ async fn stop_nodes(children: &mut [(&'static str, &mut Child)]) {
     let deadline = tokio::time::Instant::now() + Duration::from_secs(STOP_GRACE_S);
     for (name, child) in children.iter_mut() {
         if tokio::time::timeout_at(deadline, child.wait()).await.is_err() {
-            eprintln!("[platoon] {name} did not stop within {STOP_GRACE_S} s of SIGINT: killed");
+            log(LogLevel::Warn, &format!("{name} did not stop within {STOP_GRACE_S} s of SIGINT: killed"));
             child.start_kill().ok();
             child.wait().await.ok();
         }
@@ -187,7 +194,7 @@ async fn claim_domain(args: &NodeArgs, namespace: &str) -> anyhow::Result<(RosNo
                 foreign.join(", ")
             );
         }
-        eprintln!("[platoon] domain {domain} has publishers of {}: trying the next domain", foreign.join(", "));
+        log(LogLevel::Info, &format!("domain {domain} has publishers of {}: trying the next domain", foreign.join(", ")));
     }
     bail!("no DDS domain in {first}..={last} is free of other platoon runs in namespace {namespace}")
 }
@@ -331,11 +338,19 @@ impl Plant {
     }
 }
 
+/// The bag a run is recorded to.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    pub path: PathBuf,
+    /// Replace a bag that exists; by default the recorder refuses it.
+    pub overwrite: bool,
+}
+
 /// Runs the configured scenario over DDS and returns what the launcher saw. All nodes,
 /// the launcher's own included, run in `namespace`.
 /// The nodes of `controller` run beside the plant; with the residual learner among them the
 /// plant applies its residual.
-/// With `bag_path`, `platoon_recorder` runs too and writes every topic to that MCAP bag; a
+/// With `recording`, `platoon_recorder` runs too and writes every topic to that MCAP bag; a
 /// recording that fails midway is reported in [`Observations::recording_error`].
 /// The plant also waits for `external_subscribers` subscribers of the state from outside.
 pub async fn run_dds(
@@ -344,7 +359,7 @@ pub async fn run_dds(
     steps: u64,
     namespace: &str,
     controller: &Controller,
-    bag_path: Option<&Path>,
+    recording: Option<&Recording>,
     external_subscribers: u32,
 ) -> anyhow::Result<(RunRecord, Observations)> {
     // From the start, so that a signal during start-up is not lost.
@@ -352,7 +367,7 @@ pub async fn run_dds(
     let ns_remap = format!("__ns:={namespace}");
     let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_launcher", "-r", &ns_remap].map(String::from).into();
     let (mut node, domain, _domain_lock) = claim_domain(&NodeArgs::parse("platoon_launcher", &argv)?, namespace).await?;
-    eprintln!("[platoon] DDS domain {domain}, namespace {namespace} (ROS_DOMAIN_ID={domain} to join the run)");
+    log(LogLevel::Info, &format!("DDS domain {domain}, namespace {namespace} (ROS_DOMAIN_ID={domain} to join the run)"));
     let spawn = |name: &str, args: Vec<String>, stderr: Stdio| spawn(name, args, stderr, domain);
     let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
     let commands = node.subscription::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
@@ -369,8 +384,8 @@ pub async fn run_dds(
     };
     let mut diag_stream = std::pin::pin!(diagnostics.async_stream());
     let recorder_name = format!("{}/{RECORDER_NODE}", namespace.trim_end_matches('/'));
-    let mut recorder = match bag_path {
-        Some(path) => {
+    let mut recorder = match recording {
+        Some(Recording { path, overwrite }) => {
             let mut args = node_args(RECORDER_NODE, config);
             // The simulator is the clock: log times are simulation times.
             let sim_time = *plant == Plant::Sim;
@@ -384,6 +399,8 @@ pub async fn run_dds(
                 format!("use_sim_time:={sim_time}"),
                 "-p".to_owned(),
                 format!("topic_regex:={}", serde_json::to_string(&own)?),
+                "-p".to_owned(),
+                format!("overwrite:={overwrite}"),
             ]);
             let mut child = spawn(RECORDER_NODE, args, Stdio::inherit())?;
             wait_for_recorder(&mut child, &mut diag_stream, &recorder_name).await?;
@@ -487,7 +504,7 @@ pub async fn run_dds(
             signal = stop.recv(), if seen.stopped_by.is_none() => {
                 // The plant first, then what it sent is taken in as at a normal end.
                 seen.stopped_by = Some(signal);
-                eprintln!("[platoon] {}: stopping the run after {} states", signal.name(), state_msgs.len());
+                log(LogLevel::Info, &format!("{}: stopping the run after {} states", signal.name(), state_msgs.len()));
                 if sim_exit.is_none() {
                     stop_nodes(std::slice::from_mut(&mut (plant_node, &mut sim))).await;
                 }
@@ -499,8 +516,8 @@ pub async fn run_dds(
     let mut nodes: Vec<(&'static str, &mut Child)> = controllers.iter_mut().map(|(name, c)| (*name, c)).collect();
     nodes.extend(emulator.as_mut().map(|e| (EMULATOR, e)));
     stop_nodes(&mut nodes).await;
-    if let (Some(child), Some(path)) = (recorder.take(), bag_path) {
-        match stop_recorder(child, path).await {
+    if let (Some(child), Some(r)) = (recorder.take(), recording) {
+        match stop_recorder(child, &r.path).await {
             Ok(counts) => seen.recorded = Some(counts),
             Err(e) => seen.recording_error = Some(e),
         }

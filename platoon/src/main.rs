@@ -59,10 +59,43 @@ enum ParamCmd {
         #[arg(long, default_value_t = 10.0)]
         timeout: f64,
     },
-    /// Print every parameter of a running node with its value.
+    /// Print every parameter of a running node with its value (`name: value`, YAML).
     List {
         /// Fully qualified node name, e.g. /sim_node.
         node: String,
+        /// Give up after this many seconds [s].
+        #[arg(long, default_value_t = 10.0)]
+        timeout: f64,
+    },
+    /// Print one parameter of a running node, as `ros2 param get` does.
+    Get {
+        /// Fully qualified node name, e.g. /platoon_mpc_node.
+        node: String,
+        /// Dotted parameter name, e.g. weights.speed.
+        name: String,
+        /// Print the value only (YAML), not its type.
+        #[arg(long)]
+        hide_type: bool,
+        /// Give up after this many seconds [s].
+        #[arg(long, default_value_t = 10.0)]
+        timeout: f64,
+    },
+    /// Print every parameter of a running node as a parameter file (YAML as `ros2 param
+    /// dump` writes it, which --params-file and `param load` read back).
+    Dump {
+        /// Fully qualified node name, e.g. /platoon_mpc_node.
+        node: String,
+        /// Give up after this many seconds [s].
+        #[arg(long, default_value_t = 10.0)]
+        timeout: f64,
+    },
+    /// Set the parameters a file gives a running node (its section or `/**`), as `ros2 param
+    /// load` does: each is applied or refused with the node's reason.
+    Load {
+        /// Fully qualified node name, e.g. /platoon_mpc_node.
+        node: String,
+        /// A parameter file (as `param dump` writes).
+        file: PathBuf,
         /// Give up after this many seconds [s].
         #[arg(long, default_value_t = 10.0)]
         timeout: f64,
@@ -132,6 +165,71 @@ enum BagCmd {
     },
 }
 
+/// `platoon run`'s options.
+#[derive(clap::Args)]
+struct RunArgs {
+    /// ROS 2 parameter file(s), applied in order (later wins).
+    #[arg(long = "params", value_name = "FILE")]
+    params: Vec<PathBuf>,
+    /// Override one parameter: NODE.PARAM=VALUE, e.g. platoon_mpc_node.horizon=10.
+    #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
+    set: Vec<String>,
+    /// Reference speed CSV (`Time,Speed_1,...`); default: the built-in IDM scenario.
+    #[arg(long, value_name = "CSV")]
+    reference: Option<PathBuf>,
+    /// Actuator error model of the simulator.
+    #[arg(long, value_enum)]
+    error_model: Option<ErrorModel>,
+    /// The controller: the MPC alone, or with a learner. Several (`physics,offset_free`)
+    /// run one after the other on the same scenario and seed, compared in one table.
+    #[arg(long, default_value = "physics", value_delimiter = ',', value_parser = Controller::value_parser())]
+    controller: Vec<&'static Controller>,
+    /// Seed of the actuator noise and of the learner's initialization and shuffling.
+    #[arg(long)]
+    seed: Option<u32>,
+    /// What produces the state: the simulator, or robots through robot_bridge_node.
+    #[arg(long, value_enum, default_value = "sim")]
+    plant: PlantKind,
+    /// With --plant robots: serve the robots with zumo_emulator and this configuration.
+    #[arg(long, value_name = "YAML")]
+    emulator: Option<PathBuf>,
+    /// Run the cores in this process instead of as ROS 2 nodes over DDS. With --plant
+    /// robots: emulated robots in virtual time (default robots where the bridge expects
+    /// them, unless --emulator gives a configuration).
+    #[arg(long)]
+    in_process: bool,
+    /// The MCAP bag the run is recorded to (default: bags/run_<UTC date>_<time>.mcap):
+    /// every topic, by platoon_recorder; an in-process run writes the messages its nodes
+    /// would publish. An existing bag is refused unless --overwrite.
+    #[arg(long, value_name = "FILE.mcap", num_args = 0..=1, conflicts_with = "no_record")]
+    record: Option<Option<PathBuf>>,
+    /// Record nothing.
+    #[arg(long)]
+    no_record: bool,
+    /// Replace the bag given by --record if it exists.
+    #[arg(long, requires = "record")]
+    overwrite: bool,
+    /// ROS 2 namespace of all nodes (DDS runs only).
+    #[arg(long, default_value = "/")]
+    namespace: String,
+    /// Also wait for this many subscribers of the state from outside the launch (a ROS 2
+    /// monitor, say) before the first step, so that they see every step (DDS runs only).
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    external_subscribers: u32,
+    /// Run the launcher and its nodes in a network namespace of their own with only
+    /// loopback (DDS runs): nothing outside the run can reach their sockets, which DDS
+    /// binds to every address; nothing outside sees the run either.
+    #[arg(long)]
+    isolate_network: bool,
+    /// Log level of every node (`warn`), or of one (`sim_node:=debug`), as after
+    /// `--ros-args --log-level` (repeatable; DDS runs).
+    #[arg(long, value_name = "[NODE:=]LEVEL")]
+    log_level: Vec<String>,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Recorded runs (MCAP bags).
@@ -179,110 +277,68 @@ enum Cmd {
         #[arg(long, default_value_t = 10)]
         top: usize,
     },
-    /// Run a scenario in lockstep and print CAE, maximum error and MSE of position and speed.
-    Run {
-        /// ROS 2 parameter file(s), applied in order (later wins).
-        #[arg(long = "params", value_name = "FILE")]
-        params: Vec<PathBuf>,
-        /// Override one parameter: NODE.PARAM=VALUE, e.g. platoon_mpc_node.horizon=10.
-        #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
-        set: Vec<String>,
-        /// Reference speed CSV (`Time,Speed_1,...`); default: the built-in IDM scenario.
-        #[arg(long, value_name = "CSV")]
-        reference: Option<PathBuf>,
-        /// Actuator error model of the simulator.
-        #[arg(long, value_enum)]
-        error_model: Option<ErrorModel>,
-        /// The controller: the MPC alone, or with a learner.
-        #[arg(long, default_value = "physics", value_parser = Controller::value_parser())]
-        controller: &'static Controller,
-        /// Seed of the actuator noise and of the learner's initialization and shuffling.
-        #[arg(long)]
-        seed: Option<u32>,
-        /// What produces the state: the simulator, or robots through robot_bridge_node.
-        #[arg(long, value_enum, default_value = "sim")]
-        plant: PlantKind,
-        /// With --plant robots: serve the robots with zumo_emulator and this configuration.
-        #[arg(long, value_name = "YAML")]
-        emulator: Option<PathBuf>,
-        /// Run the cores in this process instead of as ROS 2 nodes over DDS. With --plant
-        /// robots: emulated robots in virtual time (default robots where the bridge expects
-        /// them, unless --emulator gives a configuration).
-        #[arg(long)]
-        in_process: bool,
-        /// Record every topic of the run to this MCAP bag with platoon_recorder; an
-        /// in-process run writes the messages its nodes would publish. Without a name, to
-        /// bags/run_<date>_<time>.mcap.
-        #[arg(long, value_name = "FILE.mcap", num_args = 0..=1, default_missing_value = "")]
-        record: Option<PathBuf>,
-        /// ROS 2 namespace of all nodes (DDS runs only).
-        #[arg(long, default_value = "/")]
-        namespace: String,
-        /// Also wait for this many subscribers of the state from outside the launch (a ROS 2
-        /// monitor, say) before the first step, so that they see every step (DDS runs only).
-        #[arg(long, value_name = "N", default_value_t = 0)]
-        external_subscribers: u32,
-        /// Run the launcher and its nodes in a network namespace of their own with only
-        /// loopback (DDS runs): nothing outside the run can reach their sockets, which DDS
-        /// binds to every address; nothing outside sees the run either.
-        #[arg(long)]
-        isolate_network: bool,
-        /// Print one JSON object instead of a table.
-        #[arg(long)]
-        json: bool,
-    },
+    /// Run a scenario in lockstep and print CAE, maximum error and MSE of position and speed;
+    /// with several controllers, one after the other and side by side.
+    Run(RunArgs),
 }
 
-fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observations>, json: bool) {
-    let mode = if seen.is_some() { "dds" } else { "in-process" };
+/// One run as the JSON object `--json` prints.
+fn run_json(o: &Outcome) -> serde_json::Value {
+    let (record, seen) = (&o.record, o.seen.as_ref());
     let solver = platoon::bag_eval::solver_stats(record);
-    if json {
-        let mut v = serde_json::to_value(m).expect("metrics serialize");
-        let obj = v.as_object_mut().expect("object");
-        obj.insert("steps".into(), record.states.len().into());
-        obj.insert("mode".into(), mode.into());
-        obj.insert("wall_time_s".into(), wall_s.into());
-        obj.insert("solve_time_median_s".into(), solver.solve_time_median_s.into());
-        obj.insert("solve_time_p99_s".into(), solver.solve_time_p99_s.into());
-        obj.insert("fallbacks".into(), solver.fallbacks.into());
-        obj.insert("relaxed".into(), solver.relaxed.into());
-        obj.insert("full_braking".into(), solver.full_braking.into());
-        let retrains: Vec<serde_json::Value> = record
-            .retrains
-            .iter()
-            .map(|r| {
-                serde_json::json!({"step": r.step, "model_version": r.model_version, "samples": r.samples, "train_loss": r.train_loss,
-                    "validation_loss": r.validation_loss, "train_time_s": r.train_time_s, "accepted": r.accepted, "reason": r.reason})
-            })
-            .collect();
-        obj.insert("retrains".into(), retrains.into());
-        if let Some(signal) = seen.and_then(|s| s.stopped_by) {
-            obj.insert("partial".into(), true.into());
-            obj.insert("stopped_by".into(), signal.name().into());
-        }
-        if let Some(seen) = seen {
-            let diag: serde_json::Map<String, serde_json::Value> =
-                seen.sim_status.iter().flat_map(|s| s.values.iter().map(|kv| (kv.key.clone(), kv.value.clone().into()))).collect();
-            obj.insert("sim_diagnostics".into(), diag.into());
-            obj.insert("clock_ns".into(), seen.clock_ns.clone().into());
-            obj.insert("memory".into(), serde_json::to_value(&seen.memory).expect("memory serializes"));
-            if let Some(counts) = &seen.recorded {
-                obj.insert("recorded".into(), serde_json::to_value(counts).expect("counts serialize"));
-            }
-            let rosout: Vec<serde_json::Value> =
-                seen.rosout.iter().map(|(t, name, msg)| serde_json::json!({"stamp_ns": t, "name": name, "msg": msg})).collect();
-            obj.insert("rosout".into(), rosout.into());
-        }
-        println!("{v}");
-        return;
+    let mut v = serde_json::to_value(&o.metrics).expect("metrics serialize");
+    let obj = v.as_object_mut().expect("object");
+    obj.insert("controller".into(), o.controller.name.into());
+    obj.insert("steps".into(), record.states.len().into());
+    obj.insert("mode".into(), if seen.is_some() { "dds" } else { "in-process" }.into());
+    obj.insert("wall_time_s".into(), o.wall_s.into());
+    obj.insert("solve_time_median_s".into(), solver.solve_time_median_s.into());
+    obj.insert("solve_time_p99_s".into(), solver.solve_time_p99_s.into());
+    obj.insert("fallbacks".into(), solver.fallbacks.into());
+    obj.insert("relaxed".into(), solver.relaxed.into());
+    obj.insert("full_braking".into(), solver.full_braking.into());
+    obj.insert("bag".into(), o.bag.as_ref().map(|b| b.display().to_string()).into());
+    let retrains: Vec<serde_json::Value> = record
+        .retrains
+        .iter()
+        .map(|r| {
+            serde_json::json!({"step": r.step, "model_version": r.model_version, "samples": r.samples, "train_loss": r.train_loss,
+                "validation_loss": r.validation_loss, "train_time_s": r.train_time_s, "accepted": r.accepted, "reason": r.reason})
+        })
+        .collect();
+    obj.insert("retrains".into(), retrains.into());
+    if let Some(signal) = seen.and_then(|s| s.stopped_by) {
+        obj.insert("partial".into(), true.into());
+        obj.insert("stopped_by".into(), signal.name().into());
     }
+    if let Some(seen) = seen {
+        let diag: serde_json::Map<String, serde_json::Value> =
+            seen.sim_status.iter().flat_map(|s| s.values.iter().map(|kv| (kv.key.clone(), kv.value.clone().into()))).collect();
+        obj.insert("sim_diagnostics".into(), diag.into());
+        obj.insert("clock_ns".into(), seen.clock_ns.clone().into());
+        obj.insert("memory".into(), serde_json::to_value(&seen.memory).expect("memory serializes"));
+        if let Some(counts) = &seen.recorded {
+            obj.insert("recorded".into(), serde_json::to_value(counts).expect("counts serialize"));
+        }
+        let rosout: Vec<serde_json::Value> =
+            seen.rosout.iter().map(|(t, name, msg)| serde_json::json!({"stamp_ns": t, "name": name, "msg": msg})).collect();
+        obj.insert("rosout".into(), rosout.into());
+    }
+    v
+}
+
+/// One run as a table per vehicle, with the run's statistics.
+fn report(o: &Outcome) {
+    let (m, record, seen) = (&o.metrics, &o.record, o.seen.as_ref());
+    let solver = platoon::bag_eval::solver_stats(record);
     if let Some(signal) = seen.and_then(|s| s.stopped_by) {
         println!("partial run: stopped by {} after {} steps; the metrics cover those", signal.name(), record.states.len());
     }
-    println!("{mode} run: {} steps in {wall_s:.3} s; errors over steps {}..={}", record.states.len(), m.first_step, m.last_step);
-    println!("{:<8} {:>10} {:>10} {:>9} {:>9} {:>10} {:>10}", "vehicle", "CAE_p [m]", "CAE_v[m/s]", "max|e_p|", "max|e_v|", "MSE_p", "MSE_v");
+    let mode = if seen.is_some() { "dds" } else { "in-process" };
+    println!("{mode} run of {}: {} steps in {:.3} s; errors over steps {}..={}", o.controller.name, record.states.len(), o.wall_s, m.first_step, m.last_step);
+    println!("{:<8} {:>10} {:>10} {:>9} {:>9} {:>11} {:>11}", "vehicle", "CAE_p [m]", "CAE_v[m/s]", "max|e_p|", "max|e_v|", "MSE_p", "MSE_v");
     let row = |name: String, e: &metrics::ErrorMetrics| {
-        println!("{name:<8} {:>10.1} {:>10.1} {:>9.2} {:>9.2} {:>10.4} {:>10.4}", e.cae_p, e.cae_v, e.max_e_p, e.max_e_v, e.mse_p, e.mse_v);
+        println!("{name:<8} {:>10.1} {:>10.1} {:>9.3} {:>9.3} {:>11} {:>11}", e.cae_p, e.cae_v, e.max_e_p, e.max_e_v, significant(e.mse_p), significant(e.mse_v));
     };
     for (i, e) in m.per_vehicle.iter().enumerate() {
         row(format!("{}", i + 1), e);
@@ -312,6 +368,73 @@ fn report(m: &RunMetrics, record: &RunRecord, wall_s: f64, seen: Option<&Observa
             "{}: resident {} / {} / {} KiB at the first, middle and last state; peak {} KiB, {} KiB at the first",
             m.node, m.start_rss_kib, m.middle_rss_kib, m.end_rss_kib, m.end_peak_rss_kib, m.start_peak_rss_kib
         );
+    }
+    if let Some(path) = &o.bag {
+        println!("recorded to {}", path.display());
+    }
+}
+
+/// Several controllers' runs of one scenario side by side, each total against the first's.
+fn compare(outcomes: &[Outcome]) {
+    let first = &outcomes[0];
+    let mode = if first.seen.is_some() { "dds" } else { "in-process" };
+    println!(
+        "{mode} runs: {} steps each; errors over steps {}..={}, all followers",
+        first.record.states.len(),
+        first.metrics.first_step,
+        first.metrics.last_step
+    );
+    println!(
+        "{:<12} {:>10} {:>10} {:>9} {:>9} {:>11} {:>11} {:>9}  bag",
+        "controller", "CAE_p [m]", "CAE_v[m/s]", "max|e_p|", "max|e_v|", "MSE_p", "MSE_v", "min gap"
+    );
+    for o in outcomes {
+        let e = &o.metrics.total;
+        println!(
+            "{:<12} {:>10.1} {:>10.1} {:>9.3} {:>9.3} {:>11} {:>11} {:>9.2}  {}",
+            o.controller.name,
+            e.cae_p,
+            e.cae_v,
+            e.max_e_p,
+            e.max_e_v,
+            significant(e.mse_p),
+            significant(e.mse_v),
+            o.metrics.min_gap_m,
+            o.bag.as_ref().map_or_else(|| "-".into(), |b| b.display().to_string())
+        );
+    }
+    let base = &first.metrics.total;
+    for o in &outcomes[1..] {
+        let e = &o.metrics.total;
+        println!(
+            "{} against {}: CAE_p {}, CAE_v {}",
+            o.controller.name,
+            first.controller.name,
+            ratio(e.cae_p, base.cae_p),
+            ratio(e.cae_v, base.cae_v)
+        );
+    }
+}
+
+/// `x` with four significant digits (an MSE spans many decades).
+fn significant(x: f64) -> String {
+    if x == 0.0 || !x.is_finite() {
+        return format!("{x}");
+    }
+    let digits = (3 - x.abs().log10().floor() as i32).max(0) as usize;
+    if digits > 6 {
+        format!("{x:.3e}")
+    } else {
+        format!("{x:.digits$}")
+    }
+}
+
+/// How `x` compares with `base`: `62.3x lower` or `1.4x higher`.
+fn ratio(x: f64, base: f64) -> String {
+    if x <= base {
+        format!("{:.1}x lower", base / x)
+    } else {
+        format!("{:.1}x higher", x / base)
     }
 }
 
@@ -405,7 +528,7 @@ fn run() -> anyhow::Result<()> {
             }
         }
         Cmd::Bag(BagCmd::ReplayLearner { file, params, set, json }) => {
-            let mut config = RunConfig { param_files: params, overrides: Vec::new() };
+            let mut config = RunConfig { param_files: params, ..Default::default() };
             for s in &set {
                 config.add_set(s)?;
             }
@@ -433,7 +556,7 @@ fn run() -> anyhow::Result<()> {
         }
         Cmd::PaperTable { seeds, out, scenario1, scenario2, params, jobs } => {
             let params = if params.is_empty() { vec![PathBuf::from("params/reference_code.yaml")] } else { params };
-            let base = RunConfig { param_files: params, overrides: Vec::new() };
+            let base = RunConfig { param_files: params, ..Default::default() };
             let tests = platoon::paper_table::paper_tests(Path::new("params/paper"), scenario1.as_deref(), scenario2.as_deref());
             let seed_list: Vec<u32> = (1..=seeds.max(1)).collect();
             let jobs = jobs.unwrap_or_else(sweep::cores);
@@ -472,158 +595,308 @@ fn run() -> anyhow::Result<()> {
             let rt = tokio::runtime::Runtime::new()?;
             let params = rt.block_on(platoon::param_tool::list(&node, std::time::Duration::from_secs_f64(timeout)))?;
             for (name, value) in params {
-                println!("{name}: {value:?}");
+                println!("{name}: {}", platoon::param_tool::yaml(&value));
             }
         }
-        Cmd::Run {
-            params,
-            set,
-            reference,
-            error_model,
-            controller,
-            seed,
-            plant,
-            emulator,
-            in_process,
-            record,
-            namespace,
-            external_subscribers,
-            isolate_network,
-            json,
-        } => {
-            let mut config = RunConfig { param_files: params, overrides: Vec::new() };
-            let sim_options_given = reference.is_some() || error_model.is_some();
-            if let Some(r) = reference {
-                let path = std::fs::canonicalize(&r).unwrap_or(r);
-                config.set(SIM_NODE, "scenario.reference_csv", &serde_json::to_string(&path.display().to_string())?);
-            }
-            if let Some(e) = error_model {
-                let name = match e {
-                    ErrorModel::None => "none",
-                    ErrorModel::Affine => "affine",
-                    ErrorModel::Quadratic => "quadratic",
-                };
-                config.set(SIM_NODE, "sim.error_model.kind", name);
-            }
-            if let Some(s) = seed {
-                config.set(SIM_NODE, "sim.seed", &s.to_string());
-                config.set(LEARNER_NODE, "seed", &s.to_string());
-            }
-            for s in &set {
-                config.add_set(s)?;
-            }
-            // Check everything before anything starts, in either mode.
-            let (params, sim, scenario, steps, plant) = match plant {
-                PlantKind::Sim => {
-                    if emulator.is_some() {
-                        anyhow::bail!("--emulator serves robots: add --plant robots");
-                    }
-                    let params = config.prepare(controller)?;
-                    let sim = params.sim()?;
-                    let (scenario, steps) = (sim.scenario().clone(), sim.steps());
-                    (params, Some(sim), scenario, steps, Plant::Sim)
-                }
-                PlantKind::Robots => {
-                    if sim_options_given {
-                        anyhow::bail!("--plant robots: drop --reference and --error-model (the reference is the bridge's, the errors the robots')");
-                    }
-                    if controller.oracle {
-                        anyhow::bail!("--controller {} reads the simulator's error map: simulator runs only", controller.name);
-                    }
-                    config.add_controller(controller);
-                    let params = config.resolve()?;
-                    let bridge = params.bridge()?;
-                    let need = params.mpc.reference_len();
-                    if bridge.reference.preview_steps < need {
-                        anyhow::bail!(
-                            "robot_bridge_node reference.preview_steps = {}, but platoon_mpc_node needs {need} reference entries",
-                            bridge.reference.preview_steps
-                        );
-                    }
-                    let emulator =
-                        emulator.map(|e| std::fs::canonicalize(&e).map_err(|err| anyhow::anyhow!("--emulator {}: {err}", e.display()))).transpose()?;
-                    if let Some(file) = &emulator {
-                        let robots = EmulatorConfig::load(file)?.robots.len();
-                        if robots != bridge.robot_start_m.len() {
-                            anyhow::bail!(
-                                "--emulator {} serves {robots} robots, but robot_bridge_node drives {} (robot_start_m)",
-                                file.display(),
-                                bridge.robot_start_m.len()
-                            );
-                        }
-                    }
-                    let (scenario, steps) = (bridge.scenario()?, bridge.steps() as u64);
-                    (params, None, scenario, steps, Plant::Robots { emulator })
-                }
+        Cmd::Param(ParamCmd::Get { node, name, hide_type, timeout }) => {
+            let rt = tokio::runtime::Runtime::new()?;
+            let params = rt.block_on(platoon::param_tool::list(&node, std::time::Duration::from_secs_f64(timeout)))?;
+            let Some((_, value)) = params.iter().find(|(n, _)| *n == name) else {
+                anyhow::bail!("{node} has no parameter `{name}` (`platoon param list {node}` lists them)");
             };
-            let metric_from = MetricWindow::default().first_step;
-            if steps <= metric_from {
-                anyhow::bail!(
-                    "{}: {steps} steps, but the metrics count from step {metric_from}: give a longer reference ({} rows less the preview)",
-                    scenario.source,
-                    scenario.len()
-                );
-            }
-            for w in scenario.speeds_outside(params.mpc.speed_min_mps, params.mpc.speed_max_mps) {
-                eprintln!("warning: {}: {w}: the MPC keeps its speed bounds, so it cannot follow it there", scenario.source);
-            }
-            let mpc = params.mpc()?;
-            let started = Instant::now();
-            let with_learner = controller.learns();
-            // Checked here even for DDS runs, so a bad learner parameter stops nothing midway.
-            let learner = if with_learner { Some(params.learner()?) } else { None };
-            let bag = record.map(|p| {
-                let output = p.display().to_string();
-                platoon_bag::recorder::RecorderParams { output, ..Default::default() }.output_path(std::time::SystemTime::now())
-            });
-            if let Some(dir) = bag.as_ref().and_then(|b| b.parent()).filter(|d| !d.as_os_str().is_empty() && !d.exists()) {
-                std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
-            }
-            let (record, seen) = match (sim, &plant) {
-                (Some(sim), _) if in_process => (pipeline::run(sim, mpc, learner)?, None),
-                (None, Plant::Robots { emulator }) if in_process => {
-                    // Without a file, default robots where the bridge expects them.
-                    let bridge = params.bridge()?;
-                    let robots = match emulator {
-                        Some(file) => EmulatorConfig::load(file)?,
-                        None => EmulatorConfig::with_robots_at(&bridge.robot_start_m),
-                    };
-                    (pipeline::run_robots(bridge, robots, mpc, learner)?, None)
-                }
-                _ => {
-                    drop((mpc, learner));
-                    if isolate_network {
-                        // Before any thread starts: threads and nodes then all live in it.
-                        platoon::launch::isolate_network()?;
-                    }
-                    let rt = tokio::runtime::Runtime::new()?;
-                    let (record, seen) =
-                        rt.block_on(platoon::launch::run_dds(&config, &plant, steps, &namespace, controller, bag.as_deref(), external_subscribers))?;
-                    (record, Some(seen))
-                }
-            };
-            let wall = started.elapsed().as_secs_f64();
-            let window = MetricWindow { gap_min_m: params.mpc.gap_min_m, ..MetricWindow::default() };
-            let m = metrics::evaluate(&record.states, &scenario, window);
-            report(&m, &record, wall, seen.as_ref(), json);
-            if let (None, Some(path)) = (&seen, &bag) {
-                let counts = platoon::run_bag::write(path, &record, &scenario, params.mpc.reference_len())?;
-                eprintln!("wrote {} ({} messages)", path.display(), counts.values().sum::<u64>());
-            }
-            if m.collisions > 0 {
-                anyhow::bail!("{} follower-steps at or past the vehicle ahead (gap <= 0; min gap {:.2} m): the run collided", m.collisions, m.min_gap_m);
-            }
-            if let Some(signal) = seen.as_ref().and_then(|s| s.stopped_by) {
-                if let Some(e) = seen.and_then(|s| s.recording_error) {
-                    eprintln!("the recording is incomplete: {e}");
-                }
-                eprintln!("stopped by {}: {} of {steps} steps", signal.name(), record.states.len());
-                std::process::exit(signal.exit_code());
-            }
-            if let Some(e) = seen.and_then(|s| s.recording_error) {
-                anyhow::bail!("the run completed but its recording is incomplete: {e}");
+            let text = platoon::param_tool::yaml(value);
+            if hide_type {
+                println!("{text}");
+            } else {
+                println!("{} value is: {text}", platoon::param_tool::type_name(value));
             }
         }
+        Cmd::Param(ParamCmd::Dump { node, timeout }) => {
+            let rt = tokio::runtime::Runtime::new()?;
+            let params = rt.block_on(platoon::param_tool::list(&node, std::time::Duration::from_secs_f64(timeout)))?;
+            print!("{}", platoon::param_tool::dump(&node, &params));
+        }
+        Cmd::Param(ParamCmd::Load { node, file, timeout }) => {
+            let given = platoon::param_tool::from_file(&file, &node)?;
+            let rt = tokio::runtime::Runtime::new()?;
+            let results = rt.block_on(platoon::param_tool::set_all(&node, given, std::time::Duration::from_secs_f64(timeout)))?;
+            let refused = results.iter().filter(|(_, r)| r.is_err()).count();
+            for (name, result) in &results {
+                match result {
+                    Ok(()) => println!("Set parameter {name} successful"),
+                    Err(reason) => println!("Set parameter {name} failed: {reason}"),
+                }
+            }
+            if refused > 0 {
+                anyhow::bail!("{node} refused {refused} of {} parameters of {}", results.len(), file.display());
+            }
+        }
+        Cmd::Run(args) => run_cmd(args)?,
+    }
+    Ok(())
+}
+
+/// One controller's run, checked before any run starts.
+struct Prepared {
+    controller: &'static Controller,
+    config: RunConfig,
+    params: platoon::config::RunParams,
+    sim: Option<platoon_plant::SimCore>,
+    scenario: platoon_plant::scenario::Scenario,
+    steps: u64,
+    plant: Plant,
+    bag: Option<platoon::launch::Recording>,
+}
+
+/// What a run gave.
+struct Outcome {
+    controller: &'static Controller,
+    metrics: RunMetrics,
+    record: RunRecord,
+    wall_s: f64,
+    seen: Option<Observations>,
+    /// The bag, where it was written.
+    bag: Option<PathBuf>,
+    steps: u64,
+}
+
+/// The configuration every controller of a `platoon run` shares.
+fn base_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
+    let mut config = RunConfig { param_files: args.params.clone(), ..Default::default() };
+    for level in &args.log_level {
+        let argv = ["platoon", "--ros-args", "--log-level", level].map(String::from);
+        ros2args::parse_ros2_args(&argv).map_err(|e| anyhow::anyhow!("--log-level `{level}`: {e}"))?;
+        config.log_levels.push(level.clone());
+    }
+    if let Some(r) = &args.reference {
+        let path = std::fs::canonicalize(r).unwrap_or_else(|_| r.clone());
+        config.set(SIM_NODE, "scenario.reference_csv", &serde_json::to_string(&path.display().to_string())?);
+    }
+    if let Some(e) = args.error_model {
+        let name = match e {
+            ErrorModel::None => "none",
+            ErrorModel::Affine => "affine",
+            ErrorModel::Quadratic => "quadratic",
+        };
+        config.set(SIM_NODE, "sim.error_model.kind", name);
+    }
+    if let Some(s) = args.seed {
+        config.set(SIM_NODE, "sim.seed", &s.to_string());
+        config.set(LEARNER_NODE, "seed", &s.to_string());
+    }
+    for s in &args.set {
+        config.add_set(s)?;
+    }
+    Ok(config)
+}
+
+/// Checks one controller's run as far as it can be without running it.
+fn prepare(args: &RunArgs, mut config: RunConfig, controller: &'static Controller, bag: Option<platoon::launch::Recording>) -> anyhow::Result<Prepared> {
+    let (params, sim, scenario, steps, plant) = match args.plant {
+        PlantKind::Sim => {
+            if args.emulator.is_some() {
+                anyhow::bail!("--emulator serves robots: add --plant robots");
+            }
+            let params = config.prepare(controller)?;
+            let sim = params.sim()?;
+            let (scenario, steps) = (sim.scenario().clone(), sim.steps());
+            (params, Some(sim), scenario, steps, Plant::Sim)
+        }
+        PlantKind::Robots => {
+            if args.reference.is_some() || args.error_model.is_some() {
+                anyhow::bail!("--plant robots: drop --reference and --error-model (the reference is the bridge's, the errors the robots')");
+            }
+            if controller.oracle {
+                anyhow::bail!("--controller {} reads the simulator's error map: simulator runs only", controller.name);
+            }
+            config.add_controller(controller);
+            let params = config.resolve()?;
+            let bridge = params.bridge()?;
+            let need = params.mpc.reference_len();
+            if bridge.reference.preview_steps < need {
+                anyhow::bail!("robot_bridge_node reference.preview_steps = {}, but platoon_mpc_node needs {need} reference entries", bridge.reference.preview_steps);
+            }
+            let emulator = args
+                .emulator
+                .as_ref()
+                .map(|e| std::fs::canonicalize(e).map_err(|err| anyhow::anyhow!("--emulator {}: {err}", e.display())))
+                .transpose()?;
+            if let Some(file) = &emulator {
+                let robots = EmulatorConfig::load(file)?.robots.len();
+                if robots != bridge.robot_start_m.len() {
+                    anyhow::bail!(
+                        "--emulator {} serves {robots} robots, but robot_bridge_node drives {} (robot_start_m)",
+                        file.display(),
+                        bridge.robot_start_m.len()
+                    );
+                }
+            }
+            let (scenario, steps) = (bridge.scenario()?, bridge.steps() as u64);
+            (params, None, scenario, steps, Plant::Robots { emulator })
+        }
+    };
+    let metric_from = MetricWindow::default().first_step;
+    if steps <= metric_from {
+        anyhow::bail!(
+            "{}: {steps} steps, but the metrics count from step {metric_from}: give a longer reference ({} rows less the preview)",
+            scenario.source,
+            scenario.len()
+        );
+    }
+    params.mpc()?;
+    // Checked here even for DDS runs, so a bad learner parameter stops nothing midway.
+    if controller.learns() {
+        params.learner()?;
+    }
+    Ok(Prepared { controller, config, params, sim, scenario, steps, plant, bag })
+}
+
+/// The bags of a run of `controllers`: none with --no-record; one per controller, named
+/// after it where there are several.
+fn bag_paths(args: &RunArgs, controllers: &[&'static Controller]) -> anyhow::Result<Vec<Option<platoon::launch::Recording>>> {
+    if args.no_record {
+        return Ok(vec![None; controllers.len()]);
+    }
+    let given = args.record.clone().flatten();
+    let now = std::time::SystemTime::now();
+    let mut bags = Vec::new();
+    for c in controllers {
+        let output = match (&given, controllers.len()) {
+            (Some(p), 1) => p.display().to_string(),
+            (Some(p), _) => {
+                let stem = p.file_stem().unwrap_or_default().to_string_lossy();
+                p.with_file_name(format!("{stem}_{}.mcap", c.name)).display().to_string()
+            }
+            (None, 1) => String::new(),
+            (None, _) => {
+                let default = platoon_bag::recorder::RecorderParams::default().output_path(now);
+                let stem = default.file_stem().unwrap_or_default().to_string_lossy().into_owned();
+                default.with_file_name(format!("{stem}_{}.mcap", c.name)).display().to_string()
+            }
+        };
+        let path = platoon_bag::recorder::RecorderParams { output, ..Default::default() }.output_path(now);
+        if path.exists() && !args.overwrite {
+            anyhow::bail!("{}: the bag exists already; give another --record name, or add --overwrite", path.display());
+        }
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty() && !d.exists()) {
+            std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
+        }
+        bags.push(Some(platoon::launch::Recording { path, overwrite: args.overwrite }));
+    }
+    Ok(bags)
+}
+
+/// Runs one prepared run, in this process or as ROS 2 nodes.
+fn execute(args: &RunArgs, run: Prepared, rt: Option<&tokio::runtime::Runtime>) -> anyhow::Result<Outcome> {
+    let Prepared { controller, config, params, sim, scenario, steps, plant, bag } = run;
+    let learner = if controller.learns() { Some(params.learner()?) } else { None };
+    let started = Instant::now();
+    let (record, seen) = match (sim, &plant, rt) {
+        (Some(sim), _, None) => (pipeline::run(sim, params.mpc()?, learner)?, None),
+        (None, Plant::Robots { emulator }, None) => {
+            // Without a file, default robots where the bridge expects them.
+            let bridge = params.bridge()?;
+            let robots = match emulator {
+                Some(file) => EmulatorConfig::load(file)?,
+                None => EmulatorConfig::with_robots_at(&bridge.robot_start_m),
+            };
+            (pipeline::run_robots(bridge, robots, params.mpc()?, learner)?, None)
+        }
+        (_, _, Some(rt)) => {
+            let (record, seen) =
+                rt.block_on(platoon::launch::run_dds(&config, &plant, steps, &args.namespace, controller, bag.as_ref(), args.external_subscribers))?;
+            (record, Some(seen))
+        }
+        (None, Plant::Sim, None) => unreachable!("a simulator run has its simulator"),
+    };
+    let wall_s = started.elapsed().as_secs_f64();
+    let window = MetricWindow { gap_min_m: params.mpc.gap_min_m, ..MetricWindow::default() };
+    let metrics = metrics::evaluate(&record.states, &scenario, window);
+    // An in-process run writes its bag now; a failure is reported after the metrics.
+    let bag = match (&seen, bag) {
+        (None, Some(b)) => match platoon::run_bag::write(&b.path, b.overwrite, &record, &scenario, params.mpc.reference_len()) {
+            Ok(_) => Some(b.path),
+            Err(e) => {
+                eprintln!("error: {e}");
+                None
+            }
+        },
+        (_, b) => b.map(|b| b.path),
+    };
+    Ok(Outcome { controller, metrics, record, wall_s, seen, bag, steps })
+}
+
+/// `platoon run`: check every controller's run, run them in turn, report, and end with
+/// the exit code of the worst (a collision, a signal, an incomplete recording).
+fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
+    if args.in_process && (args.namespace != "/" || args.external_subscribers > 0 || args.isolate_network || !args.log_level.is_empty()) {
+        anyhow::bail!("--namespace, --external-subscribers, --isolate-network and --log-level concern DDS runs: drop them or --in-process");
+    }
+    let mut controllers = args.controller.clone();
+    controllers.dedup();
+    let base = base_config(&args)?;
+    let bags = bag_paths(&args, &controllers)?;
+    // Everything checked before anything starts.
+    let runs = controllers.iter().zip(bags).map(|(&c, bag)| prepare(&args, base.clone(), c, bag)).collect::<anyhow::Result<Vec<_>>>()?;
+    let first = &runs[0];
+    for w in first.scenario.speeds_outside(first.params.mpc.speed_min_mps, first.params.mpc.speed_max_mps) {
+        eprintln!("warning: {}: {w}: the MPC keeps its speed bounds, so it cannot follow it there", first.scenario.source);
+    }
+    let rt = if args.in_process {
+        None
+    } else {
+        if args.isolate_network {
+            // Before any thread starts: threads and nodes then all live in it.
+            platoon::launch::isolate_network()?;
+        }
+        Some(tokio::runtime::Runtime::new()?)
+    };
+    let mut outcomes = Vec::new();
+    for run in runs {
+        let outcome = execute(&args, run, rt.as_ref())?;
+        let stopped = outcome.seen.as_ref().is_some_and(|s| s.stopped_by.is_some());
+        outcomes.push(outcome);
+        if stopped {
+            break;
+        }
+    }
+    if let [one] = &outcomes[..] {
+        if args.json {
+            println!("{}", run_json(one));
+        } else {
+            report(one);
+        }
+    } else if args.json {
+        println!("{}", serde_json::Value::Array(outcomes.iter().map(run_json).collect()));
+    } else {
+        compare(&outcomes);
+    }
+    let recorded = outcomes.iter().filter(|o| o.bag.is_some()).count();
+    let bag_failed = outcomes.iter().any(|o| o.seen.is_none() && o.bag.is_none()) && !args.no_record;
+    for o in &outcomes {
+        if o.metrics.collisions > 0 {
+            anyhow::bail!(
+                "{}: {} follower-steps at or past the vehicle ahead (gap <= 0; min gap {:.2} m): the run collided",
+                o.controller.name,
+                o.metrics.collisions,
+                o.metrics.min_gap_m
+            );
+        }
+    }
+    for o in &outcomes {
+        if let Some(signal) = o.seen.as_ref().and_then(|s| s.stopped_by) {
+            if let Some(e) = o.seen.as_ref().and_then(|s| s.recording_error.as_ref()) {
+                eprintln!("the recording is incomplete: {e}");
+            }
+            eprintln!("stopped by {}: {} of {} steps", signal.name(), o.record.states.len(), o.steps);
+            std::process::exit(signal.exit_code());
+        }
+    }
+    if let Some(e) = outcomes.iter().find_map(|o| o.seen.as_ref().and_then(|s| s.recording_error.clone())) {
+        anyhow::bail!("the run completed but its recording is incomplete: {e}");
+    }
+    if bag_failed {
+        anyhow::bail!("the run completed but only {recorded} of {} bags were written", outcomes.len());
     }
     Ok(())
 }

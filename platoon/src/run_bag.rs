@@ -12,9 +12,10 @@ use platoon_plant::scenario::Scenario;
 use crate::pipeline::RunRecord;
 
 /// Writes `record` (measured against `scenario`, each reference with `preview_steps` rows)
-/// to `path`, in step order, logged at the states' stamps; returns the counts per topic.
-pub fn write(path: &Path, record: &RunRecord, scenario: &Scenario, preview_steps: usize) -> Result<BTreeMap<String, u64>, BagError> {
-    let mut bag = BagWriter::create(path, platoon_bag::recorder::RecorderParams::default().chunk_size_bytes)?;
+/// to `path` (an existing file only with `overwrite`), in step order, logged at the states'
+/// stamps; returns the counts per topic.
+pub fn write(path: &Path, overwrite: bool, record: &RunRecord, scenario: &Scenario, preview_steps: usize) -> Result<BTreeMap<String, u64>, BagError> {
+    let mut bag = BagWriter::create(path, platoon_bag::recorder::RecorderParams::default().chunk_size_bytes, overwrite)?;
     let data = RecordedQos::of(&TopicKind::Data.qos());
     let latched = RecordedQos::of(&TopicKind::Latched.qos());
     let mut retrains = record.retrains.iter().peekable();

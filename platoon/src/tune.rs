@@ -21,7 +21,7 @@ use serde_yaml_ng::{Number, Value};
 use crate::config::RunConfig;
 use crate::controllers::Controller;
 use crate::nodes::{LEARNER_NODE, MPC_NODE, SIM_NODE};
-use crate::param_docs::NodeParams;
+use param_schema::docs::NodeParams;
 use crate::sweep::{parallel_map, run_controller, RunOutcome};
 use platoon_plant::metrics::ErrorMetrics;
 
@@ -390,7 +390,7 @@ impl Space {
 
     /// `base`, then `scenario`, then the configuration's values.
     pub fn run_config(&self, config: &Configuration, scenario: Option<&Path>) -> RunConfig {
-        let mut run = RunConfig { param_files: self.base.clone(), overrides: Vec::new() };
+        let mut run = RunConfig { param_files: self.base.clone(), ..Default::default() };
         run.param_files.extend(scenario.map(Path::to_owned));
         for (p, v) in self.parameters.iter().zip(config) {
             run.set_from(p.node, &p.key, &yaml_text(v), p.origin.clone());

@@ -16,7 +16,10 @@ use platoon_msgs::{DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonRef
 /// References and states are kept for this many recent steps while their partner arrives.
 const PENDING_STEPS: usize = 64;
 
-#[derive(Debug, Default)]
+/// What `--help` says the node does.
+const ABOUT: &str = "the centralized platoon MPC. For every platoon/state (with platoon/reference of its step) it\npublishes platoon/physics_command; reports fallbacks and refused input on /diagnostics.";
+
+#[derive(Default)]
 struct Counters {
     solved: u64,
     /// Solved by the relaxed problem (counted in `solved` too).
@@ -30,10 +33,20 @@ struct Counters {
     foreign: u64,
 }
 
+impl Counters {
+    /// The counters as the final log line says them.
+    fn summary(&self) -> String {
+        format!(
+            "{} solved ({} relaxed), {} fallbacks, {} invalid inputs, {} undecodable, {} repeats, {} out of order, {} from another publisher",
+            self.solved, self.relaxed, self.fallbacks, self.invalid_inputs, self.undecodable, self.repeats, self.out_of_order, self.foreign
+        )
+    }
+}
+
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
-    let (args, set, params) = NodeArgs::load::<MpcParams>("platoon_mpc_node", &argv)?;
+    let (args, set, params) = NodeArgs::load::<MpcParams>("platoon_mpc_node", ABOUT, &argv)?;
     let mut mpc = MpcCore::new(params.clone()).map_err(|e| set.blame(e.key(), &e))?;
     // Entries per vehicle of the newest reference (0: none yet). A live change that needs
     // more (a longer horizon) is refused, rather than leaving every later state unsolvable.
@@ -56,7 +69,7 @@ async fn main() -> anyhow::Result<()> {
     let commands = node.publisher::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let name = node.args.fully_qualified_name();
-    node.log(LogLevel::Info, &format!("horizon {}, {:?} form, waiting for platoon/state", params.horizon, params.formulation));
+    node.log(LogLevel::Info, &format!("horizon {}, {} form, waiting for platoon/state", params.horizon, param_schema::spelled(&params.formulation)));
 
     let mut pending: StepPairs<PlatoonState, PlatoonReference> = StepPairs::new(PENDING_STEPS);
     // The last command, republished when the same state arrives again (a resend).
@@ -76,12 +89,12 @@ async fn main() -> anyhow::Result<()> {
                     preview.store(r.preview_len(), Ordering::Relaxed);
                     pending.insert_b(r.step, r);
                 }
-                Err(e) => { counters.undecodable += 1; node.log(LogLevel::Warn, &format!("undecodable reference: {e:?}")); }
+                Err(e) => { counters.undecodable += 1; node.log(LogLevel::Warn, &format!("undecodable reference: {e}")); }
             },
             Some(msg) = state_stream.next() => match msg {
                 Ok((_, info)) if !states_from.admit(&node, &info) => counters.foreign += 1,
                 Ok((s, _)) => pending.insert_a(s.step, s),
-                Err(e) => { counters.undecodable += 1; node.log(LogLevel::Warn, &format!("undecodable state: {e:?}")); }
+                Err(e) => { counters.undecodable += 1; node.log(LogLevel::Warn, &format!("undecodable state: {e}")); }
             },
             _ = stop.recv() => break,
             else => break,
@@ -128,7 +141,7 @@ async fn main() -> anyhow::Result<()> {
                         counters.solved += 1;
                         counters.relaxed += u64::from(sol.status == SolveStatus::Relaxed);
                     }
-                    commands.async_publish(cmd.clone()).await.map_err(|e| anyhow::anyhow!("{e:?}")).context("publish command")?;
+                    commands.async_publish(cmd.clone()).await.map_err(|e| anyhow::anyhow!("{e}")).context("publish command")?;
                     last = Some(cmd);
                 }
                 Err(e) => {
@@ -141,6 +154,6 @@ async fn main() -> anyhow::Result<()> {
             }
         }
     }
-    node.log(LogLevel::Info, &format!("stopped: {counters:?}"));
+    node.log(LogLevel::Info, &format!("stopped: {}", counters.summary()));
     Ok(())
 }

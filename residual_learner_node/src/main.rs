@@ -14,11 +14,15 @@ use tokio::task::JoinHandle;
 
 /// States and commands are kept for this many recent steps while their partner arrives.
 const PENDING_STEPS: usize = 64;
+/// At most one log line per this period of the node's time says a retrain was rejected [s].
+const REJECTED_LOG_PERIOD_S: f64 = 10.0;
+/// What `--help` says the node does.
+const ABOUT: &str = "online residual learning (PERL). From platoon/state and platoon/physics_command it publishes\nplatoon/residual for every step, retrains every retrain_every_steps and reports each retrain on\nplatoon/learner_status.";
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
-    let (args, set, params) = NodeArgs::load::<LearnerParams>("residual_learner_node", &argv)?;
+    let (args, set, params) = NodeArgs::load::<LearnerParams>("residual_learner_node", ABOUT, &argv)?;
     let mut learner = ResidualLearner::new(params.clone()).map_err(|e| set.blame(e.key(), &e))?;
     // A change is checked as `set_params` will take it (`output` never changes, so the
     // start's parameters stand for the current ones).
@@ -30,7 +34,7 @@ async fn main() -> anyhow::Result<()> {
     let status = node.publisher::<LearnerStatus>("platoon/learner_status", TopicKind::Latched)?;
     let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let name = node.args.fully_qualified_name();
-    node.log(LogLevel::Info, &format!("retraining every {} steps on {:?} samples", params.retrain_every_steps, params.window));
+    node.log(LogLevel::Info, &format!("retraining every {} steps on {}", params.retrain_every_steps, params.window.describe(params.window_samples)));
 
     let mut pending: StepPairs<PlatoonState, PlatoonCommand> = StepPairs::new(PENDING_STEPS);
     let mut last: Option<ResidualCorrection> = None;
@@ -47,12 +51,12 @@ async fn main() -> anyhow::Result<()> {
             Some(msg) = state_stream.next() => match msg {
                 Ok((_, info)) if !states_from.admit(&node, &info) => {}
                 Ok((s, _)) => pending.insert_a(s.step, s),
-                Err(e) => node.log(LogLevel::Warn, &format!("undecodable state: {e:?}")),
+                Err(e) => node.log(LogLevel::Warn, &format!("undecodable state: {e}")),
             },
             Some(msg) = command_stream.next() => match msg {
                 Ok((_, info)) if !commands_from.admit(&node, &info) => {}
                 Ok((c, _)) => pending.insert_b(c.step, c),
-                Err(e) => node.log(LogLevel::Warn, &format!("undecodable command: {e:?}")),
+                Err(e) => node.log(LogLevel::Warn, &format!("undecodable command: {e}")),
             },
             _ = stop.recv() => break,
             else => break,
@@ -96,7 +100,7 @@ async fn main() -> anyhow::Result<()> {
             }
             let (residual, report) = learner.residual(&state, &command.speed_command_mps);
             let msg = ResidualCorrection { header: state.header.clone(), step, residual_mps: residual, model_version: learner.model_version() };
-            residuals.async_publish(msg.clone()).await.map_err(|e| anyhow::anyhow!("publish residual: {e:?}"))?;
+            residuals.async_publish(msg.clone()).await.map_err(|e| anyhow::anyhow!("publish residual: {e}"))?;
             last = Some(msg);
             if let Some(mut r) = report {
                 r.header.stamp = state.header.stamp.clone();
@@ -112,7 +116,8 @@ async fn main() -> anyhow::Result<()> {
                 let text = if r.accepted { format!("model {} from step {}", r.model_version, r.step) } else { r.reason.clone() };
                 diag.async_publish(diagnostics::status(&name, state.header.stamp.clone(), level, text, &values)).await.ok();
                 if !r.accepted {
-                    node.log(LogLevel::Warn, &format!("retrain of step {} rejected: {}", r.step, r.reason));
+                    // Each rejection is on platoon/learner_status; the log says one per period.
+                    node.log_throttled(LogLevel::Warn, "rejected", REJECTED_LOG_PERIOD_S, &format!("retrain of step {} rejected: {}", r.step, r.reason));
                 }
             }
         }

@@ -133,10 +133,13 @@ impl Robot {
     }
 }
 
+/// What `--help` says the node does.
+const ABOUT: &str = "drives Pololu Zumo 32U4 robots over TCP as the platoon's plant. Publishes platoon/state (from the\nrobots' odometry) and platoon/reference in real time; sends platoon/physics_command plus\nplatoon/residual to the robots' motors; reports the links on /diagnostics.";
+
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
-    let (args, set, params) = NodeArgs::load::<BridgeParams>("robot_bridge_node", &argv)?;
+    let (args, set, params) = NodeArgs::load::<BridgeParams>("robot_bridge_node", ABOUT, &argv)?;
     params.validate().map_err(|e| set.blame(Some(&e.key), &e))?;
     let scenario = params.scenario().context("the robots' reference")?;
     let steps = params.steps() as u64;
@@ -213,8 +216,8 @@ async fn main() -> anyhow::Result<()> {
         reference_pub
             .async_publish(scenario.reference(k, params.reference.preview_steps, header.clone()))
             .await
-            .map_err(|e| anyhow::anyhow!("reference: {e:?}"))?;
-        state_pub.async_publish(PlatoonState { header, step: k, vehicles }).await.map_err(|e| anyhow::anyhow!("state: {e:?}"))?;
+            .map_err(|e| anyhow::anyhow!("reference: {e}"))?;
+        state_pub.async_publish(PlatoonState { header, step: k, vehicles }).await.map_err(|e| anyhow::anyhow!("state: {e}"))?;
 
         // The command of this step, until the next period begins (with a tenth of it to
         // send the duties).
@@ -244,7 +247,7 @@ async fn main() -> anyhow::Result<()> {
                 }
                 Decision::Apply(a) => break a,
                 // Real time neither resends nor gives up (the parameters refuse lockstep).
-                other => bail!("step {k}: {other:?} in real time"),
+                Decision::Resend | Decision::GiveUp(_) => bail!("step {k}: the arbiter asked to resend or give up, which it never does in real time"),
             }
         };
         seq = seq.wrapping_add(1);

@@ -15,6 +15,9 @@ use platoon_plant::scenario::GapWarning;
 use platoon_plant::{SimCore, SimNodeParams};
 use ros2_client::{MessageInfo, Publisher, Subscription};
 
+/// What `--help` says the node does.
+const ABOUT: &str = "the platoon simulator. Publishes /clock, platoon/state and platoon/reference each step; applies\nplatoon/physics_command plus, with residual.enabled, platoon/residual; reports on /diagnostics.";
+
 struct Io {
     clock: Publisher<Clock>,
     state: Publisher<PlatoonState>,
@@ -28,7 +31,7 @@ struct Io {
 impl Io {
     async fn next_residual(&self) -> Option<Result<(ResidualCorrection, MessageInfo), String>> {
         match &self.residual {
-            Some(sub) => Some(sub.async_take().await.map_err(|e| format!("{e:?}"))),
+            Some(sub) => Some(sub.async_take().await.map_err(|e| format!("{e}"))),
             None => std::future::pending().await,
         }
     }
@@ -39,8 +42,8 @@ async fn publish_step(node: &RosNode, io: &Io, sim: &SimCore) -> anyhow::Result<
     node.set_sim_time(&stamp);
     io.clock.async_publish(Clock { clock: stamp }).await.ok();
     // The reference goes first so a controller holding a state always has its reference.
-    io.reference.async_publish(sim.reference()).await.map_err(|e| anyhow::anyhow!("publish reference: {e:?}"))?;
-    io.state.async_publish(sim.state()).await.map_err(|e| anyhow::anyhow!("publish state: {e:?}"))?;
+    io.reference.async_publish(sim.reference()).await.map_err(|e| anyhow::anyhow!("publish reference: {e}"))?;
+    io.state.async_publish(sim.state()).await.map_err(|e| anyhow::anyhow!("publish state: {e}"))?;
     Ok(())
 }
 
@@ -92,7 +95,7 @@ async fn run(node: &RosNode, io: &Io, sim: &mut SimCore, arbiter: &mut StepArbit
                             },
                             Err(e) => {
                                 arbiter.undecodable_command();
-                                node.log(LogLevel::Warn, &format!("undecodable command: {e:?}"));
+                                node.log(LogLevel::Warn, &format!("undecodable command: {e}"));
                             }
                         },
                         Some(msg) = io.next_residual() => match msg {
@@ -160,7 +163,7 @@ async fn wait_for_peers(io: &Io, node: &RosNode, p: &SimNodeParams) -> anyhow::R
 type Loaded = (NodeArgs, node_runtime::ParamSet, SimNodeParams, SimCore, Vec<GapWarning>);
 
 fn load(argv: &[String]) -> anyhow::Result<Loaded> {
-    let (args, set, p) = NodeArgs::load::<SimNodeParams>("sim_node", argv)?;
+    let (args, set, p) = NodeArgs::load::<SimNodeParams>("sim_node", ABOUT, argv)?;
     let (sim, warnings) = p.build().map_err(|e| set.blame(e.key().as_deref(), &e))?;
     Ok((args, set, p, sim, warnings))
 }
@@ -189,12 +192,12 @@ async fn main() -> anyhow::Result<()> {
     node.log(
         LogLevel::Info,
         &format!(
-            "{} followers, {} steps of {} s from {}, {:?}",
+            "{} followers, {} steps of {} s from {}, {} timing",
             sim.scenario().followers.len(),
             sim.steps(),
             sim.scenario().dt_s,
             sim.scenario().source,
-            p.timing.mode
+            param_schema::spelled(&p.timing.mode)
         ),
     );
     let started = Instant::now();

@@ -67,13 +67,13 @@ impl Recorder {
         let index = self.channels.len();
         self.channels.push(Channel { topic: topic.to_owned(), type_name: type_name.to_owned(), qos: RecordedQos::of(offered), received: 0, written: 0 });
         let tx = self.tx.clone();
-        let name = topic.to_owned();
+        let (name, logger) = (topic.to_owned(), self.node.logger().to_owned());
         let mut stop = self.stop.clone();
         self.readers.push(tokio::spawn(async move {
             let forward = |sample: rustdds::dds::ReadResult<_>| match sample {
                 Ok(s) => tx.send((index, rustdds::no_key::DeserializedCacheChange::into_value(s))).is_ok(),
                 Err(e) => {
-                    eprintln!("[platoon_recorder] {name}: receive error: {e:?}");
+                    node_runtime::log::console(LogLevel::Warn, &logger, &format!("{name}: receive error: {e}"));
                     true
                 }
             };
@@ -93,7 +93,7 @@ impl Recorder {
                 }
             }
         }));
-        self.node.log(LogLevel::Info, &format!("recording {topic} ({type_name})"));
+        self.node.log(LogLevel::Debug, &format!("recording {topic} ({type_name})"));
         Ok(())
     }
 
@@ -140,10 +140,13 @@ impl Recorder {
     }
 }
 
+/// What `--help` says the node does.
+const ABOUT: &str = "records the platoon's topics (and every other discovered topic of a known type) to a\nrosbag2-compatible MCAP bag until SIGINT or SIGTERM; reports counts on /diagnostics.";
+
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
-    let (args, set, params) = NodeArgs::load::<RecorderParams>("platoon_recorder", &argv)?;
+    let (args, set, params) = NodeArgs::load::<RecorderParams>("platoon_recorder", ABOUT, &argv)?;
     params.validate().map_err(|e| set.blame(Some(&e.key), &e))?;
     let selection = params.selection(|t| args.resolve_topic(t)).map_err(|e| set.blame(Some(&e.key), &e))?;
     let path = params.output_path(SystemTime::now());
@@ -151,7 +154,7 @@ async fn main() -> anyhow::Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
     // The file first: a bag that cannot be written stops the recorder before it subscribes.
-    let bag = BagWriter::create(&path, params.chunk_size_bytes)?;
+    let bag = BagWriter::create(&path, params.chunk_size_bytes, params.overwrite)?;
     let mut node = RosNode::start(args, set, &params)?;
     let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
@@ -173,10 +176,17 @@ async fn main() -> anyhow::Result<()> {
     let mut flush = tokio::time::interval(Duration::from_secs_f64(params.flush_period_s));
     let mut report = tokio::time::interval(Duration::from_secs_f64(params.diagnostics_period_s));
     let mut stop = node_runtime::stop::StopSignals::new()?;
+    let mut announced = false;
     loop {
         tokio::select! {
             Some((index, msg)) = rx.recv() => rec.write(index, msg),
             _ = discovery.tick() => {
+                // The first report as soon as someone listens (a launcher waits for it),
+                // not a whole diagnostics period later.
+                if !announced && diag.get_subscription_count(&rec.node.node) > 0 {
+                    diag.async_publish(rec.status()).await.ok();
+                    announced = true;
+                }
                 for d in rec.node.context.discovered_topics_raw() {
                     let (Some(topic), Some(type_name)) = (raw::ros_topic_name(d.topic_name()), raw::ros_type_name(d.type_name())) else { continue };
                     if !selection.matches(&topic) || !known.insert(topic.clone()) {
@@ -203,16 +213,18 @@ async fn main() -> anyhow::Result<()> {
     }
     diag.async_publish(rec.status()).await.ok();
     for c in &rec.channels {
-        eprintln!("[platoon_recorder] {}: {} of {} messages written", c.topic, c.written, c.received);
+        rec.node.log(LogLevel::Debug, &format!("{}: {} of {} messages written", c.topic, c.written, c.received));
     }
-    let Recorder { bag, failure, .. } = rec;
+    let (written, received) = rec.channels.iter().fold((0, 0), |(w, r), c| (w + c.written, r + c.received));
+    let topics = rec.channels.iter().filter(|c| c.received > 0).count();
+    let Recorder { node, bag, failure, .. } = rec;
     let failure = match failure {
         None => bag.finish().err().map(|e| e.to_string()),
         some => some,
     };
     match failure {
         None => {
-            eprintln!("[platoon_recorder] wrote {}", path.display());
+            node.log(LogLevel::Info, &format!("wrote {}: {written} of {received} messages on {topics} topics", path.display()));
             Ok(())
         }
         Some(e) => anyhow::bail!("the recording to {} is incomplete: {e}", path.display()),

@@ -85,6 +85,17 @@ pub enum Window {
     SinceRetrain,
 }
 
+impl Window {
+    /// Which samples, in words (`the last 500 samples`), for logs.
+    pub fn describe(self, window_samples: usize) -> String {
+        match self {
+            Self::All => "every sample so far".into(),
+            Self::Last => format!("the last {window_samples} samples"),
+            Self::SinceRetrain => "the samples since the previous retrain".into(),
+        }
+    }
+}
+
 /// Parameters of the residual learner.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]

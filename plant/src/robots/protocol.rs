@@ -228,6 +228,27 @@ pub struct DecodeCounters {
     pub truncated: u64,
 }
 
+impl std::fmt::Display for DecodeCounters {
+    /// `120 frames; dropped: 3 garbage bytes, 1 bad checksum`, naming only what occurred.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let dropped: Vec<String> = [
+            (self.garbage_bytes, "garbage bytes"),
+            (self.unknown_version, "unknown version"),
+            (self.unknown_kind, "unknown kind"),
+            (self.oversized, "oversized"),
+            (self.bad_length, "bad length"),
+            (self.bad_checksum, "bad checksum"),
+            (self.bad_field, "bad field"),
+            (self.truncated, "truncated"),
+        ]
+        .iter()
+        .filter(|(n, _)| *n > 0)
+        .map(|(n, what)| format!("{n} {what}"))
+        .collect();
+        write!(f, "{} frames; dropped: {}", self.frames, if dropped.is_empty() { "nothing".into() } else { dropped.join(", ") })
+    }
+}
+
 impl std::ops::AddAssign for DecodeCounters {
     fn add_assign(&mut self, o: Self) {
         self.frames += o.frames;

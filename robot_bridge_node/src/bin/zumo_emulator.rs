@@ -3,10 +3,14 @@
 //! advances in real time; each robot sends HELLO on connection and TELEMETRY every period,
 //! and runs the firmware watchdog. Ctrl-C or SIGTERM stops it with its counters printed.
 
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context as _;
+use clap::Parser;
+use node_runtime::log::LogLevel;
+use param_schema::docs::NodeParams;
 use platoon_plant::robots::emulator::{Emulator, EmulatorConfig};
 use platoon_plant::robots::protocol::{status, DecodeCounters, Decoder, Frame};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -14,11 +18,23 @@ use tokio::net::{TcpListener, TcpStream};
 
 type Shared = Arc<Mutex<Emulator>>;
 
-fn load(path: Option<&str>) -> anyhow::Result<EmulatorConfig> {
-    Ok(match path {
-        Some(path) => EmulatorConfig::load(std::path::Path::new(path))?,
-        None => EmulatorConfig::default(),
-    })
+#[derive(Parser)]
+#[command(
+    name = "zumo_emulator",
+    about = "Serves emulated Pololu Zumo 32U4 robots over TCP (one port per robot, PROTOCOL.md) in real time.",
+    after_help = after_help()
+)]
+struct Cli {
+    /// The emulator's configuration (YAML, the fields below); default: every field at its default.
+    config: Option<PathBuf>,
+}
+
+fn after_help() -> String {
+    format!("Configuration fields:\n{}", NodeParams::of::<EmulatorConfig>("zumo_emulator").help())
+}
+
+fn log(level: LogLevel, message: &str) {
+    node_runtime::log::console(level, "zumo_emulator", message);
 }
 
 /// Serves one PC connection to robot `id` until it closes.
@@ -52,7 +68,7 @@ async fn serve(emulator: Shared, id: u8, stream: TcpStream, period: Duration, to
                 if let Some(t) = t {
                     let stopped = t.status & status::WATCHDOG_STOPPED != 0;
                     if stopped && !watchdog_reported {
-                        eprintln!("[zumo_emulator] robot {id}: no command for the watchdog time: motors stopped");
+                        log(LogLevel::Warn, &format!("robot {id}: no command for the watchdog time: motors stopped"));
                     }
                     watchdog_reported = stopped;
                     if let Err(e) = tx.write_all(&Frame::Telemetry(t).encode()).await {
@@ -66,15 +82,16 @@ async fn serve(emulator: Shared, id: u8, stream: TcpStream, period: Duration, to
     emulator.lock().expect("emulator lock").set_connected(id, false);
     let c = decoder.counters;
     *totals.lock().expect("counter lock") += c;
-    eprintln!("[zumo_emulator] robot {id}: connection closed; {c:?}");
+    log(LogLevel::Info, &format!("robot {id}: connection closed; {c}"));
     result
 }
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
-    let path = std::env::args().nth(1);
-    let config = load(path.as_deref())?;
-    let emulator = Emulator::new(config.clone()).map_err(|e| anyhow::anyhow!("{}: {e}", path.as_deref().unwrap_or("default configuration")))?;
+    let cli = Cli::parse();
+    let config = cli.config.as_deref().map_or_else(|| Ok(EmulatorConfig::default()), EmulatorConfig::load)?;
+    let source = cli.config.as_ref().map_or_else(|| "the default configuration".into(), |p| p.display().to_string());
+    let emulator = Emulator::new(config.clone()).map_err(|e| anyhow::anyhow!("{source}: {e}"))?;
     let shared: Shared = Arc::new(Mutex::new(emulator));
     let totals = Arc::new(Mutex::new(DecodeCounters::default()));
     let period = Duration::from_secs_f64(config.telemetry_period_s);
@@ -82,7 +99,7 @@ async fn main() -> anyhow::Result<()> {
         let address = format!("{}:{}", config.listen_address, robot.port);
         let listener = TcpListener::bind(&address).await.with_context(|| format!("robot {}: cannot listen on {address}", robot.id))?;
         // Port 0 takes a free port; the line below says which.
-        eprintln!("[zumo_emulator] robot {} listening on {}", robot.id, listener.local_addr()?);
+        log(LogLevel::Info, &format!("robot {} listening on {}", robot.id, listener.local_addr()?));
         let (shared, totals, id) = (shared.clone(), totals.clone(), robot.id);
         tokio::spawn(async move {
             // One PC at a time, as the ESP8266 serves it; a newer connection takes over, so
@@ -92,14 +109,14 @@ async fn main() -> anyhow::Result<()> {
                 if let Some((old, task)) = served.take().filter(|(_, task)| !task.is_finished()) {
                     task.abort();
                     shared.lock().expect("emulator lock").set_connected(id, false);
-                    eprintln!("[zumo_emulator] robot {id}: connection from {peer} takes over from {old}, which is closed");
+                    log(LogLevel::Info, &format!("robot {id}: connection from {peer} takes over from {old}, which is closed"));
                 } else {
-                    eprintln!("[zumo_emulator] robot {id}: connection from {peer}");
+                    log(LogLevel::Info, &format!("robot {id}: connection from {peer}"));
                 }
                 let (shared, totals) = (shared.clone(), totals.clone());
                 let task = tokio::spawn(async move {
                     if let Err(e) = serve(shared, id, stream, period, totals).await {
-                        eprintln!("[zumo_emulator] robot {id}: {e}");
+                        log(LogLevel::Error, &format!("robot {id}: {e}"));
                     }
                 });
                 served = Some((peer, task));
@@ -122,6 +139,6 @@ async fn main() -> anyhow::Result<()> {
             _ = stop.recv() => break,
         }
     }
-    eprintln!("[zumo_emulator] stopped after {:.3} s; input {:?}", shared.lock().expect("emulator lock").time_s(), totals.lock().expect("counter lock"));
+    log(LogLevel::Info, &format!("stopped after {:.3} s; input {}", shared.lock().expect("emulator lock").time_s(), totals.lock().expect("counter lock")));
     Ok(())
 }
