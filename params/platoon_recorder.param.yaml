@@ -2,8 +2,10 @@
 # node's parameter struct (schema: params/schema/platoon_recorder.schema.json); do not edit by hand.
 platoon_recorder:
   ros__parameters:
-    # Bag file to write; empty writes `bags/run_<UTC date>_<time>.mcap` (the folder is created).
+    # Bag file to write; empty writes `bags/run_<UTC date>_<time>.mcap` (the folder is created; `_2`, `_3`, ... are added where that name is taken).
     output: ""
+    # Replace an existing bag at `output`; by default it is refused, as `ros2 bag record` refuses one.
+    overwrite: false
     # Topics to record (names resolved in the node's namespace); empty records every topic whose message definition is known.
     topics: []
     # Also record topics whose absolute name matches this regular expression (empty: none beyond `topics`; with `topics` empty as well, everything).

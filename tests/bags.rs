@@ -300,12 +300,12 @@ fn corrupt_truncated_and_unfinished_bags_are_told_apart_with_their_exit_codes() 
     // Cut off inside a record.
     std::fs::write(dir.join("cut.mcap"), &bytes[..bytes.len() * 6 / 10]).unwrap();
     // Whole records without summary and footer: a recording never closed.
-    let mut writer = platoon_bag::BagWriter::create(&dir.join("open.mcap"), 1 << 16).unwrap();
+    let mut writer = platoon_bag::BagWriter::create(&dir.join("open.mcap"), 1 << 16, false).unwrap();
     let qos = platoon_bag::RecordedQos { reliable: true, transient_local: false, depth: 10 };
     writer.write("/platoon/state", qos, &platoon_msgs::PlatoonState::default(), 1).unwrap();
     writer.flush().unwrap();
     // Sound records, but a state whose bytes are no PlatoonState.
-    let mut writer = platoon_bag::BagWriter::create(&dir.join("garbage.mcap"), 1 << 16).unwrap();
+    let mut writer = platoon_bag::BagWriter::create(&dir.join("garbage.mcap"), 1 << 16, false).unwrap();
     writer.write_raw("/platoon/state", "platoon_msgs/msg/PlatoonState", qos, &[0, 1, 0, 0, 7], 1, 1).unwrap();
     writer.finish().unwrap();
     let code = |args: &[&str]| {

@@ -88,7 +88,8 @@ fn runs_are_recorded_by_default_and_never_overwrite_a_bag() {
     let dir = common::scratch("cli_record");
     let platoon = |args: &[&str]| Command::new(common::bin("platoon")).current_dir(&dir).args(["run", "--in-process"]).args(args).output().unwrap();
     let bags = || -> Vec<String> {
-        let mut v: Vec<String> = std::fs::read_dir(dir.join("bags")).map_or_else(|_| vec![], |d| d.map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect());
+        let mut v: Vec<String> =
+            std::fs::read_dir(dir.join("bags")).map_or_else(|_| vec![], |d| d.map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect());
         v.sort();
         v
     };
@@ -145,7 +146,11 @@ fn several_controllers_run_side_by_side() {
         assert!(dir.join(format!("bags/cmp_{name}.mcap")).exists());
     }
     assert!(both[1]["cae_p"].as_f64().unwrap() * 10.0 < both[0]["cae_p"].as_f64().unwrap(), "offset_free corrects the actuator error");
-    let out = Command::new(common::bin("platoon")).current_dir(&dir).args(["run", "--in-process", "--no-record", "--controller", "physics,offset_free"]).output().unwrap();
+    let out = Command::new(common::bin("platoon"))
+        .current_dir(&dir)
+        .args(["run", "--in-process", "--no-record", "--controller", "physics,offset_free"])
+        .output()
+        .unwrap();
     let table = String::from_utf8_lossy(&out.stdout);
     assert!(table.lines().any(|l| l.starts_with("offset_free against physics: CAE_p ") && l.contains("x lower")), "{table}");
     std::fs::remove_dir_all(&dir).ok();

@@ -32,8 +32,11 @@ fn metrics(m: &Value) -> Vec<Value> {
 /// The solo result of seed `seed` with `args`, in one process (bit-identical to the same
 /// run over DDS, which `tests/nodes_over_dds.rs` checks).
 fn solo(seed: u32, args: &[&str]) -> Value {
-    let out =
-        std::process::Command::new(common::bin("platoon")).args(["run", "--no-record", "--in-process", "--json", "--seed", &seed.to_string()]).args(args).output().unwrap();
+    let out = std::process::Command::new(common::bin("platoon"))
+        .args(["run", "--no-record", "--in-process", "--json", "--seed", &seed.to_string()])
+        .args(args)
+        .output()
+        .unwrap();
     assert!(out.status.success());
     serde_json::from_slice(&out.stdout).unwrap()
 }

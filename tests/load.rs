@@ -14,7 +14,8 @@ fn json(out: &std::process::Output) -> Value {
 
 #[test]
 fn a_100_vehicle_platoon_runs_3000_lockstep_steps_over_dds_without_loss_in_flat_memory() {
-    let args = ["run", "--no-record", "--json", "--controller", "perl", "--set", "sim_node.scenario.idm.vehicles=101", "--set", "sim_node.scenario.idm.rows=3006"];
+    let args =
+        ["run", "--no-record", "--json", "--controller", "perl", "--set", "sim_node.scenario.idm.vehicles=101", "--set", "sim_node.scenario.idm.rows=3006"];
     let run = json(&common::isolated(87, &common::bin("platoon"), &args));
     assert_eq!(run["steps"], 3000);
     let d = &run["sim_diagnostics"];

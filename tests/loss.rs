@@ -104,8 +104,10 @@ exit $STATUS
 #[test]
 fn a_20_ms_delay_slows_lockstep_runs_without_changing_them_and_makes_real_time_commands_late() {
     let args = ["--controller", "perl", "--set", "sim_node.sim.steps=60"];
-    let lossless: Value =
-        serde_json::from_slice(&Command::new(common::bin("platoon")).args(["run", "--no-record", "--json", "--in-process"]).args(args).output().unwrap().stdout).unwrap();
+    let lossless: Value = serde_json::from_slice(
+        &Command::new(common::bin("platoon")).args(["run", "--no-record", "--json", "--in-process"]).args(args).output().unwrap().stdout,
+    )
+    .unwrap();
     let Some(run) = delayed_run(93, 20, &args) else { return };
     for key in METRICS {
         assert_eq!(run[key], lossless[key], "{key}");

@@ -455,7 +455,8 @@ fn platoon_run_drives_emulated_robots() {
     let virtual_time: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!((virtual_time["steps"].clone(), virtual_time["mode"].clone()), (69.into(), "in-process".into()));
     assert!((virtual_time["max_e_p"].as_f64().unwrap() - run["max_e_p"].as_f64().unwrap()).abs() < 0.05, "{virtual_time} vs {run}");
-    let refused = Command::new(common::bin("platoon")).args(["run", "--no-record", "--plant", "robots", "--in-process", "--reference", "x.csv"]).output().unwrap();
+    let refused =
+        Command::new(common::bin("platoon")).args(["run", "--no-record", "--plant", "robots", "--in-process", "--reference", "x.csv"]).output().unwrap();
     assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("drop --reference"));
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -216,7 +216,8 @@ fn where_the_mpc_brakes_at_a_min_no_learned_correction_weakens_the_braking() {
 #[test]
 fn the_controllers_keep_their_distance_on_the_built_in_scenario() {
     for controller in &platoon::controllers::CONTROLLERS {
-        let out = Command::new(common::bin("platoon")).args(["run", "--no-record", "--in-process", "--controller", controller.name, "--json"]).output().unwrap();
+        let out =
+            Command::new(common::bin("platoon")).args(["run", "--no-record", "--in-process", "--controller", controller.name, "--json"]).output().unwrap();
         assert!(out.status.success(), "{}: {}", controller.name, String::from_utf8_lossy(&out.stderr));
         let m: Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(m["collisions"], 0, "{}: {m}", controller.name);

@@ -65,7 +65,8 @@ fn a_grid_ranks_the_same_on_any_threads_and_its_best_file_reproduces_its_row_ove
     assert!(best.contains(&format!("position: {}", rows[0]["platoon_mpc_node.weights.position"])), "{best}");
     assert!(best.contains("Tuned over [0.5, 1.0, 2.0]"), "{best}");
     let file = a.join("best.param.yaml");
-    let out = isolated(78, &common::bin("platoon"), &["run", "--no-record", "--json", "--params", file.to_str().unwrap(), "--controller", "perl", "--seed", "1"]);
+    let out =
+        isolated(78, &common::bin("platoon"), &["run", "--no-record", "--json", "--params", file.to_str().unwrap(), "--controller", "perl", "--seed", "1"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let run: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(run["mode"], "dds");

@@ -6,9 +6,9 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 use std::sync::{Arc, Mutex};
 
+pub use crate::log::LogLevel;
 use anyhow::{bail, Context as _};
 use platoon_msgs::{Clock, RosMessage, Time};
-pub use crate::log::LogLevel;
 use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, Publisher, QosProfile, RosoutRaw, Subscription};
 use rustdds::DomainParticipantBuilder;
 use serde::de::DeserializeOwned;

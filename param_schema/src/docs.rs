@@ -151,7 +151,6 @@ fn yaml_scalar(v: &serde_yaml_ng::Value) -> String {
     serde_json::to_string(v).expect("parameter values are JSON")
 }
 
-
 /// `text` in lines of at most `width` characters, broken at spaces.
 fn wrap(text: &str, width: usize) -> Vec<String> {
     let mut lines: Vec<String> = Vec::new();

@@ -320,8 +320,7 @@ fn run_json(o: &Outcome) -> serde_json::Value {
         if let Some(counts) = &seen.recorded {
             obj.insert("recorded".into(), serde_json::to_value(counts).expect("counts serialize"));
         }
-        let rosout: Vec<serde_json::Value> =
-            seen.rosout.iter().map(|(t, name, msg)| serde_json::json!({"stamp_ns": t, "name": name, "msg": msg})).collect();
+        let rosout: Vec<serde_json::Value> = seen.rosout.iter().map(|(t, name, msg)| serde_json::json!({"stamp_ns": t, "name": name, "msg": msg})).collect();
         obj.insert("rosout".into(), rosout.into());
     }
     v
@@ -338,7 +337,15 @@ fn report(o: &Outcome) {
     println!("{mode} run of {}: {} steps in {:.3} s; errors over steps {}..={}", o.controller.name, record.states.len(), o.wall_s, m.first_step, m.last_step);
     println!("{:<8} {:>10} {:>10} {:>9} {:>9} {:>11} {:>11}", "vehicle", "CAE_p [m]", "CAE_v[m/s]", "max|e_p|", "max|e_v|", "MSE_p", "MSE_v");
     let row = |name: String, e: &metrics::ErrorMetrics| {
-        println!("{name:<8} {:>10.1} {:>10.1} {:>9.3} {:>9.3} {:>11} {:>11}", e.cae_p, e.cae_v, e.max_e_p, e.max_e_v, significant(e.mse_p), significant(e.mse_v));
+        println!(
+            "{name:<8} {:>10.1} {:>10.1} {:>9.3} {:>9.3} {:>11} {:>11}",
+            e.cae_p,
+            e.cae_v,
+            e.max_e_p,
+            e.max_e_v,
+            significant(e.mse_p),
+            significant(e.mse_v)
+        );
     };
     for (i, e) in m.per_vehicle.iter().enumerate() {
         row(format!("{}", i + 1), e);
@@ -406,13 +413,7 @@ fn compare(outcomes: &[Outcome]) {
     let base = &first.metrics.total;
     for o in &outcomes[1..] {
         let e = &o.metrics.total;
-        println!(
-            "{} against {}: CAE_p {}, CAE_v {}",
-            o.controller.name,
-            first.controller.name,
-            ratio(e.cae_p, base.cae_p),
-            ratio(e.cae_v, base.cae_v)
-        );
+        println!("{} against {}: CAE_p {}, CAE_v {}", o.controller.name, first.controller.name, ratio(e.cae_p, base.cae_p), ratio(e.cae_v, base.cae_v));
     }
 }
 
@@ -714,13 +715,13 @@ fn prepare(args: &RunArgs, mut config: RunConfig, controller: &'static Controlle
             let bridge = params.bridge()?;
             let need = params.mpc.reference_len();
             if bridge.reference.preview_steps < need {
-                anyhow::bail!("robot_bridge_node reference.preview_steps = {}, but platoon_mpc_node needs {need} reference entries", bridge.reference.preview_steps);
+                anyhow::bail!(
+                    "robot_bridge_node reference.preview_steps = {}, but platoon_mpc_node needs {need} reference entries",
+                    bridge.reference.preview_steps
+                );
             }
-            let emulator = args
-                .emulator
-                .as_ref()
-                .map(|e| std::fs::canonicalize(e).map_err(|err| anyhow::anyhow!("--emulator {}: {err}", e.display())))
-                .transpose()?;
+            let emulator =
+                args.emulator.as_ref().map(|e| std::fs::canonicalize(e).map_err(|err| anyhow::anyhow!("--emulator {}: {err}", e.display()))).transpose()?;
             if let Some(file) = &emulator {
                 let robots = EmulatorConfig::load(file)?.robots.len();
                 if robots != bridge.robot_start_m.len() {

@@ -63,9 +63,9 @@ pub fn generate(repo: &Path, check: bool) -> anyhow::Result<Vec<PathBuf>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nodes::{BRIDGE_NODE, LEARNER_NODE, MPC_NODE, RECORDER_NODE, SIM_NODE};
     use schemars::JsonSchema;
     use serde::Serialize;
-    use crate::nodes::{BRIDGE_NODE, LEARNER_NODE, MPC_NODE, RECORDER_NODE, SIM_NODE};
 
     fn loads_back<T: JsonSchema + Serialize + serde::de::DeserializeOwned + Default + PartialEq + std::fmt::Debug>(node: &'static str) -> NodeParams {
         let n = NodeParams::of::<T>(node);

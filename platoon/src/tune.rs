@@ -21,8 +21,8 @@ use serde_yaml_ng::{Number, Value};
 use crate::config::RunConfig;
 use crate::controllers::Controller;
 use crate::nodes::{LEARNER_NODE, MPC_NODE, SIM_NODE};
-use param_schema::docs::NodeParams;
 use crate::sweep::{parallel_map, run_controller, RunOutcome};
+use param_schema::docs::NodeParams;
 use platoon_plant::metrics::ErrorMetrics;
 
 /// The names the objective and the constraints can use. Over a configuration's runs (every
