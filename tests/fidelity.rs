@@ -1,6 +1,6 @@
 //! The paper's Table 2 "Physics" rows, reproduced with `params/reference_code.yaml` and the
 //! scenario files `params/paper/scenario1_*.yaml` (controller physics, seed 1,
-//! NumPy-compatible noise, IDM_trajectory_1.csv).
+//! NumPy-compatible noise), on IDM_trajectory_1.csv and on the built-in IDM generator.
 
 mod common;
 
@@ -9,13 +9,21 @@ use platoon::nodes::SIM_NODE;
 use platoon::pipeline::run;
 use platoon_plant::metrics::{evaluate, MetricWindow};
 
-fn physics_on_idm_1(error_model: &str) -> Option<platoon_plant::metrics::RunMetrics> {
-    let data = common::reference_data()?;
+/// Scenario 1's physics run with `error_model`: on the paper's IDM_trajectory_1.csv when
+/// `from_file` (`None` and the test skipped without the data), else on the built-in IDM
+/// generator with that file's parameters (300 rows, headway 1.6 s), which reproduces it to
+/// its two decimals (tests/scenarios.rs), so the check runs without any file.
+fn physics_on_idm_1(error_model: &str, from_file: bool) -> Option<platoon_plant::metrics::RunMetrics> {
     let repo = common::repo();
     let scenario = repo.join(format!("params/paper/scenario1_{error_model}.yaml"));
     let mut config = RunConfig { param_files: vec![repo.join("params/reference_code.yaml"), scenario], ..Default::default() };
-    let csv = data.join("IDM_trajectory_1.csv");
-    config.set(SIM_NODE, "scenario.reference_csv", &format!("{:?}", csv.display().to_string()));
+    if from_file {
+        let csv = common::reference_data()?.join("IDM_trajectory_1.csv");
+        config.set(SIM_NODE, "scenario.reference_csv", &format!("{:?}", csv.display().to_string()));
+    } else {
+        config.set(SIM_NODE, "scenario.reference_csv", "\"\"");
+        config.set(SIM_NODE, "scenario.idm.rows", "300");
+    }
     config.set(SIM_NODE, "sim.seed", "1");
     let params = config.resolve().unwrap();
     let sim = params.sim().unwrap();
@@ -32,22 +40,27 @@ fn check(got: f64, paper: f64, what: &str) {
     assert!(common::rel(got, paper) <= tol, "{what}: {got} vs the paper's {paper}");
 }
 
+/// The four totals of Table 2's Physics row against the paper's, on the file and on the
+/// generator.
+fn table_2_physics(error_model: &str, paper: [f64; 4]) {
+    for from_file in [false, true] {
+        let Some(m) = physics_on_idm_1(error_model, from_file) else { continue };
+        let source = if from_file { "IDM_trajectory_1.csv" } else { "the IDM generator" };
+        check(m.total.cae_p, paper[0], &format!("CAE_p on {source}"));
+        check(m.total.cae_v, paper[1], &format!("CAE_v on {source}"));
+        check(m.total.max_e_p, paper[2], &format!("max |e_p| on {source}"));
+        check(m.total.max_e_v, paper[3], &format!("max |e_v| on {source}"));
+    }
+}
+
 #[test]
 fn table_2_physics_affine_error() {
-    let Some(m) = physics_on_idm_1("affine") else { return };
-    check(m.total.cae_p, 3689.0, "CAE_p");
-    check(m.total.cae_v, 268.6, "CAE_v");
-    check(m.total.max_e_p, 6.96, "max |e_p|");
-    check(m.total.max_e_v, 0.59, "max |e_v|");
+    table_2_physics("affine", [3689.0, 268.6, 6.96, 0.59]);
 }
 
 #[test]
 fn table_2_physics_quadratic_error() {
-    let Some(m) = physics_on_idm_1("quadratic") else { return };
-    check(m.total.cae_p, 5503.2, "CAE_p");
-    check(m.total.cae_v, 367.7, "CAE_v");
-    check(m.total.max_e_p, 8.08, "max |e_p|");
-    check(m.total.max_e_v, 0.81, "max |e_v|");
+    table_2_physics("quadratic", [5503.2, 367.7, 8.08, 0.81]);
 }
 
 #[test]

@@ -48,10 +48,16 @@ fn default_scenario_gives_bit_identical_metrics_in_process_and_over_dds() {
 
 #[test]
 fn reference_code_run_over_dds_reproduces_table_2_and_the_in_process_run() {
-    let Some(data) = common::reference_data() else { return };
+    // The paper's IDM_trajectory_1.csv, or without it the built-in generator that reproduces
+    // it to its two decimals.
     let params = common::repo().join("params/reference_code.yaml");
-    let csv = data.join("IDM_trajectory_1.csv");
-    let args = ["--params", params.to_str().unwrap(), "--reference", csv.to_str().unwrap(), "--error-model", "quadratic", "--seed", "1"];
+    let csv = common::reference_data().map(|d| d.join("IDM_trajectory_1.csv").display().to_string());
+    let reference = match &csv {
+        Some(csv) => ["--reference", csv.as_str()],
+        None => ["--set", "sim_node.scenario.idm.rows=300"],
+    };
+    let mut args = vec!["--params", params.to_str().unwrap(), "--error-model", "quadratic", "--seed", "1"];
+    args.extend(reference);
     let dds = run_json(62, &args);
     let mut with_flag = args.to_vec();
     with_flag.push("--in-process");
@@ -143,12 +149,12 @@ fn parameters_are_declared_and_readable_through_the_parameter_services() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
     for line in [
-        "sim.seed: Integer(42)",
-        "sim.tau_s: DoubleArray([0.15])",
-        "timing.mode: String(\"lockstep\")",
-        "horizon: Integer(7)",
-        "weights.speed: Double(2.5)",
-        "control_change_cost: String(\"sum_of_squares\")",
+        "sim.seed: 42",
+        "sim.tau_s: [0.15]",
+        "timing.mode: \"lockstep\"",
+        "horizon: 7",
+        "weights.speed: 2.5",
+        "control_change_cost: \"sum_of_squares\"",
     ] {
         assert!(text.lines().any(|l| l == line), "`{line}` missing from:\n{text}");
     }

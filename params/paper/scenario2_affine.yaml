@@ -1,14 +1,15 @@
 # The paper's test "Scenario 2: the OpenACC field trajectory (the sample closest to the paper's), affine actuator error" (Table 2).
 # A scenario file: it sets the reference and the error model only. Apply it after the model,
-# from the repository root, e.g.
+# from any folder, e.g.
 #   platoon run --params params/reference_code.yaml --params params/paper/scenario2_affine.yaml --controller perl
 # `platoon paper-table` runs all four with physics, NN and PERL over several seeds.
-# The reference is the paper's published sample (not part of this repository); elsewhere:
-#   --set 'sim_node.scenario.reference_csv="/path/to/OpenACC_trajectory_1.csv"'
+# The reference is the paper's published sample trajectory, not part of this repository: it
+# is in the paper's public repository (https://github.com/CATS-Lab/AV-Control-PERL_Platooning,
+# folder data/). Point `--data DIR` or PLATOON_DATA at the folder that holds it.
 sim_node:
   ros__parameters:
     scenario:
-      reference_csv: ../shared/data/perl_reference/OpenACC_trajectory_1.csv
+      reference_csv: OpenACC_trajectory_1.csv
     sim:
       error_model:
         kind: affine

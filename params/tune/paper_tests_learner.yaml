@@ -1,7 +1,7 @@
 # A space for `platoon tune`: PERL's learner on the paper's four tests with the reference
 # code's model, 24 configurations of a Latin hypercube. Needs the paper's sample
-# trajectories in ../shared/data/perl_reference (see params/paper). From the repository root:
-#   platoon tune params/tune/paper_tests_learner.yaml --seeds 2
+# trajectories (see params/paper), from the folder given by --data or PLATOON_DATA:
+#   platoon tune params/tune/paper_tests_learner.yaml --seeds 2 --data DIR
 # The keys are described in params/tune/mpc_weights.yaml.
 base: [params/reference_code.yaml]
 scenarios:

@@ -1,7 +1,5 @@
 //! Parameters of `sim_node` and building a [`SimCore`] from them.
 
-use std::path::Path;
-
 use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -14,7 +12,9 @@ use crate::sim::{SimCore, SimError, SimParams};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ScenarioParams {
-    /// Reference speed CSV (`Time,Speed_1,...`); empty uses the built-in IDM generator.
+    /// Reference speed CSV (`Time,Speed_1,...`); empty uses the built-in IDM generator. A
+    /// relative name not found from the working folder is looked up in the data folder
+    /// (`PLATOON_DATA`, or `--data` of `platoon`).
     pub reference_csv: String,
     /// Initial reference gap between consecutive vehicles; the last follower starts at 0 m.
     #[schemars(range(max = 1000.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m"))]
@@ -80,8 +80,9 @@ impl SimNodeParams {
             let idm = &s.idm;
             ("built-in IDM generator".to_owned(), idm.dt_s, scenario::idm_speeds(idm)?)
         } else {
-            let (dt, speeds) = scenario::read_speed_csv(Path::new(&s.reference_csv))?;
-            (s.reference_csv.clone(), dt, speeds)
+            let path = scenario::find_reference(&s.reference_csv)?;
+            let (dt, speeds) = scenario::read_speed_csv(&path)?;
+            (path.display().to_string(), dt, speeds)
         };
         let positions = scenario::evenly_spaced(speeds.len() - 1, s.initial_gap_m);
         Ok(Scenario::from_speeds(source, dt_s, speeds, &positions)?)

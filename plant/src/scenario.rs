@@ -31,6 +31,12 @@ pub struct Scenario {
 pub enum ScenarioError {
     #[error("{path}: cannot read: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    #[error(
+        "reference `{}`: no such file in the working folder{}; the paper's sample trajectories are in its public repository, {PAPER_REPOSITORY} (folder data/): point --data DIR or {DATA_ENV} at the folder that holds them",
+        param_schema::shown(.name),
+        .data.as_ref().map_or_else(|| format!(" ({DATA_ENV} is not set)"), |d| format!(" nor in {DATA_ENV}={}", d.display()))
+    )]
+    NotFound { name: String, data: Option<PathBuf> },
     #[error("{path}: line {line}: {message}")]
     Csv { path: PathBuf, line: u64, message: String },
     #[error("{path}: header must be `Time,Speed_1,...` (or `Speed1,...`) with a leader and at least one follower, found `{}`", param_schema::shown(.header))]
@@ -185,6 +191,27 @@ pub const MAX_DT_S: f64 = 10.0;
 /// Speed profiles of a reference CSV in the sample format: `Time,Speed_1,...,Speed_n`
 /// (`Speed1,...` also accepted), speeds in m/s, a constant time step.
 /// Returns the time step [s] and the speed columns (leader first).
+/// The environment variable naming the folder of reference files (the paper's
+/// trajectories), which relative `reference_csv` names are also looked up in.
+pub const DATA_ENV: &str = "PLATOON_DATA";
+
+/// Where the paper's code and sample trajectories are published.
+pub const PAPER_REPOSITORY: &str = "https://github.com/CATS-Lab/AV-Control-PERL_Platooning";
+
+/// The reference file `name` names: itself where it is absolute or exists from the working
+/// folder, else the file of that name in the data folder ([`DATA_ENV`]).
+pub fn find_reference(name: &str) -> Result<PathBuf, ScenarioError> {
+    let path = Path::new(name);
+    if path.is_absolute() || path.exists() {
+        return Ok(path.to_owned());
+    }
+    let data = std::env::var_os(DATA_ENV).filter(|d| !d.is_empty()).map(PathBuf::from);
+    match data.as_ref().map(|d| d.join(path)).filter(|p| p.exists()) {
+        Some(found) => Ok(found),
+        None => Err(ScenarioError::NotFound { name: name.to_owned(), data }),
+    }
+}
+
 pub fn read_speed_csv(path: &Path) -> Result<(f64, Vec<Vec<f64>>), ScenarioError> {
     let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Io { path: path.to_owned(), source })?;
     parse_speed_csv(path, &text)

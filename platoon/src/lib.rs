@@ -8,6 +8,7 @@ pub mod nodes;
 pub mod paper_table;
 pub mod param_docs;
 pub mod param_tool;
+pub mod paths;
 pub mod pipeline;
 pub mod play;
 pub mod plot;

@@ -9,6 +9,7 @@ use platoon::config::RunConfig;
 use platoon::controllers::Controller;
 use platoon::launch::{Observations, Plant};
 use platoon::nodes::{LEARNER_NODE, SIM_NODE};
+use platoon::paths::project_file;
 use platoon::pipeline::{self, RunRecord};
 use platoon::sweep;
 use platoon_plant::metrics::{self, MetricWindow, RunMetrics};
@@ -17,6 +18,11 @@ use platoon_plant::robots::emulator::EmulatorConfig;
 #[derive(Parser)]
 #[command(name = "platoon", version, about = "PERL platoon control: launcher and tools")]
 struct Cli {
+    /// The folder of reference files (the paper's sample trajectories, from its public
+    /// repository): relative `reference_csv` names are looked up there. Sets PLATOON_DATA
+    /// for this command and the nodes it starts.
+    #[arg(long, global = true, value_name = "DIR")]
+    data: Option<PathBuf>,
     #[command(subcommand)]
     command: Cmd,
 }
@@ -238,15 +244,15 @@ enum Cmd {
     /// Physics, NN and PERL on the paper's four tests over several seeds (Table 2 layout).
     PaperTable {
         /// Seeds 1..=K.
-        #[arg(long, default_value_t = 5)]
+        #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..))]
         seeds: u32,
         /// Write table.md and results.csv here.
         #[arg(long, value_name = "DIR")]
         out: Option<PathBuf>,
-        /// Scenario 1 reference (default: params/paper/scenario1_*.yaml's, ../shared/data/perl_reference/IDM_trajectory_1.csv).
+        /// Scenario 1 reference (default: params/paper/scenario1_*.yaml's, IDM_trajectory_1.csv of --data).
         #[arg(long, value_name = "CSV")]
         scenario1: Option<PathBuf>,
-        /// Scenario 2 reference (default: params/paper/scenario2_*.yaml's, ../shared/data/perl_reference/OpenACC_trajectory_1.csv).
+        /// Scenario 2 reference (default: params/paper/scenario2_*.yaml's, OpenACC_trajectory_1.csv of --data).
         #[arg(long, value_name = "CSV")]
         scenario2: Option<PathBuf>,
         /// Parameter files applied before the scenario settings (default:
@@ -265,7 +271,7 @@ enum Cmd {
         /// The space file: base, scenarios, controller, search, parameters, objective, constraints.
         space: PathBuf,
         /// Run every configuration with seeds 1..=K (the simulator's noise and the learner).
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
         seeds: u32,
         /// Parallel runs (default: the number of cores).
         #[arg(long)]
@@ -439,6 +445,11 @@ fn ratio(x: f64, base: f64) -> String {
     }
 }
 
+/// Each of `paths` as [`project_file`] finds it.
+fn project_files(paths: &[PathBuf]) -> Vec<PathBuf> {
+    paths.iter().map(|p| project_file(p)).collect()
+}
+
 /// Ends a bag command with `code` (a [`platoon_bag::Finding`]'s) where it is not 0.
 fn finish(code: i32) {
     if code != 0 {
@@ -458,6 +469,14 @@ fn main() -> anyhow::Result<()> {
 
 fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
+    if let Some(dir) = &cli.data {
+        if !dir.is_dir() {
+            anyhow::bail!("--data {}: not a folder", dir.display());
+        }
+        let dir = std::fs::canonicalize(dir)?;
+        // SAFETY: no other thread runs yet; the nodes it starts inherit the variable.
+        unsafe { std::env::set_var(platoon_plant::scenario::DATA_ENV, dir) };
+    }
     match cli.command {
         Cmd::Bag(BagCmd::Info { file }) => {
             let info = platoon_bag::info(&file)?;
@@ -529,7 +548,7 @@ fn run() -> anyhow::Result<()> {
             }
         }
         Cmd::Bag(BagCmd::ReplayLearner { file, params, set, json }) => {
-            let mut config = RunConfig { param_files: params, ..Default::default() };
+            let mut config = RunConfig { param_files: project_files(&params), ..Default::default() };
             for s in &set {
                 config.add_set(s)?;
             }
@@ -557,13 +576,12 @@ fn run() -> anyhow::Result<()> {
         }
         Cmd::PaperTable { seeds, out, scenario1, scenario2, params, jobs } => {
             let params = if params.is_empty() { vec![PathBuf::from("params/reference_code.yaml")] } else { params };
-            let base = RunConfig { param_files: params, ..Default::default() };
-            let tests = platoon::paper_table::paper_tests(Path::new("params/paper"), scenario1.as_deref(), scenario2.as_deref());
-            let seed_list: Vec<u32> = (1..=seeds.max(1)).collect();
+            let base = RunConfig { param_files: project_files(&params), ..Default::default() };
+            let tests = platoon::paper_table::paper_tests(&project_file(Path::new("params/paper")), scenario1.as_deref(), scenario2.as_deref());
+            let seed_list: Vec<u32> = (1..=seeds).collect();
             let jobs = jobs.unwrap_or_else(sweep::cores);
             let started = Instant::now();
-            let results = platoon::paper_table::run_all(&base, &tests, &seed_list, jobs)
-                .context("a paper test did not run (the scenario files expect ../shared/data/perl_reference; or give --scenario1/--scenario2)")?;
+            let results = platoon::paper_table::run_all(&base, &tests, &seed_list, jobs)?;
             let (md, csv) = platoon::paper_table::render(&tests, &seed_list, &results);
             println!("{md}");
             eprintln!(
@@ -577,7 +595,7 @@ fn run() -> anyhow::Result<()> {
                 std::fs::write(dir.join("results.csv"), &csv)?;
             }
         }
-        Cmd::Tune { space, seeds, jobs, out, top } => tune(&space, seeds, jobs.unwrap_or_else(sweep::cores), out, top)?,
+        Cmd::Tune { space, seeds, jobs, out, top } => tune(&project_file(&space), seeds, jobs.unwrap_or_else(sweep::cores), out, top)?,
         Cmd::Param(ParamCmd::Generate { repo, check }) => {
             let changed = platoon::param_docs::generate(&repo, check)?;
             for path in &changed {
@@ -663,7 +681,7 @@ struct Outcome {
 
 /// The configuration every controller of a `platoon run` shares.
 fn base_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
-    let mut config = RunConfig { param_files: args.params.clone(), ..Default::default() };
+    let mut config = RunConfig { param_files: project_files(&args.params), ..Default::default() };
     for level in &args.log_level {
         let argv = ["platoon", "--ros-args", "--log-level", level].map(String::from);
         ros2args::parse_ros2_args(&argv).map_err(|e| anyhow::anyhow!("--log-level `{level}`: {e}"))?;
@@ -721,7 +739,7 @@ fn prepare(args: &RunArgs, mut config: RunConfig, controller: &'static Controlle
                 );
             }
             let emulator =
-                args.emulator.as_ref().map(|e| std::fs::canonicalize(e).map_err(|err| anyhow::anyhow!("--emulator {}: {err}", e.display()))).transpose()?;
+                args.emulator.as_ref().map(|e| std::fs::canonicalize(project_file(e)).map_err(|err| anyhow::anyhow!("--emulator {}: {err}", e.display()))).transpose()?;
             if let Some(file) = &emulator {
                 let robots = EmulatorConfig::load(file)?.robots.len();
                 if robots != bridge.robot_start_m.len() {
@@ -908,7 +926,7 @@ fn tune(path: &Path, seeds: u32, jobs: usize, out: Option<PathBuf>, top: usize) 
     let space = tune::Space::load(path)?;
     let configs = space.configurations()?;
     space.check(&configs)?;
-    let seed_list: Vec<u32> = (1..=seeds.max(1)).collect();
+    let seed_list: Vec<u32> = (1..=seeds).collect();
     let runs = configs.len() * space.scenarios.len().max(1) * seed_list.len();
     eprintln!(
         "{}: {} configuration(s) x {} scenario(s) x {} seed(s) = {runs} runs on {jobs} threads",

@@ -330,8 +330,8 @@ impl Space {
             .collect::<anyhow::Result<Vec<_>>>()?;
         let space = Self {
             path: path.to_owned(),
-            base: raw.base,
-            scenarios: raw.scenarios,
+            base: raw.base.iter().map(|p| crate::paths::project_file(p)).collect(),
+            scenarios: raw.scenarios.iter().map(|p| crate::paths::project_file(p)).collect(),
             controller: raw.controller,
             search: raw.search,
             parameters,
