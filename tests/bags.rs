@@ -101,6 +101,12 @@ print("ok", total)
     // Log times are the recorder's /clock at reception: 30 steps of 0.1 s span 2.9 s.
     let duration: f64 = text.lines().find_map(|l| l.strip_prefix("Duration:")).and_then(|d| d.trim().trim_end_matches(" s").parse().ok()).unwrap();
     assert!((2.8..=3.0).contains(&duration), "{text}");
+    let kib = std::fs::metadata(&bag).unwrap().len() as f64 / 1024.0;
+    assert_eq!(common::field(&text, "Bag size:"), format!("{kib:.1} KiB"), "{text}");
+    assert_eq!(common::field(&text, "Storage id:"), "mcap");
+    assert_eq!(common::field(&text, "Compression:"), "zstd", "the recorder compresses its chunks with zstd");
+    // Sim-time bags start at the epoch; the time is given as a date and in seconds.
+    assert!(common::field(&text, "Start:").starts_with("1970-01-01 00:00:00.") && common::field(&text, "Start:").ends_with(" s)"), "{text}");
     for topic in ["/platoon/state", "/platoon/physics_command", "/platoon/residual", "/platoon/reference"] {
         let line = text.lines().find(|l| l.trim_start().starts_with(topic)).unwrap_or_else(|| panic!("{topic} missing:\n{text}"));
         assert!(line.contains(" 30 msgs") && line.contains(" Hz"), "{line}");
@@ -245,7 +251,7 @@ wait $REC || exit 18
     let text = String::from_utf8_lossy(&info.stdout);
     let code = killed.finding.as_ref().map(platoon_bag::Finding::exit_code);
     assert_eq!(info.status.code(), code, "{text}");
-    assert!(text.contains(&format!("Finding:   {}", killed.finding.unwrap())), "{text}");
+    assert!(text.contains(&format!("Finding:     {}", killed.finding.unwrap())), "{text}");
     // The Python MCAP stream reader reads the same messages before the unfinished chunk.
     let script = "import sys\nfrom mcap.stream_reader import StreamReader\nfrom mcap.records import Message\nn = 0\ntry:\n    for r in StreamReader(open(sys.argv[1], 'rb')).records:\n        n += isinstance(r, Message)\nexcept Exception:\n    pass\nprint(n)\n";
     let out = Command::new(common::python()).args(["-c", script, c.to_str().unwrap()]).output().unwrap();
@@ -326,7 +332,7 @@ fn corrupt_truncated_and_unfinished_bags_are_told_apart_with_their_exit_codes() 
     assert!(text.contains("truncated: the file ends inside a record"), "{text}");
     let (status, text) = code(&["bag", "info", &path("open.mcap")]);
     assert_eq!(status, Some(3), "{text}");
-    assert!(text.contains("Finding:   unfinished: no footer after 1 messages"), "{text}");
+    assert!(text.contains("Finding:     unfinished: no footer after 1 messages"), "{text}");
     // A shorter bag is not ranked against a whole one unless asked.
     let (status, text) = code(&["bag", "eval", &path("good.mcap"), &path("cut.mcap")]);
     assert_eq!(status, Some(1), "{text}");
@@ -343,5 +349,25 @@ fn corrupt_truncated_and_unfinished_bags_are_told_apart_with_their_exit_codes() 
     let (status, text) = code(&["bag", "play", &path("garbage.mcap")]);
     assert_eq!(status, Some(1), "{text}");
     assert!(text.contains("/platoon/state: message 0 is not a valid platoon_msgs/msg/PlatoonState"), "{text}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `bag replay-learner` on a run without a learner says there is nothing recorded to
+/// compare with (no NaN), and refuses options of other nodes than the learner.
+#[test]
+fn replay_learner_on_a_physics_bag_says_it_has_no_residuals() {
+    let dir = common::scratch("bags_replay_physics");
+    let bag = dir.join("physics.mcap");
+    let (ok, _, err) = platoon(&["run", "--in-process", "--set", "sim_node.sim.steps=60", "--record", bag.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let (ok, out, err) = platoon(&["bag", "replay-learner", bag.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("recorded residual  none: the bag holds no platoon/residual") && !out.contains("NaN"), "{out}");
+    let (ok, out, _) = platoon(&["bag", "replay-learner", bag.to_str().unwrap(), "--json"]);
+    assert!(ok);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(v["mse_recorded_vs_realized"].is_null() && v["mse_replayed_vs_realized"].as_f64().unwrap().is_finite(), "{v}");
+    let (ok, _, err) = platoon(&["bag", "replay-learner", bag.to_str().unwrap(), "--set", "platoon_mpc_node.horizon=3"]);
+    assert!(!ok && err.contains("--set `platoon_mpc_node.horizon=3`: the replay runs residual_learner_node alone"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }

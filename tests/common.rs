@@ -39,7 +39,7 @@ pub fn paper_table() -> Option<(Vec<platoon::paper_table::Test>, PaperResults)> 
     let base = platoon::config::RunConfig { param_files: vec![repo().join("params/reference_code.yaml")], ..Default::default() };
     let (idm, openacc) = (data.join("IDM_trajectory_1.csv"), data.join("OpenACC_trajectory_1.csv"));
     let tests = platoon::paper_table::paper_tests(&repo().join("params/paper"), Some(&idm), Some(&openacc));
-    let results = platoon::paper_table::run_all(&base, &tests, &[1, 2, 3, 4, 5], 2).unwrap();
+    let results = platoon::paper_table::run_all(&base, &tests, &[1, 2, 3, 4, 5], 2, |_| ()).unwrap();
     Some((tests, results))
 }
 

@@ -385,6 +385,10 @@ pub struct TopicInfo {
 /// What `platoon bag info` prints: the bag's time span and topics with counts.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BagInfo {
+    /// The file's size [bytes].
+    pub size_bytes: u64,
+    /// How its chunks are compressed (`zstd`, `lz4`, `none`), each kind once.
+    pub compression: Vec<String>,
     pub messages: u64,
     /// First and last message times [ns].
     pub start_ns: u64,
@@ -416,7 +420,25 @@ pub fn info(path: &Path) -> Result<BagInfo, BagError> {
         .collect();
     topics.sort_by(|a, b| a.topic.cmp(&b.topic));
     let times = || bag.messages.iter().map(|m| m.log_time_ns);
-    Ok(BagInfo { messages: bag.messages.len() as u64, start_ns: times().min().unwrap_or(0), end_ns: times().max().unwrap_or(0), topics, finding: bag.finding })
+    let bytes = std::fs::read(path).map_err(|source| BagError::Read { path: path.to_owned(), source })?;
+    let mut compression: Vec<String> = Vec::new();
+    if let Ok(records) = mcap::read::LinearReader::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into()) {
+        for header in records.map_while(Result::ok).filter_map(|r| if let mcap::records::Record::Chunk { header, .. } = r { Some(header) } else { None }) {
+            let kind = if header.compression.is_empty() { "none".to_owned() } else { header.compression };
+            if !compression.contains(&kind) {
+                compression.push(kind);
+            }
+        }
+    }
+    Ok(BagInfo {
+        size_bytes: bytes.len() as u64,
+        compression,
+        messages: bag.messages.len() as u64,
+        start_ns: times().min().unwrap_or(0),
+        end_ns: times().max().unwrap_or(0),
+        topics,
+        finding: bag.finding,
+    })
 }
 
 /// Whether the records of `bytes`, read whole without looking into chunks, stop short: the

@@ -194,14 +194,16 @@ pub struct ReplayReport {
     /// correction that would have cancelled that step's actuator error.
     /// Mean squared error of the replayed learner's residual against it [(m/s)^2].
     pub mse_replayed_vs_realized: f64,
-    /// The same for the residual applied in the recording [(m/s)^2].
-    pub mse_recorded_vs_realized: f64,
+    /// The same for the residual applied in the recording [(m/s)^2]; `None` for a bag
+    /// without residuals (a physics-only run).
+    pub mse_recorded_vs_realized: Option<f64>,
     /// The same for no correction at all (the physics model alone) [(m/s)^2].
     pub mse_zero_vs_realized: f64,
     /// Mean squared and largest difference between replayed and recorded residuals:
-    /// zero when replaying with the recording's own learner parameters.
-    pub mse_replayed_vs_recorded: f64,
-    pub max_abs_replayed_vs_recorded: f64,
+    /// zero when replaying with the recording's own learner parameters; `None` without
+    /// recorded residuals.
+    pub mse_replayed_vs_recorded: Option<f64>,
+    pub max_abs_replayed_vs_recorded: Option<f64>,
     /// Retrains of the replay, as the node would have reported them.
     pub retrains: Vec<LearnerStatus>,
 }
@@ -255,15 +257,15 @@ pub fn replay_learner(bag: &Bag, mut learner: ResidualLearner) -> anyhow::Result
     if n == 0 {
         bail!("{}: no consecutive recorded steps to compare", bag.path.display());
     }
-    let per = |x: f64, n: usize| if n == 0 { f64::NAN } else { x / n as f64 };
+    let recorded = !run.residual_by_step.is_empty();
     Ok(ReplayReport {
         file: bag.path.display().to_string(),
         samples: n,
-        mse_replayed_vs_realized: per(replay_sq, n),
-        mse_recorded_vs_realized: per(recorded_sq, n),
-        mse_zero_vs_realized: per(zero_sq, n),
-        mse_replayed_vs_recorded: per(diff_sq, diff_n),
-        max_abs_replayed_vs_recorded: if diff_n == 0 { f64::NAN } else { diff_max },
+        mse_replayed_vs_realized: replay_sq / n as f64,
+        mse_recorded_vs_realized: recorded.then(|| recorded_sq / n as f64),
+        mse_zero_vs_realized: zero_sq / n as f64,
+        mse_replayed_vs_recorded: (diff_n > 0).then(|| diff_sq / diff_n as f64),
+        max_abs_replayed_vs_recorded: (diff_n > 0).then_some(diff_max),
         retrains,
     })
 }

@@ -59,6 +59,39 @@ fn spawn(name: &str, args: Vec<String>, stderr: Stdio, domain: u16) -> anyhow::R
 /// How long a node has after SIGINT before it is killed [s].
 const STOP_GRACE_S: u64 = 5;
 
+/// Where standard error is a terminal, a line every [`Progress::PERIOD_S`] saying how far
+/// a run is; the nodes' own lines pass between them, so a bar redrawn in place would break.
+struct Progress {
+    steps: u64,
+    started: std::time::Instant,
+    last: std::time::Instant,
+    on_terminal: bool,
+}
+
+impl Progress {
+    const PERIOD_S: f64 = 10.0;
+
+    fn new(steps: u64) -> Self {
+        use std::io::IsTerminal as _;
+        let now = std::time::Instant::now();
+        Self { steps, started: now, last: now, on_terminal: std::io::stderr().is_terminal() }
+    }
+
+    /// `done` states of the run have come.
+    fn step(&mut self, done: u64) {
+        if !self.on_terminal || self.last.elapsed().as_secs_f64() < Self::PERIOD_S || done == 0 {
+            return;
+        }
+        self.last = std::time::Instant::now();
+        let elapsed = self.started.elapsed().as_secs_f64();
+        let left = elapsed * (self.steps.saturating_sub(done)) as f64 / done as f64;
+        log(
+            LogLevel::Info,
+            &format!("step {done} of {} ({:.0}%), {elapsed:.0} s so far, about {left:.0} s left", self.steps, 100.0 * done as f64 / self.steps.max(1) as f64),
+        );
+    }
+}
+
 /// A line of the launcher's own, in the ROS 2 console format under the name `launch`, as
 /// `ros2 launch` logs.
 fn log(level: LogLevel, message: &str) {
@@ -433,6 +466,7 @@ pub async fn run_dds(
     let sim_name = format!("{}/{plant_node}", namespace.trim_end_matches('/'));
 
     let (mut state_msgs, mut retrains) = (Vec::new(), Vec::new());
+    let mut progress = Progress::new(steps);
     let mut seen = Observations::default();
     let mut state_stream = std::pin::pin!(states.async_stream());
     let mut command_stream = std::pin::pin!(commands.async_stream());
@@ -467,6 +501,7 @@ pub async fn run_dds(
                     }
                 }
                 state_msgs.push(s);
+                progress.step(state_msgs.len() as u64);
             }
             Some(Ok((c, _))) = command_stream.next() => {
                 solutions.push(c);

@@ -445,6 +445,20 @@ fn ratio(x: f64, base: f64) -> String {
     }
 }
 
+/// A size in bytes as `ros2 bag info` gives it: `12.3 KiB`.
+fn size(bytes: u64) -> String {
+    const UNITS: [&str; 3] = ["KiB", "MiB", "GiB"];
+    if bytes < 1024 {
+        return format!("{bytes} B");
+    }
+    let (mut value, mut unit) = (bytes as f64 / 1024.0, 0);
+    while value >= 1024.0 && unit + 1 < UNITS.len() {
+        value /= 1024.0;
+        unit += 1;
+    }
+    format!("{value:.1} {}", UNITS[unit])
+}
+
 /// Each of `paths` as [`project_file`] finds it.
 fn project_files(paths: &[PathBuf]) -> Vec<PathBuf> {
     paths.iter().map(|p| project_file(p)).collect()
@@ -481,13 +495,20 @@ fn run() -> anyhow::Result<()> {
         Cmd::Bag(BagCmd::Info { file }) => {
             let info = platoon_bag::info(&file)?;
             let d = info.duration_s();
-            println!("Files:     {}", file.display());
-            println!("Duration:  {d:.3} s");
-            println!("Start:     {:.3} s", info.start_ns as f64 / 1e9);
-            println!("End:       {:.3} s", info.end_ns as f64 / 1e9);
-            println!("Messages:  {}", info.messages);
+            let when = |ns: u64| {
+                let t = std::time::UNIX_EPOCH + std::time::Duration::from_nanos(ns);
+                format!("{} ({:.3} s)", humantime::format_rfc3339_millis(t).to_string().replace('T', " ").replace('Z', " UTC"), ns as f64 / 1e9)
+            };
+            println!("Files:       {}", file.display());
+            println!("Bag size:    {}", size(info.size_bytes));
+            println!("Storage id:  mcap");
+            println!("Compression: {}", if info.compression.is_empty() { "-".into() } else { info.compression.join(", ") });
+            println!("Duration:    {d:.3} s");
+            println!("Start:       {}", when(info.start_ns));
+            println!("End:         {}", when(info.end_ns));
+            println!("Messages:    {}", info.messages);
             if let Some(f) = &info.finding {
-                println!("Finding:   {f}");
+                println!("Finding:     {f}");
             }
             println!("Topics:");
             for t in &info.topics {
@@ -549,6 +570,9 @@ fn run() -> anyhow::Result<()> {
         }
         Cmd::Bag(BagCmd::ReplayLearner { file, params, set, json }) => {
             let mut config = RunConfig { param_files: project_files(&params), ..Default::default() };
+            if let Some(other) = set.iter().find(|s| !s.starts_with(&format!("{LEARNER_NODE}."))) {
+                anyhow::bail!("--set `{other}`: the replay runs {LEARNER_NODE} alone; its parameters are {LEARNER_NODE}.PARAM=VALUE");
+            }
             for s in &set {
                 config.add_set(s)?;
             }
@@ -566,12 +590,14 @@ fn run() -> anyhow::Result<()> {
                 );
                 println!("MSE against the realized residual [(m/s)^2]:");
                 println!("  replayed learner   {:.6}", r.mse_replayed_vs_realized);
-                println!("  recorded residual  {:.6}", r.mse_recorded_vs_realized);
+                match r.mse_recorded_vs_realized {
+                    Some(mse) => println!("  recorded residual  {mse:.6}"),
+                    None => println!("  recorded residual  none: the bag holds no platoon/residual (a run without a learner)"),
+                }
                 println!("  no correction      {:.6}", r.mse_zero_vs_realized);
-                println!(
-                    "replayed vs recorded residual: MSE {:.3e} (m/s)^2, max |diff| {:.3e} m/s",
-                    r.mse_replayed_vs_recorded, r.max_abs_replayed_vs_recorded
-                );
+                if let (Some(mse), Some(max)) = (r.mse_replayed_vs_recorded, r.max_abs_replayed_vs_recorded) {
+                    println!("replayed vs recorded residual: MSE {mse:.3e} (m/s)^2, max |diff| {max:.3e} m/s");
+                }
             }
         }
         Cmd::PaperTable { seeds, out, scenario1, scenario2, params, jobs } => {
@@ -581,7 +607,10 @@ fn run() -> anyhow::Result<()> {
             let seed_list: Vec<u32> = (1..=seeds).collect();
             let jobs = jobs.unwrap_or_else(sweep::cores);
             let started = Instant::now();
-            let results = platoon::paper_table::run_all(&base, &tests, &seed_list, jobs)?;
+            let bar = sweep::progress_bar(tests.len() * platoon::controllers::CONTROLLERS.len() * seed_list.len());
+            let results = platoon::paper_table::run_all(&base, &tests, &seed_list, jobs, |n| bar.set_position(n as u64));
+            bar.finish_and_clear();
+            let results = results?;
             let (md, csv) = platoon::paper_table::render(&tests, &seed_list, &results);
             println!("{md}");
             eprintln!(
@@ -858,8 +887,12 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
     // Everything checked before anything starts.
     let runs = controllers.iter().zip(bags).map(|(&c, bag)| prepare(&args, base.clone(), c, bag)).collect::<anyhow::Result<Vec<_>>>()?;
     let first = &runs[0];
-    for w in first.scenario.speeds_outside(first.params.mpc.speed_min_mps, first.params.mpc.speed_max_mps) {
+    let outside = first.scenario.speeds_outside(first.params.mpc.speed_min_mps, first.params.mpc.speed_max_mps);
+    for w in &outside {
         eprintln!("warning: {}: {w}: the MPC keeps its speed bounds, so it cannot follow it there", first.scenario.source);
+    }
+    if !outside.is_empty() && args.plant == PlantKind::Robots {
+        eprintln!("warning: the MPC's parameters are for cars; robots need theirs: --params params/robots_platoon.yaml (and params/robots_single.yaml for one robot)");
     }
     let rt = if args.in_process {
         None
@@ -935,8 +968,7 @@ fn tune(path: &Path, seeds: u32, jobs: usize, out: Option<PathBuf>, top: usize) 
         space.scenarios.len().max(1),
         seed_list.len()
     );
-    let bar = indicatif::ProgressBar::new(runs as u64)
-        .with_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs, {elapsed} elapsed, about {eta} left").expect("a valid template"));
+    let bar = sweep::progress_bar(runs);
     let started = Instant::now();
     let evals = space.evaluate(&configs, &seed_list, jobs, |n| bar.set_position(n as u64));
     bar.finish_and_clear();

@@ -63,12 +63,12 @@ pub fn test_config(base: &RunConfig, test: &Test) -> anyhow::Result<RunConfig> {
 }
 
 /// `results[test][controller][seed]` for every controller of [`CONTROLLERS`], computed on
-/// `jobs` threads.
-pub fn run_all(base: &RunConfig, tests: &[Test], seeds: &[u32], jobs: usize) -> anyhow::Result<Vec<Vec<Vec<ErrorMetrics>>>> {
+/// `jobs` threads; `done(n)` is called as the n-th run finishes.
+pub fn run_all(base: &RunConfig, tests: &[Test], seeds: &[u32], jobs: usize, done: impl Fn(usize) + Sync) -> anyhow::Result<Vec<Vec<Vec<ErrorMetrics>>>> {
     let configs = tests.iter().map(|t| test_config(base, t)).collect::<anyhow::Result<Vec<_>>>()?;
     let work: Vec<(usize, usize, usize)> =
         (0..tests.len()).flat_map(|t| (0..CONTROLLERS.len()).flat_map(move |m| (0..seeds.len()).map(move |s| (t, m, s)))).collect();
-    let outcomes = parallel_map(&work, jobs, |&(t, m, s)| run_controller(&configs[t], &CONTROLLERS[m], seeds[s]), |_| ());
+    let outcomes = parallel_map(&work, jobs, |&(t, m, s)| run_controller(&configs[t], &CONTROLLERS[m], seeds[s]), done);
     let mut results = vec![vec![vec![ErrorMetrics::default(); seeds.len()]; CONTROLLERS.len()]; tests.len()];
     for (&(t, m, s), outcome) in work.iter().zip(outcomes) {
         results[t][m][s] = outcome.with_context(|| format!("{}, {}, seed {}", tests[t].name, CONTROLLERS[m].label, seeds[s]))?.metrics;

@@ -130,10 +130,14 @@ pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
     }
     let mut counts = PlayCounts::default();
     let Some(first_ns) = bag.messages.iter().map(|m| m.log_time_ns).min() else { return Ok(counts) };
+    let bar = indicatif::ProgressBar::new(bag.messages.len() as u64)
+        .with_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} messages, {elapsed} elapsed").expect("a valid template"));
     loop {
+        bar.reset();
         let start = tokio::time::Instant::now();
         let mut last_clock = None;
         for m in &bag.messages {
+            bar.inc(1);
             let Some((name, writer, acknowledged)) = &mut writers[m.channel] else { continue };
             if opts.rate > 0.0 {
                 let offset = Duration::from_nanos(m.log_time_ns.saturating_sub(first_ns)).div_f64(opts.rate);
@@ -143,7 +147,7 @@ pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
                 tokio::task::yield_now().await;
             }
             if let Some(c) = clock.as_ref().filter(|_| last_clock != Some(m.log_time_ns)) {
-                c.async_publish(Clock { clock: Time::from_nanos(m.log_time_ns as i64) }).await.map_err(|e| anyhow::anyhow!("/clock: {e:?}"))?;
+                c.async_publish(Clock { clock: Time::from_nanos(m.log_time_ns as i64) }).await.map_err(|e| anyhow::anyhow!("/clock: {e}"))?;
                 last_clock = Some(m.log_time_ns);
             }
             match writer.write(RawMessage(m.data.clone()), None) {
@@ -151,16 +155,16 @@ pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
                 Err(rustdds::dds::WriteError::WouldBlock { .. }) => {
                     let dropped = counts.dropped.entry(name.clone()).or_default();
                     if *dropped == 0 {
-                        eprintln!("warning: {name}: a subscriber does not acknowledge; messages it has no room for are dropped and counted");
+                        bar.suspend(|| eprintln!("warning: {name}: a subscriber does not acknowledge; messages it has no room for are dropped and counted"));
                     }
                     *dropped += 1;
                 }
                 Err(e) => bail!("{name}: {e}"),
             }
             if opts.rate == 0.0 && *acknowledged {
-                let all = tokio::task::block_in_place(|| writer.wait_for_acknowledgments(ACK_TIMEOUT)).map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
+                let all = tokio::task::block_in_place(|| writer.wait_for_acknowledgments(ACK_TIMEOUT)).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
                 if !all {
-                    eprintln!("warning: {name}: a subscriber stopped acknowledging for {} s; publishing on without waiting", ACK_TIMEOUT.as_secs());
+                    bar.suspend(|| eprintln!("warning: {name}: a subscriber stopped acknowledging for {} s; publishing on without waiting", ACK_TIMEOUT.as_secs()));
                     *acknowledged = false;
                 }
             }
@@ -169,13 +173,14 @@ pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
             break;
         }
     }
+    bar.finish_and_clear();
     // Let reliable writers deliver the tail before the participant goes, within one bound
     // for all of them (a subscriber that died never acknowledges).
     let deadline = std::time::Instant::now() + TAIL_TIMEOUT;
     for (name, w, acknowledged) in writers.iter().flatten() {
         let left = deadline.saturating_duration_since(std::time::Instant::now());
         if *acknowledged && !left.is_zero() {
-            tokio::task::block_in_place(|| w.wait_for_acknowledgments(left)).map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
+            tokio::task::block_in_place(|| w.wait_for_acknowledgments(left)).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
         }
     }
     if writers.iter().flatten().any(|(_, _, acknowledged)| *acknowledged) {

@@ -37,6 +37,12 @@ pub fn run_controller(config: &RunConfig, controller: &Controller, seed: u32) ->
 
 /// `f` of every job on `jobs` threads, in the jobs' order whatever order they finish in;
 /// `done` is called with the number finished so far after each.
+/// A progress bar of `len` runs on standard error, drawn only where that is a terminal.
+pub fn progress_bar(len: usize) -> indicatif::ProgressBar {
+    indicatif::ProgressBar::new(len as u64)
+        .with_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs, {elapsed} elapsed, about {eta} left").expect("a valid template"))
+}
+
 pub fn parallel_map<J: Sync, R: Send>(work: &[J], jobs: usize, f: impl Fn(&J) -> R + Sync, done: impl Fn(usize) + Sync) -> Vec<R> {
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<R>>> = Mutex::new(work.iter().map(|_| None).collect());
