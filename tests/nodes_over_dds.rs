@@ -148,14 +148,9 @@ fn parameters_are_declared_and_readable_through_the_parameter_services() {
     let out = isolated_script(67, script);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
-    for line in [
-        "sim.seed: 42",
-        "sim.tau_s: [0.15]",
-        "timing.mode: \"lockstep\"",
-        "horizon: 7",
-        "weights.speed: 2.5",
-        "control_change_cost: \"sum_of_squares\"",
-    ] {
+    for line in
+        ["sim.seed: 42", "sim.tau_s: [0.15]", "timing.mode: \"lockstep\"", "horizon: 7", "weights.speed: 2.5", "control_change_cost: \"sum_of_squares\""]
+    {
         assert!(text.lines().any(|l| l == line), "`{line}` missing from:\n{text}");
     }
 }

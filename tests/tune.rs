@@ -140,3 +140,32 @@ fn the_example_spaces_load() {
         assert!(!space.configurations().unwrap().is_empty(), "{}", path.display());
     }
 }
+
+/// A search cut into 3 shards, as 3 machines of a batch scheduler would run it, merges into
+/// the results of one run byte for byte; a missing or doubled part is refused.
+#[test]
+fn three_shards_merged_equal_one_run_byte_for_byte() {
+    let space = common::repo().join("params/tune/mpc_weights.yaml");
+    let (whole, parts, merged) = (common::scratch("tune_whole"), common::scratch("tune_parts"), common::scratch("tune_merged"));
+    let out = tune(&space, &["--seeds", "2", "--out", whole.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for k in 1..=3 {
+        let out = tune(&space, &["--seeds", "2", "--shard", &format!("{k}/3"), "--out", parts.to_str().unwrap()]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(!parts.join("results.csv").exists(), "a part ranks nothing by itself");
+    }
+    let merge = |args: &[&str]| Command::new(common::bin("platoon")).args(["tune", "merge"]).args(args).output().unwrap();
+    let out = merge(&[parts.to_str().unwrap(), "--out", merged.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for file in ["results.csv", "table.md", "best.param.yaml"] {
+        assert_eq!(std::fs::read(whole.join(file)).unwrap(), std::fs::read(merged.join(file)).unwrap(), "{file}");
+    }
+    let (one, two) = (parts.join("shard_1_of_3.json"), parts.join("shard_2_of_3.json"));
+    let out = merge(&[one.to_str().unwrap(), two.to_str().unwrap()]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("shards 3/3 are missing"), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = merge(&[parts.to_str().unwrap(), one.to_str().unwrap()]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("shard 1/3 is given twice"), "{}", String::from_utf8_lossy(&out.stderr));
+    for dir in [whole, parts, merged] {
+        std::fs::remove_dir_all(dir).ok();
+    }
+}

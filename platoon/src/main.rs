@@ -236,6 +236,50 @@ struct RunArgs {
     json: bool,
 }
 
+/// `platoon tune`'s options.
+#[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+struct TuneArgs {
+    #[command(subcommand)]
+    command: Option<TuneCmd>,
+    /// The space file: base, scenarios, controller, search, parameters, objective, constraints.
+    #[arg(required = true)]
+    space: Option<PathBuf>,
+    /// Run every configuration with seeds 1..=K (the simulator's noise and the learner).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    seeds: u32,
+    /// Parallel runs (default: the number of cores).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Write results.csv, table.md and best.param.yaml here (default: tuning/<space file name>).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Rows of the printed ranking.
+    #[arg(long, default_value_t = 10)]
+    top: usize,
+    /// Run only part K of N of the configurations (those whose index is K-1 modulo N), for a
+    /// batch scheduler; writes shard_K_of_N.json to --out, which `tune merge` joins.
+    #[arg(long, value_name = "K/N")]
+    shard: Option<platoon::tune::Shard>,
+}
+
+#[derive(Subcommand)]
+enum TuneCmd {
+    /// Join the shard files of every part of a search (`tune --shard K/N`) into the ranking,
+    /// results.csv, table.md and best.param.yaml the search would give in one run.
+    Merge {
+        /// Folders with shard_K_of_N.json files, or the files themselves.
+        #[arg(required = true)]
+        parts: Vec<PathBuf>,
+        /// Write the results here (default: the first folder given).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Rows of the printed ranking.
+        #[arg(long, default_value_t = 10)]
+        top: usize,
+    },
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Recorded runs (MCAP bags).
@@ -267,22 +311,7 @@ enum Cmd {
     #[command(subcommand)]
     Param(ParamCmd),
     /// Search a parameter space with in-process runs; rank the configurations by an objective.
-    Tune {
-        /// The space file: base, scenarios, controller, search, parameters, objective, constraints.
-        space: PathBuf,
-        /// Run every configuration with seeds 1..=K (the simulator's noise and the learner).
-        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
-        seeds: u32,
-        /// Parallel runs (default: the number of cores).
-        #[arg(long)]
-        jobs: Option<usize>,
-        /// Write results.csv, table.md and best.param.yaml here (default: tuning/<space file name>).
-        #[arg(long, value_name = "DIR")]
-        out: Option<PathBuf>,
-        /// Rows of the printed ranking.
-        #[arg(long, default_value_t = 10)]
-        top: usize,
-    },
+    Tune(TuneArgs),
     /// Run a scenario in lockstep and print CAE, maximum error and MSE of position and speed;
     /// with several controllers, one after the other and side by side.
     Run(RunArgs),
@@ -624,7 +653,11 @@ fn run() -> anyhow::Result<()> {
                 std::fs::write(dir.join("results.csv"), &csv)?;
             }
         }
-        Cmd::Tune { space, seeds, jobs, out, top } => tune(&project_file(&space), seeds, jobs.unwrap_or_else(sweep::cores), out, top)?,
+        Cmd::Tune(TuneArgs { command: Some(TuneCmd::Merge { parts, out, top }), .. }) => tune_merge(&parts, out, top)?,
+        Cmd::Tune(TuneArgs { command: None, space, seeds, jobs, out, top, shard }) => {
+            let space = space.expect("clap requires the space without a subcommand");
+            tune(&project_file(&space), seeds, jobs.unwrap_or_else(sweep::cores), out, top, shard)?
+        }
         Cmd::Param(ParamCmd::Generate { repo, check }) => {
             let changed = platoon::param_docs::generate(&repo, check)?;
             for path in &changed {
@@ -767,8 +800,11 @@ fn prepare(args: &RunArgs, mut config: RunConfig, controller: &'static Controlle
                     bridge.reference.preview_steps
                 );
             }
-            let emulator =
-                args.emulator.as_ref().map(|e| std::fs::canonicalize(project_file(e)).map_err(|err| anyhow::anyhow!("--emulator {}: {err}", e.display()))).transpose()?;
+            let emulator = args
+                .emulator
+                .as_ref()
+                .map(|e| std::fs::canonicalize(project_file(e)).map_err(|err| anyhow::anyhow!("--emulator {}: {err}", e.display())))
+                .transpose()?;
             if let Some(file) = &emulator {
                 let robots = EmulatorConfig::load(file)?.robots.len();
                 if robots != bridge.robot_start_m.len() {
@@ -892,7 +928,9 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         eprintln!("warning: {}: {w}: the MPC keeps its speed bounds, so it cannot follow it there", first.scenario.source);
     }
     if !outside.is_empty() && args.plant == PlantKind::Robots {
-        eprintln!("warning: the MPC's parameters are for cars; robots need theirs: --params params/robots_platoon.yaml (and params/robots_single.yaml for one robot)");
+        eprintln!(
+            "warning: the MPC's parameters are for cars; robots need theirs: --params params/robots_platoon.yaml (and params/robots_single.yaml for one robot)"
+        );
     }
     let rt = if args.in_process {
         None
@@ -953,43 +991,106 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `platoon tune`: load and check the space, run it with a progress bar, rank and write.
-fn tune(path: &Path, seeds: u32, jobs: usize, out: Option<PathBuf>, top: usize) -> anyhow::Result<()> {
+/// `platoon tune`: load and check the space, run it (or its part `shard`) with a progress
+/// bar, then rank and write (or write the part's shard file).
+fn tune(path: &Path, seeds: u32, jobs: usize, out: Option<PathBuf>, top: usize, shard: Option<platoon::tune::Shard>) -> anyhow::Result<()> {
     use platoon::tune;
     let space = tune::Space::load(path)?;
     let configs = space.configurations()?;
     space.check(&configs)?;
+    let taken: Vec<tune::Configuration> = configs.iter().enumerate().filter(|(i, _)| shard.is_none_or(|s| s.takes(*i))).map(|(_, c)| c.clone()).collect();
     let seed_list: Vec<u32> = (1..=seeds).collect();
-    let runs = configs.len() * space.scenarios.len().max(1) * seed_list.len();
+    let runs = taken.len() * space.scenarios.len().max(1) * seed_list.len();
+    let part = shard.map_or_else(String::new, |s| format!(" (shard {}/{} of {} configurations)", s.index, s.count, configs.len()));
     eprintln!(
-        "{}: {} configuration(s) x {} scenario(s) x {} seed(s) = {runs} runs on {jobs} threads",
+        "{}: {} configuration(s){part} x {} scenario(s) x {} seed(s) = {runs} runs on {jobs} threads",
         path.display(),
-        configs.len(),
+        taken.len(),
         space.scenarios.len().max(1),
         seed_list.len()
     );
     let bar = sweep::progress_bar(runs);
     let started = Instant::now();
-    let evals = space.evaluate(&configs, &seed_list, jobs, |n| bar.set_position(n as u64));
+    let evals = space.evaluate(&taken, &seed_list, jobs, |n| bar.set_position(n as u64));
     bar.finish_and_clear();
     let elapsed = started.elapsed().as_secs_f64();
-    let order = tune::ranking(&evals);
-    let table = tune::table(&space, &configs, &evals, &order, top);
-    println!("{table}");
     let dir = out.unwrap_or_else(|| Path::new("tuning").join(path.file_stem().unwrap_or_default()));
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    eprintln!("{runs} runs in {elapsed:.1} s ({:.2} configurations/s)", taken.len() as f64 / elapsed);
+    match shard {
+        Some(shard) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read the space file {}", path.display()))?;
+            let file = dir.join(shard.file_name());
+            let part = tune::ShardFile::new(&space, text, &seed_list, shard, configs.len(), &evals);
+            std::fs::write(&file, serde_json::to_string_pretty(&part)?).with_context(|| format!("cannot write {}", file.display()))?;
+            eprintln!("shard {}/{} in {}; `platoon tune merge {}` joins the parts", shard.index, shard.count, file.display(), dir.display());
+            Ok(())
+        }
+        None => tune_results(&space, &configs, &evals, &seed_list, &dir, top),
+    }
+}
+
+/// `platoon tune merge`: the shard files of `parts` (folders or files) joined and ranked.
+fn tune_merge(parts: &[PathBuf], out: Option<PathBuf>, top: usize) -> anyhow::Result<()> {
+    let mut files = Vec::new();
+    for p in parts {
+        if p.is_dir() {
+            let mut found: Vec<PathBuf> = std::fs::read_dir(p)
+                .with_context(|| format!("cannot read {}", p.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("shard_") && n.ends_with(".json")))
+                .collect();
+            if found.is_empty() {
+                anyhow::bail!("{}: no shard_K_of_N.json files", p.display());
+            }
+            found.sort();
+            files.extend(found);
+        } else {
+            files.push(p.clone());
+        }
+    }
+    let loaded = files
+        .into_iter()
+        .map(|f| {
+            let text = std::fs::read_to_string(&f).with_context(|| format!("cannot read {}", f.display()))?;
+            let part: platoon::tune::ShardFile = serde_json::from_str(&text).with_context(|| format!("{}: not a shard file", f.display()))?;
+            Ok((f, part))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let (space, seeds, configs, evals) = platoon::tune::ShardFile::merge(&loaded)?;
+    let dir = out.unwrap_or_else(|| parts[0].clone());
+    let dir = if dir.is_file() { dir.parent().map(Path::to_owned).unwrap_or_default() } else { dir };
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    eprintln!("{} shard files, {} configurations", loaded.len(), configs.len());
+    tune_results(&space, &configs, &evals, &seeds, &dir, top)
+}
+
+/// Ranks evaluated configurations; prints the best `top` and writes results.csv, table.md
+/// and best.param.yaml to `dir`.
+fn tune_results(
+    space: &platoon::tune::Space,
+    configs: &[platoon::tune::Configuration],
+    evals: &[platoon::tune::Evaluation],
+    seeds: &[u32],
+    dir: &Path,
+    top: usize,
+) -> anyhow::Result<()> {
+    use platoon::tune;
+    let order = tune::ranking(evals);
+    let table = tune::table(space, configs, evals, &order, top);
+    println!("{table}");
     let write = |name: &str, text: &str| {
         let file = dir.join(name);
         std::fs::write(&file, text).with_context(|| format!("cannot write {}", file.display()))
     };
-    write("results.csv", &tune::csv(&space, &configs, &evals, &order)?)?;
+    write("results.csv", &tune::csv(space, configs, evals, &order)?)?;
     write("table.md", &table)?;
-    eprintln!("{runs} runs in {elapsed:.1} s ({:.2} configurations/s); every result in {}", configs.len() as f64 / elapsed, dir.join("results.csv").display());
+    eprintln!("every result in {}", dir.join("results.csv").display());
     let best = order[0];
     if evals[best].error.is_some() || !evals[best].feasible {
         anyhow::bail!("no configuration satisfies the constraints and runs (see {})", dir.join("results.csv").display());
     }
-    write("best.param.yaml", &tune::best_param_file(&space, &configs[best], &evals[best], &seed_list)?)?;
+    write("best.param.yaml", &tune::best_param_file(space, &configs[best], &evals[best], seeds)?)?;
     eprintln!("best: configuration {} ({}); parameters in {}", best + 1, space.summary(&configs[best]), dir.join("best.param.yaml").display());
     Ok(())
 }

@@ -164,7 +164,9 @@ pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
             if opts.rate == 0.0 && *acknowledged {
                 let all = tokio::task::block_in_place(|| writer.wait_for_acknowledgments(ACK_TIMEOUT)).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
                 if !all {
-                    bar.suspend(|| eprintln!("warning: {name}: a subscriber stopped acknowledging for {} s; publishing on without waiting", ACK_TIMEOUT.as_secs()));
+                    bar.suspend(|| {
+                        eprintln!("warning: {name}: a subscriber stopped acknowledging for {} s; publishing on without waiting", ACK_TIMEOUT.as_secs())
+                    });
                     *acknowledged = false;
                 }
             }

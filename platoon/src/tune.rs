@@ -487,6 +487,146 @@ pub struct Evaluation {
     pub error: Option<String>,
 }
 
+/// A deterministic part of a search, `--shard K/N`: the configurations whose index (from 0)
+/// is K-1 modulo N, so that N machines of a batch scheduler share a search and
+/// [`ShardFile`]s of all N parts merge into the one run's results.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, Deserialize)]
+pub struct Shard {
+    /// K, from 1.
+    pub index: usize,
+    /// N.
+    pub count: usize,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let parsed = s.split_once('/').and_then(|(k, n)| Some(Self { index: k.trim().parse().ok()?, count: n.trim().parse().ok()? }));
+        match parsed {
+            Some(shard) if shard.index >= 1 && shard.index <= shard.count => Ok(shard),
+            _ => Err(format!("`{s}`: expected K/N with 1 <= K <= N, e.g. 2/8")),
+        }
+    }
+}
+
+impl Shard {
+    /// Whether configuration `i` (from 0) is this part's.
+    pub fn takes(&self, i: usize) -> bool {
+        i % self.count == self.index - 1
+    }
+
+    /// The file a part writes into its output folder.
+    pub fn file_name(&self) -> String {
+        format!("shard_{}_of_{}.json", self.index, self.count)
+    }
+}
+
+/// One configuration's [`Evaluation`] in a shard file, every number as Rust writes it, so
+/// that it reads back to the same bits (NaN included, which JSON has no number for).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, Deserialize)]
+struct ShardEntry {
+    /// Index in the search order, from 0.
+    configuration: usize,
+    objective: String,
+    feasible: bool,
+    error: Option<String>,
+    /// cae_p, cae_v, max_e_p, max_e_v, mse_p, mse_v of the aggregate.
+    metrics: [String; 6],
+    fallbacks: usize,
+}
+
+/// What one part of a search writes: the space file as it was, the seeds, and the
+/// evaluations of its configurations.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, Deserialize)]
+pub struct ShardFile {
+    pub space_path: PathBuf,
+    pub space_text: String,
+    pub seeds: Vec<u32>,
+    pub shard: Shard,
+    /// Configurations of the whole search.
+    pub configurations: usize,
+    entries: Vec<ShardEntry>,
+}
+
+impl ShardFile {
+    /// The part `shard` of a search of `configurations`, with `evals` of its configurations in order.
+    pub fn new(space: &Space, space_text: String, seeds: &[u32], shard: Shard, configurations: usize, evals: &[Evaluation]) -> Self {
+        let taken = (0..configurations).filter(|&i| shard.takes(i));
+        let entries = taken
+            .zip(evals)
+            .map(|(configuration, e)| {
+                let m = &e.aggregate.metrics;
+                ShardEntry {
+                    configuration,
+                    objective: e.objective.to_string(),
+                    feasible: e.feasible,
+                    error: e.error.clone(),
+                    metrics: [m.cae_p, m.cae_v, m.max_e_p, m.max_e_v, m.mse_p, m.mse_v].map(|x| x.to_string()),
+                    fallbacks: e.aggregate.fallbacks,
+                }
+            })
+            .collect();
+        Self { space_path: space.path.clone(), space_text, seeds: seeds.to_vec(), shard, configurations, entries }
+    }
+
+    /// The evaluations of the whole search from all its parts: each part of the same space
+    /// and seeds once, together covering every configuration.
+    pub fn merge(parts: &[(PathBuf, ShardFile)]) -> anyhow::Result<(Space, Vec<u32>, Vec<Configuration>, Vec<Evaluation>)> {
+        let Some((first_path, first)) = parts.first() else { bail!("no shard files to merge") };
+        let space = Space::parse(&first.space_path, &first.space_text).with_context(|| format!("the space file kept in {}", first_path.display()))?;
+        let configs = space.configurations()?;
+        if configs.len() != first.configurations {
+            bail!("{}: {} configurations, but its space gives {}", first_path.display(), first.configurations, configs.len());
+        }
+        let mut evals: Vec<Option<Evaluation>> = vec![None; configs.len()];
+        let mut seen = std::collections::BTreeSet::new();
+        for (path, part) in parts {
+            let file = path.display();
+            if part.space_text != first.space_text || part.space_path != first.space_path {
+                bail!("{file}: of another space than {} ({})", first_path.display(), first.space_path.display());
+            }
+            if part.seeds != first.seeds {
+                bail!("{file}: seeds {:?}, but {} has {:?}", part.seeds, first_path.display(), first.seeds);
+            }
+            if part.shard.count != first.shard.count {
+                bail!("{file}: part of {} shards, but {} of {}", part.shard.count, first_path.display(), first.shard.count);
+            }
+            if !seen.insert(part.shard.index) {
+                bail!("{file}: shard {}/{} is given twice", part.shard.index, part.shard.count);
+            }
+            for e in &part.entries {
+                let number =
+                    |text: &str| text.parse::<f64>().with_context(|| format!("{file}: configuration {}: `{text}` is not a number", e.configuration + 1));
+                let m = e.metrics.iter().map(|t| number(t)).collect::<anyhow::Result<Vec<f64>>>()?;
+                let slot = evals.get_mut(e.configuration).filter(|_| part.shard.takes(e.configuration));
+                let Some(slot) = slot else {
+                    bail!("{file}: configuration {} is not part of shard {}/{}", e.configuration + 1, part.shard.index, part.shard.count)
+                };
+                *slot = Some(Evaluation {
+                    aggregate: RunOutcome {
+                        metrics: ErrorMetrics { cae_p: m[0], cae_v: m[1], max_e_p: m[2], max_e_v: m[3], mse_p: m[4], mse_v: m[5] },
+                        fallbacks: e.fallbacks,
+                    },
+                    objective: number(&e.objective)?,
+                    feasible: e.feasible,
+                    error: e.error.clone(),
+                });
+            }
+        }
+        let missing: Vec<String> = (1..=first.shard.count).filter(|k| !seen.contains(k)).map(|k| format!("{k}/{}", first.shard.count)).collect();
+        if !missing.is_empty() {
+            bail!("shards {} are missing", missing.join(", "));
+        }
+        let evals = evals
+            .into_iter()
+            .enumerate()
+            .map(|(i, e)| e.with_context(|| format!("configuration {} is in no shard file", i + 1)))
+            .collect::<anyhow::Result<_>>()?;
+        Ok((space, first.seeds.clone(), configs, evals))
+    }
+}
+
 /// Configuration indices, best first: feasible before infeasible before failed, then by
 /// objective (NaN last), then in search order.
 pub fn ranking(evals: &[Evaluation]) -> Vec<usize> {
