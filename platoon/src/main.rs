@@ -1057,7 +1057,7 @@ fn tune_merge(parts: &[PathBuf], out: Option<PathBuf>, top: usize) -> anyhow::Re
             Ok((f, part))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let (space, seeds, configs, evals) = platoon::tune::ShardFile::merge(&loaded)?;
+    let platoon::tune::Merged { space, seeds, configs, evals } = platoon::tune::ShardFile::merge(&loaded)?;
     let dir = out.unwrap_or_else(|| parts[0].clone());
     let dir = if dir.is_file() { dir.parent().map(Path::to_owned).unwrap_or_default() } else { dir };
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;

@@ -572,7 +572,7 @@ impl ShardFile {
 
     /// The evaluations of the whole search from all its parts: each part of the same space
     /// and seeds once, together covering every configuration.
-    pub fn merge(parts: &[(PathBuf, ShardFile)]) -> anyhow::Result<(Space, Vec<u32>, Vec<Configuration>, Vec<Evaluation>)> {
+    pub fn merge(parts: &[(PathBuf, ShardFile)]) -> anyhow::Result<Merged> {
         let Some((first_path, first)) = parts.first() else { bail!("no shard files to merge") };
         let space = Space::parse(&first.space_path, &first.space_text).with_context(|| format!("the space file kept in {}", first_path.display()))?;
         let configs = space.configurations()?;
@@ -623,8 +623,16 @@ impl ShardFile {
             .enumerate()
             .map(|(i, e)| e.with_context(|| format!("configuration {} is in no shard file", i + 1)))
             .collect::<anyhow::Result<_>>()?;
-        Ok((space, first.seeds.clone(), configs, evals))
+        Ok(Merged { space, seeds: first.seeds.clone(), configs, evals })
     }
+}
+
+/// A whole search joined from its parts.
+pub struct Merged {
+    pub space: Space,
+    pub seeds: Vec<u32>,
+    pub configs: Vec<Configuration>,
+    pub evals: Vec<Evaluation>,
 }
 
 /// Configuration indices, best first: feasible before infeasible before failed, then by
