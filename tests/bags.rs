@@ -371,3 +371,43 @@ fn replay_learner_on_a_physics_bag_says_it_has_no_residuals() {
     assert!(!ok && err.contains("--set `platoon_mpc_node.horizon=3`: the replay runs residual_learner_node alone"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `bag play` without options waits for the subscribers already running: a recorder
+/// started just before gets every message. `--start-offset`, `--playback-duration` and
+/// `--exclude` play a part of the bag, `--delay` and `--start-paused` (Enter) hold it back.
+#[test]
+fn play_waits_for_a_recorder_started_just_before_and_plays_the_part_asked_for() {
+    let dir = common::scratch("play_options");
+    let (a, b) = (dir.join("a.mcap"), dir.join("b.mcap"));
+    let [a_q, b_q] = [&a, &b].map(|p| quote(p.to_str().unwrap()));
+    let script = format!(
+        r#"
+"$BIN/platoon" run --controller perl --set sim_node.sim.steps=40 --record {a_q} >/dev/null || exit 11
+"$BIN/platoon_recorder" --ros-args -p output:={b_q} &
+REC=$!
+"$BIN/platoon" bag play {a_q} --rate 0 || exit 12
+sleep 0.5
+kill -INT $REC
+wait $REC || exit 13
+echo | "$BIN/platoon" bag play {a_q} --rate 0 --wait-for-subscribers 0 --start-offset 1 --playback-duration 1 \
+  --exclude '^/platoon/(reference|residual)$' --delay 0.2 --start-paused 2> part.log || exit 14
+cat part.log
+"#
+    );
+    let out = isolated_script(91, &format!("cd {}\n{script}", quote(dir.to_str().unwrap())));
+    let log = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "exit {:?}\n{}\n{log}", out.status.code(), String::from_utf8_lossy(&out.stderr));
+    let (recorded, replayed) = (messages_by_topic(&a), messages_by_topic(&b));
+    assert_eq!(recorded["/platoon/state"].len(), 40);
+    for topic in ["/platoon/state", "/platoon/reference", "/platoon/physics_command", "/platoon/residual"] {
+        assert!(replayed.get(topic) == recorded.get(topic), "{topic}: {} recorded, {:?} after play and record", recorded[topic].len(), replayed.get(topic).map(Vec::len));
+    }
+    // The states are logged 0.1 s apart from 0: [1 s, 2 s] of the bag holds 11 of them.
+    let published = |topic: &str| log.lines().find_map(|l| l.strip_prefix(&format!("{topic}: "))).and_then(|r| r.split(' ').next()).map(|n| n.parse::<u64>().unwrap());
+    assert_eq!(published("/platoon/state"), Some(11), "{log}");
+    assert_eq!(published("/platoon/physics_command"), Some(11), "{log}");
+    assert_eq!(published("/platoon/reference"), None, "excluded: {log}");
+    assert_eq!(published("/platoon/residual"), None, "excluded: {log}");
+    assert!(log.contains("paused: press Enter to play"), "{log}");
+    std::fs::remove_dir_all(&dir).ok();
+}

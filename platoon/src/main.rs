@@ -127,12 +127,29 @@ enum BagCmd {
         /// Rename a topic: FROM:=TO (repeatable).
         #[arg(long, value_name = "FROM:=TO")]
         remap: Vec<String>,
+        /// Leave out the topics this regular expression matches.
+        #[arg(long, value_name = "REGEX")]
+        exclude: Option<String>,
         /// Play again from the start until Ctrl-C.
         #[arg(long = "loop")]
         repeat: bool,
-        /// Wait up to this long for a subscriber on every topic before starting [s].
+        /// Before the first message, wait for the subscribers already running (always, so
+        /// that a recorder started just before misses nothing) and for up to this long for
+        /// one on every topic [s]; 0 starts at once without waiting.
+        #[arg(long, value_name = "SECONDS")]
+        wait_for_subscribers: Option<f64>,
+        /// Start this far into the bag [s].
         #[arg(long, default_value_t = 0.0, value_name = "SECONDS")]
-        wait_for_subscribers: f64,
+        start_offset: f64,
+        /// Sleep this long before playing [s].
+        #[arg(long, short = 'd', default_value_t = 0.0, value_name = "SECONDS")]
+        delay: f64,
+        /// Start paused; Enter on standard input starts playing.
+        #[arg(long)]
+        start_paused: bool,
+        /// Play only this much of the bag [s].
+        #[arg(long, value_name = "SECONDS")]
+        playback_duration: Option<f64>,
     },
     /// The paper's metrics, solver and learner statistics of recorded runs, side by side.
     Eval {
@@ -546,13 +563,31 @@ fn run() -> anyhow::Result<()> {
             }
             finish(platoon::bag_eval::exit_code([info.finding.as_ref()]));
         }
-        Cmd::Bag(BagCmd::Play { file, rate, clock, topics, remap, repeat, wait_for_subscribers }) => {
+        Cmd::Bag(BagCmd::Play { file, rate, clock, topics, remap, exclude, repeat, wait_for_subscribers, start_offset, delay, start_paused, playback_duration }) => {
             let bag = platoon::bag_eval::open(&file)?;
             let remaps = remap
                 .iter()
                 .map(|r| r.split_once(":=").map(|(a, b)| (a.to_owned(), b.to_owned())).ok_or_else(|| anyhow::anyhow!("--remap `{r}`: expected FROM:=TO")))
                 .collect::<anyhow::Result<Vec<_>>>()?;
-            let opts = platoon::play::PlayOptions { rate, clock, topics, remaps, repeat, wait_for_subscribers_s: wait_for_subscribers };
+            let exclude = exclude.map(|r| regex::Regex::new(&r).map_err(|e| anyhow::anyhow!("--exclude `{r}`: {e}"))).transpose()?;
+            let wait = match wait_for_subscribers {
+                None => platoon::play::SubscriberWait::Present,
+                Some(s) if s == 0.0 => platoon::play::SubscriberWait::Nobody,
+                Some(timeout_s) => platoon::play::SubscriberWait::OnEveryTopic { timeout_s },
+            };
+            let opts = platoon::play::PlayOptions {
+                rate,
+                clock,
+                topics,
+                remaps,
+                exclude,
+                repeat,
+                wait,
+                start_offset_s: start_offset,
+                delay_s: delay,
+                start_paused,
+                playback_duration_s: playback_duration,
+            };
             let rt = tokio::runtime::Runtime::new()?;
             let counts = rt.block_on(async {
                 tokio::select! {

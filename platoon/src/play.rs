@@ -25,11 +25,33 @@ pub struct PlayOptions {
     pub topics: Vec<String>,
     /// `from:=to` topic renames.
     pub remaps: Vec<(String, String)>,
+    /// Leave out the topics (as recorded) this regular expression matches.
+    pub exclude: Option<regex::Regex>,
     /// Play again from the start until interrupted.
     pub repeat: bool,
-    /// Wait up to this long for every topic to have a subscriber before the first
-    /// message [s]; 0 starts at once, as `ros2 bag play` does.
-    pub wait_for_subscribers_s: f64,
+    /// Which subscribers to wait for before the first message.
+    pub wait: SubscriberWait,
+    /// Start this far into the bag, from its first message [s].
+    pub start_offset_s: f64,
+    /// Sleep this long before playing [s].
+    pub delay_s: f64,
+    /// Wait for a line (Enter) on standard input before playing.
+    pub start_paused: bool,
+    /// Play only this much of the bag from the start offset [s]; `None`: to its end.
+    pub playback_duration_s: Option<f64>,
+}
+
+/// The subscribers a player waits for before its first message.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SubscriberWait {
+    /// Those already running when playing starts: every reader discovered within
+    /// [`DISCOVERY`] is matched before the first message, so that a recorder started just
+    /// before misses nothing.
+    Present,
+    /// None: start at once.
+    Nobody,
+    /// The present ones, and on every topic at least one, for up to this long [s].
+    OnEveryTopic { timeout_s: f64 },
 }
 
 /// What a play did, per topic (after remapping), summed over loops.
@@ -66,8 +88,14 @@ const LINGER: Duration = Duration::from_secs(1);
 const ACK_TIMEOUT: Duration = Duration::from_secs(10);
 /// The longest wait for the last messages to be acknowledged at the end.
 const TAIL_TIMEOUT: Duration = Duration::from_secs(2);
+/// Readers already running are discovered within this (about 200 ms here), as the
+/// launcher's listening window assumes too.
+pub const DISCOVERY: Duration = Duration::from_secs(1);
+/// The longest wait, after [`DISCOVERY`], for the writers to match the readers discovered.
+const MATCH_TIMEOUT: Duration = Duration::from_secs(3);
+/// The longest --delay and --start-offset taken [s] (a day).
+const MAX_WAIT_S: f64 = 86_400.0;
 
-/// Plays `bag` until its end (or forever with `repeat`; Ctrl-C stops).
 /// The slowest and fastest playback factors: slower, a second of the bag would outlast any
 /// timer (a Duration overflows); faster, any rate is as fast as acknowledged.
 const MIN_RATE: f64 = 1e-6;
@@ -94,9 +122,66 @@ fn check_decodable(bag: &Bag) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Readers matched per writer, from the writers' publication-matched events (RustDDS has
+/// no query of them).
+struct Matched(Vec<i32>);
+
+impl Matched {
+    /// Takes in the events since the last call; whether every writer has matched each
+    /// reader of its topic that discovery has found (and at least one where `one_each`).
+    fn all(&mut self, node: &RosNode, writers: &[Option<(String, RawWriter, bool)>], one_each: bool) -> bool {
+        use rustdds::StatusEvented as _;
+        let mut all = true;
+        for ((name, w, _), count) in writers.iter().flatten().zip(self.0.iter_mut()) {
+            while let Some(status) = w.try_recv_status() {
+                if let rustdds::dds::statusevents::DataWriterStatus::PublicationMatched { current, .. } = status {
+                    *count = current.count();
+                }
+            }
+            let discovered = node.node.subscription_count(name) as i32;
+            all &= *count >= discovered && (!one_each || *count > 0);
+        }
+        all
+    }
+}
+
+/// Waits for the subscribers `wait` names.
+async fn wait_for_subscribers(node: &RosNode, writers: &[Option<(String, RawWriter, bool)>], wait: SubscriberWait) {
+    if wait == SubscriberWait::Nobody {
+        return;
+    }
+    let mut matched = Matched(vec![0; writers.iter().flatten().count()]);
+    tokio::time::sleep(DISCOVERY).await;
+    let deadline = tokio::time::Instant::now() + MATCH_TIMEOUT;
+    while !matched.all(node, writers, false) && tokio::time::Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    if let SubscriberWait::OnEveryTopic { timeout_s } = wait {
+        let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(timeout_s);
+        while !matched.all(node, writers, true) && tokio::time::Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+}
+
+/// Plays `bag` until its end, or its part the options give (or forever with `repeat`;
+/// Ctrl-C stops).
 pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
     if !(opts.rate == 0.0 || (MIN_RATE..=MAX_RATE).contains(&opts.rate)) {
         bail!("--rate {:e}: must be 0 (as fast as acknowledged) or a factor in [{MIN_RATE:e}, {MAX_RATE:e}]", opts.rate);
+    }
+    for (name, value) in [("--start-offset", opts.start_offset_s), ("--delay", opts.delay_s)] {
+        if !(0.0..=MAX_WAIT_S).contains(&value) {
+            bail!("{name} {value}: must be in [0, {MAX_WAIT_S}] s");
+        }
+    }
+    if let Some(d) = opts.playback_duration_s.filter(|d| !(*d > 0.0 && *d <= MAX_WAIT_S)) {
+        bail!("--playback-duration {d}: must be in (0, {MAX_WAIT_S}] s");
+    }
+    if let SubscriberWait::OnEveryTopic { timeout_s } = opts.wait {
+        if !(timeout_s > 0.0 && timeout_s <= MAX_WAIT_S) {
+            bail!("--wait-for-subscribers {timeout_s}: must be 0 (no wait) or in (0, {MAX_WAIT_S}] s");
+        }
     }
     check_decodable(bag)?;
     for t in &opts.topics {
@@ -108,7 +193,11 @@ pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
     let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_player"].map(String::from).into();
     let mut node = RosNode::start(NodeArgs::parse("platoon_player", &argv)?, ParamSet::default(), &())?;
     let renamed = |topic: &str| opts.remaps.iter().find(|(from, _)| from == topic).map_or_else(|| topic.to_owned(), |(_, to)| to.clone());
-    let played = |topic: &str| (opts.topics.is_empty() || opts.topics.iter().any(|t| t == topic)) && !(opts.clock && topic == "/clock");
+    let played = |topic: &str| {
+        (opts.topics.is_empty() || opts.topics.iter().any(|t| t == topic))
+            && !(opts.clock && topic == "/clock")
+            && !opts.exclude.as_ref().is_some_and(|r| r.is_match(topic))
+    };
     // One writer per channel (topic, writer, whether to wait for acknowledgements); `None`
     // for a channel left out.
     let mut writers: Vec<Option<(String, RawWriter, bool)>> = Vec::new();
@@ -122,21 +211,26 @@ pub async fn play(bag: &Bag, opts: &PlayOptions) -> anyhow::Result<PlayCounts> {
         writers.push(Some((name, w, c.qos.reliable)));
     }
     let clock = if opts.clock { Some(node.publisher::<Clock>("/clock", TopicKind::Clock)?) } else { None };
-    if opts.wait_for_subscribers_s > 0.0 {
-        let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(opts.wait_for_subscribers_s);
-        while writers.iter().flatten().any(|(name, _, _)| node.node.subscription_count(name) == 0) && tokio::time::Instant::now() < deadline {
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+    wait_for_subscribers(&node, &writers, opts.wait).await;
+    if opts.start_paused {
+        eprintln!("paused: press Enter to play");
+        let mut line = String::new();
+        tokio::task::spawn_blocking(move || std::io::stdin().read_line(&mut line)).await??;
     }
+    tokio::time::sleep(Duration::from_secs_f64(opts.delay_s)).await;
     let mut counts = PlayCounts::default();
-    let Some(first_ns) = bag.messages.iter().map(|m| m.log_time_ns).min() else { return Ok(counts) };
-    let bar = indicatif::ProgressBar::new(bag.messages.len() as u64)
+    let Some(bag_start_ns) = bag.messages.iter().map(|m| m.log_time_ns).min() else { return Ok(counts) };
+    // The part played: from the start offset, for the playback duration.
+    let first_ns = bag_start_ns.saturating_add((opts.start_offset_s * 1e9) as u64);
+    let last_ns = opts.playback_duration_s.map_or(u64::MAX, |d| first_ns.saturating_add((d * 1e9) as u64));
+    let part: Vec<&platoon_bag::BagMessage> = bag.messages.iter().filter(|m| (first_ns..=last_ns).contains(&m.log_time_ns)).collect();
+    let bar = indicatif::ProgressBar::new(part.len() as u64)
         .with_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} messages, {elapsed} elapsed").expect("a valid template"));
     loop {
         bar.reset();
         let start = tokio::time::Instant::now();
         let mut last_clock = None;
-        for m in &bag.messages {
+        for m in part.iter().copied() {
             bar.inc(1);
             let Some((name, writer, acknowledged)) = &mut writers[m.channel] else { continue };
             if opts.rate > 0.0 {
