@@ -10,6 +10,14 @@ platoon_recorder:
     topics: []
     # Also record topics whose absolute name matches this regular expression (empty: none beyond `topics`; with `topics` empty as well, everything).
     topic_regex: ""
+    # Leave out topics whose absolute name matches this regular expression (empty: none).
+    exclude_regex: ""
+    # How chunks are compressed: zstd, lz4 or none. Range: one of zstd, lz4, none.
+    compression: "zstd"
+    # Start a new file once the current one has this size (0: never). With splitting, the files are `<output stem>_0.mcap`, `_1`, ... as rosbag2 names them. Range: >= 0 bytes.
+    max_bag_size_bytes: 0
+    # Start a new file once the current one spans this much log time (0: never). Range: [0, 1e9] s.
+    max_bag_duration_s: 0.0
     # Uncompressed size at which a chunk is closed, compressed and written. Range: [1024, 1.073741824e9] bytes.
     chunk_size_bytes: 262144
     # Flush policy: at least this often the open chunk is closed and written to the file, so a recorder killed with SIGKILL loses at most the messages of this period (or of `chunk_size_bytes`, whichever comes first). Range: (0, 3600] s.

@@ -3,7 +3,7 @@
 sim_node:
   ros__parameters:
     scenario:
-      # Reference speed CSV (`Time,Speed_1,...`); empty uses the built-in IDM generator.
+      # Reference speed CSV (`Time,Speed_1,...`); empty uses the built-in IDM generator. A relative name not found from the working folder is looked up in the data folder (`PLATOON_DATA`, or `--data` of `platoon`).
       reference_csv: ""
       # Initial reference gap between consecutive vehicles; the last follower starts at 0 m. Range: (0, 1000] m.
       initial_gap_m: 20.0

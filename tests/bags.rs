@@ -306,12 +306,12 @@ fn corrupt_truncated_and_unfinished_bags_are_told_apart_with_their_exit_codes() 
     // Cut off inside a record.
     std::fs::write(dir.join("cut.mcap"), &bytes[..bytes.len() * 6 / 10]).unwrap();
     // Whole records without summary and footer: a recording never closed.
-    let mut writer = platoon_bag::BagWriter::create(&dir.join("open.mcap"), 1 << 16, false).unwrap();
+    let mut writer = platoon_bag::BagWriter::create(&dir.join("open.mcap"), platoon_bag::WriterOptions { chunk_size_bytes: 1 << 16, ..Default::default() }).unwrap();
     let qos = platoon_bag::RecordedQos { reliable: true, transient_local: false, depth: 10 };
     writer.write("/platoon/state", qos, &platoon_msgs::PlatoonState::default(), 1).unwrap();
     writer.flush().unwrap();
     // Sound records, but a state whose bytes are no PlatoonState.
-    let mut writer = platoon_bag::BagWriter::create(&dir.join("garbage.mcap"), 1 << 16, false).unwrap();
+    let mut writer = platoon_bag::BagWriter::create(&dir.join("garbage.mcap"), platoon_bag::WriterOptions { chunk_size_bytes: 1 << 16, ..Default::default() }).unwrap();
     writer.write_raw("/platoon/state", "platoon_msgs/msg/PlatoonState", qos, &[0, 1, 0, 0, 7], 1, 1).unwrap();
     writer.finish().unwrap();
     let code = |args: &[&str]| {
@@ -409,5 +409,41 @@ cat part.log
     assert_eq!(published("/platoon/reference"), None, "excluded: {log}");
     assert_eq!(published("/platoon/residual"), None, "excluded: {log}");
     assert!(log.contains("paused: press Enter to play"), "{log}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `platoon bag record` as `ros2 bag record`: every topic but the excluded ones, in files of
+/// 10 s of simulation time, lz4-compressed; without topics, -a or -e it refuses to start.
+#[test]
+fn bag_record_splits_by_duration_excludes_and_compresses_as_asked() {
+    let dir = common::scratch("bag_record");
+    let script = format!(
+        r#"cd {dir}
+"$BIN/platoon" bag record -a -x '^/rosout$' -o rec.mcap -d 10 --compression-format lz4 --use-sim-time 2> rec.log &
+REC=$!
+"$BIN/platoon" run --no-record --controller perl --external-subscribers 1 > /dev/null || exit 21
+kill -INT $REC
+wait $REC || exit 22
+"$BIN/platoon" bag record 2> none.log && exit 23
+exit 0
+"#,
+        dir = quote(dir.to_str().unwrap())
+    );
+    let out = isolated_script(92, &script);
+    let read = |f: &str| std::fs::read_to_string(dir.join(f)).unwrap_or_default();
+    assert!(out.status.success(), "exit {:?}\n{}\n{}", out.status.code(), String::from_utf8_lossy(&out.stderr), read("rec.log"));
+    assert!(read("none.log").contains("name the topics to record, or give -a"), "{}", read("none.log"));
+    assert!(!dir.join("rec.mcap").exists());
+    // 295 states from 0 to 29.4 s of simulation time: 100, 100 and 95 in files of 10 s.
+    let states: Vec<usize> = (0..3).map(|n| messages_by_topic(&dir.join(format!("rec_{n}.mcap"))).get("/platoon/state").map_or(0, Vec::len)).collect();
+    assert_eq!(states, [100, 100, 95], "{}", read("rec.log"));
+    assert!(!dir.join("rec_3.mcap").exists());
+    for n in 0..3 {
+        let file = dir.join(format!("rec_{n}.mcap"));
+        let info = platoon_bag::info(&file).unwrap();
+        assert_eq!(info.compression, ["lz4"], "{}", file.display());
+        assert!(info.topics.iter().all(|t| t.topic != "/rosout"), "excluded: {:?}", info.topics);
+        assert!(info.topics.iter().any(|t| t.topic == "/platoon/residual"));
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

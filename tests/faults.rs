@@ -195,7 +195,7 @@ fn hostile_messages_on_every_input_topic_are_refused_counted_and_never_reach_a_c
     let qos = RecordedQos::of(&node_runtime::TopicKind::Data.qos());
 
     // The MPC's inputs: steps 5-10 corrupt, step 11 twice, then step 3 again (stale).
-    let mut bag = BagWriter::create(&dir.join("mpc_in.mcap"), 1 << 16, false).unwrap();
+    let mut bag = BagWriter::create(&dir.join("mpc_in.mcap"), platoon_bag::WriterOptions { chunk_size_bytes: 1 << 16, ..Default::default() }).unwrap();
     let mut t = 0u64;
     let mut put = |bag: &mut BagWriter, s: &PlatoonState, r: &platoon_msgs::PlatoonReference| {
         t += 20_000_000;
@@ -225,7 +225,7 @@ fn hostile_messages_on_every_input_topic_are_refused_counted_and_never_reach_a_c
 
     // The learner's inputs: the run's states and commands; commands 5-7 corrupt, state 8's
     // measurements not finite.
-    let mut bag = BagWriter::create(&dir.join("learner_in.mcap"), 1 << 16, false).unwrap();
+    let mut bag = BagWriter::create(&dir.join("learner_in.mcap"), platoon_bag::WriterOptions { chunk_size_bytes: 1 << 16, ..Default::default() }).unwrap();
     for (k, (s, solution)) in record.states.iter().zip(&record.solutions).enumerate().take(60) {
         let mut s = s.clone();
         let mut c = solution.to_msg(s.header.clone());
@@ -316,7 +316,7 @@ fn hostile_commands_and_residuals_are_refused_by_the_simulator_which_applies_the
     let followers = 4;
     // For each of 3 steps: four corrupt commands, two corrupt residuals, then a sound
     // residual and a sound command, 50 ms apart.
-    let mut bag = BagWriter::create(&dir.join("sim_in.mcap"), 1 << 16, false).unwrap();
+    let mut bag = BagWriter::create(&dir.join("sim_in.mcap"), platoon_bag::WriterOptions { chunk_size_bytes: 1 << 16, ..Default::default() }).unwrap();
     let mut t = 0u64;
     for step in 0..3u64 {
         let command = |speeds: Vec<f64>| PlatoonCommand { step, speed_command_mps: speeds, ..Default::default() };

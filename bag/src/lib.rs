@@ -203,11 +203,38 @@ pub struct BagWriter {
     pub counts: BTreeMap<String, u64>,
 }
 
+/// How chunks are compressed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Compression {
+    #[default]
+    Zstd,
+    Lz4,
+    None,
+}
+
+/// How a [`BagWriter`] writes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WriterOptions {
+    /// Uncompressed size at which a chunk is closed, compressed and written [bytes]; a
+    /// writer killed mid-run leaves every completed chunk readable.
+    pub chunk_size_bytes: u64,
+    /// Replace an existing file; by default it is refused, as `ros2 bag record` refuses an
+    /// existing bag.
+    pub overwrite: bool,
+    pub compression: Compression,
+}
+
+impl Default for WriterOptions {
+    fn default() -> Self {
+        Self { chunk_size_bytes: 256 * 1024, overwrite: false, compression: Compression::Zstd }
+    }
+}
+
 impl BagWriter {
-    /// Creates `path`; `chunk_size` bytes of messages are compressed and written per chunk,
-    /// so a writer killed mid-run leaves every completed chunk readable. An existing file is
-    /// refused unless `overwrite` (as `ros2 bag record` refuses an existing bag).
-    pub fn create(path: &Path, chunk_size: u64, overwrite: bool) -> Result<Self, BagError> {
+    /// Creates `path` as `options` say.
+    pub fn create(path: &Path, options: WriterOptions) -> Result<Self, BagError> {
+        let overwrite = options.overwrite;
         let file = std::fs::OpenOptions::new().write(true).create_new(!overwrite).create(overwrite).truncate(overwrite).open(path).map_err(|source| {
             if source.kind() == std::io::ErrorKind::AlreadyExists {
                 BagError::Exists { path: path.to_owned() }
@@ -218,8 +245,12 @@ impl BagWriter {
         let mcap = mcap::WriteOptions::new()
             .profile("ros2")
             .library("platoon_bag")
-            .compression(Some(mcap::Compression::Zstd))
-            .chunk_size(Some(chunk_size))
+            .compression(match options.compression {
+                Compression::Zstd => Some(mcap::Compression::Zstd),
+                Compression::Lz4 => Some(mcap::Compression::Lz4),
+                Compression::None => None,
+            })
+            .chunk_size(Some(options.chunk_size_bytes))
             .create(BufWriter::new(file))
             .map_err(|e| write_error(path, e))?;
         let mut this =
@@ -356,7 +387,7 @@ mod tests {
     #[test]
     fn a_bag_cut_between_two_chunks_is_read_as_unfinished() {
         let path = std::env::temp_dir().join(format!("platoon_bag_cut_{}.mcap", std::process::id()));
-        let mut writer = BagWriter::create(&path, 1 << 16, false).unwrap();
+        let mut writer = BagWriter::create(&path, WriterOptions { chunk_size_bytes: 1 << 16, ..Default::default() }).unwrap();
         let clock = [&[0u8, 1, 0, 0][..], &1i32.to_le_bytes(), &0u32.to_le_bytes()].concat();
         let qos = RecordedQos { reliable: true, transient_local: false, depth: 10 };
         for _ in 0..3 {

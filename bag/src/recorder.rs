@@ -1,8 +1,10 @@
 //! Parameters of `platoon_recorder` and which topics it records.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use param_schema::RangeError;
+
+use crate::{BagError, BagWriter, Compression, RecordedQos, WriterOptions};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -22,6 +24,17 @@ pub struct RecorderParams {
     /// Also record topics whose absolute name matches this regular expression (empty: none
     /// beyond `topics`; with `topics` empty as well, everything).
     pub topic_regex: String,
+    /// Leave out topics whose absolute name matches this regular expression (empty: none).
+    pub exclude_regex: String,
+    /// How chunks are compressed: zstd, lz4 or none.
+    pub compression: Compression,
+    /// Start a new file once the current one has this size (0: never). With splitting, the
+    /// files are `<output stem>_0.mcap`, `_1`, ... as rosbag2 names them.
+    #[schemars(extend("x-unit" = "bytes"))]
+    pub max_bag_size_bytes: u64,
+    /// Start a new file once the current one spans this much log time (0: never).
+    #[schemars(range(min = 0.0, max = 1e9), extend("x-unit" = "s"))]
+    pub max_bag_duration_s: f64,
     /// Uncompressed size at which a chunk is closed, compressed and written.
     #[schemars(range(min = 1024, max = 1073741824), extend("x-unit" = "bytes"))]
     pub chunk_size_bytes: u64,
@@ -45,6 +58,10 @@ impl Default for RecorderParams {
             overwrite: false,
             topics: Vec::new(),
             topic_regex: String::new(),
+            exclude_regex: String::new(),
+            compression: Compression::Zstd,
+            max_bag_size_bytes: 0,
+            max_bag_duration_s: 0.0,
             chunk_size_bytes: 256 * 1024,
             flush_period_s: 1.0,
             discovery_period_s: 0.2,
@@ -63,15 +80,30 @@ impl RecorderParams {
 
     /// The topic selection, with the listed names resolved by `resolve`.
     pub fn selection(&self, resolve: impl Fn(&str) -> String) -> Result<Selection, RangeError> {
-        let regex = match self.topic_regex.as_str() {
-            "" => None,
-            r => Some(regex::Regex::new(r).map_err(|e| RangeError {
-                key: "topic_regex".into(),
-                value: r.to_owned(),
-                allowed: format!("a regular expression ({e})"),
-            })?),
+        let pattern = |key: &str, r: &str| match r {
+            "" => Ok(None),
+            r => regex::Regex::new(r)
+                .map(Some)
+                .map_err(|e| RangeError { key: key.into(), value: r.to_owned(), allowed: format!("a regular expression ({e})") }),
         };
-        Ok(Selection { topics: self.topics.iter().map(|t| resolve(t)).collect(), regex })
+        Ok(Selection {
+            topics: self.topics.iter().map(|t| resolve(t)).collect(),
+            regex: pattern("topic_regex", &self.topic_regex)?,
+            exclude: pattern("exclude_regex", &self.exclude_regex)?,
+        })
+    }
+
+    /// How the bag's files are written.
+    pub fn writer_options(&self) -> WriterOptions {
+        WriterOptions { chunk_size_bytes: self.chunk_size_bytes, overwrite: self.overwrite, compression: self.compression }
+    }
+
+    /// When a new file starts: `None` for one file.
+    pub fn split(&self) -> Option<Split> {
+        (self.max_bag_size_bytes > 0 || self.max_bag_duration_s > 0.0).then(|| Split {
+            max_size_bytes: (self.max_bag_size_bytes > 0).then_some(self.max_bag_size_bytes),
+            max_duration_ns: (self.max_bag_duration_s > 0.0).then(|| (self.max_bag_duration_s * 1e9) as u64),
+        })
     }
 
     /// The bag to write: `output`, or the first free name under `bags/` stamped with `now`.
@@ -94,6 +126,7 @@ impl RecorderParams {
 pub struct Selection {
     topics: Vec<String>,
     regex: Option<regex::Regex>,
+    exclude: Option<regex::Regex>,
 }
 
 impl Selection {
@@ -103,7 +136,79 @@ impl Selection {
 
     /// Whether the absolute `topic` is recorded.
     pub fn matches(&self, topic: &str) -> bool {
-        self.records_all() || self.topics.iter().any(|t| t == topic) || self.regex.as_ref().is_some_and(|r| r.is_match(topic))
+        let chosen = self.records_all() || self.topics.iter().any(|t| t == topic) || self.regex.as_ref().is_some_and(|r| r.is_match(topic));
+        chosen && !self.exclude.as_ref().is_some_and(|r| r.is_match(topic))
+    }
+}
+
+/// When a recording starts its next file.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Split {
+    /// Once the file on disk is this large [bytes].
+    pub max_size_bytes: Option<u64>,
+    /// Once a message would lie this much log time after the file's first [ns].
+    pub max_duration_ns: Option<u64>,
+}
+
+/// A bag written as one file, or split into numbered files as [`Split`] says.
+pub struct SplitWriter {
+    base: PathBuf,
+    options: WriterOptions,
+    split: Option<Split>,
+    current: BagWriter,
+    /// Log time of the current file's first message [ns].
+    first_ns: Option<u64>,
+    /// The files finished so far.
+    done: Vec<PathBuf>,
+}
+
+impl SplitWriter {
+    /// File `n` of a split recording of `base`: `run.mcap` gives `run_0.mcap`, `run_1.mcap`, ...
+    pub fn part_path(base: &Path, n: usize) -> PathBuf {
+        let stem = base.file_stem().unwrap_or_default().to_string_lossy();
+        base.with_file_name(format!("{stem}_{n}.mcap"))
+    }
+
+    /// Creates the first file: `base` itself, or its part 0 when splitting.
+    pub fn create(base: &Path, options: WriterOptions, split: Option<Split>) -> Result<Self, BagError> {
+        let first = if split.is_some() { Self::part_path(base, 0) } else { base.to_owned() };
+        let current = BagWriter::create(&first, options)?;
+        Ok(Self { base: base.to_owned(), options, split, current, first_ns: None, done: Vec::new() })
+    }
+
+    /// The file being written.
+    pub fn path(&self) -> &Path {
+        self.current.path()
+    }
+
+    /// Writes one message as [`BagWriter::write_raw`] does, in a new file first where the
+    /// current one is full.
+    pub fn write_raw(&mut self, topic: &str, type_name: &str, qos: RecordedQos, data: &[u8], log_time_ns: u64, publish_time_ns: u64) -> Result<(), BagError> {
+        if let Some(split) = self.split {
+            let too_long = split.max_duration_ns.zip(self.first_ns).is_some_and(|(max, first)| log_time_ns.saturating_sub(first) >= max);
+            let too_big = split.max_size_bytes.is_some_and(|max| std::fs::metadata(self.current.path()).is_ok_and(|m| m.len() >= max));
+            if too_long || too_big {
+                let next = BagWriter::create(&Self::part_path(&self.base, self.done.len() + 1), self.options)?;
+                let full = std::mem::replace(&mut self.current, next);
+                self.done.push(full.path().to_owned());
+                full.finish()?;
+                self.first_ns = None;
+            }
+        }
+        self.first_ns.get_or_insert(log_time_ns);
+        self.current.write_raw(topic, type_name, qos, data, log_time_ns, publish_time_ns)
+    }
+
+    pub fn flush(&mut self) -> Result<(), BagError> {
+        self.current.flush()
+    }
+
+    /// Closes the last file; returns every file written, in order.
+    pub fn finish(self) -> Result<Vec<PathBuf>, BagError> {
+        let mut files = self.done;
+        files.push(self.current.path().to_owned());
+        self.current.finish()?;
+        Ok(files)
     }
 }
 
@@ -128,6 +233,54 @@ mod tests {
         let e = bad.validate().unwrap_err();
         assert_eq!(e.key, "flush_period_s");
         assert!(e.to_string().contains("(0, 3600] s"), "{e}");
+    }
+
+    /// `/clock` messages 0.1 s apart, as the recorder stores them.
+    fn clocks(writer: &mut SplitWriter, from_s: u64, count: u64) {
+        let qos = RecordedQos { reliable: true, transient_local: false, depth: 10 };
+        for k in from_s * 10..from_s * 10 + count {
+            let ns = k * 100_000_000;
+            let data = [&[0u8, 1, 0, 0][..], &((ns / 1_000_000_000) as i32).to_le_bytes(), &((ns % 1_000_000_000) as u32).to_le_bytes()].concat();
+            writer.write_raw("/clock", "rosgraph_msgs/msg/Clock", qos, &data, ns, ns).unwrap();
+        }
+    }
+
+    #[test]
+    fn a_split_recording_starts_a_numbered_file_at_each_limit() {
+        let dir = std::env::temp_dir().join(format!("platoon_split_{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // By log time: 25 s of messages in files of 10 s hold 100, 100 and 50 of them.
+        let by_time = RecorderParams { max_bag_duration_s: 10.0, compression: Compression::Lz4, ..Default::default() };
+        let mut w = SplitWriter::create(&dir.join("t.mcap"), by_time.writer_options(), by_time.split()).unwrap();
+        clocks(&mut w, 0, 250);
+        let files = w.finish().unwrap();
+        assert_eq!(files, (0..3).map(|n| dir.join(format!("t_{n}.mcap"))).collect::<Vec<_>>());
+        let counts: Vec<u64> = files.iter().map(|f| crate::info(f).unwrap().messages).collect();
+        assert_eq!(counts, [100, 100, 50]);
+        assert_eq!(crate::info(&files[0]).unwrap().compression, ["lz4"]);
+        // By size: with chunks of 1 KiB written as they fill, files of at least 4 KiB.
+        let by_size = RecorderParams { max_bag_size_bytes: 4096, chunk_size_bytes: 1024, compression: Compression::None, ..Default::default() };
+        let mut w = SplitWriter::create(&dir.join("s.mcap"), by_size.writer_options(), by_size.split()).unwrap();
+        clocks(&mut w, 0, 2000);
+        let files = w.finish().unwrap();
+        assert!(files.len() > 3, "{files:?}");
+        let infos: Vec<crate::BagInfo> = files.iter().map(|f| crate::info(f).unwrap()).collect();
+        assert_eq!(infos.iter().map(|i| i.messages).sum::<u64>(), 2000, "no message lost at a split");
+        assert!(infos[..infos.len() - 1].iter().all(|i| i.size_bytes >= 4096), "a file is closed only once full");
+        assert_eq!(infos[0].compression, ["none"]);
+        // One file without limits, under the name given.
+        let mut w = SplitWriter::create(&dir.join("one.mcap"), WriterOptions::default(), RecorderParams::default().split()).unwrap();
+        clocks(&mut w, 0, 10);
+        assert_eq!(w.finish().unwrap(), [dir.join("one.mcap")]);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn excluded_topics_are_left_out_of_any_selection() {
+        let p = RecorderParams { exclude_regex: "^/rosout$".into(), ..Default::default() };
+        let s = p.selection(|t| t.to_owned()).unwrap();
+        assert!(s.matches("/platoon/state") && !s.matches("/rosout"));
+        assert_eq!(RecorderParams { exclude_regex: "[".into(), ..Default::default() }.validate().unwrap_err().key, "exclude_regex");
     }
 
     #[test]

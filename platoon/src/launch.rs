@@ -20,7 +20,7 @@ use crate::nodes::{BRIDGE_NODE, EMULATOR, RECORDER_NODE, SIM_NODE};
 use crate::pipeline::RunRecord;
 
 /// Where the node binaries are: next to this executable (cargo puts them together).
-fn node_binary(name: &str) -> anyhow::Result<PathBuf> {
+pub fn node_binary(name: &str) -> anyhow::Result<PathBuf> {
     let exe = std::env::current_exe().context("cannot locate the platoon executable")?;
     let path = exe.parent().context("executable has no folder")?.join(name);
     if !path.exists() {

@@ -108,8 +108,48 @@ enum ParamCmd {
     },
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+enum CompressionFormat {
+    Zstd,
+    Lz4,
+    None,
+}
+
 #[derive(Subcommand)]
 enum BagCmd {
+    /// Record topics to an MCAP bag until Ctrl-C, like `ros2 bag record` (runs
+    /// platoon_recorder; give topics, -a or -e).
+    Record {
+        /// Topics to record (a relative name is taken as absolute: `platoon/state` is /platoon/state).
+        topics: Vec<String>,
+        /// Record every topic whose message type is known.
+        #[arg(short = 'a', long)]
+        all: bool,
+        /// Also record the topics this regular expression matches.
+        #[arg(short = 'e', long, value_name = "REGEX")]
+        regex: Option<String>,
+        /// Leave out the topics this regular expression matches.
+        #[arg(short = 'x', long, value_name = "REGEX")]
+        exclude: Option<String>,
+        /// The bag (default: bags/run_<UTC date>_<time>.mcap).
+        #[arg(short = 'o', long, value_name = "FILE.mcap")]
+        output: Option<PathBuf>,
+        /// Replace the bag if it exists (by default it is refused).
+        #[arg(long)]
+        overwrite: bool,
+        /// Start a new file (`<output stem>_0.mcap`, `_1`, ...) at this size [bytes].
+        #[arg(short = 'b', long, value_name = "BYTES")]
+        max_bag_size: Option<u64>,
+        /// Start a new file after this much log time [s].
+        #[arg(short = 'd', long, value_name = "SECONDS")]
+        max_bag_duration: Option<f64>,
+        /// How chunks are compressed.
+        #[arg(long, value_enum, default_value = "zstd")]
+        compression_format: CompressionFormat,
+        /// Log messages at /clock time, as nodes under use_sim_time see it.
+        #[arg(long)]
+        use_sim_time: bool,
+    },
     /// Duration, topics with types, counts and rates, like `ros2 bag info`.
     Info { file: PathBuf },
     /// Republish a bag's messages with their recorded timing and QoS, like `ros2 bag play`.
@@ -538,6 +578,50 @@ fn run() -> anyhow::Result<()> {
         unsafe { std::env::set_var(platoon_plant::scenario::DATA_ENV, dir) };
     }
     match cli.command {
+        Cmd::Bag(BagCmd::Record {
+            topics,
+            all,
+            regex,
+            exclude,
+            output,
+            overwrite,
+            max_bag_size,
+            max_bag_duration,
+            compression_format,
+            use_sim_time,
+        }) => {
+            if topics.is_empty() && !all && regex.is_none() {
+                anyhow::bail!("name the topics to record, or give -a (every topic) or -e REGEX");
+            }
+            if all && (!topics.is_empty() || regex.is_some()) {
+                anyhow::bail!("-a records every topic: drop the topic names and -e, or -a");
+            }
+            let text = |v: &str| serde_json::to_string(v).expect("strings serialize");
+            let mut params = vec![format!("use_sim_time:={use_sim_time}"), format!("overwrite:={overwrite}")];
+            if !topics.is_empty() {
+                params.push(format!("topics:=[{}]", topics.iter().map(|t| text(t)).collect::<Vec<_>>().join(", ")));
+            }
+            params.extend(regex.map(|r| format!("topic_regex:={}", text(&r))));
+            params.extend(exclude.map(|r| format!("exclude_regex:={}", text(&r))));
+            params.extend(output.map(|o| format!("output:={}", text(&o.display().to_string()))));
+            params.extend(max_bag_size.map(|b| format!("max_bag_size_bytes:={b}")));
+            params.extend(max_bag_duration.map(|d| format!("max_bag_duration_s:={d:?}")));
+            let compression = match compression_format {
+                CompressionFormat::Zstd => "zstd",
+                CompressionFormat::Lz4 => "lz4",
+                CompressionFormat::None => "none",
+            };
+            params.push(format!("compression:={compression}"));
+            let mut command = std::process::Command::new(platoon::launch::node_binary(platoon::nodes::RECORDER_NODE)?);
+            command.arg("--ros-args");
+            for p in params {
+                command.args(["-p", &p]);
+            }
+            // The recorder in this process's place: Ctrl-C and SIGTERM reach it directly.
+            use std::os::unix::process::CommandExt as _;
+            let err = command.exec();
+            anyhow::bail!("cannot start {}: {err}", platoon::nodes::RECORDER_NODE);
+        }
         Cmd::Bag(BagCmd::Info { file }) => {
             let info = platoon_bag::info(&file)?;
             let d = info.duration_s();

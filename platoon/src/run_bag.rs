@@ -15,7 +15,7 @@ use crate::pipeline::RunRecord;
 /// to `path` (an existing file only with `overwrite`), in step order, logged at the states'
 /// stamps; returns the counts per topic.
 pub fn write(path: &Path, overwrite: bool, record: &RunRecord, scenario: &Scenario, preview_steps: usize) -> Result<BTreeMap<String, u64>, BagError> {
-    let mut bag = BagWriter::create(path, platoon_bag::recorder::RecorderParams::default().chunk_size_bytes, overwrite)?;
+    let mut bag = BagWriter::create(path, platoon_bag::WriterOptions { overwrite, ..Default::default() })?;
     let data = RecordedQos::of(&TopicKind::Data.qos());
     let latched = RecordedQos::of(&TopicKind::Latched.qos());
     let mut retrains = record.retrains.iter().peekable();

@@ -12,8 +12,8 @@ use node_runtime::node::LogLevel;
 use node_runtime::qos::PLATOON_TOPICS;
 use node_runtime::raw::{self, RawMessage};
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
-use platoon_bag::recorder::RecorderParams;
-use platoon_bag::{BagWriter, RecordedQos};
+use platoon_bag::recorder::{RecorderParams, SplitWriter};
+use platoon_bag::RecordedQos;
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus};
 use ros2_client::qos::{Durability, History, Reliability, WhenFull};
 use ros2_client::QosProfile;
@@ -55,7 +55,7 @@ struct Recorder {
     /// Turns true when the recording ends; each reader task then drains its reader.
     stop: tokio::sync::watch::Receiver<bool>,
     readers: Vec<tokio::task::JoinHandle<()>>,
-    bag: BagWriter,
+    bag: SplitWriter,
     /// Why the bag stopped being written; messages are still counted.
     failure: Option<String>,
 }
@@ -154,7 +154,7 @@ async fn main() -> anyhow::Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
     // The file first: a bag that cannot be written stops the recorder before it subscribes.
-    let bag = BagWriter::create(&path, params.chunk_size_bytes, params.overwrite)?;
+    let bag = SplitWriter::create(&path, params.writer_options(), params.split())?;
     let mut node = RosNode::start(args, set, &params)?;
     let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
@@ -218,15 +218,16 @@ async fn main() -> anyhow::Result<()> {
     let (written, received) = rec.channels.iter().fold((0, 0), |(w, r), c| (w + c.written, r + c.received));
     let topics = rec.channels.iter().filter(|c| c.received > 0).count();
     let Recorder { node, bag, failure, .. } = rec;
-    let failure = match failure {
-        None => bag.finish().err().map(|e| e.to_string()),
-        some => some,
+    let finished = match failure {
+        None => bag.finish().map_err(|e| e.to_string()),
+        Some(e) => Err(e),
     };
-    match failure {
-        None => {
-            node.log(LogLevel::Info, &format!("wrote {}: {written} of {received} messages on {topics} topics", path.display()));
+    match finished {
+        Ok(files) => {
+            let files: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
+            node.log(LogLevel::Info, &format!("wrote {}: {written} of {received} messages on {topics} topics", files.join(", ")));
             Ok(())
         }
-        Some(e) => anyhow::bail!("the recording to {} is incomplete: {e}", path.display()),
+        Err(e) => anyhow::bail!("the recording to {} is incomplete: {e}", path.display()),
     }
 }
