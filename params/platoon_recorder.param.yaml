@@ -2,7 +2,7 @@
 # node's parameter struct (schema: params/schema/platoon_recorder.schema.json); do not edit by hand.
 platoon_recorder:
   ros__parameters:
-    # Bag file to write; empty writes `bags/run_<UTC date>_<time>.mcap` (the folder is created; `_2`, `_3`, ... are added where that name is taken).
+    # Bag file to write (its folder is created); empty writes `bags/run_<UTC date>_<time>.mcap`, with `_2`, `_3`, ... added where that name is taken.
     output: ""
     # Replace an existing bag at `output`; by default it is refused, as `ros2 bag record` refuses one.
     overwrite: false

@@ -12,8 +12,8 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct RecorderParams {
-    /// Bag file to write; empty writes `bags/run_<UTC date>_<time>.mcap` (the folder is
-    /// created; `_2`, `_3`, ... are added where that name is taken).
+    /// Bag file to write (its folder is created); empty writes
+    /// `bags/run_<UTC date>_<time>.mcap`, with `_2`, `_3`, ... added where that name is taken.
     pub output: String,
     /// Replace an existing bag at `output`; by default it is refused, as `ros2 bag record`
     /// refuses one.

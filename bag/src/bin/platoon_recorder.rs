@@ -150,7 +150,7 @@ async fn main() -> anyhow::Result<()> {
     params.validate().map_err(|e| set.blame(Some(&e.key), &e))?;
     let selection = params.selection(|t| args.resolve_topic(t)).map_err(|e| set.blame(Some(&e.key), &e))?;
     let path = params.output_path(SystemTime::now());
-    if let Some(dir) = path.parent().filter(|d| params.output.is_empty() && !d.exists()) {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty() && !d.exists()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
     // The file first: a bag that cannot be written stops the recorder before it subscribes.
