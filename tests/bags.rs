@@ -306,12 +306,14 @@ fn corrupt_truncated_and_unfinished_bags_are_told_apart_with_their_exit_codes() 
     // Cut off inside a record.
     std::fs::write(dir.join("cut.mcap"), &bytes[..bytes.len() * 6 / 10]).unwrap();
     // Whole records without summary and footer: a recording never closed.
-    let mut writer = platoon_bag::BagWriter::create(&dir.join("open.mcap"), platoon_bag::WriterOptions { chunk_size_bytes: 1 << 16, ..Default::default() }).unwrap();
+    let mut writer =
+        platoon_bag::BagWriter::create(&dir.join("open.mcap"), platoon_bag::WriterOptions { chunk_size_bytes: 1 << 16, ..Default::default() }).unwrap();
     let qos = platoon_bag::RecordedQos { reliable: true, transient_local: false, depth: 10 };
     writer.write("/platoon/state", qos, &platoon_msgs::PlatoonState::default(), 1).unwrap();
     writer.flush().unwrap();
     // Sound records, but a state whose bytes are no PlatoonState.
-    let mut writer = platoon_bag::BagWriter::create(&dir.join("garbage.mcap"), platoon_bag::WriterOptions { chunk_size_bytes: 1 << 16, ..Default::default() }).unwrap();
+    let mut writer =
+        platoon_bag::BagWriter::create(&dir.join("garbage.mcap"), platoon_bag::WriterOptions { chunk_size_bytes: 1 << 16, ..Default::default() }).unwrap();
     writer.write_raw("/platoon/state", "platoon_msgs/msg/PlatoonState", qos, &[0, 1, 0, 0, 7], 1, 1).unwrap();
     writer.finish().unwrap();
     let code = |args: &[&str]| {
@@ -400,10 +402,16 @@ cat part.log
     let (recorded, replayed) = (messages_by_topic(&a), messages_by_topic(&b));
     assert_eq!(recorded["/platoon/state"].len(), 40);
     for topic in ["/platoon/state", "/platoon/reference", "/platoon/physics_command", "/platoon/residual"] {
-        assert!(replayed.get(topic) == recorded.get(topic), "{topic}: {} recorded, {:?} after play and record", recorded[topic].len(), replayed.get(topic).map(Vec::len));
+        assert!(
+            replayed.get(topic) == recorded.get(topic),
+            "{topic}: {} recorded, {:?} after play and record",
+            recorded[topic].len(),
+            replayed.get(topic).map(Vec::len)
+        );
     }
     // The states are logged 0.1 s apart from 0: [1 s, 2 s] of the bag holds 11 of them.
-    let published = |topic: &str| log.lines().find_map(|l| l.strip_prefix(&format!("{topic}: "))).and_then(|r| r.split(' ').next()).map(|n| n.parse::<u64>().unwrap());
+    let published =
+        |topic: &str| log.lines().find_map(|l| l.strip_prefix(&format!("{topic}: "))).and_then(|r| r.split(' ').next()).map(|n| n.parse::<u64>().unwrap());
     assert_eq!(published("/platoon/state"), Some(11), "{log}");
     assert_eq!(published("/platoon/physics_command"), Some(11), "{log}");
     assert_eq!(published("/platoon/reference"), None, "excluded: {log}");

@@ -146,3 +146,30 @@ pub fn field<'a>(text: &'a str, key: &str) -> &'a str {
 /// Shell function for test scripts: `wait_for PATTERN FILE` returns once FILE holds a line
 /// matching PATTERN, or after 30 s.
 pub const WAIT_FOR: &str = r#"wait_for() { for i in $(seq 300); do grep -q "$1" "$2" 2>/dev/null && return; sleep 0.1; done; }"#;
+
+/// A fenced code block of the README: the line its fence opens on, its language, its text.
+pub struct ReadmeBlock {
+    pub line: usize,
+    pub language: String,
+    pub text: String,
+}
+
+/// Every fenced code block of README.md, in order.
+pub fn readme_blocks() -> Vec<ReadmeBlock> {
+    let readme = std::fs::read_to_string(repo().join("README.md")).unwrap();
+    let mut blocks = Vec::new();
+    let mut open: Option<ReadmeBlock> = None;
+    for (i, line) in readme.lines().enumerate() {
+        match (line.strip_prefix("```"), open.take()) {
+            (Some(_), Some(block)) => blocks.push(block),
+            (Some(language), None) => open = Some(ReadmeBlock { line: i + 1, language: language.trim().to_owned(), text: String::new() }),
+            (None, Some(mut block)) => {
+                block.text += line;
+                block.text.push('\n');
+                open = Some(block);
+            }
+            (None, None) => {}
+        }
+    }
+    blocks
+}

@@ -82,9 +82,9 @@ impl RecorderParams {
     pub fn selection(&self, resolve: impl Fn(&str) -> String) -> Result<Selection, RangeError> {
         let pattern = |key: &str, r: &str| match r {
             "" => Ok(None),
-            r => regex::Regex::new(r)
-                .map(Some)
-                .map_err(|e| RangeError { key: key.into(), value: r.to_owned(), allowed: format!("a regular expression ({e})") }),
+            r => {
+                regex::Regex::new(r).map(Some).map_err(|e| RangeError { key: key.into(), value: r.to_owned(), allowed: format!("a regular expression ({e})") })
+            }
         };
         Ok(Selection {
             topics: self.topics.iter().map(|t| resolve(t)).collect(),

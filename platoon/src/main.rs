@@ -578,18 +578,7 @@ fn run() -> anyhow::Result<()> {
         unsafe { std::env::set_var(platoon_plant::scenario::DATA_ENV, dir) };
     }
     match cli.command {
-        Cmd::Bag(BagCmd::Record {
-            topics,
-            all,
-            regex,
-            exclude,
-            output,
-            overwrite,
-            max_bag_size,
-            max_bag_duration,
-            compression_format,
-            use_sim_time,
-        }) => {
+        Cmd::Bag(BagCmd::Record { topics, all, regex, exclude, output, overwrite, max_bag_size, max_bag_duration, compression_format, use_sim_time }) => {
             if topics.is_empty() && !all && regex.is_none() {
                 anyhow::bail!("name the topics to record, or give -a (every topic) or -e REGEX");
             }
@@ -647,7 +636,20 @@ fn run() -> anyhow::Result<()> {
             }
             finish(platoon::bag_eval::exit_code([info.finding.as_ref()]));
         }
-        Cmd::Bag(BagCmd::Play { file, rate, clock, topics, remap, exclude, repeat, wait_for_subscribers, start_offset, delay, start_paused, playback_duration }) => {
+        Cmd::Bag(BagCmd::Play {
+            file,
+            rate,
+            clock,
+            topics,
+            remap,
+            exclude,
+            repeat,
+            wait_for_subscribers,
+            start_offset,
+            delay,
+            start_paused,
+            playback_duration,
+        }) => {
             let bag = platoon::bag_eval::open(&file)?;
             let remaps = remap
                 .iter()
