@@ -102,7 +102,7 @@ impl RecorderParams {
     pub fn split(&self) -> Option<Split> {
         (self.max_bag_size_bytes > 0 || self.max_bag_duration_s > 0.0).then(|| Split {
             max_size_bytes: (self.max_bag_size_bytes > 0).then_some(self.max_bag_size_bytes),
-            max_duration_ns: (self.max_bag_duration_s > 0.0).then(|| (self.max_bag_duration_s * 1e9) as u64),
+            max_duration_ns: (self.max_bag_duration_s > 0.0).then_some((self.max_bag_duration_s * 1e9) as u64),
         })
     }
 
