@@ -658,7 +658,7 @@ fn run() -> anyhow::Result<()> {
             let exclude = exclude.map(|r| regex::Regex::new(&r).map_err(|e| anyhow::anyhow!("--exclude `{r}`: {e}"))).transpose()?;
             let wait = match wait_for_subscribers {
                 None => platoon::play::SubscriberWait::Present,
-                Some(s) if s == 0.0 => platoon::play::SubscriberWait::Nobody,
+                Some(0.0) => platoon::play::SubscriberWait::Nobody,
                 Some(timeout_s) => platoon::play::SubscriberWait::OnEveryTopic { timeout_s },
             };
             let opts = platoon::play::PlayOptions {
