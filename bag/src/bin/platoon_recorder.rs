@@ -151,7 +151,7 @@ async fn main() -> anyhow::Result<()> {
     let selection = params.selection(|t| args.resolve_topic(t)).map_err(|e| set.blame(Some(&e.key), &e))?;
     let path = params.output_path(SystemTime::now());
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty() && !d.exists()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create the bag: cannot create its folder {}", path.display(), dir.display()))?;
     }
     // The file first: a bag that cannot be written stops the recorder before it subscribes.
     let bag = SplitWriter::create(&path, params.writer_options(), params.split())?;
