@@ -449,7 +449,7 @@ fn platoon_run_drives_emulated_robots() {
     assert_eq!(run["sim_diagnostics"]["commands_applied"], "69");
     // The same 0.2 laps in virtual time: ideal links, so close to the real-time run, not equal.
     let mut in_process = args.to_vec();
-    in_process.insert(3, "--in-process");
+    in_process.insert(1, "--in-process");
     let out = Command::new(common::bin("platoon")).args(&in_process).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let virtual_time: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
