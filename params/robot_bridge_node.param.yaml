@@ -4,7 +4,7 @@ robot_bridge_node:
   ros__parameters:
     # TCP address of each robot in platoon order (`IP:port`); the bridge connects to these only. Range: non-empty.
     robot_addresses: ["127.0.0.1:47001"]
-    # Arc position of each robot's front at start (encoders count from there), one per address. [m]
+    # Arc position of each robot's front at start (encoders count from there), one per address. Unit: m.
     robot_start_m: [0.0]
     # Control period. The paper's robots: 0.08. Range: [0.01, 1] s.
     control_period_s: 0.08

@@ -10,7 +10,7 @@ sim_node:
       idm:
         # Desired speed v0. Range: > 0 m/s.
         desired_speed_mps: 33.3
-        # Safety time headway T. [s]
+        # Safety time headway T. Unit: s.
         time_headway_s: 1.6
         # Maximum acceleration a_max. Range: > 0 m/s^2.
         max_acceleration_mps2: 0.73
@@ -18,9 +18,9 @@ sim_node:
         desired_deceleration_mps2: 1.67
         # Acceleration exponent delta.
         exponent: 4.0
-        # Jam distance s0. [m]
+        # Jam distance s0. Unit: m.
         jam_distance_m: 2.0
-        # Jam distance s1. [m]
+        # Jam distance s1. Unit: m.
         jam_distance_1_m: 0.0
         # Number of vehicles, leader included. Range: >= 2.
         vehicles: 5
@@ -30,13 +30,13 @@ sim_node:
         dt_s: 0.1
         # Leader speed `base + amplitude * sin(frequency * k)`: base. Range: > 0 m/s.
         leader_base_speed_mps: 20.0
-        # Leader speed amplitude. [m/s]
+        # Leader speed amplitude. Unit: m/s.
         leader_amplitude_mps: 5.0
-        # Leader speed frequency per step. [rad/step]
+        # Leader speed frequency per step. Unit: rad/step.
         leader_frequency_per_step: 0.02
-      # Reference gaps below this are reported before the run (the MPC's d_min). [m]
+      # Reference gaps below this are reported before the run (the MPC's d_min). Unit: m.
       check_gap_min_m: 5.0
-      # Reference gaps above this are reported before the run (the MPC's d_max). [m]
+      # Reference gaps above this are reported before the run (the MPC's d_max). Unit: m.
       check_gap_max_m: 80.0
     sim:
       # Time constant tau of the first-order lag per follower; one value applies to all. Range: non-empty, each in (0, 100] s.
@@ -46,9 +46,9 @@ sim_node:
         kind: "quadratic"
         # Linear gain c1 of the affine model.
         affine_gain: 1.1
-        # Quadratic coefficient c2 of the quadratic model. [1/(m/s)]
+        # Quadratic coefficient c2 of the quadratic model. Unit: 1/(m/s).
         quadratic_coefficient: 0.01
-        # Constant offset c0 of both models. [m/s]
+        # Constant offset c0 of both models. Unit: m/s.
         offset_mps: -3.0
         # Standard deviation of the additive noise n. Range: [0, 100] m/s.
         noise_std_mps: 1.0

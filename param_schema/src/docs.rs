@@ -67,6 +67,19 @@ impl NodeParams {
         allowed(self.field(key), &self.schema).unwrap_or_else(|| "-".into())
     }
 
+    /// The description of `key` with its range (which names the unit), or its unit alone.
+    fn explained(&self, key: &str) -> String {
+        let (unit, range) = (self.unit(key), self.range(key));
+        let text = self.description(key);
+        if range != "-" {
+            format!("{text} Range: {range}.")
+        } else if unit != "-" {
+            format!("{text} Unit: {unit}.")
+        } else {
+            text
+        }
+    }
+
     /// The schema file's text.
     pub fn schema_json(&self) -> String {
         serde_json::to_string_pretty(&self.schema).expect("schemas serialize") + "\n"
@@ -97,13 +110,7 @@ impl NodeParams {
                 open.push((*part).to_owned());
             }
             let indent = "  ".repeat(2 + open.len());
-            let (unit, range) = (self.unit(&key), self.range(&key));
-            let mut comment = self.description(&key);
-            if range != "-" {
-                comment += &format!(" Range: {range}.");
-            } else if unit != "-" {
-                comment += &format!(" [{unit}]");
-            }
+            let mut comment = self.explained(&key);
             if let Some(extra) = note(&key) {
                 comment += &format!(" {extra}");
             }
@@ -121,14 +128,7 @@ impl NodeParams {
         let mut out = String::new();
         for (key, value) in self.leaves() {
             out += &format!("  {key} (default {})\n", yaml_scalar(value));
-            let (unit, range) = (self.unit(&key), self.range(&key));
-            let mut text = self.description(&key);
-            if range != "-" {
-                text += &format!(" Range: {range}.");
-            } else if unit != "-" {
-                text += &format!(" Unit: {unit}.");
-            }
-            for line in wrap(text.trim(), 84) {
+            for line in wrap(self.explained(&key).trim(), 84) {
                 out += &format!("      {line}\n");
             }
         }
