@@ -160,7 +160,28 @@ print("ok", total)
         assert!(text.contains(&format!("run_{kind}.svg")));
     }
     let svg = std::fs::read_to_string(figs.join("run_trajectories.svg")).unwrap();
-    assert!(svg.contains("position [m]") && svg.contains("speed [m/s]") && svg.contains("vehicle 4 desired"));
+    // The texts with their x [px]: the labels, ticks and legends.
+    let texts: Vec<(f64, String)> = regex::Regex::new(r#"<text x="([0-9.]+)"[^>]*>\s*([^<]*?)\s*</text>"#)
+        .unwrap()
+        .captures_iter(&svg)
+        .map(|c| (c[1].parse().unwrap(), c[2].to_owned()))
+        .collect();
+    let has = |t: &str| texts.iter().any(|(_, x)| x == t);
+    assert!(has("gap [m]") && has("speed [m/s]") && has("vehicle 4") && has("desired (dashed)") && has("actual (solid)"), "{texts:?}");
+    // Tick labels without -0 or needless decimals.
+    let ticks: Vec<&str> = texts.iter().map(|(_, t)| t.as_str()).filter(|t| t.parse::<f64>().is_ok()).collect();
+    assert!(ticks.len() > 20 && ticks.iter().all(|t| *t != "-0" && !t.ends_with(".0") && !t.starts_with("-0.0")), "{ticks:?}");
+    // The legend beside the data: every data line (hundreds of points; the legend's samples
+    // have two) ends left of the legend, whose texts start 48 px into its column.
+    let legend_x = texts.iter().filter(|(_, t)| t.starts_with("vehicle") || t.starts_with("desired")).map(|(x, _)| *x).fold(f64::INFINITY, f64::min);
+    let line_x = regex::Regex::new(r#"<polyline[^>]*points="([^"]*)""#)
+        .unwrap()
+        .captures_iter(&svg)
+        .map(|c| c[1].split_whitespace().filter_map(|p| p.split(',').next().and_then(|x| x.parse::<f64>().ok())).collect::<Vec<_>>())
+        .filter(|xs| xs.len() > 10)
+        .flatten()
+        .fold(0.0, f64::max);
+    assert!(line_x > 500.0 && line_x <= legend_x - 48.0, "a line reaches x = {line_x}, the legend's column starts at {}", legend_x - 48.0);
     std::fs::remove_dir_all(&dir).ok();
 }
 

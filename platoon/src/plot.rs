@@ -1,7 +1,10 @@
 //! `platoon bag plot`: the paper's figures from recorded runs, as PNG and SVG. Per bag:
-//! desired and actual position and speed of every follower (Fig. 6), their errors over
-//! time, and for a learning run the residual and the learner's losses (Figs. 9-12); for
-//! several bags one figure comparing them.
+//! desired and actual gap to the vehicle ahead and speed of every follower (Fig. 6, with
+//! the gap in place of the positions, which lie on top of each other at this scale), their
+//! position and speed errors over time, and for a learning run the residual and the
+//! learner's losses (Figs. 9-12); for several bags one figure comparing them. Each panel
+//! has its legend beside the data, lines are clipped to the panel's axes, and tick labels
+//! carry only the decimals their spacing needs.
 
 use std::path::{Path, PathBuf};
 
@@ -12,6 +15,10 @@ use plotters::prelude::*;
 use crate::bag_eval::RecordedRun;
 
 const SIZE: (u32, u32) = (1200, 800);
+/// Width of the legend beside each panel [px].
+const LEGEND_W: u32 = 230;
+/// Dash and gap of a dashed line [px].
+const DASH: (u32, u32) = (8, 6);
 
 /// A named polyline.
 struct Series {
@@ -52,35 +59,132 @@ fn bounds(values: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
+/// A tick label: at most the decimals a spacing of `step` needs (the ticks are at least that
+/// far apart), trailing zeros dropped, and no `-0`.
+fn tick(v: f64, step: f64) -> String {
+    let decimals = if step > 0.0 && step.is_finite() { (-step.log10().floor()).max(0.0) as usize } else { 0 };
+    let text = format!("{v:.decimals$}");
+    let text = if text.contains('.') { text.trim_end_matches('0').trim_end_matches('.').to_owned() } else { text };
+    if text == "-0" {
+        "0".to_owned()
+    } else {
+        text
+    }
+}
+
+/// The parts of the polyline `points` inside `[x0, x1] x [y0, y1]`, each segment cut where
+/// it leaves the box (Liang-Barsky), so that nothing is drawn over the axes or another panel.
+fn clipped(points: &[(f64, f64)], (x0, x1): (f64, f64), (y0, y1): (f64, f64)) -> Vec<Vec<(f64, f64)>> {
+    let mut runs: Vec<Vec<(f64, f64)>> = Vec::new();
+    let mut open = false;
+    for pair in points.windows(2) {
+        let ((ax, ay), (bx, by)) = (pair[0], pair[1]);
+        if ![ax, ay, bx, by].iter().all(|v| v.is_finite()) {
+            open = false;
+            continue;
+        }
+        let (dx, dy) = (bx - ax, by - ay);
+        let (mut t0, mut t1) = (0.0f64, 1.0f64);
+        let inside = [(-dx, ax - x0), (dx, x1 - ax), (-dy, ay - y0), (dy, y1 - ay)].iter().all(|&(p, q)| {
+            if p == 0.0 {
+                return q >= 0.0;
+            }
+            let t = q / p;
+            if p < 0.0 {
+                t0 = t0.max(t);
+            } else {
+                t1 = t1.min(t);
+            }
+            t0 <= t1
+        });
+        if !inside {
+            open = false;
+            continue;
+        }
+        let (start, end) = ((ax + t0 * dx, ay + t0 * dy), (ax + t1 * dx, ay + t1 * dy));
+        match runs.last_mut() {
+            Some(run) if open && t0 == 0.0 => run.push(end),
+            _ => runs.push(vec![start, end]),
+        }
+        open = t1 == 1.0;
+    }
+    runs
+}
+
+/// The legend's entries: each label once, in its colour; where a panel mixes dashed and
+/// solid lines, one entry per style in grey.
+fn legend_entries(panel: &Panel) -> Vec<(String, RGBColor, bool)> {
+    let mut entries: Vec<(String, RGBColor, bool)> = Vec::new();
+    for s in &panel.series {
+        if !entries.iter().any(|(label, _, _)| *label == s.label) {
+            entries.push((s.label.clone(), s.color, false));
+        }
+    }
+    if panel.series.iter().any(|s| s.dashed) && panel.series.iter().any(|s| !s.dashed) {
+        let grey = RGBColor(90, 90, 90);
+        entries.extend([("desired (dashed)".to_owned(), grey, true), ("actual (solid)".to_owned(), grey, false)]);
+    }
+    entries
+}
+
+/// A horizontal line from `x0` to `x1` at `y`, dashed or solid.
+fn legend_line<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, (x0, x1, y): (i32, i32, i32), color: RGBColor, dashed: bool) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let style = color.stroke_width(2);
+    if dashed {
+        let mut x = x0;
+        while x < x1 {
+            area.draw(&PathElement::new(vec![(x, y), ((x + DASH.0 as i32).min(x1), y)], style))?;
+            x += (DASH.0 + DASH.1) as i32;
+        }
+    } else {
+        area.draw(&PathElement::new(vec![(x0, y), (x1, y)], style))?;
+    }
+    Ok(())
+}
+
 fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, panel: &Panel) -> anyhow::Result<()>
 where
     DB::ErrorType: 'static,
 {
+    let (data_area, legend_area) = area.split_horizontally(area.dim_in_pixel().0.saturating_sub(LEGEND_W));
     let points = || panel.series.iter().flat_map(|s| s.points.iter());
     let (x0, x1) = bounds(points().map(|p| p.0));
     let (y0, y1) = bounds(points().map(|p| p.1));
-    let mut chart = ChartBuilder::on(area)
-        .caption(&panel.title, ("sans-serif", 24))
+    let mut chart = ChartBuilder::on(&data_area)
+        .caption(&panel.title, ("sans-serif", 22))
         .margin(12)
         .x_label_area_size(48)
         .y_label_area_size(72)
         .build_cartesian_2d(x0..x1, y0..y1)?;
-    chart.configure_mesh().x_desc(panel.x_label).y_desc(panel.y_label).label_style(("sans-serif", 16)).axis_desc_style(("sans-serif", 18)).draw()?;
-    for s in &panel.series {
-        let finite: Vec<(f64, f64)> = s.points.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
-        let style = s.color.stroke_width(2);
-        let legend_color = s.color;
-        let drawn =
-            if s.dashed { chart.draw_series(DashedLineSeries::new(finite, 8, 6, style))? } else { chart.draw_series(LineSeries::new(finite, style))? };
-        drawn.label(&s.label).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], legend_color.stroke_width(2)));
-    }
+    // About ten ticks per axis: their spacing sets the decimals shown.
+    let (x_step, y_step) = ((x1 - x0) / 10.0, (y1 - y0) / 10.0);
     chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 15))
+        .configure_mesh()
+        .x_desc(panel.x_label)
+        .y_desc(panel.y_label)
+        .x_label_formatter(&|v| tick(*v, x_step))
+        .y_label_formatter(&|v| tick(*v, y_step))
+        .label_style(("sans-serif", 16))
+        .axis_desc_style(("sans-serif", 18))
         .draw()?;
+    for s in &panel.series {
+        let style = s.color.stroke_width(2);
+        for run in clipped(&s.points, (x0, x1), (y0, y1)) {
+            if s.dashed {
+                chart.draw_series(DashedLineSeries::new(run, DASH.0, DASH.1, style))?;
+            } else {
+                chart.draw_series(LineSeries::new(run, style))?;
+            }
+        }
+    }
+    for (j, (label, color, dashed)) in legend_entries(panel).into_iter().enumerate() {
+        let y = 48 + 24 * j as i32;
+        legend_line(&legend_area, (8, 40, y), color, dashed)?;
+        legend_area.draw(&Text::new(label, (48, y - 9), ("sans-serif", 15)))?;
+    }
     Ok(())
 }
 
@@ -159,21 +263,50 @@ fn position_and_speed(run: &RecordedRun) -> [Quantity; 2] {
     ]
 }
 
+/// Per follower over time [s]: (desired, actual) gap to the vehicle ahead, the leader on
+/// its reference.
+fn gaps(run: &RecordedRun) -> Tracked {
+    let s = &run.scenario;
+    let dt = s.dt_s;
+    let actual: Vec<(f64, Vec<f64>)> = run
+        .record
+        .states
+        .iter()
+        .map(|state| {
+            let k = state.step as usize;
+            let positions: Vec<f64> = state.vehicles.iter().map(|v| v.position_m).collect();
+            (k as f64 * dt, platoon_plant::metrics::gaps_m(s.leader.position_m[k], &positions).collect())
+        })
+        .collect();
+    let desired: Vec<(f64, Vec<f64>)> = run
+        .record
+        .states
+        .iter()
+        .map(|state| {
+            let k = state.step as usize;
+            let positions: Vec<f64> = s.followers.iter().map(|f| f.position_m[k]).collect();
+            (k as f64 * dt, platoon_plant::metrics::gaps_m(s.leader.position_m[k], &positions).collect())
+        })
+        .collect();
+    let of = |rows: &[(f64, Vec<f64>)], i: usize| rows.iter().filter_map(|(t, g)| g.get(i).map(|g| (*t, *g))).collect();
+    (0..s.followers.len()).map(|i| (of(&desired, i), of(&actual, i))).collect()
+}
+
 fn trajectories(run: &RecordedRun, name: &str) -> Vec<Panel> {
-    position_and_speed(run)
+    let [_, speed] = position_and_speed(run);
+    [("gap to the vehicle ahead", "gap [m]", gaps(run)), ("speed", speed.value_label, speed.data)]
         .into_iter()
-        .map(|q| Panel {
-            title: format!("{name}: {}, desired (dashed) and actual", q.name),
+        .map(|(what, y_label, data)| Panel {
+            title: format!("{name}: {what}, desired and actual"),
             x_label: "time [s]",
-            y_label: q.value_label,
-            series: q
-                .data
+            y_label,
+            series: data
                 .into_iter()
                 .enumerate()
                 .flat_map(|(i, (desired, actual))| {
                     [
-                        Series { label: format!("vehicle {} desired", i + 1), points: desired, color: color(i), dashed: true },
-                        Series { label: format!("vehicle {} actual", i + 1), points: actual, color: color(i), dashed: false },
+                        Series { label: format!("vehicle {}", i + 1), points: desired, color: color(i), dashed: true },
+                        Series { label: format!("vehicle {}", i + 1), points: actual, color: color(i), dashed: false },
                     ]
                 })
                 .collect(),
@@ -283,4 +416,29 @@ pub fn plot(runs: &[(String, RecordedRun)], dir: &Path) -> anyhow::Result<Vec<Pa
         files.extend(write_figure(dir, "comparison", &comparison(runs))?);
     }
     Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ticks_have_no_needless_decimals_and_no_negative_zero() {
+        assert_eq!(tick(24.0, 0.9), "24");
+        assert_eq!(tick(23.5, 0.9), "23.5");
+        assert_eq!(tick(-0.000001, 0.05), "0");
+        assert_eq!(tick(-0.25, 0.05), "-0.25");
+        assert_eq!(tick(1500.0, 200.0), "1500");
+    }
+
+    #[test]
+    fn lines_are_clipped_where_they_leave_the_axes() {
+        let line = [(0.0, 0.0), (2.0, 2.0), (4.0, 0.0), (6.0, 2.0)];
+        // The box [0, 6] x [0, 1]: the peaks at y = 2 are cut off at y = 1.
+        let runs = clipped(&line, (0.0, 6.0), (0.0, 1.0));
+        assert_eq!(runs, vec![vec![(0.0, 0.0), (1.0, 1.0)], vec![(3.0, 1.0), (4.0, 0.0), (5.0, 1.0)]]);
+        assert_eq!(clipped(&line, (0.0, 6.0), (0.0, 2.0)), vec![line.to_vec()]);
+        assert!(clipped(&[(0.0, 5.0), (1.0, 6.0)], (0.0, 1.0), (0.0, 1.0)).is_empty());
+        assert_eq!(clipped(&[(0.0, 0.0), (1.0, f64::NAN), (2.0, 0.0), (3.0, 0.0)], (0.0, 3.0), (-1.0, 1.0)), vec![vec![(2.0, 0.0), (3.0, 0.0)]]);
+    }
 }
