@@ -155,3 +155,19 @@ fn several_controllers_run_side_by_side() {
     assert!(table.lines().any(|l| l.starts_with("offset_free against physics: CAE_p ") && l.contains("x lower")), "{table}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Options that cannot apply are refused, not ignored: DDS options of an in-process run,
+/// seeds from 0, and a `--log-level` that is no level.
+#[test]
+fn options_that_cannot_apply_are_refused() {
+    let refused = |args: &[&str], needle: &str| {
+        let out = Command::new(common::bin("platoon")).args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(needle), "platoon {args:?}: {err}");
+    };
+    refused(&["run", "--in-process", "--no-record", "--namespace", "/p1"], "concern DDS runs");
+    refused(&["run", "--in-process", "--no-record", "--log-level", "warn"], "concern DDS runs");
+    refused(&["run", "--no-record", "--log-level", "loud"], "--log-level `loud`");
+    refused(&["paper-table", "--seeds", "0"], "0 is not in 1..");
+    refused(&["tune", "params/tune/mpc_weights.yaml", "--shard", "4/3"], "expected K/N with 1 <= K <= N");
+}
