@@ -1,6 +1,7 @@
 //! `platoon tune`: a grid and a Latin hypercube over node parameters, ranked the same on any
 //! number of threads, with a best parameter file that the nodes, run as ROS 2 processes,
-//! turn into exactly the metrics of its row.
+//! turn into exactly the metrics of its row; searches and the paper's table split into
+//! shards, as a batch scheduler runs them, merge into the results of one run.
 
 mod common;
 
@@ -165,6 +166,31 @@ fn three_shards_merged_equal_one_run_byte_for_byte() {
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("shards 3/3 are missing"), "{}", String::from_utf8_lossy(&out.stderr));
     let out = merge(&[parts.to_str().unwrap(), one.to_str().unwrap()]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("shard 1/3 is given twice"), "{}", String::from_utf8_lossy(&out.stderr));
+    for dir in [whole, parts, merged] {
+        std::fs::remove_dir_all(dir).ok();
+    }
+}
+
+/// The paper's table in 3 shards merges into the table and results.csv of one run, byte for
+/// byte (skipped without the paper's trajectories).
+#[test]
+fn the_paper_table_in_three_shards_merges_into_one_run() {
+    let Some(data) = common::reference_data() else { return };
+    let (whole, parts, merged) = (common::scratch("table_whole"), common::scratch("table_parts"), common::scratch("table_merged"));
+    let platoon = |args: &[&str]| {
+        let out = Command::new(common::bin("platoon")).arg("--data").arg(&data).args(args).output().unwrap();
+        assert!(out.status.success(), "platoon {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    };
+    platoon(&["paper-table", "--seeds", "2", "--out", whole.to_str().unwrap()]);
+    for k in 1..=3 {
+        platoon(&["paper-table", "--seeds", "2", "--shard", &format!("{k}/3"), "--out", parts.to_str().unwrap()]);
+    }
+    platoon(&["paper-table", "merge", parts.to_str().unwrap(), "--out", merged.to_str().unwrap()]);
+    for file in ["table.md", "results.csv"] {
+        assert_eq!(std::fs::read(whole.join(file)).unwrap(), std::fs::read(merged.join(file)).unwrap(), "{file}");
+    }
+    let out = Command::new(common::bin("platoon")).args(["paper-table", "merge"]).arg(parts.join("paper_shard_2_of_3.json")).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("shards 1/3, 3/3 are missing"), "{}", String::from_utf8_lossy(&out.stderr));
     for dir in [whole, parts, merged] {
         std::fs::remove_dir_all(dir).ok();
     }

@@ -293,6 +293,52 @@ struct RunArgs {
     json: bool,
 }
 
+/// `platoon paper-table`'s options.
+#[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
+struct PaperTableArgs {
+    #[command(subcommand)]
+    command: Option<PaperTableCmd>,
+    /// Seeds 1..=K.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..))]
+    seeds: u32,
+    /// Write table.md and results.csv here.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Scenario 1 reference (default: params/paper/scenario1_*.yaml's, IDM_trajectory_1.csv of --data).
+    #[arg(long, value_name = "CSV")]
+    scenario1: Option<PathBuf>,
+    /// Scenario 2 reference (default: params/paper/scenario2_*.yaml's, OpenACC_trajectory_1.csv of --data).
+    #[arg(long, value_name = "CSV")]
+    scenario2: Option<PathBuf>,
+    /// Parameter files applied before the scenario settings (default:
+    /// params/reference_code.yaml, the paper's physics model).
+    #[arg(long = "params", value_name = "FILE")]
+    params: Vec<PathBuf>,
+    /// Parallel runs (default: the number of cores).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Run only part K of N of the table's runs (those whose index is K-1 modulo N), for a
+    /// batch scheduler; writes paper_shard_K_of_N.json to --out, which `paper-table merge`
+    /// joins.
+    #[arg(long, value_name = "K/N", requires = "out")]
+    shard: Option<platoon::sweep::Shard>,
+}
+
+#[derive(Subcommand)]
+enum PaperTableCmd {
+    /// Join the files of every part of the table (`paper-table --shard K/N`) into the table
+    /// and results.csv one run gives.
+    Merge {
+        /// Folders with paper_shard_K_of_N.json files, or the files themselves.
+        #[arg(required = true)]
+        parts: Vec<PathBuf>,
+        /// Write table.md and results.csv here.
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+    },
+}
+
 /// `platoon tune`'s options.
 #[derive(clap::Args)]
 #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
@@ -317,7 +363,7 @@ struct TuneArgs {
     /// Run only part K of N of the configurations (those whose index is K-1 modulo N), for a
     /// batch scheduler; writes shard_K_of_N.json to --out, which `tune merge` joins.
     #[arg(long, value_name = "K/N")]
-    shard: Option<platoon::tune::Shard>,
+    shard: Option<platoon::sweep::Shard>,
 }
 
 #[derive(Subcommand)]
@@ -343,27 +389,7 @@ enum Cmd {
     #[command(subcommand)]
     Bag(BagCmd),
     /// Physics, NN and PERL on the paper's four tests over several seeds (Table 2 layout).
-    PaperTable {
-        /// Seeds 1..=K.
-        #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..))]
-        seeds: u32,
-        /// Write table.md and results.csv here.
-        #[arg(long, value_name = "DIR")]
-        out: Option<PathBuf>,
-        /// Scenario 1 reference (default: params/paper/scenario1_*.yaml's, IDM_trajectory_1.csv of --data).
-        #[arg(long, value_name = "CSV")]
-        scenario1: Option<PathBuf>,
-        /// Scenario 2 reference (default: params/paper/scenario2_*.yaml's, OpenACC_trajectory_1.csv of --data).
-        #[arg(long, value_name = "CSV")]
-        scenario2: Option<PathBuf>,
-        /// Parameter files applied before the scenario settings (default:
-        /// params/reference_code.yaml, the paper's physics model).
-        #[arg(long = "params", value_name = "FILE")]
-        params: Vec<PathBuf>,
-        /// Parallel runs (default: the number of cores).
-        #[arg(long)]
-        jobs: Option<usize>,
-    },
+    PaperTable(PaperTableArgs),
     /// Parameters of running nodes, through the ROS 2 parameter services.
     #[command(subcommand)]
     Param(ParamCmd),
@@ -750,28 +776,40 @@ fn run() -> anyhow::Result<()> {
                 }
             }
         }
-        Cmd::PaperTable { seeds, out, scenario1, scenario2, params, jobs } => {
-            let params = if params.is_empty() { vec![PathBuf::from("params/reference_code.yaml")] } else { params };
-            let base = RunConfig { param_files: project_files(&params), ..Default::default() };
-            let tests = platoon::paper_table::paper_tests(&project_file(Path::new("params/paper")), scenario1.as_deref(), scenario2.as_deref());
+        Cmd::PaperTable(PaperTableArgs { command: Some(PaperTableCmd::Merge { parts, out }), .. }) => {
+            let loaded: Vec<(PathBuf, platoon::paper_table::TableShard)> = load_shards(&shard_files(&parts, "paper_shard")?)?;
+            let merged = platoon::paper_table::TableShard::merge(&loaded)?;
+            eprintln!("{} shard files", loaded.len());
+            paper_table_results(&merged.tests, &merged.seeds, &merged.results, out)?;
+        }
+        Cmd::PaperTable(PaperTableArgs { command: None, seeds, out, scenario1, scenario2, params, jobs, shard }) => {
+            let params = project_files(&if params.is_empty() { vec![PathBuf::from("params/reference_code.yaml")] } else { params });
+            let base = RunConfig { param_files: params.clone(), ..Default::default() };
+            let scenario_dir = project_file(Path::new("params/paper"));
+            let tests = platoon::paper_table::paper_tests(&scenario_dir, scenario1.as_deref(), scenario2.as_deref());
             let seed_list: Vec<u32> = (1..=seeds).collect();
             let jobs = jobs.unwrap_or_else(sweep::cores);
             let started = Instant::now();
-            let bar = sweep::progress_bar(tests.len() * platoon::controllers::CONTROLLERS.len() * seed_list.len());
-            let results = platoon::paper_table::run_all(&base, &tests, &seed_list, jobs, |n| bar.set_position(n as u64));
+            let all = tests.len() * platoon::controllers::CONTROLLERS.len() * seed_list.len();
+            let taken = shard.map_or(all, |s| (0..all).filter(|&i| s.takes(i)).count());
+            let bar = sweep::progress_bar(taken);
+            let runs = platoon::paper_table::run_part(&base, &tests, &seed_list, jobs, shard, |n| bar.set_position(n as u64));
             bar.finish_and_clear();
-            let results = results?;
-            let (md, csv) = platoon::paper_table::render(&tests, &seed_list, &results);
-            println!("{md}");
-            eprintln!(
-                "{} runs in {:.1} s on {jobs} threads",
-                tests.len() * platoon::controllers::CONTROLLERS.len() * seed_list.len(),
-                started.elapsed().as_secs_f64()
-            );
-            if let Some(dir) = out {
-                std::fs::create_dir_all(&dir)?;
-                std::fs::write(dir.join("table.md"), &md)?;
-                std::fs::write(dir.join("results.csv"), &csv)?;
+            let runs = runs?;
+            eprintln!("{taken} runs in {:.1} s on {jobs} threads", started.elapsed().as_secs_f64());
+            match (shard, out) {
+                (Some(shard), Some(dir)) => {
+                    let part =
+                        platoon::paper_table::TableShard::new((&scenario_dir, scenario1.as_deref(), scenario2.as_deref()), &params, &seed_list, shard, &runs);
+                    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+                    let file = dir.join(shard.file_name("paper_shard"));
+                    std::fs::write(&file, serde_json::to_string_pretty(&part)?).with_context(|| format!("cannot write {}", file.display()))?;
+                    eprintln!("shard {}/{} in {}; `platoon paper-table merge {}` joins the parts", shard.index, shard.count, file.display(), dir.display());
+                }
+                (_, out) => {
+                    let results = platoon::paper_table::assemble(tests.len(), seed_list.len(), runs)?;
+                    paper_table_results(&tests, &seed_list, &results, out)?;
+                }
             }
         }
         Cmd::Tune(TuneArgs { command: Some(TuneCmd::Merge { parts, out, top }), .. }) => tune_merge(&parts, out, top)?,
@@ -1114,7 +1152,7 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
 
 /// `platoon tune`: load and check the space, run it (or its part `shard`) with a progress
 /// bar, then rank and write (or write the part's shard file).
-fn tune(path: &Path, seeds: u32, jobs: usize, out: Option<PathBuf>, top: usize, shard: Option<platoon::tune::Shard>) -> anyhow::Result<()> {
+fn tune(path: &Path, seeds: u32, jobs: usize, out: Option<PathBuf>, top: usize, shard: Option<platoon::sweep::Shard>) -> anyhow::Result<()> {
     use platoon::tune;
     let space = tune::Space::load(path)?;
     let configs = space.configurations()?;
@@ -1141,7 +1179,7 @@ fn tune(path: &Path, seeds: u32, jobs: usize, out: Option<PathBuf>, top: usize, 
     match shard {
         Some(shard) => {
             let text = std::fs::read_to_string(path).with_context(|| format!("cannot read the space file {}", path.display()))?;
-            let file = dir.join(shard.file_name());
+            let file = dir.join(shard.file_name("shard"));
             let part = tune::ShardFile::new(&space, text, &seed_list, shard, configs.len(), &evals);
             std::fs::write(&file, serde_json::to_string_pretty(&part)?).with_context(|| format!("cannot write {}", file.display()))?;
             eprintln!("shard {}/{} in {}; `platoon tune merge {}` joins the parts", shard.index, shard.count, file.display(), dir.display());
@@ -1151,18 +1189,19 @@ fn tune(path: &Path, seeds: u32, jobs: usize, out: Option<PathBuf>, top: usize, 
     }
 }
 
-/// `platoon tune merge`: the shard files of `parts` (folders or files) joined and ranked.
-fn tune_merge(parts: &[PathBuf], out: Option<PathBuf>, top: usize) -> anyhow::Result<()> {
+/// The shard files of a sweep of `kind` (`shard`, `paper_shard`) that `parts` give: the files
+/// themselves, or every `KIND_K_of_N.json` in the folders.
+fn shard_files(parts: &[PathBuf], kind: &str) -> anyhow::Result<Vec<PathBuf>> {
     let mut files = Vec::new();
     for p in parts {
         if p.is_dir() {
             let mut found: Vec<PathBuf> = std::fs::read_dir(p)
                 .with_context(|| format!("cannot read {}", p.display()))?
                 .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|f| f.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("shard_") && n.ends_with(".json")))
+                .filter(|f| f.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(&format!("{kind}_")) && n.ends_with(".json")))
                 .collect();
             if found.is_empty() {
-                anyhow::bail!("{}: no shard_K_of_N.json files", p.display());
+                anyhow::bail!("{}: no {kind}_K_of_N.json files", p.display());
             }
             found.sort();
             files.extend(found);
@@ -1170,14 +1209,41 @@ fn tune_merge(parts: &[PathBuf], out: Option<PathBuf>, top: usize) -> anyhow::Re
             files.push(p.clone());
         }
     }
-    let loaded = files
-        .into_iter()
+    Ok(files)
+}
+
+/// Each of `files` read as a shard file of type `T`.
+fn load_shards<T: serde::de::DeserializeOwned>(files: &[PathBuf]) -> anyhow::Result<Vec<(PathBuf, T)>> {
+    files
+        .iter()
         .map(|f| {
-            let text = std::fs::read_to_string(&f).with_context(|| format!("cannot read {}", f.display()))?;
-            let part: platoon::tune::ShardFile = serde_json::from_str(&text).with_context(|| format!("{}: not a shard file", f.display()))?;
-            Ok((f, part))
+            let text = std::fs::read_to_string(f).with_context(|| format!("cannot read {}", f.display()))?;
+            let part = serde_json::from_str(&text).with_context(|| format!("{}: not a shard file of this sweep", f.display()))?;
+            Ok((f.clone(), part))
         })
-        .collect::<anyhow::Result<Vec<_>>>()?;
+        .collect()
+}
+
+/// Prints the paper's table of `results` and writes table.md and results.csv to `out`.
+fn paper_table_results(
+    tests: &[platoon::paper_table::Test],
+    seeds: &[u32],
+    results: &[Vec<Vec<platoon_plant::metrics::ErrorMetrics>>],
+    out: Option<PathBuf>,
+) -> anyhow::Result<()> {
+    let (md, csv) = platoon::paper_table::render(tests, seeds, results);
+    println!("{md}");
+    if let Some(dir) = out {
+        std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        std::fs::write(dir.join("table.md"), &md)?;
+        std::fs::write(dir.join("results.csv"), &csv)?;
+    }
+    Ok(())
+}
+
+/// `platoon tune merge`: the shard files of `parts` (folders or files) joined and ranked.
+fn tune_merge(parts: &[PathBuf], out: Option<PathBuf>, top: usize) -> anyhow::Result<()> {
+    let loaded: Vec<(PathBuf, platoon::tune::ShardFile)> = load_shards(&shard_files(parts, "shard")?)?;
     let platoon::tune::Merged { space, seeds, configs, evals } = platoon::tune::ShardFile::merge(&loaded)?;
     let dir = out.unwrap_or_else(|| parts[0].clone());
     let dir = if dir.is_file() { dir.parent().map(Path::to_owned).unwrap_or_default() } else { dir };

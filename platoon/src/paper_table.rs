@@ -9,7 +9,7 @@ use anyhow::Context as _;
 use crate::config::RunConfig;
 use crate::controllers::CONTROLLERS;
 use crate::nodes::SIM_NODE;
-use crate::sweep::{parallel_map, run_controller};
+use crate::sweep::{parallel_map, run_controller, Shard};
 use platoon_plant::metrics::{gap_percent, ErrorMetrics};
 
 /// One of the four tests: a scenario parameter file (reference and error model) and the
@@ -62,18 +62,131 @@ pub fn test_config(base: &RunConfig, test: &Test) -> anyhow::Result<RunConfig> {
     Ok(config)
 }
 
+/// One run of the table: indices of its test, controller (of [`CONTROLLERS`]) and seed.
+pub type RunIndex = (usize, usize, usize);
+
 /// `results[test][controller][seed]` for every controller of [`CONTROLLERS`], computed on
 /// `jobs` threads; `done(n)` is called as the n-th run finishes.
 pub fn run_all(base: &RunConfig, tests: &[Test], seeds: &[u32], jobs: usize, done: impl Fn(usize) + Sync) -> anyhow::Result<Vec<Vec<Vec<ErrorMetrics>>>> {
+    assemble(tests.len(), seeds.len(), run_part(base, tests, seeds, jobs, None, done)?)
+}
+
+/// The runs of the table that `shard` takes (all without one), in order, with their metrics.
+pub fn run_part(
+    base: &RunConfig,
+    tests: &[Test],
+    seeds: &[u32],
+    jobs: usize,
+    shard: Option<Shard>,
+    done: impl Fn(usize) + Sync,
+) -> anyhow::Result<Vec<(RunIndex, ErrorMetrics)>> {
     let configs = tests.iter().map(|t| test_config(base, t)).collect::<anyhow::Result<Vec<_>>>()?;
-    let work: Vec<(usize, usize, usize)> =
-        (0..tests.len()).flat_map(|t| (0..CONTROLLERS.len()).flat_map(move |m| (0..seeds.len()).map(move |s| (t, m, s)))).collect();
+    let work: Vec<RunIndex> = (0..tests.len())
+        .flat_map(|t| (0..CONTROLLERS.len()).flat_map(move |m| (0..seeds.len()).map(move |s| (t, m, s))))
+        .enumerate()
+        .filter(|(i, _)| shard.is_none_or(|sh| sh.takes(*i)))
+        .map(|(_, run)| run)
+        .collect();
     let outcomes = parallel_map(&work, jobs, |&(t, m, s)| run_controller(&configs[t], &CONTROLLERS[m], seeds[s]), done);
-    let mut results = vec![vec![vec![ErrorMetrics::default(); seeds.len()]; CONTROLLERS.len()]; tests.len()];
-    for (&(t, m, s), outcome) in work.iter().zip(outcomes) {
-        results[t][m][s] = outcome.with_context(|| format!("{}, {}, seed {}", tests[t].name, CONTROLLERS[m].label, seeds[s]))?.metrics;
+    work.into_iter()
+        .zip(outcomes)
+        .map(|((t, m, s), outcome)| {
+            Ok(((t, m, s), outcome.with_context(|| format!("{}, {}, seed {}", tests[t].name, CONTROLLERS[m].label, seeds[s]))?.metrics))
+        })
+        .collect()
+}
+
+/// `results[test][controller][seed]` from every run of the table; a run missing is an error.
+pub fn assemble(tests: usize, seeds: usize, runs: Vec<(RunIndex, ErrorMetrics)>) -> anyhow::Result<Vec<Vec<Vec<ErrorMetrics>>>> {
+    let mut results = vec![vec![vec![None; seeds]; CONTROLLERS.len()]; tests];
+    for ((t, m, s), e) in runs {
+        let slot =
+            results.get_mut(t).and_then(|r| r.get_mut(m)).and_then(|r| r.get_mut(s)).with_context(|| format!("run ({t}, {m}, {s}) is not in the table"))?;
+        *slot = Some(e);
     }
-    Ok(results)
+    results
+        .into_iter()
+        .enumerate()
+        .map(|(t, per_controller)| {
+            per_controller
+                .into_iter()
+                .enumerate()
+                .map(|(m, per_seed)| {
+                    per_seed
+                        .into_iter()
+                        .enumerate()
+                        .map(|(s, e)| e.with_context(|| format!("test {} {} seed index {s}: no run", t + 1, CONTROLLERS[m].label)))
+                        .collect()
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// What one part of the table (`paper-table --shard K/N`) writes: what the table was run
+/// with and the metrics of its runs, every number as Rust writes it (to the bit, NaN too).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TableShard {
+    pub scenario_dir: PathBuf,
+    pub scenario1: Option<PathBuf>,
+    pub scenario2: Option<PathBuf>,
+    pub params: Vec<PathBuf>,
+    pub seeds: Vec<u32>,
+    pub shard: Shard,
+    /// (test, controller, seed) and cae_p, cae_v, max_e_p, max_e_v, mse_p, mse_v.
+    runs: Vec<(RunIndex, [String; 6])>,
+}
+
+/// The whole table from its parts: the tests, the seeds and the results.
+pub struct MergedTable {
+    pub tests: Vec<Test>,
+    pub seeds: Vec<u32>,
+    pub results: Vec<Vec<Vec<ErrorMetrics>>>,
+}
+
+impl TableShard {
+    pub fn new(dirs: (&Path, Option<&Path>, Option<&Path>), params: &[PathBuf], seeds: &[u32], shard: Shard, runs: &[(RunIndex, ErrorMetrics)]) -> Self {
+        Self {
+            scenario_dir: dirs.0.to_owned(),
+            scenario1: dirs.1.map(Path::to_owned),
+            scenario2: dirs.2.map(Path::to_owned),
+            params: params.to_vec(),
+            seeds: seeds.to_vec(),
+            shard,
+            runs: runs.iter().map(|(i, e)| (*i, [e.cae_p, e.cae_v, e.max_e_p, e.max_e_v, e.mse_p, e.mse_v].map(|x| x.to_string()))).collect(),
+        }
+    }
+
+    /// The table from all its parts: each of the same tests, parameters and seeds, each of
+    /// the N once.
+    pub fn merge(parts: &[(PathBuf, TableShard)]) -> anyhow::Result<MergedTable> {
+        let Some((first_path, first)) = parts.first() else { anyhow::bail!("no shard files to merge") };
+        let mut seen = std::collections::BTreeSet::new();
+        let mut runs = Vec::new();
+        for (path, part) in parts {
+            let file = path.display();
+            let same = (&part.scenario_dir, &part.scenario1, &part.scenario2, &part.params, &part.seeds, part.shard.count)
+                == (&first.scenario_dir, &first.scenario1, &first.scenario2, &first.params, &first.seeds, first.shard.count);
+            if !same {
+                anyhow::bail!("{file}: another table than {} (tests, parameters, seeds or number of shards differ)", first_path.display());
+            }
+            if !seen.insert(part.shard.index) {
+                anyhow::bail!("{file}: shard {}/{} is given twice", part.shard.index, part.shard.count);
+            }
+            for (index, metrics) in &part.runs {
+                let m =
+                    metrics.iter().map(|t| t.parse::<f64>().with_context(|| format!("{file}: `{t}` is not a number"))).collect::<anyhow::Result<Vec<f64>>>()?;
+                runs.push((*index, ErrorMetrics { cae_p: m[0], cae_v: m[1], max_e_p: m[2], max_e_v: m[3], mse_p: m[4], mse_v: m[5] }));
+            }
+        }
+        let missing: Vec<String> = (1..=first.shard.count).filter(|k| !seen.contains(k)).map(|k| format!("{k}/{}", first.shard.count)).collect();
+        if !missing.is_empty() {
+            anyhow::bail!("shards {} are missing", missing.join(", "));
+        }
+        let tests = paper_tests(&first.scenario_dir, first.scenario1.as_deref(), first.scenario2.as_deref());
+        let results = assemble(tests.len(), first.seeds.len(), runs)?;
+        Ok(MergedTable { tests, seeds: first.seeds.clone(), results })
+    }
 }
 
 fn mean_std(v: &[f64]) -> (f64, f64) {

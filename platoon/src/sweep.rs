@@ -37,6 +37,43 @@ pub fn run_controller(config: &RunConfig, controller: &Controller, seed: u32) ->
 
 /// `f` of every job on `jobs` threads, in the jobs' order whatever order they finish in;
 /// `done` is called with the number finished so far after each.
+/// A deterministic part of a sweep, `--shard K/N`: the items (configurations of a search,
+/// runs of the paper's table) whose index (from 0) is K-1 modulo N, so that N machines of a
+/// batch scheduler share a sweep and the files of all N parts merge into the one run's
+/// results.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Shard {
+    /// K, from 1.
+    pub index: usize,
+    /// N.
+    pub count: usize,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let parsed = s.split_once('/').and_then(|(k, n)| Some(Self { index: k.trim().parse().ok()?, count: n.trim().parse().ok()? }));
+        match parsed {
+            Some(shard) if shard.index >= 1 && shard.index <= shard.count => Ok(shard),
+            _ => Err(format!("`{s}`: expected K/N with 1 <= K <= N, e.g. 2/8")),
+        }
+    }
+}
+
+impl Shard {
+    /// Whether item `i` (from 0) is this part's.
+    pub fn takes(&self, i: usize) -> bool {
+        i % self.count == self.index - 1
+    }
+
+    /// The file a part of a sweep of `kind` (`shard`, `paper_shard`) writes into its output
+    /// folder.
+    pub fn file_name(&self, kind: &str) -> String {
+        format!("{kind}_{}_of_{}.json", self.index, self.count)
+    }
+}
+
 /// A progress bar of `len` runs on standard error, drawn only where that is a terminal.
 pub fn progress_bar(len: usize) -> indicatif::ProgressBar {
     indicatif::ProgressBar::new(len as u64)

@@ -21,7 +21,7 @@ use serde_yaml_ng::{Number, Value};
 use crate::config::RunConfig;
 use crate::controllers::Controller;
 use crate::nodes::{LEARNER_NODE, MPC_NODE, SIM_NODE};
-use crate::sweep::{parallel_map, run_controller, RunOutcome};
+use crate::sweep::{parallel_map, run_controller, RunOutcome, Shard};
 use param_schema::docs::NodeParams;
 use platoon_plant::metrics::ErrorMetrics;
 
@@ -485,41 +485,6 @@ pub struct Evaluation {
     pub feasible: bool,
     /// The first run that failed, if one did.
     pub error: Option<String>,
-}
-
-/// A deterministic part of a search, `--shard K/N`: the configurations whose index (from 0)
-/// is K-1 modulo N, so that N machines of a batch scheduler share a search and
-/// [`ShardFile`]s of all N parts merge into the one run's results.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, Deserialize)]
-pub struct Shard {
-    /// K, from 1.
-    pub index: usize,
-    /// N.
-    pub count: usize,
-}
-
-impl std::str::FromStr for Shard {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, String> {
-        let parsed = s.split_once('/').and_then(|(k, n)| Some(Self { index: k.trim().parse().ok()?, count: n.trim().parse().ok()? }));
-        match parsed {
-            Some(shard) if shard.index >= 1 && shard.index <= shard.count => Ok(shard),
-            _ => Err(format!("`{s}`: expected K/N with 1 <= K <= N, e.g. 2/8")),
-        }
-    }
-}
-
-impl Shard {
-    /// Whether configuration `i` (from 0) is this part's.
-    pub fn takes(&self, i: usize) -> bool {
-        i % self.count == self.index - 1
-    }
-
-    /// The file a part writes into its output folder.
-    pub fn file_name(&self) -> String {
-        format!("shard_{}_of_{}.json", self.index, self.count)
-    }
 }
 
 /// One configuration's [`Evaluation`] in a shard file, every number as Rust writes it, so
