@@ -267,27 +267,16 @@ fn position_and_speed(run: &RecordedRun) -> [Quantity; 2] {
 /// its reference.
 fn gaps(run: &RecordedRun) -> Tracked {
     let s = &run.scenario;
-    let dt = s.dt_s;
-    let actual: Vec<(f64, Vec<f64>)> = run
-        .record
-        .states
-        .iter()
-        .map(|state| {
+    // Per state, its time and the gaps of the positions `of` it gives.
+    let rows = |of: &dyn Fn(&platoon_msgs::PlatoonState) -> Vec<f64>| -> Vec<(f64, Vec<f64>)> {
+        let gaps = |state: &platoon_msgs::PlatoonState| {
             let k = state.step as usize;
-            let positions: Vec<f64> = state.vehicles.iter().map(|v| v.position_m).collect();
-            (k as f64 * dt, platoon_plant::metrics::gaps_m(s.leader.position_m[k], &positions).collect())
-        })
-        .collect();
-    let desired: Vec<(f64, Vec<f64>)> = run
-        .record
-        .states
-        .iter()
-        .map(|state| {
-            let k = state.step as usize;
-            let positions: Vec<f64> = s.followers.iter().map(|f| f.position_m[k]).collect();
-            (k as f64 * dt, platoon_plant::metrics::gaps_m(s.leader.position_m[k], &positions).collect())
-        })
-        .collect();
+            (k as f64 * s.dt_s, platoon_plant::metrics::gaps_m(s.leader.position_m[k], &of(state)).collect())
+        };
+        run.record.states.iter().map(gaps).collect()
+    };
+    let actual = rows(&|state| state.vehicles.iter().map(|v| v.position_m).collect());
+    let desired = rows(&|state| s.followers.iter().map(|f| f.position_m[state.step as usize]).collect());
     let of = |rows: &[(f64, Vec<f64>)], i: usize| rows.iter().filter_map(|(t, g)| g.get(i).map(|g| (*t, *g))).collect();
     (0..s.followers.len()).map(|i| (of(&desired, i), of(&actual, i))).collect()
 }
