@@ -17,13 +17,25 @@ pub fn skip(reason: &str) {
     let _ = writeln!(std::io::stderr(), "skipped: {test}: {reason}");
 }
 
-/// `../shared/data/perl_reference` beside the repository, when it exists.
+/// Where the paper's sample trajectories are: `../shared/data/perl_reference` beside the
+/// repository.
+fn reference_dir() -> PathBuf {
+    repo().parent().unwrap_or(std::path::Path::new("/")).join("shared/data/perl_reference")
+}
+
+/// The paper's sample trajectories when they exist; the calling test is skipped without.
 pub fn reference_data() -> Option<PathBuf> {
-    let dir = repo().parent()?.join("shared/data/perl_reference");
+    reference_data_for_part("the whole test")
+}
+
+/// The paper's sample trajectories when they exist, for a test that runs without them too;
+/// without them it says that `part` is skipped.
+pub fn reference_data_for_part(part: &str) -> Option<PathBuf> {
+    let dir = reference_dir();
     if dir.is_dir() {
         Some(dir)
     } else {
-        skip(&format!("{} (the paper's sample trajectories) is absent", dir.display()));
+        skip(&format!("{part}: {} (the paper's sample trajectories) is absent", dir.display()));
         None
     }
 }

@@ -18,7 +18,7 @@ fn physics_on_idm_1(error_model: &str, from_file: bool) -> Option<platoon_plant:
     let scenario = repo.join(format!("params/paper/scenario1_{error_model}.yaml"));
     let mut config = RunConfig { param_files: vec![repo.join("params/reference_code.yaml"), scenario], ..Default::default() };
     if from_file {
-        let csv = common::reference_data()?.join("IDM_trajectory_1.csv");
+        let csv = common::reference_data_for_part("the check on IDM_trajectory_1.csv (the generator's ran)")?.join("IDM_trajectory_1.csv");
         config.set(SIM_NODE, "scenario.reference_csv", &format!("{:?}", csv.display().to_string()));
     } else {
         config.set(SIM_NODE, "scenario.reference_csv", "\"\"");

@@ -51,7 +51,8 @@ fn reference_code_run_over_dds_reproduces_table_2_and_the_in_process_run() {
     // The paper's IDM_trajectory_1.csv, or without it the built-in generator that reproduces
     // it to its two decimals.
     let params = common::repo().join("params/reference_code.yaml");
-    let csv = common::reference_data().map(|d| d.join("IDM_trajectory_1.csv").display().to_string());
+    let csv =
+        common::reference_data_for_part("IDM_trajectory_1.csv (the run uses the generator)").map(|d| d.join("IDM_trajectory_1.csv").display().to_string());
     let reference = match &csv {
         Some(csv) => ["--reference", csv.as_str()],
         None => ["--set", "sim_node.scenario.idm.rows=300"],

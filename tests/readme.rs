@@ -35,7 +35,7 @@ fn run(dir: &Path, domain: u16, script: &str) -> std::process::Output {
 fn every_shell_block_of_the_readme_runs() {
     let blocks: Vec<_> = common::readme_blocks().into_iter().filter(|b| b.language == "sh" || b.language == "bash").collect();
     assert!(blocks.len() >= 10, "README.md has {} shell blocks", blocks.len());
-    let data = common::reference_data();
+    let data = common::reference_data_for_part("the blocks that export PLATOON_DATA");
     for (i, block) in blocks.iter().enumerate() {
         let line = block.line;
         if block.text.contains("# machine A") {
