@@ -288,7 +288,7 @@ struct RunArgs {
     /// `--ros-args --log-level` (repeatable; DDS runs).
     #[arg(long, value_name = "[NODE:=]LEVEL")]
     log_level: Vec<String>,
-    /// Print one JSON object instead of a table.
+    /// Print JSON instead of a table: one object, or an array of them with several controllers.
     #[arg(long)]
     json: bool,
 }
