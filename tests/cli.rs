@@ -28,6 +28,8 @@ fn every_binary_has_help_with_its_parameters() {
             assert!(text.contains("Usage:") && text.contains(parameter) && text.contains(unit), "{bin} {flag}:\n{text}");
         }
     }
+    let out = Command::new(common::bin("packet_delay")).arg("--help").output().unwrap();
+    assert!(out.status.success() && String::from_utf8_lossy(&out.stdout).contains("Usage: packet_delay DELAY_MS"));
     let out = Command::new(common::bin("platoon_mpc_node")).arg("--help").output().unwrap();
     assert!(String::from_utf8_lossy(&out.stdout).contains("--log-level"));
     // Anything else outside --ros-args is refused, not ignored.

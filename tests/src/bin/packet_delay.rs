@@ -9,8 +9,22 @@ use std::time::{Duration, Instant};
 
 use nfq::{Queue, Verdict};
 
+const USAGE: &str = "Usage: packet_delay DELAY_MS
+
+Holds every packet netfilter queues to NFQUEUE 0 for DELAY_MS milliseconds, then lets it
+through (with `iptables -A INPUT -i lo -p udp -j NFQUEUE --queue-num 0`, in a network
+namespace of its own). Needs CAP_NET_ADMIN.";
+
 fn main() -> std::io::Result<()> {
-    let delay_ms: u64 = std::env::args().nth(1).and_then(|a| a.parse().ok()).expect("usage: packet_delay DELAY_MS");
+    let arg = std::env::args().nth(1).unwrap_or_default();
+    if arg == "--help" || arg == "-h" {
+        println!("{USAGE}");
+        return Ok(());
+    }
+    let Ok(delay_ms) = arg.parse::<u64>() else {
+        eprintln!("packet_delay: `{arg}` is not a delay in whole milliseconds\n\n{USAGE}");
+        std::process::exit(2);
+    };
     let delay = Duration::from_millis(delay_ms);
     let mut queue = Queue::open()?;
     queue.bind(0)?;
