@@ -190,10 +190,40 @@ fn write_error(path: &Path, e: mcap::McapError) -> BagError {
     BagError::Write { path: path.to_owned(), message }
 }
 
+/// A file that knows how large it has grown (the furthest byte written), so that a writer
+/// can ask its size without a `stat` per message.
+struct Sized {
+    file: File,
+    position: u64,
+    size: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl std::io::Write for Sized {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.file.write(buf)?;
+        self.position += n as u64;
+        self.size.fetch_max(self.position, std::sync::atomic::Ordering::Relaxed);
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+impl std::io::Seek for Sized {
+    fn seek(&mut self, to: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.position = self.file.seek(to)?;
+        Ok(self.position)
+    }
+}
+
 /// A bag being written. Messages are counted per topic; `finish` writes the summary.
 pub struct BagWriter {
     path: PathBuf,
-    mcap: mcap::Writer<BufWriter<File>>,
+    mcap: mcap::Writer<BufWriter<Sized>>,
+    /// Bytes in the file so far (what the write buffer still holds not counted).
+    size: std::sync::Arc<std::sync::atomic::AtomicU64>,
     schemas: BTreeMap<String, u16>,
     channels: BTreeMap<String, u16>,
     sequence: u32,
@@ -242,6 +272,7 @@ impl BagWriter {
                 BagError::Create { path: path.to_owned(), source }
             }
         })?;
+        let size = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
         let mcap = mcap::WriteOptions::new()
             .profile("ros2")
             .library("platoon_bag")
@@ -251,10 +282,10 @@ impl BagWriter {
                 Compression::None => None,
             })
             .chunk_size(Some(options.chunk_size_bytes))
-            .create(BufWriter::new(file))
+            .create(BufWriter::new(Sized { file, position: 0, size: size.clone() }))
             .map_err(|e| write_error(path, e))?;
         let mut this =
-            Self { path: path.to_owned(), mcap, schemas: BTreeMap::new(), channels: BTreeMap::new(), sequence: 0, unflushed: 0, counts: BTreeMap::new() };
+            Self { path: path.to_owned(), mcap, size, schemas: BTreeMap::new(), channels: BTreeMap::new(), sequence: 0, unflushed: 0, counts: BTreeMap::new() };
         // The header reaches the disk now, so an unwritable file fails here, not mid-run.
         this.mcap.flush().map_err(|e| this.write_err(e))?;
         Ok(this)
@@ -262,6 +293,11 @@ impl BagWriter {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// The file's size so far [bytes], as on disk: the write buffer's bytes not counted.
+    pub fn size_bytes(&self) -> u64 {
+        self.size.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     fn write_err(&self, e: mcap::McapError) -> BagError {

@@ -186,7 +186,7 @@ impl SplitWriter {
     pub fn write_raw(&mut self, topic: &str, type_name: &str, qos: RecordedQos, data: &[u8], log_time_ns: u64, publish_time_ns: u64) -> Result<(), BagError> {
         if let Some(split) = self.split {
             let too_long = split.max_duration_ns.zip(self.first_ns).is_some_and(|(max, first)| log_time_ns.saturating_sub(first) >= max);
-            let too_big = split.max_size_bytes.is_some_and(|max| std::fs::metadata(self.current.path()).is_ok_and(|m| m.len() >= max));
+            let too_big = split.max_size_bytes.is_some_and(|max| self.current.size_bytes() >= max);
             if too_long || too_big {
                 let next = BagWriter::create(&Self::part_path(&self.base, self.done.len() + 1), self.options)?;
                 let full = std::mem::replace(&mut self.current, next);
