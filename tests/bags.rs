@@ -430,11 +430,20 @@ cat part.log
             replayed.get(topic).map(Vec::len)
         );
     }
-    // The states are logged 0.1 s apart from 0: [1 s, 2 s] of the bag holds 11 of them.
+    // What [1 s, 2 s] of the bag holds, by the log times the recorder gave each message (its
+    // /clock at reception: about 11 states, one more or less as the clock arrived).
+    let bag = Bag::open(&a).unwrap();
+    let first = bag.messages.iter().map(|m| m.log_time_ns).min().unwrap();
+    let in_part = |topic: &str| {
+        let part = first + 1_000_000_000..=first + 2_000_000_000;
+        bag.messages.iter().filter(|m| bag.channels[m.channel].topic == topic && part.contains(&m.log_time_ns)).count() as u64
+    };
     let published =
         |topic: &str| log.lines().find_map(|l| l.strip_prefix(&format!("{topic}: "))).and_then(|r| r.split(' ').next()).map(|n| n.parse::<u64>().unwrap());
-    assert_eq!(published("/platoon/state"), Some(11), "{log}");
-    assert_eq!(published("/platoon/physics_command"), Some(11), "{log}");
+    for topic in ["/platoon/state", "/platoon/physics_command"] {
+        assert!((10..=12).contains(&in_part(topic)), "{topic}: {}", in_part(topic));
+        assert_eq!(published(topic), Some(in_part(topic)), "{topic}: {log}");
+    }
     assert_eq!(published("/platoon/reference"), None, "excluded: {log}");
     assert_eq!(published("/platoon/residual"), None, "excluded: {log}");
     assert!(log.contains("paused: press Enter to play"), "{log}");
