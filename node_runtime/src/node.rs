@@ -407,6 +407,14 @@ impl RosNode {
         let (t, qos) = self.topic::<M>(topic, kind)?;
         self.node.create_subscription(&t, Some(qos)).with_context(|| format!("cannot subscribe to {topic}"))
     }
+
+    /// A subscription for an observer that must see every message but sets no pace (the
+    /// launcher): the topic's QoS with the recorder's deep history, so that a busy moment
+    /// of the observer drops nothing the writer sent.
+    pub fn observer<M: RosMessage + DeserializeOwned + 'static>(&mut self, topic: &str, kind: TopicKind) -> anyhow::Result<Subscription<M>> {
+        let (t, qos) = self.topic::<M>(topic, kind)?;
+        self.node.create_subscription(&t, Some(crate::raw::recording_qos(&qos))).with_context(|| format!("cannot subscribe to {topic}"))
+    }
 }
 
 impl RosNode {

@@ -402,12 +402,13 @@ pub async fn run_dds(
     let (mut node, domain, _domain_lock) = claim_domain(&NodeArgs::parse("platoon_launcher", &argv)?, namespace).await?;
     log(LogLevel::Info, &format!("DDS domain {domain}, namespace {namespace} (ROS_DOMAIN_ID={domain} to join the run)"));
     let spawn = |name: &str, args: Vec<String>, stderr: Stdio| spawn(name, args, stderr, domain);
-    let states = node.subscription::<PlatoonState>("platoon/state", TopicKind::Data)?;
-    let commands = node.subscription::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
-    let diagnostics = node.subscription::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
-    let clock = node.subscription::<Clock>("/clock", TopicKind::Clock)?;
-    let residuals = node.subscription::<ResidualCorrection>("platoon/residual", TopicKind::Data)?;
-    let statuses = node.subscription::<LearnerStatus>("platoon/learner_status", TopicKind::Latched)?;
+    // The run's record is what these see: every message, however busy the launcher is.
+    let states = node.observer::<PlatoonState>("platoon/state", TopicKind::Data)?;
+    let commands = node.observer::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
+    let diagnostics = node.observer::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
+    let clock = node.observer::<Clock>("/clock", TopicKind::Clock)?;
+    let residuals = node.observer::<ResidualCorrection>("platoon/residual", TopicKind::Data)?;
+    let statuses = node.observer::<LearnerStatus>("platoon/learner_status", TopicKind::Latched)?;
     let rosout = node.node.create_subscription::<Log>(&node.context.get_rosout_topic(), None)?;
 
     let node_args = |name: &str, cfg: &RunConfig| {
