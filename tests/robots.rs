@@ -232,7 +232,7 @@ fn the_bridge_lets_go_of_a_port_that_accepts_but_never_says_hello_and_says_why()
         r#"python3 -c "import socket,time; s=socket.socket(); s.bind(('127.0.0.1',47001)); s.listen(); c=s.accept(); time.sleep(30)" > /dev/null 2>&1 &
 squatter=$!
 sleep 0.5
-{} run --plant robots --params {} --params {} --set robot_bridge_node.timing.startup_timeout_s=3 --set robot_bridge_node.robot_addresses=[127.0.0.1:47001] --set robot_bridge_node.robot_start_m=[0.0]
+{} run --no-record --plant robots --params {} --params {} --set robot_bridge_node.timing.startup_timeout_s=3 --set robot_bridge_node.robot_addresses=[127.0.0.1:47001] --set robot_bridge_node.robot_start_m=[0.0]
 code=$?
 kill $squatter
 exit $code
