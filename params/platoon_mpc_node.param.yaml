@@ -36,13 +36,19 @@ platoon_mpc_node:
     # QP formulation: `sparse` or `condensed` (BENCHMARKS.md: why sparse is the default). Range: one of sparse, condensed.
     formulation: "sparse"
     solver:
-      # Maximum interior-point iterations. Range: [1, 1000].
+      # QP solver of the hard problem: `auto`, `clarabel` or `active_set`. Range: one of auto, clarabel, active_set.
+      backend: "auto"
+      # Active-set backend: start from the previous step's active set.
+      warm_start: true
+      # Active-set backend: changes of the active set per solve before it gives up. Range: [1, 1e6].
+      active_set_max_iter: 10000
+      # Maximum interior-point iterations (Clarabel). Range: [1, 1000].
       max_iter: 100
       # Absolute duality-gap tolerance. Range: [1e-12, 0.01].
       tol_gap_abs: 1e-8
       # Relative duality-gap tolerance. Range: [1e-12, 0.01].
       tol_gap_rel: 1e-8
-      # Feasibility tolerance. Range: [1e-12, 0.01].
+      # Feasibility tolerance (Clarabel's; the active-set backend counts a row violated beyond `tol_feas (1 + |bound|)` in the row's unit). Range: [1e-12, 0.01].
       tol_feas: 1e-8
       # Iterative refinement of the KKT solves. Off is 30-40% faster here with first inputs unchanged to 1e-9 m/s (BENCHMARKS.md).
       iterative_refinement: false

@@ -54,8 +54,8 @@ stop() {
 #[test]
 fn a_killed_learner_leaves_physics_control_and_a_restarted_one_rejoins_and_retrains() {
     let dir = common::scratch("faults_learner");
-    // About 4500 lockstep steps with a 30-step horizon: several seconds, so the kill and the
-    // restart land mid-run.
+    // About 12000 lockstep steps (some 0.7 ms each over DDS): several seconds, so the kill
+    // and the restart land mid-run.
     let script = format!(
         r#"{STOP}
 "$BIN/platoon_recorder" --ros-args -p output:=run.mcap -p use_sim_time:=true 2>recorder.log &
@@ -64,7 +64,7 @@ REC=$!
 MPC=$!
 "$BIN/residual_learner_node" 2>learner1.log &
 L1=$!
-"$BIN/sim_node" --ros-args -p scenario.idm.rows:=4507 -p sim.preview_steps:=31 -p timing.wait_for_subscribers:=3 \
+"$BIN/sim_node" --ros-args -p scenario.idm.rows:=12007 -p sim.preview_steps:=31 -p timing.wait_for_subscribers:=3 \
     -p residual.enabled:=true -p residual.timeout_s:=0.3 2>sim.log &
 SIM=$!
 sleep 2.5
@@ -99,10 +99,12 @@ exit $S
     assert!(states.iter().any(|s| s.step > back.0 && residual_in(s)), "no residual after the restart");
     assert!(done.2.contains("run complete"), "{done:?}");
 
-    // The restarted learner trained models of its own: its versions start again at 1.
+    // The restarted learner trained models of its own: its versions start again at 1 (it
+    // may train before the simulator hears its first residual, when its subscriptions are
+    // matched before its publisher).
     let retrains: Vec<(u64, u64)> =
         bag.decode::<LearnerStatus>("/platoon/learner_status").unwrap().iter().filter(|s| s.accepted).map(|s| (s.step, s.model_version)).collect();
-    assert!(retrains.iter().any(|&(k, v)| k > back.0 && v == 1), "no retrain after the restart: {retrains:?}");
+    assert!(retrains.iter().any(|&(k, v)| k > lost.0 && v == 1), "no retrain after the restart: {retrains:?}");
     let residuals = bag.decode::<ResidualCorrection>("/platoon/residual").unwrap();
     assert!(residuals.iter().any(|r| r.step > back.0 && r.model_version >= 1), "the restarted learner's model was not used");
     std::fs::remove_dir_all(&dir).ok();

@@ -218,11 +218,11 @@ fn where_the_hard_problem_is_feasible_the_relaxed_one_gives_its_solution() {
         let hard = MpcCore::new(p.clone()).unwrap().solve(&inp).unwrap();
         assert_eq!(hard.status.code(), PlatoonCommand::STATUS_SOLVED);
         assert_eq!(hard.full_braking, [false; 3]);
-        let mut qp = PlatoonQp::new(&p, &[p.tau_s[0]; 3], DT, true);
+        let mut qp = PlatoonQp::new(&p, formulation, &[p.tau_s[0]; 3], DT, true);
         assert!(qp.fill(&p, &inp));
         let solver = SolverParams { max_step_fraction: RELAXED_MAX_STEP_FRACTION, ..p.solver };
-        let mut backend = ClarabelBackend::new(&qp, &solver).unwrap();
-        let sol = backend.solve(&qp).unwrap();
+        let mut backend = ClarabelBackend::new(&qp.qp, &solver).unwrap();
+        let sol = backend.solve(&qp.qp).unwrap();
         assert!(sol.status.usable(), "{formulation:?}: {:?} after {} iterations", sol.status, sol.iterations);
         let relaxed = qp.first_commands(sol.x, &inp.previous_input_mps);
         for (a, b) in relaxed.iter().zip(&hard.speed_command_mps) {

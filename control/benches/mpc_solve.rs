@@ -1,22 +1,24 @@
 //! MPC solve time per step, median and p99, for I followers and horizon N, for each QP
-//! formulation, in one run so the ratios are fair. Closed loop on the built-in IDM scenario
-//! (I + 1 vehicles, quadratic actuator error), so the solver sees realistic data.
+//! backend and formulation, in one run so the ratios are fair. Closed loop on the built-in
+//! IDM scenario (I + 1 vehicles, quadratic actuator error), so the solver sees realistic
+//! data. The time is `MpcCore::solve`'s own: the QP's data update and the solve.
 //!
 //! `cargo bench -p platoon_control --bench mpc_solve [-- I,N ...]`
 
-use platoon_control::mpc::{Formulation, MpcCore, MpcInput, MpcParams};
+use platoon_control::mpc::{Backend, Formulation, MpcCore, MpcInput, MpcParams, SolverParams};
 use platoon_plant::metrics::percentile;
 use platoon_plant::SimNodeParams;
 
-/// Solve times [s] of a closed-loop run of `steps` steps.
-fn run(followers: usize, horizon: usize, formulation: Formulation, steps: u64) -> (Vec<f64>, f64) {
+/// Solve times [s] of a closed-loop run of `steps` steps, and the mean iterations.
+fn run(followers: usize, horizon: usize, backend: Backend, formulation: Formulation, steps: u64) -> (Vec<f64>, f64) {
     let mut p = SimNodeParams::default();
     p.scenario.idm.vehicles = followers + 1;
     p.scenario.idm.rows = steps as usize + horizon + 1;
     p.sim.steps = steps;
     p.sim.preview_steps = horizon + 1;
     let (mut sim, _) = p.build().expect("scenario");
-    let mut mpc = MpcCore::new(MpcParams { horizon, formulation, ..MpcParams::default() }).expect("params");
+    let solver = SolverParams { backend, ..SolverParams::default() };
+    let mut mpc = MpcCore::new(MpcParams { horizon, formulation, solver, ..MpcParams::default() }).expect("params");
     let mut times = Vec::new();
     let mut iterations = 0u64;
     while !sim.is_finished() {
@@ -26,6 +28,7 @@ fn run(followers: usize, horizon: usize, formulation: Formulation, steps: u64) -
         iterations += sol.iterations as u64;
         sim.apply(&sol.speed_command_mps, None).expect("apply");
     }
+    assert_eq!(mpc.backend(), Some((backend, formulation)), "the backend asked for");
     let mean_iter = iterations as f64 / times.len() as f64;
     times.sort_by(f64::total_cmp);
     (times, mean_iter)
@@ -47,12 +50,13 @@ fn main() {
             }
         }
     }
+    let variants = [(Backend::Clarabel, Formulation::Sparse), (Backend::Clarabel, Formulation::Condensed), (Backend::ActiveSet, Formulation::Condensed)];
     // Warm the CPU and caches so the first row is measured like the others.
-    run(4, 5, Formulation::Sparse, 300);
-    println!("| I | N | formulation | steps | median | p99 | mean iterations |");
-    println!("|---|---|---|---|---|---|---|");
+    run(4, 5, Backend::Clarabel, Formulation::Sparse, 300);
+    println!("| I | N | backend | formulation | steps | median | p99 | mean iterations |");
+    println!("|---|---|---|---|---|---|---|---|");
     for (i, n) in sizes {
-        for f in [Formulation::Sparse, Formulation::Condensed] {
+        for (backend, f) in variants {
             // Bounded work per row: fewer steps for the big problems.
             let steps = if i * n >= 2000 {
                 30
@@ -61,8 +65,14 @@ fn main() {
             } else {
                 300
             };
-            let (t, it) = run(i, n, f, steps);
-            println!("| {i} | {n} | {f:?} | {steps} | {:.1} us | {:.1} us | {it:.1} |", percentile(&t, 0.5) * 1e6, percentile(&t, 0.99) * 1e6);
+            let (t, it) = run(i, n, backend, f, steps);
+            let formulation = if f == Formulation::Sparse { "sparse" } else { "condensed" };
+            println!(
+                "| {i} | {n} | {} | {formulation} | {steps} | {:.1} us | {:.1} us | {it:.1} |",
+                backend.name(),
+                percentile(&t, 0.5) * 1e6,
+                percentile(&t, 0.99) * 1e6
+            );
         }
     }
 }

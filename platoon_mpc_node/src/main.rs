@@ -69,7 +69,9 @@ async fn main() -> anyhow::Result<()> {
     let commands = node.publisher::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let name = node.args.fully_qualified_name();
-    node.log(LogLevel::Info, &format!("horizon {}, {} form, waiting for platoon/state", params.horizon, param_schema::spelled(&params.formulation)));
+    node.log(LogLevel::Info, &format!("horizon {}, solver backend {}, waiting for platoon/state", params.horizon, params.solver.backend.name()));
+    // The backend `auto` chose, said once per problem shape.
+    let mut backend_said = None;
 
     let mut pending: StepPairs<PlatoonState, PlatoonReference> = StepPairs::new(PENDING_STEPS);
     // The last command, republished when the same state arrives again (a resend).
@@ -130,6 +132,20 @@ async fn main() -> anyhow::Result<()> {
             let solution = MpcInput::from_msgs(mpc.params(), &state, &reference).and_then(|input| mpc.solve(&input));
             match solution {
                 Ok(sol) => {
+                    if mpc.backend() != backend_said {
+                        backend_said = mpc.backend();
+                        if let Some((backend, form)) = backend_said {
+                            node.log(
+                                LogLevel::Info,
+                                &format!(
+                                    "step {step}: {} vehicles, QP solved by {} in the {} form",
+                                    state.vehicles.len(),
+                                    backend.name(),
+                                    param_schema::spelled(&form)
+                                ),
+                            );
+                        }
+                    }
                     let cmd = sol.to_msg(state.header.clone());
                     if sol.fallback {
                         counters.fallbacks += 1;

@@ -4,7 +4,7 @@
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
 
-use super::qp::{PlatoonQp, Triplets};
+use super::qp::{Qp, Triplets};
 use super::{BackendSolution, MpcError, QpBackend, SolveStatus, SolverParams};
 
 /// Clarabel set up for one QP structure.
@@ -32,8 +32,8 @@ fn settings(s: &SolverParams) -> DefaultSettings<f64> {
 }
 
 impl ClarabelBackend {
-    /// Clarabel for `qp`'s structure (its current data are placeholders).
-    pub fn new(qp: &PlatoonQp, solver: &SolverParams) -> Result<Self, MpcError> {
+    /// Clarabel for `qp`'s structure (its current q and b may be placeholders).
+    pub fn new(qp: &Qp, solver: &SolverParams) -> Result<Self, MpcError> {
         let cones = [SupportedConeT::ZeroConeT(qp.n_eq), SupportedConeT::NonnegativeConeT(qp.n_ineq)];
         let solver = DefaultSolver::new(&csc(&qp.p), &qp.q, &csc(&qp.a), &qp.b, &cones, settings(solver)).map_err(|e| MpcError::Setup(e.to_string()))?;
         Ok(Self { solver })
@@ -41,7 +41,7 @@ impl ClarabelBackend {
 }
 
 impl QpBackend for ClarabelBackend {
-    fn solve(&mut self, qp: &PlatoonQp) -> Result<BackendSolution<'_>, MpcError> {
+    fn solve(&mut self, qp: &Qp) -> Result<BackendSolution<'_>, MpcError> {
         self.solver.update_q(&qp.q).map_err(|e| MpcError::Setup(e.to_string()))?;
         self.solver.update_b(&qp.b).map_err(|e| MpcError::Setup(e.to_string()))?;
         self.solver.solve();

@@ -4,6 +4,7 @@
 //! the solver; a [`QpBackend`] solves it ([`clarabel`], the reference backend). Why the
 //! sparse formulation is the default: BENCHMARKS.md.
 
+pub mod active_set;
 pub mod clarabel;
 pub mod qp;
 
@@ -24,7 +25,8 @@ pub enum ControlChangeCost {
     SquareOfSum,
 }
 
-/// How the QP is posed to Clarabel (results agree to solver tolerance; speed differs).
+/// How the QP is posed to Clarabel (results agree to solver tolerance; speed differs). The
+/// active-set backend always solves the condensed form.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Formulation {
@@ -70,11 +72,45 @@ impl Default for Weights {
     }
 }
 
-/// Clarabel settings exposed as parameters; the rest keep Clarabel's defaults.
+/// Which QP solver solves the hard problem (the relaxed one is always Clarabel's).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Backend {
+    /// `active_set` wherever it applies (it is the faster at every size measured,
+    /// BENCHMARKS.md), else `clarabel`.
+    Auto,
+    /// Clarabel's interior-point method on the `formulation` chosen: the reference.
+    Clarabel,
+    /// The dual active-set method on the condensed form ([`active_set`]), warm-started from
+    /// the previous step. It needs the Hessian definite in every input a constraint
+    /// involves (with `q4 = 0` it may not be).
+    ActiveSet,
+}
+
+impl Backend {
+    /// As parameters and reports name it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Auto => "auto",
+            Backend::Clarabel => "clarabel",
+            Backend::ActiveSet => "active_set",
+        }
+    }
+}
+
+/// Solver settings exposed as parameters; the rest keep Clarabel's defaults.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct SolverParams {
-    /// Maximum interior-point iterations.
+    /// QP solver of the hard problem: `auto` (active_set where it applies, else clarabel),
+    /// `clarabel` (the reference) or `active_set` (BENCHMARKS.md).
+    pub backend: Backend,
+    /// Active-set backend: start from the previous step's active set.
+    pub warm_start: bool,
+    /// Active-set backend: changes of the active set per solve before it gives up.
+    #[schemars(range(min = 1, max = 1000000))]
+    pub active_set_max_iter: u32,
+    /// Maximum interior-point iterations (Clarabel).
     #[schemars(range(min = 1, max = 1000))]
     pub max_iter: u32,
     /// Absolute duality-gap tolerance.
@@ -83,7 +119,8 @@ pub struct SolverParams {
     /// Relative duality-gap tolerance.
     #[schemars(range(min = 1e-12, max = 1e-2))]
     pub tol_gap_rel: f64,
-    /// Feasibility tolerance.
+    /// Feasibility tolerance (Clarabel's; the active-set backend counts a row violated
+    /// beyond `tol_feas (1 + |bound|)` in the row's unit).
     #[schemars(range(min = 1e-12, max = 1e-2))]
     pub tol_feas: f64,
     /// Iterative refinement of the KKT solves. Off is 30-40% faster here with first
@@ -98,7 +135,17 @@ pub struct SolverParams {
 
 impl Default for SolverParams {
     fn default() -> Self {
-        Self { max_iter: 100, tol_gap_abs: 1e-8, tol_gap_rel: 1e-8, tol_feas: 1e-8, iterative_refinement: false, max_step_fraction: 0.999 }
+        Self {
+            backend: Backend::Auto,
+            warm_start: true,
+            active_set_max_iter: 10_000,
+            max_iter: 100,
+            tol_gap_abs: 1e-8,
+            tol_gap_rel: 1e-8,
+            tol_feas: 1e-8,
+            iterative_refinement: false,
+            max_step_fraction: 0.999,
+        }
     }
 }
 
@@ -174,7 +221,8 @@ pub struct MpcParams {
     /// a_max of (22).
     #[schemars(range(min = 0.0, max = 100.0), extend("x-unit" = "m/s^2"))]
     pub accel_max_mps2: f64,
-    /// QP formulation: `sparse` or `condensed` (BENCHMARKS.md: why sparse is the default).
+    /// How Clarabel poses the QP: `sparse` or `condensed` (BENCHMARKS.md: why sparse is
+    /// the default). The active-set backend always solves the condensed form.
     pub formulation: Formulation,
     pub solver: SolverParams,
     pub relaxation: RelaxationParams,
@@ -489,10 +537,10 @@ pub struct BackendSolution<'a> {
     pub iterations: u32,
 }
 
-/// A QP solver set up for one [`qp::PlatoonQp`] structure; each solve brings the QP with
-/// new data (`q`, `b`).
+/// A QP solver set up for one [`qp::Qp`] structure (P, A and the row kinds); each solve
+/// brings the QP with new data (`q`, `b`).
 pub trait QpBackend: Send {
-    fn solve(&mut self, qp: &qp::PlatoonQp) -> Result<BackendSolution<'_>, MpcError>;
+    fn solve(&mut self, qp: &qp::Qp) -> Result<BackendSolution<'_>, MpcError>;
 }
 
 /// The largest step fraction the relaxed problem is solved with (Clarabel's default).
@@ -502,19 +550,39 @@ pub const RELAXED_MAX_STEP_FRACTION: f64 = 0.99;
 struct Stage {
     qp: qp::PlatoonQp,
     backend: Box<dyn QpBackend>,
+    /// The backend that solves it, `clarabel` or `active_set`, and the form it solves.
+    name: Backend,
+    formulation: Formulation,
 }
 
 impl Stage {
-    fn new(params: &MpcParams, tau_s: &[f64], dt_s: f64, relaxed: bool) -> Result<Self, MpcError> {
-        let qp = qp::PlatoonQp::new(params, tau_s, dt_s, relaxed);
+    /// The hard problem, solved by the backend `solver.backend` selects.
+    fn hard(params: &MpcParams, tau_s: &[f64], dt_s: f64) -> Result<Self, MpcError> {
+        let solver = &params.solver;
+        if solver.backend != Backend::Clarabel {
+            let qp = qp::PlatoonQp::new(params, Formulation::Condensed, tau_s, dt_s, false);
+            let settings = active_set::ActiveSetSettings { max_iter: solver.active_set_max_iter, tol_feas: solver.tol_feas, warm_start: solver.warm_start };
+            match active_set::ActiveSetBackend::new(&qp.qp, settings) {
+                Ok(backend) => return Ok(Self { qp, backend: Box::new(backend), name: Backend::ActiveSet, formulation: Formulation::Condensed }),
+                Err(e) if solver.backend == Backend::ActiveSet => {
+                    return Err(RangeError { key: "solver.backend".into(), value: "active_set".into(), allowed: format!("auto or clarabel here: {e}") }.into())
+                }
+                Err(_) => {}
+            }
+        }
+        Self::clarabel(params, tau_s, dt_s, false)
+    }
+
+    fn clarabel(params: &MpcParams, tau_s: &[f64], dt_s: f64, relaxed: bool) -> Result<Self, MpcError> {
+        let qp = qp::PlatoonQp::new(params, params.formulation, tau_s, dt_s, relaxed);
         let mut solver = params.solver;
         if relaxed {
             // Steps closer to the boundary than Clarabel's default stall on the slacks'
             // linear prices (measured: 100 iterations without convergence at 0.999).
             solver.max_step_fraction = solver.max_step_fraction.min(RELAXED_MAX_STEP_FRACTION);
         }
-        let backend = Box::new(clarabel::ClarabelBackend::new(&qp, &solver)?);
-        Ok(Self { qp, backend })
+        let backend = Box::new(clarabel::ClarabelBackend::new(&qp.qp, &solver)?);
+        Ok(Self { qp, backend, name: Backend::Clarabel, formulation: params.formulation })
     }
 
     /// The status and, when usable, the first commands, with the iterations used.
@@ -522,7 +590,7 @@ impl Stage {
         if !self.qp.fill(params, input) {
             return Ok((SolveStatus::Infeasible, None, 0));
         }
-        let sol = self.backend.solve(&self.qp)?;
+        let sol = self.backend.solve(&self.qp.qp)?;
         let command = self.qp.first_commands(sol.x, &input.previous_input_mps);
         let usable = sol.status.usable() && command.iter().all(|c| c.is_finite());
         Ok((sol.status, usable.then_some(command), sol.iterations))
@@ -556,6 +624,12 @@ impl MpcCore {
 
     pub fn params(&self) -> &MpcParams {
         &self.params
+    }
+
+    /// The backend solving the hard problem (`clarabel` or `active_set`) and the form it
+    /// solves, once a first input has set the problem up.
+    pub fn backend(&self) -> Option<(Backend, Formulation)> {
+        self.prepared.as_ref().map(|p| (p.hard.name, p.hard.formulation))
     }
 
     fn tau_for(&self, vehicles: usize) -> Result<Vec<f64>, MpcError> {
@@ -604,7 +678,7 @@ impl MpcCore {
         let reuse = matches!(&self.prepared, Some(p) if p.hard.qp.vehicles() == vehicles && p.hard.qp.dt_s == input.dt_s);
         if !reuse {
             let tau_s = self.tau_for(vehicles)?;
-            let hard = Stage::new(&self.params, &tau_s, input.dt_s, false)?;
+            let hard = Stage::hard(&self.params, &tau_s, input.dt_s)?;
             self.prepared = Some(Prepared { tau_s, hard, relaxed: None });
         }
         let prep = self.prepared.as_mut().expect("prepared above");
@@ -612,7 +686,7 @@ impl MpcCore {
         let (mut status, mut command, mut iterations) = prep.hard.solve(&self.params, input)?;
         if command.is_none() && self.params.relaxation.enabled {
             if prep.relaxed.is_none() {
-                prep.relaxed = Some(Stage::new(&self.params, &prep.tau_s, input.dt_s, true)?);
+                prep.relaxed = Some(Stage::clarabel(&self.params, &prep.tau_s, input.dt_s, true)?);
             }
             let (_, relaxed, more) = prep.relaxed.as_mut().expect("prepared above").solve(&self.params, input)?;
             iterations += more;

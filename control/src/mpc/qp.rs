@@ -19,7 +19,7 @@
 //! (n = 0 is the measured state, a constant; Omega's last block is zero) plus the
 //! control-change term chosen by [`ControlChangeCost`].
 
-use super::{ControlChangeCost, Formulation, MpcInput, MpcParams, ReferenceWindow};
+use super::{ControlChangeCost, Formulation, MpcInput, MpcParams};
 
 /// Problem shape: I vehicles, M predicted states, N inputs.
 #[derive(Debug, Clone, Copy)]
@@ -75,32 +75,26 @@ struct StateRef {
     component: usize,
 }
 
-/// An affine expression `sum coef * x[var] + c` in the QP variables. The terms depend only
-/// on the problem shape; the constant carries the step's data.
+/// The linear part `sum coef * x[var]` of an affine state-error expression. It depends only
+/// on the problem shape; the constant, which carries the step's data, is kept apart
+/// ([`Constants`]).
 #[derive(Debug, Clone, Default)]
 struct Expr {
     terms: Vec<(usize, f64)>,
-    c: f64,
 }
 
 impl Expr {
-    fn constant(c: f64) -> Self {
-        Self { terms: Vec::new(), c }
-    }
     fn var(index: usize) -> Self {
-        Self { terms: vec![(index, 1.0)], c: 0.0 }
+        Self { terms: vec![(index, 1.0)] }
     }
-    /// `sum scale_k * parts_k + c`, with equal variables merged so condensed expressions stay
+    /// `sum scale_k * parts_k`, with equal variables merged so condensed expressions stay
     /// at one term per input.
-    fn combine(parts: &[(f64, &Expr)], c: f64) -> Self {
+    fn combine(parts: &[(f64, &Expr)]) -> Self {
         let mut terms: Vec<(usize, f64)> = Vec::new();
-        let mut out_c = c;
         for &(s, e) in parts {
-            if s == 0.0 {
-                continue;
+            if s != 0.0 {
+                terms.extend(e.terms.iter().map(|&(v, k)| (v, s * k)));
             }
-            out_c += s * e.c;
-            terms.extend(e.terms.iter().map(|&(v, k)| (v, s * k)));
         }
         terms.sort_by_key(|t| t.0);
         terms.dedup_by(|b, a| {
@@ -112,25 +106,13 @@ impl Expr {
             }
         });
         terms.retain(|t| t.1 != 0.0);
-        Self { terms, c: out_c }
-    }
-}
-
-/// The data one step brings: measured state, u_prev and reference of one vehicle.
-struct VehicleData<'a> {
-    x0: [f64; 3],
-    u_prev: f64,
-    reference: Option<&'a ReferenceWindow>,
-}
-
-impl VehicleData<'_> {
-    fn r(&self, n: usize) -> [f64; 3] {
-        self.reference.map_or([0.0; 3], |r| [r.position_m[n], r.speed_mps[n], r.acceleration_mps2[n]])
+        Self { terms }
     }
 }
 
 /// State errors of all vehicles and steps as expressions, plus the state variables the
 /// sparse form introduces with their defining dynamics (`x[var] = definition`).
+#[derive(Debug, Clone)]
 struct Expressions {
     /// `e[i][n][c]` for n = 0..=M.
     e: Vec<Vec<[Expr; 3]>>,
@@ -148,23 +130,19 @@ impl Expressions {
 /// Sparse form: position and speed errors that depend on inputs become variables defined by
 /// that equation; the acceleration, `a[n+1] = (dt/tau)(u[n] - v[n])`, is no state of its
 /// own and stays an expression, and x[1]'s position and speed are constants. Condensed
-/// form: everything stays an expression in the inputs.
-fn expressions(shape: &Shape, models: &[Model], data: &[VehicleData]) -> Expressions {
+/// form: everything stays an expression in the inputs. [`Constants::fill`] rolls the
+/// constants the same way.
+fn expressions(shape: &Shape, models: &[Model]) -> Expressions {
     let mut definitions = Vec::new();
     let e = (0..shape.vehicles)
         .map(|i| {
             let mut next_var = shape.w(i, 0) + shape.horizon;
-            let (m, d) = (&models[i], &data[i]);
-            let r0 = d.r(0);
-            let mut e: Vec<[Expr; 3]> = vec![[0, 1, 2].map(|c| Expr::constant(d.x0[c] - r0[c]))];
+            let m = &models[i];
+            let mut e: Vec<[Expr; 3]> = vec![Default::default()];
             for n in 0..shape.states {
-                let (r, r_next) = (d.r(n), d.r(n + 1));
-                let ar = mat_vec(&m.a, &r);
                 let w = Expr::var(shape.w(i, n));
                 let prev = &e[n];
-                let next: [Expr; 3] = [0, 1, 2].map(|c| {
-                    Expr::combine(&[(m.a[c][0], &prev[0]), (m.a[c][1], &prev[1]), (m.a[c][2], &prev[2]), (m.b[c], &w)], ar[c] + m.b[c] * d.u_prev - r_next[c])
-                });
+                let next: [Expr; 3] = [0, 1, 2].map(|c| Expr::combine(&[(m.a[c][0], &prev[0]), (m.a[c][1], &prev[1]), (m.a[c][2], &prev[2]), (m.b[c], &w)]));
                 let next = match shape.formulation {
                     Formulation::Condensed => next,
                     Formulation::Sparse => {
@@ -190,6 +168,57 @@ fn expressions(shape: &Shape, models: &[Model], data: &[VehicleData]) -> Express
         })
         .collect();
     Expressions { e, definitions }
+}
+
+/// The constants of [`Expressions`] for one step's data: `e[i][n][c]` flattened, and those
+/// of the sparse form's definitions in their order.
+#[derive(Debug, Clone, Default)]
+struct Constants {
+    e: Vec<[f64; 3]>,
+    definitions: Vec<f64>,
+}
+
+impl Constants {
+    fn at(&self, shape: &Shape, s: StateRef) -> f64 {
+        self.e[s.vehicle * (shape.states + 1) + s.step][s.component]
+    }
+
+    /// The recursion of [`expressions`] on the constants alone: a variable the sparse form
+    /// introduced has constant 0, its definition the constant the recursion gives.
+    fn fill(&mut self, shape: &Shape, models: &[Model], ex: &Expressions, input: &MpcInput) {
+        self.e.clear();
+        self.definitions.clear();
+        for (i, m) in models.iter().enumerate() {
+            let reference = &input.reference[i];
+            let r = |n: usize| [reference.position_m[n], reference.speed_mps[n], reference.acceleration_mps2[n]];
+            let (x0, u_prev, r0) = (input.state[i], input.previous_input_mps[i], r(0));
+            self.e.push([0, 1, 2].map(|c| x0[c] - r0[c]));
+            for n in 0..shape.states {
+                let (rn, r_next) = (r(n), r(n + 1));
+                let ar = mat_vec(&m.a, &rn);
+                let prev = *self.e.last().expect("e[0] pushed");
+                let mut next = [0.0; 3];
+                for (c, out) in next.iter_mut().enumerate() {
+                    let mut v = ar[c] + m.b[c] * u_prev - r_next[c];
+                    for (k, &pk) in prev.iter().enumerate() {
+                        if m.a[c][k] != 0.0 {
+                            v += m.a[c][k] * pk;
+                        }
+                    }
+                    *out = v;
+                }
+                if shape.formulation == Formulation::Sparse {
+                    for (c, value) in next.iter_mut().enumerate().take(2) {
+                        if !ex.e[i][n + 1][c].terms.is_empty() {
+                            self.definitions.push(*value);
+                            *value = 0.0;
+                        }
+                    }
+                }
+                self.e.push(next);
+            }
+        }
+    }
 }
 
 /// Discrete model of equation (3) with alpha = 1, beta = 0 (the command is a speed).
@@ -258,7 +287,13 @@ pub struct Triplets {
 }
 
 impl Triplets {
-    fn push(&mut self, r: usize, c: usize, v: f64) {
+    /// An empty matrix of `shape` (rows, columns); `upper` keeps only the upper triangle.
+    pub fn new(shape: (usize, usize), upper: bool) -> Self {
+        Self { shape, upper, ..Default::default() }
+    }
+
+    /// Adds `v` at (r, c); zeros are not stored.
+    pub fn push(&mut self, r: usize, c: usize, v: f64) {
         if v != 0.0 {
             let (r, c) = if self.upper && r > c { (c, r) } else { (r, c) };
             self.rows.push(r);
@@ -268,6 +303,20 @@ impl Triplets {
     }
 }
 
+/// A convex QP as the backends take it:
+/// `minimize 1/2 x' P x + q' x  subject to  A x + s = b, s in {0}^n_eq x R+^n_ineq`.
+#[derive(Debug, Clone)]
+pub struct Qp {
+    /// Rows of `a` that are equalities (the first ones); the rest are `A x <= b`.
+    pub n_eq: usize,
+    pub n_ineq: usize,
+    /// Upper triangle of the Hessian.
+    pub p: Triplets,
+    pub a: Triplets,
+    pub q: Vec<f64>,
+    pub b: Vec<f64>,
+}
+
 /// The QP of one problem shape (vehicles, dt): its structure, fixed while the shape holds,
 /// and the data of the current step (`q`, `b`), written by [`PlatoonQp::fill`].
 #[derive(Debug, Clone)]
@@ -275,6 +324,9 @@ pub struct PlatoonQp {
     shape: Shape,
     pub dt_s: f64,
     models: Vec<Model>,
+    /// The state errors' linear parts, and their constants at the current step.
+    ex: Expressions,
+    constants: Constants,
     /// Inequality rows; those in `constant_rows` involve no variable and are checked
     /// directly instead of being passed to the solver.
     rows: Vec<Row>,
@@ -282,31 +334,24 @@ pub struct PlatoonQp {
     bounds: Vec<f64>,
     /// Linear cost of each slack kind (relaxed problems).
     penalties: [f64; SLACKS],
-    /// Rows of `a` that are equalities (the first ones); the rest are `A x <= b`.
-    pub n_eq: usize,
-    pub n_ineq: usize,
-    /// Upper triangle of the Hessian, every diagonal entry present.
-    pub p: Triplets,
-    pub a: Triplets,
-    pub q: Vec<f64>,
-    pub b: Vec<f64>,
+    /// The QP; P has every diagonal entry present.
+    pub qp: Qp,
 }
 
 impl PlatoonQp {
-    /// The QP of `params` for vehicles with the lag time constants `tau_s`, stepped every
-    /// `dt_s`; `relaxed` gives the speed and gap bounds slacks ([`super::RelaxationParams`]).
-    pub fn new(params: &MpcParams, tau_s: &[f64], dt_s: f64, relaxed: bool) -> Self {
+    /// The QP of `params` in `formulation` for vehicles with the lag time constants `tau_s`,
+    /// stepped every `dt_s`; `relaxed` gives the speed and gap bounds slacks
+    /// ([`super::RelaxationParams`]).
+    pub fn new(params: &MpcParams, formulation: Formulation, tau_s: &[f64], dt_s: f64, relaxed: bool) -> Self {
         let p = params;
         let vehicles = tau_s.len();
-        let shape = Shape { formulation: p.formulation, vehicles, horizon: p.horizon, states: p.predicted_states(), relaxed };
+        let shape = Shape { formulation, vehicles, horizon: p.horizon, states: p.predicted_states(), relaxed };
         let models: Vec<Model> = tau_s.iter().map(|&tau| Model::new(dt_s, tau)).collect();
-        // Structure only: the constants of these expressions are filled per step.
-        let blank: Vec<VehicleData> = (0..vehicles).map(|_| VehicleData { x0: [0.0; 3], u_prev: 0.0, reference: None }).collect();
-        let ex = expressions(&shape, &models, &blank);
+        let ex = expressions(&shape, &models);
         let n = shape.n_vars();
         debug_assert_eq!(ex.definitions.len(), vehicles * shape.state_vars());
 
-        let mut pm = Triplets { upper: true, shape: (n, n), ..Default::default() };
+        let mut pm = Triplets::new((n, n), true);
         let w = &p.weights;
         let weight = [w.position, w.speed, w.acceleration];
         for i in 0..vehicles {
@@ -358,7 +403,7 @@ impl PlatoonQp {
         let n_eq = ex.definitions.len();
         let n_ineq = constant_rows.iter().filter(|c| !**c).count();
         let m = n_eq + n_ineq;
-        let mut am = Triplets { shape: (m, n), ..Default::default() };
+        let mut am = Triplets::new((m, n), false);
         for (row, (z, def)) in ex.definitions.iter().enumerate() {
             am.push(row, *z, 1.0);
             for &(v, k) in &def.terms {
@@ -380,7 +425,8 @@ impl PlatoonQp {
         let r = &p.relaxation;
         let penalties = [r.speed_max_penalty, r.speed_min_penalty, r.gap_min_penalty, r.gap_max_penalty];
         // Placeholders: the real q and b are written before every solve.
-        Self { shape, dt_s, models, rows, constant_rows, bounds, penalties, n_eq, n_ineq, p: pm, a: am, q: vec![0.0; n], b: vec![1.0; m] }
+        let qp = Qp { n_eq, n_ineq, p: pm, a: am, q: vec![0.0; n], b: vec![1.0; m] };
+        Self { shape, dt_s, models, ex, constants: Constants::default(), rows, constant_rows, bounds, penalties, qp }
     }
 
     /// The number of vehicles.
@@ -393,32 +439,29 @@ impl PlatoonQp {
     /// can satisfy the constraints.
     pub fn fill(&mut self, params: &MpcParams, input: &MpcInput) -> bool {
         let shape = self.shape;
-        let data: Vec<VehicleData> = (0..shape.vehicles)
-            .map(|i| VehicleData { x0: input.state[i], u_prev: input.previous_input_mps[i], reference: Some(&input.reference[i]) })
-            .collect();
-        let ex = expressions(&shape, &self.models, &data);
-        for (row, (_, def)) in ex.definitions.iter().enumerate() {
-            self.b[row] = def.c;
-        }
+        let c = &mut self.constants;
+        c.fill(&shape, &self.models, &self.ex, input);
+        let qp = &mut self.qp;
+        qp.b[..qp.n_eq].copy_from_slice(&c.definitions);
         fill_bounds(params, &shape, input, &mut self.bounds);
         let mut feasible = true;
-        let mut row = self.n_eq;
+        let mut row = qp.n_eq;
         for ((r, &bound), &constant) in self.rows.iter().zip(&self.bounds).zip(&self.constant_rows) {
-            let slack = bound - r.terms.iter().map(|&(s, coef)| coef * ex.at(s).c).sum::<f64>();
+            let slack = bound - r.terms.iter().map(|&(s, coef)| coef * c.at(&shape, s)).sum::<f64>();
             if constant {
                 feasible &= slack >= -1e-9;
             } else {
-                self.b[row] = slack;
+                qp.b[row] = slack;
                 row += 1;
             }
         }
         // q = 2 q_c * c * d(e)/dx for every cost term, and the slacks' prices.
-        self.q.iter_mut().for_each(|x| *x = 0.0);
+        qp.q.iter_mut().for_each(|x| *x = 0.0);
         for step in 1..=shape.states {
             for i in 0..shape.vehicles {
                 for (kind, &price) in self.penalties.iter().enumerate() {
                     if let Some(v) = shape.slack(i, step, kind) {
-                        self.q[v] = price;
+                        qp.q[v] = price;
                     }
                 }
             }
@@ -428,14 +471,21 @@ impl PlatoonQp {
         for i in 0..shape.vehicles {
             for step in cost_steps(params, &shape) {
                 for (component, &qc) in weight.iter().enumerate() {
-                    let e = ex.at(StateRef { vehicle: i, step, component });
-                    for &(v, k) in &e.terms {
-                        self.q[v] += 2.0 * qc * e.c * k;
+                    let at = StateRef { vehicle: i, step, component };
+                    let ec = c.at(&shape, at);
+                    for &(v, k) in &self.ex.at(at).terms {
+                        qp.q[v] += 2.0 * qc * ec * k;
                     }
                 }
             }
         }
         feasible
+    }
+
+    /// The input deviations `w` of a solution `x`, vehicle by vehicle (the condensed
+    /// form's variables).
+    pub fn input_values(&self, x: &[f64]) -> Vec<f64> {
+        (0..self.shape.vehicles).flat_map(|i| (0..self.shape.horizon).map(move |n| x[self.shape.w(i, n)])).collect()
     }
 
     /// The first speed command of each vehicle in a solution `x`: `w[0] + u_prev`.
