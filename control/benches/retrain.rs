@@ -61,7 +61,7 @@ fn main() {
         p
     };
     for (name, params) in [
-        ("net (perl): fixed point of the learned error, <= 20 evaluations per vehicle", LearnerParams::default()),
+        ("net (perl): root of the learned error, secant from the last residual", LearnerParams::default()),
         ("rls", LearnerParams { estimator: EstimatorKind::Rls, ..LearnerParams::default() }),
         ("rls, one map, feedback 1 (offset_free)", offset_free),
         ("observer", LearnerParams { estimator: EstimatorKind::Observer, ..LearnerParams::default() }),
@@ -86,12 +86,18 @@ fn prediction_s(params: LearnerParams) -> f64 {
         }
         learner.residual(&state, &[20.0; 5]);
     }
-    let physics = [19.0, 20.0, 21.0, 22.0, 23.0];
+    // As in a run: the physics commands move from step to step, and each state carries the
+    // residual applied at the step before (the fixed point starts from it).
     let n = 20_000;
+    let physics: Vec<[f64; 5]> = (0..n).map(|k| [19.0, 20.0, 21.0, 22.0, 23.0].map(|u| u + (k as f64 * 0.05).sin())).collect();
     let t = Instant::now();
     let mut sink = 0.0;
-    for _ in 0..n {
-        sink += learner.residual(&state, &physics).0[0];
+    for u in &physics {
+        let (residual, _) = learner.residual(&state, u);
+        for (v, r) in state.vehicles.iter_mut().zip(&residual) {
+            v.residual_mps = *r;
+        }
+        sink += residual[0];
     }
     assert!(sink.is_finite() && sink != 0.0, "something was learned");
     t.elapsed().as_secs_f64() / n as f64

@@ -1,5 +1,6 @@
-//! Wall time of one whole 295-step run of the default scenario: in-process, and over DDS
-//! (the nodes as separate processes, loopback only, lockstep), as `platoon run` does it.
+//! Wall time of one whole 295-step run of the default scenario: in-process (physics with
+//! each QP backend, and PERL), and over DDS (the nodes as separate processes, loopback
+//! only, lockstep), as `platoon run` does it.
 //!
 //! `cargo bench -p platoon --bench whole_run` (builds and uses the release binaries).
 
@@ -9,6 +10,8 @@ use std::time::Instant;
 use platoon_plant::metrics::percentile;
 
 use platoon::config::RunConfig;
+use platoon::controllers::Controller;
+use platoon::nodes::MPC_NODE;
 use platoon::pipeline::run;
 
 /// The median of `v`, as the other tables take it.
@@ -17,17 +20,30 @@ fn median(mut v: Vec<f64>) -> f64 {
     percentile(&v, 0.5)
 }
 
-fn main() {
-    let params = RunConfig::default().resolve().unwrap();
-    let inproc: Vec<f64> = (0..20)
+/// Wall times [s] of `runs` in-process runs of `controller` with the MPC's `backend`.
+fn in_process(controller: &str, backend: &str, runs: usize) -> Vec<f64> {
+    let mut config = RunConfig::default();
+    config.set(MPC_NODE, "solver.backend", &format!("{backend:?}"));
+    let params = config.prepare(Controller::by_name(controller).unwrap()).unwrap();
+    (0..runs)
         .map(|_| {
             let (sim, mpc) = (params.sim().unwrap(), params.mpc().unwrap());
+            let learner = Controller::by_name(controller).unwrap().learns().then(|| params.learner().unwrap());
             let t = Instant::now();
-            let record = run(sim, mpc, None).unwrap();
+            let record = run(sim, mpc, learner).unwrap();
             assert_eq!(record.states.len(), 295);
             t.elapsed().as_secs_f64()
         })
-        .collect();
+        .collect()
+}
+
+fn main() {
+    let rows = [
+        ("in-process physics, clarabel (20 runs)", in_process("physics", "clarabel", 20)),
+        ("in-process physics, active_set (20 runs)", in_process("physics", "active_set", 20)),
+        ("in-process PERL, clarabel (20 runs)", in_process("perl", "clarabel", 20)),
+        ("in-process PERL, active_set (20 runs)", in_process("perl", "active_set", 20)),
+    ];
     // `cargo bench` builds into target/release; the platoon binary sits beside this one's folder.
     let exe = std::env::current_exe().unwrap();
     let platoon = exe.parent().unwrap().parent().unwrap().join("platoon");
@@ -37,7 +53,7 @@ fn main() {
         .map(|k| {
             let t = Instant::now();
             let out = Command::new(&platoon)
-                .args(["run", "--json"])
+                .args(["run", "--json", "--no-record"])
                 .env("ROS_DOMAIN_ID", (90 + k).to_string())
                 .env_remove("PLATOON_DDS_INTERFACES")
                 .output()
@@ -55,7 +71,9 @@ fn main() {
         let (lo, hi) = (v.iter().cloned().fold(f64::MAX, f64::min), v.iter().cloned().fold(0.0, f64::max));
         println!("| {name} | {:.4} s | {lo:.4} s | {hi:.4} s |", median(v));
     };
-    row("in-process (20 runs)", inproc);
+    for (name, v) in rows {
+        row(name, v);
+    }
     row("DDS lockstep, 3 processes, start to exit (5 runs)", dds);
     row("DDS lockstep, the 295-step loop alone (5 runs)", loop_only);
 }

@@ -64,9 +64,9 @@ pub enum EstimatorKind {
     Oracle,
 }
 
-/// Iterations of the fixed point `r = -e(u + r)` at most.
+/// Secant steps towards the root of `r + e(u + r)` at most ([`cancel_error`]).
 const FIXED_POINT_ITERATIONS: usize = 20;
-/// The fixed point stops when a step changes `r` by less than this [m/s].
+/// The iteration stops when a step changes `r` by less than this [m/s].
 const FIXED_POINT_TOLERANCE_MPS: f64 = 1e-6;
 /// Intervals of the grid that brackets the root when the iteration does not settle.
 const ROOT_GRID: usize = 40;
@@ -346,22 +346,28 @@ impl TrainJob {
 }
 
 /// The `r` with `r = -e(u + r, v, last)`: the correction that cancels the predicted actuator
-/// error of the command `u + r`. The fixed-point iteration is a contraction while the
-/// learned error changes slower than the command (|de/dq| < 1) and then reaches the
-/// tolerance in a few steps. Where it does not settle (a steep learned error, e.g. around
-/// commands the samples barely cover), the root of `g(r) = r + e(u + r)` is bracketed on a
-/// grid over [-bound, bound] and bisected, the root nearest zero winning; with no root, the
-/// grid point with the smallest |g|.
+/// error of the command `u + r`, the root of `g(r) = r + e(u + r)`. From the previous step's
+/// residual (the new one differs little from it), one fixed-point step `r - g(r)`, then
+/// secant steps: the network is piecewise linear in `r`, so a secant within one linear piece
+/// lands on its root, and a few evaluations reach the tolerance where the plain fixed-point
+/// iteration needs many (it contracts only by |de/dq| per step, and not at all past 1).
+/// Where it does not settle (a steep learned error, e.g. around commands the samples barely
+/// cover), the root is bracketed on a grid over [-bound, bound] and bisected, the root
+/// nearest zero winning; with no root, the grid point with the smallest |g|.
 fn cancel_error(mut error: impl FnMut(&[f64]) -> f64, u: f64, speed: f64, last: f64, bound: f64) -> f64 {
     let mut e = |r: f64| error(&[u + r, speed, last]);
-    let mut r = 0.0;
+    let mut r0 = last.clamp(-bound, bound);
+    let mut g0 = r0 + e(r0);
+    let mut r1 = (r0 - g0).clamp(-bound, bound);
     for _ in 0..FIXED_POINT_ITERATIONS {
-        let next = (-e(r)).clamp(-bound, bound);
-        // A value held at the bound by the clamp is no fixed point of `r = -e(u + r)`.
-        if !next.is_finite() || ((next - r).abs() < FIXED_POINT_TOLERANCE_MPS && next.abs() < bound) {
-            return next;
+        // A value held at the bound by the clamp is no root.
+        if !r1.is_finite() || ((r1 - r0).abs() < FIXED_POINT_TOLERANCE_MPS && r1.abs() < bound) {
+            return r1;
         }
-        r = next;
+        let g1 = r1 + e(r1);
+        let slope = (g1 - g0) / (r1 - r0);
+        let next = if slope.is_finite() && slope != 0.0 { r1 - g1 / slope } else { r1 - g1 };
+        (r0, g0, r1) = (r1, g1, next.clamp(-bound, bound));
     }
     let mut g = |r: f64| r + e(r);
     let grid: Vec<(f64, f64)> = (0..=ROOT_GRID).map(|i| -bound + 2.0 * bound * i as f64 / ROOT_GRID as f64).map(|r| (r, g(r))).collect();
@@ -512,13 +518,13 @@ impl ResidualLearner {
         }
         let k = state.step;
         let due = self.estimator.retrains() && k > 0 && k.is_multiple_of(self.params.retrain_every_steps) && self.pending.is_none() && self.in_flight.is_none();
+        if !due {
+            return None;
+        }
         let window: Vec<Sample> = match self.params.window {
             Window::SinceRetrain => self.samples.iter().rev().take(self.since_retrain).rev().cloned().collect(),
             _ => self.samples.iter().cloned().collect(),
         };
-        if !due {
-            return None;
-        }
         if window.len() < self.params.min_samples {
             self.skipped = Some(LearnerStatus {
                 header: Header::default(),

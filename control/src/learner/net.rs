@@ -4,6 +4,7 @@
 //! 10-100x faster per retrain than candle or burn here and build in seconds (BENCHMARKS.md);
 //! nalgebra's dynamic matrices would allocate on every product of the inner loop.
 
+use multiversion::multiversion;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -120,13 +121,29 @@ struct Layer {
     b: Vec<f64>,
 }
 
+/// `sum a_k b_k` with eight partial sums: one running sum is a chain of dependent adds the
+/// processor cannot overlap; eight vectorize into one SIMD accumulator.
+#[inline(always)]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let rest: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f64>() + rest
+}
+
 impl Layer {
     /// `out = W x + b`, through a ReLU unless `last`.
+    #[inline(always)]
     fn forward(&self, x: &[f64], out: &mut Vec<f64>, last: bool) {
         out.clear();
         if self.outputs == 1 {
             // The output layer: one dot product (the general loop would run length-1 loops).
-            let z = self.b[0] + self.w.iter().zip(x).map(|(w, x)| w * x).sum::<f64>();
+            let z = self.b[0] + dot(&self.w, x);
             out.push(if last { z } else { z.max(0.0) });
             return;
         }
@@ -138,7 +155,9 @@ impl Layer {
             }
         }
         if !last {
-            out.iter_mut().for_each(|o| *o = o.max(0.0));
+            // A compare and select vectorizes where `f64::max` (NaN rules) does not; both map
+            // NaN to 0.
+            out.iter_mut().for_each(|o| *o = if *o > 0.0 { *o } else { 0.0 });
         }
     }
 }
@@ -194,6 +213,8 @@ impl Model {
     }
 
     /// [`Model::predict`] reusing `scratch`'s buffers (no allocation once they are grown).
+    /// Inlined, so [`train`]'s losses are computed in its AVX2 version.
+    #[inline(always)]
     pub fn predict_with(&self, x: &[f64], scratch: &mut Scratch) -> f64 {
         let Scratch { a, z } = scratch;
         a.clear();
@@ -206,11 +227,13 @@ impl Model {
     }
 
     /// Mean squared error over `samples` (NaN when there are none).
+    #[inline(always)]
     pub fn mse(&self, samples: &[(Vec<f64>, f64)]) -> f64 {
         if samples.is_empty() {
             return f64::NAN;
         }
-        samples.iter().map(|(x, y)| (self.predict(x) - y).powi(2)).sum::<f64>() / samples.len() as f64
+        let mut scratch = Scratch::default();
+        samples.iter().map(|(x, y)| (self.predict_with(x, &mut scratch) - y).powi(2)).sum::<f64>() / samples.len() as f64
     }
 }
 
@@ -227,6 +250,7 @@ impl Moments {
 
     /// Keras' Adam update: `lr_t = lr sqrt(1 - b2^t) / (1 - b1^t)`,
     /// `w -= lr_t m / (sqrt(v) + eps)`.
+    #[inline(always)]
     fn step(&mut self, w: &mut [f64], g: &[f64], p: &NetParams, lr_t: f64) {
         // Zipped iterators: no bounds checks, so the square roots and divisions vectorize.
         for (((w, g), m), v) in w.iter_mut().zip(g).zip(&mut self.m).zip(&mut self.v) {
@@ -258,6 +282,7 @@ impl Workspace {
     }
 
     /// Gradients of the mean squared error over `batch` (standardized units).
+    #[inline(always)]
     fn gradients(&mut self, model: &Model, xs: &[Vec<f64>], ys: &[f64], batch: &[usize]) {
         let n_layers = model.layers.len();
         self.grad_w.iter_mut().for_each(|g| g.iter_mut().for_each(|x| *x = 0.0));
@@ -284,8 +309,10 @@ impl Workspace {
                         *g += d * x;
                     }
                     if li > 0 {
-                        for ((l, w), x) in lower[li].iter_mut().zip(&layer.w).zip(&self.act[li]) {
-                            *l = if *x > 0.0 { w * d } else { 0.0 };
+                        let n = layer.inputs;
+                        let (l, w, x) = (&mut lower[li][..n], &layer.w[..n], &self.act[li][..n]);
+                        for k in 0..n {
+                            l[k] = if x[k] > 0.0 { w[k] * d } else { 0.0 };
                         }
                     }
                     continue;
@@ -297,8 +324,7 @@ impl Workspace {
                     }
                     if li > 0 {
                         // Through the ReLU of the layer below: zero where it was inactive.
-                        lower[li][j] =
-                            if xj > 0.0 { layer.w[j * layer.outputs..(j + 1) * layer.outputs].iter().zip(d_out).map(|(w, d)| w * d).sum() } else { 0.0 };
+                        lower[li][j] = if xj > 0.0 { dot(&layer.w[j * layer.outputs..(j + 1) * layer.outputs], d_out) } else { 0.0 };
                     }
                 }
             }
@@ -306,9 +332,13 @@ impl Workspace {
     }
 }
 
-/// Trains on `samples` (input row, target). Starts from `warm` when given (keeping its
+/// Trains on `samples` (input row, target). Compiled also for AVX2, chosen at run time
+/// where the processor has it: twice the lanes of the SSE2 baseline; without fused
+/// multiply-adds and with the same order of operations, so the results are bit-identical
+/// either way. Starts from `warm` when given (keeping its
 /// scalers, so its weights stay meaningful), else from a fresh Glorot initialization drawn
 /// from `seed`. The same samples, parameters and seed give bit-identical results.
+#[multiversion(targets("x86_64+avx2"))]
 pub fn train(samples: &[(Vec<f64>, f64)], params: &NetParams, warm: Option<&Model>, seed: u64) -> Trained {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let inputs = samples.first().map_or(warm.map_or(1, Model::inputs), |s| s.0.len());
