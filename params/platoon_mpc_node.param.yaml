@@ -33,10 +33,10 @@ platoon_mpc_node:
     accel_min_mps2: -5.0
     # a_max of (22). Range: [0, 100] m/s^2.
     accel_max_mps2: 5.0
-    # QP formulation: `sparse` or `condensed` (BENCHMARKS.md: why sparse is the default). Range: one of sparse, condensed.
+    # How Clarabel poses the QP: `sparse` or `condensed` (BENCHMARKS.md: why sparse is the default). The active-set backend always solves the condensed form. Range: one of sparse, condensed.
     formulation: "sparse"
     solver:
-      # QP solver of the hard problem: `auto`, `clarabel` or `active_set`. Range: one of auto, clarabel, active_set.
+      # QP solver of the hard problem: `auto` (active_set where it applies, else clarabel), `clarabel` (the reference) or `active_set` (BENCHMARKS.md). Range: one of auto, clarabel, active_set.
       backend: "auto"
       # Active-set backend: start from the previous step's active set.
       warm_start: true

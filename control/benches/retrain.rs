@@ -1,5 +1,5 @@
-//! Retrain time of the default network (3 inputs, 64 ReLU, 1 output; 100 epochs, batch 32,
-//! validation split 0.2) for W samples, and the learner's prediction time per step for 5
+//! Retrain time of the default network (3 inputs, 64 ReLU, 1 output; batch 32, validation
+//! split 0.2) for W samples, with the default 25 epochs and the paper's 100 (Table 3), and the learner's prediction time per step for 5
 //! vehicles (the fixed-point correction included), with each estimator.
 //!
 //! `cargo bench -p platoon_control --bench retrain`
@@ -35,20 +35,23 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
-    println!("| W (samples) | median retrain | min | runs |");
-    println!("|---|---|---|---|");
-    for (w, runs) in [(20, 50), (80, 50), (200, 20), (400, 20), (2000, 7)] {
-        let data = samples(w, 1);
-        let times: Vec<f64> = (0..runs)
-            .map(|i| {
-                let t = Instant::now();
-                let trained = net::train(&data, &NetParams::default(), None, i);
-                assert!(trained.train_loss.is_finite());
-                t.elapsed().as_secs_f64()
-            })
-            .collect();
-        let min = times.iter().cloned().fold(f64::MAX, f64::min);
-        println!("| {w} | {:.2} ms | {:.2} ms | {runs} |", median(times) * 1e3, min * 1e3);
+    println!("| W (samples) | epochs | median retrain | min | runs |");
+    println!("|---|---|---|---|---|");
+    for epochs in [25, 100] {
+        let params = NetParams { epochs, ..NetParams::default() };
+        for (w, runs) in [(20, 50), (80, 50), (200, 20), (400, 20), (2000, 7)] {
+            let data = samples(w, 1);
+            let times: Vec<f64> = (0..runs)
+                .map(|i| {
+                    let t = Instant::now();
+                    let trained = net::train(&data, &params, None, i);
+                    assert!(trained.train_loss.is_finite());
+                    t.elapsed().as_secs_f64()
+                })
+                .collect();
+            let min = times.iter().cloned().fold(f64::MAX, f64::min);
+            println!("| {w} | {epochs} | {:.2} ms | {:.2} ms | {runs} |", median(times) * 1e3, min * 1e3);
+        }
     }
 
     // Prediction: one step of the learner for 5 vehicles with what it learned from 40 steps.

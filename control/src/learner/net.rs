@@ -147,9 +147,12 @@ impl Layer {
             out.push(if last { z } else { z.max(0.0) });
             return;
         }
-        out.extend_from_slice(&self.b);
-        for (j, &xj) in x.iter().enumerate() {
-            let col = &self.w[j * self.outputs..(j + 1) * self.outputs];
+        // The bias with the first input's term, then the others': no copy of the bias first
+        // (a call to memcpy per sample), the same sums in the same order.
+        let (first, rest) = self.w.split_at(self.outputs);
+        out.extend(self.b.iter().zip(first).map(|(b, w)| b + w * x[0]));
+        for (j, &xj) in x.iter().enumerate().skip(1) {
+            let col = &rest[(j - 1) * self.outputs..j * self.outputs];
             for (o, w) in out.iter_mut().zip(col) {
                 *o += w * xj;
             }
@@ -289,7 +292,10 @@ impl Workspace {
         self.grad_b.iter_mut().for_each(|g| g.iter_mut().for_each(|x| *x = 0.0));
         let scale = 2.0 / batch.len() as f64;
         for &i in batch {
-            self.act[0].copy_from_slice(&xs[i]);
+            // Element by element: a copy of a few values is cheaper than a call to memcpy.
+            for (a, x) in self.act[0].iter_mut().zip(&xs[i]) {
+                *a = *x;
+            }
             for (li, layer) in model.layers.iter().enumerate() {
                 let (before, after) = self.act.split_at_mut(li + 1);
                 layer.forward(&before[li], &mut after[0], li + 1 == n_layers);
