@@ -1,4 +1,4 @@
-//! Load over DDS, bounded: a 100-vehicle platoon for 3000 lockstep steps, and 10 platoons
+//! Load over DDS, bounded: a 100-vehicle platoon for 20000 lockstep steps, and 10 platoons
 //! at once in parallel domains. Nothing is lost, memory stays flat, and each run gives the
 //! metrics it gives alone. Step times and memory are reported (BENCHMARKS.md has them
 //! from `cargo bench -p platoon --bench load`).
@@ -13,16 +13,16 @@ fn json(out: &std::process::Output) -> Value {
 }
 
 #[test]
-fn a_100_vehicle_platoon_runs_3000_lockstep_steps_over_dds_without_loss_in_flat_memory() {
+fn a_100_vehicle_platoon_runs_20000_lockstep_steps_over_dds_without_loss_in_flat_memory() {
     let args =
-        ["run", "--no-record", "--json", "--controller", "perl", "--set", "sim_node.scenario.idm.vehicles=101", "--set", "sim_node.scenario.idm.rows=3006"];
+        ["run", "--no-record", "--json", "--controller", "perl", "--set", "sim_node.scenario.idm.vehicles=101", "--set", "sim_node.scenario.idm.rows=20006"];
     let run = json(&common::isolated(87, &common::bin("platoon"), &args));
-    assert_eq!(run["steps"], 3000);
+    assert_eq!(run["steps"], 20000);
     let d = &run["sim_diagnostics"];
     // Every reliable message arrived once, in time: no resend, no missing command or residual.
     for (key, want) in [
-        ("commands_received", "3000"),
-        ("residuals_received", "3000"),
+        ("commands_received", "20000"),
+        ("residuals_received", "20000"),
         ("state_resends", "0"),
         ("commands_missing", "0"),
         ("residuals_missing", "0"),
@@ -33,7 +33,10 @@ fn a_100_vehicle_platoon_runs_3000_lockstep_steps_over_dds_without_loss_in_flat_
     }
     eprintln!("step time: median {} ms, p99 {} ms, max {} ms", d["step_time_p50_ms"], d["step_time_p99_ms"], d["step_time_max_ms"]);
     // Memory: whatever the start-up and warm-up take (buffers for 21 KB messages), the
-    // second half adds little; keeping each step's messages would add over 30 MB.
+    // second half adds little; keeping each step's messages would add over 300 MB. RustDDS
+    // frees a writer's sent samples on a 6 s timer, so what it holds grows with the message
+    // rate for the first seconds: each half of the run is longer than that (20000 steps at
+    // under 1 ms each).
     let memory = run["memory"].as_array().unwrap();
     assert_eq!(memory.len(), 3, "{memory:?}");
     for m in memory {

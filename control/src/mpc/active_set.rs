@@ -29,7 +29,7 @@
 //! the steps) and the rows checked again, so the solution is the exact KKT point of its
 //! active set up to rounding.
 
-use super::qp::{Qp, Triplets};
+use super::qp::{merge_terms, Qp, Triplets};
 use super::{BackendSolution, MpcError, QpBackend, SolveStatus};
 
 /// Settings of the active-set solver.
@@ -346,16 +346,7 @@ impl ActiveSetBackend {
         let mut row_blocks = Vec::with_capacity(m);
         let mut block_rows = vec![Vec::new(); ranges.len()];
         for (r, e) in entries.iter_mut().enumerate() {
-            e.sort_by_key(|t| t.0);
-            e.dedup_by(|b, a| {
-                if a.0 == b.0 {
-                    a.1 += b.1;
-                    true
-                } else {
-                    false
-                }
-            });
-            e.retain(|t| t.1 != 0.0);
+            merge_terms(e);
             let mut touched: Vec<usize> = e.iter().map(|t| block_of[t.0]).collect();
             touched.dedup();
             for &b in &touched {

@@ -96,18 +96,24 @@ impl Expr {
                 terms.extend(e.terms.iter().map(|&(v, k)| (v, s * k)));
             }
         }
-        terms.sort_by_key(|t| t.0);
-        terms.dedup_by(|b, a| {
-            if a.0 == b.0 {
-                a.1 += b.1;
-                true
-            } else {
-                false
-            }
-        });
-        terms.retain(|t| t.1 != 0.0);
+        merge_terms(&mut terms);
         Self { terms }
     }
+}
+
+/// Sorts sparse `(index, coefficient)` terms by index, adds those of equal index and drops
+/// zeros.
+pub(crate) fn merge_terms(terms: &mut Vec<(usize, f64)>) {
+    terms.sort_by_key(|t| t.0);
+    terms.dedup_by(|b, a| {
+        if a.0 == b.0 {
+            a.1 += b.1;
+            true
+        } else {
+            false
+        }
+    });
+    terms.retain(|t| t.1 != 0.0);
 }
 
 /// State errors of all vehicles and steps as expressions, plus the state variables the
