@@ -124,6 +124,8 @@ fn a_warm_start_from_the_solution_needs_no_iteration() {
     let first = backend.solve(&problem).unwrap();
     assert!(first.iterations > 0);
     let x = first.x.to_vec();
+    // x0 + x1 <= 1 holds with equality at the solution; x0 >= 0 does not.
+    assert_eq!(backend.active_rows(), [0]);
     let again = backend.solve(&problem).unwrap();
     assert_eq!((again.status, again.iterations), (SolveStatus::Solved, 0));
     assert_close(again.x, &x, 1e-15);
