@@ -1,7 +1,10 @@
 //! MPC solve time per step, median and p99, for I followers and horizon N, for each QP
 //! backend and formulation, in one run so the ratios are fair. Closed loop on the built-in
 //! IDM scenario (I + 1 vehicles, quadratic actuator error), so the solver sees realistic
-//! data. The time is `MpcCore::solve`'s own: the QP's data update and the solve.
+//! data. The time is `MpcCore::solve`'s own: the QP's data update and the solve. A second
+//! table drives the leader's speed through a swing of +-15 m/s (up to 19 m/s^2 asked of the
+//! followers, against limits of +-5), so many constraints are active and change every step:
+//! the active-set backend's hard case.
 //!
 //! `cargo bench -p platoon_control --bench mpc_solve [-- I,N ...]`
 
@@ -10,8 +13,11 @@ use platoon_plant::metrics::percentile;
 use platoon_plant::SimNodeParams;
 
 /// Solve times [s] of a closed-loop run of `steps` steps, and the mean iterations.
-fn run(followers: usize, horizon: usize, backend: Backend, formulation: Formulation, steps: u64) -> (Vec<f64>, f64) {
+fn run(followers: usize, horizon: usize, backend: Backend, formulation: Formulation, steps: u64, swing: bool) -> (Vec<f64>, f64) {
     let mut p = SimNodeParams::default();
+    if swing {
+        p.scenario.idm.leader_amplitude_mps = 15.0;
+    }
     p.scenario.idm.vehicles = followers + 1;
     p.scenario.idm.rows = steps as usize + horizon + 1;
     p.sim.steps = steps;
@@ -50,12 +56,23 @@ fn main() {
             }
         }
     }
-    let variants = [(Backend::Clarabel, Formulation::Sparse), (Backend::Clarabel, Formulation::Condensed), (Backend::ActiveSet, Formulation::Condensed)];
     // Warm the CPU and caches so the first row is measured like the others.
-    run(4, 5, Backend::Clarabel, Formulation::Sparse, 300);
+    run(4, 5, Backend::Clarabel, Formulation::Sparse, 300, false);
+    for swing in [false, true] {
+        if swing {
+            println!();
+            println!("Leader swinging by +-15 m/s:");
+            println!();
+        }
+        table(&sizes, swing);
+    }
+}
+
+fn table(sizes: &[(usize, usize)], swing: bool) {
+    let variants = [(Backend::Clarabel, Formulation::Sparse), (Backend::Clarabel, Formulation::Condensed), (Backend::ActiveSet, Formulation::Condensed)];
     println!("| I | N | backend | formulation | steps | median | p99 | mean iterations |");
     println!("|---|---|---|---|---|---|---|---|");
-    for (i, n) in sizes {
+    for &(i, n) in sizes {
         for (backend, f) in variants {
             // Bounded work per row: fewer steps for the big problems.
             let steps = if i * n >= 2000 {
@@ -65,7 +82,7 @@ fn main() {
             } else {
                 300
             };
-            let (t, it) = run(i, n, backend, f, steps);
+            let (t, it) = run(i, n, backend, f, steps, swing);
             let formulation = if f == Formulation::Sparse { "sparse" } else { "condensed" };
             println!(
                 "| {i} | {n} | {} | {formulation} | {steps} | {:.1} us | {:.1} us | {it:.1} |",

@@ -314,3 +314,31 @@ fn a_warm_started_closed_loop_gives_the_cold_solutions() {
     }
     assert!(warm_iterations <= cold_iterations, "warm {warm_iterations}, cold {cold_iterations}");
 }
+
+#[test]
+fn auto_takes_the_active_set_where_it_applies_and_clarabel_elsewhere_and_a_forced_one_is_refused() {
+    use platoon_control::mpc::{Backend, MpcCore};
+    let mut rng = ChaCha8Rng::seed_from_u64(18);
+    let (mut params, mut input) = random_problem(&mut rng);
+    // Two followers or more, and a reference long enough for the terminal state.
+    while input.state.len() < 2 || !params.constrain_terminal_state {
+        (params, input) = random_problem(&mut rng);
+    }
+    let core = |params: &MpcParams, backend| {
+        let mut core = MpcCore::new(MpcParams { solver: SolverParams { backend, ..params.solver }, ..params.clone() }).unwrap();
+        let result = core.solve(&input).map(|_| ());
+        (core.backend(), result)
+    };
+    // The paper's control change with the terminal state constrained: the last inputs share
+    // one cost, and x[N]'s acceleration bounds involve each of them.
+    let semidefinite = MpcParams { control_change_cost: ControlChangeCost::SquareOfSum, constrain_terminal_state: true, ..params.clone() };
+    let (backend, result) = core(&semidefinite, Backend::Auto);
+    assert_eq!((backend, result), (Some((Backend::Clarabel, Formulation::Sparse)), Ok(())));
+    let (_, result) = core(&semidefinite, Backend::ActiveSet);
+    let error = result.unwrap_err();
+    assert_eq!(error.key(), Some("solver.backend"), "{error}");
+    assert!(error.to_string().contains("singular"), "{error}");
+    let definite = MpcParams { control_change_cost: ControlChangeCost::SumOfSquares, ..semidefinite };
+    assert_eq!(core(&definite, Backend::Auto), (Some((Backend::ActiveSet, Formulation::Condensed)), Ok(())));
+    assert_eq!(core(&definite, Backend::Clarabel), (Some((Backend::Clarabel, Formulation::Sparse)), Ok(())));
+}
