@@ -116,6 +116,22 @@ fn a_semidefinite_block_is_accepted_only_where_no_row_reaches_it() {
 }
 
 #[test]
+fn an_indefinite_hessian_is_refused_and_the_iteration_limit_is_reported() {
+    // -x0^2 is not convex: no factor, with or without rows.
+    let indefinite = qp(2, &[(0, 0, -1.0), (1, 1, 1.0)], &[0.0; 2], &[vec![(1, 1.0)]], &[1.0]);
+    assert!(matches!(ActiveSetBackend::new(&indefinite, SETTINGS), Err(NotApplicable::Singular(0))));
+    // The box projection needs one change of the active set per clamped coordinate.
+    let p: Vec<_> = (0..4).map(|i| (i, i, 1.0)).collect();
+    let rows: Vec<_> = (0..4).map(|i| vec![(i, 1.0)]).collect();
+    let problem = qp(4, &p, &[-2.0; 4], &rows, &[1.0; 4]);
+    let mut limited = ActiveSetBackend::new(&problem, ActiveSetSettings { max_iter: 2, ..SETTINGS }).unwrap();
+    assert_eq!(limited.solve(&problem).unwrap().status, SolveStatus::MaxIterations);
+    let (status, x, iterations) = solve(&problem);
+    assert_eq!((status, iterations), (SolveStatus::Solved, 4));
+    assert_close(&x, &[1.0; 4], 1e-14);
+}
+
+#[test]
 fn a_warm_start_from_the_solution_needs_no_iteration() {
     let p = [(0, 0, 1.0), (1, 1, 1.0)];
     let rows = [vec![(0, 1.0), (1, 1.0)], vec![(0, -1.0)]];

@@ -48,7 +48,8 @@ pub struct ActiveSetSettings {
 pub enum NotApplicable {
     #[error("the QP has {0} equality rows; the active-set backend solves the condensed form, which has none")]
     Equalities(usize),
-    #[error("the Hessian is singular in variable {0}, which a constraint involves")]
+    /// Singular in a variable a row involves, or not semidefinite at all.
+    #[error("the Hessian is singular in variable {0}, which a constraint involves, or indefinite there")]
     Singular(usize),
 }
 
@@ -371,7 +372,8 @@ impl ActiveSetBackend {
                     let scale = (0..size).map(|i| h[i * size + i].abs()).fold(1.0, f64::max);
                     let mut regularized = h.clone();
                     (0..size).for_each(|i| regularized[i * size + i] += 10.0 * SINGULAR_PIVOT * scale);
-                    let chol = cholesky(&regularized, size).expect("a regularized block is definite");
+                    // Still no factor: H is not even semidefinite there (the QP is not convex).
+                    let chol = cholesky(&regularized, size).map_err(|p| NotApplicable::Singular(external[range.start + p]))?;
                     Block { start: range.start, size, chol, semidefinite: Some(h) }
                 }
             };
