@@ -13,9 +13,10 @@
 //! violated row `p` (by distance `(a'x - b)/|a|`) and moves x along `-z`,
 //! `z = H^-1 a_p - Y_W S^-1 A_W H^-1 a_p` (`Y_W = H^-1 A_W'`, `S = A_W H^-1 A_W'`) until `p`
 //! holds (full step: `p` joins W) or a multiplier of W reaches zero (partial step: that
-//! row leaves W). When no step of any length helps, no `x` satisfies the rows: the QP is
-//! primal infeasible, which the method detects exactly rather than by a certificate
-//! tolerance. Without a violated row the iterate is optimal.
+//! row leaves W). When no step of any length helps (`a_p` depends on the active rows and no
+//! multiplier can make room), no `x` satisfies the rows: the QP is primal infeasible, found
+//! from the rows' geometry rather than from an approximate certificate. Without a violated
+//! row the iterate is optimal.
 //!
 //! Cost. `H^-1` is applied per block with its Cholesky factor, computed once per problem
 //! structure (H does not change from step to step). A row touches one or two blocks (a
