@@ -82,10 +82,10 @@ fn weight_set_mid_run(name: &str, refusals: &[(String, Vec<&str>)], accept: &str
     let dir = std::env::temp_dir().join(format!("platoon-live-params-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let (changed, baseline) = (dir.join("changed.mcap"), dir.join("baseline.mcap"));
-    // 12000 steps of the IDM scenario take several seconds in lockstep over DDS (about
-    // 0.7 ms per step, the exchange of messages more than the solve), so the change lands
-    // mid-run.
-    let run = "\"$BIN/platoon\" run --set sim_node.scenario.idm.rows=12007 --set platoon_mpc_node.horizon=30";
+    // 20000 steps of the IDM scenario take over 10 s in lockstep over DDS (about 0.7 ms per
+    // step, the exchange of messages more than the solve), so the change lands mid-run even
+    // after the refusals, each of which first discovers the node.
+    let run = "\"$BIN/platoon\" run --set sim_node.scenario.idm.rows=20007 --set platoon_mpc_node.horizon=30";
     let script = format!(
         r#"
 {run} --record {changed} >/dev/null &
@@ -143,9 +143,11 @@ cat refused.txt >&2
 fn param_get_list_dump_and_load_work_on_a_running_node() {
     let dir = common::scratch("param_verbs");
     std::fs::write(dir.join("load.yaml"), "/platoon_mpc_node:\n  ros__parameters:\n    weights:\n      speed: 20\n      position: -1.0\n").unwrap();
+    // In real time, 200 steps of 0.1 s: the run outlasts the six verbs (each first discovers
+    // the node) however fast the steps are computed.
     let script = format!(
         r#"cd {dir}
-"$BIN/platoon" run --no-record --set sim_node.scenario.idm.rows=12007 --set platoon_mpc_node.horizon=30 --set platoon_mpc_node.weights.position=0.25 > run.out 2> run.err &
+"$BIN/platoon" run --no-record --set sim_node.timing.mode=real_time --set sim_node.scenario.idm.rows=231 --set platoon_mpc_node.horizon=30 --set platoon_mpc_node.weights.position=0.25 > run.out 2> run.err &
 RUN=$!
 "$BIN/platoon" param dump /platoon_mpc_node > dump.yaml || exit 31
 "$BIN/platoon" param get /platoon_mpc_node horizon > get.txt || exit 32
@@ -172,7 +174,7 @@ wait $RUN || exit 37
     assert_eq!(read("get.txt"), "Integer value is: 30\n0.25\n");
     assert!(read("missing.err").contains("no parameter `no.such.parameter`"), "{}", read("missing.err"));
     let list = read("list.txt");
-    assert!(list.lines().any(|l| l == "scenario.idm.rows: 12007") && list.lines().any(|l| l == "timing.mode: \"lockstep\""), "{list}");
+    assert!(list.lines().any(|l| l == "scenario.idm.rows: 231") && list.lines().any(|l| l == "timing.mode: \"real_time\""), "{list}");
     assert!(!list.contains("Double(") && !list.contains("Integer("), "{list}");
 
     let load = read("load.out");
