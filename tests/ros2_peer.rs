@@ -112,7 +112,12 @@ wait $MONITOR || exit 32
     let complete = recorded.iter().find(|l| l["msg"].as_str().is_some_and(|m| m.starts_with("run complete"))).map(stamp).expect("the simulator's last log");
     let missed: Vec<&Value> = recorded.iter().filter(|l| l["name"] != "platoon_recorder" && stamp(l) <= complete && !logs.contains(l)).collect();
     assert!(missed.is_empty(), "rclpy missed /rosout entries: {missed:?}");
-    assert!(logs.iter().filter(|l| l["name"] != "ros2_monitor").all(|l| recorded.contains(l)), "rclpy's /rosout entries differ from the recorded ones");
+    // Up to the simulator's last log, in the order rclpy received them, every entry is in the
+    // bag; what comes after may be logged as the recorder closes it (its own last line, the
+    // nodes' lines as they stop), and the monitor may still be listening then.
+    let end = logs.iter().position(|l| l["msg"].as_str().is_some_and(|m| m.starts_with("run complete"))).expect("rclpy got the simulator's last log");
+    let extra: Vec<&Value> = logs[..=end].iter().filter(|l| l["name"] != "ros2_monitor" && !recorded.contains(l)).collect();
+    assert!(extra.is_empty(), "rclpy's /rosout entries the recorder does not have: {extra:?}");
     // QoS as documented: /clock is best effort, so a reliable subscriber never matches it.
     assert_eq!(got("/clock reliable").len(), 0);
     std::fs::remove_dir_all(&dir).ok();
