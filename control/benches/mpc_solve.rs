@@ -83,10 +83,10 @@ fn table(sizes: &[(usize, usize)], swing: bool) {
                 300
             };
             let (t, it) = run(i, n, backend, f, steps, swing);
-            let formulation = if f == Formulation::Sparse { "sparse" } else { "condensed" };
             println!(
-                "| {i} | {n} | {} | {formulation} | {steps} | {:.1} us | {:.1} us | {it:.1} |",
-                backend.name(),
+                "| {i} | {n} | {} | {} | {steps} | {:.1} us | {:.1} us | {it:.1} |",
+                param_schema::spelled(&backend),
+                param_schema::spelled(&f),
                 percentile(&t, 0.5) * 1e6,
                 percentile(&t, 0.99) * 1e6
             );

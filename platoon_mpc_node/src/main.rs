@@ -69,7 +69,10 @@ async fn main() -> anyhow::Result<()> {
     let commands = node.publisher::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let name = node.args.fully_qualified_name();
-    node.log(LogLevel::Info, &format!("horizon {}, solver backend {}, waiting for platoon/state", params.horizon, params.solver.backend.name()));
+    node.log(
+        LogLevel::Info,
+        &format!("horizon {}, solver backend {}, waiting for platoon/state", params.horizon, param_schema::spelled(&params.solver.backend)),
+    );
     // The backend `auto` chose, said once per problem shape.
     let mut backend_said = None;
 
@@ -140,7 +143,7 @@ async fn main() -> anyhow::Result<()> {
                                 &format!(
                                     "step {step}: {} vehicles, QP solved by {} in the {} form",
                                     state.vehicles.len(),
-                                    backend.name(),
+                                    param_schema::spelled(&backend),
                                     param_schema::spelled(&form)
                                 ),
                             );

@@ -439,18 +439,27 @@ fn all_slacks(s: &Structure, st: &mut State, b: &[f64]) {
     }
 }
 
-/// Re-forms the active rows' equality problem from `x0`: `lambda = S^-1 (A_W x0 - b_W)`,
-/// `x = x0 - Y_W lambda`, and every slack.
-fn refresh(s: &Structure, st: &mut State, b: &[f64]) {
+/// The multipliers of the active rows' equality problem: `lambda = S^-1 (A_W x0 - b_W)`.
+fn multipliers(s: &Structure, st: &mut State, b: &[f64]) {
     st.lambda.clear();
     st.lambda.extend(st.active.iter().map(|&r| s.dot(r, &st.x0) - b[r]));
     st.factor.forward(&mut st.lambda);
     st.factor.backward(&mut st.lambda);
+}
+
+/// The point of those multipliers, `x = x0 - Y_W lambda`, and every slack.
+fn point(s: &Structure, st: &mut State, b: &[f64]) {
     st.x.copy_from_slice(&st.x0);
     for ((&r, y), &l) in st.active.iter().zip(&st.ys).zip(&st.lambda) {
         s.add_blocks(r, -l, y, &mut st.x);
     }
     all_slacks(s, st, b);
+}
+
+/// Re-forms the active rows' equality problem from `x0`: multipliers, point and slacks.
+fn refresh(s: &Structure, st: &mut State, b: &[f64]) {
+    multipliers(s, st, b);
+    point(s, st, b);
 }
 
 /// Removes the active row at position `k`.
@@ -462,15 +471,19 @@ fn drop_active(st: &mut State, k: usize) {
     st.spare.push(st.ys.remove(k));
 }
 
-/// `u = A_W y` for the active rows into `st.u`, then `l = L^-1 u` (kept in `st.u`) and
-/// `r = S^-1 u` into `st.r`.
-fn project(s: &Structure, st: &mut State) {
+/// `y = H^-1 a_p` into `st.y`, `u = A_W y` for the active rows, `l = L^-1 u` (kept in
+/// `st.u`) and `r = S^-1 u` into `st.r`. Returns `a_p' y` and the pivot
+/// `d^2 = a_p' y - l' l` that appending `p` to S's factor would take.
+fn project(s: &Structure, st: &mut State, p: usize) -> (f64, f64) {
+    s.solve_row(p, &mut st.y);
     st.u.clear();
     st.u.extend(st.active.iter().map(|&r| s.dot(r, &st.y)));
     st.factor.forward(&mut st.u);
     st.r.clear();
     st.r.extend_from_slice(&st.u);
     st.factor.backward(&mut st.r);
+    let ay = s.dot(p, &st.y);
+    (ay, ay - st.u.iter().map(|l| l * l).sum::<f64>())
 }
 
 /// Makes row `p` active with the factor row `l = st.u` and pivot `d`; `st.y` holds
@@ -486,13 +499,11 @@ fn append(s: &Structure, st: &mut State, p: usize, d: f64, lambda: f64) {
 }
 
 /// The warm start: the previous active rows that are independent, minus those whose
-/// multipliers of the equality problem are negative, as the starting dual-feasible point.
+/// multipliers of the equality problem are negative, as the starting dual-feasible point
+/// (its multipliers computed; its point not yet).
 fn warm_start(s: &Structure, st: &mut State, b: &[f64], previous: &[usize]) {
     for &p in previous {
-        s.solve_row(p, &mut st.y);
-        project(s, st);
-        let ay = s.dot(p, &st.y);
-        let d2 = ay - st.u.iter().map(|l| l * l).sum::<f64>();
+        let (ay, d2) = project(s, st, p);
         if d2 > DEPENDENT * ay {
             append(s, st, p, d2.sqrt(), 0.0);
         } else {
@@ -500,10 +511,7 @@ fn warm_start(s: &Structure, st: &mut State, b: &[f64], previous: &[usize]) {
         }
     }
     loop {
-        st.lambda.clear();
-        st.lambda.extend(st.active.iter().map(|&r| s.dot(r, &st.x0) - b[r]));
-        st.factor.forward(&mut st.lambda);
-        st.factor.backward(&mut st.lambda);
+        multipliers(s, st, b);
         let most_negative = st.lambda.iter().enumerate().filter(|(_, l)| **l < 0.0).min_by(|a, b| a.1.total_cmp(b.1)).map(|(k, _)| k);
         match most_negative {
             Some(k) => drop_active(st, k),
@@ -546,7 +554,7 @@ fn solve(s: &Structure, settings: &ActiveSetSettings, st: &mut State, q: &[f64],
     st.x.copy_from_slice(&st.x0);
     if !previous.is_empty() {
         warm_start(s, st, b, &previous);
-        refresh(s, st, b);
+        point(s, st, b);
     } else {
         all_slacks(s, st, b);
     }
@@ -572,10 +580,7 @@ fn solve(s: &Structure, settings: &ActiveSetSettings, st: &mut State, q: &[f64],
                 st.y.iter_mut().for_each(|x| *x = 0.0);
                 return (SolveStatus::MaxIterations, iterations);
             }
-            s.solve_row(p, &mut st.y);
-            project(s, st);
-            let ay = s.dot(p, &st.y);
-            let d2 = ay - st.u.iter().map(|l| l * l).sum::<f64>();
+            let (ay, d2) = project(s, st, p);
             // z = H^-1 a_p - Y_W r on the blocks of p and of the active rows.
             for &b in &s.row_blocks[p] {
                 st.block_mark[b] = true;
@@ -602,7 +607,8 @@ fn solve(s: &Structure, settings: &ActiveSetSettings, st: &mut State, q: &[f64],
             }
             let t = full.min(partial);
             if !t.is_finite() {
-                clear_scratch(s, st);
+                st.y.iter_mut().for_each(|x| *x = 0.0);
+                clear_z(s, st);
                 return (SolveStatus::Infeasible, iterations);
             }
             if full.is_finite() {
@@ -626,12 +632,7 @@ fn solve(s: &Structure, settings: &ActiveSetSettings, st: &mut State, q: &[f64],
             }
             st.lambda.iter_mut().zip(&st.r).for_each(|(l, r)| *l -= t * r);
             lambda_p += t;
-            for &b in &st.touched {
-                let range = s.range(b);
-                st.z[range].iter_mut().for_each(|x| *x = 0.0);
-                st.block_mark[b] = false;
-            }
-            st.touched.clear();
+            clear_z(s, st);
             if full <= partial {
                 append(s, st, p, d2.sqrt(), lambda_p);
                 break;
@@ -642,9 +643,8 @@ fn solve(s: &Structure, settings: &ActiveSetSettings, st: &mut State, q: &[f64],
     }
 }
 
-/// Zeroes the scratch vectors after an early return.
-fn clear_scratch(s: &Structure, st: &mut State) {
-    st.y.iter_mut().for_each(|x| *x = 0.0);
+/// Zeroes `z` on the blocks it touched, and forgets them.
+fn clear_z(s: &Structure, st: &mut State) {
     for &b in &st.touched {
         let range = s.range(b);
         st.z[range].iter_mut().for_each(|x| *x = 0.0);

@@ -87,17 +87,6 @@ pub enum Backend {
     ActiveSet,
 }
 
-impl Backend {
-    /// As parameters and reports name it.
-    pub fn name(self) -> &'static str {
-        match self {
-            Backend::Auto => "auto",
-            Backend::Clarabel => "clarabel",
-            Backend::ActiveSet => "active_set",
-        }
-    }
-}
-
 /// Solver settings exposed as parameters; the rest keep Clarabel's defaults.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
@@ -550,9 +539,8 @@ pub const RELAXED_MAX_STEP_FRACTION: f64 = 0.99;
 struct Stage {
     qp: qp::PlatoonQp,
     backend: Box<dyn QpBackend>,
-    /// The backend that solves it, `clarabel` or `active_set`, and the form it solves.
+    /// The backend that solves it: `clarabel` or `active_set`.
     name: Backend,
-    formulation: Formulation,
 }
 
 impl Stage {
@@ -563,7 +551,7 @@ impl Stage {
             let qp = qp::PlatoonQp::new(params, Formulation::Condensed, tau_s, dt_s, false);
             let settings = active_set::ActiveSetSettings { max_iter: solver.active_set_max_iter, tol_feas: solver.tol_feas, warm_start: solver.warm_start };
             match active_set::ActiveSetBackend::new(&qp.qp, settings) {
-                Ok(backend) => return Ok(Self { qp, backend: Box::new(backend), name: Backend::ActiveSet, formulation: Formulation::Condensed }),
+                Ok(backend) => return Ok(Self { qp, backend: Box::new(backend), name: Backend::ActiveSet }),
                 Err(e) if solver.backend == Backend::ActiveSet => {
                     return Err(RangeError { key: "solver.backend".into(), value: "active_set".into(), allowed: format!("auto or clarabel here: {e}") }.into())
                 }
@@ -582,7 +570,7 @@ impl Stage {
             solver.max_step_fraction = solver.max_step_fraction.min(RELAXED_MAX_STEP_FRACTION);
         }
         let backend = Box::new(clarabel::ClarabelBackend::new(&qp.qp, &solver)?);
-        Ok(Self { qp, backend, name: Backend::Clarabel, formulation: params.formulation })
+        Ok(Self { qp, backend, name: Backend::Clarabel })
     }
 
     /// The status and, when usable, the first commands, with the iterations used.
@@ -629,7 +617,7 @@ impl MpcCore {
     /// The backend solving the hard problem (`clarabel` or `active_set`) and the form it
     /// solves, once a first input has set the problem up.
     pub fn backend(&self) -> Option<(Backend, Formulation)> {
-        self.prepared.as_ref().map(|p| (p.hard.name, p.hard.formulation))
+        self.prepared.as_ref().map(|p| (p.hard.name, p.hard.qp.formulation()))
     }
 
     fn tau_for(&self, vehicles: usize) -> Result<Vec<f64>, MpcError> {

@@ -440,6 +440,11 @@ impl PlatoonQp {
         self.shape.vehicles
     }
 
+    /// The form the QP is posed in.
+    pub fn formulation(&self) -> Formulation {
+        self.shape.formulation
+    }
+
     /// Writes q and b for one input. Returns false when a row without variables (a bound on
     /// x[1]'s position or speed, which no input can move) is violated: then no command
     /// can satisfy the constraints.
