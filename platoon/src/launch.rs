@@ -206,8 +206,13 @@ async fn claim_domain(args: &NodeArgs, namespace: &str) -> anyhow::Result<(RosNo
     let last = if explicit { first } else { 232 };
     for domain in first..=last {
         let path = lock_path(domain, namespace);
-        let file =
-            std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+        let file = match std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path) {
+            // Another user's lock file (a shared temporary folder): flock needs only a
+            // descriptor, and reading gives one.
+            Err(e) if e.kind() == std::io::ErrorKind::PermissionDenied => std::fs::File::open(&path),
+            other => other,
+        }
+        .with_context(|| format!("cannot open {}", path.display()))?;
         let lock = match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
             Ok(lock) => lock,
             Err((_, nix::errno::Errno::EWOULDBLOCK)) if explicit => {
