@@ -47,8 +47,8 @@ robot_bridge_node:
     timing:
       # `lockstep` (deterministic; the simulator only) or `real_time`. Range: one of lockstep, real_time.
       mode: "real_time"
-      # Lockstep: give up when no command for the current step comes within this. Range: (0, 3600] s.
-      command_timeout_s: 30.0
+      # Lockstep: give up when no command for the current step comes within this. The default outlasts DDS's participant lease (50 s): a controller held back by a subscriber killed without leaving answers once DDS drops that subscriber. Range: (0, 3600] s.
+      command_timeout_s: 60.0
       # Lockstep: publish the state of the current step again after this long without a command, for a controller that joined late. Range: (0, 60] s.
       resend_period_s: 1.0
       # Subscribers of the state topic to wait for before the first step. Range: [0, 100].

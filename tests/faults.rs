@@ -54,8 +54,10 @@ stop() {
 #[test]
 fn a_killed_learner_leaves_physics_control_and_a_restarted_one_rejoins_and_retrains() {
     let dir = common::scratch("faults_learner");
-    // About 12000 lockstep steps (some 0.7 ms each over DDS): several seconds, so the kill
-    // and the restart land mid-run.
+    // About 20000 lockstep steps (some 0.7 ms each over DDS): the kill and the restart land
+    // mid-run, and more than 8192 steps follow the kill. A killed reader stays matched until
+    // its participant lease ends (50 s) and RustDDS's reliable writers stop 8192 samples past
+    // what it acknowledged: the simulator and the MPC wait there, then go on.
     let script = format!(
         r#"{STOP}
 "$BIN/platoon_recorder" --ros-args -p output:=run.mcap -p use_sim_time:=true 2>recorder.log &
@@ -64,7 +66,7 @@ REC=$!
 MPC=$!
 "$BIN/residual_learner_node" 2>learner1.log &
 L1=$!
-"$BIN/sim_node" --ros-args -p scenario.idm.rows:=12007 -p sim.preview_steps:=31 -p timing.wait_for_subscribers:=3 \
+"$BIN/sim_node" --ros-args -p scenario.idm.rows:=20007 -p sim.preview_steps:=31 -p timing.wait_for_subscribers:=3 \
     -p residual.enabled:=true -p residual.timeout_s:=0.3 2>sim.log &
 SIM=$!
 sleep 2.5
@@ -72,13 +74,24 @@ kill -KILL $L1
 sleep 2
 "$BIN/residual_learner_node" 2>learner2.log &
 L2=$!
-timeout 60 sh -c "while kill -0 $SIM 2>/dev/null; do sleep 0.1; done"
+timeout 150 sh -c "while kill -0 $SIM 2>/dev/null; do sleep 0.1; done"
 wait $SIM; S=$?
 stop $MPC $L2 $REC
 exit $S
 "#
     );
     let bag = run(84, &dir, &script, &["sim.log", "learner1.log", "learner2.log", "mpc.log"]);
+    // The writer whose window filled first (the simulator's state or the MPC's command; the
+    // other then had nothing new to send) waited for DDS to drop the killed reader, said so
+    // and went on.
+    let logs =
+        [("sim.log", "platoon/state"), ("mpc.log", "platoon/physics_command")].map(|(log, topic)| (topic, std::fs::read_to_string(dir.join(log)).unwrap()));
+    let waited: Vec<&str> =
+        logs.iter().filter(|(topic, text)| text.contains(&format!("{topic}: a subscriber has stopped acknowledging"))).map(|l| l.0).collect();
+    assert!(!waited.is_empty(), "no writer waited: {logs:?}");
+    for (topic, text) in logs.iter().filter(|l| waited.contains(&l.0)) {
+        assert!(text.contains(&format!("{topic}: publishing again after")), "{text}");
+    }
     let (reports, counters) = reports(&bag, "/sim_node");
     let lost = find(&reports, "physics commands alone until the learner answers again");
     let back = find(&reports, "residuals are back");
@@ -93,6 +106,9 @@ exit $S
     // Physics alone from the lost step until the learner was back: the states after those
     // steps carry no residual. Before and after, residuals were applied.
     let states = bag.decode::<PlatoonState>("/platoon/state").unwrap();
+    // No step was lost to the wait: 20007 rows less a preview of 31 are 19976 steps.
+    let steps: std::collections::BTreeSet<u64> = states.iter().map(|s| s.step).collect();
+    assert!(steps.iter().copied().eq(0..19976), "{} distinct steps, last {:?}", steps.len(), steps.last());
     let residual_in = |s: &PlatoonState| s.vehicles.iter().any(|v| v.residual_mps != 0.0);
     assert!(states.iter().filter(|s| s.step > lost.0 && s.step <= back.0).all(|s| !residual_in(s)), "a residual was applied while the learner was gone");
     assert!(states.iter().any(|s| s.step < lost.0 && residual_in(s)), "no residual before the kill");

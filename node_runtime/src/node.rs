@@ -27,6 +27,9 @@ type ParameterFunc = dyn Fn(&str, &ParameterValue) -> Result<(), String> + Send 
 /// Unset, every participant uses 127.0.0.1 only.
 pub const DDS_INTERFACES_ENV: &str = "PLATOON_DDS_INTERFACES";
 
+/// A write that has waited this long for its send window is reported [s].
+pub const STALLED_WRITE_S: f64 = 1.0;
+
 /// Parameters every node has, handled here rather than by the node's own struct.
 pub const RUNTIME_KEYS: &[&str] = &["use_sim_time", "dds_interfaces"];
 
@@ -401,6 +404,49 @@ impl RosNode {
     pub fn publisher<M: RosMessage>(&mut self, topic: &str, kind: TopicKind) -> anyhow::Result<Publisher<M>> {
         let (t, qos) = self.topic::<M>(topic, kind)?;
         self.node.create_publisher(&t, Some(qos)).with_context(|| format!("cannot publish on {topic}"))
+    }
+
+    /// Publishes `msg` on the reliable `topic`, however long its send window stays full.
+    ///
+    /// RustDDS holds a reliable writer back once its slowest matched reader leaves 8192
+    /// samples unacknowledged, and a reader whose node was killed stays matched until its
+    /// participant lease ends (50 s). A run in lockstep fills that window within seconds of
+    /// such a kill; the write then waits, and fails if polled after its blocking time (0.1 s).
+    /// Here the message is kept and written again until it goes out, so no step is lost: the
+    /// node waits until the silent reader acknowledges or is dropped, and says so when a write
+    /// has waited [`STALLED_WRITE_S`] and when it goes out.
+    pub async fn publish_reliably<M: Serialize>(&self, publisher: &Publisher<M>, topic: &str, msg: M) -> anyhow::Result<()> {
+        let mut msg = msg;
+        let started = std::time::Instant::now();
+        let mut warned = false;
+        loop {
+            let write = publisher.async_publish(msg);
+            tokio::pin!(write);
+            let written = loop {
+                tokio::select! {
+                    written = &mut write => break written,
+                    _ = tokio::time::sleep(std::time::Duration::from_secs_f64(STALLED_WRITE_S)), if !warned => {
+                        self.log(
+                            LogLevel::Warn,
+                            &format!(
+                                "{topic}: a subscriber has stopped acknowledging (a node killed without leaving?): \
+                                 waiting until it does or DDS drops it (participant lease, 50 s)"
+                            ),
+                        );
+                        warned = true;
+                    }
+                }
+            };
+            match written {
+                Ok(()) => break,
+                Err(ros2_client::WriteError::WouldBlock { data }) => msg = data,
+                Err(e) => bail!("publish {topic}: {e}"),
+            }
+        }
+        if warned {
+            self.log(LogLevel::Info, &format!("{topic}: publishing again after {:.1} s", started.elapsed().as_secs_f64()));
+        }
+        Ok(())
     }
 
     pub fn subscription<M: RosMessage + DeserializeOwned + 'static>(&mut self, topic: &str, kind: TopicKind) -> anyhow::Result<Subscription<M>> {

@@ -65,7 +65,9 @@ pub enum TimingMode {
 pub struct TimingParams {
     /// `lockstep` (deterministic; the simulator only) or `real_time`.
     pub mode: TimingMode,
-    /// Lockstep: give up when no command for the current step comes within this.
+    /// Lockstep: give up when no command for the current step comes within this. The
+    /// default outlasts DDS's participant lease (50 s): a controller held back by a subscriber
+    /// killed without leaving answers once DDS drops that subscriber.
     #[schemars(range(max = 3600.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub command_timeout_s: f64,
     /// Lockstep: publish the state of the current step again after this long without a
@@ -97,7 +99,7 @@ impl Default for TimingParams {
     fn default() -> Self {
         Self {
             mode: TimingMode::Lockstep,
-            command_timeout_s: 30.0,
+            command_timeout_s: 60.0,
             resend_period_s: 1.0,
             wait_for_subscribers: 1,
             startup_timeout_s: 60.0,

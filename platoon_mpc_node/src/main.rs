@@ -4,7 +4,6 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
-use anyhow::Context as _;
 use futures::StreamExt;
 use node_runtime::node::LogLevel;
 use node_runtime::pairing::StepPairs;
@@ -86,7 +85,7 @@ async fn main() -> anyhow::Result<()> {
     let mut state_stream = std::pin::pin!(states.async_stream());
     let mut ref_stream = std::pin::pin!(references.async_stream());
     let (mut states_from, mut references_from) = (WriterPin::new("platoon/state"), WriterPin::new("platoon/reference"));
-    loop {
+    'serve: loop {
         tokio::select! {
             Some(msg) = ref_stream.next() => match msg {
                 Ok((_, info)) if !references_from.admit(&node, &info) => counters.foreign += 1,
@@ -160,7 +159,11 @@ async fn main() -> anyhow::Result<()> {
                         counters.solved += 1;
                         counters.relaxed += u64::from(sol.status == SolveStatus::Relaxed);
                     }
-                    commands.async_publish(cmd.clone()).await.map_err(|e| anyhow::anyhow!("{e}")).context("publish command")?;
+                    // Ctrl-C still ends the node while a subscriber holds the command back.
+                    tokio::select! {
+                        published = node.publish_reliably(&commands, "platoon/physics_command", cmd.clone()) => published?,
+                        _ = stop.recv() => break 'serve,
+                    }
                     last = Some(cmd);
                 }
                 Err(e) => {

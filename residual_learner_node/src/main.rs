@@ -46,7 +46,7 @@ async fn main() -> anyhow::Result<()> {
     let mut command_stream = std::pin::pin!(commands.async_stream());
     // Another run's states and commands in this domain and namespace are refused.
     let (mut states_from, mut commands_from) = (WriterPin::new("platoon/state"), WriterPin::new("platoon/physics_command"));
-    loop {
+    'serve: loop {
         tokio::select! {
             Some(msg) = state_stream.next() => match msg {
                 Ok((_, info)) if !states_from.admit(&node, &info) => {}
@@ -100,7 +100,11 @@ async fn main() -> anyhow::Result<()> {
             }
             let (residual, report) = learner.residual(&state, &command.speed_command_mps);
             let msg = ResidualCorrection { header: state.header.clone(), step, residual_mps: residual, model_version: learner.model_version() };
-            residuals.async_publish(msg.clone()).await.map_err(|e| anyhow::anyhow!("publish residual: {e}"))?;
+            // Ctrl-C still ends the node while a subscriber holds the residual back.
+            tokio::select! {
+                published = node.publish_reliably(&residuals, "platoon/residual", msg.clone()) => published?,
+                _ = stop.recv() => break 'serve,
+            }
             last = Some(msg);
             if let Some(mut r) = report {
                 r.header.stamp = state.header.stamp.clone();

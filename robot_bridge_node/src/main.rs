@@ -213,11 +213,8 @@ async fn main() -> anyhow::Result<()> {
         drop(statuses);
         stale_states += vehicles.iter().filter(|v| v.stale).count() as u64;
         let speeds: Vec<f64> = vehicles.iter().map(|v| v.speed_mps).collect();
-        reference_pub
-            .async_publish(scenario.reference(k, params.reference.preview_steps, header.clone()))
-            .await
-            .map_err(|e| anyhow::anyhow!("reference: {e}"))?;
-        state_pub.async_publish(PlatoonState { header, step: k, vehicles }).await.map_err(|e| anyhow::anyhow!("state: {e}"))?;
+        node.publish_reliably(&reference_pub, "platoon/reference", scenario.reference(k, params.reference.preview_steps, header.clone())).await?;
+        node.publish_reliably(&state_pub, "platoon/state", PlatoonState { header, step: k, vehicles }).await?;
 
         // The command of this step, until the next period begins (with a tenth of it to
         // send the duties).

@@ -42,8 +42,8 @@ async fn publish_step(node: &RosNode, io: &Io, sim: &SimCore) -> anyhow::Result<
     node.set_sim_time(&stamp);
     io.clock.async_publish(Clock { clock: stamp }).await.ok();
     // The reference goes first so a controller holding a state always has its reference.
-    io.reference.async_publish(sim.reference()).await.map_err(|e| anyhow::anyhow!("publish reference: {e}"))?;
-    io.state.async_publish(sim.state()).await.map_err(|e| anyhow::anyhow!("publish state: {e}"))?;
+    node.publish_reliably(&io.reference, "platoon/reference", sim.reference()).await?;
+    node.publish_reliably(&io.state, "platoon/state", sim.state()).await?;
     Ok(())
 }
 
