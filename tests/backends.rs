@@ -12,21 +12,6 @@ use platoon::pipeline::run;
 use platoon_control::mpc::{Backend, MpcCore, MpcInput, MpcParams, SolveStatus, SolverParams};
 use platoon_plant::metrics::{evaluate, MetricWindow};
 
-/// Clarabel to tolerances well below the comparison's 1e-6 m/s.
-fn tight(p: &MpcParams) -> MpcParams {
-    let solver = SolverParams {
-        backend: Backend::Clarabel,
-        tol_gap_abs: 1e-10,
-        tol_gap_rel: 1e-10,
-        tol_feas: 1e-10,
-        max_iter: 200,
-        max_step_fraction: 0.99,
-        iterative_refinement: true,
-        ..p.solver
-    };
-    MpcParams { solver, ..p.clone() }
-}
-
 /// The configurations of the four tests, physics controller, one per seed.
 fn configs() -> Option<Vec<(String, RunConfig)>> {
     let data = common::reference_data()?;
@@ -53,7 +38,7 @@ fn on_every_step_of_the_papers_four_tests_active_set_agrees_with_clarabel() {
         let params = config.prepare(Controller::by_name("physics").unwrap()).unwrap();
         let mut sim = params.sim().unwrap();
         let mut reference = MpcCore::new(params.mpc.clone()).unwrap();
-        let mut clarabel = MpcCore::new(tight(&params.mpc)).unwrap();
+        let mut clarabel = MpcCore::new(MpcParams { solver: SolverParams::reference(), ..params.mpc.clone() }).unwrap();
         let mut active = MpcCore::new(params.mpc.clone()).unwrap();
         while !sim.is_finished() {
             let input = MpcInput::from_msgs(reference.params(), &sim.state(), &sim.reference()).unwrap();

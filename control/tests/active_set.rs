@@ -161,19 +161,6 @@ fn objective_and_violation(qp: &Qp, x: &[f64]) -> (f64, f64) {
     (f, ax.iter().zip(&qp.b).map(|(a, b)| a - b).fold(f64::NEG_INFINITY, f64::max))
 }
 
-/// Clarabel as the reference, to tolerances well below the comparison's 1e-6 m/s.
-fn tight() -> SolverParams {
-    SolverParams {
-        tol_gap_abs: 1e-10,
-        tol_gap_rel: 1e-10,
-        tol_feas: 1e-10,
-        max_iter: 200,
-        max_step_fraction: 0.99,
-        iterative_refinement: true,
-        ..SolverParams::default()
-    }
-}
-
 /// A platoon MPC problem: a leader at constant acceleration, followers on their reference
 /// gaps plus errors of a random size (large ones make the hard problem infeasible).
 fn random_problem(rng: &mut ChaCha8Rng) -> (MpcParams, MpcInput) {
@@ -264,7 +251,7 @@ fn on_random_platoon_qps_the_active_set_backend_agrees_with_clarabel() {
         assert!(!singular, "instance {k}: the backend took a semidefinite problem");
         let a = active.solve(&condensed.qp).unwrap();
         let a_commands = condensed.first_commands(a.x, &input.previous_input_mps);
-        let mut clarabel = ClarabelBackend::new(&sparse.qp, &tight()).unwrap();
+        let mut clarabel = ClarabelBackend::new(&sparse.qp, &SolverParams::reference()).unwrap();
         let c = clarabel.solve(&sparse.qp).unwrap();
         let c_commands = sparse.first_commands(c.x, &input.previous_input_mps);
         match c.status {

@@ -415,8 +415,7 @@ impl RosNode {
     /// Here the message is kept and written again until it goes out, so no step is lost: the
     /// node waits until the silent reader acknowledges or is dropped, and says so when a write
     /// has waited [`STALLED_WRITE_S`] and when it goes out.
-    pub async fn publish_reliably<M: Serialize>(&self, publisher: &Publisher<M>, topic: &str, msg: M) -> anyhow::Result<()> {
-        let mut msg = msg;
+    pub async fn publish_reliably<M: Serialize>(&self, publisher: &Publisher<M>, topic: &str, mut msg: M) -> anyhow::Result<()> {
         let started = std::time::Instant::now();
         let mut warned = false;
         loop {

@@ -138,6 +138,24 @@ impl Default for SolverParams {
     }
 }
 
+impl SolverParams {
+    /// Clarabel to tolerances of 1e-10, with its default step fraction and iterative
+    /// refinement: the reference another backend is checked against (to 1e-6 m/s), its
+    /// own error far below that.
+    pub fn reference() -> Self {
+        Self {
+            backend: Backend::Clarabel,
+            tol_gap_abs: 1e-10,
+            tol_gap_rel: 1e-10,
+            tol_feas: 1e-10,
+            max_iter: 200,
+            max_step_fraction: 0.99,
+            iterative_refinement: true,
+            ..Self::default()
+        }
+    }
+}
+
 /// The relaxed problem, solved when the hard one has no usable solution (infeasible, or
 /// the solver failed): every speed bound (21) and gap bound (20) of every follower and
 /// predicted step gets a slack, priced per unit of violation; the acceleration bounds (22)
