@@ -144,7 +144,11 @@ kill $stray
     );
     // The MPC and the learner said whom they refused.
     let warned = |node: &str| {
-        m["rosout"].as_array().unwrap().iter().any(|r| r["name"] == node && r["msg"].as_str().unwrap_or_default().contains("platoon/state: a second publisher"))
+        m["rosout"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|r| r["name"] == node && r["msg"].as_str().unwrap_or_default().contains("platoon/state: refused the messages of participant"))
     };
     assert!(warned("platoon_mpc_node") && warned("residual_learner_node"), "{}", m["rosout"]);
     std::fs::remove_dir_all(&dir).ok();

@@ -210,6 +210,10 @@ pub struct RosNode {
     /// The node's logger name (`p1.sim_node`), as ROS 2 names it.
     logger: String,
     throttle: Throttle,
+    /// The run's participants, handed over by the launcher that started the node.
+    peers: crate::peers::Peers,
+    /// Whether the participant's DDS threads still run.
+    health: crate::dds_health::DdsHealth,
 }
 
 impl RosNode {
@@ -301,7 +305,14 @@ impl RosNode {
         if let Some(addrs) = dds_interfaces(&params)? {
             builder = builder.with_only_networks(addrs);
         }
+        let before = crate::dds_health::dds_threads();
         let participant = builder.build().context("cannot create the DDS participant")?;
+        let health = crate::dds_health::DdsHealth::watch_new(&before);
+        let peers = if std::env::var_os(crate::peers::LINK_ENV).is_some() {
+            crate::peers::Peers::from_launcher(crate::peers::Participant::of_guid(rustdds::RTPSEntity::guid(&participant)))?
+        } else {
+            crate::peers::Peers::alone()
+        };
         let context = Context::from_domain_participant(participant).context("cannot create the ROS 2 context")?;
         let mut options = NodeOptions::new().enable_rosout(args.log.rosout).parameter_validator(validator);
         if let Some(action) = set_action {
@@ -325,7 +336,8 @@ impl RosNode {
                 crate::log::console(LogLevel::Error, &who, &format!("the ROS 2 spinner stopped (parameter services, graph): {e}"));
             }
         });
-        let mut this = Self { args, use_sim_time, context, node, sim_time_ns: Arc::new(AtomicI64::new(0)), logger, throttle: Throttle::default() };
+        let mut this =
+            Self { args, use_sim_time, context, node, sim_time_ns: Arc::new(AtomicI64::new(0)), logger, throttle: Throttle::default(), peers, health };
         if use_sim_time {
             let clock = this.subscription::<Clock>("/clock", TopicKind::Clock)?;
             let sim_time_ns = this.sim_time_ns.clone();
@@ -343,6 +355,42 @@ impl RosNode {
     /// The node's logger name (`p1.sim_node`), as ROS 2 names it.
     pub fn logger(&self) -> &str {
         &self.logger
+    }
+
+    /// The participant of this node.
+    pub fn participant(&self) -> crate::peers::Participant {
+        crate::peers::Participant::of_guid(rustdds::RTPSEntity::guid(&self.context.domain_participant()))
+    }
+
+    /// The participants the node takes messages from (every one, started alone).
+    pub fn peers(&self) -> &crate::peers::Peers {
+        &self.peers
+    }
+
+    /// Says once, at start, whom the node takes `topics` from: the run's participants, or,
+    /// started alone, whoever publishes them first (a warning: anything in the domain can
+    /// feed it).
+    pub fn announce_sources(&self, topics: &[&str]) {
+        let topics = topics.join(", ");
+        match self.peers.count() {
+            Some(n) => self.log(LogLevel::Info, &format!("takes {topics} from the {n} participants of its run alone")),
+            None => self.log(
+                LogLevel::Warn,
+                &format!(
+                    "started alone: takes {topics} from the first publisher heard, and from another after {} s of its silence; \
+                     anything in this DDS domain and namespace can feed it (nodes that `platoon run` starts hear only each other)",
+                    crate::writers::TAKE_OVER_AFTER.as_secs_f64()
+                ),
+            ),
+        }
+    }
+
+    /// Resolves once the node's DDS threads have ended (see [`crate::dds_health`]) with the
+    /// error a node stops with; pending for ever while they run.
+    pub async fn dds_lost(&self) -> anyhow::Error {
+        self.health.lost().await;
+        self.log(LogLevel::Fatal, crate::dds_health::LOST);
+        anyhow::anyhow!(crate::dds_health::LOST)
     }
 
     /// For the node that publishes `/clock` itself (its own messages never reach it):

@@ -1,19 +1,24 @@
 //! Which publisher of a topic a node takes messages from, so that a second run in the same
-//! domain and namespace (or a node started by hand) cannot feed it.
+//! domain and namespace (or a node started by hand, or a bag played) cannot feed it: in a
+//! run, the run's participants alone ([`crate::peers`]); started alone, the first publisher
+//! heard ([`WriterPin`]).
 
 use std::time::{Duration, Instant};
 
 use ros2_client::{Gid, MessageInfo};
 
+use crate::peers::Participant;
 use crate::RosNode;
 
 /// After this long without a message of the publisher taken, the next one heard takes over:
 /// a node restarted after a fault publishes anew, under a new GID.
 pub const TAKE_OVER_AFTER: Duration = Duration::from_secs(1);
 
-/// The first publisher heard on a topic is the node's; while it is heard from within
-/// [`TAKE_OVER_AFTER`], messages of any other are refused, counted and warned of (once per
-/// publisher).
+/// For a node started alone, the first publisher heard on a topic is the node's; while it is
+/// heard from within [`TAKE_OVER_AFTER`], messages of any other are refused, counted and
+/// warned of (once per publisher). For a node of a run, a message is taken where its
+/// publisher is a participant of the run, and refused (counted, warned of once per
+/// publisher) where not.
 #[derive(Debug)]
 pub struct WriterPin {
     topic: &'static str,
@@ -72,7 +77,25 @@ impl WriterPin {
 
     /// Whether to take a message that `info` describes, logging what a user should know.
     pub fn admit(&mut self, node: &RosNode, info: &MessageInfo) -> bool {
-        match self.admit_at(info.publisher_gid(), Instant::now()) {
+        let writer = info.publisher_gid();
+        if let Some(ours) = node.peers().admits(Participant::of_gid(&writer)) {
+            if !ours {
+                self.refused += 1;
+                if !self.warned.contains(&writer) {
+                    self.warned.push(writer);
+                    node.log(
+                        crate::node::LogLevel::Warn,
+                        &format!(
+                            "{}: refused the messages of participant {}, which is not part of this run (a node started by hand, a bag played, another run?)",
+                            self.topic,
+                            Participant::of_gid(&writer)
+                        ),
+                    );
+                }
+            }
+            return ours;
+        }
+        match self.admit_at(writer, Instant::now()) {
             Admit::Take => true,
             Admit::TakeOver(text) => {
                 node.log(crate::node::LogLevel::Info, &text);

@@ -18,6 +18,7 @@ use crate::config::RunConfig;
 use crate::controllers::Controller;
 use crate::nodes::{BRIDGE_NODE, EMULATOR, RECORDER_NODE, SIM_NODE};
 use crate::pipeline::RunRecord;
+use node_runtime::peers::Participant;
 
 /// Where the node binaries are: next to this executable (cargo puts them together).
 pub fn node_binary(name: &str) -> anyhow::Result<PathBuf> {
@@ -29,13 +30,22 @@ pub fn node_binary(name: &str) -> anyhow::Result<PathBuf> {
     Ok(path)
 }
 
-/// Starts a node process that dies with the launcher: it gets SIGTERM when the launcher
+/// Starts a process that dies with the launcher: it gets SIGTERM when the launcher
 /// ends, even by SIGKILL (the parent-death signal), and is killed if dropped. It runs in a
 /// process group of its own, so that Ctrl-C at the terminal (or `timeout`, which signals
 /// its whole group) reaches the launcher alone, which then stops the nodes in order.
 fn spawn(name: &str, args: Vec<String>, stderr: Stdio, domain: u16) -> anyhow::Result<Child> {
+    spawn_with(name, args, stderr, domain, false)
+}
+
+/// [`spawn`] for a DDS node of the run, which speaks the launcher link
+/// ([`node_runtime::peers`]) on its standard input and output.
+fn spawn_with(name: &str, args: Vec<String>, stderr: Stdio, domain: u16, linked: bool) -> anyhow::Result<Child> {
     let mut command = Command::new(node_binary(name)?);
     command.args(args).env("ROS_DOMAIN_ID", domain.to_string()).stdin(Stdio::null()).stderr(stderr).kill_on_drop(true).process_group(0);
+    if linked {
+        command.env(node_runtime::peers::LINK_ENV, "1").stdin(Stdio::piped()).stdout(Stdio::piped());
+    }
     let launcher = nix::unistd::getpid();
     // SAFETY: the closure runs in the child between fork and exec and calls only prctl,
     // sigaction and getppid, all async-signal-safe.
@@ -54,6 +64,62 @@ fn spawn(name: &str, args: Vec<String>, stderr: Stdio, domain: u16) -> anyhow::R
         });
     }
     command.spawn().with_context(|| format!("cannot start {name}"))
+}
+
+/// How long a node has to announce its participant [s].
+const JOIN_TIMEOUT_S: u64 = 30;
+
+/// A node of the run, started: its process, the participant it announced, and the link's
+/// end that hands it the run's participants.
+struct Joined {
+    child: Child,
+    participant: Participant,
+    link: tokio::process::ChildStdin,
+}
+
+/// Starts node `name` of the run and waits for its participant. A node that exits first (a
+/// bad parameter, a bag that exists) fails the run with its status; its reason is on its
+/// standard error.
+async fn join(name: &str, args: Vec<String>, domain: u16) -> anyhow::Result<Joined> {
+    use tokio::io::AsyncBufReadExt as _;
+    let mut child = spawn_with(name, args, Stdio::inherit(), domain, true)?;
+    let link = child.stdin.take().context("the node's standard input")?;
+    let mut lines = tokio::io::BufReader::new(child.stdout.take().context("the node's standard output")?).lines();
+    let participant = tokio::select! {
+        line = lines.next_line() => match line? {
+            Some(line) => node_runtime::peers::parse_hello(&line)
+                .with_context(|| format!("{name} said `{}` where it names its DDS participant", param_schema::shown(&line)))?,
+            None => bail!("{name} exited before it joined the run ({}); see its messages above", child.wait().await?),
+        },
+        _ = tokio::time::sleep(Duration::from_secs(JOIN_TIMEOUT_S)) => bail!("{name} did not name its DDS participant within {JOIN_TIMEOUT_S} s"),
+    };
+    // Whatever else it prints goes where its standard output would have gone.
+    tokio::spawn(async move {
+        while let Ok(Some(line)) = lines.next_line().await {
+            println!("{line}");
+        }
+    });
+    Ok(Joined { child, participant, link })
+}
+
+/// How often the launcher starts a controller again that exited during a run, as `respawn`
+/// in a ROS 2 launch file: a node whose DDS ended (see [`node_runtime::dds_health`]) exits,
+/// and its successor joins the run under a new participant.
+const RESPAWNS: u32 = 3;
+
+/// Hands each node of `links` the run's participants: theirs and the launcher's, which
+/// takes messages from those alone too. A node that cannot be reached has exited, which
+/// the launcher sees by its exit.
+async fn hand_over(launcher: &RosNode, links: &mut [(Participant, tokio::process::ChildStdin)]) {
+    use tokio::io::AsyncWriteExt as _;
+    let run: Vec<Participant> = std::iter::once(launcher.participant()).chain(links.iter().map(|(p, _)| *p)).collect();
+    let line = format!("{}\n", node_runtime::peers::peers_line(&run));
+    for (_, link) in links {
+        if link.write_all(line.as_bytes()).await.is_ok() {
+            link.flush().await.ok();
+        }
+    }
+    launcher.peers().set(run);
 }
 
 /// How long a node has after SIGINT before it is killed [s].
@@ -280,6 +346,22 @@ fn loopback_up() -> std::io::Result<()> {
     Ok(())
 }
 
+/// Whether the launcher takes a message of `topic` that `info` describes: from a
+/// participant of the run. What it refuses is counted in `foreign`, and warned of once per
+/// topic.
+fn ours(node: &RosNode, info: &ros2_client::MessageInfo, topic: &str, foreign: &mut std::collections::BTreeMap<String, u64>) -> bool {
+    let writer = Participant::of_gid(&info.publisher_gid());
+    if node.peers().admits(writer) != Some(false) {
+        return true;
+    }
+    let count = foreign.entry(topic.to_owned()).or_default();
+    if *count == 0 {
+        log(LogLevel::Warn, &format!("{topic}: refused the messages of participant {writer}, which is not part of this run: they count nowhere"));
+    }
+    *count += 1;
+    false
+}
+
 /// What the launcher saw besides the run record.
 #[derive(Debug, Clone, Default)]
 pub struct Observations {
@@ -297,6 +379,8 @@ pub struct Observations {
     pub memory: Vec<NodeMemory>,
     /// The signal that stopped the run before its end: the record is partial.
     pub stopped_by: Option<Stop>,
+    /// Messages on the run's topics from participants outside it, refused, per topic.
+    pub foreign: std::collections::BTreeMap<String, u64>,
 }
 
 /// A node process's memory over a run, from `/proc/PID/status` [KiB].
@@ -406,7 +490,6 @@ pub async fn run_dds(
     let argv: Vec<String> = ["platoon", "--ros-args", "-r", "__node:=platoon_launcher", "-r", &ns_remap].map(String::from).into();
     let (mut node, domain, _domain_lock) = claim_domain(&NodeArgs::parse("platoon_launcher", &argv)?, namespace).await?;
     log(LogLevel::Info, &format!("DDS domain {domain}, namespace {namespace} (ROS_DOMAIN_ID={domain} to join the run)"));
-    let spawn = |name: &str, args: Vec<String>, stderr: Stdio| spawn(name, args, stderr, domain);
     // The run's record is what these see: every message, however busy the launcher is.
     let states = node.observer::<PlatoonState>("platoon/state", TopicKind::Data)?;
     let commands = node.observer::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
@@ -423,6 +506,13 @@ pub async fn run_dds(
     };
     let mut diag_stream = std::pin::pin!(diagnostics.async_stream());
     let recorder_name = format!("{}/{RECORDER_NODE}", namespace.trim_end_matches('/'));
+    // Every DDS node of the run names its participant; once all have, each is handed the
+    // list, and from then on takes messages from those alone (the launcher too).
+    let mut links = Vec::new();
+    let mut joined = |j: Joined| {
+        links.push((j.participant, j.link));
+        (j.child, j.participant)
+    };
     let mut recorder = match recording {
         Some(Recording { path, overwrite }) => {
             let mut args = node_args(RECORDER_NODE, config);
@@ -441,15 +531,13 @@ pub async fn run_dds(
                 "-p".to_owned(),
                 format!("overwrite:={overwrite}"),
             ]);
-            let mut child = spawn(RECORDER_NODE, args, Stdio::inherit())?;
-            wait_for_recorder(&mut child, &mut diag_stream, &recorder_name).await?;
-            Some(child)
+            Some(joined(join(RECORDER_NODE, args, domain).await?).0)
         }
         None => None,
     };
     let mut controllers = Vec::new();
     for &name in controller.nodes {
-        controllers.push((name, spawn(name, node_args(name, config), Stdio::inherit())?));
+        controllers.push((name, joined(join(name, node_args(name, config), domain).await?)));
     }
     let plant_node = plant.node();
     let mut sim_config = config.clone();
@@ -468,7 +556,12 @@ pub async fn run_dds(
     if controller.learns() {
         sim_config.set(plant_node, "residual.enabled", "true");
     }
-    let mut sim = spawn(plant_node, node_args(plant_node, &sim_config), Stdio::inherit())?;
+    let mut sim = joined(join(plant_node, node_args(plant_node, &sim_config), domain).await?).0;
+    hand_over(&node, &mut links).await;
+    let mut respawns = 0;
+    if let Some(child) = recorder.as_mut() {
+        wait_for_recorder(child, &mut diag_stream, &recorder_name).await?;
+    }
     let sim_name = format!("{}/{plant_node}", namespace.trim_end_matches('/'));
 
     let (mut state_msgs, mut retrains) = (Vec::new(), Vec::new());
@@ -488,9 +581,14 @@ pub async fn run_dds(
     tokio::pin!(drain);
     loop {
         tokio::select! {
-            Some(Ok((s, _))) = state_stream.next() => {
+            Some(Ok((s, info))) = state_stream.next() => {
+                if !ours(&node, &info, "platoon/state", &mut seen.foreign) {
+                    continue;
+                }
                 if s.step == 0 || s.step == steps / 2 || s.step + 1 == steps {
-                    let children = std::iter::once((plant_node, &sim)).chain(controllers.iter().map(|(name, c)| (*name, c))).chain(recorder.as_ref().map(|r| (RECORDER_NODE, r)));
+                    let children = std::iter::once((plant_node, &sim))
+                        .chain(controllers.iter().map(|(name, (c, _))| (*name, c)))
+                        .chain(recorder.as_ref().map(|r| (RECORDER_NODE, r)));
                     for (name, child) in children {
                         let Some((rss, peak)) = rss_kib(child.id()) else { continue };
                         let m = match seen.memory.iter_mut().position(|m| m.node == name) {
@@ -509,24 +607,40 @@ pub async fn run_dds(
                 state_msgs.push(s);
                 progress.step(state_msgs.len() as u64);
             }
-            Some(Ok((c, _))) = command_stream.next() => {
-                solutions.push(c);
+            Some(Ok((c, info))) = command_stream.next() => {
+                if ours(&node, &info, "platoon/physics_command", &mut seen.foreign) {
+                    solutions.push(c);
+                }
             }
-            Some(Ok((d, _))) = diag_stream.next() => {
+            Some(Ok((d, info))) = diag_stream.next() => {
+                if !ours(&node, &info, "/diagnostics", &mut seen.foreign) {
+                    continue;
+                }
                 if let Some(s) = d.status.into_iter().find(|s| s.name == sim_name) {
                     seen.sim_status = Some(s);
                 }
             }
-            Some(Ok((c, _))) = clock_stream.next() => {
-                seen.clock_ns.push(c.clock.to_nanos());
+            Some(Ok((c, info))) = clock_stream.next() => {
+                if ours(&node, &info, "/clock", &mut seen.foreign) {
+                    seen.clock_ns.push(c.clock.to_nanos());
+                }
             }
-            Some(Ok((l, _))) = rosout_stream.next() => seen.rosout.push((l.stamp.to_nanos(), l.name, l.msg)),
-            Some(Ok((r, _))) = residual_stream.next() => {
-                residual_msgs.push(r);
+            Some(Ok((l, info))) = rosout_stream.next() => {
+                if ours(&node, &info, "/rosout", &mut seen.foreign) {
+                    seen.rosout.push((l.stamp.to_nanos(), l.name, l.msg));
+                }
             }
-            Some(Ok((st, _))) = status_stream.next() => {
-                retrains.push(st);
+            Some(Ok((r, info))) = residual_stream.next() => {
+                if ours(&node, &info, "platoon/residual", &mut seen.foreign) {
+                    residual_msgs.push(r);
+                }
             }
+            Some(Ok((st, info))) = status_stream.next() => {
+                if ours(&node, &info, "platoon/learner_status", &mut seen.foreign) {
+                    retrains.push(st);
+                }
+            }
+            e = node.dds_lost() => return Err(e.context("the launcher's own DDS participant")),
             status = sim.wait(), if sim_exit.is_none() => {
                 sim_exit = Some(status?);
                 drain.as_mut().reset(tokio::time::Instant::now() + Duration::from_millis(300));
@@ -536,8 +650,18 @@ pub async fn run_dds(
                 seen.recording_error = Some(format!("{RECORDER_NODE} exited during the run ({})", status?));
                 recorder = None;
             }
-            (status, i) = futures::future::select_all(controllers.iter_mut().map(|(_, c)| Box::pin(c.wait()))).map(|(status, i, _)| (status, i)) => {
-                bail!("{} exited during the run ({})", controllers[i].0, status?)
+            (status, i) = futures::future::select_all(controllers.iter_mut().map(|(_, (c, _))| Box::pin(c.wait()))).map(|(status, i, _)| (status, i)) => {
+                let (name, (_, old)) = controllers[i];
+                if respawns == RESPAWNS {
+                    bail!("{name} exited during the run ({}), after {RESPAWNS} restarts", status?);
+                }
+                respawns += 1;
+                log(LogLevel::Warn, &format!("{name} exited during the run ({}): starting it again ({respawns} of {RESPAWNS} restarts)", status?));
+                let j = join(name, node_args(name, config), domain).await?;
+                links.retain(|(p, _)| *p != old);
+                controllers[i].1 = (j.child, j.participant);
+                links.push((j.participant, j.link));
+                hand_over(&node, &mut links).await;
             }
             Some(status) = async { match emulator.as_mut() { Some(e) => Some(e.wait().await), None => std::future::pending().await } } => {
                 bail!("{EMULATOR} exited during the run ({}); see its messages above", status?)
@@ -554,7 +678,7 @@ pub async fn run_dds(
         }
     }
     // The recorder last, so that it keeps what the others still send.
-    let mut nodes: Vec<(&'static str, &mut Child)> = controllers.iter_mut().map(|(name, c)| (*name, c)).collect();
+    let mut nodes: Vec<(&'static str, &mut Child)> = controllers.iter_mut().map(|(name, (c, _))| (*name, c)).collect();
     nodes.extend(emulator.as_mut().map(|e| (EMULATOR, e)));
     stop_nodes(&mut nodes).await;
     if let (Some(child), Some(r)) = (recorder.take(), recording) {

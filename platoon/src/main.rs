@@ -440,6 +440,7 @@ fn run_json(o: &Outcome) -> serde_json::Value {
         }
         let rosout: Vec<serde_json::Value> = seen.rosout.iter().map(|(t, name, msg)| serde_json::json!({"stamp_ns": t, "name": name, "msg": msg})).collect();
         obj.insert("rosout".into(), rosout.into());
+        obj.insert("foreign_messages".into(), serde_json::to_value(&seen.foreign).expect("counts serialize"));
     }
     v
 }
@@ -487,6 +488,10 @@ fn report(o: &Outcome) {
         if let (Some(p50), Some(p99), Some(max)) = (value("step_time_p50_ms"), value("step_time_p99_ms"), value("step_time_max_ms")) {
             println!("step time: median {p50} ms, p99 {p99} ms, max {max} ms");
         }
+    }
+    if let Some(foreign) = seen.map(|s| &s.foreign).filter(|f| !f.is_empty()) {
+        let counts: Vec<String> = foreign.iter().map(|(topic, n)| format!("{topic} {n}")).collect();
+        println!("refused, from participants outside the run (counted nowhere else): {}", counts.join(", "));
     }
     for m in seen.map_or(&[][..], |s| &s.memory) {
         println!(

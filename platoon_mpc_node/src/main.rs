@@ -68,6 +68,7 @@ async fn main() -> anyhow::Result<()> {
     let commands = node.publisher::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let name = node.args.fully_qualified_name();
+    node.announce_sources(&["platoon/state", "platoon/reference"]);
     node.log(
         LogLevel::Info,
         &format!("horizon {}, solver backend {}, waiting for platoon/state", params.horizon, param_schema::spelled(&params.solver.backend)),
@@ -101,6 +102,7 @@ async fn main() -> anyhow::Result<()> {
                 Err(e) => { counters.undecodable += 1; node.log(LogLevel::Warn, &format!("undecodable state: {e}")); }
             },
             _ = stop.recv() => break,
+            e = node.dds_lost() => return Err(e),
             else => break,
         }
         // Solve every state whose reference is here, oldest first.

@@ -34,6 +34,7 @@ async fn main() -> anyhow::Result<()> {
     let status = node.publisher::<LearnerStatus>("platoon/learner_status", TopicKind::Latched)?;
     let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let name = node.args.fully_qualified_name();
+    node.announce_sources(&["platoon/state", "platoon/physics_command"]);
     node.log(LogLevel::Info, &format!("retraining every {} steps on {}", params.retrain_every_steps, params.window.describe(params.window_samples)));
 
     let mut pending: StepPairs<PlatoonState, PlatoonCommand> = StepPairs::new(PENDING_STEPS);
@@ -59,6 +60,7 @@ async fn main() -> anyhow::Result<()> {
                 Err(e) => node.log(LogLevel::Warn, &format!("undecodable command: {e}")),
             },
             _ = stop.recv() => break,
+            e = node.dds_lost() => return Err(e),
             else => break,
         }
         for (step, state, command) in pending.take_ready() {

@@ -150,6 +150,7 @@ async fn main() -> anyhow::Result<()> {
     let commands = node.subscription::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let residuals = node.subscription::<ResidualCorrection>("platoon/residual", TopicKind::Data)?;
     let name = node.args.fully_qualified_name();
+    node.announce_sources(&["platoon/physics_command", "platoon/residual"]);
 
     let robots: Vec<Robot> = params
         .robot_addresses
@@ -202,63 +203,71 @@ async fn main() -> anyhow::Result<()> {
     let motor_command = |seq: u32, duty: i16| Frame::Command(Command { seq, mode: MotorMode::Duty, left: duty, right: duty, watchdog_ms: params.watchdog_ms });
     let origin = Instant::now();
     let now_s = || origin.elapsed().as_secs_f64();
-    for k in 0..steps {
-        ticker.tick().await;
-        let stamp = node.now();
-        let header = Header { stamp, frame_id: "ring".into() };
-        let statuses: Vec<_> = robots.iter().map(|r| r.status.lock().expect("status lock")).collect();
-        let views: Vec<(Option<&Odometry>, bool)> =
-            statuses.iter().map(|s| (s.odometry.as_ref(), s.connected && s.telemetry_at.is_some_and(|t| t.elapsed() <= stale_after))).collect();
-        let vehicles = core.vehicles(&views);
-        drop(statuses);
-        stale_states += vehicles.iter().filter(|v| v.stale).count() as u64;
-        let speeds: Vec<f64> = vehicles.iter().map(|v| v.speed_mps).collect();
-        node.publish_reliably(&reference_pub, "platoon/reference", scenario.reference(k, params.reference.preview_steps, header.clone())).await?;
-        node.publish_reliably(&state_pub, "platoon/state", PlatoonState { header, step: k, vehicles }).await?;
+    // The robots are driven until the last step, or until the node's DDS ends.
+    let drive = async {
+        for k in 0..steps {
+            ticker.tick().await;
+            let stamp = node.now();
+            let header = Header { stamp, frame_id: "ring".into() };
+            let statuses: Vec<_> = robots.iter().map(|r| r.status.lock().expect("status lock")).collect();
+            let views: Vec<(Option<&Odometry>, bool)> =
+                statuses.iter().map(|s| (s.odometry.as_ref(), s.connected && s.telemetry_at.is_some_and(|t| t.elapsed() <= stale_after))).collect();
+            let vehicles = core.vehicles(&views);
+            drop(statuses);
+            stale_states += vehicles.iter().filter(|v| v.stale).count() as u64;
+            let speeds: Vec<f64> = vehicles.iter().map(|v| v.speed_mps).collect();
+            node.publish_reliably(&reference_pub, "platoon/reference", scenario.reference(k, params.reference.preview_steps, header.clone())).await?;
+            node.publish_reliably(&state_pub, "platoon/state", PlatoonState { header, step: k, vehicles }).await?;
 
-        // The command of this step, until the next period begins (with a tenth of it to
-        // send the duties).
-        let started = now_s();
-        arbiter.begin(k, started, started + 0.9 * params.control_period_s);
-        let applied = loop {
-            match arbiter.poll(now_s(), &speeds) {
-                Decision::Wait { until_s } => {
-                    let until = origin + Duration::from_secs_f64(until_s);
-                    tokio::select! {
-                        Some(msg) = command_stream.next() => match msg {
-                            Ok((_, info)) if !commands_from.admit(&node, &info) => arbiter.counters.foreign_messages += 1,
-                            Ok((c, _)) => if let Err(e) = arbiter.offer_command(c, now_s()) {
-                                node.log(LogLevel::Warn, &e.to_string());
+            // The command of this step, until the next period begins (with a tenth of it to
+            // send the duties).
+            let started = now_s();
+            arbiter.begin(k, started, started + 0.9 * params.control_period_s);
+            let applied = loop {
+                match arbiter.poll(now_s(), &speeds) {
+                    Decision::Wait { until_s } => {
+                        let until = origin + Duration::from_secs_f64(until_s);
+                        tokio::select! {
+                            Some(msg) = command_stream.next() => match msg {
+                                Ok((_, info)) if !commands_from.admit(&node, &info) => arbiter.counters.foreign_messages += 1,
+                                Ok((c, _)) => if let Err(e) = arbiter.offer_command(c, now_s()) {
+                                    node.log(LogLevel::Warn, &e.to_string());
+                                },
+                                Err(_) => arbiter.undecodable_command(),
                             },
-                            Err(_) => arbiter.undecodable_command(),
-                        },
-                        Some(msg) = residual_stream.next() => match msg {
-                            Ok((_, info)) if !residuals_from.admit(&node, &info) => arbiter.counters.foreign_messages += 1,
-                            Ok((r, _)) => if let Err(e) = arbiter.offer_residual(r.step, r.residual_mps) {
-                                node.log(LogLevel::Warn, &e.to_string());
+                            Some(msg) = residual_stream.next() => match msg {
+                                Ok((_, info)) if !residuals_from.admit(&node, &info) => arbiter.counters.foreign_messages += 1,
+                                Ok((r, _)) => if let Err(e) = arbiter.offer_residual(r.step, r.residual_mps) {
+                                    node.log(LogLevel::Warn, &e.to_string());
+                                },
+                                Err(_) => arbiter.undecodable_residual(),
                             },
-                            Err(_) => arbiter.undecodable_residual(),
-                        },
-                        _ = tokio::time::sleep_until(until.into()) => {}
+                            _ = tokio::time::sleep_until(until.into()) => {}
+                        }
                     }
+                    Decision::Apply(a) => break a,
+                    // Real time neither resends nor gives up (the parameters refuse lockstep).
+                    Decision::Resend | Decision::GiveUp(_) => bail!("step {k}: the arbiter asked to resend or give up, which it never does in real time"),
                 }
-                Decision::Apply(a) => break a,
-                // Real time neither resends nor gives up (the parameters refuse lockstep).
-                Decision::Resend | Decision::GiveUp(_) => bail!("step {k}: the arbiter asked to resend or give up, which it never does in real time"),
+            };
+            seq = seq.wrapping_add(1);
+            let speeds = core.apply(&applied.physics_mps, applied.residual_mps.as_deref());
+            for (robot, &speed) in robots.iter().zip(speeds) {
+                robot.send(motor_command(seq, duty(&params.motor, speed)));
             }
-        };
-        seq = seq.wrapping_add(1);
-        let speeds = core.apply(&applied.physics_mps, applied.residual_mps.as_deref());
-        for (robot, &speed) in robots.iter().zip(speeds) {
-            robot.send(motor_command(seq, duty(&params.motor, speed)));
+            let notices = arbiter.take_notices();
+            for n in &notices {
+                node.log(if n.warning { LogLevel::Warn } else { LogLevel::Info }, &format!("step {}: {}", n.step, n.text));
+            }
+            if !notices.is_empty() || k % 25 == 0 || k + 1 == steps {
+                diag.async_publish(status(&name, node.now(), &robots, &arbiter.counters, stale_states)).await.ok();
+            }
         }
-        let notices = arbiter.take_notices();
-        for n in &notices {
-            node.log(if n.warning { LogLevel::Warn } else { LogLevel::Info }, &format!("step {}: {}", n.step, n.text));
-        }
-        if !notices.is_empty() || k % 25 == 0 || k + 1 == steps {
-            diag.async_publish(status(&name, node.now(), &robots, &arbiter.counters, stale_states)).await.ok();
-        }
+        anyhow::Ok(())
+    };
+    tokio::select! {
+        driven = drive => driven?,
+        e = node.dds_lost() => return Err(e),
     }
     // The run is over: stop every robot.
     seq = seq.wrapping_add(1);

@@ -188,7 +188,11 @@ async fn main() -> anyhow::Result<()> {
         command: node.subscription("platoon/physics_command", TopicKind::Data)?,
         residual: if p.residual.enabled { Some(node.subscription("platoon/residual", TopicKind::Data)?) } else { None },
     };
-    wait_for_peers(&io, &node, &p).await?;
+    node.announce_sources(&["platoon/physics_command", "platoon/residual"]);
+    tokio::select! {
+        waited = wait_for_peers(&io, &node, &p) => waited?,
+        e = node.dds_lost() => return Err(e),
+    }
     node.log(
         LogLevel::Info,
         &format!(
@@ -201,7 +205,10 @@ async fn main() -> anyhow::Result<()> {
         ),
     );
     let started = Instant::now();
-    let result = run(&node, &io, &mut sim, &mut arbiter).await;
+    let result = tokio::select! {
+        result = run(&node, &io, &mut sim, &mut arbiter) => result,
+        e = node.dds_lost() => Err(e),
+    };
     let (level, message) = match &result {
         Ok(()) if sim.gaps().collisions > 0 => {
             (DiagnosticStatus::LEVEL_ERROR, format!("run complete: {} steps, {} follower-steps in collision", sim.steps(), sim.gaps().collisions))

@@ -9,6 +9,7 @@ use std::time::{Duration, SystemTime};
 use anyhow::Context as _;
 use futures::StreamExt;
 use node_runtime::node::LogLevel;
+use node_runtime::peers::Participant;
 use node_runtime::qos::PLATOON_TOPICS;
 use node_runtime::raw::{self, RawMessage};
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
@@ -25,6 +26,8 @@ struct Channel {
     qos: RecordedQos,
     received: u64,
     written: u64,
+    /// Messages of participants outside the run, not written.
+    refused: u64,
 }
 
 /// The QoS a discovered topic is offered with.
@@ -51,7 +54,9 @@ fn discovered_qos(t: &rustdds::discovery::TopicBuiltinTopicData) -> QosProfile {
 struct Recorder {
     node: RosNode,
     channels: Vec<Channel>,
-    tx: tokio::sync::mpsc::UnboundedSender<(usize, RawMessage)>,
+    /// A received message by channel index; the publisher's participant where the run
+    /// does not include it.
+    tx: tokio::sync::mpsc::UnboundedSender<(usize, Result<RawMessage, Participant>)>,
     /// Turns true when the recording ends; each reader task then drains its reader.
     stop: tokio::sync::watch::Receiver<bool>,
     readers: Vec<tokio::task::JoinHandle<()>>,
@@ -65,13 +70,28 @@ impl Recorder {
     fn subscribe(&mut self, topic: &str, type_name: &str, offered: &QosProfile) -> anyhow::Result<()> {
         let reader = self.node.raw_subscription(topic, type_name, &raw::recording_qos(offered))?;
         let index = self.channels.len();
-        self.channels.push(Channel { topic: topic.to_owned(), type_name: type_name.to_owned(), qos: RecordedQos::of(offered), received: 0, written: 0 });
+        self.channels.push(Channel {
+            topic: topic.to_owned(),
+            type_name: type_name.to_owned(),
+            qos: RecordedQos::of(offered),
+            received: 0,
+            written: 0,
+            refused: 0,
+        });
         let tx = self.tx.clone();
+        let peers = self.node.peers().clone();
         let (name, logger) = (topic.to_owned(), self.node.logger().to_owned());
         let mut stop = self.stop.clone();
         self.readers.push(tokio::spawn(async move {
-            let forward = |sample: rustdds::dds::ReadResult<_>| match sample {
-                Ok(s) => tx.send((index, rustdds::no_key::DeserializedCacheChange::into_value(s))).is_ok(),
+            let forward = |sample: rustdds::dds::ReadResult<rustdds::no_key::DeserializedCacheChange<RawMessage>>| match sample {
+                Ok(s) => {
+                    let writer = Participant::of_guid(s.writer_guid);
+                    let sample = match peers.admits(writer) {
+                        Some(false) => Err(writer),
+                        _ => Ok(rustdds::no_key::DeserializedCacheChange::into_value(s)),
+                    };
+                    tx.send((index, sample)).is_ok()
+                }
                 Err(e) => {
                     node_runtime::log::console(LogLevel::Warn, &logger, &format!("{name}: receive error: {e}"));
                     true
@@ -104,9 +124,21 @@ impl Recorder {
 
     /// Writes one received message: logged at the node's clock (`/clock` under
     /// `use_sim_time`, as `ros2 bag record --use-sim-time`), published at its header stamp
-    /// (or the log time for a message without one).
-    fn write(&mut self, index: usize, msg: RawMessage) {
+    /// (or the log time for a message without one). A message of a participant outside the
+    /// run is counted, not written.
+    fn write(&mut self, index: usize, msg: Result<RawMessage, Participant>) {
         let c = &mut self.channels[index];
+        let msg = match msg {
+            Ok(msg) => msg,
+            Err(writer) => {
+                c.refused += 1;
+                if c.refused == 1 {
+                    let text = format!("{}: not recording the messages of participant {writer}, which is not part of this run", c.topic);
+                    self.node.log(LogLevel::Warn, &text);
+                }
+                return;
+            }
+        };
         c.received += 1;
         if self.failure.is_some() {
             return;
@@ -130,7 +162,8 @@ impl Recorder {
     fn status(&self) -> DiagnosticArray {
         let received: u64 = self.channels.iter().map(|c| c.received).sum();
         let written: u64 = self.channels.iter().map(|c| c.written).sum();
-        let mut values = vec![("received", received.to_string()), ("written", written.to_string())];
+        let refused: u64 = self.channels.iter().map(|c| c.refused).sum();
+        let mut values = vec![("received", received.to_string()), ("written", written.to_string()), ("refused", refused.to_string())];
         values.extend(self.channels.iter().map(|c| (c.topic.as_str(), format!("{} of {} written", c.written, c.received))));
         let (level, message) = match &self.failure {
             None => (DiagnosticStatus::LEVEL_OK, format!("{written} of {received} messages written to {}", self.bag.path().display())),
@@ -177,6 +210,7 @@ async fn main() -> anyhow::Result<()> {
     let mut report = tokio::time::interval(Duration::from_secs_f64(params.diagnostics_period_s));
     let mut stop = node_runtime::stop::StopSignals::new()?;
     let mut announced = false;
+    let mut dds_lost = None;
     loop {
         tokio::select! {
             Some((index, msg)) = rx.recv() => rec.write(index, msg),
@@ -202,6 +236,10 @@ async fn main() -> anyhow::Result<()> {
             _ = flush.tick() => rec.flush(),
             _ = report.tick() => { diag.async_publish(rec.status()).await.ok(); }
             _ = stop.recv() => break,
+            e = rec.node.dds_lost() => {
+                dds_lost = Some(e);
+                break;
+            }
         }
     }
     stop_tx.send_replace(true);
@@ -226,7 +264,8 @@ async fn main() -> anyhow::Result<()> {
         Ok(files) => {
             let files: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
             node.log(LogLevel::Info, &format!("wrote {}: {written} of {received} messages on {topics} topics", files.join(", ")));
-            Ok(())
+            // What came before is in the bag; what came after was not received.
+            dds_lost.map_or(Ok(()), Err)
         }
         Err(e) => anyhow::bail!("the recording to {} is incomplete: {e}", path.display()),
     }
