@@ -216,3 +216,77 @@ kill $host
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn the_claim_on_a_domain_and_namespace_depends_on_no_temporary_folder_and_names_no_two_namespaces_alike() {
+    // Before, the claim was a lock file under TMPDIR: two runs with different TMPDIRs both
+    // started and collided, and `/a_b` and `/a/b` named the same file.
+    let (report, dir) = script(
+        "isolation_claim",
+        r#"
+export ROS_DOMAIN_ID=113
+mkdir -p "$DIR/t1" "$DIR/t2"
+TMPDIR="$DIR/t1" "$BIN/platoon" run --no-record --seed 1 --set sim_node.scenario.idm.rows=3000 --json > "$DIR/a.json" 2> "$DIR/a.err" &
+a=$!
+sleep 0.1
+TMPDIR="$DIR/t2" "$BIN/platoon" run --no-record --seed 1 --set sim_node.scenario.idm.rows=3000 --json > "$DIR/b.json" 2> "$DIR/b.err" &
+b=$!
+wait $a; echo "a_exit $?"
+wait $b; echo "b_exit $?"
+echo "tmp_files $(ls -A "$DIR/t1" "$DIR/t2" | grep -vc ':$\|^$')"
+"$BIN/platoon" run --no-record --seed 1 --namespace /a_b --set sim_node.scenario.idm.rows=3000 --json > "$DIR/ab.json" 2> "$DIR/ab.err" &
+ab=$!
+wait_for "DDS domain" "$DIR/ab.err"
+"$BIN/platoon" run --no-record --seed 2 --namespace /a/b --json > "$DIR/a_b.json" 2> "$DIR/a_b.err"
+echo "a_b_exit $?"
+wait $ab; echo "ab_exit $?"
+"#,
+    );
+    let err = |f: &str| std::fs::read_to_string(dir.join(f)).unwrap_or_default();
+    let exits = [common::field(&report, "a_exit"), common::field(&report, "b_exit")];
+    // One of the two took the domain; the other was refused at once and ran nothing.
+    let (ran, refused) = if exits == ["0", "1"] { ("a", "b") } else { ("b", "a") };
+    assert_eq!(exits.iter().filter(|e| **e == "0").count(), 1, "{report}\n{}\n{}", err("a.err"), err("b.err"));
+    assert!(
+        err(&format!("{refused}.err")).contains("ROS_DOMAIN_ID=113: another platoon run of this machine is in namespace /"),
+        "{}",
+        err(&format!("{refused}.err"))
+    );
+    assert_eq!(metrics(&json(&dir, &format!("{ran}.json"))), metrics(&solo(1, &["--set", "sim_node.scenario.idm.rows=3000"])));
+    assert_eq!(common::field(&report, "tmp_files"), "0", "{report}");
+    assert_eq!(common::field(&report, "a_b_exit"), "0", "{report}\n{}", err("a_b.err"));
+    assert_eq!(common::field(&report, "ab_exit"), "0", "{report}\n{}", err("ab.err"));
+    assert_eq!(metrics(&json(&dir, "a_b.json")), metrics(&solo(2, &[])));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn runs_started_together_with_default_recording_each_get_a_bag_of_their_own() {
+    // Before, three runs started in the same second took the same default name and two
+    // failed with "the bag exists already".
+    let (report, dir) = script(
+        "isolation_bag_names",
+        r#"
+cd "$DIR"
+for s in 1 2 3; do "$BIN/platoon" run --seed $s --json > "$DIR/run$s.json" 2> "$DIR/run$s.err" & done
+wait
+for s in 1 2 3; do echo "bag$s $(grep -o '"bag":"[^"]*"' "$DIR/run$s.json")"; done
+# A run refused before it starts leaves no bag behind.
+"$BIN/platoon" run --set platoon_mpc_node.horizon=0 > /dev/null 2>&1
+echo "refused_exit $?"
+echo "bags $(ls bags | wc -l)"
+"#,
+    );
+    let mut bags: Vec<&str> = (1..=3).map(|s| common::field(&report, &format!("bag{s}"))).collect();
+    assert!(bags.iter().all(|b| b.starts_with("\"bag\":\"bags/run_")), "{report}");
+    bags.sort();
+    bags.dedup();
+    assert_eq!(bags.len(), 3, "{report}");
+    for s in 1..=3u32 {
+        let bag = json(&dir, &format!("run{s}.json"))["bag"].as_str().unwrap().to_owned();
+        assert_eq!(platoon_bag::Bag::open(&dir.join(&bag)).unwrap().decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap().len(), 295, "{bag}");
+    }
+    assert_eq!(common::field(&report, "refused_exit"), "1", "{report}");
+    assert_eq!(common::field(&report, "bags"), "3", "{report}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -109,16 +109,19 @@ impl RecorderParams {
     /// The bag to write: `output`, or the first free name under `bags/` stamped with `now`.
     pub fn output_path(&self, now: std::time::SystemTime) -> PathBuf {
         if self.output.is_empty() {
-            let stamp: String = humantime::format_rfc3339_seconds(now).to_string().chars().filter(|c| c.is_ascii_digit() || *c == 'T').collect();
-            let stamp = stamp.replace('T', "_");
-            (1..)
-                .map(|n| PathBuf::from("bags").join(if n == 1 { format!("run_{stamp}.mcap") } else { format!("run_{stamp}_{n}.mcap") }))
-                .find(|p| !p.exists())
-                .expect("some name is free")
+            default_stems(now).map(|stem| PathBuf::from(format!("{stem}.mcap"))).find(|p| !p.exists()).expect("some name is free")
         } else {
             PathBuf::from(&self.output)
         }
     }
+}
+
+/// The default names of a bag recorded at `now`, without the extension, in the order they
+/// are tried: `bags/run_<UTC date>_<time>`, then with `_2`, `_3`, ...
+pub fn default_stems(now: std::time::SystemTime) -> impl Iterator<Item = String> {
+    let stamp: String = humantime::format_rfc3339_seconds(now).to_string().chars().filter(|c| c.is_ascii_digit() || *c == 'T').collect();
+    let stamp = stamp.replace('T', "_");
+    (1..).map(move |n| if n == 1 { format!("bags/run_{stamp}") } else { format!("bags/run_{stamp}_{n}") })
 }
 
 /// Which topics a recorder takes.

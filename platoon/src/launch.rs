@@ -233,12 +233,26 @@ const RUN_TOPICS: [&str; 4] = ["platoon/state", "platoon/reference", "platoon/ph
 /// times what discovering one takes here (about 200 ms from the launcher's start).
 const FOREIGN_WINDOW_MS: u64 = 1000;
 
-/// The lock file that a run holds on (domain, namespace) for its lifetime, so that runs on
-/// this machine never share both; the kernel releases it when the launcher ends, however.
-/// Per network namespace: runs in different ones cannot reach each other over loopback.
-fn lock_path(domain: u16, namespace: &str) -> PathBuf {
-    let netns = std::fs::read_link("/proc/self/ns/net").map(|l| l.display().to_string().replace(|c: char| !c.is_ascii_digit(), "")).unwrap_or_default();
-    std::env::temp_dir().join(format!("platoon-run-net{netns}-domain{domain}{}.lock", namespace.replace('/', "_")))
+/// The name of the claim a run holds on (domain, namespace) for its lifetime, so that runs
+/// on this machine never share both: an abstract unix socket, which the kernel keeps per
+/// network namespace (runs in different ones cannot reach each other over loopback) and
+/// frees when the launcher ends, however. Unlike a lock file it depends on no temporary
+/// folder and cannot be redirected by a link.
+fn claim_name(domain: u16, namespace: &str) -> String {
+    format!("platoon-run domain={domain} namespace={namespace}")
+}
+
+/// Claims (domain, namespace): the socket is held while it lives; `None` where another run
+/// holds it.
+fn claim(domain: u16, namespace: &str) -> anyhow::Result<Option<std::os::unix::net::UnixListener>> {
+    use std::os::linux::net::SocketAddrExt as _;
+    let name = claim_name(domain, namespace);
+    let address = std::os::unix::net::SocketAddr::from_abstract_name(name.as_bytes()).with_context(|| format!("the run's claim `{name}`"))?;
+    match std::os::unix::net::UnixListener::bind_addr(&address) {
+        Ok(listener) => Ok(Some(listener)),
+        Err(e) if e.kind() == std::io::ErrorKind::AddrInUse => Ok(None),
+        Err(e) => Err(e).with_context(|| format!("cannot claim `{name}`")),
+    }
 }
 
 /// The publishers of [`RUN_TOPICS`] in `namespace` that `node` discovers within
@@ -265,27 +279,17 @@ async fn foreign_publishers(node: &RosNode, namespace: &str) -> Vec<String> {
 /// The domain of a run and the launcher's node in it. With `ROS_DOMAIN_ID` set, that domain,
 /// or an error if another run (of this machine, or any publisher of the run's topics) is in
 /// it under `namespace`; unset, the first domain from 0 on that has none.
-async fn claim_domain(args: &NodeArgs, namespace: &str) -> anyhow::Result<(RosNode, u16, nix::fcntl::Flock<std::fs::File>)> {
-    use nix::fcntl::{Flock, FlockArg};
+async fn claim_domain(args: &NodeArgs, namespace: &str) -> anyhow::Result<(RosNode, u16, std::os::unix::net::UnixListener)> {
     let explicit = std::env::var("ROS_DOMAIN_ID").is_ok_and(|v| !v.trim().is_empty());
     let first = node_runtime::node::domain_id()?;
     let last = if explicit { first } else { 232 };
     for domain in first..=last {
-        let path = lock_path(domain, namespace);
-        let file = match std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path) {
-            // Another user's lock file (a shared temporary folder): flock needs only a
-            // descriptor, and reading gives one.
-            Err(e) if e.kind() == std::io::ErrorKind::PermissionDenied => std::fs::File::open(&path),
-            other => other,
-        }
-        .with_context(|| format!("cannot open {}", path.display()))?;
-        let lock = match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
-            Ok(lock) => lock,
-            Err((_, nix::errno::Errno::EWOULDBLOCK)) if explicit => {
-                bail!("ROS_DOMAIN_ID={domain}: another platoon run of this machine is in namespace {namespace} (it holds {}); give another --namespace, or leave ROS_DOMAIN_ID unset to take a free domain", path.display())
+        let lock = match claim(domain, namespace)? {
+            Some(lock) => lock,
+            None if explicit => {
+                bail!("ROS_DOMAIN_ID={domain}: another platoon run of this machine is in namespace {namespace}; give another --namespace, or leave ROS_DOMAIN_ID unset to take a free domain")
             }
-            Err((_, nix::errno::Errno::EWOULDBLOCK)) => continue,
-            Err((_, e)) => bail!("cannot lock {}: {e}", path.display()),
+            None => continue,
         };
         let node = RosNode::start(NodeArgs { domain: Some(domain), ..args.clone() }, ParamSet::default(), &())?;
         let foreign = foreign_publishers(&node, namespace).await;

@@ -1005,24 +1005,15 @@ fn bag_paths(args: &RunArgs, controllers: &[&'static Controller]) -> anyhow::Res
     if args.no_record {
         return Ok(vec![None; controllers.len()]);
     }
-    let given = args.record.clone().flatten();
-    let now = std::time::SystemTime::now();
+    let Some(given) = args.record.clone().flatten() else {
+        return reserve_default_bags(controllers);
+    };
     let mut bags = Vec::new();
     for c in controllers {
-        let output = match (&given, controllers.len()) {
-            (Some(p), 1) => p.display().to_string(),
-            (Some(p), _) => {
-                let stem = p.file_stem().unwrap_or_default().to_string_lossy();
-                p.with_file_name(format!("{stem}_{}.mcap", c.name)).display().to_string()
-            }
-            (None, 1) => String::new(),
-            (None, _) => {
-                let default = platoon_bag::recorder::RecorderParams::default().output_path(now);
-                let stem = default.file_stem().unwrap_or_default().to_string_lossy().into_owned();
-                default.with_file_name(format!("{stem}_{}.mcap", c.name)).display().to_string()
-            }
+        let path = match controllers.len() {
+            1 => given.clone(),
+            _ => given.with_file_name(format!("{}_{}.mcap", given.file_stem().unwrap_or_default().to_string_lossy(), c.name)),
         };
-        let path = platoon_bag::recorder::RecorderParams { output, ..Default::default() }.output_path(now);
         if path.exists() && !args.overwrite {
             anyhow::bail!("{}: the bag exists already; give another --record name, or add --overwrite", path.display());
         }
@@ -1032,6 +1023,45 @@ fn bag_paths(args: &RunArgs, controllers: &[&'static Controller]) -> anyhow::Res
         bags.push(Some(platoon::launch::Recording { path, overwrite: args.overwrite }));
     }
     Ok(bags)
+}
+
+/// The bags of a run: where a run ends before it writes one (a refused parameter, a node
+/// that cannot start), the empty file that reserved its name is removed.
+struct Reserved(Vec<std::path::PathBuf>);
+
+impl Drop for Reserved {
+    fn drop(&mut self) {
+        for path in &self.0 {
+            if std::fs::metadata(path).is_ok_and(|m| m.len() == 0) {
+                std::fs::remove_file(path).ok();
+            }
+        }
+    }
+}
+
+/// The default bags of a run: the first default name whose files (one per controller, named
+/// after it where there are several) are all free, each created empty at once so that a
+/// run started in the same second takes the next name; the run writes over them.
+fn reserve_default_bags(controllers: &[&'static Controller]) -> anyhow::Result<Vec<Option<platoon::launch::Recording>>> {
+    let dir = std::path::Path::new("bags");
+    std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
+    'names: for stem in platoon_bag::recorder::default_stems(std::time::SystemTime::now()) {
+        let mut bags = Vec::new();
+        for c in controllers {
+            let path = std::path::PathBuf::from(if controllers.len() == 1 { format!("{stem}.mcap") } else { format!("{stem}_{}.mcap", c.name) });
+            match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
+                Ok(_) => bags.push(Some(platoon::launch::Recording { path, overwrite: true })),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    // Taken: give back what this name reserved, and try the next.
+                    bags.iter().flatten().for_each(|b: &platoon::launch::Recording| drop(std::fs::remove_file(&b.path)));
+                    continue 'names;
+                }
+                Err(e) => anyhow::bail!("{}: cannot create the bag: {e}", path.display()),
+            }
+        }
+        return Ok(bags);
+    }
+    unreachable!("the default names do not end")
 }
 
 /// Runs one prepared run, in this process or as ROS 2 nodes.
@@ -1084,6 +1114,7 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
     controllers.dedup();
     let base = base_config(&args)?;
     let bags = bag_paths(&args, &controllers)?;
+    let _reserved = Reserved(bags.iter().flatten().map(|b| b.path.clone()).collect());
     // Everything checked before anything starts.
     let runs = controllers.iter().zip(bags).map(|(&c, bag)| prepare(&args, base.clone(), c, bag)).collect::<anyhow::Result<Vec<_>>>()?;
     let first = &runs[0];
