@@ -67,6 +67,35 @@ pub enum BagError {
     Schema { type_name: String, missing: String },
     #[error("{path}: {topic}: message {index} is not a valid {type_name}: {message}")]
     Decode { path: PathBuf, topic: String, index: usize, type_name: String, message: String },
+    #[error("{path}: {what} would hold {declared_bytes} bytes uncompressed, above the limit of {limit_bytes} bytes: refused (a bag is read into memory)")]
+    TooLarge { path: PathBuf, what: String, declared_bytes: u64, limit_bytes: u64 },
+}
+
+/// The most one chunk of a bag may hold uncompressed [bytes]. Chunks are decompressed into
+/// memory, and a few hundred kilobytes of zstd can claim gigabytes.
+pub const MAX_CHUNK_BYTES: u64 = 256 << 20;
+/// The most the chunks of a bag may hold uncompressed together [bytes]: a bag is read into
+/// memory whole.
+pub const MAX_UNCOMPRESSED_BYTES: u64 = 2 << 30;
+
+/// Refuses a bag whose chunks claim more than [`MAX_CHUNK_BYTES`] each or
+/// [`MAX_UNCOMPRESSED_BYTES`] together, before any is decompressed. A chunk cannot give more
+/// than it claims: the reader stops at the claimed size.
+fn check_uncompressed_sizes(path: &Path, bytes: &[u8]) -> Result<(), BagError> {
+    let Ok(records) = mcap::read::LinearReader::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into()) else { return Ok(()) };
+    let too_large = |what: String, declared_bytes: u64, limit_bytes: u64| BagError::TooLarge { path: path.to_owned(), what, declared_bytes, limit_bytes };
+    let mut total = 0u64;
+    let chunks = records.map_while(Result::ok).filter_map(|r| if let mcap::records::Record::Chunk { header, .. } = r { Some(header) } else { None });
+    for (i, header) in chunks.enumerate() {
+        if header.uncompressed_size > MAX_CHUNK_BYTES {
+            return Err(too_large(format!("chunk {i}"), header.uncompressed_size, MAX_CHUNK_BYTES));
+        }
+        total = total.saturating_add(header.uncompressed_size);
+        if total > MAX_UNCOMPRESSED_BYTES {
+            return Err(too_large(format!("chunks 0..={i}"), total, MAX_UNCOMPRESSED_BYTES));
+        }
+    }
+    Ok(())
 }
 
 /// Types a `.msg` text refers to, as full names (`pkg/msg/Type`).
@@ -554,6 +583,7 @@ impl Bag {
         if !bytes.starts_with(mcap::MAGIC) {
             return Err(err("not an MCAP file (it does not start with the MCAP magic bytes)".into()));
         }
+        check_uncompressed_sizes(path, &bytes)?;
         let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
         let stream = mcap::MessageStream::new_with_options(&bytes, options).map_err(|e| err(format!("not an MCAP file: {e}")))?;
         let closed = bytes.len() >= 2 * mcap::MAGIC.len() && bytes.ends_with(mcap::MAGIC);
