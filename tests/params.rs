@@ -183,3 +183,55 @@ wait $RUN || exit 37
     assert!(read("load.err").contains("refused 1 of 2 parameters"), "{}", read("load.err"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A live change is checked exactly as a value at start, sizes included, and the node
+/// answers at once: a weight under which the forced backend cannot solve the platoon's
+/// problem, an array of 100001 entries and a string of a megabyte are refused with their
+/// reasons, and the run goes on, every step solved. Before, the first was accepted and every later step failed,
+/// and the others kept the parameter service from answering for seconds.
+#[test]
+fn live_changes_that_cannot_work_or_are_too_large_are_refused_and_the_run_goes_on() {
+    let dir = common::scratch("param_refused");
+    std::fs::write(
+        dir.join("backend.yaml"),
+        "/platoon_mpc_node:\n  ros__parameters:\n    solver:\n      backend: active_set\n    weights:\n      control_change: 0.0\n",
+    )
+    .unwrap();
+    let taus: Vec<String> = (0..100_001).map(|_| "0.5".to_owned()).collect();
+    std::fs::write(dir.join("taus.yaml"), format!("/platoon_mpc_node:\n  ros__parameters:\n    tau_s: [{}]\n", taus.join(", "))).unwrap();
+    std::fs::write(dir.join("string.yaml"), format!("/platoon_mpc_node:\n  ros__parameters:\n    solver:\n      backend: \"{}\"\n", "x".repeat(1 << 20)))
+        .unwrap();
+    // In real time, 150 steps of 0.1 s: the run outlasts the three loads.
+    let script = format!(
+        r#"cd {dir}
+"$BIN/platoon" run --no-record --json --set sim_node.timing.mode=real_time --set sim_node.scenario.idm.rows=156 > run.json 2> run.err &
+RUN=$!
+for f in backend taus string; do
+  "$BIN/platoon" param load /platoon_mpc_node $f.yaml > $f.out 2> $f.err
+  echo "$f $?" >> exits.txt
+done
+wait $RUN || exit 37
+"#,
+        dir = common::quote(dir.to_str().unwrap())
+    );
+    let out = common::isolated_script(115, &script);
+    let read = |name: &str| std::fs::read_to_string(dir.join(name)).unwrap_or_default();
+    assert!(out.status.success(), "exit {:?}\n{}\n{}", out.status.code(), String::from_utf8_lossy(&out.stderr), read("run.err"));
+    assert_eq!(read("exits.txt"), "backend 1\ntaus 1\nstring 1\n", "{}{}{}", read("backend.err"), read("taus.err"), read("string.err"));
+    // As `ros2 param load`, one parameter at a time: the backend alone is accepted (it
+    // applies with the run's weights), the weight that would make it inapplicable is not.
+    assert!(read("backend.out").contains("Set parameter solver.backend successful"), "{}", read("backend.out"));
+    assert!(
+        read("backend.out")
+            .contains("Set parameter weights.control_change failed: parameter solver.backend = active_set is out of range: auto or clarabel here"),
+        "{}",
+        read("backend.out")
+    );
+    assert!(read("taus.out").contains("100001 entries, above the limit of 10000"), "{}", read("taus.out"));
+    assert!(read("string.out").contains("a string of 1048576 bytes, above the limit of 4096"), "{}", read("string.out"));
+    // Every step was solved.
+    let run: serde_json::Value = serde_json::from_str(&read("run.json")).unwrap_or_else(|e| panic!("{e}: {}", read("run.err")));
+    assert_eq!(run["steps"], 150);
+    assert!(!read("run.err").contains("no command"), "{}", read("run.err"));
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -181,6 +181,15 @@ impl ParamSet {
                 });
             };
             let invalid = |message: String| ParamError::Invalid { origin: v.source.clone(), key: v.key.clone(), value: v.value.to_string(), message };
+            match &v.value {
+                Value::String(text) if text.len() > MAX_STRING_BYTES => {
+                    return Err(invalid(format!("a string of {} bytes, above the limit of {MAX_STRING_BYTES}", text.len())))
+                }
+                Value::Array(items) if items.len() > MAX_ARRAY_ITEMS => {
+                    return Err(invalid(format!("{} entries, above the limit of {MAX_ARRAY_ITEMS}", items.len())))
+                }
+                _ => {}
+            }
             if !same_kind(default, &v.value) {
                 return Err(invalid(format!("expected {}", describe_kind(default))));
             }
@@ -193,6 +202,12 @@ impl ParamSet {
         Ok(serde_json::from_value(tree).expect("checked key by key"))
     }
 }
+
+/// The longest string a parameter may hold [bytes], at start and in a live change alike: a
+/// path or a name, never data.
+pub const MAX_STRING_BYTES: usize = 4096;
+/// The most entries a parameter array may hold (per-vehicle values of a long platoon).
+pub const MAX_ARRAY_ITEMS: usize = 10_000;
 
 /// Finds `ros__parameters` sections under node keys, possibly nested under namespaces
 /// (`/ns: {node: {ros__parameters: ...}}`).
@@ -511,5 +526,20 @@ other_node:
         let mut set = ParamSet::default();
         let e = set.add_yaml(Path::new("s.yaml"), "a: [1,\n", "/n").unwrap_err().to_string();
         assert!(e.starts_with("s.yaml: YAML syntax error"), "{e}");
+    }
+
+    #[test]
+    fn arrays_and_strings_beyond_their_limits_are_refused_at_start_as_in_a_live_change() {
+        let mut set = ParamSet::default();
+        set.push("tau_s", Value::from(vec![0.5; MAX_ARRAY_ITEMS]), Source::Service);
+        assert_eq!(set.resolve::<P>("/n", &[]).unwrap().tau_s.len(), MAX_ARRAY_ITEMS);
+        let mut set = ParamSet::default();
+        set.push("tau_s", Value::from(vec![0.5; MAX_ARRAY_ITEMS + 1]), Source::Service);
+        let e = set.resolve::<P>("/n", &[]).unwrap_err().to_string();
+        assert!(e.contains("10001 entries, above the limit of 10000"), "{e}");
+        let mut set = ParamSet::default();
+        set.push("weights.kind", Value::from("x".repeat(MAX_STRING_BYTES + 1)), Source::Service);
+        let e = set.resolve::<P>("/n", &[]).unwrap_err().to_string();
+        assert!(e.contains("a string of 4097 bytes, above the limit of 4096") && e.len() < 400, "{e}");
     }
 }

@@ -196,7 +196,12 @@ impl RunParams {
     }
 
     pub fn mpc(&self) -> anyhow::Result<MpcCore> {
-        MpcCore::new(self.mpc.clone()).map_err(|e| self.sets[MPC_NODE].blame(e.key(), format!("{MPC_NODE}: {e}")))
+        MpcCore::new(self.mpc.clone()).map_err(|e| self.blame_mpc(&e))
+    }
+
+    /// An error of the MPC's parameters, naming where the value came from.
+    pub fn blame_mpc(&self, e: &platoon_control::mpc::MpcError) -> anyhow::Error {
+        self.sets[MPC_NODE].blame(e.key(), format!("{MPC_NODE}: {e}"))
     }
 
     pub fn learner(&self) -> anyhow::Result<ResidualLearner> {

@@ -991,7 +991,8 @@ fn prepare(args: &RunArgs, mut config: RunConfig, controller: &'static Controlle
             scenario.len()
         );
     }
-    params.mpc()?;
+    // The problem of this platoon set up once, as the MPC's first step will.
+    params.mpc()?.prepare(scenario.followers.len(), scenario.dt_s).map_err(|e| params.blame_mpc(&e))?;
     // Checked here even for DDS runs, so a bad learner parameter stops nothing midway.
     if controller.learns() {
         params.learner()?;

@@ -51,8 +51,16 @@ async fn main() -> anyhow::Result<()> {
     // more (a longer horizon) is refused, rather than leaving every later state unsolvable.
     let preview = Arc::new(AtomicUsize::new(0));
     let seen = preview.clone();
+    // The platoon's size and step [s] of the newest state solved: a live change is set up
+    // for them as a run's parameters are before it starts (a forced backend that does not
+    // apply is refused then, not at every later step).
+    let shape = Arc::new(std::sync::Mutex::new(None::<(usize, f64)>));
+    let solved_shape = shape.clone();
     let check = move |next: &MpcParams| {
-        next.validate().map_err(|e| e.to_string())?;
+        let mut core = MpcCore::new(next.clone()).map_err(|e| e.to_string())?;
+        if let Some((vehicles, dt_s)) = *solved_shape.lock().expect("shape lock") {
+            core.prepare(vehicles, dt_s).map_err(|e| e.to_string())?;
+        }
         let (need, have) = (next.reference_len(), seen.load(Ordering::Relaxed));
         if have > 0 && need > have {
             return Err(format!(
@@ -133,7 +141,11 @@ async fn main() -> anyhow::Result<()> {
                 };
                 node.log(LogLevel::Info, &text);
             }
-            let solution = MpcInput::from_msgs(mpc.params(), &state, &reference).and_then(|input| mpc.solve(&input));
+            let solution = MpcInput::from_msgs(mpc.params(), &state, &reference).and_then(|input| {
+                let solution = mpc.solve(&input)?;
+                *shape.lock().expect("shape lock") = Some((input.state.len(), input.dt_s));
+                Ok(solution)
+            });
             match solution {
                 Ok(sol) => {
                     if mpc.backend() != backend_said {

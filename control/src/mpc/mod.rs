@@ -667,6 +667,20 @@ impl MpcCore {
             .collect()
     }
 
+    /// Sets the problem up for `vehicles` followers and steps of `dt_s` [s], as the first
+    /// solve of that shape does; an error where the parameters cannot solve it (`tau_s` of
+    /// another length, a forced backend that does not apply). A run checks it before it
+    /// starts, and a live change before it is accepted.
+    pub fn prepare(&mut self, vehicles: usize, dt_s: f64) -> Result<(), MpcError> {
+        let reuse = matches!(&self.prepared, Some(p) if p.hard.qp.vehicles() == vehicles && p.hard.qp.dt_s == dt_s);
+        if !reuse {
+            let tau_s = self.tau_for(vehicles)?;
+            let hard = Stage::hard(&self.params, &tau_s, dt_s)?;
+            self.prepared = Some(Prepared { tau_s, hard, relaxed: None });
+        }
+        Ok(())
+    }
+
     /// Solves one step: the hard problem, then the relaxed one if the hard one has no
     /// usable solution, then the fallback. Errors only for an input whose shape does not
     /// fit the parameters.
@@ -681,12 +695,7 @@ impl MpcCore {
         if !shape_ok {
             return Err(MpcError::Input { step: input.step, message: format!("input shape does not fit {vehicles} vehicles and {need} reference entries") });
         }
-        let reuse = matches!(&self.prepared, Some(p) if p.hard.qp.vehicles() == vehicles && p.hard.qp.dt_s == input.dt_s);
-        if !reuse {
-            let tau_s = self.tau_for(vehicles)?;
-            let hard = Stage::hard(&self.params, &tau_s, input.dt_s)?;
-            self.prepared = Some(Prepared { tau_s, hard, relaxed: None });
-        }
+        self.prepare(vehicles, input.dt_s)?;
         let prep = self.prepared.as_mut().expect("prepared above");
         let start = Instant::now();
         let (mut status, mut command, mut iterations) = prep.hard.solve(&self.params, input)?;
