@@ -5,8 +5,9 @@
 //! the edge of what they were trained on, and none is applied where it would weaken braking
 //! at a_min. Every run measures the smallest gap of any
 //! follower to the vehicle ahead and counts the follower-steps at or past it (gap <= 0); a
-//! run with a collision fails, whatever else it reports. To see that, a run whose MPC plans
-//! with 1 m/s^2 of braking follows a leader braking at 2 m/s^2.
+//! run with a collision fails, whatever else it reports. To see that, a run follows a leader
+//! that stops harder than any vehicle can brake. Below every controller, the plant's braking
+//! rule lowers any command that would close a gap below its minimum.
 
 mod common;
 
@@ -68,7 +69,9 @@ fn gaps_of(bag: &std::path::Path, leader_m: impl Fn(u64) -> f64, gap_min_m: f64)
 #[test]
 fn a_run_that_collides_fails_and_says_so_in_process_over_dds_and_in_its_bag() {
     let dir = common::scratch("safety");
-    let csv = braking(&dir, "braking", 2.0, 300);
+    // A leader that stops within 5 m (40 m/s^2, a wall): no follower braking at the
+    // vehicles' 8 m/s^2 stops in its 20 m, so the plant's braking rule cannot save it.
+    let csv = braking(&dir, "braking", 40.0, 300);
     let bag = dir.join("braking.mcap");
     let run = |extra: &[&str]| {
         let mut args = vec!["run", "--reference", csv.to_str().unwrap(), "--json", "--set", "platoon_mpc_node.accel_min_mps2=-1.0"];
@@ -85,10 +88,10 @@ fn a_run_that_collides_fails_and_says_so_in_process_over_dds_and_in_its_bag() {
     assert!(collisions > 0 && min_gap < 0.0, "{m}");
 
     // Independently, from the states the run recorded: the leader drives its reference,
-    // which starts 4 x 20 m ahead of the last follower and covers 50 + 100 m.
+    // which starts 4 x 20 m ahead of the last follower and covers 100 + 5 m.
     let leader_m = |step: u64| {
         let t = step as f64 * 0.1;
-        80.0 + if t < 5.0 { 20.0 * t } else { 100.0 + 20.0 * (t - 5.0).min(10.0) - (t - 5.0).min(10.0).powi(2) }
+        80.0 + if t < 5.0 { 20.0 * t } else { 100.0 + 20.0 * (t - 5.0).min(0.5) - 20.0 * (t - 5.0).min(0.5).powi(2) }
     };
     // The gaps below d_min are counted against the MPC's d_min (5 m by default).
     let below = m["below_gap_min"].as_u64().unwrap();
@@ -222,5 +225,37 @@ fn the_controllers_keep_their_distance_on_the_built_in_scenario() {
         let m: Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(m["collisions"], 0, "{}: {m}", controller.name);
         assert!(m["min_gap_m"].as_f64().unwrap() > 2.0, "{}: {m}", controller.name);
+    }
+}
+
+#[test]
+fn a_command_that_would_close_a_gap_is_braked_by_the_plant_whatever_the_controller_sent() {
+    // A control-change weight of 1e6 (in range) makes the MPC too slow to brake for the
+    // built-in scenario: before, 20 follower-steps collided (min gap -7.55 m), with either
+    // backend. The plant's braking rule keeps the gap, in one process and over DDS alike.
+    for backend in ["active_set", "clarabel"] {
+        let run = |extra: &[&str]| {
+            let mut args = vec!["run", "--no-record", "--json", "--set", "platoon_mpc_node.weights.control_change=1e6"];
+            let backend = format!("platoon_mpc_node.solver.backend={backend}");
+            args.extend(["--set", &backend]);
+            args.extend(extra);
+            let out = common::isolated(69, &common::bin("platoon"), &args);
+            assert!(out.status.success(), "{backend}: {}", String::from_utf8_lossy(&out.stderr));
+            (serde_json::from_slice::<Value>(&out.stdout).unwrap(), String::from_utf8_lossy(&out.stderr).into_owned())
+        };
+        let (inproc, _) = run(&["--in-process"]);
+        assert_eq!(inproc["collisions"], 0, "{backend}: {inproc}");
+        let min_gap = inproc["min_gap_m"].as_f64().unwrap();
+        assert!(min_gap > 1.0, "{backend}: min gap {min_gap}");
+        let braked = inproc["safety_braking"].as_u64().unwrap();
+        assert!(braked > 0, "{backend}: the rule never braked: {inproc}");
+        let (dds, err) = run(&[]);
+        for key in ["cae_p", "cae_v", "min_gap_m", "collisions", "safety_braking"] {
+            assert_eq!(dds[key], inproc[key], "{backend}: {key} over DDS");
+        }
+        // The simulator counts the last step too, which no state after it shows.
+        let counted: u64 = dds["sim_diagnostics"]["safety_braking"].as_str().unwrap().parse().unwrap();
+        assert!(counted >= braked, "{backend}: {counted} < {braked}");
+        assert!(err.contains("the plant braked (up to 8 m/s^2)"), "{backend}: {err}");
     }
 }

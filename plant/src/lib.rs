@@ -9,6 +9,7 @@ pub mod config;
 pub mod metrics;
 pub mod noise;
 pub mod robots;
+pub mod safety;
 pub mod scenario;
 pub mod sim;
 pub mod vehicle;

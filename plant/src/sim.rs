@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::arbiter::{check_speeds, SpeedsError};
 use crate::metrics::GapWatch;
 use crate::noise::NumpyLegacyNormal;
+use crate::safety::{Follower, Kinematics, SafetyLayer, SafetyParams};
 use crate::scenario::Scenario;
 use crate::vehicle::{ErrorModel, MotorModel, VehicleKinematics};
 
@@ -35,6 +36,8 @@ pub struct SimParams {
     /// copies here unless given.
     #[schemars(range(min = 0.0, max = 1000.0), extend("x-unit" = "m"))]
     pub gap_min_m: f64,
+    /// The braking rule every applied command passes ([`crate::safety`]).
+    pub safety: SafetyParams,
 }
 
 impl Default for SimParams {
@@ -47,6 +50,7 @@ impl Default for SimParams {
             steps: 0,
             preview_steps: 6,
             gap_min_m: crate::metrics::DEFAULT_GAP_MIN_M,
+            safety: SafetyParams::default(),
         }
     }
 }
@@ -75,6 +79,7 @@ pub struct SimCore {
     step: u64,
     steps: u64,
     gaps: GapWatch,
+    safety: SafetyLayer,
 }
 
 fn parameter_error(key: &str, value: impl std::fmt::Debug, allowed: impl Into<String>) -> SimError {
@@ -84,7 +89,7 @@ fn parameter_error(key: &str, value: impl std::fmt::Debug, allowed: impl Into<St
 impl SimCore {
     pub fn new(params: SimParams, scenario: Scenario) -> Result<Self, SimError> {
         param_schema::check(&params)?;
-        let gap_min_m = params.gap_min_m;
+        let (gap_min_m, safety) = (params.gap_min_m, params.safety);
         let n = scenario.followers.len();
         let tau_s = match params.tau_s.len() {
             1 => vec![params.tau_s[0]; n],
@@ -118,6 +123,7 @@ impl SimCore {
             step: 0,
             steps,
             gaps: GapWatch::new(gap_min_m),
+            safety: SafetyLayer::new(safety).map_err(|e| RangeError { key: format!("safety.{}", e.key), ..e })?,
         })
     }
 
@@ -133,6 +139,16 @@ impl SimCore {
     /// Index of the current step (the state not yet acted on).
     pub fn step_index(&self) -> u64 {
         self.step
+    }
+
+    /// The braking rule's parameters.
+    pub fn safety(&self) -> &SafetyParams {
+        self.safety.params()
+    }
+
+    /// Follower-steps whose command the braking rule lowered so far.
+    pub fn safety_interventions(&self) -> u64 {
+        self.safety.interventions
     }
 
     /// The smallest gap, the collisions and the gaps below d_min of the states so far.
@@ -178,6 +194,26 @@ impl SimCore {
         self.scenario.reference(self.step, self.params.preview_steps, Header { stamp: self.stamp(self.step), frame_id: "platoon".into() })
     }
 
+    /// The leader now, as the braking rule sees the vehicle ahead of the first follower.
+    fn leader_now(&self) -> Kinematics {
+        let (l, k) = (&self.scenario.leader, self.step as usize);
+        Kinematics { position_m: l.position_m[k], speed_mps: l.speed_mps[k], acceleration_mps2: l.acceleration_mps2[k] }
+    }
+
+    /// The followers now, as the braking rule sees them.
+    fn followers_now(&self) -> Vec<Follower> {
+        (0..self.vehicles.len())
+            .map(|i| {
+                let v = &self.vehicles[i];
+                Follower {
+                    now: Kinematics { position_m: v.position_m, speed_mps: v.speed_mps, acceleration_mps2: v.acceleration_mps2 },
+                    tau_s: self.tau_s[i],
+                    actuator_error_mps: self.actuator_speed_mps[i] - self.applied_command_mps[i],
+                }
+            })
+            .collect()
+    }
+
     /// Applies `physics + residual` (the residual may be absent) as the speed command of the
     /// current step to every follower and advances one step. An invalid command is refused
     /// and leaves the simulation as it was.
@@ -190,16 +226,17 @@ impl SimCore {
             check_speeds(speeds, n).map_err(|source| SimError::Command { step: self.step, source })?;
         }
         let dt = self.scenario.dt_s;
-        for (i, &physics) in physics_mps.iter().enumerate() {
-            let residual = residual_mps.map_or(0.0, |r| r[i]);
+        let commands: Vec<f64> = physics_mps.iter().enumerate().map(|(i, p)| p + residual_mps.map_or(0.0, |r| r[i])).collect();
+        let commands = self.safety.limit(&commands, self.leader_now(), &self.followers_now(), dt);
+        for (i, &command) in commands.iter().enumerate() {
             // The reference code converts speed + residual to a motor command and back.
             let motor = self.params.motor;
-            let q = motor.to_speed(motor.to_motor(physics + residual));
+            let q = motor.to_speed(motor.to_motor(command));
             let s = self.params.error_model.apply(q, &mut self.noise);
             self.vehicles[i] = self.vehicles[i].step(s, dt, self.tau_s[i]);
             self.actuator_speed_mps[i] = s;
-            self.applied_command_mps[i] = physics + residual;
-            self.residual_mps[i] = residual;
+            self.applied_command_mps[i] = command;
+            self.residual_mps[i] = residual_mps.map_or(0.0, |r| r[i]);
         }
         self.step += 1;
         // The states of the run (the one after the last step is never published).

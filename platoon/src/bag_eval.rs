@@ -98,6 +98,10 @@ pub struct SolverStats {
     /// Follower-steps commanded to brake at a_min, where the plant applies only a residual
     /// that lowers the command (`PlatoonCommand.full_braking`).
     pub full_braking: usize,
+    /// Follower-steps whose applied command (in the state after) is below the command sent
+    /// plus the residual applied: the plant's braking rule lowered it ([`platoon_plant::safety`]),
+    /// or, in real time without commands, the hold's ramp.
+    pub safety_braking: usize,
     /// Commands per solver status (`STATUS_*` of PlatoonCommand).
     pub statuses: BTreeMap<String, usize>,
 }
@@ -131,6 +135,18 @@ pub struct BagEvaluation {
     pub finding: Option<platoon_bag::Finding>,
 }
 
+/// Follower-steps whose applied command, as the next state carries it, is below the MPC's
+/// command of the step plus the residual applied with it.
+fn lowered_commands(record: &RunRecord) -> usize {
+    let next: BTreeMap<u64, &platoon_msgs::PlatoonState> = record.states.iter().map(|s| (s.step, s)).collect();
+    record
+        .solutions
+        .iter()
+        .filter_map(|sol| Some((sol, *next.get(&(sol.step + 1))?)))
+        .map(|(sol, after)| after.vehicles.iter().zip(&sol.speed_command_mps).filter(|(v, c)| v.applied_command_mps < *c + v.residual_mps).count())
+        .sum()
+}
+
 pub fn solver_stats(record: &RunRecord) -> SolverStats {
     let mut solve: Vec<f64> = record.solutions.iter().map(|s| s.solve_time_s).collect();
     solve.sort_by(f64::total_cmp);
@@ -147,6 +163,7 @@ pub fn solver_stats(record: &RunRecord) -> SolverStats {
         fallbacks: record.solutions.iter().filter(|s| s.fallback).count(),
         relaxed: record.solutions.iter().filter(|s| s.status == SolveStatus::Relaxed).count(),
         full_braking: record.solutions.iter().map(|s| s.full_braking.iter().filter(|&&b| b).count()).sum(),
+        safety_braking: lowered_commands(record),
         statuses,
     }
 }
@@ -358,6 +375,7 @@ pub fn render(evals: &[BagEvaluation]) -> String {
     row("solver iterations", evals.iter().map(|e| format!("{:.1}", e.solver.mean_iterations)).collect());
     row("relaxed solves", evals.iter().map(|e| e.solver.relaxed.to_string()).collect());
     row("full braking", evals.iter().map(|e| e.solver.full_braking.to_string()).collect());
+    row("braked by the plant", evals.iter().map(|e| e.solver.safety_braking.to_string()).collect());
     row("fallback commands", evals.iter().map(|e| e.solver.fallbacks.to_string()).collect());
     let learner = |f: fn(&LearnerStats) -> String| evals.iter().map(|e| e.learner.as_ref().map_or_else(|| "-".into(), f)).collect::<Vec<_>>();
     row("retrains (accepted)", learner(|l| format!("{} ({})", l.retrains, l.accepted)));

@@ -415,6 +415,7 @@ fn run_json(o: &Outcome) -> serde_json::Value {
     obj.insert("fallbacks".into(), solver.fallbacks.into());
     obj.insert("relaxed".into(), solver.relaxed.into());
     obj.insert("full_braking".into(), solver.full_braking.into());
+    obj.insert("safety_braking".into(), solver.safety_braking.into());
     obj.insert("bag".into(), o.bag.as_ref().map(|b| b.display().to_string()).into());
     let retrains: Vec<serde_json::Value> = record
         .retrains
@@ -482,6 +483,9 @@ fn report(o: &Outcome) {
         solver.fallbacks,
         solver.full_braking
     );
+    if solver.safety_braking > 0 {
+        println!("braked by the plant's rule (the command would have closed the gap below its minimum): {} follower-steps", solver.safety_braking);
+    }
     if let Some(status) = seen.and_then(|s| s.sim_status.as_ref()) {
         println!("{}: {}", status.name.trim_start_matches('/'), status.message);
         let value = |k: &str| status.values.iter().find(|kv| kv.key == k).map(|kv| kv.value.clone());

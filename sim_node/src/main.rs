@@ -115,8 +115,18 @@ async fn run(node: &RosNode, io: &Io, sim: &mut SimCore, arbiter: &mut StepArbit
                 // controllers answer a repeated state with their cached reply.
                 Decision::Resend => publish_step(node, io, sim).await?,
                 Decision::Apply(a) => {
-                    let before = sim.gaps().collisions;
+                    let (before, braked) = (sim.gaps().collisions, sim.safety_interventions());
                     sim.apply(&a.physics_mps, a.residual_mps.as_deref())?;
+                    if braked == 0 && sim.safety_interventions() > 0 {
+                        let p = sim.safety();
+                        let text = format!(
+                            "step {}: a command would have closed a gap below {} m: the plant braked (up to {} m/s^2); every such step is counted as safety_braking",
+                            sim.step_index() - 1,
+                            p.gap_min_m,
+                            p.max_decel_mps2
+                        );
+                        node.log(LogLevel::Warn, &text);
+                    }
                     if before == 0 && sim.gaps().collisions > 0 {
                         let text = format!("step {}: a follower is at or past the vehicle ahead (gap <= 0): a collision", sim.step_index());
                         node.log(LogLevel::Error, &text);
@@ -223,6 +233,7 @@ async fn main() -> anyhow::Result<()> {
     values.push(("min_gap_m", format!("{:.3}", gaps.min_gap_m)));
     values.push(("collisions", gaps.collisions.to_string()));
     values.push(("below_gap_min", gaps.below_gap_min.to_string()));
+    values.push(("safety_braking", sim.safety_interventions().to_string()));
     node.log(if result.is_ok() { LogLevel::Info } else { LogLevel::Error }, &message);
     let diag = diagnostics::status(&node.args.fully_qualified_name(), sim.stamp(sim.step_index()), level, message, &values);
     io.diagnostics.async_publish(diag).await.ok();
