@@ -84,9 +84,9 @@ impl SafetyLayer {
         let mut smallest = ahead[0].position_m - f.position_m;
         let braking = |k: &Kinematics| full_braking_actuator_mps(&self.params, k, follower.tau_s, dt_s);
         let mut actuator = first_actuator_mps;
-        for k in 1..ahead.len() {
+        for a in &ahead[1..] {
             f = step(&f, actuator, dt_s, follower.tau_s);
-            smallest = smallest.min(ahead[k].position_m - f.position_m);
+            smallest = smallest.min(a.position_m - f.position_m);
             if f.speed_mps <= 0.0 && f.acceleration_mps2 <= 0.0 {
                 // Stopped: the gap only grows from here while the one ahead stops too.
                 break;
