@@ -18,7 +18,7 @@ platoon_recorder:
     max_bag_size_bytes: 0
     # Start a new file once the current one spans this much log time (0: never). Range: [0, 1e9] s.
     max_bag_duration_s: 0.0
-    # Uncompressed size at which a chunk is closed, compressed and written. Range: [1024, 1.073741824e9] bytes.
+    # Uncompressed size at which a chunk is closed, compressed and written; at most what a bag's reader takes of one chunk (`platoon_bag::MAX_CHUNK_BYTES`), less room for the message that fills it. Range: [1024, 1.34217728e8] bytes.
     chunk_size_bytes: 262144
     # Flush policy: at least this often the open chunk is closed and written to the file, so a recorder killed with SIGKILL loses at most the messages of this period (or of `chunk_size_bytes`, whichever comes first). Range: (0, 3600] s.
     flush_period_s: 1.0

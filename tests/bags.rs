@@ -356,6 +356,11 @@ fn corrupt_truncated_and_unfinished_bags_are_told_apart_with_their_exit_codes() 
     let (status, text) = code(&["bag", "info", &path("open.mcap")]);
     assert_eq!(status, Some(3), "{text}");
     assert!(text.contains("Finding:     unfinished: no footer after 1 messages"), "{text}");
+    // Plotted as far as they go, and ended as `bag eval` ends (before: exit 0).
+    let figs = dir.join("figs");
+    let (status, text) = code(&["bag", "plot", &path("cut.mcap"), "--out", figs.to_str().unwrap()]);
+    assert_eq!(status, Some(4), "{text}");
+    assert!(figs.read_dir().unwrap().next().is_some(), "nothing drawn: {text}");
     // A shorter bag is not ranked against a whole one unless asked.
     let (status, text) = code(&["bag", "eval", &path("good.mcap"), &path("cut.mcap")]);
     assert_eq!(status, Some(1), "{text}");

@@ -161,3 +161,28 @@ echo "left $(left | tr '\n' ' ')"
     assert_eq!(common::field(&report, "left"), "", "SIGINT left robot-run nodes running: {report}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_sigint_at_once_stops_a_launcher_started_in_the_background() {
+    // A script's background job starts with SIGINT ignored; before, one sent within the
+    // launcher's first 0.05 s was lost and the run went on to exit 0.
+    let (report, _dir) = script(
+        104,
+        "lifecycle_early",
+        r#"
+for i in 1 2 3; do
+  "$BIN/platoon" run --no-record --set sim_node.scenario.idm.rows=3000 > /dev/null 2>&1 &
+  launcher=$!
+  kill -INT $launcher
+  wait $launcher
+  echo "exit$i $?"
+done
+settle
+echo "left $(left | tr '\n' ' ')"
+"#,
+    );
+    for i in 1..=3 {
+        assert_eq!(common::field(&report, &format!("exit{i}")), "130", "{report}");
+    }
+    assert_eq!(common::field(&report, "left"), "", "{report}");
+}

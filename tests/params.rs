@@ -206,6 +206,8 @@ fn live_changes_that_cannot_work_or_are_too_large_are_refused_and_the_run_goes_o
         r#"cd {dir}
 "$BIN/platoon" run --no-record --json --set sim_node.timing.mode=real_time --set sim_node.scenario.idm.rows=156 > run.json 2> run.err &
 RUN=$!
+# Once the MPC has solved a state, it knows the platoon a change must solve.
+for i in $(seq 300); do grep -q "QP solved by" run.err && break; sleep 0.1; done
 for f in backend taus string; do
   "$BIN/platoon" param load /platoon_mpc_node $f.yaml > $f.out 2> $f.err
   echo "$f $?" >> exits.txt
@@ -233,5 +235,43 @@ wait $RUN || exit 37
     let run: serde_json::Value = serde_json::from_str(&read("run.json")).unwrap_or_else(|e| panic!("{e}: {}", read("run.err")));
     assert_eq!(run["steps"], 150);
     assert!(!read("run.err").contains("no command"), "{}", read("run.err"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A `/**` section gives each node the parameters it declares, as in ROS 2 (before: a key
+/// of the MPC's was refused for the simulator), and a key that no node of the run declares
+/// is refused, naming file and line.
+#[test]
+fn a_wildcard_section_gives_each_node_what_it_declares() {
+    let dir = common::scratch("param_wildcard");
+    std::fs::write(dir.join("all.yaml"), "/**:\n  ros__parameters:\n    horizon: 6\n    sim:\n      seed: 3\n").unwrap();
+    std::fs::write(dir.join("typo.yaml"), "/**:\n  ros__parameters:\n    horizon: 6\n    horizont: 6\n").unwrap();
+    let script = format!(
+        r#"cd {dir}
+"$BIN/platoon" run --no-record --json --params all.yaml > dds.json 2> dds.err || exit 31
+"$BIN/platoon" run --no-record --json --in-process --params all.yaml > inproc.json 2> inproc.err || exit 32
+"$BIN/platoon" run --no-record --in-process --params typo.yaml > /dev/null 2> typo.err && exit 33
+exit 0
+"#,
+        dir = common::quote(dir.to_str().unwrap())
+    );
+    let out = common::isolated_script(116, &script);
+    let read = |name: &str| std::fs::read_to_string(dir.join(name)).unwrap_or_default();
+    assert!(out.status.success(), "exit {:?}\n{}\n{}", out.status.code(), read("dds.err"), read("inproc.err"));
+    assert!(read("dds.err").contains("[platoon_mpc_node]: horizon 6,"), "{}", read("dds.err"));
+    let (dds, inproc): (serde_json::Value, serde_json::Value) =
+        (serde_json::from_str(&read("dds.json")).unwrap(), serde_json::from_str(&read("inproc.json")).unwrap());
+    assert_eq!(dds["cae_p"], inproc["cae_p"]);
+    // The seed of the simulator's noise came from the file too: not the default run.
+    let default: serde_json::Value = serde_json::from_slice(
+        &Command::new(common::bin("platoon"))
+            .args(["run", "--no-record", "--json", "--in-process", "--set", "platoon_mpc_node.horizon=6"])
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap();
+    assert_ne!(inproc["cae_p"], default["cae_p"]);
+    assert!(read("typo.err").contains("typo.yaml:4: parameter `horizont` is declared by no node of the run"), "{}", read("typo.err"));
     std::fs::remove_dir_all(&dir).ok();
 }

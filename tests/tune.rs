@@ -191,7 +191,106 @@ fn the_paper_table_in_three_shards_merges_into_one_run() {
     }
     let out = Command::new(common::bin("platoon")).args(["paper-table", "merge"]).arg(parts.join("paper_shard_2_of_3.json")).output().unwrap();
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("shards 1/3, 3/3 are missing"), "{}", String::from_utf8_lossy(&out.stderr));
+    // A run carried in the file of another shard is refused, whatever it says (before: it
+    // replaced the real value, CAE_p 3689 -> 1).
+    let second = parts.join("paper_shard_2_of_3.json");
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&second).unwrap()).unwrap();
+    v["runs"].as_array_mut().unwrap().push(serde_json::json!([[0, 0, 0], ["1", "1", "1", "1", "1", "1"]]));
+    std::fs::write(&second, serde_json::to_string(&v).unwrap()).unwrap();
+    let out = Command::new(common::bin("platoon")).args(["paper-table", "merge"]).arg(&parts).output().unwrap();
+    assert!(
+        !out.status.success() && String::from_utf8_lossy(&out.stderr).contains("run (0, 0, 0) is not part of shard 2/3"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     for dir in [whole, parts, merged] {
         std::fs::remove_dir_all(dir).ok();
     }
+}
+
+/// Shard files come from other machines: they are read as data. A shard of 0 parts is
+/// refused (before: a panic), the objective and the constraints are judged again on the
+/// metrics whatever the file says of them (before: an edited objective or `feasible` changed
+/// the best), a configuration given twice or outside its shard is refused, and a parameter
+/// file the stored space names is named in the error, never shown (before: `base:
+/// [/etc/shadow]` printed its first line).
+#[test]
+fn shard_files_are_read_as_data_from_elsewhere() {
+    let dir = common::scratch("tune_tampered");
+    let space = dir.join("space.yaml");
+    std::fs::write(
+        &space,
+        "controller: physics\nparameters:\n  platoon_mpc_node.weights.speed: [0.5, 1.0, 2.0, 4.0]\nobjective: cae_p\nconstraints:\n  - fallbacks < 1\n",
+    )
+    .unwrap();
+    let parts = dir.join("parts");
+    for k in 1..=2 {
+        let out = tune(&space, &["--seeds", "1", "--shard", &format!("{k}/2"), "--out", parts.to_str().unwrap()]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let load = |name: &str| serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(parts.join(name)).unwrap()).unwrap();
+    let (original, second) = (load("shard_1_of_2.json"), load("shard_2_of_2.json"));
+    let merge_both = |one: &serde_json::Value, two: &serde_json::Value, out: &Path| {
+        let tampered = dir.join("tampered");
+        std::fs::create_dir_all(&tampered).unwrap();
+        std::fs::write(tampered.join("shard_1_of_2.json"), serde_json::to_string(one).unwrap()).unwrap();
+        std::fs::write(tampered.join("shard_2_of_2.json"), serde_json::to_string(two).unwrap()).unwrap();
+        let result = Command::new(common::bin("platoon")).args(["tune", "merge"]).arg(&tampered).arg("--out").arg(out).output().unwrap();
+        std::fs::remove_dir_all(&tampered).unwrap();
+        result
+    };
+    let merge = |one: &serde_json::Value, out: &Path| merge_both(one, &second, out);
+    let clean = dir.join("clean");
+    assert!(merge(&original, &clean).status.success());
+    let refused = |edit: &dyn Fn(&mut serde_json::Value), needle: &str| {
+        let mut v = original.clone();
+        edit(&mut v);
+        let out = merge(&v, &dir.join("refused"));
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert_eq!(out.status.code(), Some(1), "{needle}: {err}");
+        assert!(err.contains(needle), "{needle}: {err}");
+        err
+    };
+    refused(&|v| v["shard"]["count"] = 0.into(), "shard 1/0: expected K/N with 1 <= K <= N");
+    refused(&|v| v["shard"]["index"] = 3.into(), "shard 3/2: expected K/N with 1 <= K <= N");
+    refused(
+        &|v| {
+            let first = v["entries"][0].clone();
+            v["entries"].as_array_mut().unwrap().push(first);
+        },
+        "configuration 1 is given twice",
+    );
+    refused(
+        &|v| {
+            let mut moved = v["entries"][0].clone();
+            moved["configuration"] = 1.into();
+            v["entries"].as_array_mut().unwrap().push(moved);
+        },
+        "configuration 2 is not part of shard 1/2",
+    );
+    // Both parts of a space that names a file of other contents as its base.
+    let secret = dir.join("secret.txt");
+    std::fs::write(&secret, "SECRET-LINE-42: do not show\n").unwrap();
+    let with_base = |v: &serde_json::Value| {
+        let mut v = v.clone();
+        v["space_text"] = format!("base: [{}]\n{}", secret.display(), v["space_text"].as_str().unwrap()).into();
+        v
+    };
+    let out = merge_both(&with_base(&original), &with_base(&second), &dir.join("secret"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("secret.txt") && !err.contains("SECRET-LINE-42"), "{err}");
+    // An objective and a flag edited in the file change nothing: the merged results are the
+    // untampered ones, byte for byte.
+    let mut edited = original.clone();
+    for e in edited["entries"].as_array_mut().unwrap() {
+        e["objective"] = "0".into();
+        e["feasible"] = false.into();
+    }
+    let judged = dir.join("judged");
+    assert!(merge(&edited, &judged).status.success());
+    for file in ["results.csv", "table.md", "best.param.yaml"] {
+        assert_eq!(std::fs::read(clean.join(file)).unwrap(), std::fs::read(judged.join(file)).unwrap(), "{file}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
 }

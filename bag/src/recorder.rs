@@ -35,8 +35,10 @@ pub struct RecorderParams {
     /// Start a new file once the current one spans this much log time (0: never).
     #[schemars(range(min = 0.0, max = 1e9), extend("x-unit" = "s"))]
     pub max_bag_duration_s: f64,
-    /// Uncompressed size at which a chunk is closed, compressed and written.
-    #[schemars(range(min = 1024, max = 1073741824), extend("x-unit" = "bytes"))]
+    /// Uncompressed size at which a chunk is closed, compressed and written; at most what a
+    /// bag's reader takes of one chunk (`platoon_bag::MAX_CHUNK_BYTES`), less room for the
+    /// message that fills it.
+    #[schemars(range(min = 1024, max = 134217728), extend("x-unit" = "bytes"))]
     pub chunk_size_bytes: u64,
     /// Flush policy: at least this often the open chunk is closed and written to the file,
     /// so a recorder killed with SIGKILL loses at most the messages of this period (or of

@@ -63,6 +63,9 @@ pub struct ParamValue {
     pub key: String,
     pub value: Value,
     pub source: Source,
+    /// From a section that names nodes by a wildcard (`/**`, `*`): as in ROS 2, a node
+    /// takes from it the parameters it declares and passes over the others.
+    pub wildcard: bool,
 }
 
 /// All values addressed to one node, in the order they apply (later wins).
@@ -73,7 +76,7 @@ pub struct ParamSet {
 
 impl ParamSet {
     pub fn push(&mut self, key: impl Into<String>, value: Value, source: Source) {
-        self.values.push(ParamValue { key: key.into(), value, source });
+        self.values.push(ParamValue { key: key.into(), value, source, wildcard: false });
     }
 
     /// Where the value in force for `key` came from: a file, the command line, or the default.
@@ -125,7 +128,8 @@ impl ParamSet {
                     let mut at = section.clone();
                     at.extend(key.split('.').map(str::to_owned));
                     let line = lines.get(&at).copied();
-                    self.push(key, value, Source::File { path: path.to_owned(), line });
+                    let source = Source::File { path: path.to_owned(), line };
+                    self.values.push(ParamValue { key, value, source, wildcard: pattern.contains('*') });
                 }
             }
         }
@@ -173,6 +177,9 @@ impl ParamSet {
                 continue;
             }
             let Some(default) = known.get(&v.key) else {
+                if v.wildcard {
+                    continue;
+                }
                 return Err(ParamError::Unknown {
                     origin: v.source.clone(),
                     node: node.to_owned(),
@@ -366,6 +373,13 @@ fn keys_and_duplicates(text: &str) -> (BTreeMap<Vec<String>, usize>, Vec<(Vec<St
     (lines.lines, lines.duplicates)
 }
 
+/// Whether `params` (a node's typed parameters) has the parameter `key` (dotted).
+pub fn declares(params: &impl Serialize, key: &str) -> bool {
+    let mut known = Vec::new();
+    flatten("", &serde_json::to_value(params).expect("parameters serialize"), &mut known);
+    known.iter().any(|(k, _)| k == key)
+}
+
 /// Full names (`node` is `/node`, as rcl reads it) and the wildcards `*` and `/**`.
 fn node_matches(pattern: &str, node_fqn: &str) -> bool {
     pattern == node_fqn || ros2args::match_wildcard_pattern(pattern, node_fqn)
@@ -495,6 +509,19 @@ other_node:
         assert_eq!(set.origin_of("weights.kind"), "f.yaml:13");
         let e = set.blame(Some("weights.kind"), "bad").to_string();
         assert_eq!(e, "f.yaml:13: bad");
+    }
+
+    #[test]
+    fn a_wildcard_section_gives_a_node_what_it_declares_and_passes_over_the_rest() {
+        let text = "/**:\n  ros__parameters:\n    horizon: 6\n    gap_m: 3.0\n";
+        let mut set = ParamSet::default();
+        set.add_yaml(Path::new("w.yaml"), text, "/n").unwrap();
+        assert_eq!(set.resolve::<P>("/n", &[]).unwrap().horizon, 6);
+        // Named for the node itself, an unknown key is an error still.
+        let mut set = ParamSet::default();
+        set.add_yaml(Path::new("n.yaml"), "/n:\n  ros__parameters:\n    gap_m: 3.0\n", "/n").unwrap();
+        assert!(set.resolve::<P>("/n", &[]).unwrap_err().to_string().contains("unknown parameter `gap_m`"));
+        assert!(declares(&P::default(), "weights.speed") && !declares(&P::default(), "gap_m"));
     }
 
     #[test]

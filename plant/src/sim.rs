@@ -82,6 +82,13 @@ pub struct SimCore {
     safety: SafetyLayer,
 }
 
+/// Whether the discrete lag of equation (1) settles for a time constant `tau_s` and step
+/// `dt_s` [s]: `v[k+1] = v[k] + (dt^2/tau)(s - v[k-1])` has characteristic roots of product
+/// `dt^2/tau`, inside the unit circle exactly while that is below 1.
+pub fn lag_is_stable(tau_s: f64, dt_s: f64) -> bool {
+    dt_s * dt_s / tau_s < 1.0
+}
+
 fn parameter_error(key: &str, value: impl std::fmt::Debug, allowed: impl Into<String>) -> SimError {
     RangeError { key: key.into(), value: format!("{value:?}"), allowed: allowed.into() }.into()
 }
@@ -96,6 +103,17 @@ impl SimCore {
             len if len == n => params.tau_s.clone(),
             _ => return Err(parameter_error("tau_s", &params.tau_s, format!("one value, or one per follower ({n})"))),
         };
+        if let Some(tau) = tau_s.iter().find(|&&tau| !lag_is_stable(tau, scenario.dt_s)) {
+            return Err(parameter_error(
+                "tau_s",
+                &params.tau_s,
+                format!(
+                    "above dt^2 = {:.3} s for the scenario's steps of dt = {} s (tau {tau:?} s here): equation (1) moves the speed by dt^2/tau of the error a step before, and diverges from dt^2/tau = 1 on; give a shorter step or a larger tau",
+                    scenario.dt_s * scenario.dt_s,
+                    scenario.dt_s
+                ),
+            ));
+        }
         let available = scenario.len().saturating_sub(params.preview_steps) as u64;
         let steps = if params.steps == 0 { available } else { params.steps };
         if steps == 0 || steps > available {

@@ -109,13 +109,22 @@ impl RunConfig {
         fn resolve<T: Serialize + DeserializeOwned + Default>(sets: &BTreeMap<&str, ParamSet>, node: &str) -> Result<T, ParamError> {
             sets[node].resolve(&format!("/{node}"), RUNTIME_KEYS)
         }
-        Ok(RunParams {
+        let params = RunParams {
             sim: resolve(&sets, SIM_NODE)?,
             mpc: resolve(&sets, MPC_NODE)?,
             learner: resolve(&sets, LEARNER_NODE)?,
             bridge: resolve(&sets, BRIDGE_NODE)?,
             sets,
-        })
+        };
+        // A `/**` section gives each node what it declares, as in ROS 2; a key that no node
+        // of the run declares is a mistake (a typo, or a parameter of another program).
+        let defaults: Vec<serde_yaml_ng::Value> = NODES.iter().map(|n| (n.defaults)()).collect();
+        let declared = |key: &str| RUNTIME_KEYS.contains(&key) || defaults.iter().any(|d| node_runtime::params::declares(d, key));
+        if let Some(v) = params.sets.values().flat_map(|s| &s.values).find(|v| v.wildcard && !declared(&v.key)) {
+            let nodes: Vec<&str> = NODES.iter().map(|n| n.name).collect();
+            anyhow::bail!("{}: parameter `{}` is declared by no node of the run ({})", v.source, param_schema::shown(&v.key), nodes.join(", "));
+        }
+        Ok(params)
     }
 
     /// The parameters of a simulator run with `controller`: its settings added, and the
@@ -138,6 +147,8 @@ impl RunConfig {
             self.derive(&mut params, SIM_NODE, "sim.gap_min_m", d_min)?;
             params.sim.sim.gap_min_m = d_min;
         }
+        // The MPC's own values first: an error names them, not what is derived from them.
+        params.mpc()?;
         let need = params.mpc.reference_len();
         let origin = params.origin_of(SIM_NODE, "sim.preview_steps");
         if origin == "default" {

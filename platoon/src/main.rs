@@ -593,6 +593,11 @@ fn finish(code: i32) {
 }
 
 fn main() -> anyhow::Result<()> {
+    // Started in the background of a script, the launcher inherits SIGINT ignored. Its own
+    // handler takes the signal once a run starts; before that, the default action, so that a
+    // SIGINT sent at once is not lost.
+    // SAFETY: no other thread runs yet, and the default action needs no handler.
+    unsafe { nix::sys::signal::signal(nix::sys::signal::Signal::SIGINT, nix::sys::signal::SigHandler::SigDfl) }?;
     // A corrupt bag ends the tools with its finding's code, not the generic 1.
     run().inspect_err(|e| {
         if let Some(corrupt) = e.downcast_ref::<platoon::bag_eval::CorruptBag>() {
@@ -743,15 +748,18 @@ fn run() -> anyhow::Result<()> {
             finish(platoon::bag_eval::exit_code(evals.iter().map(|e| e.finding.as_ref())));
         }
         Cmd::Bag(BagCmd::Plot { files, out }) => {
-            let mut runs = Vec::new();
+            let (mut runs, mut findings) = (Vec::new(), Vec::new());
             for f in &files {
                 let bag = platoon::bag_eval::open(f)?;
                 let name = f.file_stem().map_or_else(|| "bag".into(), |s| s.to_string_lossy().into_owned());
                 runs.push((name, platoon::bag_eval::RecordedRun::from_bag(&bag)?));
+                findings.push(bag.finding);
             }
             for f in platoon::plot::plot(&runs, &out)? {
                 println!("{}", f.display());
             }
+            // Drawn as far as the bags go, and ended as `bag eval` ends on them.
+            finish(platoon::bag_eval::exit_code(findings.iter().map(Option::as_ref)));
         }
         Cmd::Bag(BagCmd::ReplayLearner { file, params, set, json }) => {
             let mut config = RunConfig { param_files: project_files(&params), ..Default::default() };

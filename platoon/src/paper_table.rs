@@ -102,7 +102,9 @@ pub fn assemble(tests: usize, seeds: usize, runs: Vec<(RunIndex, ErrorMetrics)>)
     for ((t, m, s), e) in runs {
         let slot =
             results.get_mut(t).and_then(|r| r.get_mut(m)).and_then(|r| r.get_mut(s)).with_context(|| format!("run ({t}, {m}, {s}) is not in the table"))?;
-        *slot = Some(e);
+        if slot.replace(e).is_some() {
+            anyhow::bail!("run ({t}, {m}, {s}) is given twice");
+        }
     }
     results
         .into_iter()
@@ -174,6 +176,11 @@ impl TableShard {
                 anyhow::bail!("{file}: shard {}/{} is given twice", part.shard.index, part.shard.count);
             }
             for (index, metrics) in &part.runs {
+                let &(t, c, s) = index;
+                let position = (t * CONTROLLERS.len() + c) * first.seeds.len() + s;
+                if c >= CONTROLLERS.len() || s >= first.seeds.len() || !part.shard.takes(position) {
+                    anyhow::bail!("{file}: run ({t}, {c}, {s}) is not part of shard {}/{}", part.shard.index, part.shard.count);
+                }
                 let m =
                     metrics.iter().map(|t| t.parse::<f64>().with_context(|| format!("{file}: `{t}` is not a number"))).collect::<anyhow::Result<Vec<f64>>>()?;
                 runs.push((*index, ErrorMetrics { cae_p: m[0], cae_v: m[1], max_e_p: m[2], max_e_v: m[3], mse_p: m[4], mse_v: m[5] }));

@@ -41,7 +41,9 @@ pub fn run_controller(config: &RunConfig, controller: &Controller, seed: u32) ->
 /// runs of the paper's table) whose index (from 0) is K-1 modulo N, so that N machines of a
 /// batch scheduler share a sweep and the files of all N parts merge into the one run's
 /// results.
+/// A shard read from a file is checked as one given on the command line is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "ShardFields")]
 pub struct Shard {
     /// K, from 1.
     pub index: usize,
@@ -49,15 +51,31 @@ pub struct Shard {
     pub count: usize,
 }
 
+/// A shard as a file holds it, before it is checked.
+#[derive(serde::Deserialize)]
+struct ShardFields {
+    index: usize,
+    count: usize,
+}
+
+impl TryFrom<ShardFields> for Shard {
+    type Error = String;
+
+    fn try_from(f: ShardFields) -> Result<Self, String> {
+        if f.index >= 1 && f.index <= f.count {
+            Ok(Self { index: f.index, count: f.count })
+        } else {
+            Err(format!("shard {}/{}: expected K/N with 1 <= K <= N", f.index, f.count))
+        }
+    }
+}
+
 impl std::str::FromStr for Shard {
     type Err = String;
 
     fn from_str(s: &str) -> Result<Self, String> {
-        let parsed = s.split_once('/').and_then(|(k, n)| Some(Self { index: k.trim().parse().ok()?, count: n.trim().parse().ok()? }));
-        match parsed {
-            Some(shard) if shard.index >= 1 && shard.index <= shard.count => Ok(shard),
-            _ => Err(format!("`{s}`: expected K/N with 1 <= K <= N, e.g. 2/8")),
-        }
+        let parsed = s.split_once('/').and_then(|(k, n)| Some(ShardFields { index: k.trim().parse().ok()?, count: n.trim().parse().ok()? }));
+        parsed.ok_or_else(String::new).and_then(Shard::try_from).map_err(|_| format!("`{s}`: expected K/N with 1 <= K <= N, e.g. 2/8"))
     }
 }
 

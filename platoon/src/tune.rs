@@ -468,6 +468,11 @@ impl Space {
             },
             fallbacks: ok.iter().map(|o| o.fallbacks).sum(),
         };
+        self.judge_aggregate(aggregate)
+    }
+
+    /// The objective of `aggregate` and whether it meets every constraint.
+    fn judge_aggregate(&self, aggregate: RunOutcome) -> Evaluation {
         let ctx = context(&aggregate);
         let objective = self.objective.tree.eval_number_with_context(&ctx).unwrap_or(f64::NAN);
         let feasible = self.constraints.iter().all(|c| c.tree.eval_boolean_with_context(&ctx).unwrap_or(false));
@@ -568,14 +573,18 @@ impl ShardFile {
                 let Some(slot) = slot else {
                     bail!("{file}: configuration {} is not part of shard {}/{}", e.configuration + 1, part.shard.index, part.shard.count)
                 };
-                *slot = Some(Evaluation {
-                    aggregate: RunOutcome {
-                        metrics: ErrorMetrics { cae_p: m[0], cae_v: m[1], max_e_p: m[2], max_e_v: m[3], mse_p: m[4], mse_v: m[5] },
-                        fallbacks: e.fallbacks,
-                    },
-                    objective: number(&e.objective)?,
-                    feasible: e.feasible,
-                    error: e.error.clone(),
+                if slot.is_some() {
+                    bail!("{file}: configuration {} is given twice", e.configuration + 1);
+                }
+                // A file from elsewhere is data: the objective and the constraints are the
+                // space's, judged again on the metrics, whatever the file says of them.
+                let aggregate = RunOutcome {
+                    metrics: ErrorMetrics { cae_p: m[0], cae_v: m[1], max_e_p: m[2], max_e_v: m[3], mse_p: m[4], mse_v: m[5] },
+                    fallbacks: e.fallbacks,
+                };
+                *slot = Some(match &e.error {
+                    Some(error) => Evaluation { aggregate, objective: f64::NAN, feasible: false, error: Some(error.clone()) },
+                    None => space.judge_aggregate(aggregate),
                 });
             }
         }
@@ -670,7 +679,11 @@ pub fn table(space: &Space, configs: &[Configuration], evals: &[Evaluation], ord
 pub fn best_param_file(space: &Space, config: &Configuration, eval: &Evaluation, seeds: &[u32]) -> anyhow::Result<String> {
     let mut run = space.run_config(config, None);
     run.add_controller(space.controller);
-    let params = run.resolve()?;
+    // The space may come from a shard file made elsewhere: what its files name is said, not
+    // what they hold.
+    let named: Vec<String> = run.param_files.iter().map(|p| p.display().to_string()).collect();
+    let params =
+        run.resolve().map_err(|_| anyhow::anyhow!("the parameter files the space names ({}) are not parameter files of these nodes here", named.join(", ")))?;
     let mut sections: Vec<(NodeParams, NodeParams)> = vec![
         (NodeParams::with_values(SIM_NODE, &params.sim), NodeParams::of::<platoon_plant::SimNodeParams>(SIM_NODE)),
         (NodeParams::with_values(MPC_NODE, &params.mpc), NodeParams::of::<platoon_control::mpc::MpcParams>(MPC_NODE)),

@@ -130,16 +130,22 @@ async fn main() -> anyhow::Result<()> {
                 diag.async_publish(diagnostics::status(&name, state.header.stamp.clone(), DiagnosticStatus::LEVEL_WARN, msg, &values)).await.ok();
                 continue;
             }
-            // An accepted parameter change applies from the next state solved.
+            // An accepted parameter change applies from the next state solved, set up for
+            // its platoon first: one accepted before any state was solved could not be
+            // checked against the platoon, and is not applied where it cannot solve it.
             if let Some(p) = live.changed() {
-                let text = match MpcCore::new(p) {
+                let next = MpcCore::new(p).and_then(|mut m| {
+                    let input = MpcInput::from_msgs(m.params(), &state, &reference)?;
+                    m.prepare(input.state.len(), input.dt_s)?;
+                    Ok(m)
+                });
+                match next {
                     Ok(m) => {
                         mpc = m;
-                        format!("new parameters from step {step}")
+                        node.log(LogLevel::Info, &format!("new parameters from step {step}"));
                     }
-                    Err(e) => format!("parameters not applied: {e}"),
-                };
-                node.log(LogLevel::Info, &text);
+                    Err(e) => node.log(LogLevel::Warn, &format!("parameters not applied, the previous ones kept: {e}")),
+                }
             }
             let solution = MpcInput::from_msgs(mpc.params(), &state, &reference).and_then(|input| {
                 let solution = mpc.solve(&input)?;

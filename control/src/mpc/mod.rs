@@ -675,6 +675,14 @@ impl MpcCore {
         let reuse = matches!(&self.prepared, Some(p) if p.hard.qp.vehicles() == vehicles && p.hard.qp.dt_s == dt_s);
         if !reuse {
             let tau_s = self.tau_for(vehicles)?;
+            if let Some(tau) = tau_s.iter().find(|&&tau| dt_s * dt_s / tau >= 1.0) {
+                return Err(RangeError {
+                    key: "tau_s".into(),
+                    value: format!("{tau:?}"),
+                    allowed: format!("above dt^2 = {:.3} s for steps of {dt_s} s: the lag model diverges from dt^2/tau = 1 on", dt_s * dt_s),
+                }
+                .into());
+            }
             let hard = Stage::hard(&self.params, &tau_s, dt_s)?;
             self.prepared = Some(Prepared { tau_s, hard, relaxed: None });
         }
