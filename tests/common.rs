@@ -159,6 +159,23 @@ pub fn field<'a>(text: &'a str, key: &str) -> &'a str {
 /// matching PATTERN, or after 30 s.
 pub const WAIT_FOR: &str = r#"wait_for() { for i in $(seq 300); do grep -q "$1" "$2" 2>/dev/null && return; sleep 0.1; done; }"#;
 
+/// Runs `body` as [`isolated_script`] does in domain `domain`, with `$DIR` a fresh scratch
+/// folder `name` and [`WAIT_FOR`] defined; asserts that it succeeded and returns its
+/// standard output and the folder.
+pub fn scratch_script(name: &str, domain: u16, body: &str) -> (String, PathBuf) {
+    let dir = scratch(name);
+    let out = isolated_script(domain, &format!("DIR={}\n{WAIT_FOR}\n{body}", quote(dir.to_str().unwrap())));
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    (stdout, dir)
+}
+
+/// The JSON of `dir/file`, or a panic that shows what the file holds.
+pub fn json_file(dir: &std::path::Path, file: &str) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join(file)).unwrap_or_default();
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{file}: {e}: {text}"))
+}
+
 /// A fenced code block of the README: the line its fence opens on, its language, its text.
 pub struct ReadmeBlock {
     pub line: usize,

@@ -10,21 +10,6 @@ mod common;
 use platoon_msgs::{PlatoonCommand, PlatoonState};
 use serde_json::Value;
 
-/// Runs `body` in a namespace of its own with `$DIR` a scratch folder; returns stdout and
-/// the folder.
-fn script(name: &str, domain: u16, body: &str) -> (String, std::path::PathBuf) {
-    let dir = common::scratch(name);
-    let out = common::isolated_script(domain, &format!("DIR={}\n{}\n{body}", common::quote(dir.to_str().unwrap()), common::WAIT_FOR));
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    (stdout, dir)
-}
-
-fn json(dir: &std::path::Path, file: &str) -> Value {
-    let text = std::fs::read_to_string(dir.join(file)).unwrap_or_default();
-    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{file}: {e}: {text}"))
-}
-
 fn text(dir: &std::path::Path, file: &str) -> String {
     std::fs::read_to_string(dir.join(file)).unwrap_or_default()
 }
@@ -46,7 +31,7 @@ fn a_bag_of_another_run_played_into_a_run_reaches_neither_its_nodes_nor_its_metr
     // Commands and states of an earlier run, looped ten times as fast, from 1 s into a
     // long run: before, the simulator took the played commands (a collision at step 155)
     // and the launcher and the bag counted the played states.
-    let (report, dir) = script(
+    let (report, dir) = common::scratch_script(
         "hijack_bag_play",
         110,
         r#"
@@ -65,7 +50,7 @@ echo "eval_exit $?"
     );
     let err = text(&dir, "run.err");
     assert_eq!(common::field(&report, "run_exit"), "0", "{report}\n{err}");
-    let run = json(&dir, "run.json");
+    let run = common::json_file(&dir, "run.json");
     let alone = solo(&["--controller", "physics", "--seed", "1", "--set", "sim_node.scenario.idm.rows=8000"]);
     assert_eq!(metrics(&run), metrics(&alone), "the played bag changed the run");
     // The played messages did reach the run, and were refused and counted where they came.
@@ -80,7 +65,7 @@ echo "eval_exit $?"
     assert!(steps.iter().copied().eq(0..alone["steps"].as_u64().unwrap()), "{} states in the bag, {} steps run", states.len(), alone["steps"]);
     assert!(bag.decode::<PlatoonCommand>("/platoon/physics_command").unwrap().iter().all(|c| c.step < steps.len() as u64));
     assert_eq!(common::field(&report, "eval_exit"), "0", "{report}");
-    let eval = json(&dir, "eval.json");
+    let eval = common::json_file(&dir, "eval.json");
     let eval = eval.as_array().map_or(&eval, |a| &a[0]);
     for key in ["cae_p", "cae_v", "max_e_p", "max_e_v"] {
         assert_eq!(eval[key], run[key], "bag eval's {key}: {eval}");
@@ -93,7 +78,7 @@ fn a_paused_mpc_with_a_stranger_waiting_is_restarted_and_the_stranger_never_driv
     // A second MPC with other limits, started by hand, and the run's MPC stopped for 3 s:
     // before, the plant took the stranger after 1 s of silence (the run exited 0 with a
     // CAE_p 300x its own), and the paused MPC came back without its DDS threads.
-    let (report, dir) = script(
+    let (report, dir) = common::scratch_script(
         "hijack_pause",
         111,
         r#"
@@ -122,7 +107,7 @@ kill -INT $stranger; wait $stranger
     assert!(err.contains("[sim_node]: platoon/physics_command: refused the messages of participant"), "{err}");
     // The MPC's first step after a restart is the one a running MPC would solve (its
     // previous command comes with the state), so the run is the undisturbed one.
-    let (run, alone) = (json(&dir, "run.json"), solo(&["--controller", "physics", "--seed", "1", "--set", "sim_node.scenario.idm.rows=6000"]));
+    let (run, alone) = (common::json_file(&dir, "run.json"), solo(&["--controller", "physics", "--seed", "1", "--set", "sim_node.scenario.idm.rows=6000"]));
     assert_eq!((&run["steps"], &run["collisions"]), (&alone["steps"], &alone["collisions"]), "{err}");
     for key in ["cae_p", "cae_v", "max_e_p"] {
         assert!(common::rel(run[key].as_f64().unwrap(), alone[key].as_f64().unwrap()) < 1e-9, "{key}: {} against {} alone", run[key], alone[key]);

@@ -8,20 +8,11 @@ mod common;
 
 use serde_json::Value;
 
-/// Runs `script` in its own network namespace with `ROS_DOMAIN_ID` unset unless the script
+/// Runs `body` in its own network namespace with `ROS_DOMAIN_ID` unset unless the script
 /// sets it, `$DIR` a scratch folder; returns stdout and the folder.
 fn script(name: &str, body: &str) -> (String, std::path::PathBuf) {
-    let dir = common::scratch(name);
     // The helper's domain is the one the script may ask for explicitly.
-    let out = common::isolated_script(0, &format!("DIR={}\nunset ROS_DOMAIN_ID\n{}\n{body}", common::quote(dir.to_str().unwrap()), common::WAIT_FOR));
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    (stdout, dir)
-}
-
-fn json(dir: &std::path::Path, file: &str) -> Value {
-    let text = std::fs::read_to_string(dir.join(file)).unwrap_or_default();
-    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{file}: {e}: {text}"))
+    common::scratch_script(name, 0, &format!("unset ROS_DOMAIN_ID\n{body}"))
 }
 
 /// The metrics a run prints that must not depend on what else runs.
@@ -60,9 +51,9 @@ wait
     );
     let mut domains = Vec::new();
     for seed in 1..=3 {
-        let m = json(&dir, &format!("run{seed}.json"));
+        let m = common::json_file(&dir, &format!("run{seed}.json"));
         assert_eq!(metrics(&m), metrics(&solo(seed, &[])), "seed {seed} differs from its solo run");
-        assert_eq!(metrics(&json(&dir, &format!("ns{seed}.json"))), metrics(&solo(seed, &[])), "seed {seed} under /platoon{seed} in domain 5");
+        assert_eq!(metrics(&common::json_file(&dir, &format!("ns{seed}.json"))), metrics(&solo(seed, &[])), "seed {seed} under /platoon{seed} in domain 5");
         domains.push(report.lines().find_map(|l| l.strip_prefix(&format!("domain{seed} DDS domain "))).unwrap_or_else(|| panic!("{report}")).to_owned());
     }
     domains.sort();
@@ -104,8 +95,12 @@ kill $stray
     assert!(err("same.err").contains("ROS_DOMAIN_ID=7: another platoon run of this machine is in namespace /"), "{}", err("same.err"));
     assert_eq!(common::field(&report, "second_exit"), "0", "{report}\n{}", err("second.err"));
     assert_eq!(common::field(&report, "long_exit"), "0", "{report}\n{}", err("long.err"));
-    assert_eq!(metrics(&json(&dir, "second.json")), metrics(&solo(2, &[])), "the second platoon mixed with the first");
-    assert_eq!(metrics(&json(&dir, "long.json")), metrics(&solo(1, &["--set", "sim_node.scenario.idm.rows=3000"])), "the first platoon mixed with the second");
+    assert_eq!(metrics(&common::json_file(&dir, "second.json")), metrics(&solo(2, &[])), "the second platoon mixed with the first");
+    assert_eq!(
+        metrics(&common::json_file(&dir, "long.json")),
+        metrics(&solo(1, &["--set", "sim_node.scenario.idm.rows=3000"])),
+        "the first platoon mixed with the second"
+    );
     // The first run's bag holds its own topics, none of the second platoon's.
     let bag = platoon_bag::Bag::open(&dir.join("long.mcap")).unwrap();
     let topics: Vec<&str> = bag.channels.iter().map(|c| c.topic.as_str()).collect();
@@ -114,7 +109,7 @@ kill $stray
     assert_eq!(common::field(&report, "stray_exit"), "1", "{report}");
     assert_eq!(common::field(&report, "avoid_exit"), "0", "{report}\n{}", err("avoid.err"));
     assert!(err("avoid.err").contains("[launch]: DDS domain 1,"), "{}", err("avoid.err"));
-    assert_eq!(metrics(&json(&dir, "avoid.json")), metrics(&solo(3, &[])), "the run mixed with the hand-started sim_node");
+    assert_eq!(metrics(&common::json_file(&dir, "avoid.json")), metrics(&solo(3, &[])), "the run mixed with the hand-started sim_node");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -136,7 +131,7 @@ kill $stray
     );
     let err = std::fs::read_to_string(dir.join("run.err")).unwrap_or_default();
     assert_eq!(common::field(&report, "run_exit"), "0", "{report}\n{err}");
-    let m = json(&dir, "run.json");
+    let m = common::json_file(&dir, "run.json");
     assert_eq!(
         metrics(&m),
         metrics(&solo(1, &["--controller", "perl", "--set", "sim_node.scenario.idm.rows=3000"])),
@@ -208,11 +203,16 @@ kill $host
     assert_eq!(common::field(&report, "probe_isolated"), "refused", "{report}");
     assert_eq!(common::field(&report, "isolated"), "", "{report}");
     let solo = metrics(&solo(1, &["--set", "sim_node.scenario.idm.rows=3000"]));
-    assert_eq!(metrics(&json(&dir, "isolated.json")), solo, "{}", std::fs::read_to_string(dir.join("isolated.err")).unwrap_or_default());
+    assert_eq!(metrics(&common::json_file(&dir, "isolated.json")), solo, "{}", std::fs::read_to_string(dir.join("isolated.err")).unwrap_or_default());
     if std::process::Command::new("setpriv").arg("--version").output().is_ok() {
         assert_eq!(common::field(&report, "unprivileged"), "", "{report}");
         assert_eq!(common::field(&report, "probe_unprivileged"), "refused", "{report}");
-        assert_eq!(metrics(&json(&dir, "unprivileged.json")), solo, "{}", std::fs::read_to_string(dir.join("unprivileged.err")).unwrap_or_default());
+        assert_eq!(
+            metrics(&common::json_file(&dir, "unprivileged.json")),
+            solo,
+            "{}",
+            std::fs::read_to_string(dir.join("unprivileged.err")).unwrap_or_default()
+        );
     }
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -252,18 +252,18 @@ wait $ab; echo "ab_exit $?"
         "{}",
         err(&format!("{refused}.err"))
     );
-    assert_eq!(metrics(&json(&dir, &format!("{ran}.json"))), metrics(&solo(1, &["--set", "sim_node.scenario.idm.rows=3000"])));
+    assert_eq!(metrics(&common::json_file(&dir, &format!("{ran}.json"))), metrics(&solo(1, &["--set", "sim_node.scenario.idm.rows=3000"])));
     assert_eq!(common::field(&report, "tmp_files"), "0", "{report}");
     assert_eq!(common::field(&report, "a_b_exit"), "0", "{report}\n{}", err("a_b.err"));
     assert_eq!(common::field(&report, "ab_exit"), "0", "{report}\n{}", err("ab.err"));
-    assert_eq!(metrics(&json(&dir, "a_b.json")), metrics(&solo(2, &[])));
+    assert_eq!(metrics(&common::json_file(&dir, "a_b.json")), metrics(&solo(2, &[])));
     std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn runs_started_together_with_default_recording_each_get_a_bag_of_their_own() {
-    // Before, three runs started in the same second took the same default name and two
-    // failed with "the bag exists already".
+    // Before, three runs (or recorders) started in the same second took the same default
+    // name and two failed with "the bag exists already".
     let (report, dir) = script(
         "isolation_bag_names",
         r#"
@@ -275,6 +275,13 @@ for s in 1 2 3; do echo "bag$s $(grep -o '"bag":"[^"]*"' "$DIR/run$s.json")"; do
 "$BIN/platoon" run --set platoon_mpc_node.horizon=0 > /dev/null 2>&1
 echo "refused_exit $?"
 echo "bags $(ls bags | wc -l)"
+# Three recorders without a name, started together.
+pids=""
+for s in 1 2 3; do "$BIN/platoon" bag record -a > /dev/null 2> "$DIR/rec$s.err" & pids="$pids $!"; done
+sleep 2
+kill -INT $pids
+for p in $pids; do wait $p || echo "recorder failed"; done
+echo "recorded $(ls bags | wc -l)"
 "#,
     );
     let mut bags: Vec<&str> = (1..=3).map(|s| common::field(&report, &format!("bag{s}"))).collect();
@@ -283,10 +290,12 @@ echo "bags $(ls bags | wc -l)"
     bags.dedup();
     assert_eq!(bags.len(), 3, "{report}");
     for s in 1..=3u32 {
-        let bag = json(&dir, &format!("run{s}.json"))["bag"].as_str().unwrap().to_owned();
+        let bag = common::json_file(&dir, &format!("run{s}.json"))["bag"].as_str().unwrap().to_owned();
         assert_eq!(platoon_bag::Bag::open(&dir.join(&bag)).unwrap().decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap().len(), 295, "{bag}");
     }
     assert_eq!(common::field(&report, "refused_exit"), "1", "{report}");
     assert_eq!(common::field(&report, "bags"), "3", "{report}");
+    assert!(!report.contains("recorder failed"), "{report}\n{}", std::fs::read_to_string(dir.join("rec1.err")).unwrap_or_default());
+    assert_eq!(common::field(&report, "recorded"), "6", "{report}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -109,7 +109,8 @@ fn refused(node: &str, yaml: &str, expect: &[&str]) -> String {
 fn bad_parameter_files_are_refused_with_file_key_value_and_range() {
     let err = refused("sim_node", "sim_node:\n  ros__parameters:\n    sim:\n      tau_s: [-1.0]\n", &["tau_s", "-1.0", "(0, 100] s"]);
     assert!(err.contains("FILE:4: parameter sim.tau_s = -1.0"), "the line of the key: {err}");
-    refused("sim_node", "/**:\n  ros__parameters:\n    sim:\n      sead: 3\n", &["unknown parameter `sim.sead`", "did you mean `sim.seed`"]);
+    // Named for the node (a `/**` section gives each node what it declares, as in ROS 2).
+    refused("sim_node", "sim_node:\n  ros__parameters:\n    sim:\n      sead: 3\n", &["unknown parameter `sim.sead`", "did you mean `sim.seed`"]);
     refused(
         "sim_node",
         "sim_node:\n  ros__parameters:\n    sim:\n      error_model:\n        kind: cubic\n",

@@ -108,13 +108,29 @@ impl RecorderParams {
         })
     }
 
-    /// The bag to write: `output`, or the first free name under `bags/` stamped with `now`.
-    pub fn output_path(&self, now: std::time::SystemTime) -> PathBuf {
-        if self.output.is_empty() {
-            default_stems(now).map(|stem| PathBuf::from(format!("{stem}.mcap"))).find(|p| !p.exists()).expect("some name is free")
-        } else {
-            PathBuf::from(&self.output)
+    /// Creates the bag to write, its folder too: `output`, or the first name under `bags/`
+    /// stamped with `now` whose file can be created (each is created only where it does not
+    /// exist, so recorders started in the same second each take their own).
+    pub fn create_output(&self, now: std::time::SystemTime) -> Result<(PathBuf, SplitWriter), crate::BagError> {
+        let create = |path: PathBuf| {
+            if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty() && !d.exists()) {
+                std::fs::create_dir_all(dir).map_err(|e| crate::BagError::Write {
+                    path: path.clone(),
+                    message: format!("cannot create the bag: cannot create its folder {}: {e}", dir.display()),
+                })?;
+            }
+            SplitWriter::create(&path, self.writer_options(), self.split()).map(|bag| (path, bag))
+        };
+        if !self.output.is_empty() {
+            return create(PathBuf::from(&self.output));
         }
+        for stem in default_stems(now) {
+            match create(PathBuf::from(format!("{stem}.mcap"))) {
+                Err(crate::BagError::Exists { .. }) => continue,
+                other => return other,
+            }
+        }
+        unreachable!("the default names do not end")
     }
 }
 
@@ -289,10 +305,16 @@ mod tests {
     }
 
     #[test]
-    fn default_output_is_a_stamped_file_under_bags() {
+    fn default_names_are_stamped_under_bags_and_taken_in_turn() {
         let t = std::time::UNIX_EPOCH + std::time::Duration::from_secs(1_800_000_000);
-        assert_eq!(RecorderParams::default().output_path(t), PathBuf::from("bags/run_20270115_080000.mcap"));
-        let named = RecorderParams { output: "x.mcap".into(), ..Default::default() };
-        assert_eq!(named.output_path(t), PathBuf::from("x.mcap"));
+        let names: Vec<String> = default_stems(t).take(3).collect();
+        assert_eq!(names, ["bags/run_20270115_080000", "bags/run_20270115_080000_2", "bags/run_20270115_080000_3"]);
+        let dir = std::env::temp_dir().join(format!("platoon-default-names-{}", std::process::id()));
+        let named = RecorderParams { output: dir.join("x.mcap").display().to_string(), ..Default::default() };
+        let (path, bag) = named.create_output(t).unwrap();
+        assert_eq!(path, dir.join("x.mcap"));
+        bag.finish().unwrap();
+        assert!(matches!(named.create_output(t), Err(crate::BagError::Exists { .. })));
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -6,7 +6,6 @@
 use std::collections::BTreeSet;
 use std::time::{Duration, SystemTime};
 
-use anyhow::Context as _;
 use futures::StreamExt;
 use node_runtime::node::LogLevel;
 use node_runtime::peers::Participant;
@@ -182,12 +181,8 @@ async fn main() -> anyhow::Result<()> {
     let (args, set, params) = NodeArgs::load::<RecorderParams>("platoon_recorder", ABOUT, &argv)?;
     params.validate().map_err(|e| set.blame(Some(&e.key), &e))?;
     let selection = params.selection(|t| args.resolve_topic(t)).map_err(|e| set.blame(Some(&e.key), &e))?;
-    let path = params.output_path(SystemTime::now());
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty() && !d.exists()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create the bag: cannot create its folder {}", path.display(), dir.display()))?;
-    }
     // The file first: a bag that cannot be written stops the recorder before it subscribes.
-    let bag = SplitWriter::create(&path, params.writer_options(), params.split())?;
+    let (path, bag) = params.create_output(SystemTime::now())?;
     let mut node = RosNode::start(args, set, &params)?;
     let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
