@@ -52,8 +52,7 @@ pub struct Follower {
     pub actuator_error_mps: f64,
 }
 
-/// The longest future the rule looks at [steps]: beyond it a follower braking at 1 m/s^2
-/// from 1000 m/s... has stopped long before, for any step the plant allows.
+/// The longest future the rule looks at [steps], whatever the speed and the step.
 const HORIZON_STEPS: usize = 100_000;
 
 /// Steps of the bisection for the largest safe command: 2^-50 of the interval.
@@ -77,40 +76,28 @@ impl SafetyLayer {
         &self.params
     }
 
-    /// The smallest gap to `ahead` (its trajectory, a step each) of `follower` given actuator
-    /// speed `first_actuator_mps` this step and full braking after, over `dt_s` steps.
-    fn smallest_gap(&self, follower: &Follower, first_actuator_mps: f64, ahead: &[Kinematics], dt_s: f64) -> f64 {
-        let mut f = follower.now;
-        let mut smallest = ahead[0].position_m - f.position_m;
+    /// The smallest gap of `follower` to the vehicle `ahead` (keeping `ahead_decel_mps2`, see
+    /// [`ahead_step`]) over at most `steps` steps of `dt_s`, given actuator speed
+    /// `first_actuator_mps` this step and full braking after.
+    fn smallest_gap(&self, follower: &Follower, first_actuator_mps: f64, ahead: Kinematics, ahead_decel_mps2: f64, steps: usize, dt_s: f64) -> f64 {
+        let (mut f, mut a) = (follower.now, ahead);
+        let mut smallest = a.position_m - f.position_m;
         let braking = |k: &Kinematics| full_braking_actuator_mps(&self.params, k, follower.tau_s, dt_s);
         let mut actuator = first_actuator_mps;
-        for a in &ahead[1..] {
+        for k in 1..=steps {
             f = step(&f, actuator, dt_s, follower.tau_s);
+            a = ahead_step(a, ahead_decel_mps2, dt_s);
             smallest = smallest.min(a.position_m - f.position_m);
-            if f.speed_mps <= 0.0 && f.acceleration_mps2 <= 0.0 {
-                // Stopped: the gap only grows from here while the one ahead stops too.
+            // From the second step the follower brakes at the limit; once it is no faster
+            // than the vehicle ahead, which brakes no harder, the gap only grows. Stopped,
+            // it stays.
+            let parting = k >= 2 && f.speed_mps <= a.speed_mps && a.acceleration_mps2 >= -self.params.max_decel_mps2;
+            if parting || (f.speed_mps <= 0.0 && f.acceleration_mps2 <= 0.0) {
                 break;
             }
             actuator = braking(&f);
         }
         smallest
-    }
-
-    /// The trajectory of a vehicle that keeps its deceleration `decel` (none when it
-    /// accelerates) until it stops, `steps + 1` states from `now`.
-    fn ahead_trajectory(now: Kinematics, decel_mps2: f64, dt_s: f64, steps: usize) -> Vec<Kinematics> {
-        let a = decel_mps2.min(0.0);
-        let mut out = Vec::with_capacity(steps + 1);
-        let mut k = now;
-        out.push(k);
-        for _ in 0..steps {
-            let v = (k.speed_mps + a * dt_s).max(0.0);
-            // Stops within the step: the distance to the stop, no further.
-            let moved = if k.speed_mps + a * dt_s < 0.0 { k.speed_mps * k.speed_mps / (-2.0 * a) } else { (k.speed_mps + v) / 2.0 * dt_s };
-            k = Kinematics { position_m: k.position_m + moved.max(0.0), speed_mps: v, acceleration_mps2: if v > 0.0 { a } else { 0.0 } };
-            out.push(k);
-        }
-        out
     }
 
     /// Steps the rule looks ahead for a follower at `speed_mps`: until it has stopped under
@@ -129,8 +116,7 @@ impl SafetyLayer {
         let mut ahead_decel = leader.acceleration_mps2;
         for (follower, &command) in followers.iter().zip(commands_mps) {
             let steps = self.horizon(follower.now.speed_mps, follower.tau_s, dt_s);
-            let trajectory = Self::ahead_trajectory(ahead, ahead_decel, dt_s, steps);
-            let gap_for = |c: f64| self.smallest_gap(follower, c + follower.actuator_error_mps, &trajectory, dt_s);
+            let gap_for = |c: f64| self.smallest_gap(follower, c + follower.actuator_error_mps, ahead, ahead_decel, steps, dt_s);
             let mut applied = command;
             if gap_for(command) < self.params.gap_min_m {
                 // The hardest braking the rule commands: -max_decel at the next step.
@@ -161,6 +147,16 @@ impl SafetyLayer {
         }
         out
     }
+}
+
+/// A step of a vehicle that keeps the deceleration `decel_mps2` (none when it accelerates)
+/// until it stops.
+fn ahead_step(k: Kinematics, decel_mps2: f64, dt_s: f64) -> Kinematics {
+    let a = decel_mps2.min(0.0);
+    let v = (k.speed_mps + a * dt_s).max(0.0);
+    // Stops within the step: the distance to the stop, no further.
+    let moved = if k.speed_mps + a * dt_s < 0.0 { k.speed_mps * k.speed_mps / (-2.0 * a) } else { (k.speed_mps + v) / 2.0 * dt_s };
+    Kinematics { position_m: k.position_m + moved.max(0.0), speed_mps: v, acceleration_mps2: if v > 0.0 { a } else { 0.0 } }
 }
 
 /// The actuator speed [m/s] that brakes a vehicle `now` as hard as it can without

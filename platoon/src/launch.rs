@@ -77,29 +77,33 @@ struct Joined {
     link: tokio::process::ChildStdin,
 }
 
-/// Starts node `name` of the run and waits for its participant. A node that exits first (a
-/// bad parameter, a bag that exists) fails the run with its status; its reason is on its
+/// Starts node `name` of the run; the future it gives waits for the node's participant, so
+/// that nodes started one after the other start up at once. A node that exits first (a bad
+/// parameter, a bag that exists) fails the run with its status; its reason is on its
 /// standard error.
-async fn join(name: &str, args: Vec<String>, domain: u16) -> anyhow::Result<Joined> {
+fn join(name: &str, args: Vec<String>, domain: u16) -> anyhow::Result<impl std::future::Future<Output = anyhow::Result<Joined>>> {
     use tokio::io::AsyncBufReadExt as _;
     let mut child = spawn_with(name, args, Stdio::inherit(), domain, true)?;
     let link = child.stdin.take().context("the node's standard input")?;
     let mut lines = tokio::io::BufReader::new(child.stdout.take().context("the node's standard output")?).lines();
-    let participant = tokio::select! {
-        line = lines.next_line() => match line? {
-            Some(line) => node_runtime::peers::parse_hello(&line)
-                .with_context(|| format!("{name} said `{}` where it names its DDS participant", param_schema::shown(&line)))?,
-            None => bail!("{name} exited before it joined the run ({}); see its messages above", child.wait().await?),
-        },
-        _ = tokio::time::sleep(Duration::from_secs(JOIN_TIMEOUT_S)) => bail!("{name} did not name its DDS participant within {JOIN_TIMEOUT_S} s"),
-    };
-    // Whatever else it prints goes where its standard output would have gone.
-    tokio::spawn(async move {
-        while let Ok(Some(line)) = lines.next_line().await {
-            println!("{line}");
-        }
-    });
-    Ok(Joined { child, participant, link })
+    let name = name.to_owned();
+    Ok(async move {
+        let participant = tokio::select! {
+            line = lines.next_line() => match line? {
+                Some(line) => node_runtime::peers::parse_hello(&line)
+                    .with_context(|| format!("{name} said `{}` where it names its DDS participant", param_schema::shown(&line)))?,
+                None => bail!("{name} exited before it joined the run ({}); see its messages above", child.wait().await?),
+            },
+            _ = tokio::time::sleep(Duration::from_secs(JOIN_TIMEOUT_S)) => bail!("{name} did not name its DDS participant within {JOIN_TIMEOUT_S} s"),
+        };
+        // Whatever else it prints goes where its standard output would have gone.
+        tokio::spawn(async move {
+            while let Ok(Some(line)) = lines.next_line().await {
+                println!("{line}");
+            }
+        });
+        Ok(Joined { child, participant, link })
+    })
 }
 
 /// How often the launcher starts a controller again that exited during a run, as `respawn`
@@ -517,7 +521,7 @@ pub async fn run_dds(
         links.push((j.participant, j.link));
         (j.child, j.participant)
     };
-    let mut recorder = match recording {
+    let recorder = match recording {
         Some(Recording { path, overwrite }) => {
             let mut args = node_args(RECORDER_NODE, config);
             // The simulator is the clock: log times are simulation times.
@@ -535,14 +539,11 @@ pub async fn run_dds(
                 "-p".to_owned(),
                 format!("overwrite:={overwrite}"),
             ]);
-            Some(joined(join(RECORDER_NODE, args, domain).await?).0)
+            Some(join(RECORDER_NODE, args, domain)?)
         }
         None => None,
     };
-    let mut controllers = Vec::new();
-    for &name in controller.nodes {
-        controllers.push((name, joined(join(name, node_args(name, config), domain).await?)));
-    }
+    let starting = controller.nodes.iter().map(|&name| Ok((name, join(name, node_args(name, config), domain)?))).collect::<anyhow::Result<Vec<_>>>()?;
     let plant_node = plant.node();
     let mut sim_config = config.clone();
     let mut emulator = match plant {
@@ -555,12 +556,21 @@ pub async fn run_dds(
         _ => None,
     };
     // The plant starts once the controllers and this launcher subscribe to the state.
-    let subscribers = 1 + controllers.len() as u32 + u32::from(recorder.is_some()) + external_subscribers;
+    let subscribers = 1 + starting.len() as u32 + u32::from(recorder.is_some()) + external_subscribers;
     sim_config.set(plant_node, "timing.wait_for_subscribers", &subscribers.to_string());
     if controller.learns() {
         sim_config.set(plant_node, "residual.enabled", "true");
     }
-    let mut sim = joined(join(plant_node, node_args(plant_node, &sim_config), domain).await?).0;
+    let sim = join(plant_node, node_args(plant_node, &sim_config), domain)?;
+    let mut recorder = match recorder {
+        Some(joining) => Some(joined(joining.await?).0),
+        None => None,
+    };
+    let mut controllers = Vec::new();
+    for (name, joining) in starting {
+        controllers.push((name, joined(joining.await?)));
+    }
+    let mut sim = joined(sim.await?).0;
     hand_over(&node, &mut links).await;
     let mut respawns = 0;
     if let Some(child) = recorder.as_mut() {
@@ -661,7 +671,7 @@ pub async fn run_dds(
                 }
                 respawns += 1;
                 log(LogLevel::Warn, &format!("{name} exited during the run ({}): starting it again ({respawns} of {RESPAWNS} restarts)", status?));
-                let j = join(name, node_args(name, config), domain).await?;
+                let j = join(name, node_args(name, config), domain)?.await?;
                 links.retain(|(p, _)| *p != old);
                 controllers[i].1 = (j.child, j.participant);
                 links.push((j.participant, j.link));
