@@ -512,7 +512,15 @@ pub async fn run_dds(
         args.extend(["-r".to_owned(), ns_remap.clone()]);
         args
     };
+    // The streams from the start: the plant may step while the launcher still waits for the
+    // recorder, and a stream made later does not yield what came before it.
     let mut diag_stream = std::pin::pin!(diagnostics.async_stream());
+    let mut state_stream = std::pin::pin!(states.async_stream());
+    let mut command_stream = std::pin::pin!(commands.async_stream());
+    let mut clock_stream = std::pin::pin!(clock.async_stream());
+    let mut rosout_stream = std::pin::pin!(rosout.async_stream());
+    let mut residual_stream = std::pin::pin!(residuals.async_stream());
+    let mut status_stream = std::pin::pin!(statuses.async_stream());
     let recorder_name = format!("{}/{RECORDER_NODE}", namespace.trim_end_matches('/'));
     // Every DDS node of the run names its participant; once all have, each is handed the
     // list, and from then on takes messages from those alone (the launcher too).
@@ -581,12 +589,6 @@ pub async fn run_dds(
     let (mut state_msgs, mut retrains) = (Vec::new(), Vec::new());
     let mut progress = Progress::new(steps);
     let mut seen = Observations::default();
-    let mut state_stream = std::pin::pin!(states.async_stream());
-    let mut command_stream = std::pin::pin!(commands.async_stream());
-    let mut clock_stream = std::pin::pin!(clock.async_stream());
-    let mut rosout_stream = std::pin::pin!(rosout.async_stream());
-    let mut residual_stream = std::pin::pin!(residuals.async_stream());
-    let mut status_stream = std::pin::pin!(statuses.async_stream());
     let mut residual_msgs = Vec::new();
     let mut solutions = Vec::new();
     let mut sim_exit = None;
