@@ -77,10 +77,9 @@ struct Joined {
     link: tokio::process::ChildStdin,
 }
 
-/// Starts node `name` of the run; the future it gives waits for the node's participant, so
-/// that nodes started one after the other start up at once. A node that exits first (a bad
-/// parameter, a bag that exists) fails the run with its status; its reason is on its
-/// standard error.
+/// Starts node `name` of the run; the future it gives waits for the node's participant. A
+/// node that exits first (a bad parameter, a bag that exists) fails the run with its status;
+/// its reason is on its standard error.
 fn join(name: &str, args: Vec<String>, domain: u16) -> anyhow::Result<impl std::future::Future<Output = anyhow::Result<Joined>>> {
     use tokio::io::AsyncBufReadExt as _;
     let mut child = spawn_with(name, args, Stdio::inherit(), domain, true)?;
@@ -529,7 +528,7 @@ pub async fn run_dds(
         links.push((j.participant, j.link));
         (j.child, j.participant)
     };
-    let recorder = match recording {
+    let mut recorder = match recording {
         Some(Recording { path, overwrite }) => {
             let mut args = node_args(RECORDER_NODE, config);
             // The simulator is the clock: log times are simulation times.
@@ -547,11 +546,14 @@ pub async fn run_dds(
                 "-p".to_owned(),
                 format!("overwrite:={overwrite}"),
             ]);
-            Some(join(RECORDER_NODE, args, domain)?)
+            Some(joined(join(RECORDER_NODE, args, domain)?.await?).0)
         }
         None => None,
     };
-    let starting = controller.nodes.iter().map(|&name| Ok((name, join(name, node_args(name, config), domain)?))).collect::<anyhow::Result<Vec<_>>>()?;
+    let mut controllers = Vec::new();
+    for &name in controller.nodes {
+        controllers.push((name, joined(join(name, node_args(name, config), domain)?.await?)));
+    }
     let plant_node = plant.node();
     let mut sim_config = config.clone();
     let mut emulator = match plant {
@@ -564,21 +566,15 @@ pub async fn run_dds(
         _ => None,
     };
     // The plant starts once the controllers and this launcher subscribe to the state.
-    let subscribers = 1 + starting.len() as u32 + u32::from(recorder.is_some()) + external_subscribers;
+    let subscribers = 1 + controllers.len() as u32 + u32::from(recorder.is_some()) + external_subscribers;
     sim_config.set(plant_node, "timing.wait_for_subscribers", &subscribers.to_string());
     if controller.learns() {
         sim_config.set(plant_node, "residual.enabled", "true");
     }
-    let sim = join(plant_node, node_args(plant_node, &sim_config), domain)?;
-    let mut recorder = match recorder {
-        Some(joining) => Some(joined(joining.await?).0),
-        None => None,
-    };
-    let mut controllers = Vec::new();
-    for (name, joining) in starting {
-        controllers.push((name, joined(joining.await?)));
-    }
-    let mut sim = joined(sim.await?).0;
+    // The plant last, once the others run: it steps as soon as their readers match its
+    // writer, and a reader that matched it only later would miss the first states (started
+    // at once with the others, the launcher missed every state of a 40-step run).
+    let mut sim = joined(join(plant_node, node_args(plant_node, &sim_config), domain)?.await?).0;
     hand_over(&node, &mut links).await;
     let mut respawns = 0;
     if let Some(child) = recorder.as_mut() {
