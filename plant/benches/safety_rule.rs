@@ -8,14 +8,15 @@
 use std::time::Instant;
 
 use platoon_plant::metrics::percentile;
-use platoon_plant::safety::{Follower, Kinematics, SafetyLayer, SafetyParams};
+use platoon_plant::safety::{Follower, SafetyLayer, SafetyParams};
+use platoon_plant::vehicle::VehicleKinematics;
 
-fn at(position_m: f64, speed_mps: f64) -> Kinematics {
-    Kinematics { position_m, speed_mps, acceleration_mps2: 0.0 }
+fn at(position_m: f64, speed_mps: f64) -> VehicleKinematics {
+    VehicleKinematics { position_m, speed_mps, acceleration_mps2: 0.0 }
 }
 
 /// Median time of one `limit` call [s] over `runs`, with the interventions it made.
-fn time(followers: usize, leader: Kinematics, runs: usize) -> (f64, u64) {
+fn time(followers: usize, leader: VehicleKinematics, runs: usize) -> (f64, u64) {
     let mut layer = SafetyLayer::new(SafetyParams::default()).unwrap();
     let platoon: Vec<Follower> = (0..followers).map(|i| Follower { now: at(-20.0 * (i as f64 + 1.0), 20.0), tau_s: 0.15, actuator_error_mps: -3.0 }).collect();
     let commands = vec![20.0; followers];

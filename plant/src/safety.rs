@@ -16,6 +16,8 @@ use param_schema::RangeError;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::vehicle::VehicleKinematics;
+
 /// Parameters of the braking rule.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
@@ -34,18 +36,10 @@ impl Default for SafetyParams {
     }
 }
 
-/// What the rule sees of a vehicle now: position [m], speed [m/s], acceleration [m/s^2].
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Kinematics {
-    pub position_m: f64,
-    pub speed_mps: f64,
-    pub acceleration_mps2: f64,
-}
-
 /// One follower as the rule sees it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Follower {
-    pub now: Kinematics,
+    pub now: VehicleKinematics,
     /// The lag's time constant [s].
     pub tau_s: f64,
     /// The actuator speed minus the command of the last step [m/s]: the error taken to hold.
@@ -79,13 +73,13 @@ impl SafetyLayer {
     /// The smallest gap of `follower` to the vehicle `ahead` (keeping `ahead_decel_mps2`, see
     /// [`ahead_step`]) over at most `steps` steps of `dt_s`, given actuator speed
     /// `first_actuator_mps` this step and full braking after.
-    fn smallest_gap(&self, follower: &Follower, first_actuator_mps: f64, ahead: Kinematics, ahead_decel_mps2: f64, steps: usize, dt_s: f64) -> f64 {
+    fn smallest_gap(&self, follower: &Follower, first_actuator_mps: f64, ahead: VehicleKinematics, ahead_decel_mps2: f64, steps: usize, dt_s: f64) -> f64 {
         let (mut f, mut a) = (follower.now, ahead);
         let mut smallest = a.position_m - f.position_m;
-        let braking = |k: &Kinematics| full_braking_actuator_mps(&self.params, k, follower.tau_s, dt_s);
+        let braking = |k: &VehicleKinematics| full_braking_actuator_mps(&self.params, k, follower.tau_s, dt_s);
         let mut actuator = first_actuator_mps;
         for k in 1..=steps {
-            f = step(&f, actuator, dt_s, follower.tau_s);
+            f = f.step(actuator, dt_s, follower.tau_s);
             a = ahead_step(a, ahead_decel_mps2, dt_s);
             smallest = smallest.min(a.position_m - f.position_m);
             // From the second step the follower brakes at the limit; once it is no faster
@@ -109,7 +103,7 @@ impl SafetyLayer {
 
     /// The commands [m/s] the plant applies instead of `commands_mps`: each kept where it
     /// keeps the gap, else lowered. `leader` is the vehicle ahead of the first follower.
-    pub fn limit(&mut self, commands_mps: &[f64], leader: Kinematics, followers: &[Follower], dt_s: f64) -> Vec<f64> {
+    pub fn limit(&mut self, commands_mps: &[f64], leader: VehicleKinematics, followers: &[Follower], dt_s: f64) -> Vec<f64> {
         let mut out = Vec::with_capacity(commands_mps.len());
         let mut ahead = leader;
         // The acceleration of the vehicle ahead over the coming steps.
@@ -141,7 +135,7 @@ impl SafetyLayer {
             out.push(applied);
             // The next follower's vehicle ahead: this one, decelerating as its command will
             // make it at the next step.
-            let next = step(&follower.now, applied + follower.actuator_error_mps, dt_s, follower.tau_s);
+            let next = follower.now.step(applied + follower.actuator_error_mps, dt_s, follower.tau_s);
             ahead = follower.now;
             ahead_decel = follower.now.acceleration_mps2.min(next.acceleration_mps2);
         }
@@ -151,40 +145,30 @@ impl SafetyLayer {
 
 /// A step of a vehicle that keeps the deceleration `decel_mps2` (none when it accelerates)
 /// until it stops.
-fn ahead_step(k: Kinematics, decel_mps2: f64, dt_s: f64) -> Kinematics {
+fn ahead_step(k: VehicleKinematics, decel_mps2: f64, dt_s: f64) -> VehicleKinematics {
     let a = decel_mps2.min(0.0);
     let v = (k.speed_mps + a * dt_s).max(0.0);
     // Stops within the step: the distance to the stop, no further.
     let moved = if k.speed_mps + a * dt_s < 0.0 { k.speed_mps * k.speed_mps / (-2.0 * a) } else { (k.speed_mps + v) / 2.0 * dt_s };
-    Kinematics { position_m: k.position_m + moved.max(0.0), speed_mps: v, acceleration_mps2: if v > 0.0 { a } else { 0.0 } }
+    VehicleKinematics { position_m: k.position_m + moved.max(0.0), speed_mps: v, acceleration_mps2: if v > 0.0 { a } else { 0.0 } }
 }
 
 /// The actuator speed [m/s] that brakes a vehicle `now` as hard as it can without
 /// reversing: the acceleration of the next step, through the lag `a' = (dt/tau)(s - v)`,
 /// is `-max_decel_mps2`, or what brings the speed of the step after to 0 where that is less
 /// (the target may lie below 0: the lag brakes towards it).
-fn full_braking_actuator_mps(p: &SafetyParams, now: &Kinematics, tau_s: f64, dt_s: f64) -> f64 {
+fn full_braking_actuator_mps(p: &SafetyParams, now: &VehicleKinematics, tau_s: f64, dt_s: f64) -> f64 {
     let next_speed = now.speed_mps + now.acceleration_mps2 * dt_s;
     let decel = (-p.max_decel_mps2).max(-next_speed / dt_s);
     now.speed_mps + decel * tau_s / dt_s
-}
-
-/// Equation (1), as the plant steps it.
-fn step(k: &Kinematics, actuator_mps: f64, dt_s: f64, tau_s: f64) -> Kinematics {
-    let next = crate::vehicle::VehicleKinematics { position_m: k.position_m, speed_mps: k.speed_mps, acceleration_mps2: k.acceleration_mps2 }.step(
-        actuator_mps,
-        dt_s,
-        tau_s,
-    );
-    Kinematics { position_m: next.position_m, speed_mps: next.speed_mps, acceleration_mps2: next.acceleration_mps2 }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn at(position_m: f64, speed_mps: f64) -> Kinematics {
-        Kinematics { position_m, speed_mps, acceleration_mps2: 0.0 }
+    fn at(position_m: f64, speed_mps: f64) -> VehicleKinematics {
+        VehicleKinematics { position_m, speed_mps, acceleration_mps2: 0.0 }
     }
 
     fn follower(position_m: f64, speed_mps: f64) -> Follower {
@@ -209,14 +193,10 @@ mod tests {
         let p = SafetyParams::default();
         let mut layer = SafetyLayer::new(p).unwrap();
         let (dt, tau) = (0.1, 0.5);
-        let mut f = crate::vehicle::VehicleKinematics { position_m: 0.0, speed_mps: 20.0, acceleration_mps2: 0.0 };
+        let mut f = at(0.0, 20.0);
         let mut smallest = f64::INFINITY;
         for _ in 0..400 {
-            let view = Follower {
-                now: Kinematics { position_m: f.position_m, speed_mps: f.speed_mps, acceleration_mps2: f.acceleration_mps2 },
-                tau_s: tau,
-                actuator_error_mps: 0.0,
-            };
+            let view = Follower { now: f, tau_s: tau, actuator_error_mps: 0.0 };
             let u = layer.limit(&[20.0], at(60.0, 0.0), &[view], dt)[0];
             f = f.step(u, dt, tau);
             smallest = smallest.min(60.0 - f.position_m);

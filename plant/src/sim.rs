@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::arbiter::{check_speeds, SpeedsError};
 use crate::metrics::GapWatch;
 use crate::noise::NumpyLegacyNormal;
-use crate::safety::{Follower, Kinematics, SafetyLayer, SafetyParams};
+use crate::safety::{Follower, SafetyLayer, SafetyParams};
 use crate::scenario::Scenario;
 use crate::vehicle::{ErrorModel, MotorModel, VehicleKinematics};
 
@@ -213,9 +213,9 @@ impl SimCore {
     }
 
     /// The leader now, as the braking rule sees the vehicle ahead of the first follower.
-    fn leader_now(&self) -> Kinematics {
+    fn leader_now(&self) -> VehicleKinematics {
         let (l, k) = (&self.scenario.leader, self.step as usize);
-        Kinematics { position_m: l.position_m[k], speed_mps: l.speed_mps[k], acceleration_mps2: l.acceleration_mps2[k] }
+        VehicleKinematics { position_m: l.position_m[k], speed_mps: l.speed_mps[k], acceleration_mps2: l.acceleration_mps2[k] }
     }
 
     /// The followers now, as the braking rule sees them.
@@ -223,11 +223,7 @@ impl SimCore {
         (0..self.vehicles.len())
             .map(|i| {
                 let v = &self.vehicles[i];
-                Follower {
-                    now: Kinematics { position_m: v.position_m, speed_mps: v.speed_mps, acceleration_mps2: v.acceleration_mps2 },
-                    tau_s: self.tau_s[i],
-                    actuator_error_mps: self.actuator_speed_mps[i] - self.applied_command_mps[i],
-                }
+                Follower { now: *v, tau_s: self.tau_s[i], actuator_error_mps: self.actuator_speed_mps[i] - self.applied_command_mps[i] }
             })
             .collect()
     }
