@@ -2,7 +2,7 @@
 //! read from README.md): two network namespaces joined by a veth pair, the simulator and
 //! the recorder on host A (10.77.0.1), the MPC and the learner on host B (10.77.0.2), each
 //! node told by its `dds_interfaces` parameter to use that interface alone. The run gives
-//! the metrics of the same run in one process.
+//! the metrics of the same run in one process, open and secured with DDS Security.
 
 mod common;
 
@@ -10,10 +10,11 @@ use std::process::Command;
 
 use serde_json::Value;
 
-/// The README's example across machines, split at its `# machine B` comment.
-fn readme_machines() -> (String, String) {
-    let block = common::readme_blocks().into_iter().find(|b| b.text.contains("# machine A")).expect("the README shows two machines");
-    let at = block.text.find("# machine B").expect("the README's example has a machine B");
+/// The README's example across machines whose machine A's comment starts with `a`, split
+/// at the comment of machine B, which starts with `b`.
+fn readme_machines(a: &str, b: &str) -> (String, String) {
+    let block = common::readme_blocks().into_iter().find(|block| block.text.contains(a)).expect("the README shows two machines");
+    let at = block.text.find(b).expect("the README's example has a machine B");
     let (a, b) = block.text.split_at(at);
     // Machine B's commands start after its comment line.
     (a.to_owned(), b.split_once('\n').map_or("", |(_, rest)| rest).to_owned())
@@ -56,16 +57,29 @@ exit $SIM
 
 #[test]
 fn a_run_split_over_two_hosts_gives_the_metrics_of_one_host() {
+    split_run("hosts", "# machine A (10.77.0.1)", "# machine B (10.77.0.2)", "");
+}
+
+#[test]
+fn a_secured_run_split_over_two_hosts_gives_the_metrics_of_one_host() {
+    // Host B takes the keystore once host A has made it.
+    split_run("hosts_secured", "# machine A, secured", "# machine B, secured", KEYSTORE_MADE);
+}
+
+/// Host B waits for the last file of the keystore the README makes on host A.
+const KEYSTORE_MADE: &str = "while [ ! -s keystore/enclaves/platoon/platoon_param_client/permissions.p7s ]; do sleep 0.05; done\n";
+
+/// The README's two machines of the example marked `a` and `b`, host B running
+/// `b_first` before its part.
+fn split_run(name: &str, a: &str, b: &str, b_first: &str) {
     if !common::can_unshare() {
         common::skip("not root, so no network namespaces for two hosts");
         return;
     }
-    let dir = std::env::temp_dir().join(format!("platoon_hosts_{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let (machine_a, machine_b) = readme_machines();
+    let dir = common::scratch(name);
+    let (machine_a, machine_b) = readme_machines(a, b);
     std::fs::write(dir.join("host_a.sh"), format!("{HOST_A_SETUP}{machine_a}{HOST_A_END}")).unwrap();
-    std::fs::write(dir.join("host_b.sh"), format!("{HOST_B_SETUP}{machine_b}{HOST_B_END}")).unwrap();
+    std::fs::write(dir.join("host_b.sh"), format!("{HOST_B_SETUP}{b_first}{machine_b}{HOST_B_END}")).unwrap();
     let out = Command::new("timeout")
         .args(["120", "unshare", "-n", "bash", "host_a.sh"])
         .current_dir(&dir)

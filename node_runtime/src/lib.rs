@@ -10,6 +10,7 @@ pub mod params;
 pub mod peers;
 pub mod qos;
 pub mod raw;
+pub mod security;
 pub mod stop;
 pub mod writers;
 

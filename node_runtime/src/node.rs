@@ -47,11 +47,13 @@ pub struct NodeArgs {
     pub domain: Option<u16>,
     /// Level and outputs of the node's log (`--log-level`, `--disable-*-logs`).
     pub log: LogConfig,
+    /// The DDS Security enclave (`--enclave`); see [`crate::security`].
+    pub enclave: Option<String>,
 }
 
 /// The usage line every node shares; `--help` prints it after the node's own text.
 const USAGE: &str = "[--ros-args [--params-file FILE]... [-p NAME:=VALUE]... [-r FROM:=TO]... [-r __node:=NAME] [-r __ns:=NAMESPACE]
-        [--log-level [LOGGER:=]debug|info|warn|error|fatal] [--disable-stdout-logs] [--disable-rosout-logs]]";
+        [--log-level [LOGGER:=]debug|info|warn|error|fatal] [--disable-stdout-logs] [--disable-rosout-logs] [--enclave PATH]]";
 
 impl NodeArgs {
     /// Parses `argv` (program name first) as `ros2 run` passes it.
@@ -88,7 +90,7 @@ impl NodeArgs {
             bail!("unexpected argument `{}` (node arguments go after --ros-args; --help lists them)", param_schema::shown(arg));
         }
         let log = LogConfig::from_ros_args(&ros, &logger_name(&namespace, &name), &name);
-        Ok(Self { name, namespace, remaps, param_files: ros.param_files.clone(), param_assignments, domain: None, log })
+        Ok(Self { name, namespace, remaps, param_files: ros.param_files.clone(), param_assignments, domain: None, log, enclave: ros.enclave.clone() })
     }
 
     /// Parses `argv` and resolves the node's typed parameters `T` from its parameter files
@@ -305,8 +307,27 @@ impl RosNode {
         if let Some(addrs) = dds_interfaces(&params)? {
             builder = builder.with_only_networks(addrs);
         }
+        let enclave = match crate::security::from_env(&args.name, args.enclave.as_deref())? {
+            Some((enclave, crate::security::Strategy::Permissive)) if !enclave.exists() => {
+                crate::log::console(
+                    LogLevel::Warn,
+                    &logger_name(&args.namespace, &args.name),
+                    &format!("no enclave {} in {}: running WITHOUT DDS Security (ROS_SECURITY_STRATEGY=Permissive)", enclave.name, enclave.keystore.display()),
+                );
+                None
+            }
+            Some((enclave, _)) => {
+                enclave.check()?;
+                builder = enclave.configure(builder);
+                Some(enclave)
+            }
+            None => None,
+        };
         let before = crate::dds_health::dds_threads();
-        let participant = builder.build().context("cannot create the DDS participant")?;
+        let participant = builder.build().with_context(|| match &enclave {
+            Some(e) => format!("cannot create the DDS participant with DDS Security (enclave {})", e.dir.display()),
+            None => "cannot create the DDS participant".into(),
+        })?;
         let health = crate::dds_health::DdsHealth::watch_new(&before);
         let peers = if std::env::var_os(crate::peers::LINK_ENV).is_some() {
             crate::peers::Peers::from_launcher(crate::peers::Participant::of_guid(rustdds::RTPSEntity::guid(&participant)))?
@@ -338,6 +359,9 @@ impl RosNode {
         });
         let mut this =
             Self { args, use_sim_time, context, node, sim_time_ns: Arc::new(AtomicI64::new(0)), logger, throttle: Throttle::default(), peers, health };
+        if let Some(e) = &enclave {
+            this.log(LogLevel::Info, &format!("DDS Security: enclave {} of keystore {}", e.name, e.keystore.display()));
+        }
         if use_sim_time {
             let clock = this.subscription::<Clock>("/clock", TopicKind::Clock)?;
             let sim_time_ns = this.sim_time_ns.clone();

@@ -23,6 +23,9 @@ pub const LINK_ENV: &str = "PLATOON_LAUNCH_LINK";
 const HELLO: &str = "platoon-participant";
 /// Each line of the launcher: `platoon-peers <24 hex digits>[,<24 hex digits>]...`.
 const PEERS: &str = "platoon-peers";
+/// The launcher's line to the plant once the run's observers have its first step: the plant
+/// holds that step until then (see [`Peers::cleared`]).
+pub const GO: &str = "platoon-go";
 
 /// A participant's GUID prefix: the first 12 bytes of the GID of each of its writers.
 #[derive(Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -88,27 +91,40 @@ fn parse_peers(line: &str) -> Option<Vec<Participant>> {
 }
 
 /// The participants a node takes messages from: `None` for a node started alone.
-#[derive(Clone, Default)]
-pub struct Peers(Arc<RwLock<Option<Vec<Participant>>>>);
+#[derive(Clone)]
+pub struct Peers {
+    list: Arc<RwLock<Option<Vec<Participant>>>>,
+    /// Whether the launcher said [`GO`]; true from the start for a node started alone.
+    cleared: tokio::sync::watch::Sender<bool>,
+}
 
 impl Peers {
     /// A node started without a launcher.
     pub fn alone() -> Self {
-        Self::default()
+        Self { list: Arc::default(), cleared: tokio::sync::watch::Sender::new(true) }
     }
 
     pub fn set(&self, peers: Vec<Participant>) {
-        *self.0.write().expect("peers lock") = Some(peers);
+        *self.list.write().expect("peers lock") = Some(peers);
     }
 
     /// Whether the run includes `p`; `None` when there is no run (a node started alone).
     pub fn admits(&self, p: Participant) -> Option<bool> {
-        self.0.read().expect("peers lock").as_ref().map(|list| list.contains(&p))
+        self.list.read().expect("peers lock").as_ref().map(|list| list.contains(&p))
     }
 
     /// How many participants the run has, when there is one.
     pub fn count(&self) -> Option<usize> {
-        self.0.read().expect("peers lock").as_ref().map(Vec::len)
+        self.list.read().expect("peers lock").as_ref().map(Vec::len)
+    }
+
+    /// Resolves once the launcher has said [`GO`] (at once for a node started alone). A
+    /// subscriber that has matched a writer may still lack its keys under DDS Security, and
+    /// takes none of its messages until they come: the launcher says go once its own
+    /// observer and the recorder have the first step's messages.
+    pub async fn cleared(&self) {
+        // The sender lives in `self`: the wait ends with the go alone.
+        self.cleared.subscribe().wait_for(|go| *go).await.ok();
     }
 
     /// The launcher's side of the link of a node started with [`LINK_ENV`]: announces `me`
@@ -125,7 +141,7 @@ impl Peers {
         let Some(first) = parse_peers(&line) else {
             bail!("the launcher link: expected `{PEERS} <participants>` on standard input, got `{}`", param_schema::shown(line.trim_end()))
         };
-        let peers = Self::default();
+        let peers = Self { list: Arc::default(), cleared: tokio::sync::watch::Sender::new(false) };
         peers.set(first);
         let updated = peers.clone();
         std::thread::Builder::new()
@@ -135,6 +151,8 @@ impl Peers {
                 for line in std::io::stdin().lock().lines().map_while(Result::ok) {
                     if let Some(list) = parse_peers(&line) {
                         updated.set(list);
+                    } else if line.trim_end() == GO {
+                        updated.cleared.send_replace(true);
                     }
                 }
             })

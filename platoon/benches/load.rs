@@ -1,6 +1,7 @@
 //! Load over DDS (loopback only, one domain per run): a 100-vehicle PERL platoon for 3000
-//! lockstep steps, and 10 default platoons at once in parallel domains. Prints step time
-//! percentiles (the simulator's, publish to applied command) and each node's memory.
+//! lockstep steps, open and secured (DDS Security), and 10 default platoons at once in
+//! parallel domains. Prints step time percentiles (the simulator's, publish to applied
+//! command) and each node's memory.
 //!
 //! `cargo bench -p platoon --bench load` (builds and uses the release binaries).
 
@@ -59,6 +60,10 @@ fn main() {
     let t = Instant::now();
     let big = json(run(120, &["--set", "sim_node.scenario.idm.vehicles=101", "--set", "sim_node.scenario.idm.rows=3006"]).wait_with_output().unwrap());
     row("100 vehicles, PERL", t.elapsed().as_secs_f64(), &big);
+    let t = Instant::now();
+    let secured =
+        json(run(121, &["--set", "sim_node.scenario.idm.vehicles=101", "--set", "sim_node.scenario.idm.rows=3006", "--secure"]).wait_with_output().unwrap());
+    row("100 vehicles, PERL, secured (--secure)", t.elapsed().as_secs_f64(), &secured);
     let t = Instant::now();
     let children: Vec<_> = (0..10).map(|k| run(130 + k, &["--seed", &(k + 1).to_string()])).collect();
     let runs: Vec<Value> = children.into_iter().map(|c| json(c.wait_with_output().unwrap())).collect();

@@ -48,23 +48,8 @@ fn main() {
     let exe = std::env::current_exe().unwrap();
     let platoon = exe.parent().unwrap().parent().unwrap().join("platoon");
     assert!(platoon.exists(), "build the binaries first: cargo build --release --workspace --bins");
-    let mut loop_only = Vec::new();
-    let dds: Vec<f64> = (0..5)
-        .map(|k| {
-            let t = Instant::now();
-            let out = Command::new(&platoon)
-                .args(["run", "--json", "--no-record"])
-                .env("ROS_DOMAIN_ID", (90 + k).to_string())
-                .env_remove("PLATOON_DDS_INTERFACES")
-                .output()
-                .unwrap();
-            assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-            let elapsed = t.elapsed().as_secs_f64();
-            let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-            loop_only.push(json["sim_diagnostics"]["wall_time_s"].as_str().unwrap().parse().unwrap());
-            elapsed
-        })
-        .collect();
+    let (dds, loop_only) = dds_runs(&platoon, 90, &[]);
+    let (secured, secured_loop) = dds_runs(&platoon, 95, &["--secure"]);
     println!("| run (295 steps, I = 4, N = 5) | median wall time | min | max |");
     println!("|---|---|---|---|");
     let row = |name: &str, v: Vec<f64>| {
@@ -76,4 +61,27 @@ fn main() {
     }
     row("DDS lockstep, 3 processes, start to exit (5 runs)", dds);
     row("DDS lockstep, the 295-step loop alone (5 runs)", loop_only);
+    row("DDS lockstep secured (--secure: a keystore of its own), start to exit (5 runs)", secured);
+    row("DDS lockstep secured, the 295-step loop alone (5 runs)", secured_loop);
+}
+
+/// Five DDS runs in domains `domain..domain + 5` with `extra` arguments: the wall time of
+/// each from start to exit, and of its loop alone (the simulator's) [s].
+fn dds_runs(platoon: &std::path::Path, domain: u16, extra: &[&str]) -> (Vec<f64>, Vec<f64>) {
+    (0..5)
+        .map(|k| {
+            let t = Instant::now();
+            let out = Command::new(platoon)
+                .args(["run", "--json", "--no-record"])
+                .args(extra)
+                .env("ROS_DOMAIN_ID", (domain + k).to_string())
+                .env_remove("PLATOON_DDS_INTERFACES")
+                .output()
+                .unwrap();
+            assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+            let elapsed = t.elapsed().as_secs_f64();
+            let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+            (elapsed, json["sim_diagnostics"]["wall_time_s"].as_str().unwrap().parse::<f64>().unwrap())
+        })
+        .unzip()
 }

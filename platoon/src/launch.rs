@@ -125,6 +125,89 @@ async fn hand_over(launcher: &RosNode, links: &mut [(Participant, tokio::process
     launcher.peers().set(run);
 }
 
+/// How long the plant's first step waits for the launcher and the recorder [s]: under DDS
+/// Security the keys that never come are the usual cause, and another start the cure.
+fn first_step_s() -> f64 {
+    if node_runtime::security::enabled() {
+        5.0
+    } else {
+        30.0
+    }
+}
+
+/// What of the first step the launcher and the recorder still lack, and whether the plant
+/// was told to go on. A subscriber may match a writer before it has the writer's keys
+/// (DDS Security): it then takes none of its messages until they come, and of those sent
+/// before only what the writer still holds (the last 10). So the plant holds its first
+/// step until both have that step's message on each topic of the pipeline (see
+/// [`node_runtime::peers::Peers::cleared`]).
+struct FirstStep {
+    /// Topics (relative) the launcher has no message of yet.
+    launcher: Vec<&'static str>,
+    /// Topics (resolved) the recorder has no message of yet.
+    recorder: Vec<String>,
+    said: bool,
+}
+
+impl FirstStep {
+    fn new(namespace: &str, learns: bool, recording: bool) -> Self {
+        let mut launcher = vec!["platoon/state", "platoon/physics_command"];
+        if learns {
+            launcher.push("platoon/residual");
+        }
+        let resolved = |t: &str| format!("{}/{t}", namespace.trim_end_matches('/'));
+        let recorder = if recording { launcher.iter().map(|t| resolved(t)).chain([resolved("platoon/reference")]).collect() } else { Vec::new() };
+        Self { launcher, recorder, said: false }
+    }
+
+    /// The launcher has a message of `topic`.
+    fn taken(&mut self, topic: &str) {
+        self.launcher.retain(|t| *t != topic);
+    }
+
+    /// What the recorder says it has written, from its status.
+    fn recorded(&mut self, status: &DiagnosticStatus) {
+        self.recorder.retain(|t| !status.values.iter().any(|kv| kv.key == *t && !kv.value.starts_with("0 ")));
+    }
+
+    /// Why the first step cannot go on.
+    fn lacking(&self) -> String {
+        let mut what: Vec<String> = self.launcher.iter().map(|t| format!("the launcher has no message of {t}")).collect();
+        what.extend(self.recorder.iter().map(|t| format!("{RECORDER_NODE} has no message of {t}")));
+        let cause = if node_runtime::security::enabled() { " (a subscriber that never got the writer's keys: RustDDS's key exchange)" } else { "" };
+        format!("the first step held for {} s: {}{cause}", first_step_s(), what.join(", "))
+    }
+
+    /// Tells the plant to go on once neither lacks anything.
+    async fn go(&mut self, links: &mut [(Participant, tokio::process::ChildStdin)], plant: Participant) {
+        use tokio::io::AsyncWriteExt as _;
+        if self.said || !self.launcher.is_empty() || !self.recorder.is_empty() {
+            return;
+        }
+        self.said = true;
+        if let Some((_, link)) = links.iter_mut().find(|(p, _)| *p == plant) {
+            // A plant that cannot be reached has exited, which the launcher sees by its exit.
+            if link.write_all(format!("{}\n", node_runtime::peers::GO).as_bytes()).await.is_ok() {
+                link.flush().await.ok();
+            }
+        }
+    }
+}
+
+/// What the bag lacks of what the launcher took (messages per topic): a recording that
+/// lost messages is incomplete, not a bag of the run.
+fn missing_from_bag(recorded: &std::collections::BTreeMap<String, u64>, namespace: &str, taken: &[(&str, usize)]) -> Option<String> {
+    let lacking: Vec<String> = taken
+        .iter()
+        .map(|(topic, n)| (format!("{}/{topic}", namespace.trim_end_matches('/')), *n as u64))
+        .filter_map(|(topic, n)| {
+            let have = recorded.get(&topic).copied().unwrap_or(0);
+            (have < n).then(|| format!("{topic}: {have} of {n}"))
+        })
+        .collect();
+    (!lacking.is_empty()).then(|| format!("the bag lacks messages the run sent ({})", lacking.join(", ")))
+}
+
 /// How long a node has after SIGINT before it is killed [s].
 const STOP_GRACE_S: u64 = 5;
 
@@ -426,7 +509,12 @@ async fn wait_for_recorder(
         tokio::select! {
             Some(Ok((d, _))) = diagnostics.next() => if d.status.iter().any(|s| s.name == name) { return Ok(()) },
             status = recorder.wait() => bail!("{RECORDER_NODE} could not start ({})", status?),
-            _ = &mut deadline => bail!("{RECORDER_NODE} did not start within 30 s"),
+            // Under DDS Security its status may never come (see [`FirstStep`]).
+            _ = &mut deadline => return Err(if node_runtime::security::enabled() {
+                StartHeld(format!("{RECORDER_NODE}'s status did not come within 30 s")).into()
+            } else {
+                anyhow::anyhow!("{RECORDER_NODE} did not start within 30 s")
+            }),
         }
     }
 }
@@ -475,6 +563,23 @@ pub struct Recording {
     pub overwrite: bool,
 }
 
+/// How often a run is started before a held start ([`StartHeld`]) ends it.
+pub const START_ATTEMPTS: u32 = 5;
+
+/// A run that could not take its first step: a subscriber of the run lacks a message of it
+/// (under DDS Security: it has not got the writer's keys). Nothing has stepped yet, so the
+/// run starts again.
+#[derive(Debug)]
+pub struct StartHeld(String);
+
+impl std::fmt::Display for StartHeld {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for StartHeld {}
+
 /// Runs the configured scenario over DDS and returns what the launcher saw. All nodes,
 /// the launcher's own included, run in `namespace`.
 /// The nodes of `controller` run beside the plant; with the residual learner among them the
@@ -482,6 +587,7 @@ pub struct Recording {
 /// With `recording`, `platoon_recorder` runs too and writes every topic to that MCAP bag; a
 /// recording that fails midway is reported in [`Observations::recording_error`].
 /// The plant also waits for `external_subscribers` subscribers of the state from outside.
+/// A start the plant's first step was held in ends in [`StartHeld`]: start it again.
 pub async fn run_dds(
     config: &RunConfig,
     plant: &Plant,
@@ -531,8 +637,9 @@ pub async fn run_dds(
     let mut recorder = match recording {
         Some(Recording { path, overwrite }) => {
             let mut args = node_args(RECORDER_NODE, config);
-            // The simulator is the clock: log times are simulation times.
-            let sim_time = *plant == Plant::Sim;
+            // The simulator is the clock: log times are simulation times. Under DDS Security
+            // no `/clock` reaches another participant (RustDDS 0.15.1): wall-clock times.
+            let sim_time = *plant == Plant::Sim && !node_runtime::security::enabled();
             // The run's own topics and the global ones: a platoon under another namespace in
             // the same domain is another run.
             let own = format!("^({}/platoon/.*|/clock|/diagnostics|/rosout|/parameter_events)$", namespace.trim_end_matches('/'));
@@ -574,8 +681,9 @@ pub async fn run_dds(
     // The plant last, once the others run: it steps as soon as their readers match its
     // writer, and a reader that matched it only later would miss the first states (started
     // at once with the others, the launcher missed every state of a 40-step run).
-    let mut sim = joined(join(plant_node, node_args(plant_node, &sim_config), domain)?.await?).0;
+    let (mut sim, sim_participant) = joined(join(plant_node, node_args(plant_node, &sim_config), domain)?.await?);
     hand_over(&node, &mut links).await;
+    let mut first_step = FirstStep::new(namespace, controller.learns(), recorder.is_some());
     let mut respawns = 0;
     if let Some(child) = recorder.as_mut() {
         wait_for_recorder(child, &mut diag_stream, &recorder_name).await?;
@@ -591,8 +699,11 @@ pub async fn run_dds(
     // Until the simulator exits, then a short drain of messages still in flight.
     let drain = tokio::time::sleep(Duration::from_secs(3600));
     tokio::pin!(drain);
+    let first_step_due = tokio::time::sleep(Duration::from_secs_f64(first_step_s()));
+    tokio::pin!(first_step_due);
     loop {
         tokio::select! {
+            _ = &mut first_step_due, if !first_step.said => return Err(StartHeld(first_step.lacking()).into()),
             Some(Ok((s, info))) = state_stream.next() => {
                 if !ours(&node, &info, "platoon/state", &mut seen.foreign) {
                     continue;
@@ -616,17 +727,25 @@ pub async fn run_dds(
                         (m.end_rss_kib, m.end_peak_rss_kib) = (rss, peak);
                     }
                 }
+                first_step.taken("platoon/state");
+                first_step.go(&mut links, sim_participant).await;
                 state_msgs.push(s);
                 progress.step(state_msgs.len() as u64);
             }
             Some(Ok((c, info))) = command_stream.next() => {
                 if ours(&node, &info, "platoon/physics_command", &mut seen.foreign) {
                     solutions.push(c);
+                    first_step.taken("platoon/physics_command");
+                    first_step.go(&mut links, sim_participant).await;
                 }
             }
             Some(Ok((d, info))) = diag_stream.next() => {
                 if !ours(&node, &info, "/diagnostics", &mut seen.foreign) {
                     continue;
+                }
+                if let Some(s) = d.status.iter().find(|s| s.name == recorder_name) {
+                    first_step.recorded(s);
+                    first_step.go(&mut links, sim_participant).await;
                 }
                 if let Some(s) = d.status.into_iter().find(|s| s.name == sim_name) {
                     seen.sim_status = Some(s);
@@ -645,6 +764,8 @@ pub async fn run_dds(
             Some(Ok((r, info))) = residual_stream.next() => {
                 if ours(&node, &info, "platoon/residual", &mut seen.foreign) {
                     residual_msgs.push(r);
+                    first_step.taken("platoon/residual");
+                    first_step.go(&mut links, sim_participant).await;
                 }
             }
             Some(Ok((st, info))) = status_stream.next() => {
@@ -695,7 +816,14 @@ pub async fn run_dds(
     stop_nodes(&mut nodes).await;
     if let (Some(child), Some(r)) = (recorder.take(), recording) {
         match stop_recorder(child, &r.path).await {
-            Ok(counts) => seen.recorded = Some(counts),
+            Ok(counts) => {
+                seen.recording_error = missing_from_bag(
+                    &counts,
+                    namespace,
+                    &[("platoon/state", state_msgs.len()), ("platoon/physics_command", solutions.len()), ("platoon/residual", residual_msgs.len())],
+                );
+                seen.recorded = Some(counts);
+            }
             Err(e) => seen.recording_error = Some(e),
         }
     }

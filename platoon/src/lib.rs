@@ -13,5 +13,6 @@ pub mod pipeline;
 pub mod play;
 pub mod plot;
 pub mod run_bag;
+pub mod secure;
 pub mod sweep;
 pub mod tune;

@@ -284,6 +284,12 @@ struct RunArgs {
     /// binds to every address; nothing outside sees the run either.
     #[arg(long)]
     isolate_network: bool,
+    /// DDS Security (DDS runs): every node authenticated with its enclave of KEYSTORE
+    /// (`platoon security create-keystore` and `create-enclaves`), every message signed and
+    /// encrypted, each node allowed its own topics only. Without KEYSTORE, one made for
+    /// this run alone in a private temporary directory, deleted after it.
+    #[arg(long, value_name = "KEYSTORE", num_args = 0..=1)]
+    secure: Option<Option<PathBuf>>,
     /// Log level of every node (`warn`), or of one (`sim_node:=debug`), as after
     /// `--ros-args --log-level` (repeatable; DDS runs).
     #[arg(long, value_name = "[NODE:=]LEVEL")]
@@ -383,6 +389,43 @@ enum TuneCmd {
     },
 }
 
+// The verbs of `ros2 security`, which all begin with `create-`.
+#[allow(clippy::enum_variant_names)]
+#[derive(Subcommand)]
+enum SecurityCmd {
+    /// Make an SROS2 keystore in a new directory: a CA (identity and permissions) and the
+    /// signed domain governance (everything authenticated, encrypted and signed).
+    CreateKeystore {
+        dir: PathBuf,
+        /// Lifetime of the CA [days].
+        #[arg(long, default_value_t = node_runtime::security::DEFAULT_VALID_DAYS)]
+        valid_days: u32,
+    },
+    /// Make the enclave of one node (`/platoon/sim_node`): its certificate and key, and
+    /// permissions signed by the CA for the node's own topics in the namespace.
+    CreateEnclave {
+        dir: PathBuf,
+        /// `/platoon/<node>`, for one of the platoon's nodes or tools.
+        enclave: String,
+        /// The namespace the node runs in (topics resolve in it).
+        #[arg(long, default_value = "/")]
+        namespace: String,
+        /// Lifetime of the certificate and of the grant [days]; 0 makes them expire at once.
+        #[arg(long, default_value_t = node_runtime::security::DEFAULT_VALID_DAYS)]
+        valid_days: u32,
+    },
+    /// Make the enclaves of every node `platoon run` starts (and of `platoon param`).
+    CreateEnclaves {
+        dir: PathBuf,
+        /// The namespace the run's nodes run in.
+        #[arg(long, default_value = "/")]
+        namespace: String,
+        /// Lifetime of the certificates and of the grants [days].
+        #[arg(long, default_value_t = node_runtime::security::DEFAULT_VALID_DAYS)]
+        valid_days: u32,
+    },
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Recorded runs (MCAP bags).
@@ -393,6 +436,9 @@ enum Cmd {
     /// Parameters of running nodes, through the ROS 2 parameter services.
     #[command(subcommand)]
     Param(ParamCmd),
+    /// DDS Security keystores and enclaves, as `ros2 security` makes them.
+    #[command(subcommand)]
+    Security(SecurityCmd),
     /// Search a parameter space with in-process runs; rank the configurations by an objective.
     Tune(TuneArgs),
     /// Run a scenario in lockstep and print CAE, maximum error and MSE of position and speed;
@@ -889,6 +935,20 @@ fn run() -> anyhow::Result<()> {
             }
         }
         Cmd::Run(args) => run_cmd(args)?,
+        Cmd::Security(cmd) => security(cmd)?,
+    }
+    Ok(())
+}
+
+fn security(cmd: SecurityCmd) -> anyhow::Result<()> {
+    use node_runtime::security::Keystore;
+    let made = match cmd {
+        SecurityCmd::CreateKeystore { dir, valid_days } => vec![Keystore::create(dir, valid_days)?.root],
+        SecurityCmd::CreateEnclave { dir, enclave, namespace, valid_days } => vec![Keystore::open(dir).create_enclave(&enclave, &namespace, valid_days)?],
+        SecurityCmd::CreateEnclaves { dir, namespace, valid_days } => Keystore::open(dir).create_run_enclaves(&namespace, valid_days)?,
+    };
+    for path in made {
+        println!("{}", path.display());
     }
     Ok(())
 }
@@ -1094,8 +1154,24 @@ fn execute(args: &RunArgs, run: Prepared, rt: Option<&tokio::runtime::Runtime>) 
             (pipeline::run_robots(bridge, robots, params.mpc()?, learner)?, None)
         }
         (_, _, Some(rt)) => {
-            let (record, seen) =
-                rt.block_on(platoon::launch::run_dds(&config, &plant, steps, &args.namespace, controller, bag.as_ref(), args.external_subscribers))?;
+            let (record, seen) = rt.block_on(async {
+                let mut bag = bag.clone();
+                let mut attempt = 1;
+                loop {
+                    match platoon::launch::run_dds(&config, &plant, steps, &args.namespace, controller, bag.as_ref(), args.external_subscribers).await {
+                        Err(e) if attempt < platoon::launch::START_ATTEMPTS && e.downcast_ref::<platoon::launch::StartHeld>().is_some() => {
+                            attempt += 1;
+                            let text = format!("{e}: starting the run again ({attempt} of {})", platoon::launch::START_ATTEMPTS);
+                            node_runtime::log::console(node_runtime::log::LogLevel::Warn, "launch", &text);
+                            // The bag the held start began is this run's own.
+                            if let Some(b) = bag.as_mut() {
+                                b.overwrite = true;
+                            }
+                        }
+                        result => break result,
+                    }
+                }
+            })?;
             (record, Some(seen))
         }
         (None, Plant::Sim, None) => unreachable!("a simulator run has its simulator"),
@@ -1120,8 +1196,10 @@ fn execute(args: &RunArgs, run: Prepared, rt: Option<&tokio::runtime::Runtime>) 
 /// `platoon run`: check every controller's run, run them in turn, report, and end with
 /// the exit code of the worst (a collision, a signal, an incomplete recording).
 fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
-    if args.in_process && (args.namespace != "/" || args.external_subscribers > 0 || args.isolate_network || !args.log_level.is_empty()) {
-        anyhow::bail!("--namespace, --external-subscribers, --isolate-network and --log-level concern DDS runs: drop them or --in-process");
+    if args.in_process
+        && (args.namespace != "/" || args.external_subscribers > 0 || args.isolate_network || !args.log_level.is_empty() || args.secure.is_some())
+    {
+        anyhow::bail!("--namespace, --external-subscribers, --isolate-network, --secure and --log-level concern DDS runs: drop them or --in-process");
     }
     let mut controllers = args.controller.clone();
     controllers.dedup();
@@ -1140,12 +1218,18 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
             "warning: the MPC's parameters are for cars; robots need theirs: --params params/robots_platoon.yaml (and params/robots_single.yaml for one robot)"
         );
     }
+    let mut throwaway = None;
     let rt = if args.in_process {
         None
     } else {
         if args.isolate_network {
             // Before any thread starts: threads and nodes then all live in it.
             platoon::launch::isolate_network()?;
+        }
+        if let Some(keystore) = &args.secure {
+            // Before the runtime's threads exist: it is set in the environment, where the
+            // launcher's nodes and every node it starts read it.
+            throwaway = platoon::secure::secure_run(keystore.as_deref(), &args.namespace)?;
         }
         Some(tokio::runtime::Runtime::new()?)
     };
@@ -1187,6 +1271,8 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
                 eprintln!("the recording is incomplete: {e}");
             }
             eprintln!("stopped by {}: {} of {} steps", signal.name(), o.record.states.len(), o.steps);
+            // exit skips the destructors: the run's own keystore goes first.
+            drop(throwaway);
             std::process::exit(signal.exit_code());
         }
     }

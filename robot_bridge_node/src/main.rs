@@ -218,6 +218,9 @@ async fn main() -> anyhow::Result<()> {
             let speeds: Vec<f64> = vehicles.iter().map(|v| v.speed_mps).collect();
             node.publish_reliably(&reference_pub, "platoon/reference", scenario.reference(k, params.reference.preview_steps, header.clone())).await?;
             node.publish_reliably(&state_pub, "platoon/state", PlatoonState { header, step: k, vehicles }).await?;
+            if k == 0 {
+                node.peers().cleared().await;
+            }
 
             // The command of this step, until the next period begins (with a tenth of it to
             // send the duties).

@@ -68,8 +68,12 @@ async fn run(node: &RosNode, io: &Io, sim: &mut SimCore, arbiter: &mut StepArbit
     let real_time = arbiter.timing().mode == TimingMode::RealTime;
     let mut tick = tokio::time::Instant::now();
     let (mut commands_from, mut residuals_from) = (WriterPin::new("platoon/physics_command"), WriterPin::new("platoon/residual"));
+    let mut first = true;
     while !sim.is_finished() {
         publish_step(node, io, sim).await?;
+        if std::mem::take(&mut first) {
+            node.peers().cleared().await;
+        }
         let deadline = if real_time {
             tick += period;
             while tick <= tokio::time::Instant::now() {

@@ -125,7 +125,8 @@ impl Recorder {
     /// `use_sim_time`, as `ros2 bag record --use-sim-time`), published at its header stamp
     /// (or the log time for a message without one). A message of a participant outside the
     /// run is counted, not written.
-    fn write(&mut self, index: usize, msg: Result<RawMessage, Participant>) {
+    /// Records one message; true when it is the first of its topic.
+    fn write(&mut self, index: usize, msg: Result<RawMessage, Participant>) -> bool {
         let c = &mut self.channels[index];
         let msg = match msg {
             Ok(msg) => msg,
@@ -135,12 +136,13 @@ impl Recorder {
                     let text = format!("{}: not recording the messages of participant {writer}, which is not part of this run", c.topic);
                     self.node.log(LogLevel::Warn, &text);
                 }
-                return;
+                return false;
             }
         };
         c.received += 1;
+        let first = c.received == 1;
         if self.failure.is_some() {
-            return;
+            return first;
         }
         let received = self.node.now().to_nanos().max(0) as u64;
         let stamp = platoon_bag::stamp_ns(&c.type_name, &msg.0).unwrap_or(received);
@@ -148,6 +150,7 @@ impl Recorder {
             Ok(()) => c.written += 1,
             Err(e) => self.fail(e),
         }
+        first
     }
 
     fn flush(&mut self) {
@@ -208,7 +211,9 @@ async fn main() -> anyhow::Result<()> {
     let mut dds_lost = None;
     loop {
         tokio::select! {
-            Some((index, msg)) = rx.recv() => rec.write(index, msg),
+            // The first message of a topic reported at once: the launcher holds the plant's
+            // first step until the recorder has that step's messages.
+            Some((index, msg)) = rx.recv() => if rec.write(index, msg) { diag.async_publish(rec.status()).await.ok(); },
             _ = discovery.tick() => {
                 // The first report as soon as someone listens (a launcher waits for it),
                 // not a whole diagnostics period later.
