@@ -94,8 +94,9 @@ mod tests {
             })
             .unwrap();
         started.recv().unwrap();
-        // The kernel keeps the first 15 bytes of the name.
-        assert_eq!(threads_named(&RUSTDDS_THREADS).len(), 1);
+        // The kernel keeps the first 15 bytes of the name. A listing of /proc/self/task can
+        // miss a thread while others (the other tests') start and end: looked at again.
+        assert!((0..20).any(|_| threads_named(&RUSTDDS_THREADS).len() == 1));
         tx.send(()).unwrap();
         t.join().unwrap();
         assert!(threads_named(&RUSTDDS_THREADS).is_empty());

@@ -18,9 +18,13 @@ fn platoon() -> std::path::PathBuf {
     p
 }
 
+/// One recorded run; its bag goes to the temporary folder (one per domain, replaced), not
+/// into the repository.
 fn run(domain: u16, args: &[&str]) -> std::process::Child {
+    let bag = std::env::temp_dir().join(format!("platoon_load_{domain}.mcap"));
     Command::new(platoon())
-        .args(["run", "--json", "--controller", "perl"])
+        .args(["run", "--json", "--controller", "perl", "--overwrite", "--record"])
+        .arg(bag)
         .args(args)
         .env("ROS_DOMAIN_ID", domain.to_string())
         .env_remove("PLATOON_DDS_INTERFACES")
