@@ -244,7 +244,7 @@ impl Keystore {
     fn ca(&self) -> Result<(X509, PKey<Private>), SecurityError> {
         let cert_path = self.ca_cert_path();
         let key_path = self.ca_key_path();
-        let cert = X509::from_pem(&read(&cert_path)?).map_err(|e| SecurityError::Refused { path: cert_path, reason: e.to_string() })?;
+        let cert = super::certificate(&cert_path)?;
         let key = PKey::private_key_from_pem(&read(&key_path)?).map_err(|e| SecurityError::Refused { path: key_path, reason: e.to_string() })?;
         Ok((cert, key))
     }
