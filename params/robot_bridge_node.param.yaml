@@ -38,12 +38,17 @@ robot_bridge_node:
       # Steps of reference preview published with each state. Range: [1, 1000] steps.
       preview_steps: 6
     reconnect:
-      # Longest wait for a TCP connection, and then for the robot's HELLO on it (a port held by something else that stays silent is let go, with that reason). Range: (0, 60] s.
+      # Longest wait for a TCP connection, and then for the robot's HELLO and first telemetry on it (a port held by something else that stays silent, or a robot that refused this PC's answer, is let go, with that reason). Range: (0, 60] s.
       connect_timeout_s: 1.0
       # First wait after a failure, doubled up to the maximum. Range: (0, 60] s.
       initial_backoff_s: 0.1
       # Longest wait between attempts; at least initial_backoff_s. Range: (0, 600] s.
       max_backoff_s: 2.0
+    link:
+      # Each robot's pre-shared key file (`platoon security create-robot-key FILE`, the same file as the robot's), one per entry of robot_addresses: every link speaks version 2, each frame authenticated, and a robot with another key is refused.
+      key_files: []
+      # With no key_files: speak the unauthenticated version 1, for firmware without version 2. Whoever reaches the robots' network can then read and fake their telemetry and drive them.
+      allow_version_1: false
     timing:
       # `lockstep` (deterministic; the simulator only) or `real_time`. Range: one of lockstep, real_time.
       mode: "real_time"

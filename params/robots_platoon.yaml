@@ -4,6 +4,11 @@ robot_bridge_node:
   ros__parameters:
     robot_addresses: ["127.0.0.1:47001", "127.0.0.1:47002", "127.0.0.1:47003"]
     robot_start_m: [0.6, 0.3, 0.0]
+    # Real robots need their keys (`platoon security create-robot-key FILE`, the same file
+    # in each robot), paths relative to where the bridge runs; `platoon run --emulator`
+    # gives the emulated robots throw-away keys.
+    # link:
+    #   key_files: [keys/robot1.key, keys/robot2.key, keys/robot3.key]
     control_period_s: 0.08
     residual:
       enabled: false

@@ -206,20 +206,34 @@ fn the_parameter_loader_of_every_node_survives_random_parameter_files() {
 }
 
 #[test]
-fn the_robot_protocol_decoder_survives_random_bytes_in_random_chunks() {
-    let frame = platoon_plant::robots::protocol::Frame::Heartbeat { seq: 9 }.encode();
+fn the_robot_protocol_decoder_and_link_survive_random_bytes_in_random_chunks() {
+    use platoon_plant::robots::link::{LinkEnd, LinkKey, Security};
+    use platoon_plant::robots::protocol::{Decoder, Frame, Hello};
+    let frame = Frame::Heartbeat { seq: 9 }.encode_v1();
+    let sealed = Frame::Heartbeat { seq: 9 }.encode_v2(3, |_| [7; 16]);
+    let hello = Frame::Hello(Hello { robot_id: 1, firmware_version: 2, counts_per_rev_x100: 3, wheel_diameter_um: 4, challenge: [5; 16] }).encode_v2(0, |_| [0; 16]);
+    let key = LinkKey::generate();
     proptest!(config(2000), |(chunks in proptest::collection::vec(prop_oneof![
         proptest::collection::vec(any::<u8>(), 0..64),
         Just(frame.clone()),
         Just(frame[..frame.len() / 2].to_vec()),
+        Just(sealed.clone()),
+        Just(hello.clone()),
         Just(b"ZM".to_vec()),
     ], 0..40))| {
-        let mut decoder = platoon_plant::robots::protocol::Decoder::default();
+        // Every well-formed frame goes on to both ends of a version 2 link too.
+        let mut decoder = Decoder::default();
+        let mut pc = LinkEnd::pc(Security::Version2(key.clone()));
+        let (mut robot, _) = LinkEnd::robot(Security::Version2(key.clone()), Hello { robot_id: 1, firmware_version: 2, counts_per_rev_x100: 3, wheel_diameter_um: 4, challenge: [0; 16] });
         for chunk in &chunks {
             decoder.push(chunk);
-            while decoder.next().is_some() {}
+            for p in decoder.by_ref().flatten() {
+                pc.open(p.clone()).ok();
+                robot.open(p).ok();
+            }
         }
         decoder.finish();
+        prop_assert!(!pc.authenticated() && !robot.authenticated(), "a forged frame authenticated a link");
     });
     assert_bounded();
 }

@@ -1,9 +1,11 @@
 //! The Zumo emulator as a separate process over TCP on loopback, driven by a client speaking
 //! PROTOCOL.md: a robot drives when commanded, its watchdog stops it when commands stop,
 //! hostile frames are dropped while the robot keeps serving, a robot accepts a new
-//! connection after one closes, and a newer one takes over from one that holds it. Then the
-//! bridge node drives emulated robots over DDS and TCP, a robot that restarts mid-run
-//! rejoins, and a port that never says HELLO is let go, with that reason.
+//! connection after one closes, and a newer one takes over a version 1 robot from one that
+//! holds it. A version 2 robot answers only a PC with its key, refuses replays, and is
+//! never taken from a PC that drives it. Then the bridge node drives emulated robots over
+//! DDS and authenticated TCP, a robot that restarts mid-run rejoins, and a port that never
+//! says HELLO, a version 1 robot and a robot of another key are let go, with the reason.
 
 mod common;
 
@@ -12,6 +14,7 @@ use std::net::TcpStream;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use platoon_plant::robots::link::{LinkEnd, LinkKey, Security};
 use platoon_plant::robots::protocol::{status, Command as MotorCommand, Decoder, Frame, MotorMode, Telemetry};
 
 /// A running emulator and the ports of its robots, by robot id.
@@ -30,6 +33,10 @@ impl Drop for Emulator {
 fn start_emulator(yaml: &str) -> Emulator {
     let dir = std::env::temp_dir().join(format!("platoon-robots-{}-{}", std::process::id(), yaml.len()));
     std::fs::create_dir_all(&dir).unwrap();
+    start_emulator_in(&dir, yaml)
+}
+
+fn start_emulator_in(dir: &std::path::Path, yaml: &str) -> Emulator {
     let config = dir.join("emulator.yaml");
     std::fs::write(&config, yaml).unwrap();
     let mut child = Command::new(common::bin("zumo_emulator")).arg(&config).stderr(Stdio::piped()).spawn().unwrap();
@@ -49,20 +56,27 @@ fn start_emulator(yaml: &str) -> Emulator {
     Emulator { child, ports }
 }
 
-/// A PC-side connection to one robot.
+/// A PC-side connection to one robot, speaking the link version of its `end`.
 struct Link {
     stream: TcpStream,
     decoder: Decoder,
+    end: LinkEnd,
 }
 
 impl Link {
+    /// Version 1.
     fn connect(port: u16) -> Self {
-        let stream = TcpStream::connect(("127.0.0.1", port)).unwrap();
-        stream.set_read_timeout(Some(Duration::from_millis(20))).unwrap();
-        Self { stream, decoder: Decoder::default() }
+        Self::connect_as(port, Security::Version1)
     }
 
-    /// Frames received within `window`.
+    fn connect_as(port: u16, security: Security) -> Self {
+        let stream = TcpStream::connect(("127.0.0.1", port)).unwrap();
+        stream.set_read_timeout(Some(Duration::from_millis(20))).unwrap();
+        Self { stream, decoder: Decoder::default(), end: LinkEnd::pc(security) }
+    }
+
+    /// Frames received and taken by the link within `window` (the handshake's answers
+    /// sent on the way).
     fn receive(&mut self, window: Duration) -> Vec<Frame> {
         let end = Instant::now() + window;
         let mut out = Vec::new();
@@ -73,8 +87,14 @@ impl Link {
                 Ok(n) => self.decoder.push(&buf[..n]),
                 Err(_) => {}
             }
-            for f in self.decoder.by_ref() {
-                out.extend(f.ok());
+            let packets: Vec<_> = self.decoder.by_ref().flatten().collect();
+            for p in packets {
+                if let Ok(o) = self.end.open(p) {
+                    if let Some(reply) = o.reply {
+                        self.send(&reply);
+                    }
+                    out.extend(o.frame);
+                }
             }
         }
         out
@@ -91,12 +111,32 @@ impl Link {
             .expect("telemetry")
     }
 
+    /// Whether the robot closed this connection within `window`.
+    fn closed_within(&mut self, window: Duration) -> bool {
+        let end = Instant::now() + window;
+        let mut buf = [0u8; 4096];
+        while Instant::now() < end {
+            match self.stream.read(&mut buf) {
+                Ok(0) => return true,
+                Err(e) if !matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => return true,
+                _ => {}
+            }
+        }
+        false
+    }
+
     fn send(&mut self, bytes: &[u8]) {
         self.stream.write_all(bytes).unwrap();
     }
 
+    /// The bytes of a duty command, sealed by this link.
+    fn duty_frame(&mut self, seq: u32, duty: i16) -> Vec<u8> {
+        self.end.seal(&Frame::Command(MotorCommand { seq, mode: MotorMode::Duty, left: duty, right: duty, watchdog_ms: 300 })).unwrap()
+    }
+
     fn duty(&mut self, seq: u32, duty: i16) {
-        self.send(&Frame::Command(MotorCommand { seq, mode: MotorMode::Duty, left: duty, right: duty, watchdog_ms: 300 }).encode());
+        let bytes = self.duty_frame(seq, duty);
+        self.send(&bytes);
     }
 }
 
@@ -149,17 +189,17 @@ fn hostile_frames_are_dropped_and_the_robot_keeps_serving() {
             0 => (0..rnd() % 200).map(|_| rnd() as u8).collect(),
             1 => [&[0x5A, 0x55, 1, 3, 0xFF, 0xFF][..], &[0u8; 16]].concat(),
             2 => {
-                let mut f = Frame::Command(MotorCommand { seq: i, mode: MotorMode::Duty, left: 400, right: 400, watchdog_ms: 300 }).encode();
+                let mut f = Frame::Command(MotorCommand { seq: i, mode: MotorMode::Duty, left: 400, right: 400, watchdog_ms: 300 }).encode_v1();
                 let n = f.len();
                 f[n - 1] ^= 0x55;
                 f
             }
             3 => {
-                let mut f = Frame::Heartbeat { seq: i }.encode();
+                let mut f = Frame::Heartbeat { seq: i }.encode_v1();
                 f[2] = 7;
                 f
             }
-            _ => Frame::Command(MotorCommand { seq: i, mode: MotorMode::Duty, left: 900, right: -900, watchdog_ms: 300 }).encode(),
+            _ => Frame::Command(MotorCommand { seq: i, mode: MotorMode::Duty, left: 900, right: -900, watchdog_ms: 300 }).encode_v1(),
         };
         link.send(&junk);
     }
@@ -205,7 +245,7 @@ fn a_robot_stops_when_its_connection_drops_and_accepts_the_next_one() {
 }
 
 #[test]
-fn a_newer_connection_takes_over_the_robot_from_one_that_never_speaks() {
+fn a_newer_connection_takes_over_a_version_1_robot_from_one_that_never_speaks() {
     let emulator = start_emulator(ONE_ROBOT);
     let port = emulator.ports[0].1;
     let mut silent = Link::connect(port);
@@ -214,10 +254,7 @@ fn a_newer_connection_takes_over_the_robot_from_one_that_never_speaks() {
     let mut pc = Link::connect(port);
     assert!(matches!(pc.receive(Duration::from_millis(100)).first(), Some(Frame::Hello(h)) if h.robot_id == 4));
     // ...the old connection is closed...
-    silent.stream.set_read_timeout(Some(Duration::from_millis(500))).unwrap();
-    let mut buf = [0u8; 4096];
-    let closed = (0..20).any(|_| matches!(silent.stream.read(&mut buf), Ok(0) | Err(_)));
-    assert!(closed, "the connection taken over stays open");
+    assert!(silent.closed_within(Duration::from_secs(2)), "the connection taken over stays open");
     // ...and the robot drives for the new one.
     for k in 0..10 {
         pc.duty(k, 300);
@@ -226,13 +263,109 @@ fn a_newer_connection_takes_over_the_robot_from_one_that_never_speaks() {
     assert!(pc.last_telemetry(Duration::from_millis(60)).left_counts > 0);
 }
 
+/// A robot with a key (link version 2) in its own emulator, and the key.
+fn keyed_robot(name: &str) -> (Emulator, LinkKey, std::path::PathBuf) {
+    let dir = common::scratch(name);
+    let key = LinkKey::create(&dir.join("robot4.key")).unwrap();
+    // The key file is named relative to the configuration's folder.
+    (start_emulator_in(&dir, "seed: 3\nrobots:\n  - {id: 4, port: 0, start_m: 0.0, key_file: robot4.key}\n"), key, dir)
+}
+
+/// Drives `link` at 3/4 duty for `periods` periods of 80 ms from command `first`; the
+/// distance it made [encoder counts].
+fn drive_for(link: &mut Link, first: u32, periods: u32) -> i32 {
+    let start = link.last_telemetry(Duration::from_millis(60)).left_counts;
+    for k in first..first + periods {
+        link.duty(k, 300);
+        link.receive(Duration::from_millis(80));
+    }
+    link.last_telemetry(Duration::from_millis(60)).left_counts - start
+}
+
+#[test]
+fn an_authenticated_robot_answers_only_its_key_and_refuses_replays() {
+    let (emulator, key, dir) = keyed_robot("link-v2");
+    let port = emulator.ports[0].1;
+    // Without the key: a HELLO (tagged, with a challenge), then nothing, whatever is sent;
+    // the robot closes the connection when no AUTH came within 1 s.
+    let mut stranger = Link::connect(port);
+    let mut raw = [0u8; 256];
+    std::thread::sleep(Duration::from_millis(100));
+    let n = stranger.stream.read(&mut raw).unwrap();
+    assert_eq!((raw[0], raw[1], raw[2], raw[3]), (0x5A, 0x55, 2, 1), "a version 2 HELLO");
+    assert!(n >= 6 + 4 + 27 + 16 + 2);
+    for k in 0..5 {
+        stranger.send(&Frame::Command(MotorCommand { seq: k, mode: MotorMode::Duty, left: 400, right: 400, watchdog_ms: 300 }).encode_v1());
+        stranger.send(&Frame::Command(MotorCommand { seq: k, mode: MotorMode::Duty, left: 400, right: 400, watchdog_ms: 300 }).encode_v2(k + 1, |_| [0; 16]));
+    }
+    assert!(stranger.closed_within(Duration::from_secs(3)), "an unauthenticated connection stays open");
+    // Another key: the PC refuses the robot's HELLO, and an AUTH forged anyway gets no telemetry.
+    let mut wrong = Link::connect_as(port, Security::Version2(LinkKey::generate()));
+    assert!(wrong.receive(Duration::from_millis(300)).is_empty());
+    assert_eq!(wrong.end.counters.bad_tag, 1);
+    assert!(wrong.closed_within(Duration::from_secs(3)));
+
+    // With the key: the handshake, telemetry, and the robot drives.
+    let mut pc = Link::connect_as(port, Security::Version2(key.clone()));
+    let frames = pc.receive(Duration::from_millis(200));
+    assert!(matches!(frames.first(), Some(Frame::Hello(h)) if h.robot_id == 4), "{frames:?}");
+    assert!(pc.end.authenticated(), "telemetry under the session keys came");
+    let old = pc.duty_frame(1, 300);
+    assert!(drive_for(&mut pc, 2, 12) > 100);
+    // A command replayed (from this session) changes nothing: the robot still acks 13.
+    pc.send(&old);
+    assert_eq!(pc.last_telemetry(Duration::from_millis(100)).ack_seq, 13);
+
+    // A second PC with the key never takes the robot from the one driving it...
+    let mut second = Link::connect_as(port, Security::Version2(key.clone()));
+    let mut driven = 0;
+    for k in 14..30 {
+        pc.duty(k, 300);
+        driven += pc.receive(Duration::from_millis(80)).iter().filter(|f| matches!(f, Frame::Telemetry(_))).count();
+        second.receive(Duration::from_millis(1));
+    }
+    assert!(driven > 40, "{driven} telemetry frames to the driving PC");
+    assert!(second.closed_within(Duration::from_secs(2)), "the second PC is closed");
+    assert!(!second.end.authenticated());
+    // ...but once its commands stop for the watchdog time, another authenticated PC may.
+    std::thread::sleep(Duration::from_millis(400));
+    let mut next = Link::connect_as(port, Security::Version2(key));
+    next.receive(Duration::from_millis(200));
+    assert!(next.end.authenticated());
+    assert!(drive_for(&mut next, 1, 8) > 0);
+    assert!(pc.closed_within(Duration::from_secs(2)), "the silent PC was let go");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A client written from PROTOCOL.md alone, with Python's hmac and hashlib, drives a
+/// version 2 robot: the tags, the session keys and the counters are the specified ones.
+#[test]
+fn a_python_client_written_from_the_protocol_document_drives_a_version_2_robot() {
+    let (emulator, _, dir) = keyed_robot("link-v2-python");
+    let out = Command::new("python3")
+        .arg(common::repo().join("tests/zumo_link_v2.py"))
+        .arg(emulator.ports[0].1.to_string())
+        .arg(dir.join("robot4.key"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((r["robot_id"].as_u64(), r["counts_x100"].as_u64(), r["wheel_um"].as_u64()), (Some(4), Some(90972), Some(39000)), "{r}");
+    // 1.5 s of telemetry every 20 ms; a command every 4th frame, the last one acknowledged.
+    assert!(r["telemetry"].as_u64().unwrap() > 60, "{r}");
+    let sent = r["sent"].as_u64().unwrap();
+    assert!(r["last_ack"].as_u64().unwrap() >= 100 + sent - 1, "{r}");
+    assert!(r["moved_counts"].as_i64().unwrap() > 50, "{r}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn the_bridge_lets_go_of_a_port_that_accepts_but_never_says_hello_and_says_why() {
     let script = format!(
         r#"python3 -c "import socket,time; s=socket.socket(); s.bind(('127.0.0.1',47001)); s.listen(); c=s.accept(); time.sleep(30)" > /dev/null 2>&1 &
 squatter=$!
 sleep 0.5
-{} run --no-record --plant robots --params {} --params {} --set robot_bridge_node.timing.startup_timeout_s=3 --set robot_bridge_node.robot_addresses=[127.0.0.1:47001] --set robot_bridge_node.robot_start_m=[0.0]
+{} run --no-record --plant robots --params {} --params {} --set robot_bridge_node.timing.startup_timeout_s=3 --set robot_bridge_node.robot_addresses=[127.0.0.1:47001] --set robot_bridge_node.robot_start_m=[0.0] --set robot_bridge_node.link.allow_version_1=true
 code=$?
 kill $squatter
 exit $code
@@ -247,6 +380,37 @@ exit $code
     assert!(err.contains("0 of 1 robots connected (connected, but no HELLO within 1 s (reconnect.connect_timeout_s)"), "{err}");
 }
 
+#[test]
+fn the_bridge_refuses_a_version_1_robot_and_one_of_another_key_and_says_why() {
+    let dir = common::scratch("bridge-refuses");
+    for key in ["r1.key", "r2.key", "other.key"] {
+        LinkKey::create(&dir.join(key)).unwrap();
+    }
+    std::fs::write(dir.join("e.yaml"), "robots:\n  - {id: 1, port: 47301, start_m: 0.3}\n  - {id: 2, port: 47302, start_m: 0.0, key_file: r2.key}\n").unwrap();
+    let params = common::quote(common::repo().join("params/robots_platoon.yaml").to_str().unwrap());
+    let bridge = format!(r#""$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=["127.0.0.1:47301", "127.0.0.1:47302"]' -p 'robot_start_m:=[0.3, 0.0]' -p timing.wait_for_subscribers:=0 -p timing.startup_timeout_s:=3"#);
+    let script = format!(
+        r#"cd {dir}
+"$BIN/zumo_emulator" e.yaml 2>e.log &
+EMU=$!
+sleep 0.3
+{bridge} -p 'link.key_files:=["r1.key", "other.key"]' 2>keyed.log && exit 31
+{bridge} 2>unkeyed.log && exit 32
+kill $EMU
+"#,
+        dir = common::quote(dir.to_str().unwrap())
+    );
+    let out = common::isolated_script(106, &script);
+    let keyed = std::fs::read_to_string(dir.join("keyed.log")).unwrap_or_default();
+    assert!(out.status.success(), "exit {:?}:\n{keyed}\n{}", out.status.code(), String::from_utf8_lossy(&out.stderr));
+    assert!(keyed.contains("0 of 2 robots connected"), "{keyed}");
+    assert!(keyed.contains("the robot speaks the unauthenticated link version 1, and link.key_files ask for version 2"), "{keyed}");
+    assert!(keyed.contains("the HELLO frame's tag is wrong: another key, or altered on the way: the robot's key is not the one in link.key_files"), "{keyed}");
+    let unkeyed = std::fs::read_to_string(dir.join("unkeyed.log")).unwrap_or_default();
+    assert!(unkeyed.contains("link.key_files") && unkeyed.contains("create-robot-key") && unkeyed.contains("allow_version_1"), "{unkeyed}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// The whole chain as separate processes over DDS in ROS domain `domain`: one
 /// `zumo_emulator` per robot (`E1`, `E2`, ... in the script; robot i at `port`, starting at
 /// `start_m`), `platoon_mpc_node` (`MPC`), `platoon_recorder` and `robot_bridge_node` driving
@@ -255,9 +419,12 @@ fn bridge_chain(domain: u16, dir: &std::path::Path, robots: &[(u16, f64)], laps:
     let params = common::quote(common::repo().join("params/robots_platoon.yaml").to_str().unwrap());
     let mut script = format!("cd {}\n", common::quote(dir.to_str().unwrap()));
     let mut emulators = Vec::new();
+    let mut keys = Vec::new();
     for (i, (port, start_m)) in robots.iter().enumerate() {
         let id = i + 1;
-        std::fs::write(dir.join(format!("e{id}.yaml")), format!("robots:\n  - {{id: {id}, port: {port}, start_m: {start_m}}}\n")).unwrap();
+        LinkKey::create(&dir.join(format!("e{id}.key"))).unwrap();
+        keys.push(format!("\"e{id}.key\""));
+        std::fs::write(dir.join(format!("e{id}.yaml")), format!("robots:\n  - {{id: {id}, port: {port}, start_m: {start_m}, key_file: e{id}.key}}\n")).unwrap();
         script += &format!("\"$BIN/zumo_emulator\" e{id}.yaml 2>e{id}.log &\nE{id}=$!\n");
         emulators.push(format!("$E{id}"));
     }
@@ -268,7 +435,7 @@ fn bridge_chain(domain: u16, dir: &std::path::Path, robots: &[(u16, f64)], laps:
 MPC=$!
 "$BIN/platoon_recorder" --ros-args -p output:=run.mcap 2>rec.log &
 REC=$!
-"$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=[{}]' -p 'robot_start_m:=[{}]' -p reference.laps:={laps:?} -p timing.wait_for_subscribers:=2 2>bridge.log &
+"$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=[{}]' -p 'robot_start_m:=[{}]' -p 'link.key_files:=[{}]' -p reference.laps:={laps:?} -p timing.wait_for_subscribers:=2 2>bridge.log &
 BRIDGE=$!
 {fault}
 wait $BRIDGE
@@ -280,6 +447,7 @@ exit $STATUS
 "#,
         addresses.join(", "),
         starts.join(", "),
+        keys.join(", "),
         emulators.join(" ")
     );
     let out = common::isolated_script(domain, &script);
@@ -383,7 +551,8 @@ fn without_the_mpc_the_bridge_holds_then_ramps_the_robots_down_and_recovers() {
 #[test]
 fn the_watchdog_stops_a_robot_whose_bridge_hangs() {
     let dir = common::scratch("hang");
-    std::fs::write(dir.join("e.yaml"), "robots:\n  - {id: 1, port: 47201, start_m: 0.0}\n").unwrap();
+    LinkKey::create(&dir.join("e.key")).unwrap();
+    std::fs::write(dir.join("e.yaml"), "robots:\n  - {id: 1, port: 47201, start_m: 0.0, key_file: e.key}\n").unwrap();
     let params = common::repo().join("params/robots_platoon.yaml");
     let script = format!(
         r#"
@@ -392,7 +561,7 @@ cd {dir}
 EMU=$!
 "$BIN/platoon_mpc_node" --ros-args --params-file {params} 2>mpc.log &
 MPC=$!
-"$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=["127.0.0.1:47201"]' -p 'robot_start_m:=[0.0]' -p reference.laps:=1.0 2>bridge.log &
+"$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=["127.0.0.1:47201"]' -p 'robot_start_m:=[0.0]' -p 'link.key_files:=["e.key"]' -p reference.laps:=1.0 2>bridge.log &
 BRIDGE=$!
 sleep 3
 grep -q "motors stopped" e.log && exit 31

@@ -268,13 +268,36 @@ async fn stop_nodes(children: &mut [(&'static str, &mut Child)]) {
     }
 }
 
+/// An emulator the launcher started.
+struct EmulatorProcess {
+    child: Child,
+    /// Where its robots listen, in robot order.
+    addresses: Vec<String>,
+    /// Each robot's key file, in robot order.
+    key_files: Vec<String>,
+    /// The run's throw-away keys, deleted with it.
+    _keys: tempfile::TempDir,
+}
+
 /// Starts `zumo_emulator` with `file` and waits until each of its robots listens, passing
-/// its messages on; returns it with the addresses it listens on, in robot order. An
-/// emulator that exits first (a port in use, a bad file) fails the run with its reason.
-async fn start_emulator(file: &Path, domain: u16) -> anyhow::Result<(Child, Vec<String>)> {
+/// its messages on. Every robot speaks the authenticated link: one without a `key_file`
+/// gets a throw-away key for this run. An emulator that exits first (a port in use, a bad
+/// file) fails the run with its reason.
+async fn start_emulator(file: &Path, domain: u16) -> anyhow::Result<EmulatorProcess> {
     use tokio::io::AsyncBufReadExt as _;
-    let robots = platoon_plant::robots::emulator::EmulatorConfig::load(file)?.robots.len();
-    let mut child = spawn(EMULATOR, vec![file.display().to_string()], Stdio::piped(), domain)?;
+    let mut config = platoon_plant::robots::emulator::EmulatorConfig::load(file)?;
+    let robots = config.robots.len();
+    // Only this user can read it (0700), as each key in it (0600).
+    let keys = tempfile::Builder::new().prefix("platoon-robot-keys-").tempdir().context("cannot make the run's robot keys")?;
+    for robot in config.robots.iter_mut().filter(|r| r.key_file.is_none()) {
+        let key = keys.path().join(format!("robot{}.key", robot.id));
+        platoon_plant::robots::link::LinkKey::create(&key)?;
+        robot.key_file = Some(key);
+    }
+    let key_files = config.robots.iter().filter_map(|r| r.key_file.as_ref()).map(|k| k.display().to_string()).collect();
+    let keyed = keys.path().join("emulator.yaml");
+    std::fs::write(&keyed, serde_yaml_ng::to_string(&config)?).with_context(|| format!("cannot write {}", keyed.display()))?;
+    let mut child = spawn(EMULATOR, vec![keyed.display().to_string()], Stdio::piped(), domain)?;
     let mut lines = tokio::io::BufReader::new(child.stderr.take().context("the emulator's stderr")?).lines();
     // What it says besides its own log lines: anyhow's error and causes, when it fails.
     let (mut addresses, mut error, mut backtrace) = (Vec::new(), Vec::new(), false);
@@ -308,7 +331,7 @@ async fn start_emulator(file: &Path, domain: u16) -> anyhow::Result<(Child, Vec<
             eprintln!("{line}");
         }
     });
-    Ok((child, addresses))
+    Ok(EmulatorProcess { child, addresses, key_files, _keys: keys })
 }
 
 /// The topics a plant and its controllers publish, relative to the run's namespace: a
@@ -665,10 +688,12 @@ pub async fn run_dds(
     let mut sim_config = config.clone();
     let mut emulator = match plant {
         Plant::Robots { emulator: Some(file) } => {
-            let (child, addresses) = start_emulator(file, domain).await?;
-            // The bridge connects where this emulator listens.
-            sim_config.set(plant_node, "robot_addresses", &serde_json::to_string(&addresses)?);
-            Some(child)
+            let emulator = start_emulator(file, domain).await?;
+            // The bridge connects where this emulator listens, with its robots' keys.
+            sim_config.set(plant_node, "robot_addresses", &serde_json::to_string(&emulator.addresses)?);
+            sim_config.set(plant_node, "link.key_files", &serde_json::to_string(&emulator.key_files)?);
+            sim_config.set(plant_node, "link.allow_version_1", "false");
+            Some(emulator)
         }
         _ => None,
     };
@@ -796,7 +821,7 @@ pub async fn run_dds(
                 links.push((j.participant, j.link));
                 hand_over(&node, &mut links).await;
             }
-            Some(status) = async { match emulator.as_mut() { Some(e) => Some(e.wait().await), None => std::future::pending().await } } => {
+            Some(status) = async { match emulator.as_mut() { Some(e) => Some(e.child.wait().await), None => std::future::pending().await } } => {
                 bail!("{EMULATOR} exited during the run ({}); see its messages above", status?)
             }
             signal = stop.recv(), if seen.stopped_by.is_none() => {
@@ -812,7 +837,7 @@ pub async fn run_dds(
     }
     // The recorder last, so that it keeps what the others still send.
     let mut nodes: Vec<(&'static str, &mut Child)> = controllers.iter_mut().map(|(name, (c, _))| (*name, c)).collect();
-    nodes.extend(emulator.as_mut().map(|e| (EMULATOR, e)));
+    nodes.extend(emulator.as_mut().map(|e| (EMULATOR, &mut e.child)));
     stop_nodes(&mut nodes).await;
     if let (Some(child), Some(r)) = (recorder.take(), recording) {
         match stop_recorder(child, &r.path).await {

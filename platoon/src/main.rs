@@ -424,6 +424,10 @@ enum SecurityCmd {
         #[arg(long, default_value_t = node_runtime::security::DEFAULT_VALID_DAYS)]
         valid_days: u32,
     },
+    /// Make a robot's pre-shared key for the authenticated Zumo link (PROTOCOL.md,
+    /// version 2) in a new file readable by its owner only: the robot's firmware (or the
+    /// emulator's `key_file`) and robot_bridge_node's `link.key_files` take the same file.
+    CreateRobotKey { file: PathBuf },
 }
 
 #[derive(Subcommand)]
@@ -946,6 +950,10 @@ fn security(cmd: SecurityCmd) -> anyhow::Result<()> {
         SecurityCmd::CreateKeystore { dir, valid_days } => vec![Keystore::create(dir, valid_days)?.root],
         SecurityCmd::CreateEnclave { dir, enclave, namespace, valid_days } => vec![Keystore::open(dir).create_enclave(&enclave, &namespace, valid_days)?],
         SecurityCmd::CreateEnclaves { dir, namespace, valid_days } => Keystore::open(dir).create_run_enclaves(&namespace, valid_days)?,
+        SecurityCmd::CreateRobotKey { file } => {
+            platoon_plant::robots::link::LinkKey::create(&file)?;
+            vec![file]
+        }
     };
     for path in made {
         println!("{}", path.display());

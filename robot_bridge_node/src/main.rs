@@ -5,7 +5,8 @@
 //! command the last one held, then ramped down), and the bridge turns each speed into a
 //! motor duty with equation (29) and sends it. Each robot has its own connection task, so a
 //! slow or lost robot never holds up the others; a lost robot is reconnected with backoff
-//! and marked stale meanwhile.
+//! and marked stale meanwhile. The links speak PROTOCOL.md's version 2, authenticated with
+//! each robot's key, unless `link.allow_version_1` allows the unauthenticated version 1.
 //! Run as `robot_bridge_node --ros-args --params-file FILE`.
 
 use std::sync::{Arc, Mutex};
@@ -18,8 +19,9 @@ use node_runtime::writers::WriterPin;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, Header, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection};
 use platoon_plant::arbiter::{peers_ready, startup_failure, Decision, Peers, StepArbiter, StepCounters};
-use platoon_plant::robots::bridge::{duty, BridgeCore, BridgeParams, Odometry};
-use platoon_plant::robots::protocol::{Command, DecodeCounters, Decoder, Frame, MotorMode};
+use platoon_plant::robots::bridge::{duty, BridgeCore, BridgeParams, LinkSetupError, Odometry};
+use platoon_plant::robots::link::{LinkCounters, LinkEnd, LinkError, Opened, Security};
+use platoon_plant::robots::protocol::{Command, DecodeCounters, Decoder, Frame, Hello, MotorMode};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 use tokio::sync::mpsc;
@@ -33,6 +35,8 @@ struct RobotStatus {
     connections: u64,
     last_error: String,
     decode: DecodeCounters,
+    /// Authenticated and refused frames of the current connection.
+    link: LinkCounters,
     /// Commands not sent because the link was busy or down.
     dropped_commands: u64,
 }
@@ -43,61 +47,122 @@ type Shared = Arc<Mutex<RobotStatus>>;
 /// backlog of stale commands.
 const COMMAND_QUEUE: usize = 4;
 
-/// Serves one connection until it fails; the reason is returned.
-async fn run_connection(stream: TcpStream, status: &Shared, start_m: f64, params: &BridgeParams, commands: &mut mpsc::Receiver<Frame>) -> String {
+/// Serves one connection until it fails; the reason is returned. A robot counts as
+/// connected once its HELLO and a first telemetry came (in version 2 authenticated, which
+/// shows it holds the session keys of this very handshake).
+async fn run_connection(stream: TcpStream, status: &Shared, start_m: f64, params: &BridgeParams, security: &Security, commands: &mut mpsc::Receiver<Frame>) -> String {
     stream.set_nodelay(true).ok();
     let (mut rx, mut tx) = stream.into_split();
     let mut decoder = Decoder::default();
+    let mut session = Session { link: LinkEnd::pc(security.clone()), security, hello: None, ready: false, start_m, params };
     let mut buf = [0u8; 1024];
-    let hello_within = Duration::from_secs_f64(params.reconnect.connect_timeout_s);
-    let hello_deadline = tokio::time::sleep(hello_within);
-    tokio::pin!(hello_deadline);
-    let mut greeted = false;
-    let reason = loop {
+    let ready_within = Duration::from_secs_f64(params.reconnect.connect_timeout_s);
+    let ready_deadline = tokio::time::sleep(ready_within);
+    tokio::pin!(ready_deadline);
+    let reason = 'serve: loop {
         tokio::select! {
-            _ = &mut hello_deadline, if !greeted => {
-                break format!("connected, but no HELLO within {} s (reconnect.connect_timeout_s): not a robot, or another client holds it", hello_within.as_secs_f64());
+            _ = &mut ready_deadline, if !session.ready => {
+                let s = ready_within.as_secs_f64();
+                break match session.hello {
+                    None => format!("connected, but no HELLO within {s} s (reconnect.connect_timeout_s): not a robot, or another client holds it"),
+                    Some(_) => format!("HELLO, but no telemetry within {s} s (reconnect.connect_timeout_s): the robot refused this PC's AUTH, or another client drives it"),
+                };
             }
             n = rx.read(&mut buf) => match n {
                 Ok(0) => break "the robot closed the connection".to_owned(),
                 Err(e) => break e.to_string(),
                 Ok(n) => {
                     decoder.push(&buf[..n]);
-                    let mut s = status.lock().expect("status lock");
-                    for frame in decoder.by_ref() {
-                        match frame {
-                            Ok(Frame::Hello(h)) => {
-                                // A robot that rebooted counts from zero where it stands.
-                                let here = s.odometry.as_ref().map_or(start_m, |o| o.position_m);
-                                s.odometry = Some(Odometry::new(&h, here, params.speed_window_frames, params.settled_speed_frames));
-                                s.connected = true;
-                                greeted = true;
-                            }
-                            Ok(Frame::Telemetry(t)) => {
-                                if let Some(o) = s.odometry.as_mut() {
-                                    o.update(&t);
-                                    s.telemetry_at = Some(Instant::now());
-                                }
-                            }
-                            // PC-to-robot kinds coming back, and bad input: counted only.
-                            Ok(_) | Err(_) => {}
+                    let replies = match session.take(&mut decoder, status) {
+                        Ok(replies) => replies,
+                        Err(reason) => break reason,
+                    };
+                    for reply in replies {
+                        if let Err(e) = tx.write_all(&reply).await {
+                            break 'serve e.to_string();
                         }
                     }
-                    s.decode = decoder.counters;
                 }
             },
-            Some(frame) = commands.recv() => {
-                if let Err(e) = tx.write_all(&frame.encode()).await {
+            Some(frame) = commands.recv() => match session.link.seal(&frame) {
+                Ok(bytes) => if let Err(e) = tx.write_all(&bytes).await {
                     break e.to_string();
-                }
+                },
+                Err(e @ LinkError::CounterExhausted) => break e.to_string(),
+                // Not yet authenticated: nothing the robot would take.
+                Err(_) => status.lock().expect("status lock").dropped_commands += 1,
             }
         }
     };
     reason
 }
 
+/// One connection's link and handshake.
+struct Session<'a> {
+    link: LinkEnd,
+    security: &'a Security,
+    hello: Option<Hello>,
+    /// HELLO and a first telemetry came.
+    ready: bool,
+    start_m: f64,
+    params: &'a BridgeParams,
+}
+
+impl Session<'_> {
+    /// Takes the frames decoded so far into the robot's status; returns the handshake's
+    /// answers to send, or why the connection fails.
+    fn take(&mut self, decoder: &mut Decoder, status: &Shared) -> Result<Vec<Vec<u8>>, String> {
+        let mut s = status.lock().expect("status lock");
+        let mut replies = Vec::new();
+        let mut failed = None;
+        for packet in decoder.by_ref().flatten() {
+            match self.link.open(packet) {
+                Ok(Opened { frame, reply }) => {
+                    replies.extend(reply);
+                    match frame {
+                        Some(Frame::Hello(h)) => self.hello = Some(h),
+                        Some(Frame::Telemetry(t)) => {
+                            if let (false, Some(h)) = (self.ready, &self.hello) {
+                                // A robot that rebooted counts from zero where it stands.
+                                let here = s.odometry.as_ref().map_or(self.start_m, |o| o.position_m);
+                                s.odometry = Some(Odometry::new(h, here, self.params.speed_window_frames, self.params.settled_speed_frames));
+                                s.connected = true;
+                                self.ready = true;
+                            }
+                            if let Some(o) = s.odometry.as_mut().filter(|_| self.ready) {
+                                o.update(&t);
+                                s.telemetry_at = Some(Instant::now());
+                            }
+                        }
+                        // PC-to-robot kinds coming back: counted only.
+                        _ => {}
+                    }
+                }
+                // The handshake itself failing ends the connection with the reason.
+                Err(e @ (LinkError::WrongVersion { .. } | LinkError::BadTag { kind: "HELLO" })) => failed = Some(handshake_failure(&e, self.security)),
+                // Refused frames mid-session: counted, never acted on.
+                Err(_) => {}
+            }
+        }
+        s.decode = decoder.counters;
+        s.link = self.link.counters;
+        failed.map_or(Ok(replies), Err)
+    }
+}
+
+/// What a failed handshake means for the user, in the parameters' terms.
+fn handshake_failure(e: &LinkError, security: &Security) -> String {
+    match (e, security) {
+        (LinkError::WrongVersion { got: 1, .. }, _) => {
+            "the robot speaks the unauthenticated link version 1, and link.key_files ask for version 2 (version 1 only with link.allow_version_1: true and no key files)".into()
+        }
+        (LinkError::WrongVersion { .. }, _) => "the robot speaks the authenticated link version 2: give its key in link.key_files".into(),
+        _ => format!("{e}: the robot's key is not the one in link.key_files"),
+    }
+}
+
 /// Keeps robot `address` connected, with doubling backoff after each failure.
-async fn connection_task(address: String, status: Shared, start_m: f64, params: BridgeParams, mut commands: mpsc::Receiver<Frame>) {
+async fn connection_task(address: String, status: Shared, start_m: f64, params: BridgeParams, security: Security, mut commands: mpsc::Receiver<Frame>) {
     let r = &params.reconnect;
     let mut backoff = Duration::from_secs_f64(r.initial_backoff_s);
     loop {
@@ -105,7 +170,7 @@ async fn connection_task(address: String, status: Shared, start_m: f64, params: 
             Ok(Ok(stream)) => {
                 status.lock().expect("status lock").connections += 1;
                 backoff = Duration::from_secs_f64(r.initial_backoff_s);
-                let reason = run_connection(stream, &status, start_m, &params, &mut commands).await;
+                let reason = run_connection(stream, &status, start_m, &params, &security, &mut commands).await;
                 let mut s = status.lock().expect("status lock");
                 s.connected = false;
                 s.last_error = reason;
@@ -141,6 +206,10 @@ async fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
     let (args, set, params) = NodeArgs::load::<BridgeParams>("robot_bridge_node", ABOUT, &argv)?;
     params.validate().map_err(|e| set.blame(Some(&e.key), &e))?;
+    let securities = params.link_securities().map_err(|e| match &e {
+        LinkSetupError::Range(r) => set.blame(Some(&r.key), r),
+        LinkSetupError::Key { .. } => set.blame(Some("link.key_files"), &e),
+    })?;
     let scenario = params.scenario().context("the robots' reference")?;
     let steps = params.steps() as u64;
     let mut node = RosNode::start(args, set, &params)?;
@@ -156,10 +225,11 @@ async fn main() -> anyhow::Result<()> {
         .robot_addresses
         .iter()
         .zip(&params.robot_start_m)
-        .map(|(address, &start)| {
+        .zip(securities)
+        .map(|((address, &start), security)| {
             let status = Shared::default();
             let (tx, rx) = mpsc::channel(COMMAND_QUEUE);
-            tokio::spawn(connection_task(address.clone(), status.clone(), start, params.clone(), rx));
+            tokio::spawn(connection_task(address.clone(), status.clone(), start, params.clone(), security, rx));
             Robot { status, commands: tx }
         })
         .collect();
@@ -168,7 +238,7 @@ async fn main() -> anyhow::Result<()> {
     // Every robot connected and the controllers listening before the first step.
     let deadline = Instant::now() + Duration::from_secs_f64(params.timing.startup_timeout_s);
     loop {
-        let connected = robots.iter().filter(|r| r.status.lock().expect("status lock").odometry.is_some()).count();
+        let connected = robots.iter().filter(|r| r.status.lock().expect("status lock").connected).count();
         let peers = Peers {
             state_subscribers: state_pub.get_subscription_count(&node.node),
             command_publishers: commands.get_publisher_count(&node.node),
@@ -305,6 +375,8 @@ fn status(name: &str, stamp: platoon_msgs::Time, robots: &[Robot], c: &StepCount
             (s.decode.bad_checksum + s.decode.bad_length + s.decode.bad_field + s.decode.oversized + s.decode.unknown_kind + s.decode.unknown_version)
                 .to_string(),
         ));
+        values.push((format!("robot{id}.authenticated_frames"), s.link.authenticated.to_string()));
+        values.push((format!("robot{id}.refused_frames"), s.link.refused().to_string()));
         values.push((format!("robot{id}.last_error"), s.last_error.clone()));
     }
     let (level, message) = if down.is_empty() {

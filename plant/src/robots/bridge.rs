@@ -11,6 +11,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::robots::emulator::TrackParams;
+use crate::robots::link::{KeyError, LinkKey, Security};
 use crate::robots::protocol::{Hello, Telemetry, MAX_DUTY};
 
 /// The duty command (1/400 of full scale, as the firmware takes it) for `speed_mps`, by
@@ -56,8 +57,9 @@ impl Default for ReferenceParams {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ReconnectParams {
-    /// Longest wait for a TCP connection, and then for the robot's HELLO on it (a port
-    /// held by something else that stays silent is let go, with that reason).
+    /// Longest wait for a TCP connection, and then for the robot's HELLO and first
+    /// telemetry on it (a port held by something else that stays silent, or a robot that
+    /// refused this PC's answer, is let go, with that reason).
     #[schemars(range(max = 60.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub connect_timeout_s: f64,
     /// First wait after a failure, doubled up to the maximum.
@@ -72,6 +74,29 @@ impl Default for ReconnectParams {
     fn default() -> Self {
         Self { connect_timeout_s: 1.0, initial_backoff_s: 0.1, max_backoff_s: 2.0 }
     }
+}
+
+/// How the bridge authenticates the robots (PROTOCOL.md).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct LinkParams {
+    /// Each robot's pre-shared key file (`platoon security create-robot-key FILE`, the
+    /// same file as the robot's), one per entry of robot_addresses: every link speaks
+    /// version 2, each frame authenticated, and a robot with another key is refused.
+    pub key_files: Vec<String>,
+    /// With no key_files: speak the unauthenticated version 1, for firmware without
+    /// version 2. Whoever reaches the robots' network can then read and fake their
+    /// telemetry and drive them.
+    pub allow_version_1: bool,
+}
+
+/// Why the robots' links cannot be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum LinkSetupError {
+    #[error(transparent)]
+    Range(#[from] RangeError),
+    #[error("link.key_files[{index}] (robot at {address}): {source}")]
+    Key { index: usize, address: String, source: KeyError },
 }
 
 /// Parameters of `robot_bridge_node`.
@@ -111,6 +136,7 @@ pub struct BridgeParams {
     pub track: TrackParams,
     pub reference: ReferenceParams,
     pub reconnect: ReconnectParams,
+    pub link: LinkParams,
     /// Pacing, start-up and what happens when commands stop, as in `sim_node`; the robots
     /// run in real time only.
     pub timing: TimingParams,
@@ -132,6 +158,7 @@ impl Default for BridgeParams {
             track: TrackParams::default(),
             reference: ReferenceParams::default(),
             reconnect: ReconnectParams::default(),
+            link: LinkParams::default(),
             timing: TimingParams { mode: TimingMode::RealTime, startup_timeout_s: 30.0, ..TimingParams::default() },
             residual: ResidualParams { enabled: false, timeout_s: 0.03 },
         }
@@ -159,7 +186,39 @@ impl BridgeParams {
         if let Some(a) = self.robot_addresses.iter().find(|a| a.parse::<std::net::SocketAddr>().is_err()) {
             return bad("robot_addresses", a.clone(), "IP:port, e.g. 127.0.0.1:47001");
         }
+        let keys = &self.link.key_files;
+        if !keys.is_empty() && keys.len() != self.robot_addresses.len() {
+            return bad("link.key_files", format!("{keys:?}"), "one key file per entry of robot_addresses");
+        }
+        if !keys.is_empty() && self.link.allow_version_1 {
+            return bad("link.allow_version_1", "true".into(), "false where link.key_files are given: a robot with a key speaks version 2 only");
+        }
         Ok(())
+    }
+
+    /// How the link to each robot speaks: version 2 with its key, read from
+    /// `link.key_files`, or version 1 where `link.allow_version_1` allows it.
+    pub fn link_securities(&self) -> Result<Vec<Security>, LinkSetupError> {
+        if self.link.key_files.is_empty() {
+            if !self.link.allow_version_1 {
+                return Err(RangeError {
+                    key: "link.key_files".into(),
+                    value: "[]".into(),
+                    allowed: "one key file per robot (`platoon security create-robot-key FILE`), or link.allow_version_1: true for firmware that speaks the unauthenticated version 1 only".into(),
+                }
+                .into());
+            }
+            return Ok(vec![Security::Version1; self.robot_addresses.len()]);
+        }
+        self.link
+            .key_files
+            .iter()
+            .zip(&self.robot_addresses)
+            .enumerate()
+            .map(|(index, (file, address))| {
+                LinkKey::load(std::path::Path::new(file)).map(Security::Version2).map_err(|source| LinkSetupError::Key { index, address: address.clone(), source })
+            })
+            .collect()
     }
 
     /// Steps of a run: the ramp to the target speed, then the laps at it.
@@ -332,7 +391,7 @@ mod tests {
 
     #[test]
     fn odometry_follows_the_encoders() {
-        let hello = Hello { robot_id: 1, firmware_version: 1, counts_per_rev_x100: 90972, wheel_diameter_um: 39000 };
+        let hello = Hello { robot_id: 1, firmware_version: 1, counts_per_rev_x100: 90972, wheel_diameter_um: 39000, challenge: [0; 16] };
         let mut o = Odometry::new(&hello, 1.5, 4, 2);
         let per_count = std::f64::consts::PI * 0.039 / 909.72;
         // 0.25 m/s accelerating by 0.5 m/s^2, a frame every 20 ms.
@@ -379,5 +438,28 @@ mod tests {
         assert_eq!(bad.validate().unwrap_err().key, "robot_addresses");
         let bad = BridgeParams { timing: TimingParams { mode: TimingMode::Lockstep, ..p.timing.clone() }, ..p.clone() };
         assert_eq!(bad.validate().unwrap_err().key, "timing.mode");
+    }
+
+    #[test]
+    fn the_links_speak_version_2_with_a_key_per_robot_and_version_1_only_when_allowed() {
+        let p = BridgeParams { robot_addresses: vec!["127.0.0.1:1".into(), "127.0.0.1:2".into()], robot_start_m: vec![0.3, 0.0], ..Default::default() };
+        let Err(LinkSetupError::Range(e)) = p.link_securities() else { panic!("no keys, no version 1") };
+        assert!(e.key == "link.key_files" && e.allowed.contains("create-robot-key") && e.allowed.contains("allow_version_1"), "{e}");
+        let v1 = BridgeParams { link: LinkParams { key_files: vec![], allow_version_1: true }, ..p.clone() };
+        assert!(v1.link_securities().unwrap().iter().all(|s| s.version() == 1));
+        let dir = tempfile::tempdir().unwrap();
+        let files: Vec<String> = (1..=2).map(|i| dir.path().join(format!("r{i}.key")).display().to_string()).collect();
+        let keys: Vec<LinkKey> = files.iter().map(|f| LinkKey::create(std::path::Path::new(f)).unwrap()).collect();
+        let v2 = BridgeParams { link: LinkParams { key_files: files.clone(), allow_version_1: false }, ..p.clone() };
+        v2.validate().unwrap();
+        let got: Vec<LinkKey> = v2.link_securities().unwrap().into_iter().map(|s| match s { Security::Version2(k) => k, Security::Version1 => panic!("version 1") }).collect();
+        assert_eq!(got, keys);
+        let one_short = BridgeParams { link: LinkParams { key_files: files[..1].to_vec(), allow_version_1: false }, ..p.clone() };
+        assert_eq!(one_short.validate().unwrap_err().key, "link.key_files");
+        let both = BridgeParams { link: LinkParams { key_files: files.clone(), allow_version_1: true }, ..p.clone() };
+        assert_eq!(both.validate().unwrap_err().key, "link.allow_version_1");
+        let missing = BridgeParams { link: LinkParams { key_files: vec![files[0].clone(), "/nonexistent/r2.key".into()], allow_version_1: false }, ..p };
+        let e = missing.link_securities().unwrap_err().to_string();
+        assert!(e.starts_with("link.key_files[1] (robot at 127.0.0.1:2): cannot read the robot key /nonexistent/r2.key"), "{e}");
     }
 }

@@ -155,7 +155,7 @@ pub enum Disturbance {
     BatteryDrop { at_s: f64, drop_v: f64, robot: Option<u8> },
 }
 
-/// Where one robot starts.
+/// Where one robot starts, and how it speaks.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RobotSpec {
@@ -164,6 +164,11 @@ pub struct RobotSpec {
     pub port: u16,
     /// Arc position of the robot's front on the centre line at start [m].
     pub start_m: f64,
+    /// The robot's pre-shared key (`platoon security create-robot-key FILE`): it speaks
+    /// version 2 of the link, authenticated. Without one it speaks version 1, which anyone
+    /// who reaches its port can drive.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub key_file: Option<std::path::PathBuf>,
 }
 
 /// Everything `zumo_emulator` needs, read from one YAML file.
@@ -202,7 +207,7 @@ impl Default for EmulatorConfig {
             firmware_version: 1,
             track: TrackParams::default(),
             zumo: ZumoParams::default(),
-            robots: vec![RobotSpec { id: 1, port: 47001, start_m: 0.0 }],
+            robots: vec![RobotSpec { id: 1, port: 47001, start_m: 0.0, key_file: None }],
             disturbances: Vec::new(),
         }
     }
@@ -226,14 +231,19 @@ impl EmulatorConfig {
     /// Reads and validates a YAML configuration.
     pub fn load(path: &std::path::Path) -> Result<Self, LoadError> {
         let text = std::fs::read_to_string(path).map_err(|source| LoadError::Read { path: path.to_owned(), source })?;
-        let config: Self = serde_yaml_ng::from_str(&text).map_err(|e| LoadError::Parse { path: path.to_owned(), message: e.to_string() })?;
+        let mut config: Self = serde_yaml_ng::from_str(&text).map_err(|e| LoadError::Parse { path: path.to_owned(), message: e.to_string() })?;
+        // Key files are named relative to the configuration's folder.
+        let folder = path.parent().unwrap_or(std::path::Path::new("."));
+        for key in config.robots.iter_mut().filter_map(|r| r.key_file.as_mut()) {
+            *key = folder.join(&*key);
+        }
         config.validate().map_err(|source| LoadError::Invalid { path: path.to_owned(), source })?;
         Ok(config)
     }
 
     /// The default robots, one at each of `start_m` (ids 1, 2, ...).
     pub fn with_robots_at(start_m: &[f64]) -> Self {
-        let robots = start_m.iter().enumerate().map(|(i, &start_m)| RobotSpec { id: i as u8 + 1, port: 0, start_m }).collect();
+        let robots = start_m.iter().enumerate().map(|(i, &start_m)| RobotSpec { id: i as u8 + 1, port: 0, start_m, key_file: None }).collect();
         Self { robots, ..Self::default() }
     }
 
@@ -322,6 +332,7 @@ impl Emulator {
             firmware_version: self.config.firmware_version,
             counts_per_rev_x100: (z.counts_per_rev * 100.0).round() as u32,
             wheel_diameter_um: (z.wheel_diameter_m * 1e6).round() as u32,
+            challenge: [0; crate::robots::protocol::NONCE],
         }
     }
 
@@ -354,6 +365,12 @@ impl Emulator {
             r.duty = [f64::from(c.left) / f64::from(MAX_DUTY), f64::from(c.right) / f64::from(MAX_DUTY)];
         }
         r.command = Some(c);
+    }
+
+    /// Whether robot `id` is connected and its watchdog was fed within the watchdog time:
+    /// its PC is alive.
+    pub fn fed(&self, id: u8) -> bool {
+        self.index(id).is_some_and(|i| self.robots[i].connected && self.time_s - self.robots[i].fed_at_s <= self.robots[i].watchdog_s)
     }
 
     /// A HEARTBEAT for robot `id`: the watchdog is fed, the command stays.
@@ -543,7 +560,7 @@ mod tests {
         zumo.motor.resistance_ohm = 0.0;
         assert_eq!(bad(EmulatorConfig { zumo, ..Default::default() }).key, "zumo.motor.resistance_ohm");
         assert_eq!(bad(EmulatorConfig { robots: vec![], ..Default::default() }).allowed, "non-empty");
-        let twice = vec![RobotSpec { id: 1, port: 0, start_m: 0.0 }, RobotSpec { id: 1, port: 0, start_m: 0.3 }];
+        let twice = vec![RobotSpec { id: 1, port: 0, start_m: 0.0, key_file: None }, RobotSpec { id: 1, port: 0, start_m: 0.3, key_file: None }];
         assert_eq!(bad(EmulatorConfig { robots: twice, ..Default::default() }).allowed, "distinct ids");
         // A disturbance for all robots (no `robot`) is no missing number.
         let payload = vec![Disturbance::Payload { at_s: 1.0, extra_kg: 0.1, robot: None }];
@@ -609,7 +626,7 @@ mod tests {
     #[test]
     fn encoders_and_ir_report_what_the_robots_do() {
         let cfg =
-            EmulatorConfig { robots: vec![RobotSpec { id: 1, port: 1, start_m: 0.0 }, RobotSpec { id: 2, port: 2, start_m: 0.18 }], ..Default::default() };
+            EmulatorConfig { robots: vec![RobotSpec { id: 1, port: 1, start_m: 0.0, key_file: None }, RobotSpec { id: 2, port: 2, start_m: 0.18, key_file: None }], ..Default::default() };
         let mut e = Emulator::new(cfg).unwrap();
         e.set_connected(1, true);
         drive(&mut e, 250, 1.0);
@@ -631,7 +648,7 @@ mod tests {
     fn the_same_seed_gives_the_same_telemetry() {
         let run = || {
             let mut e = Emulator::new(EmulatorConfig {
-                robots: vec![RobotSpec { id: 1, port: 1, start_m: 0.0 }, RobotSpec { id: 2, port: 2, start_m: 0.2 }],
+                robots: vec![RobotSpec { id: 1, port: 1, start_m: 0.0, key_file: None }, RobotSpec { id: 2, port: 2, start_m: 0.2, key_file: None }],
                 ..Default::default()
             })
             .unwrap();

@@ -1,16 +1,27 @@
 //! The Zumo link protocol (`robot_bridge_node/PROTOCOL.md`): framing, checksums and
-//! payloads, with a streaming decoder that resynchronizes after bad input and counts every frame it drops.
+//! payloads of both versions, with a streaming decoder that resynchronizes after bad input
+//! and counts every frame it drops. Version 2's authentication (keys, handshake, tags,
+//! counters) is [`super::link`]'s; this module only carries its counter and tag.
 
 /// First two bytes of every frame.
 pub const MAGIC: [u8; 2] = [0x5A, 0x55];
-pub const VERSION: u8 = 1;
+/// Unauthenticated frames.
+pub const VERSION_1: u8 = 1;
+/// Frames with a counter and an HMAC tag.
+pub const VERSION_2: u8 = 2;
 /// Largest payload [bytes].
 pub const MAX_PAYLOAD: usize = 48;
 /// Magic, version, kind, length.
 const HEADER: usize = 6;
+/// Version 2: the frame counter after the header [bytes].
+const COUNTER: usize = 4;
+/// Version 2: the truncated HMAC-SHA256 after the payload [bytes].
+pub const TAG: usize = 16;
+/// Version 2: the robot's challenge in HELLO, the PC's in AUTH [bytes].
+pub const NONCE: usize = 16;
 const CHECKSUM: usize = 2;
 /// Largest frame [bytes].
-pub const MAX_FRAME: usize = HEADER + MAX_PAYLOAD + CHECKSUM;
+pub const MAX_FRAME: usize = HEADER + COUNTER + MAX_PAYLOAD + TAG + CHECKSUM;
 
 const CRC: crc::Crc<u16> = crc::Crc::<u16>::new(&crc::CRC_16_IBM_3740);
 
@@ -33,6 +44,8 @@ pub struct Hello {
     pub counts_per_rev_x100: u32,
     /// [um]
     pub wheel_diameter_um: u32,
+    /// Version 2: the robot's fresh random challenge (zeros and not sent in version 1).
+    pub challenge: [u8; NONCE],
 }
 
 /// What a robot reports every telemetry period.
@@ -96,27 +109,80 @@ pub enum Frame {
     Telemetry(Telemetry),
     Command(Command),
     Heartbeat { seq: u32 },
+    /// Version 2, PC to robot: the answer to HELLO's challenge, with the PC's own.
+    Auth { challenge: [u8; NONCE] },
 }
 
 const HELLO: u8 = 1;
 const TELEMETRY: u8 = 2;
 const COMMAND: u8 = 3;
 const HEARTBEAT: u8 = 4;
+const AUTH: u8 = 5;
 
-/// Payload size of each kind [bytes].
-fn payload_len(kind: u8) -> Option<usize> {
-    Some(match kind {
-        HELLO => 11,
-        TELEMETRY => 25,
-        COMMAND => 11,
-        HEARTBEAT => 4,
+/// Payload size of each kind of a version [bytes].
+fn payload_len(version: u8, kind: u8) -> Option<usize> {
+    Some(match (version, kind) {
+        (VERSION_1, HELLO) => 11,
+        (VERSION_2, HELLO) => 11 + NONCE,
+        (_, TELEMETRY) => 25,
+        (_, COMMAND) => 11,
+        (_, HEARTBEAT) => 4,
+        (VERSION_2, AUTH) => NONCE,
         _ => return None,
     })
 }
 
+/// The counter and tag of a version 2 frame, and the bytes the tag covers.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Seal {
+    pub counter: u32,
+    pub tag: [u8; TAG],
+    /// Version, kind, length, counter and payload.
+    pub signed: Vec<u8>,
+}
+
+/// One well-formed frame as received: version 1 frames carry no seal.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Packet {
+    pub frame: Frame,
+    pub seal: Option<Seal>,
+}
+
 impl Frame {
-    /// The frame on the wire.
-    pub fn encode(&self) -> Vec<u8> {
+    /// The frame in version 1, unauthenticated.
+    pub fn encode_v1(&self) -> Vec<u8> {
+        let (kind, p) = self.payload(VERSION_1);
+        let mut out = Vec::with_capacity(HEADER + p.len() + CHECKSUM);
+        out.extend(MAGIC);
+        out.push(VERSION_1);
+        out.push(kind);
+        out.extend((p.len() as u16).to_le_bytes());
+        out.extend(&p);
+        let crc = CRC.checksum(&out[2..]);
+        out.extend(crc.to_le_bytes());
+        out
+    }
+
+    /// The frame in version 2 with `counter`, tagged by `mac` over version, kind, length,
+    /// counter and payload.
+    pub fn encode_v2(&self, counter: u32, mac: impl FnOnce(&[u8]) -> [u8; TAG]) -> Vec<u8> {
+        let (kind, p) = self.payload(VERSION_2);
+        let mut out = Vec::with_capacity(MAX_FRAME);
+        out.extend(MAGIC);
+        out.push(VERSION_2);
+        out.push(kind);
+        out.extend((p.len() as u16).to_le_bytes());
+        out.extend(counter.to_le_bytes());
+        out.extend(&p);
+        let tag = mac(&out[2..]);
+        out.extend(tag);
+        let crc = CRC.checksum(&out[2..]);
+        out.extend(crc.to_le_bytes());
+        out
+    }
+
+    /// The kind and the payload in `version`.
+    fn payload(&self, version: u8) -> (u8, Vec<u8>) {
         let mut p = Vec::with_capacity(MAX_PAYLOAD);
         let kind = match self {
             Frame::Hello(h) => {
@@ -124,6 +190,9 @@ impl Frame {
                 p.extend(h.firmware_version.to_le_bytes());
                 p.extend(h.counts_per_rev_x100.to_le_bytes());
                 p.extend(h.wheel_diameter_um.to_le_bytes());
+                if version == VERSION_2 {
+                    p.extend(h.challenge);
+                }
                 HELLO
             }
             Frame::Telemetry(t) => {
@@ -149,23 +218,26 @@ impl Frame {
                 p.extend(seq.to_le_bytes());
                 HEARTBEAT
             }
+            Frame::Auth { challenge } => {
+                p.extend(challenge);
+                AUTH
+            }
         };
-        let mut out = Vec::with_capacity(HEADER + p.len() + CHECKSUM);
-        out.extend(MAGIC);
-        out.push(VERSION);
-        out.push(kind);
-        out.extend((p.len() as u16).to_le_bytes());
-        out.extend(&p);
-        let crc = CRC.checksum(&out[2..]);
-        out.extend(crc.to_le_bytes());
-        out
+        (kind, p)
     }
 
-    fn decode_payload(kind: u8, p: &[u8]) -> Result<Frame, FrameError> {
+    fn decode_payload(version: u8, kind: u8, p: &[u8]) -> Result<Frame, FrameError> {
         let u16_at = |i: usize| u16::from_le_bytes([p[i], p[i + 1]]);
         let u32_at = |i: usize| u32::from_le_bytes([p[i], p[i + 1], p[i + 2], p[i + 3]]);
+        let nonce_at = |i: usize| p.get(i..i + NONCE).map_or([0; NONCE], |n| n.try_into().expect("NONCE bytes"));
         Ok(match kind {
-            HELLO => Frame::Hello(Hello { robot_id: p[0], firmware_version: u16_at(1), counts_per_rev_x100: u32_at(3), wheel_diameter_um: u32_at(7) }),
+            HELLO => Frame::Hello(Hello {
+                robot_id: p[0],
+                firmware_version: u16_at(1),
+                counts_per_rev_x100: u32_at(3),
+                wheel_diameter_um: u32_at(7),
+                challenge: nonce_at(11),
+            }),
             TELEMETRY => Frame::Telemetry(Telemetry {
                 seq: u32_at(0),
                 time_ms: u32_at(4),
@@ -188,7 +260,8 @@ impl Frame {
                 watchdog_ms: u16_at(9),
             }),
             HEARTBEAT => Frame::Heartbeat { seq: u32_at(0) },
-            _ => return Err(FrameError::UnknownKind(kind)),
+            AUTH => Frame::Auth { challenge: nonce_at(0) },
+            _ => return Err(FrameError::UnknownKind(kind, version)),
         })
     }
 }
@@ -198,10 +271,10 @@ impl Frame {
 pub enum FrameError {
     #[error("{0} bytes before a frame start were skipped")]
     Garbage(usize),
-    #[error("unknown protocol version {0} (this side speaks {VERSION})")]
+    #[error("unknown protocol version {0} (versions {VERSION_1} and {VERSION_2} exist)")]
     UnknownVersion(u8),
-    #[error("unknown frame kind {0}")]
-    UnknownKind(u8),
+    #[error("unknown frame kind {0} in version {1}")]
+    UnknownKind(u8, u8),
     #[error("payload length {length} is over the maximum {MAX_PAYLOAD}")]
     Oversized { length: usize },
     #[error("frame kind {kind} must carry {expected} payload bytes, not {length}")]
@@ -228,10 +301,20 @@ pub struct DecodeCounters {
     pub truncated: u64,
 }
 
+/// `3 garbage bytes, 1 bad checksum` for the counts above zero, or `nothing`.
+pub(crate) fn nonzero_counts(counts: &[(u64, &str)]) -> String {
+    let named: Vec<String> = counts.iter().filter(|(n, _)| *n > 0).map(|(n, what)| format!("{n} {what}")).collect();
+    if named.is_empty() {
+        "nothing".into()
+    } else {
+        named.join(", ")
+    }
+}
+
 impl std::fmt::Display for DecodeCounters {
     /// `120 frames; dropped: 3 garbage bytes, 1 bad checksum`, naming only what occurred.
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let dropped: Vec<String> = [
+        let dropped = nonzero_counts(&[
             (self.garbage_bytes, "garbage bytes"),
             (self.unknown_version, "unknown version"),
             (self.unknown_kind, "unknown kind"),
@@ -240,12 +323,8 @@ impl std::fmt::Display for DecodeCounters {
             (self.bad_checksum, "bad checksum"),
             (self.bad_field, "bad field"),
             (self.truncated, "truncated"),
-        ]
-        .iter()
-        .filter(|(n, _)| *n > 0)
-        .map(|(n, what)| format!("{n} {what}"))
-        .collect();
-        write!(f, "{} frames; dropped: {}", self.frames, if dropped.is_empty() { "nothing".into() } else { dropped.join(", ") })
+        ]);
+        write!(f, "{} frames; dropped: {dropped}", self.frames)
     }
 }
 
@@ -268,7 +347,7 @@ impl DecodeCounters {
         match e {
             FrameError::Garbage(n) => self.garbage_bytes += *n as u64,
             FrameError::UnknownVersion(_) => self.unknown_version += 1,
-            FrameError::UnknownKind(_) => self.unknown_kind += 1,
+            FrameError::UnknownKind(..) => self.unknown_kind += 1,
             FrameError::Oversized { .. } => self.oversized += 1,
             FrameError::BadLength { .. } => self.bad_length += 1,
             FrameError::BadChecksum { .. } => self.bad_checksum += 1,
@@ -289,7 +368,7 @@ pub struct Decoder {
 /// The frames (and dropped input) of the bytes pushed so far; `None` when more bytes are
 /// needed, after which pushing more continues the stream.
 impl Iterator for Decoder {
-    type Item = Result<Frame, FrameError>;
+    type Item = Result<Packet, FrameError>;
 
     fn next(&mut self) -> Option<Self::Item> {
         let r = self.step()?;
@@ -320,7 +399,7 @@ impl Decoder {
         self.buf.drain(..n.min(self.buf.len()));
     }
 
-    fn step(&mut self) -> Option<Result<Frame, FrameError>> {
+    fn step(&mut self) -> Option<Result<Packet, FrameError>> {
         // Resynchronize on the magic.
         let start = self.buf.windows(2).position(|w| w == MAGIC);
         match start {
@@ -350,7 +429,9 @@ impl Decoder {
             self.drop_front(2);
             return Some(Err(FrameError::Oversized { length }));
         }
-        let total = HEADER + length + CHECKSUM;
+        // An unknown version is taken to have version 1's layout to skip it whole.
+        let seal = if version == VERSION_2 { COUNTER + TAG } else { 0 };
+        let total = HEADER + seal + length + CHECKSUM;
         if self.buf.len() < total {
             return None;
         }
@@ -361,16 +442,22 @@ impl Decoder {
             return Some(Err(FrameError::BadChecksum { stated, computed }));
         }
         // A well-formed frame from here on: it is consumed whatever its content.
-        let payload: Vec<u8> = self.buf[HEADER..HEADER + length].to_vec();
+        let frame: Vec<u8> = self.buf[..total].to_vec();
         self.drop_front(total);
-        if version != VERSION {
+        if version != VERSION_1 && version != VERSION_2 {
             return Some(Err(FrameError::UnknownVersion(version)));
         }
-        let Some(expected) = payload_len(kind) else { return Some(Err(FrameError::UnknownKind(kind))) };
+        let Some(expected) = payload_len(version, kind) else { return Some(Err(FrameError::UnknownKind(kind, version))) };
         if length != expected {
             return Some(Err(FrameError::BadLength { kind, length, expected }));
         }
-        Some(Frame::decode_payload(kind, &payload))
+        let start = HEADER + if version == VERSION_2 { COUNTER } else { 0 };
+        let seal = (version == VERSION_2).then(|| Seal {
+            counter: u32::from_le_bytes(frame[HEADER..HEADER + COUNTER].try_into().expect("counter bytes")),
+            tag: frame[start + length..start + length + TAG].try_into().expect("tag bytes"),
+            signed: frame[2..start + length].to_vec(),
+        });
+        Some(Frame::decode_payload(version, kind, &frame[start..start + length]).map(|frame| Packet { frame, seal }))
     }
 }
 
@@ -380,7 +467,7 @@ mod tests {
 
     fn frames() -> Vec<Frame> {
         vec![
-            Frame::Hello(Hello { robot_id: 2, firmware_version: 7, counts_per_rev_x100: 90972, wheel_diameter_um: 39000 }),
+            Frame::Hello(Hello { robot_id: 2, firmware_version: 7, counts_per_rev_x100: 90972, wheel_diameter_um: 39000, challenge: [0; NONCE] }),
             Frame::Telemetry(Telemetry {
                 seq: 9,
                 time_ms: 1234,
@@ -402,7 +489,7 @@ mod tests {
         let (mut ok, mut bad) = (Vec::new(), Vec::new());
         for r in d.by_ref() {
             match r {
-                Ok(f) => ok.push(f),
+                Ok(p) => ok.push(p.frame),
                 Err(e) => bad.push(e),
             }
         }
@@ -412,34 +499,64 @@ mod tests {
 
     #[test]
     fn frames_round_trip_whole_and_byte_by_byte() {
-        let bytes: Vec<u8> = frames().iter().flat_map(Frame::encode).collect();
+        let bytes: Vec<u8> = frames().iter().flat_map(Frame::encode_v1).collect();
         assert_eq!(decode_all(&bytes).0, frames());
         let mut d = Decoder::default();
         let mut got = Vec::new();
         for b in &bytes {
             d.push(std::slice::from_ref(b));
             for r in d.by_ref() {
-                got.push(r.unwrap());
+                got.push(r.unwrap().frame);
             }
         }
         assert_eq!(got, frames());
     }
 
     #[test]
+    fn version_2_frames_carry_their_counter_tag_and_challenges() {
+        let mut all = frames();
+        all[0] = Frame::Hello(Hello { robot_id: 2, firmware_version: 7, counts_per_rev_x100: 1, wheel_diameter_um: 2, challenge: [7; NONCE] });
+        all.push(Frame::Auth { challenge: [9; NONCE] });
+        // A stand-in tag: the first bytes of what it covers.
+        let mac = |signed: &[u8]| -> [u8; TAG] { std::array::from_fn(|i| signed.get(i).copied().unwrap_or(0xEE)) };
+        let bytes: Vec<u8> = all.iter().enumerate().flat_map(|(i, f)| f.encode_v2(100 + i as u32, mac)).collect();
+        let mut d = Decoder::default();
+        d.push(&bytes);
+        let packets: Vec<Packet> = d.by_ref().map(Result::unwrap).collect();
+        assert_eq!(packets.iter().map(|p| p.frame).collect::<Vec<_>>(), all);
+        for (i, p) in packets.iter().enumerate() {
+            let seal = p.seal.as_ref().unwrap();
+            assert_eq!(seal.counter, 100 + i as u32);
+            assert_eq!(seal.tag, mac(&seal.signed));
+            // Version, kind, length, counter, payload.
+            assert_eq!(seal.signed[0], VERSION_2);
+            assert_eq!(&seal.signed[4..8], &(100 + i as u32).to_le_bytes());
+        }
+        // AUTH does not exist in version 1, nor a HELLO with a challenge.
+        let mut auth_v1 = Frame::Auth { challenge: [9; NONCE] }.encode_v2(1, mac);
+        auth_v1.drain(6..10);
+        auth_v1.truncate(auth_v1.len() - TAG - 2);
+        auth_v1[2] = VERSION_1;
+        let crc = CRC.checksum(&auth_v1[2..]);
+        auth_v1.extend(crc.to_le_bytes());
+        assert_eq!(decode_all(&auth_v1).1, [FrameError::UnknownKind(5, 1)]);
+    }
+
+    #[test]
     fn the_checksum_is_crc16_ccitt_false() {
         // The standard check value of CRC-16/CCITT-FALSE.
         assert_eq!(CRC.checksum(b"123456789"), 0x29B1);
-        let f = Frame::Heartbeat { seq: 0x0403_0201 }.encode();
+        let f = Frame::Heartbeat { seq: 0x0403_0201 }.encode_v1();
         assert_eq!(f, [0x5A, 0x55, 1, 4, 4, 0, 1, 2, 3, 4, f[10], f[11]]);
         assert_eq!(u16::from_le_bytes([f[10], f[11]]), CRC.checksum(&[1, 4, 4, 0, 1, 2, 3, 4]));
     }
 
     #[test]
     fn bad_frames_are_counted_and_the_next_good_one_is_found() {
-        let good = Frame::Heartbeat { seq: 1 }.encode();
+        let good = Frame::Heartbeat { seq: 1 }.encode_v1();
         let mut corrupt = good.clone();
         corrupt[7] ^= 0xFF;
-        let mut version = Frame::Heartbeat { seq: 2 }.encode();
+        let mut version = Frame::Heartbeat { seq: 2 }.encode_v1();
         version[2] = 9;
         let n = version.len();
         let crc = CRC.checksum(&version[2..n - 2]).to_le_bytes();
@@ -481,7 +598,7 @@ mod tests {
         for i in 0..20_000 {
             let chunk: Vec<u8> = if i % 7 == 0 {
                 good += 1;
-                Frame::Heartbeat { seq: i }.encode()
+                Frame::Heartbeat { seq: i }.encode_v1()
             } else {
                 (0..(rnd() % 64)).map(|_| if rnd() % 5 == 0 { MAGIC[(rnd() % 2) as usize] } else { rnd() as u8 }).collect()
             };
