@@ -188,16 +188,18 @@ print("ok", total)
 #[test]
 fn record_play_record_keeps_every_message_byte_for_byte_and_a_killed_recorder_leaves_a_readable_bag() {
     let dir = common::scratch("replay");
-    let (a, b, c, d, e) = (dir.join("a.mcap"), dir.join("b.mcap"), dir.join("c.mcap"), dir.join("d.mcap"), dir.join("e.mcap"));
-    let [a_q, b_q, c_q, d_q, e_q] = [&a, &b, &c, &d, &e].map(|p| quote(p.to_str().unwrap()));
+    let (a, b, c, d, e, f) = (dir.join("a.mcap"), dir.join("b.mcap"), dir.join("c.mcap"), dir.join("d.mcap"), dir.join("e.mcap"), dir.join("f.mcap"));
+    let [a_q, b_q, c_q, d_q, e_q, f_q] = [&a, &b, &c, &d, &e, &f].map(|p| quote(p.to_str().unwrap()));
+    let f_log = quote(dir.join("f.log").to_str().unwrap());
     // A: a PERL run. B: a standalone recorder while A plays in lockstep (rate 0, each
-    // message acknowledged). C: a recorder flushing every 0.1 s, killed with SIGKILL while
-    // A plays at its recorded speed. D: a recorder of two topics while A's state plays
-    // renamed, with /clock from the bag's times. E: A's state played in a loop until SIGINT.
+    // message acknowledged by the recorder, which reads as offered). C: a recorder flushing
+    // every 0.1 s, killed with SIGKILL while A plays at its recorded speed. D: a recorder of
+    // two topics while A's state plays renamed, with /clock from the bag's times. E: A's
+    // state played in a loop until SIGINT. F: E into a recorder reading best effort.
     let script = format!(
         r#"
 "$BIN/platoon" run --controller perl --set sim_node.sim.steps=40 --record {a_q} >/dev/null || exit 11
-"$BIN/platoon_recorder" --ros-args -p output:={b_q} &
+"$BIN/platoon_recorder" --ros-args -p output:={b_q} -p reliability:=offered &
 REC=$!
 "$BIN/platoon" bag play {a_q} --rate 0 --wait-for-subscribers 20 || exit 12
 sleep 0.5
@@ -210,19 +212,27 @@ PLAY=$!
 sleep 2.5
 kill -KILL $REC
 wait $PLAY || exit 14
-"$BIN/platoon_recorder" --ros-args -p output:={d_q} -p "topics:=[/replayed/state, /clock]" &
+"$BIN/platoon_recorder" --ros-args -p output:={d_q} -p "topics:=[/replayed/state, /clock]" -p reliability:=offered &
 REC=$!
 "$BIN/platoon" bag play {a_q} --rate 0 --topics /platoon/state --remap /platoon/state:=/replayed/state --clock --wait-for-subscribers 20 || exit 15
 sleep 0.5
 kill -TERM $REC
 wait $REC || exit 16
-"$BIN/platoon_recorder" --ros-args -p output:={e_q} -p "topics:=[/platoon/state]" &
+"$BIN/platoon_recorder" --ros-args -p output:={e_q} -p "topics:=[/platoon/state]" -p reliability:=offered &
 REC=$!
 timeout -k 5 -s INT 2 "$BIN/platoon" bag play {a_q} --loop --rate 0 --topics /platoon/state --wait-for-subscribers 20
 [ $? -eq 124 ] || exit 17
 sleep 0.5
 kill -INT $REC
 wait $REC || exit 18
+# F: the same flood into a recorder reading best effort, as by default: what it misses is
+# counted, and the recording ends with an error.
+"$BIN/platoon_recorder" --ros-args -p output:={f_q} -p "topics:=[/platoon/state]" 2> {f_log} &
+REC=$!
+timeout -k 5 -s INT 2 "$BIN/platoon" bag play {a_q} --loop --rate 0 --topics /platoon/state --wait-for-subscribers 20
+sleep 0.5
+kill -INT $REC
+if wait $REC; then exit 19; fi
 "#
     );
     let out = isolated_script(72, &script);
@@ -253,6 +263,10 @@ wait $REC || exit 18
     let once = &recorded["/platoon/state"];
     assert!(looped.len() >= 2 * once.len(), "{} messages in the loop", looped.len());
     assert!(looped.iter().enumerate().all(|(i, m)| *m == once[i % once.len()]));
+
+    // F: a flood no best-effort reader keeps up with; the losses are named.
+    let f_text = std::fs::read_to_string(dir.join("f.log")).unwrap();
+    assert!(f_text.contains("messages of a writer never arrived") && f_text.contains("the recording to") && f_text.contains("is incomplete"), "{f_text}");
 
     // C has no summary; its completed chunks hold the first messages of A, unchanged.
     let killed = Bag::open(&c).unwrap();
@@ -411,7 +425,7 @@ fn play_waits_for_a_recorder_started_just_before_and_plays_the_part_asked_for() 
     let script = format!(
         r#"
 "$BIN/platoon" run --controller perl --set sim_node.sim.steps=40 --record {a_q} >/dev/null || exit 11
-"$BIN/platoon_recorder" --ros-args -p output:={b_q} &
+"$BIN/platoon_recorder" --ros-args -p output:={b_q} -p reliability:=offered &
 REC=$!
 "$BIN/platoon" bag play {a_q} --rate 0 || exit 12
 sleep 0.5

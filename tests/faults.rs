@@ -6,6 +6,7 @@
 mod common;
 
 use std::path::Path;
+use std::process::Command;
 
 use platoon_bag::Bag;
 use platoon_msgs::{DiagnosticArray, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
@@ -376,5 +377,49 @@ stop $REC
         assert!(s.vehicles.iter().all(|v| v.applied_command_mps == 20.5 && v.residual_mps == 0.5), "{s:?}");
     }
     assert_eq!(states.iter().filter(|s| s.step > 0).count(), 2);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A recorder killed with SIGKILL mid-run. Reading reliably, it used to hold the run's
+/// reliable writers back once 8192 of their messages were unacknowledged, until its
+/// participant lease ran out: a 32 s stall with residuals missed, which changed the run.
+/// It reads best effort: the run goes on at its own pace, its metrics are those of the
+/// same run in one process, and the recording it lost fails the run.
+#[test]
+fn a_recorder_killed_mid_run_holds_nothing_back_and_changes_nothing() {
+    let dir = common::scratch("recorder-killed");
+    let set = "--controller perl --set sim_node.scenario.idm.rows=14000 --json";
+    let script = format!(
+        r#"cd {dir}
+"$BIN/platoon" run {set} --record run.mcap > dds.json 2> dds.err &
+L=$!
+sleep 2
+pkill -KILL -P $L -x platoon_recorde || exit 31
+wait $L
+echo $? > dds.exit
+"#,
+        dir = common::quote(dir.to_str().unwrap())
+    );
+    let out = common::isolated_script(107, &script);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let err = std::fs::read_to_string(dir.join("dds.err")).unwrap();
+    assert_eq!(std::fs::read_to_string(dir.join("dds.exit")).unwrap().trim(), "1", "{err}");
+    assert!(err.contains("recording is incomplete: platoon_recorder exited during the run"), "{err}");
+    assert!(!err.contains("stopped acknowledging") && !err.contains("no residual within"), "{err}");
+    let alone = Command::new(common::bin("platoon")).args(["run", "--in-process", "--no-record"]).args(set.split(' ')).output().unwrap();
+    assert!(alone.status.success(), "{}", String::from_utf8_lossy(&alone.stderr));
+    // The metrics and retrains as the run in one process reports them (timings and the bag aside).
+    let report = |json: &[u8]| -> serde_json::Map<String, serde_json::Value> {
+        let mut v: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(json).unwrap();
+        for r in v["retrains"].as_array_mut().unwrap() {
+            r.as_object_mut().unwrap().remove("train_time_s");
+        }
+        v
+    };
+    let (alone, dds) = (report(&alone.stdout), report(&std::fs::read(dir.join("dds.json")).unwrap()));
+    assert_eq!(dds["steps"], 13994);
+    for (key, value) in alone.iter().filter(|(k, _)| !["mode", "wall_time_s", "solve_time_median_s", "solve_time_p99_s", "bag"].contains(&k.as_str())) {
+        assert_eq!(&dds[key], value, "{key}");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

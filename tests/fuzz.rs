@@ -211,7 +211,8 @@ fn the_robot_protocol_decoder_and_link_survive_random_bytes_in_random_chunks() {
     use platoon_plant::robots::protocol::{Decoder, Frame, Hello};
     let frame = Frame::Heartbeat { seq: 9 }.encode_v1();
     let sealed = Frame::Heartbeat { seq: 9 }.encode_v2(3, |_| [7; 16]);
-    let hello = Frame::Hello(Hello { robot_id: 1, firmware_version: 2, counts_per_rev_x100: 3, wheel_diameter_um: 4, challenge: [5; 16] }).encode_v2(0, |_| [0; 16]);
+    let hello =
+        Frame::Hello(Hello { robot_id: 1, firmware_version: 2, counts_per_rev_x100: 3, wheel_diameter_um: 4, challenge: [5; 16] }).encode_v2(0, |_| [0; 16]);
     let key = LinkKey::generate();
     proptest!(config(2000), |(chunks in proptest::collection::vec(prop_oneof![
         proptest::collection::vec(any::<u8>(), 0..64),

@@ -388,7 +388,9 @@ fn the_bridge_refuses_a_version_1_robot_and_one_of_another_key_and_says_why() {
     }
     std::fs::write(dir.join("e.yaml"), "robots:\n  - {id: 1, port: 47301, start_m: 0.3}\n  - {id: 2, port: 47302, start_m: 0.0, key_file: r2.key}\n").unwrap();
     let params = common::quote(common::repo().join("params/robots_platoon.yaml").to_str().unwrap());
-    let bridge = format!(r#""$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=["127.0.0.1:47301", "127.0.0.1:47302"]' -p 'robot_start_m:=[0.3, 0.0]' -p timing.wait_for_subscribers:=0 -p timing.startup_timeout_s:=3"#);
+    let bridge = format!(
+        r#""$BIN/robot_bridge_node" --ros-args --params-file {params} -p 'robot_addresses:=["127.0.0.1:47301", "127.0.0.1:47302"]' -p 'robot_start_m:=[0.3, 0.0]' -p timing.wait_for_subscribers:=0 -p timing.startup_timeout_s:=3"#
+    );
     let script = format!(
         r#"cd {dir}
 "$BIN/zumo_emulator" e.yaml 2>e.log &

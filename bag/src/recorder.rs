@@ -51,6 +51,22 @@ pub struct RecorderParams {
     /// Period of the counters on `/diagnostics`.
     #[schemars(range(max = 3600.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub diagnostics_period_s: f64,
+    /// How volatile topics are read: `best_effort` (the recorder never sets a writer's
+    /// pace: killed, stopped or slow, it cannot hold a run back; what never arrives is
+    /// counted, and a recording with such gaps ends with an error) or `offered` (as the
+    /// topic is offered: a reliable writer waits for the recorder, so that `bag play
+    /// --rate 0` copies every message; a recorder that stops answering then holds such
+    /// writers back, up to the 50 s participant lease of DDS).
+    pub reliability: ReadReliability,
+}
+
+/// How the recorder reads volatile topics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ReadReliability {
+    #[default]
+    BestEffort,
+    Offered,
 }
 
 impl Default for RecorderParams {
@@ -68,6 +84,7 @@ impl Default for RecorderParams {
             flush_period_s: 1.0,
             discovery_period_s: 0.2,
             diagnostics_period_s: 1.0,
+            reliability: ReadReliability::BestEffort,
         }
     }
 }

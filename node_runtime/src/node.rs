@@ -526,11 +526,11 @@ impl RosNode {
     }
 
     /// A subscription for an observer that must see every message but sets no pace (the
-    /// launcher): the topic's QoS with the recorder's deep history, so that a busy moment
-    /// of the observer drops nothing the writer sent.
+    /// launcher): the topic's QoS with a deep history, so that a busy moment of the
+    /// observer drops nothing the writer sent.
     pub fn observer<M: RosMessage + DeserializeOwned + 'static>(&mut self, topic: &str, kind: TopicKind) -> anyhow::Result<Subscription<M>> {
         let (t, qos) = self.topic::<M>(topic, kind)?;
-        self.node.create_subscription(&t, Some(crate::raw::recording_qos(&qos))).with_context(|| format!("cannot subscribe to {topic}"))
+        self.node.create_subscription(&t, Some(crate::raw::observer_qos(&qos))).with_context(|| format!("cannot subscribe to {topic}"))
     }
 }
 

@@ -91,15 +91,64 @@ pub fn ros_topic_name(dds_topic: &str) -> Option<String> {
     dds_topic.strip_prefix("rt/").map(|t| format!("/{t}"))
 }
 
-/// QoS to read a topic offered with `offered` and lose nothing the writer keeps: the
-/// offered reliability and durability, and a history deep enough for a slow disk.
-pub fn recording_qos(offered: &QosProfile) -> QosProfile {
-    QosProfile { history: ros2_client::qos::History::KeepLast { depth: 10_000 }, ..offered.clone() }
+/// A history deep enough for a slow disk or a busy moment of the reader.
+const DEEP_HISTORY: ros2_client::qos::History = ros2_client::qos::History::KeepLast { depth: 10_000 };
+
+/// QoS for a member of the run that observes a topic offered with `offered` and must lose
+/// nothing the writer keeps (the launcher): the offered reliability and durability, and a
+/// deep history.
+pub fn observer_qos(offered: &QosProfile) -> QosProfile {
+    QosProfile { history: DEEP_HISTORY, ..offered.clone() }
+}
+
+/// QoS for a passive reader (the recorder) of a topic offered with `offered`: best effort
+/// where the topic is volatile, so that a reader that dies or falls behind never holds a
+/// reliable writer back (RustDDS 0.15.1 keeps every sample a matched reliable reader has
+/// not acknowledged, up to 8192, and then blocks the writer until that reader's
+/// participant lease of 50 s runs out). A latched topic keeps its reliability, for the
+/// value a late joiner needs, written rarely. What a best-effort reader misses shows as a
+/// gap in the writer's sequence numbers (`SequenceGaps`).
+pub fn passive_qos(offered: &QosProfile) -> QosProfile {
+    let reliability = match offered.durability {
+        ros2_client::qos::Durability::Volatile => ros2_client::qos::Reliability::BestEffort,
+        _ => offered.reliability,
+    };
+    QosProfile { reliability, history: DEEP_HISTORY, ..offered.clone() }
+}
+
+/// Messages missed by a best-effort reader: gaps in each writer's sequence numbers from
+/// the first message it was seen to write.
+#[derive(Debug, Default)]
+pub struct SequenceGaps {
+    last: std::collections::HashMap<rustdds::GUID, i64>,
+    pub missed: u64,
+}
+
+impl SequenceGaps {
+    /// Takes in the sequence number of a message of `writer`; returns how many were missed
+    /// just before it.
+    pub fn note(&mut self, writer: rustdds::GUID, sequence: i64) -> u64 {
+        let last = self.last.entry(writer).or_insert(sequence - 1);
+        let missed = (sequence - *last - 1).max(0) as u64;
+        *last = (*last).max(sequence);
+        self.missed += missed;
+        missed
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sequence_gaps_count_what_a_writer_sent_and_the_reader_missed() {
+        let (a, b) = (rustdds::GUID::new_participant_guid(), rustdds::GUID::new_participant_guid());
+        let mut gaps = SequenceGaps::default();
+        // Joined at 7; 9 and 10 missed; a late 8 is no gap; b has its own numbers.
+        let missed: Vec<u64> = [(a, 7), (a, 8), (a, 11), (b, 1), (a, 8), (b, 2), (a, 12)].iter().map(|&(w, s)| gaps.note(w, s)).collect();
+        assert_eq!(missed, [0, 0, 2, 0, 0, 0, 0]);
+        assert_eq!(gaps.missed, 2);
+    }
 
     #[test]
     fn names_round_trip() {

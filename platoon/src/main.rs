@@ -149,6 +149,11 @@ enum BagCmd {
         /// Log messages at /clock time, as nodes under use_sim_time see it.
         #[arg(long)]
         use_sim_time: bool,
+        /// Read reliable topics reliably, as offered: writers then wait for the recorder
+        /// (`bag play --rate 0` copies every message), and one that stops answering holds
+        /// them back. By default the recorder reads best effort and never sets a run's pace.
+        #[arg(long)]
+        reliable: bool,
     },
     /// Duration, topics with types, counts and rates, like `ros2 bag info`.
     Info { file: PathBuf },
@@ -668,7 +673,19 @@ fn run() -> anyhow::Result<()> {
         unsafe { std::env::set_var(platoon_plant::scenario::DATA_ENV, dir) };
     }
     match cli.command {
-        Cmd::Bag(BagCmd::Record { topics, all, regex, exclude, output, overwrite, max_bag_size, max_bag_duration, compression_format, use_sim_time }) => {
+        Cmd::Bag(BagCmd::Record {
+            topics,
+            all,
+            regex,
+            exclude,
+            output,
+            overwrite,
+            max_bag_size,
+            max_bag_duration,
+            compression_format,
+            use_sim_time,
+            reliable,
+        }) => {
             if topics.is_empty() && !all && regex.is_none() {
                 anyhow::bail!("name the topics to record, or give -a (every topic) or -e REGEX");
             }
@@ -691,6 +708,7 @@ fn run() -> anyhow::Result<()> {
                 CompressionFormat::None => "none",
             };
             params.push(format!("compression:={compression}"));
+            params.push(format!("reliability:={}", if reliable { "offered" } else { "best_effort" }));
             let mut command = std::process::Command::new(platoon::launch::node_binary(platoon::nodes::RECORDER_NODE)?);
             command.arg("--ros-args");
             for p in params {

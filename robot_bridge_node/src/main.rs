@@ -50,7 +50,14 @@ const COMMAND_QUEUE: usize = 4;
 /// Serves one connection until it fails; the reason is returned. A robot counts as
 /// connected once its HELLO and a first telemetry came (in version 2 authenticated, which
 /// shows it holds the session keys of this very handshake).
-async fn run_connection(stream: TcpStream, status: &Shared, start_m: f64, params: &BridgeParams, security: &Security, commands: &mut mpsc::Receiver<Frame>) -> String {
+async fn run_connection(
+    stream: TcpStream,
+    status: &Shared,
+    start_m: f64,
+    params: &BridgeParams,
+    security: &Security,
+    commands: &mut mpsc::Receiver<Frame>,
+) -> String {
     stream.set_nodelay(true).ok();
     let (mut rx, mut tx) = stream.into_split();
     let mut decoder = Decoder::default();

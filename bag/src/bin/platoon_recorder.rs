@@ -1,7 +1,10 @@
 //! `platoon_recorder`: records topics to a rosbag2-compatible MCAP bag, as
 //! `ros2 bag record` does, storing the bytes it receives. Run as
 //! `platoon_recorder --ros-args -p output:=bags/run.mcap [-p topics:="[platoon/state]"]`;
-//! SIGINT or SIGTERM ends the recording and writes the summary.
+//! SIGINT or SIGTERM ends the recording and writes the summary. By default it reads
+//! volatile topics best effort, so that it never sets the pace of a run (a recorder killed
+//! or stalled cannot hold the writers back), and counts what never arrived; a recording
+//! with such gaps ends with an error.
 
 use std::collections::BTreeSet;
 use std::time::{Duration, SystemTime};
@@ -12,7 +15,7 @@ use node_runtime::peers::Participant;
 use node_runtime::qos::PLATOON_TOPICS;
 use node_runtime::raw::{self, RawMessage};
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
-use platoon_bag::recorder::{RecorderParams, SplitWriter};
+use platoon_bag::recorder::{ReadReliability, RecorderParams, SplitWriter};
 use platoon_bag::RecordedQos;
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus};
 use ros2_client::qos::{Durability, History, Reliability, WhenFull};
@@ -27,6 +30,14 @@ struct Channel {
     written: u64,
     /// Messages of participants outside the run, not written.
     refused: u64,
+    /// Messages of the run's writers that never arrived (the recorder reads best effort).
+    missed: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl Channel {
+    fn missed(&self) -> u64 {
+        self.missed.load(std::sync::atomic::Ordering::Relaxed)
+    }
 }
 
 /// The QoS a discovered topic is offered with.
@@ -62,13 +73,22 @@ struct Recorder {
     bag: SplitWriter,
     /// Why the bag stopped being written; messages are still counted.
     failure: Option<String>,
+    reliability: ReadReliability,
 }
 
 impl Recorder {
     /// Subscribes to `topic` and forwards what arrives, tagged with the channel index.
     fn subscribe(&mut self, topic: &str, type_name: &str, offered: &QosProfile) -> anyhow::Result<()> {
-        let reader = self.node.raw_subscription(topic, type_name, &raw::recording_qos(offered))?;
+        let qos = match self.reliability {
+            ReadReliability::BestEffort => raw::passive_qos(offered),
+            ReadReliability::Offered => raw::observer_qos(offered),
+        };
+        let reader = self.node.raw_subscription(topic, type_name, &qos)?;
+        // Only where this reader gave up the reliability the writer offers: a best-effort
+        // writer's losses are its own choice.
+        let counts_gaps = matches!((offered.reliability, qos.reliability), (Reliability::Reliable { .. }, Reliability::BestEffort));
         let index = self.channels.len();
+        let missed = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
         self.channels.push(Channel {
             topic: topic.to_owned(),
             type_name: type_name.to_owned(),
@@ -76,18 +96,28 @@ impl Recorder {
             received: 0,
             written: 0,
             refused: 0,
+            missed: missed.clone(),
         });
         let tx = self.tx.clone();
         let peers = self.node.peers().clone();
         let (name, logger) = (topic.to_owned(), self.node.logger().to_owned());
         let mut stop = self.stop.clone();
         self.readers.push(tokio::spawn(async move {
-            let forward = |sample: rustdds::dds::ReadResult<rustdds::no_key::DeserializedCacheChange<RawMessage>>| match sample {
+            let mut gaps = raw::SequenceGaps::default();
+            let mut forward = |sample: rustdds::dds::ReadResult<rustdds::no_key::DeserializedCacheChange<RawMessage>>| match sample {
                 Ok(s) => {
                     let writer = Participant::of_guid(s.writer_guid);
                     let sample = match peers.admits(writer) {
                         Some(false) => Err(writer),
-                        _ => Ok(rustdds::no_key::DeserializedCacheChange::into_value(s)),
+                        _ => {
+                            let lost = if counts_gaps { gaps.note(s.writer_guid, s.sequence_number.into()) } else { 0 };
+                            if lost > 0 && missed.fetch_add(lost, std::sync::atomic::Ordering::Relaxed) == 0 {
+                                let text =
+                                    format!("{name}: {lost} messages of a writer never arrived (best effort, so that the recorder never holds the run back)");
+                                node_runtime::log::console(LogLevel::Warn, &logger, &text);
+                            }
+                            Ok(rustdds::no_key::DeserializedCacheChange::into_value(s))
+                        }
                     };
                     tx.send((index, sample)).is_ok()
                 }
@@ -161,13 +191,23 @@ impl Recorder {
         }
     }
 
+    /// Messages of the run's writers that never arrived, on every topic.
+    fn missed(&self) -> u64 {
+        self.channels.iter().map(Channel::missed).sum()
+    }
+
     fn status(&self) -> DiagnosticArray {
         let received: u64 = self.channels.iter().map(|c| c.received).sum();
         let written: u64 = self.channels.iter().map(|c| c.written).sum();
         let refused: u64 = self.channels.iter().map(|c| c.refused).sum();
-        let mut values = vec![("received", received.to_string()), ("written", written.to_string()), ("refused", refused.to_string())];
-        values.extend(self.channels.iter().map(|c| (c.topic.as_str(), format!("{} of {} written", c.written, c.received))));
+        let missed = self.missed();
+        let mut values =
+            vec![("received", received.to_string()), ("written", written.to_string()), ("refused", refused.to_string()), ("missed", missed.to_string())];
+        values.extend(self.channels.iter().map(|c| (c.topic.as_str(), format!("{} of {} written, {} missed", c.written, c.received, c.missed()))));
         let (level, message) = match &self.failure {
+            None if missed > 0 => {
+                (DiagnosticStatus::LEVEL_WARN, format!("{written} of {received} messages written to {}; {missed} never arrived", self.bag.path().display()))
+            }
             None => (DiagnosticStatus::LEVEL_OK, format!("{written} of {received} messages written to {}", self.bag.path().display())),
             Some(e) => (DiagnosticStatus::LEVEL_ERROR, format!("recording failed, {written} of {received} messages written: {e}")),
         };
@@ -190,7 +230,7 @@ async fn main() -> anyhow::Result<()> {
     let diag = node.publisher::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
     let (stop_tx, stop) = tokio::sync::watch::channel(false);
-    let mut rec = Recorder { node, channels: Vec::new(), tx, stop, readers: Vec::new(), bag, failure: None };
+    let mut rec = Recorder { node, channels: Vec::new(), tx, stop, readers: Vec::new(), bag, failure: None, reliability: params.reliability };
     rec.node.log(LogLevel::Info, &format!("recording to {}", path.display()));
 
     // The pipeline's own topics at once, the state last: a simulator that waits for its
@@ -255,11 +295,23 @@ async fn main() -> anyhow::Result<()> {
     }
     let (written, received) = rec.channels.iter().fold((0, 0), |(w, r), c| (w + c.written, r + c.received));
     let topics = rec.channels.iter().filter(|c| c.received > 0).count();
+    let missed = rec.missed();
     let Recorder { node, bag, failure, .. } = rec;
     let finished = match failure {
         None => bag.finish().map_err(|e| e.to_string()),
         Some(e) => Err(e),
     };
+    // A bag that lacks messages the run's writers sent is complete as a file, not as a record.
+    let finished = finished.and_then(|files| {
+        if missed > 0 {
+            Err(format!(
+                "{missed} messages of the run's writers never arrived (written: {})",
+                files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(", ")
+            ))
+        } else {
+            Ok(files)
+        }
+    });
     match finished {
         Ok(files) => {
             let files: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();

@@ -216,7 +216,11 @@ impl BridgeParams {
             .zip(&self.robot_addresses)
             .enumerate()
             .map(|(index, (file, address))| {
-                LinkKey::load(std::path::Path::new(file)).map(Security::Version2).map_err(|source| LinkSetupError::Key { index, address: address.clone(), source })
+                LinkKey::load(std::path::Path::new(file)).map(Security::Version2).map_err(|source| LinkSetupError::Key {
+                    index,
+                    address: address.clone(),
+                    source,
+                })
             })
             .collect()
     }
@@ -452,7 +456,15 @@ mod tests {
         let keys: Vec<LinkKey> = files.iter().map(|f| LinkKey::create(std::path::Path::new(f)).unwrap()).collect();
         let v2 = BridgeParams { link: LinkParams { key_files: files.clone(), allow_version_1: false }, ..p.clone() };
         v2.validate().unwrap();
-        let got: Vec<LinkKey> = v2.link_securities().unwrap().into_iter().map(|s| match s { Security::Version2(k) => k, Security::Version1 => panic!("version 1") }).collect();
+        let got: Vec<LinkKey> = v2
+            .link_securities()
+            .unwrap()
+            .into_iter()
+            .map(|s| match s {
+                Security::Version2(k) => k,
+                Security::Version1 => panic!("version 1"),
+            })
+            .collect();
         assert_eq!(got, keys);
         let one_short = BridgeParams { link: LinkParams { key_files: files[..1].to_vec(), allow_version_1: false }, ..p.clone() };
         assert_eq!(one_short.validate().unwrap_err().key, "link.key_files");

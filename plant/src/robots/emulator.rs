@@ -625,8 +625,10 @@ mod tests {
 
     #[test]
     fn encoders_and_ir_report_what_the_robots_do() {
-        let cfg =
-            EmulatorConfig { robots: vec![RobotSpec { id: 1, port: 1, start_m: 0.0, key_file: None }, RobotSpec { id: 2, port: 2, start_m: 0.18, key_file: None }], ..Default::default() };
+        let cfg = EmulatorConfig {
+            robots: vec![RobotSpec { id: 1, port: 1, start_m: 0.0, key_file: None }, RobotSpec { id: 2, port: 2, start_m: 0.18, key_file: None }],
+            ..Default::default()
+        };
         let mut e = Emulator::new(cfg).unwrap();
         e.set_connected(1, true);
         drive(&mut e, 250, 1.0);

@@ -60,7 +60,8 @@ impl LinkKey {
         }
         let mut key = [0; KEY_BYTES];
         for (i, byte) in key.iter_mut().enumerate() {
-            *byte = u8::from_str_radix(&text[2 * i..2 * i + 2], 16).map_err(|_| format!("`{}` at character {} is no hexadecimal byte", &text[2 * i..2 * i + 2], 2 * i + 1))?;
+            *byte = u8::from_str_radix(&text[2 * i..2 * i + 2], 16)
+                .map_err(|_| format!("`{}` at character {} is no hexadecimal byte", &text[2 * i..2 * i + 2], 2 * i + 1))?;
         }
         Ok(Self(key))
     }
@@ -268,7 +269,9 @@ impl LinkEnd {
     /// The robot's end and the HELLO it sends first (with a fresh challenge in version 2).
     pub fn robot(security: Security, hello: super::protocol::Hello) -> (Self, Vec<u8>) {
         match &security {
-            Security::Version1 => (Self { side: Side::Robot, security, state: State::Open, counters: LinkCounters::default() }, Frame::Hello(hello).encode_v1()),
+            Security::Version1 => {
+                (Self { side: Side::Robot, security, state: State::Open, counters: LinkCounters::default() }, Frame::Hello(hello).encode_v1())
+            }
             Security::Version2(key) => {
                 let challenge = random();
                 let hello = Frame::Hello(super::protocol::Hello { challenge, ..hello }).encode_v2(0, |signed| tag(&key.0, &[signed]));

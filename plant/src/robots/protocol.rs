@@ -108,9 +108,13 @@ pub enum Frame {
     Hello(Hello),
     Telemetry(Telemetry),
     Command(Command),
-    Heartbeat { seq: u32 },
+    Heartbeat {
+        seq: u32,
+    },
     /// Version 2, PC to robot: the answer to HELLO's challenge, with the PC's own.
-    Auth { challenge: [u8; NONCE] },
+    Auth {
+        challenge: [u8; NONCE],
+    },
 }
 
 const HELLO: u8 = 1;
