@@ -26,5 +26,5 @@ platoon_recorder:
     discovery_period_s: 0.2
     # Period of the counters on `/diagnostics`. Range: (0, 3600] s.
     diagnostics_period_s: 1.0
-    # How volatile topics are read: `best_effort` (the recorder never sets a writer's pace: killed, stopped or slow, it cannot hold a run back; what never arrives is counted, and a recording with such gaps ends with an error) or `offered` (as the topic is offered: a reliable writer waits for the recorder, so that `bag play --rate 0` copies every message; a recorder that stops answering then holds such writers back, up to the 50 s participant lease of DDS). Range: one of best_effort, offered.
-    reliability: "best_effort"
+    # How volatile topics are read: `offered` (as the topic is offered, as `ros2 bag record` does: a reliable writer resends what the recorder missed and waits for it, so that `bag play --rate 0` copies every message; a recorder that is killed or stops answering then holds such writers back, up to the 50 s participant lease of DDS) or `best_effort` (the recorder never sets a writer's pace; what it misses after a writer's first message is counted, and a recording with such gaps ends with an error; what a writer sent before the recorder could read it is not recorded; `platoon run` records so, holding its first step until the recorder has it). Range: one of offered, best_effort.
+    reliability: "offered"

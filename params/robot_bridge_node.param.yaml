@@ -71,3 +71,10 @@ robot_bridge_node:
       enabled: false
       # After the physics command of a step, wait this long for its residual, then apply the physics command alone and count it (in real time, at the latest at the step's deadline). Range: (0, 3600] s.
       timeout_s: 0.03
+    safety:
+      # The gap to the vehicle ahead that the braking rule keeps (position difference). Range: [0.01, 1000] m.
+      gap_min_m: 0.15
+      # The hardest braking the vehicles can do: the rule brakes up to it, never beyond. Range: [1, 15] m/s^2.
+      max_decel_mps2: 2.0
+    # The robots' speed lag as the braking rule models it (a first-order lag; a Zumo settles within about 40 ms of a new duty). Range: (0, 1] s.
+    safety_lag_s: 0.05

@@ -66,7 +66,7 @@ sim_node:
       # d_min the gaps are counted against (`below_gap_min`): the MPC's, which `platoon run` copies here unless given. Range: [0, 1000] m.
       gap_min_m: 5.0
       safety:
-        # The gap to the vehicle ahead that the braking rule keeps (position difference). Range: [0.5, 1000] m.
+        # The gap to the vehicle ahead that the braking rule keeps (position difference). Range: [0.01, 1000] m.
         gap_min_m: 2.0
         # The hardest braking the vehicles can do: the rule brakes up to it, never beyond. Range: [1, 15] m/s^2.
         max_decel_mps2: 8.0

@@ -192,14 +192,14 @@ fn record_play_record_keeps_every_message_byte_for_byte_and_a_killed_recorder_le
     let [a_q, b_q, c_q, d_q, e_q, f_q] = [&a, &b, &c, &d, &e, &f].map(|p| quote(p.to_str().unwrap()));
     let f_log = quote(dir.join("f.log").to_str().unwrap());
     // A: a PERL run. B: a standalone recorder while A plays in lockstep (rate 0, each
-    // message acknowledged by the recorder, which reads as offered). C: a recorder flushing
-    // every 0.1 s, killed with SIGKILL while A plays at its recorded speed. D: a recorder of
-    // two topics while A's state plays renamed, with /clock from the bag's times. E: A's
-    // state played in a loop until SIGINT. F: E into a recorder reading best effort.
+    // message acknowledged). C: a recorder flushing every 0.1 s, killed with SIGKILL while
+    // A plays at its recorded speed. D: a recorder of two topics while A's state plays
+    // renamed, with /clock from the bag's times. E: A's state played in a loop until
+    // SIGINT. F: E into a recorder reading best effort.
     let script = format!(
         r#"
 "$BIN/platoon" run --controller perl --set sim_node.sim.steps=40 --record {a_q} >/dev/null || exit 11
-"$BIN/platoon_recorder" --ros-args -p output:={b_q} -p reliability:=offered &
+"$BIN/platoon_recorder" --ros-args -p output:={b_q} &
 REC=$!
 "$BIN/platoon" bag play {a_q} --rate 0 --wait-for-subscribers 20 || exit 12
 sleep 0.5
@@ -212,22 +212,22 @@ PLAY=$!
 sleep 2.5
 kill -KILL $REC
 wait $PLAY || exit 14
-"$BIN/platoon_recorder" --ros-args -p output:={d_q} -p "topics:=[/replayed/state, /clock]" -p reliability:=offered &
+"$BIN/platoon_recorder" --ros-args -p output:={d_q} -p "topics:=[/replayed/state, /clock]" &
 REC=$!
 "$BIN/platoon" bag play {a_q} --rate 0 --topics /platoon/state --remap /platoon/state:=/replayed/state --clock --wait-for-subscribers 20 || exit 15
 sleep 0.5
 kill -TERM $REC
 wait $REC || exit 16
-"$BIN/platoon_recorder" --ros-args -p output:={e_q} -p "topics:=[/platoon/state]" -p reliability:=offered &
+"$BIN/platoon_recorder" --ros-args -p output:={e_q} -p "topics:=[/platoon/state]" &
 REC=$!
 timeout -k 5 -s INT 2 "$BIN/platoon" bag play {a_q} --loop --rate 0 --topics /platoon/state --wait-for-subscribers 20
 [ $? -eq 124 ] || exit 17
 sleep 0.5
 kill -INT $REC
 wait $REC || exit 18
-# F: the same flood into a recorder reading best effort, as by default: what it misses is
-# counted, and the recording ends with an error.
-"$BIN/platoon_recorder" --ros-args -p output:={f_q} -p "topics:=[/platoon/state]" 2> {f_log} &
+# F: the same flood into a recorder reading best effort: what it misses is counted, and
+# the recording ends with an error.
+"$BIN/platoon_recorder" --ros-args -p output:={f_q} -p "topics:=[/platoon/state]" -p reliability:=best_effort 2> {f_log} &
 REC=$!
 timeout -k 5 -s INT 2 "$BIN/platoon" bag play {a_q} --loop --rate 0 --topics /platoon/state --wait-for-subscribers 20
 sleep 0.5
@@ -425,7 +425,7 @@ fn play_waits_for_a_recorder_started_just_before_and_plays_the_part_asked_for() 
     let script = format!(
         r#"
 "$BIN/platoon" run --controller perl --set sim_node.sim.steps=40 --record {a_q} >/dev/null || exit 11
-"$BIN/platoon_recorder" --ros-args -p output:={b_q} -p reliability:=offered &
+"$BIN/platoon_recorder" --ros-args -p output:={b_q} &
 REC=$!
 "$BIN/platoon" bag play {a_q} --rate 0 || exit 12
 sleep 0.5

@@ -631,3 +631,54 @@ fn platoon_run_drives_emulated_robots() {
     assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("drop --reference"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The braking rule on the robots: every follower held to at least 0.5 m/s (an MPC bound
+/// set so) at a 0.6 m/s reference, and robot 1's battery losing 3.5 V at 2 s so that it
+/// slows. The rule lowers what would run a robot into the one ahead, in one process and
+/// over DDS and TCP: the fronts stay 0.127 m apart against 0.109 m with the rule's minimum
+/// at the lowest the parameter takes (a robot is 0.10 m long). Over DDS in real time the
+/// rule, working on odometry that lags, brakes but lets the fronts come to 0.100-0.104 m
+/// against its 0.15 m.
+#[test]
+fn the_braking_rule_keeps_robots_forced_too_fast_off_the_one_ahead() {
+    let dir = common::scratch("robots-braking");
+    let emulator = dir.join("weak.yaml");
+    std::fs::write(
+        &emulator,
+        "robots:\n  - {id: 1, port: 0, start_m: 0.6}\n  - {id: 2, port: 0, start_m: 0.3}\n  - {id: 3, port: 0, start_m: 0.0}\n\
+         disturbances:\n  - {kind: battery_drop, at_s: 2.0, drop_v: 3.5, robot: 1}\n",
+    )
+    .unwrap();
+    let params = common::repo().join("params/robots_platoon.yaml");
+    // The run's bag, and the smallest distance between the fronts of two robots in it [m]
+    // (the metrics' gaps include the first robot's to the reference's virtual leader).
+    let run = |name: &str, extra: &[&str], over_dds: bool| -> (f64, String) {
+        let bag = dir.join(format!("{name}.mcap"));
+        let mut args: Vec<&str> = vec!["run", "--plant", "robots", "--emulator", emulator.to_str().unwrap(), "--params", params.to_str().unwrap()];
+        let reference =
+            ["robot_bridge_node.reference.laps=0.8", "robot_bridge_node.reference.target_speed_mps=0.6", "robot_bridge_node.reference.acceleration_mps2=2.0"];
+        for set in reference.iter().chain(&["platoon_mpc_node.speed_min_mps=0.5"]) {
+            args.extend(["--set", set]);
+        }
+        args.extend(["--record", bag.to_str().unwrap()]);
+        args.extend(extra);
+        if !over_dds {
+            args.insert(1, "--in-process");
+        }
+        let out =
+            if over_dds { common::isolated(108, &common::bin("platoon"), &args) } else { Command::new(common::bin("platoon")).args(&args).output().unwrap() };
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(out.status.success(), "{err}");
+        let states = platoon_bag::Bag::open(&bag).unwrap().decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap();
+        assert!(states.len() > 100, "{} states", states.len());
+        let closest = states.iter().flat_map(|s| s.vehicles.windows(2).map(|w| w[0].position_m - w[1].position_m)).fold(f64::INFINITY, f64::min);
+        (closest, err)
+    };
+    let (kept, _) = run("kept", &[], false);
+    let (without, _) = run("without", &["--set", "robot_bridge_node.safety.gap_min_m=0.01"], false);
+    assert!(kept > 0.12 && kept > without + 0.01, "{kept} m with the rule, {without} m without");
+    let (over_dds, err) = run("dds", &[], true);
+    assert!(over_dds > 0.08, "{over_dds} m");
+    assert!(err.contains("the bridge braked (up to 2 m/s^2)"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

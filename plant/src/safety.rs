@@ -23,7 +23,7 @@ use crate::vehicle::VehicleKinematics;
 #[serde(default, deny_unknown_fields)]
 pub struct SafetyParams {
     /// The gap to the vehicle ahead that the braking rule keeps (position difference).
-    #[schemars(range(min = 0.5, max = 1000.0), extend("x-unit" = "m"))]
+    #[schemars(range(min = 0.01, max = 1000.0), extend("x-unit" = "m"))]
     pub gap_min_m: f64,
     /// The hardest braking the vehicles can do: the rule brakes up to it, never beyond.
     #[schemars(range(min = 1.0, max = 15.0), extend("x-unit" = "m/s^2"))]

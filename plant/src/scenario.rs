@@ -16,6 +16,13 @@ pub struct Track {
     pub acceleration_mps2: Vec<f64>,
 }
 
+impl Track {
+    /// Position, speed and acceleration at step `k`, which the track must reach.
+    pub fn at(&self, k: usize) -> crate::vehicle::VehicleKinematics {
+        crate::vehicle::VehicleKinematics { position_m: self.position_m[k], speed_mps: self.speed_mps[k], acceleration_mps2: self.acceleration_mps2[k] }
+    }
+}
+
 /// The reference of a whole platoon: the leader (not controlled) and the followers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Scenario {

@@ -123,11 +123,7 @@ impl SimCore {
                 format!("[1, {available}] for a reference of {} rows and preview_steps {} (0 = all)", scenario.len(), params.preview_steps),
             ));
         }
-        let vehicles = scenario
-            .followers
-            .iter()
-            .map(|t| VehicleKinematics { position_m: t.position_m[0], speed_mps: t.speed_mps[0], acceleration_mps2: t.acceleration_mps2[0] })
-            .collect();
+        let vehicles = scenario.followers.iter().map(|t| t.at(0)).collect();
         let start_speed: Vec<f64> = scenario.followers.iter().map(|t| t.speed_mps[0]).collect();
         Ok(Self {
             noise: NumpyLegacyNormal::new(params.seed),
@@ -214,8 +210,7 @@ impl SimCore {
 
     /// The leader now, as the braking rule sees the vehicle ahead of the first follower.
     fn leader_now(&self) -> VehicleKinematics {
-        let (l, k) = (&self.scenario.leader, self.step as usize);
-        VehicleKinematics { position_m: l.position_m[k], speed_mps: l.speed_mps[k], acceleration_mps2: l.acceleration_mps2[k] }
+        self.scenario.leader.at(self.step as usize)
     }
 
     /// The followers now, as the braking rule sees them.

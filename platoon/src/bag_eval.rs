@@ -133,6 +133,9 @@ pub struct BagEvaluation {
     /// Why the bag does not read to its end (unfinished or truncated: the metrics are those
     /// of what it holds).
     pub finding: Option<platoon_bag::Finding>,
+    /// Steps from 0 to the last recorded one without a state in the bag: a recording that
+    /// began late or lost messages (the metrics are those of the steps it holds).
+    pub missing_steps: u64,
 }
 
 /// Follower-steps whose applied command, as the next state carries it, is below the MPC's
@@ -190,7 +193,10 @@ fn learner_stats(record: &RunRecord) -> Option<LearnerStats> {
 /// The metrics a run printed, from its bag.
 pub fn evaluate(bag: &Bag, window: MetricWindow) -> anyhow::Result<BagEvaluation> {
     let run = RecordedRun::from_bag(bag)?;
+    let steps: std::collections::BTreeSet<u64> = run.record.states.iter().map(|s| s.step).collect();
+    let missing_steps = steps.last().map_or(0, |last| last + 1 - steps.len() as u64);
     Ok(BagEvaluation {
+        missing_steps,
         file: bag.path.display().to_string(),
         steps: run.record.states.len(),
         metrics: metrics::evaluate(&run.record.states, &run.scenario, window),
@@ -405,6 +411,7 @@ mod tests {
     fn evaluation(file: &str, cae_p: f64) -> BagEvaluation {
         let total = ErrorMetrics { cae_p, cae_v: 10.0, max_e_p: 1.0, max_e_v: 1.0, mse_p: 0.1, mse_v: 0.1 };
         BagEvaluation {
+            missing_steps: 0,
             file: file.into(),
             steps: 100,
             metrics: RunMetrics {

@@ -675,6 +675,12 @@ pub async fn run_dds(
                 format!("topic_regex:={}", serde_json::to_string(&own)?),
                 "-p".to_owned(),
                 format!("overwrite:={overwrite}"),
+                // Best effort, so that a recorder killed or stalled cannot hold the run's
+                // writers back: the first step waits until it has that step's messages
+                // ([`FirstStep`]), it counts the gaps after, and the bag is checked against
+                // what this launcher took.
+                "-p".to_owned(),
+                "reliability:=best_effort".to_owned(),
             ]);
             Some(joined(join(RECORDER_NODE, args, domain)?.await?).0)
         }

@@ -149,11 +149,11 @@ enum BagCmd {
         /// Log messages at /clock time, as nodes under use_sim_time see it.
         #[arg(long)]
         use_sim_time: bool,
-        /// Read reliable topics reliably, as offered: writers then wait for the recorder
-        /// (`bag play --rate 0` copies every message), and one that stops answering holds
-        /// them back. By default the recorder reads best effort and never sets a run's pace.
+        /// Read volatile topics best effort: the recorder never sets a writer's pace (killed
+        /// or stalled, it cannot hold a run back); what it misses is counted and fails the
+        /// recording. By default it reads as the topics are offered.
         #[arg(long)]
-        reliable: bool,
+        best_effort: bool,
     },
     /// Duration, topics with types, counts and rates, like `ros2 bag info`.
     Info { file: PathBuf },
@@ -684,7 +684,7 @@ fn run() -> anyhow::Result<()> {
             max_bag_duration,
             compression_format,
             use_sim_time,
-            reliable,
+            best_effort,
         }) => {
             if topics.is_empty() && !all && regex.is_none() {
                 anyhow::bail!("name the topics to record, or give -a (every topic) or -e REGEX");
@@ -708,7 +708,7 @@ fn run() -> anyhow::Result<()> {
                 CompressionFormat::None => "none",
             };
             params.push(format!("compression:={compression}"));
-            params.push(format!("reliability:={}", if reliable { "offered" } else { "best_effort" }));
+            params.push(format!("reliability:={}", if best_effort { "best_effort" } else { "offered" }));
             let mut command = std::process::Command::new(platoon::launch::node_binary(platoon::nodes::RECORDER_NODE)?);
             command.arg("--ros-args");
             for p in params {
@@ -807,6 +807,11 @@ fn run() -> anyhow::Result<()> {
                     "the bags differ in length ({}), so their metrics do not compare; --allow-different-lengths compares them anyway",
                     lengths.join(", ")
                 );
+            }
+            for e in evals.iter().filter(|e| e.missing_steps > 0) {
+                let text =
+                    format!("{}: {} of the steps up to its last have no state: the metrics are those of the {} it holds", e.file, e.missing_steps, e.steps);
+                node_runtime::log::console(node_runtime::log::LogLevel::Warn, "bag eval", &text);
             }
             if json {
                 println!("{}", serde_json::to_string(&evals)?);

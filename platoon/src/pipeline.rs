@@ -148,7 +148,7 @@ pub fn run_robots(bridge: &BridgeParams, emulator: EmulatorConfig, mpc: MpcCore,
     let scenario = bridge.scenario()?;
     let residual = ResidualParams { enabled: learner.is_some(), ..bridge.residual.clone() };
     let mut arbiter = StepArbiter::new(bridge.timing.clone(), residual, ids.len(), bridge.control_period_s)?;
-    let mut core = BridgeCore::new(&bridge.robot_start_m);
+    let mut core = BridgeCore::new(bridge)?;
     let mut controller = Cores { mpc, learner };
     let mut record = RunRecord::default();
     let dt = bridge.control_period_s;
@@ -160,7 +160,7 @@ pub fn run_robots(bridge: &BridgeParams, emulator: EmulatorConfig, mpc: MpcCore,
         let now_s = k as f64 * dt;
         let speeds: Vec<f64> = state.vehicles.iter().map(|v| v.speed_mps).collect();
         let applied = arbitrate(&mut arbiter, k as u64, now_s, now_s + dt, &solution, residual, &speeds)?;
-        let speeds = core.apply(&applied.physics_mps, applied.residual_mps.as_deref());
+        let speeds = core.apply(&state.vehicles, &applied.physics_mps, applied.residual_mps.as_deref());
         for (&id, &speed) in ids.iter().zip(speeds) {
             let d = duty(&bridge.motor, speed);
             robots.command(id, Command { seq: k as u32 + 1, mode: MotorMode::Duty, left: d, right: d, watchdog_ms: bridge.watchdog_ms });

@@ -2,11 +2,12 @@
 //! period it publishes the platoon state (odometry from each robot's telemetry, the IR gap,
 //! stale flags) and the reference; the plant's step arbiter, as in `sim_node`, decides what
 //! the period applies (the physics command plus the residual when enabled; without a
-//! command the last one held, then ramped down), and the bridge turns each speed into a
-//! motor duty with equation (29) and sends it. Each robot has its own connection task, so a
-//! slow or lost robot never holds up the others; a lost robot is reconnected with backoff
-//! and marked stale meanwhile. The links speak PROTOCOL.md's version 2, authenticated with
-//! each robot's key, unless `link.allow_version_1` allows the unauthenticated version 1.
+//! command the last one held, then ramped down), the braking rule lowers what would close
+//! a gap, and the bridge turns each speed into a motor duty with equation (29) and sends
+//! it. Each robot has its own connection task, so a slow or lost robot never holds up the
+//! others; a lost robot is reconnected with backoff and marked stale meanwhile. The links
+//! speak PROTOCOL.md's version 2, authenticated with each robot's key, unless
+//! `link.allow_version_1` allows the unauthenticated version 1.
 //! Run as `robot_bridge_node --ros-args --params-file FILE`.
 
 use std::sync::{Arc, Mutex};
@@ -218,6 +219,7 @@ async fn main() -> anyhow::Result<()> {
         LinkSetupError::Key { .. } => set.blame(Some("link.key_files"), &e),
     })?;
     let scenario = params.scenario().context("the robots' reference")?;
+    let mut core = BridgeCore::new(&params).map_err(|e| set.blame(Some(&e.key), &e))?;
     let steps = params.steps() as u64;
     let mut node = RosNode::start(args, set, &params)?;
     let state_pub = node.publisher::<PlatoonState>("platoon/state", TopicKind::Data)?;
@@ -274,23 +276,25 @@ async fn main() -> anyhow::Result<()> {
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut arbiter = StepArbiter::new(params.timing.clone(), params.residual.clone(), robots.len(), params.control_period_s)?;
     let mut stale_states = 0u64;
-    let mut core = BridgeCore::new(&params.robot_start_m);
     let mut seq = 0u32;
     let stale_after = Duration::from_secs_f64(params.stale_after_s);
     let motor_command = |seq: u32, duty: i16| Frame::Command(Command { seq, mode: MotorMode::Duty, left: duty, right: duty, watchdog_ms: params.watchdog_ms });
     let origin = Instant::now();
     let now_s = || origin.elapsed().as_secs_f64();
+    // Each robot from its latest telemetry, stale where that is older than stale_after_s.
+    let observe = |core: &BridgeCore| {
+        let statuses: Vec<_> = robots.iter().map(|r| r.status.lock().expect("status lock")).collect();
+        let views: Vec<(Option<&Odometry>, bool)> =
+            statuses.iter().map(|s| (s.odometry.as_ref(), s.connected && s.telemetry_at.is_some_and(|t| t.elapsed() <= stale_after))).collect();
+        core.vehicles(&views)
+    };
     // The robots are driven until the last step, or until the node's DDS ends.
     let drive = async {
         for k in 0..steps {
             ticker.tick().await;
             let stamp = node.now();
             let header = Header { stamp, frame_id: "ring".into() };
-            let statuses: Vec<_> = robots.iter().map(|r| r.status.lock().expect("status lock")).collect();
-            let views: Vec<(Option<&Odometry>, bool)> =
-                statuses.iter().map(|s| (s.odometry.as_ref(), s.connected && s.telemetry_at.is_some_and(|t| t.elapsed() <= stale_after))).collect();
-            let vehicles = core.vehicles(&views);
-            drop(statuses);
+            let vehicles = observe(&core);
             stale_states += vehicles.iter().filter(|v| v.stale).count() as u64;
             let speeds: Vec<f64> = vehicles.iter().map(|v| v.speed_mps).collect();
             node.publish_reliably(&reference_pub, "platoon/reference", scenario.reference(k, params.reference.preview_steps, header.clone())).await?;
@@ -331,16 +335,29 @@ async fn main() -> anyhow::Result<()> {
                 }
             };
             seq = seq.wrapping_add(1);
-            let speeds = core.apply(&applied.physics_mps, applied.residual_mps.as_deref());
+            let braked = core.safety_interventions();
+            // The braking rule on the robots as they are now, up to a period after the state.
+            let now = observe(&core);
+            let speeds = core.apply(&now, &applied.physics_mps, applied.residual_mps.as_deref());
             for (robot, &speed) in robots.iter().zip(speeds) {
                 robot.send(motor_command(seq, duty(&params.motor, speed)));
+            }
+            if braked == 0 && core.safety_interventions() > 0 {
+                let p = core.safety();
+                node.log(
+                    LogLevel::Warn,
+                    &format!(
+                        "step {k}: a command would have closed a gap below {} m: the bridge braked (up to {} m/s^2); every such step is counted as safety_braking",
+                        p.gap_min_m, p.max_decel_mps2
+                    ),
+                );
             }
             let notices = arbiter.take_notices();
             for n in &notices {
                 node.log(if n.warning { LogLevel::Warn } else { LogLevel::Info }, &format!("step {}: {}", n.step, n.text));
             }
             if !notices.is_empty() || k % 25 == 0 || k + 1 == steps {
-                diag.async_publish(status(&name, node.now(), &robots, &arbiter.counters, stale_states)).await.ok();
+                diag.async_publish(status(&name, node.now(), &robots, &arbiter.counters, stale_states, core.safety_interventions())).await.ok();
             }
         }
         anyhow::Ok(())
@@ -353,9 +370,12 @@ async fn main() -> anyhow::Result<()> {
     seq = seq.wrapping_add(1);
     robots.iter().for_each(|r| r.send(motor_command(seq, 0)));
     tokio::time::sleep(period).await;
-    diag.async_publish(status(&name, node.now(), &robots, &arbiter.counters, stale_states)).await.ok();
+    diag.async_publish(status(&name, node.now(), &robots, &arbiter.counters, stale_states, core.safety_interventions())).await.ok();
     let counters: Vec<String> = arbiter.counters.values().iter().map(|(k, v)| format!("{k} {v}")).collect();
-    node.log(LogLevel::Info, &format!("run complete: {steps} steps; {}, stale_states {stale_states}", counters.join(", ")));
+    node.log(
+        LogLevel::Info,
+        &format!("run complete: {steps} steps; {}, stale_states {stale_states}, safety_braking {}", counters.join(", "), core.safety_interventions()),
+    );
     tokio::time::sleep(Duration::from_secs_f64(params.timing.linger_s)).await;
     if arbiter.counters.commands_applied == 0 {
         bail!("no command was applied in {steps} steps: is platoon_mpc_node running?");
@@ -363,9 +383,10 @@ async fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-fn status(name: &str, stamp: platoon_msgs::Time, robots: &[Robot], c: &StepCounters, stale_states: u64) -> DiagnosticArray {
+fn status(name: &str, stamp: platoon_msgs::Time, robots: &[Robot], c: &StepCounters, stale_states: u64, safety_braking: u64) -> DiagnosticArray {
     let mut values: Vec<(String, String)> = c.values().into_iter().map(|(k, v)| (k.to_owned(), v)).collect();
     values.push(("stale_states".into(), stale_states.to_string()));
+    values.push(("safety_braking".into(), safety_braking.to_string()));
     let mut down = Vec::new();
     for (i, r) in robots.iter().enumerate() {
         let s = r.status.lock().expect("status lock");

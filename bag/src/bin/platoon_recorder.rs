@@ -1,10 +1,10 @@
 //! `platoon_recorder`: records topics to a rosbag2-compatible MCAP bag, as
 //! `ros2 bag record` does, storing the bytes it receives. Run as
 //! `platoon_recorder --ros-args -p output:=bags/run.mcap [-p topics:="[platoon/state]"]`;
-//! SIGINT or SIGTERM ends the recording and writes the summary. By default it reads
-//! volatile topics best effort, so that it never sets the pace of a run (a recorder killed
-//! or stalled cannot hold the writers back), and counts what never arrived; a recording
-//! with such gaps ends with an error.
+//! SIGINT or SIGTERM ends the recording and writes the summary. With `reliability:
+//! best_effort` (as `platoon run` starts it) it reads volatile topics best effort, so that
+//! it never sets the pace of a run (a recorder killed or stalled cannot hold the writers
+//! back), and counts what never arrived; a recording with such gaps ends with an error.
 
 use std::collections::BTreeSet;
 use std::time::{Duration, SystemTime};

@@ -3,8 +3,9 @@
 //! reference the robots follow around the ring.
 
 use crate::arbiter::{ResidualParams, TimingMode, TimingParams};
+use crate::safety::{Follower, SafetyLayer, SafetyParams};
 use crate::scenario::{Scenario, ScenarioError};
-use crate::vehicle::MotorModel;
+use crate::vehicle::{MotorModel, VehicleKinematics};
 use param_schema::RangeError;
 use platoon_msgs::VehicleState;
 use schemars::JsonSchema;
@@ -142,6 +143,14 @@ pub struct BridgeParams {
     pub timing: TimingParams,
     /// The learned residual, as in `sim_node`.
     pub residual: ResidualParams,
+    /// The braking rule every command sent passes, as in `sim_node`, on the robots'
+    /// odometry; ahead of the first robot is the last one, a lap on. Positions are the
+    /// robots' fronts: `gap_min_m` includes a robot's length (0.10 m).
+    pub safety: SafetyParams,
+    /// The robots' speed lag as the braking rule models it (a first-order lag; a Zumo
+    /// settles within about 40 ms of a new duty).
+    #[schemars(range(max = 1.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
+    pub safety_lag_s: f64,
 }
 
 impl Default for BridgeParams {
@@ -161,6 +170,8 @@ impl Default for BridgeParams {
             link: LinkParams::default(),
             timing: TimingParams { mode: TimingMode::RealTime, startup_timeout_s: 30.0, ..TimingParams::default() },
             residual: ResidualParams { enabled: false, timeout_s: 0.03 },
+            safety: SafetyParams { gap_min_m: 0.15, max_decel_mps2: 2.0 },
+            safety_lag_s: 0.05,
         }
     }
 }
@@ -328,17 +339,33 @@ impl Odometry {
 }
 
 /// The state-and-command bookkeeping of the bridge, apart from time and the wire: it
-/// remembers what each robot was told, to report it in the next state.
+/// remembers what each robot was told, to report it in the next state, and passes every
+/// command through the braking rule.
 #[derive(Debug, Clone)]
 pub struct BridgeCore {
     start_m: Vec<f64>,
     applied_mps: Vec<f64>,
     applied_residual_mps: Vec<f64>,
+    safety: SafetyLayer,
+    /// The ring's length [m]: the last robot is this much ahead of the first.
+    lap_m: f64,
+    lag_s: f64,
+    period_s: f64,
 }
 
 impl BridgeCore {
-    pub fn new(start_m: &[f64]) -> Self {
-        Self { start_m: start_m.to_vec(), applied_mps: vec![0.0; start_m.len()], applied_residual_mps: vec![0.0; start_m.len()] }
+    /// For the robots of `params` on its ring.
+    pub fn new(params: &BridgeParams) -> Result<Self, RangeError> {
+        let n = params.robot_start_m.len();
+        Ok(Self {
+            start_m: params.robot_start_m.clone(),
+            applied_mps: vec![0.0; n],
+            applied_residual_mps: vec![0.0; n],
+            safety: SafetyLayer::new(params.safety).map_err(|e| RangeError { key: format!("safety.{}", e.key), ..e })?,
+            lap_m: params.track.length_m(),
+            lag_s: params.safety_lag_s,
+            period_s: params.control_period_s,
+        })
     }
 
     /// The vehicles of this period's state, from each robot's odometry (none before its
@@ -362,14 +389,35 @@ impl BridgeCore {
             .collect()
     }
 
-    /// The speed each robot is told: the physics command plus the residual (none: zero).
-    pub fn apply(&mut self, physics_mps: &[f64], residual_mps: Option<&[f64]>) -> &[f64] {
-        for i in 0..self.applied_mps.len() {
-            let r = residual_mps.map_or(0.0, |r| r[i]);
-            self.applied_mps[i] = physics_mps[i] + r;
-            self.applied_residual_mps[i] = r;
-        }
+    /// The speed each robot is told, the robots being as `vehicles` reports them: the
+    /// physics command plus the residual (none: zero), lowered by the braking rule where
+    /// it would close a gap below the rule's minimum.
+    pub fn apply(&mut self, vehicles: &[VehicleState], physics_mps: &[f64], residual_mps: Option<&[f64]>) -> &[f64] {
+        let residual: Vec<f64> = (0..self.applied_mps.len()).map(|i| residual_mps.map_or(0.0, |r| r[i])).collect();
+        let commands: Vec<f64> = physics_mps.iter().zip(&residual).map(|(p, r)| p + r).collect();
+        let followers: Vec<Follower> = vehicles
+            .iter()
+            .map(|v| Follower {
+                now: VehicleKinematics { position_m: v.position_m, speed_mps: v.speed_mps, acceleration_mps2: v.acceleration_mps2 },
+                tau_s: self.lag_s,
+                actuator_error_mps: v.actuator_speed_mps - v.applied_command_mps,
+            })
+            .collect();
+        // Around the ring the first robot follows the last; a robot alone follows itself.
+        let last = followers.last().map_or(VehicleKinematics { position_m: 0.0, speed_mps: 0.0, acceleration_mps2: 0.0 }, |f| f.now);
+        let ahead = VehicleKinematics { position_m: last.position_m + self.lap_m, ..last };
+        self.applied_mps = self.safety.limit(&commands, ahead, &followers, self.period_s);
+        self.applied_residual_mps = residual;
         &self.applied_mps
+    }
+
+    /// Follower-steps whose command the braking rule lowered.
+    pub fn safety_interventions(&self) -> u64 {
+        self.safety.interventions
+    }
+
+    pub fn safety(&self) -> &SafetyParams {
+        self.safety.params()
     }
 
     /// The robots were stopped.
@@ -442,6 +490,37 @@ mod tests {
         assert_eq!(bad.validate().unwrap_err().key, "robot_addresses");
         let bad = BridgeParams { timing: TimingParams { mode: TimingMode::Lockstep, ..p.timing.clone() }, ..p.clone() };
         assert_eq!(bad.validate().unwrap_err().key, "timing.mode");
+    }
+
+    #[test]
+    fn the_braking_rule_lowers_a_command_that_would_run_a_robot_into_the_one_ahead() {
+        let p = BridgeParams { robot_addresses: vec!["127.0.0.1:1".into(); 2], robot_start_m: vec![0.3, 0.0], ..Default::default() };
+        let mut core = BridgeCore::new(&p).unwrap();
+        let robot = |position_m: f64, speed_mps: f64| VehicleState {
+            id: 1,
+            position_m,
+            speed_mps,
+            acceleration_mps2: 0.0,
+            actuator_speed_mps: speed_mps,
+            applied_command_mps: speed_mps,
+            residual_mps: 0.0,
+            gap_ahead_m: f64::NAN,
+            stale: false,
+        };
+        // At the start, 0.3 m apart and at rest: the reference's speeds pass unchanged.
+        let apart = [robot(0.3, 0.0), robot(0.0, 0.0)];
+        assert_eq!(core.apply(&apart, &[0.1, 0.1], None), [0.1, 0.1]);
+        assert_eq!(core.safety_interventions(), 0);
+        // The second robot 0.16 m behind the first at 0.4 m/s while the first stands: 0.5 m/s
+        // would close the 0.15 m; the rule lowers it below what it drives now.
+        let closing = [robot(0.3, 0.0), robot(0.14, 0.4)];
+        let applied = core.apply(&closing, &[0.0, 0.5], Some(&[0.0, 0.1])).to_vec();
+        assert_eq!(applied[0], 0.0);
+        assert!(applied[1] < 0.4, "{applied:?}");
+        assert_eq!(core.safety_interventions(), 1);
+        // The state reports what was applied, and the residual as given.
+        let v = core.vehicles(&[(None, true), (None, true)]);
+        assert_eq!((v[1].applied_command_mps, v[1].residual_mps), (applied[1], 0.1));
     }
 
     #[test]
