@@ -678,9 +678,11 @@ pub async fn run_dds(
                 // Best effort, so that a recorder killed or stalled cannot hold the run's
                 // writers back: the first step waits until it has that step's messages
                 // ([`FirstStep`]), it counts the gaps after, and the bag is checked against
-                // what this launcher took.
+                // what this launcher took. Under DDS Security a best-effort reader loses
+                // what comes before it has the writer's keys, for good: the first step
+                // would be held at every start; there it reads as offered.
                 "-p".to_owned(),
-                "reliability:=best_effort".to_owned(),
+                format!("reliability:={}", if node_runtime::security::enabled() { "offered" } else { "best_effort" }),
             ]);
             Some(joined(join(RECORDER_NODE, args, domain)?.await?).0)
         }
