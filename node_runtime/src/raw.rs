@@ -121,7 +121,6 @@ pub fn passive_qos(offered: &QosProfile) -> QosProfile {
 #[derive(Debug, Default)]
 pub struct SequenceGaps {
     last: std::collections::HashMap<rustdds::GUID, i64>,
-    pub missed: u64,
 }
 
 impl SequenceGaps {
@@ -131,7 +130,6 @@ impl SequenceGaps {
         let last = self.last.entry(writer).or_insert(sequence - 1);
         let missed = (sequence - *last - 1).max(0) as u64;
         *last = (*last).max(sequence);
-        self.missed += missed;
         missed
     }
 }
@@ -147,7 +145,6 @@ mod tests {
         // Joined at 7; 9 and 10 missed; a late 8 is no gap; b has its own numbers.
         let missed: Vec<u64> = [(a, 7), (a, 8), (a, 11), (b, 1), (a, 8), (b, 2), (a, 12)].iter().map(|&(w, s)| gaps.note(w, s)).collect();
         assert_eq!(missed, [0, 0, 2, 0, 0, 0, 0]);
-        assert_eq!(gaps.missed, 2);
     }
 
     #[test]
