@@ -76,5 +76,7 @@ robot_bridge_node:
       gap_min_m: 0.15
       # The hardest braking the vehicles can do: the rule brakes up to it, never beyond. Range: [1, 15] m/s^2.
       max_decel_mps2: 2.0
-    # The robots' speed lag as the braking rule models it (a first-order lag; a Zumo settles within about 40 ms of a new duty). Range: (0, 1] s.
-    safety_lag_s: 0.05
+    # The robots' speed lag as the braking rule models it: a first-order lag in continuous time (a Zumo settles within about 40 ms of a new duty). Take it no longer than the robots' own: a shorter lag makes the rule safer, a longer one less safe. Range: (0, 1] s.
+    safety_lag_s: 0.01
+    # The longest a command takes to reach a robot (TCP, the Wi-Fi link), as the braking rule allows for it: the previous command may act this long, and the new one this much beyond the period. In one process (`--in-process`) the links are ideal. Range: [0, 1] s.
+    safety_link_delay_s: 0.01

@@ -387,20 +387,37 @@ stop $REC
 /// same run in one process, and the recording it lost fails the run.
 #[test]
 fn a_recorder_killed_mid_run_holds_nothing_back_and_changes_nothing() {
-    let dir = common::scratch("recorder-killed");
-    let set = "--controller perl --set sim_node.scenario.idm.rows=14000 --json";
+    recorder_killed_mid_run(107, "", 14000);
+}
+
+/// The same under DDS Security, where a best-effort reader loses what comes before it has
+/// the writer's keys: the plant sends its held first step again until the recorder has it.
+/// Reading reliably there, the killed recorder stalled the run as above.
+#[test]
+fn a_recorder_killed_mid_run_of_a_secured_platoon_holds_nothing_back_and_changes_nothing() {
+    recorder_killed_mid_run(131, " --secure", 6000);
+}
+
+/// `platoon run` of PERL on `rows` rows of the built-in scenario with `extra` arguments, its
+/// recorder killed once the run steps, in ROS domain `domain`.
+fn recorder_killed_mid_run(domain: u16, extra: &str, rows: usize) {
+    let dir = common::scratch(&format!("recorder-killed-{domain}"));
+    let set = format!("--controller perl --set sim_node.scenario.idm.rows={rows} --json");
     let script = format!(
         r#"cd {dir}
-"$BIN/platoon" run {set} --record run.mcap > dds.json 2> dds.err &
+"$BIN/platoon" run {set}{extra} --record run.mcap > dds.json 2> dds.err &
 L=$!
-sleep 2
+{WAIT_FOR}
+wait_for "retrain of step" dds.err
+sleep 1
 pkill -KILL -P $L -x platoon_recorde || exit 31
 wait $L
 echo $? > dds.exit
 "#,
-        dir = common::quote(dir.to_str().unwrap())
+        dir = common::quote(dir.to_str().unwrap()),
+        WAIT_FOR = common::WAIT_FOR,
     );
-    let out = common::isolated_script(107, &script);
+    let out = common::isolated_script(domain, &script);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let err = std::fs::read_to_string(dir.join("dds.err")).unwrap();
     assert_eq!(std::fs::read_to_string(dir.join("dds.exit")).unwrap().trim(), "1", "{err}");
@@ -417,7 +434,7 @@ echo $? > dds.exit
         v
     };
     let (alone, dds) = (report(&alone.stdout), report(&std::fs::read(dir.join("dds.json")).unwrap()));
-    assert_eq!(dds["steps"], 13994);
+    assert_eq!(dds["steps"], rows - 6);
     for (key, value) in alone.iter().filter(|(k, _)| !["mode", "wall_time_s", "solve_time_median_s", "solve_time_p99_s", "bag"].contains(&k.as_str())) {
         assert_eq!(&dds[key], value, "{key}");
     }

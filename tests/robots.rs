@@ -635,10 +635,9 @@ fn platoon_run_drives_emulated_robots() {
 /// The braking rule on the robots: every follower held to at least 0.5 m/s (an MPC bound
 /// set so) at a 0.6 m/s reference, and robot 1's battery losing 3.5 V at 2 s so that it
 /// slows. The rule lowers what would run a robot into the one ahead, in one process and
-/// over DDS and TCP: the fronts stay 0.127 m apart against 0.109 m with the rule's minimum
-/// at the lowest the parameter takes (a robot is 0.10 m long). Over DDS in real time the
-/// rule, working on odometry that lags, brakes but lets the fronts come to 0.100-0.104 m
-/// against its 0.15 m.
+/// over DDS and TCP in real time: the fronts stay at least its 0.15 m apart (measured
+/// 0.1501 and 0.1528), where with the rule's minimum at the lowest the parameter takes they
+/// come to 0.026 m, a collision (a robot is 0.10 m long).
 #[test]
 fn the_braking_rule_keeps_robots_forced_too_fast_off_the_one_ahead() {
     let dir = common::scratch("robots-braking");
@@ -676,9 +675,11 @@ fn the_braking_rule_keeps_robots_forced_too_fast_off_the_one_ahead() {
     };
     let (kept, _) = run("kept", &[], false);
     let (without, _) = run("without", &["--set", "robot_bridge_node.safety.gap_min_m=0.01"], false);
-    assert!(kept > 0.12 && kept > without + 0.01, "{kept} m with the rule, {without} m without");
+    // The bag's positions are whole encoder counts (0.13 mm) behind the robots'.
+    let floor_m = 0.15 - 3e-4;
+    assert!(kept >= floor_m && without < 0.1, "{kept} m with the rule, {without} m without");
     let (over_dds, err) = run("dds", &[], true);
-    assert!(over_dds > 0.08, "{over_dds} m");
+    assert!(over_dds >= floor_m, "{over_dds} m");
     assert!(err.contains("the bridge braked (up to 2 m/s^2)"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -109,7 +109,10 @@ echo "left_in_tmp $(ls "$TMPDIR" | wc -l)"
     let payloads = |bag: &str| -> Vec<Vec<u8>> {
         let Ok(bag) = platoon_bag::Bag::open(&dir.join(bag)) else { return Vec::new() };
         let Some(channel) = bag.channel_of("/platoon/state") else { return Vec::new() };
-        bag.messages.into_iter().filter(|m| m.channel == channel).map(|m| m.data).collect()
+        let mut states: Vec<Vec<u8>> = bag.messages.into_iter().filter(|m| m.channel == channel).map(|m| m.data).collect();
+        // A secured plant sends its held first step again until the recorder has it.
+        states.dedup();
+        states
     };
     let run_states = payloads("secure.mcap");
     assert_eq!(Some(run_states.len() as u64), secure["steps"].as_u64(), "the run's own recorder");

@@ -58,7 +58,7 @@ pub struct RecorderParams {
     /// DDS) or `best_effort` (the recorder never sets a writer's pace; what it misses
     /// after a writer's first message is counted, and a recording with such gaps ends with
     /// an error; what a writer sent before the recorder could read it is not recorded;
-    /// open `platoon run`s record so, holding the first step until the recorder has it).
+    /// `platoon run` records so, holding the first step until the recorder has it).
     pub reliability: ReadReliability,
 }
 

@@ -26,6 +26,8 @@ const PEERS: &str = "platoon-peers";
 /// The launcher's line to the plant once the run's observers have its first step: the plant
 /// holds that step until then (see [`Peers::cleared`]).
 pub const GO: &str = "platoon-go";
+/// How often a plant sends its held first step again [s] (see [`Peers::cleared_resending`]).
+pub const HELD_RESEND_S: f64 = 0.5;
 
 /// A participant's GUID prefix: the first 12 bytes of the GID of each of its writers.
 #[derive(Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -125,6 +127,28 @@ impl Peers {
     pub async fn cleared(&self) {
         // The sender lives in `self`: the wait ends with the go alone.
         self.cleared.subscribe().wait_for(|go| *go).await.ok();
+    }
+
+    /// [`Peers::cleared`], under DDS Security sending the held step `again` every
+    /// [`HELD_RESEND_S`] meanwhile: there a subscriber that reads best effort (the
+    /// launcher's recorder, which no writer waits for) loses for good what went out before
+    /// it had the writer's keys, and takes the next copy. The controllers answer a repeated
+    /// state with their cached reply, so the step's commands come again too (and a bag of
+    /// the run may hold the first step more than once).
+    pub async fn cleared_resending<F: std::future::Future<Output = anyhow::Result<()>>>(&self, mut again: impl FnMut() -> F) -> anyhow::Result<()> {
+        if !crate::security::enabled() {
+            self.cleared().await;
+            return Ok(());
+        }
+        let mut every = tokio::time::interval(std::time::Duration::from_secs_f64(HELD_RESEND_S));
+        // An interval's first tick is at once: the step has just gone out.
+        every.tick().await;
+        loop {
+            tokio::select! {
+                () = self.cleared() => return Ok(()),
+                _ = every.tick() => again().await?,
+            }
+        }
     }
 
     /// The launcher's side of the link of a node started with [`LINK_ENV`]: announces `me`

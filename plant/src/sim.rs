@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::arbiter::{check_speeds, SpeedsError};
 use crate::metrics::GapWatch;
 use crate::noise::NumpyLegacyNormal;
-use crate::safety::{Follower, SafetyLayer, SafetyParams};
+use crate::safety::{Follower, Lag, SafetyLayer, SafetyParams, Timing};
 use crate::scenario::Scenario;
 use crate::vehicle::{ErrorModel, MotorModel, VehicleKinematics};
 
@@ -218,7 +218,12 @@ impl SimCore {
         (0..self.vehicles.len())
             .map(|i| {
                 let v = &self.vehicles[i];
-                Follower { now: *v, tau_s: self.tau_s[i], actuator_error_mps: self.actuator_speed_mps[i] - self.applied_command_mps[i] }
+                Follower {
+                    now: *v,
+                    lag: Lag::Equation1 { tau_s: self.tau_s[i] },
+                    actuator_error_mps: self.actuator_speed_mps[i] - self.applied_command_mps[i],
+                    previous_actuator_mps: self.actuator_speed_mps[i],
+                }
             })
             .collect()
     }
@@ -236,7 +241,7 @@ impl SimCore {
         }
         let dt = self.scenario.dt_s;
         let commands: Vec<f64> = physics_mps.iter().enumerate().map(|(i, p)| p + residual_mps.map_or(0.0, |r| r[i])).collect();
-        let commands = self.safety.limit(&commands, self.leader_now(), &self.followers_now(), dt);
+        let commands = self.safety.limit(&commands, self.leader_now(), &self.followers_now(), Timing { period_s: dt, delay_s: 0.0 });
         for (i, &command) in commands.iter().enumerate() {
             // The reference code converts speed + residual to a motor command and back.
             let motor = self.params.motor;

@@ -194,8 +194,14 @@ impl FirstStep {
     }
 }
 
-/// What the bag lacks of what the launcher took (messages per topic): a recording that
-/// lost messages is incomplete, not a bag of the run.
+/// How many steps `steps` names: a step's message sent again (a held first step, a
+/// lockstep resend) counts once.
+fn distinct_steps(steps: impl Iterator<Item = u64>) -> usize {
+    steps.collect::<std::collections::BTreeSet<u64>>().len()
+}
+
+/// What the bag lacks of what the launcher took (steps with a message, per topic): a
+/// recording that lost messages is incomplete, not a bag of the run.
 fn missing_from_bag(recorded: &std::collections::BTreeMap<String, u64>, namespace: &str, taken: &[(&str, usize)]) -> Option<String> {
     let lacking: Vec<String> = taken
         .iter()
@@ -677,12 +683,11 @@ pub async fn run_dds(
                 format!("overwrite:={overwrite}"),
                 // Best effort, so that a recorder killed or stalled cannot hold the run's
                 // writers back: the first step waits until it has that step's messages
-                // ([`FirstStep`]), it counts the gaps after, and the bag is checked against
-                // what this launcher took. Under DDS Security a best-effort reader loses
-                // what comes before it has the writer's keys, for good: the first step
-                // would be held at every start; there it reads as offered.
+                // ([`FirstStep`]; under DDS Security it loses what comes before it has the
+                // writer's keys, and the plant sends the held step again), it counts the
+                // gaps after, and the bag is checked against what this launcher took.
                 "-p".to_owned(),
-                format!("reliability:={}", if node_runtime::security::enabled() { "offered" } else { "best_effort" }),
+                "reliability:=best_effort".to_owned(),
             ]);
             Some(joined(join(RECORDER_NODE, args, domain)?.await?).0)
         }
@@ -853,7 +858,11 @@ pub async fn run_dds(
                 seen.recording_error = missing_from_bag(
                     &counts,
                     namespace,
-                    &[("platoon/state", state_msgs.len()), ("platoon/physics_command", solutions.len()), ("platoon/residual", residual_msgs.len())],
+                    &[
+                        ("platoon/state", distinct_steps(state_msgs.iter().map(|s| s.step))),
+                        ("platoon/physics_command", distinct_steps(solutions.iter().map(|c| c.step))),
+                        ("platoon/residual", distinct_steps(residual_msgs.iter().map(|r| r.step))),
+                    ],
                 );
                 seen.recorded = Some(counts);
             }

@@ -5,7 +5,7 @@ use platoon_control::learner::ResidualLearner;
 use platoon_control::mpc::{MpcCore, MpcInput, MpcSolution};
 use platoon_msgs::{Header, LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, Time};
 use platoon_plant::arbiter::{Applied, Decision, ResidualParams, StepArbiter, TimingParams};
-use platoon_plant::robots::bridge::{duty, BridgeCore, BridgeParams, Odometry};
+use platoon_plant::robots::bridge::{duty, BridgeCore, BridgeParams, CommandTiming, Odometry};
 use platoon_plant::robots::emulator::{Emulator, EmulatorConfig};
 use platoon_plant::robots::protocol::{Command, MotorMode};
 use platoon_plant::SimCore;
@@ -160,7 +160,10 @@ pub fn run_robots(bridge: &BridgeParams, emulator: EmulatorConfig, mpc: MpcCore,
         let now_s = k as f64 * dt;
         let speeds: Vec<f64> = state.vehicles.iter().map(|v| v.speed_mps).collect();
         let applied = arbitrate(&mut arbiter, k as u64, now_s, now_s + dt, &solution, residual, &speeds)?;
-        let speeds = core.apply(&state.vehicles, &applied.physics_mps, applied.residual_mps.as_deref());
+        // The telemetry is of this instant, the links are ideal, and the next commands go
+        // out a period on.
+        let timing = CommandTiming { telemetry_age_s: &vec![0.0; ids.len()], period_s: dt, link_delay_s: 0.0 };
+        let speeds = core.apply(&state.vehicles, &applied.physics_mps, applied.residual_mps.as_deref(), timing);
         for (&id, &speed) in ids.iter().zip(speeds) {
             let d = duty(&bridge.motor, speed);
             robots.command(id, Command { seq: k as u32 + 1, mode: MotorMode::Duty, left: d, right: d, watchdog_ms: bridge.watchdog_ms });

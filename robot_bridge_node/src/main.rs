@@ -20,7 +20,7 @@ use node_runtime::writers::WriterPin;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_msgs::{DiagnosticArray, DiagnosticStatus, Header, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection};
 use platoon_plant::arbiter::{peers_ready, startup_failure, Decision, Peers, StepArbiter, StepCounters};
-use platoon_plant::robots::bridge::{duty, BridgeCore, BridgeParams, LinkSetupError, Odometry};
+use platoon_plant::robots::bridge::{duty, BridgeCore, BridgeParams, CommandTiming, LinkSetupError, Odometry};
 use platoon_plant::robots::link::{LinkCounters, LinkEnd, LinkError, Opened, Security};
 use platoon_plant::robots::protocol::{Command, DecodeCounters, Decoder, Frame, Hello, MotorMode};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -206,6 +206,10 @@ impl Robot {
     }
 }
 
+/// The part of a period within which the step's command is decided; the rest is for
+/// sending the duties.
+const DECIDE_WITHIN: f64 = 0.9;
+
 /// What `--help` says the node does.
 const ABOUT: &str = "drives Pololu Zumo 32U4 robots over TCP as the platoon's plant. Publishes platoon/state (from the\nrobots' odometry) and platoon/reference in real time; sends platoon/physics_command plus\nplatoon/residual to the robots' motors; reports the links on /diagnostics.";
 
@@ -281,12 +285,14 @@ async fn main() -> anyhow::Result<()> {
     let motor_command = |seq: u32, duty: i16| Frame::Command(Command { seq, mode: MotorMode::Duty, left: duty, right: duty, watchdog_ms: params.watchdog_ms });
     let origin = Instant::now();
     let now_s = || origin.elapsed().as_secs_f64();
-    // Each robot from its latest telemetry, stale where that is older than stale_after_s.
+    // Each robot from its latest telemetry, stale where that is older than stale_after_s,
+    // and how old that telemetry is [s].
     let observe = |core: &BridgeCore| {
         let statuses: Vec<_> = robots.iter().map(|r| r.status.lock().expect("status lock")).collect();
         let views: Vec<(Option<&Odometry>, bool)> =
             statuses.iter().map(|s| (s.odometry.as_ref(), s.connected && s.telemetry_at.is_some_and(|t| t.elapsed() <= stale_after))).collect();
-        core.vehicles(&views)
+        let ages_s: Vec<f64> = statuses.iter().map(|s| s.telemetry_at.map_or(0.0, |t| t.elapsed().as_secs_f64())).collect();
+        (core.vehicles(&views), ages_s)
     };
     // The robots are driven until the last step, or until the node's DDS ends.
     let drive = async {
@@ -294,19 +300,23 @@ async fn main() -> anyhow::Result<()> {
             ticker.tick().await;
             let stamp = node.now();
             let header = Header { stamp, frame_id: "ring".into() };
-            let vehicles = observe(&core);
+            let (vehicles, _) = observe(&core);
             stale_states += vehicles.iter().filter(|v| v.stale).count() as u64;
             let speeds: Vec<f64> = vehicles.iter().map(|v| v.speed_mps).collect();
-            node.publish_reliably(&reference_pub, "platoon/reference", scenario.reference(k, params.reference.preview_steps, header.clone())).await?;
-            node.publish_reliably(&state_pub, "platoon/state", PlatoonState { header, step: k, vehicles }).await?;
+            let (reference, state) = (scenario.reference(k, params.reference.preview_steps, header.clone()), PlatoonState { header, step: k, vehicles });
+            let publish = || async {
+                node.publish_reliably(&reference_pub, "platoon/reference", reference.clone()).await?;
+                node.publish_reliably(&state_pub, "platoon/state", state.clone()).await
+            };
+            publish().await?;
             if k == 0 {
-                node.peers().cleared().await;
+                node.peers().cleared_resending(publish).await?;
             }
 
             // The command of this step, until the next period begins (with a tenth of it to
             // send the duties).
             let started = now_s();
-            arbiter.begin(k, started, started + 0.9 * params.control_period_s);
+            arbiter.begin(k, started, started + DECIDE_WITHIN * params.control_period_s);
             let applied = loop {
                 match arbiter.poll(now_s(), &speeds) {
                     Decision::Wait { until_s } => {
@@ -336,9 +346,15 @@ async fn main() -> anyhow::Result<()> {
             };
             seq = seq.wrapping_add(1);
             let braked = core.safety_interventions();
-            // The braking rule on the robots as they are now, up to a period after the state.
-            let now = observe(&core);
-            let speeds = core.apply(&now, &applied.physics_mps, applied.residual_mps.as_deref());
+            // The braking rule on the robots as they are now, the commands holding until the
+            // next step's are sent at the latest.
+            let (now, ages) = observe(&core);
+            let timing = CommandTiming {
+                telemetry_age_s: &ages,
+                period_s: started + (1.0 + DECIDE_WITHIN) * params.control_period_s - now_s(),
+                link_delay_s: params.safety_link_delay_s,
+            };
+            let speeds = core.apply(&now, &applied.physics_mps, applied.residual_mps.as_deref(), timing);
             for (robot, &speed) in robots.iter().zip(speeds) {
                 robot.send(motor_command(seq, duty(&params.motor, speed)));
             }

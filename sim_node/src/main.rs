@@ -72,7 +72,7 @@ async fn run(node: &RosNode, io: &Io, sim: &mut SimCore, arbiter: &mut StepArbit
     while !sim.is_finished() {
         publish_step(node, io, sim).await?;
         if std::mem::take(&mut first) {
-            node.peers().cleared().await;
+            node.peers().cleared_resending(|| publish_step(node, io, sim)).await?;
         }
         let deadline = if real_time {
             tick += period;

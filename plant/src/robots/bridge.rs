@@ -3,7 +3,7 @@
 //! reference the robots follow around the ring.
 
 use crate::arbiter::{ResidualParams, TimingMode, TimingParams};
-use crate::safety::{Follower, SafetyLayer, SafetyParams};
+use crate::safety::{Follower, Lag, SafetyLayer, SafetyParams, Timing};
 use crate::scenario::{Scenario, ScenarioError};
 use crate::vehicle::{MotorModel, VehicleKinematics};
 use param_schema::RangeError;
@@ -147,10 +147,16 @@ pub struct BridgeParams {
     /// odometry; ahead of the first robot is the last one, a lap on. Positions are the
     /// robots' fronts: `gap_min_m` includes a robot's length (0.10 m).
     pub safety: SafetyParams,
-    /// The robots' speed lag as the braking rule models it (a first-order lag; a Zumo
-    /// settles within about 40 ms of a new duty).
+    /// The robots' speed lag as the braking rule models it: a first-order lag in continuous
+    /// time (a Zumo settles within about 40 ms of a new duty). Take it no longer than the
+    /// robots' own: a shorter lag makes the rule safer, a longer one less safe.
     #[schemars(range(max = 1.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "s"))]
     pub safety_lag_s: f64,
+    /// The longest a command takes to reach a robot (TCP, the Wi-Fi link), as the braking
+    /// rule allows for it: the previous command may act this long, and the new one this
+    /// much beyond the period. In one process (`--in-process`) the links are ideal.
+    #[schemars(range(min = 0.0, max = 1.0), extend("x-unit" = "s"))]
+    pub safety_link_delay_s: f64,
 }
 
 impl Default for BridgeParams {
@@ -171,7 +177,8 @@ impl Default for BridgeParams {
             timing: TimingParams { mode: TimingMode::RealTime, startup_timeout_s: 30.0, ..TimingParams::default() },
             residual: ResidualParams { enabled: false, timeout_s: 0.03 },
             safety: SafetyParams { gap_min_m: 0.15, max_decel_mps2: 2.0 },
-            safety_lag_s: 0.05,
+            safety_lag_s: 0.01,
+            safety_link_delay_s: 0.01,
         }
     }
 }
@@ -349,8 +356,21 @@ pub struct BridgeCore {
     safety: SafetyLayer,
     /// The ring's length [m]: the last robot is this much ahead of the first.
     lap_m: f64,
-    lag_s: f64,
-    period_s: f64,
+    lag: Lag,
+    /// The speed of full duty, the most a robot can be told [m/s].
+    full_duty_mps: f64,
+}
+
+/// When the commands of [`BridgeCore::apply`] act.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CommandTiming<'a> {
+    /// How old each robot's newest telemetry is as its command is sent [s].
+    pub telemetry_age_s: &'a [f64],
+    /// The longest until the next commands are sent [s]: the control period, or more.
+    pub period_s: f64,
+    /// The longest a command takes to reach a robot (`safety_link_delay_s`; none in one
+    /// process, whose links are ideal) [s].
+    pub link_delay_s: f64,
 }
 
 impl BridgeCore {
@@ -363,8 +383,8 @@ impl BridgeCore {
             applied_residual_mps: vec![0.0; n],
             safety: SafetyLayer::new(params.safety).map_err(|e| RangeError { key: format!("safety.{}", e.key), ..e })?,
             lap_m: params.track.length_m(),
-            lag_s: params.safety_lag_s,
-            period_s: params.control_period_s,
+            lag: Lag::FirstOrder { tau_s: params.safety_lag_s },
+            full_duty_mps: params.motor.to_speed(1.0) / 1000.0,
         })
     }
 
@@ -390,23 +410,33 @@ impl BridgeCore {
     }
 
     /// The speed each robot is told, the robots being as `vehicles` reports them: the
-    /// physics command plus the residual (none: zero), lowered by the braking rule where
-    /// it would close a gap below the rule's minimum.
-    pub fn apply(&mut self, vehicles: &[VehicleState], physics_mps: &[f64], residual_mps: Option<&[f64]>) -> &[f64] {
+    /// physics command plus the residual (none: zero), within what a duty can ask of a
+    /// robot (zero to full duty), lowered by the braking rule where it would close a gap
+    /// below the rule's minimum. The rule takes each robot at the speed of its newest
+    /// frames, moved on by the age of its telemetry, and the commands to act as `timing`
+    /// says.
+    pub fn apply(&mut self, vehicles: &[VehicleState], physics_mps: &[f64], residual_mps: Option<&[f64]>, timing: CommandTiming) -> &[f64] {
         let residual: Vec<f64> = (0..self.applied_mps.len()).map(|i| residual_mps.map_or(0.0, |r| r[i])).collect();
-        let commands: Vec<f64> = physics_mps.iter().zip(&residual).map(|(p, r)| p + r).collect();
+        // A NaN is no command: zero (f64::max gives the number).
+        let commands: Vec<f64> = physics_mps.iter().zip(&residual).map(|(p, r)| (p + r).max(0.0).min(self.full_duty_mps)).collect();
         let followers: Vec<Follower> = vehicles
             .iter()
-            .map(|v| Follower {
-                now: VehicleKinematics { position_m: v.position_m, speed_mps: v.speed_mps, acceleration_mps2: v.acceleration_mps2 },
-                tau_s: self.lag_s,
-                actuator_error_mps: v.actuator_speed_mps - v.applied_command_mps,
+            .zip(timing.telemetry_age_s)
+            .map(|(v, age_s)| {
+                let speed_mps = v.actuator_speed_mps;
+                Follower {
+                    now: VehicleKinematics { position_m: v.position_m + speed_mps * age_s, speed_mps, acceleration_mps2: v.acceleration_mps2 },
+                    lag: self.lag,
+                    actuator_error_mps: v.actuator_speed_mps - v.applied_command_mps,
+                    previous_actuator_mps: v.actuator_speed_mps,
+                }
             })
             .collect();
         // Around the ring the first robot follows the last; a robot alone follows itself.
         let last = followers.last().map_or(VehicleKinematics { position_m: 0.0, speed_mps: 0.0, acceleration_mps2: 0.0 }, |f| f.now);
         let ahead = VehicleKinematics { position_m: last.position_m + self.lap_m, ..last };
-        self.applied_mps = self.safety.limit(&commands, ahead, &followers, self.period_s);
+        let rule = Timing { period_s: timing.period_s, delay_s: timing.link_delay_s };
+        self.applied_mps = self.safety.limit(&commands, ahead, &followers, rule);
         self.applied_residual_mps = residual;
         &self.applied_mps
     }
@@ -507,20 +537,32 @@ mod tests {
             gap_ahead_m: f64::NAN,
             stale: false,
         };
-        // At the start, 0.3 m apart and at rest: the reference's speeds pass unchanged.
+        let fresh = CommandTiming { telemetry_age_s: &[0.0, 0.0], period_s: 0.08, link_delay_s: 0.01 };
+        // At the start, 0.3 m apart and at rest: the reference's speeds pass unchanged; what
+        // no duty gives is told as full duty (equation (29): 0.6404 m/s) or zero.
         let apart = [robot(0.3, 0.0), robot(0.0, 0.0)];
-        assert_eq!(core.apply(&apart, &[0.1, 0.1], None), [0.1, 0.1]);
+        assert_eq!(core.apply(&apart, &[0.1, 0.1], None, fresh), [0.1, 0.1]);
+        let told = core.apply(&apart, &[5.0, -1.0], None, fresh).to_vec();
+        assert!((told[0] - 0.6404).abs() < 1e-12 && told[1] == 0.0, "{told:?}");
         assert_eq!(core.safety_interventions(), 0);
         // The second robot 0.16 m behind the first at 0.4 m/s while the first stands: 0.5 m/s
         // would close the 0.15 m; the rule lowers it below what it drives now.
         let closing = [robot(0.3, 0.0), robot(0.14, 0.4)];
-        let applied = core.apply(&closing, &[0.0, 0.5], Some(&[0.0, 0.1])).to_vec();
+        let applied = core.apply(&closing, &[0.0, 0.5], Some(&[0.0, 0.1]), fresh).to_vec();
         assert_eq!(applied[0], 0.0);
         assert!(applied[1] < 0.4, "{applied:?}");
         assert_eq!(core.safety_interventions(), 1);
         // The state reports what was applied, and the residual as given.
         let v = core.vehicles(&[(None, true), (None, true)]);
         assert_eq!((v[1].applied_command_mps, v[1].residual_mps), (applied[1], 0.1));
+        // 0.25 m behind at 0.4 m/s, told to keep it: 32 mm in the period, 40 mm braking at
+        // 2 m/s^2 and 4 mm over the link leave more than 0.15 m; from telemetry 0.1 s old
+        // the robot is 40 mm nearer, and the rule lowers the command.
+        let behind = [robot(0.3, 0.0), robot(0.05, 0.4)];
+        assert_eq!(core.apply(&behind, &[0.0, 0.4], None, fresh)[1], 0.4);
+        let old = CommandTiming { telemetry_age_s: &[0.1, 0.1], ..fresh };
+        assert!(core.apply(&behind, &[0.0, 0.4], None, old)[1] < 0.4);
+        assert_eq!(core.safety_interventions(), 2);
     }
 
     #[test]
