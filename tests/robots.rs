@@ -636,8 +636,8 @@ fn platoon_run_drives_emulated_robots() {
 /// set so) at a 0.6 m/s reference, and robot 1's battery losing 3.5 V at 2 s so that it
 /// slows. The rule lowers what would run a robot into the one ahead, in one process and
 /// over DDS and TCP in real time: the fronts stay at least its 0.15 m apart (measured
-/// 0.1501 and 0.1528), where with the rule's minimum at the lowest the parameter takes they
-/// come to 0.026 m, a collision (a robot is 0.10 m long).
+/// 0.157 and 0.155), where with the rule's minimum at the lowest the parameter takes they
+/// come to 0.040 m, a collision (a robot is 0.10 m long).
 #[test]
 fn the_braking_rule_keeps_robots_forced_too_fast_off_the_one_ahead() {
     let dir = common::scratch("robots-braking");

@@ -9,8 +9,8 @@
 //! (`max_decel_mps2`) after, a command a period, through its lag ([`Lag`]: equation (1) as
 //! the simulated plant moves, or a first-order lag as a robot's motors answer). The vehicle
 //! ahead keeps its measured deceleration until it stops; a follower ahead, its deceleration
-//! under the command it was just given (equation (1)), or it answers that command and is
-//! then braked as the rule may brake it (first order). The actuator is taken to keep the
+//! under the command it was just given (equation (1)), or it slows at once to that command
+//! and may then stop at once (first order). The actuator is taken to keep the
 //! error it showed last (applied command against measured actuator speed). Where the
 //! smallest gap of that future falls below `gap_min_m`, the command is lowered to the
 //! largest that keeps it (or, where none does, to full braking): counted, and said once.
@@ -50,7 +50,7 @@ pub enum Lag {
     /// in steps of at most tau/4 (and at most 64 a period), braking with the limit as
     /// the mean deceleration of each period; a vehicle under it stops, never
     /// reverses. A tau below the vehicle's true one makes the rule safer, one above it less
-    /// safe. The actuator error, which changes with the speed (a robot's motors against
+    /// safe (a vehicle ahead is taken without its lag, see `Ahead::Commanded`). The actuator error, which changes with the speed (a robot's motors against
     /// equation (29)), is taken as seen or none, whichever is worse: at least none in the
     /// follower's own future, at most none where it is the vehicle ahead.
     FirstOrder { tau_s: f64 },
@@ -134,10 +134,12 @@ enum Ahead {
     /// It keeps `decel_mps2` (none where it accelerates) until it stops: the leader, a
     /// follower of equation (1).
     Keeping { now: VehicleKinematics, decel_mps2: f64 },
-    /// A first-order follower: it answers through `lag` the slower of its command and the
-    /// one before until the command surely arrived, then the command [m/s] while it
-    /// holds; then it brakes as the rule may brake it.
-    Commanded { now: VehicleKinematics, lag: Lag, arriving_mps: f64, holding_mps: f64 },
+    /// A first-order follower, taken at whichever of its lag's answers is worse for the
+    /// follower behind: at once at the slower of its speed and its command (until that
+    /// surely arrived, the slower of it and the one before, [m/s]), never faster, while
+    /// the command holds; then it may stop at once (its next command may be a stop, which a
+    /// robot's motors carry out within a few milliseconds, far harder than the rule brakes).
+    Commanded { now: VehicleKinematics, arriving_mps: f64, holding_mps: f64 },
 }
 
 impl Ahead {
@@ -173,8 +175,8 @@ impl Follower {
 
     /// This follower, given `actuator_mps` for a period of `period_s`, as the vehicle ahead
     /// of the next. Equation (1): it keeps the harder of its deceleration now and the next
-    /// step's. First order: it answers its commands through the lag while they act, and then
-    /// may be braked by the rule.
+    /// step's. First order: it slows at once to its command, never speeds up, while that
+    /// acts, and then may stop at once.
     fn ahead(&self, actuator_mps: f64, period_s: f64) -> Ahead {
         let now = self.now;
         match self.lag {
@@ -182,9 +184,7 @@ impl Follower {
                 let next = self.lag.advance(&now, actuator_mps, period_s);
                 Ahead::Keeping { now, decel_mps2: now.acceleration_mps2.min(next.acceleration_mps2) }
             }
-            Lag::FirstOrder { .. } => {
-                Ahead::Commanded { now, lag: self.lag, arriving_mps: actuator_mps.min(self.previous_actuator_mps), holding_mps: actuator_mps }
-            }
+            Lag::FirstOrder { .. } => Ahead::Commanded { now, arriving_mps: actuator_mps.min(self.previous_actuator_mps), holding_mps: actuator_mps },
         }
     }
 }
@@ -222,27 +222,22 @@ impl SafetyLayer {
         // The follower: the faster of the command and the one before until the command surely
         // arrived, the command until the next one surely arrived, then full braking. The
         // vehicle ahead (commanded): the slower until its command surely arrived, the
-        // command until its next one may arrive, then braking as the rule may brake it.
+        // command until its next one may arrive, then stopped where it is.
         let arriving = actuator_mps.max(follower.previous_actuator_mps);
         // The follower's braking commands are given every period from the first on, from
         // its state then, and act once they arrive.
-        let (mut acting, mut pending, mut ahead_braking) = (actuator_mps, None, 0.0);
+        let (mut acting, mut pending) = (actuator_mps, None);
         // The next step a command is given at, and the next a braking command surely arrived by.
         let (mut next_send, mut next_arrival) = (n, n + d);
         for k in 1..=plan.steps {
             f = follower.lag.advance(&f, if k <= d { arriving } else { acting }, plan.h_s);
             a = match *ahead {
                 Ahead::Keeping { decel_mps2, .. } => ahead_step(a, decel_mps2, plan.h_s),
-                Ahead::Commanded { lag, arriving_mps, holding_mps, .. } => {
-                    let u = if k <= d {
-                        arriving_mps
-                    } else if k <= n {
-                        holding_mps
-                    } else {
-                        ahead_braking
-                    };
-                    lag.advance(&a, u, plan.h_s)
+                Ahead::Commanded { arriving_mps, holding_mps, .. } if k <= n => {
+                    let speed_mps = a.speed_mps.min(if k <= d { arriving_mps } else { holding_mps }).max(0.0);
+                    VehicleKinematics { position_m: a.position_m + speed_mps * plan.h_s, speed_mps, acceleration_mps2: 0.0 }
                 }
+                Ahead::Commanded { .. } => VehicleKinematics { speed_mps: 0.0, acceleration_mps2: 0.0, ..a },
             };
             smallest = smallest.min(a.position_m - f.position_m);
             // A vehicle ahead that keeps its deceleration: once the follower brakes at the
@@ -262,9 +257,6 @@ impl SafetyLayer {
             if k == next_send {
                 next_send += n;
                 pending = Some((k + d, follower.lag.full_braking_actuator_mps(&self.params, &f, plan.period_s)));
-                if let Ahead::Commanded { lag, .. } = ahead {
-                    ahead_braking = lag.full_braking_actuator_mps(&self.params, &a, plan.period_s);
-                }
             }
             if let Some((arrives, u)) = pending {
                 if k >= arrives {
@@ -467,6 +459,32 @@ mod tests {
         let told = smallest_gap(0.01);
         assert!(told >= p.gap_min_m - 1e-9 && told < p.gap_min_m + 0.02, "{told}");
         assert!(smallest_gap(0.0) < p.gap_min_m - 1e-3);
+    }
+
+    /// Two robot-like followers 0.25 m apart at 0.6 m/s, stepped at 1 ms by a lag of 5 ms
+    /// (faster than the rule's 10 ms). At 0.4 s the first is told to stop and does, within
+    /// millimetres, much harder than the rule brakes; the second, told to keep 0.6 m/s, is
+    /// held 0.15 m off it by the rule, which takes a robot ahead to stop at once.
+    #[test]
+    fn a_first_order_follower_keeps_its_gap_to_one_ahead_that_stops_at_once() {
+        let p = SafetyParams { gap_min_m: 0.15, max_decel_mps2: 2.0 };
+        let (rule, truth) = (Lag::FirstOrder { tau_s: 0.01 }, Lag::FirstOrder { tau_s: 0.005 });
+        let mut layer = SafetyLayer::new(p).unwrap();
+        let mut robots = [at(0.25, 0.6), at(0.0, 0.6)];
+        let mut acting = [0.6, 0.6];
+        let mut smallest = f64::INFINITY;
+        for period in 0..40 {
+            let told = [if period < 5 { 0.6 } else { 0.0 }, 0.6];
+            let views = [0, 1].map(|i| Follower { now: robots[i], lag: rule, actuator_error_mps: 0.0, previous_actuator_mps: acting[i] });
+            acting.copy_from_slice(&layer.limit(&told, at(100.0, 0.6), &views, Timing { period_s: 0.08, delay_s: 0.0 }));
+            for _ in 0..80 {
+                robots = [0, 1].map(|i| truth.advance(&robots[i], acting[i], 0.001));
+                smallest = smallest.min(robots[0].position_m - robots[1].position_m);
+            }
+        }
+        assert!(robots.iter().all(|r| r.speed_mps.abs() < 1e-6), "{robots:?}");
+        assert!(smallest >= p.gap_min_m - 1e-9 && smallest < p.gap_min_m + 0.05, "{smallest}");
+        assert!(layer.interventions > 0);
     }
 
     #[test]
