@@ -410,15 +410,18 @@ impl BridgeCore {
     }
 
     /// The speed each robot is told, the robots being as `vehicles` reports them: the
-    /// physics command plus the residual (none: zero), within what a duty can ask of a
-    /// robot (zero to full duty), lowered by the braking rule where it would close a gap
-    /// below the rule's minimum. The rule takes each robot at the speed of its newest
+    /// physics command plus the residual (none: zero), lowered by the braking rule where
+    /// it would close a gap below the rule's minimum; the rule takes the commands within
+    /// what a duty can ask of a robot (zero to full duty). The rule takes each robot at the speed of its newest
     /// frames, moved on by the age of its telemetry, and the commands to act as `timing`
     /// says.
     pub fn apply(&mut self, vehicles: &[VehicleState], physics_mps: &[f64], residual_mps: Option<&[f64]>, timing: CommandTiming) -> &[f64] {
         let residual: Vec<f64> = (0..self.applied_mps.len()).map(|i| residual_mps.map_or(0.0, |r| r[i])).collect();
-        // A NaN is no command: zero (f64::max gives the number).
-        let commands: Vec<f64> = physics_mps.iter().zip(&residual).map(|(p, r)| (p + r).max(0.0).min(self.full_duty_mps)).collect();
+        let told: Vec<f64> = physics_mps.iter().zip(&residual).map(|(p, r)| p + r).collect();
+        // The rule works on what a duty can do (a NaN is no command: zero, f64::max gives
+        // the number); a command it keeps is reported as given.
+        let within = |c: f64| c.max(0.0).min(self.full_duty_mps);
+        let commands: Vec<f64> = told.iter().map(|&c| within(c)).collect();
         let followers: Vec<Follower> = vehicles
             .iter()
             .zip(timing.telemetry_age_s)
@@ -427,7 +430,7 @@ impl BridgeCore {
                 Follower {
                     now: VehicleKinematics { position_m: v.position_m + speed_mps * age_s, speed_mps, acceleration_mps2: v.acceleration_mps2 },
                     lag: self.lag,
-                    actuator_error_mps: v.actuator_speed_mps - v.applied_command_mps,
+                    actuator_error_mps: v.actuator_speed_mps - within(v.applied_command_mps),
                     previous_actuator_mps: v.actuator_speed_mps,
                 }
             })
@@ -436,7 +439,8 @@ impl BridgeCore {
         let last = followers.last().map_or(VehicleKinematics { position_m: 0.0, speed_mps: 0.0, acceleration_mps2: 0.0 }, |f| f.now);
         let ahead = VehicleKinematics { position_m: last.position_m + self.lap_m, ..last };
         let rule = Timing { period_s: timing.period_s, delay_s: timing.link_delay_s };
-        self.applied_mps = self.safety.limit(&commands, ahead, &followers, rule);
+        let limited = self.safety.limit(&commands, ahead, &followers, rule);
+        self.applied_mps = told.iter().zip(commands.iter().zip(limited)).map(|(&c, (&w, l))| if l < w { l } else { c }).collect();
         self.applied_residual_mps = residual;
         &self.applied_mps
     }
@@ -538,12 +542,12 @@ mod tests {
             stale: false,
         };
         let fresh = CommandTiming { telemetry_age_s: &[0.0, 0.0], period_s: 0.08, link_delay_s: 0.01 };
-        // At the start, 0.3 m apart and at rest: the reference's speeds pass unchanged; what
-        // no duty gives is told as full duty (equation (29): 0.6404 m/s) or zero.
+        // At the start, 0.3 m apart and at rest: the reference's speeds pass unchanged; so
+        // does what no duty gives, which the rule takes as full duty (equation (29):
+        // 0.6404 m/s, 0.3 m ahead of a standing robot: kept) or zero.
         let apart = [robot(0.3, 0.0), robot(0.0, 0.0)];
         assert_eq!(core.apply(&apart, &[0.1, 0.1], None, fresh), [0.1, 0.1]);
-        let told = core.apply(&apart, &[5.0, -1.0], None, fresh).to_vec();
-        assert!((told[0] - 0.6404).abs() < 1e-12 && told[1] == 0.0, "{told:?}");
+        assert_eq!(core.apply(&apart, &[5.0, -1.0], None, fresh), [5.0, -1.0]);
         assert_eq!(core.safety_interventions(), 0);
         // The second robot 0.16 m behind the first at 0.4 m/s while the first stands: 0.5 m/s
         // would close the 0.15 m; the rule lowers it below what it drives now.
