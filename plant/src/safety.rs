@@ -461,7 +461,7 @@ mod tests {
         assert!(smallest_gap(0.0) < p.gap_min_m - 1e-3);
     }
 
-    /// Two robot-like followers 0.25 m apart at 0.6 m/s, stepped at 1 ms by a lag of 5 ms
+    /// Two robot-like followers 0.2 m apart at 0.6 m/s, stepped at 1 ms by a lag of 5 ms
     /// (faster than the rule's 10 ms). At 0.4 s the first is told to stop and does, within
     /// millimetres, much harder than the rule brakes; the second, told to keep 0.6 m/s, is
     /// held 0.15 m off it by the rule, which takes a robot ahead to stop at once.
@@ -470,7 +470,7 @@ mod tests {
         let p = SafetyParams { gap_min_m: 0.15, max_decel_mps2: 2.0 };
         let (rule, truth) = (Lag::FirstOrder { tau_s: 0.01 }, Lag::FirstOrder { tau_s: 0.005 });
         let mut layer = SafetyLayer::new(p).unwrap();
-        let mut robots = [at(0.25, 0.6), at(0.0, 0.6)];
+        let mut robots = [at(0.2, 0.6), at(0.0, 0.6)];
         let mut acting = [0.6, 0.6];
         let mut smallest = f64::INFINITY;
         for period in 0..40 {
