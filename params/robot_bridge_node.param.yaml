@@ -6,6 +6,8 @@ robot_bridge_node:
     robot_addresses: ["127.0.0.1:47001"]
     # Arc position of each robot's front at start (encoders count from there), one per address. Unit: m.
     robot_start_m: [0.0]
+    # Length of a robot, front to back: robots whose fronts are this close touch, which the run's metrics count as a collision. A Zumo 32U4: 0.10. Range: (0, 1] m.
+    robot_length_m: 0.1
     # Control period. The paper's robots: 0.08. Range: [0.01, 1] s.
     control_period_s: 0.08
     # Watchdog time sent with every command. Range: [50, 5000] ms.

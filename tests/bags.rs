@@ -357,11 +357,12 @@ fn corrupt_truncated_and_unfinished_bags_are_told_apart_with_their_exit_codes() 
     };
     let path = |name: &str| dir.join(name).display().to_string();
 
-    // Corrupt: refused by every tool, exit 5, naming the checksum.
+    // Corrupt: refused by every tool, exit 5, naming the check that failed (the chunk's CRC,
+    // or zstd's own, as the changed byte falls).
     for tool in [&["bag", "eval"][..], &["bag", "info"], &["bag", "plot", "--out", dir.to_str().unwrap()], &["bag", "play"]] {
         let (status, text) = code(&[tool, &[path("corrupt.mcap").as_str()]].concat());
         assert_eq!(status, Some(5), "{tool:?}: {text}");
-        assert!(text.contains("corrupt: unreadable after") && text.contains("CRC"), "{tool:?}: {text}");
+        assert!(text.contains("corrupt: unreadable after") && (text.contains("CRC") || text.contains("Data corruption detected")), "{tool:?}: {text}");
     }
     // Truncated: evaluated as far as it goes, marked, exit 4; unfinished: exit 3.
     let (status, text) = code(&["bag", "eval", &path("cut.mcap")]);

@@ -82,6 +82,8 @@ fn samples() -> Vec<Vec<u8>> {
             dt_s: 0.1,
             leader: reference.clone(),
             followers: vec![reference],
+            ring_length_m: 7.07,
+            vehicle_length_m: 0.1,
         })),
         to(cdr_encoding::to_vec::<_, LittleEndian>(&PlatoonCommand {
             header: header.clone(),

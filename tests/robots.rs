@@ -636,8 +636,9 @@ fn platoon_run_drives_emulated_robots() {
 /// set so) at a 0.6 m/s reference, and robot 1's battery losing 3.5 V at 2 s so that it
 /// slows. The rule lowers what would run a robot into the one ahead, in one process and
 /// over DDS and TCP in real time: the fronts stay at least its 0.15 m apart (measured
-/// 0.157 and 0.155), where with the rule's minimum at the lowest the parameter takes they
-/// come to 0.040 m, a collision (a robot is 0.10 m long).
+/// 0.157 and 0.155), where with the rule's minimum at the lowest the parameters take (for a
+/// bridge told its robots are 5 mm long) they come to 0.040 m, a collision (a Zumo is 0.10
+/// m long).
 #[test]
 fn the_braking_rule_keeps_robots_forced_too_fast_off_the_one_ahead() {
     let dir = common::scratch("robots-braking");
@@ -674,12 +675,70 @@ fn the_braking_rule_keeps_robots_forced_too_fast_off_the_one_ahead() {
         (closest, err)
     };
     let (kept, _) = run("kept", &[], false);
-    let (without, _) = run("without", &["--set", "robot_bridge_node.safety.gap_min_m=0.01"], false);
+    let (without, _) = run("without", &["--set", "robot_bridge_node.safety.gap_min_m=0.01", "--set", "robot_bridge_node.robot_length_m=0.005"], false);
     // The bag's positions are whole encoder counts (0.13 mm) behind the robots'.
     let floor_m = 0.15 - 3e-4;
     assert!(kept >= floor_m && without < 0.1, "{kept} m with the rule, {without} m without");
     let (over_dds, err) = run("dds", &[], true);
     assert!(over_dds >= floor_m, "{over_dds} m");
     assert!(err.contains("the bridge braked (up to 2 m/s^2)"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// On the ring the first robot's vehicle ahead is the last one, a lap on, not the
+/// reference's virtual leader, and robots touch when their fronts are a robot's length
+/// apart. On the disturbed ring with the MPC's commands held almost still
+/// (`weights.control_change` 1e6) the first robot runs past its virtual leader (a gap to
+/// it of -0.66 m, which the metrics took for 99 collisions and a failed run) while the
+/// braking rule keeps the robots 0.15 m apart: the run, and `bag eval` of its bag, report
+/// the smallest distance between robots that the bag's positions give, and no collision.
+#[test]
+fn on_the_ring_the_metrics_measure_the_gaps_between_robots_not_to_the_virtual_leader() {
+    let dir = common::scratch("robots-ring-gaps");
+    let bag = dir.join("held.mcap");
+    let repo = common::repo();
+    let (params, emulator) = (repo.join("params/robots_platoon.yaml"), repo.join("params/emulator/ring_3_robots_disturbed.yaml"));
+    let args = [
+        "run",
+        "--in-process",
+        "--plant",
+        "robots",
+        "--json",
+        "--params",
+        params.to_str().unwrap(),
+        "--emulator",
+        emulator.to_str().unwrap(),
+        "--set",
+        "platoon_mpc_node.weights.control_change=1e6",
+        "--record",
+        bag.to_str().unwrap(),
+    ];
+    let out = Command::new(common::bin("platoon")).args(args).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let run: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // The gaps from the bag's positions: the ring's centre line is 2 pi (1.10 + 0.05 / 2) m.
+    let lap_m = 2.0 * std::f64::consts::PI * 1.125;
+    let states = platoon_bag::Bag::open(&bag).unwrap().decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap();
+    let reference = platoon_bag::Bag::open(&bag).unwrap().decode::<platoon_msgs::PlatoonReference>("/platoon/reference").unwrap();
+    let gaps = |s: &platoon_msgs::PlatoonState| -> Vec<f64> {
+        let x: Vec<f64> = s.vehicles.iter().map(|v| v.position_m).collect();
+        std::iter::once(x[x.len() - 1] + lap_m - x[0]).chain(x.windows(2).map(|w| w[0] - w[1])).collect()
+    };
+    let closest = states.iter().flat_map(gaps).fold(f64::INFINITY, f64::min);
+    let leader: std::collections::BTreeMap<u64, f64> = reference.iter().map(|r| (r.step, r.leader.position_m[0])).collect();
+    let to_leader = states.iter().filter_map(|s| Some(leader.get(&s.step)? - s.vehicles[0].position_m)).fold(f64::INFINITY, f64::min);
+    assert!(to_leader < -0.3, "the first robot's gap to its virtual leader was never below {to_leader} m");
+    // Held commands would drive the robots into each other: the braking rule keeps its
+    // 0.15 m (less 0.3 mm of encoder quantization).
+    assert!(closest >= 0.15 - 3e-4, "robots came {closest} m apart");
+    assert_eq!(run["collisions"], 0, "{}", run["collisions"]);
+    assert!((run["min_gap_m"].as_f64().unwrap() - closest).abs() < 1e-9, "{} against {closest} from the bag", run["min_gap_m"]);
+    assert_eq!(run["vehicle_length_m"], 0.1);
+    // `bag eval` reads the ring and the robots' length from the bag's reference.
+    let eval = Command::new(common::bin("platoon")).args(["bag", "eval", "--json", bag.to_str().unwrap()]).output().unwrap();
+    assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
+    let eval: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+    let eval = if eval.is_array() { eval[0].clone() } else { eval };
+    assert_eq!((eval["min_gap_m"].clone(), eval["collisions"].clone()), (run["min_gap_m"].clone(), run["collisions"].clone()), "{eval}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -105,7 +105,7 @@ fn a_run_that_collides_fails_and_says_so_in_process_over_dds_and_in_its_bag() {
     let eval = Command::new(common::bin("platoon")).args(["bag", "eval", bag.to_str().unwrap()]).output().unwrap();
     let table = String::from_utf8_lossy(&eval.stdout);
     let row = table.lines().find(|l| l.starts_with("collisions")).unwrap_or_default();
-    assert!(row.trim_end().ends_with(&collisions.to_string()), "{table}");
+    assert!(row.contains(&format!("{collisions} (gap <= 0 m)")), "{table}");
     let row = table.lines().find(|l| l.starts_with("below d_min")).unwrap_or_default();
     assert!(row.contains(&format!("{below} (d_min 5 m)")), "{table}");
 

@@ -552,6 +552,8 @@ fn ends_inside_a_record(bytes: &[u8]) -> bool {
 pub struct BagChannel {
     pub topic: String,
     pub type_name: String,
+    /// The type's definition as the bag's schema gives it (`ros2msg` text).
+    pub definition: String,
     /// The QoS it was offered with (`offered_qos_profiles`).
     pub qos: RecordedQos,
 }
@@ -610,8 +612,9 @@ impl Bag {
                         Some(y) => RecordedQos::parse(y).map_err(|e| err(format!("topic {}: {e}", m.channel.topic)))?,
                         None => RecordedQos { reliable: true, transient_local: false, depth: 10 },
                     };
-                    let type_name = m.channel.schema.as_ref().map_or_else(String::new, |s| s.name.clone());
-                    bag.channels.push(BagChannel { topic: m.channel.topic.clone(), type_name, qos });
+                    let (type_name, definition) =
+                        m.channel.schema.as_ref().map_or_else(Default::default, |s| (s.name.clone(), String::from_utf8_lossy(&s.data).into_owned()));
+                    bag.channels.push(BagChannel { topic: m.channel.topic.clone(), type_name, definition, qos });
                     index.insert(m.channel.id, bag.channels.len() - 1);
                     bag.channels.len() - 1
                 }
@@ -644,6 +647,15 @@ impl Bag {
         if self.channels[channel].type_name != M::TYPE_NAME {
             return Err(bad(0, format!("the topic's type is {}", self.channels[channel].type_name)));
         }
+        // A bag of an older definition of the type fails at its first message; say why.
+        let other_definition = schema_text(M::TYPE_NAME).is_ok_and(|ours| ours != self.channels[channel].definition);
+        let bad = |index: usize, message: String| {
+            if other_definition {
+                bad(index, format!("{message}; the bag's definition of {} is not this version's (recorded by another version of platoon_msgs)", M::TYPE_NAME))
+            } else {
+                bad(index, message)
+            }
+        };
         self.messages
             .iter()
             .filter(|m| m.channel == channel)

@@ -267,6 +267,11 @@ ros_message! {
         pub dt_s: f64,
         pub leader: VehicleReference,
         pub followers: Vec<VehicleReference>,
+        /// The closed track's length [m] (ahead of the first follower is the last, a lap
+        /// on); 0 on an open road (ahead of it is the leader).
+        pub ring_length_m: f64,
+        /// Positions are fronts; a follower this close to the front ahead touches it [m].
+        pub vehicle_length_m: f64,
     }
 }
 

@@ -1,9 +1,9 @@
 //! The paper's metrics: cumulative absolute error (CAE), maximum absolute error (the paper's
 //! "MAE") and mean squared error of position and speed against the reference; and the gaps
-//! the followers kept to the vehicle ahead, with the collisions (gap <= 0) and the gaps below
-//! d_min.
+//! the followers kept to the vehicle ahead, with the collisions (the vehicles touch) and the
+//! gaps below d_min.
 
-use crate::scenario::Scenario;
+use crate::scenario::{Road, Scenario};
 use platoon_msgs::PlatoonState;
 use serde::{Deserialize, Serialize};
 
@@ -33,64 +33,69 @@ pub struct RunMetrics {
     /// Steps the errors were taken over, first and last (inclusive).
     pub first_step: u64,
     pub last_step: u64,
-    /// Smallest gap of any follower to the vehicle ahead (the leader on its reference) over
-    /// every step [m]; NaN when a position was not a number.
+    /// Smallest gap of any follower to the vehicle ahead (the leader on its reference, or
+    /// on a ring the last follower a lap on) over every step, front to front [m]; NaN when
+    /// a position was not a number.
     pub min_gap_m: f64,
-    /// Follower-steps whose gap was 0 or less: the follower at or past the vehicle ahead.
+    /// Follower-steps whose gap was `vehicle_length_m` or less: the follower touching or
+    /// past the vehicle ahead.
     pub collisions: u64,
-    /// Follower-steps whose gap was below `gap_min_m`, the collisions among them.
+    /// Follower-steps whose gap was below `gap_min_m`.
     pub below_gap_min: u64,
     /// The d_min `below_gap_min` counts against [m].
     pub gap_min_m: f64,
+    /// The gap at which vehicles touch: the scenario's vehicle length [m].
+    pub vehicle_length_m: f64,
 }
 
 /// The gap below which a follower counts as too close when nothing else is said: the MPC's
 /// default d_min [m].
 pub const DEFAULT_GAP_MIN_M: f64 = 5.0;
 
-/// The smallest gap to the vehicle ahead, the collisions (gap <= 0) and the gaps below d_min
-/// over the steps seen.
+/// The smallest gap to the vehicle ahead, the collisions (the vehicles touch) and the gaps
+/// below d_min over the steps seen.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GapWatch {
     /// [m]; NaN once a position was not a number (an unreadable position is no safe gap).
     pub min_gap_m: f64,
-    /// Follower-steps at or past the vehicle ahead.
+    /// Follower-steps touching or past the vehicle ahead.
     pub collisions: u64,
     /// Follower-steps closer than `gap_min_m` (or not a number).
     pub below_gap_min: u64,
     /// d_min [m].
     pub gap_min_m: f64,
-}
-
-impl Default for GapWatch {
-    fn default() -> Self {
-        Self::new(DEFAULT_GAP_MIN_M)
-    }
+    /// What is ahead of the first follower, and the gap at which vehicles touch.
+    pub road: Road,
 }
 
 impl GapWatch {
-    /// Counting gaps below `gap_min_m` [m].
-    pub fn new(gap_min_m: f64) -> Self {
-        Self { min_gap_m: f64::INFINITY, collisions: 0, below_gap_min: 0, gap_min_m }
+    /// Counting gaps below `gap_min_m` [m] on `road`.
+    pub fn new(road: Road, gap_min_m: f64) -> Self {
+        Self { min_gap_m: f64::INFINITY, collisions: 0, below_gap_min: 0, gap_min_m, road }
     }
 
     /// Takes in one step: the leader's position and the followers' [m]; returns the
     /// collisions of this step.
     pub fn observe(&mut self, leader_m: f64, positions_m: &[f64]) -> u64 {
         let before = self.collisions;
-        for gap in gaps_m(leader_m, positions_m) {
+        for gap in gaps_m(&self.road, leader_m, positions_m) {
             self.min_gap_m = if gap.is_nan() || self.min_gap_m.is_nan() { f64::NAN } else { self.min_gap_m.min(gap) };
-            self.collisions += u64::from(gap.is_nan() || gap <= 0.0);
+            self.collisions += u64::from(gap.is_nan() || gap <= self.road.vehicle_length_m);
             self.below_gap_min += u64::from(gap.is_nan() || gap < self.gap_min_m);
         }
         self.collisions - before
     }
 }
 
-/// The gap of each follower to the vehicle ahead [m]: `leader_m` (the leader's position)
-/// minus the first follower's position, then each follower's predecessor's minus its own.
-pub fn gaps_m(leader_m: f64, positions_m: &[f64]) -> impl Iterator<Item = f64> + '_ {
-    std::iter::once(leader_m).chain(positions_m.iter().copied()).zip(positions_m).map(|(ahead, own)| ahead - own)
+/// The gap of each follower to the vehicle ahead, front to front [m]: the first
+/// follower's to the leader at `leader_m` (on a ring, to the last follower a lap on), then
+/// each follower's predecessor's position minus its own.
+pub fn gaps_m<'a>(road: &Road, leader_m: f64, positions_m: &'a [f64]) -> impl Iterator<Item = f64> + 'a {
+    let ahead_of_first = match (road.ring_length_m, positions_m.last()) {
+        (Some(lap_m), Some(last_m)) => last_m + lap_m,
+        _ => leader_m,
+    };
+    std::iter::once(ahead_of_first).chain(positions_m.iter().copied()).zip(positions_m).map(|(ahead, own)| ahead - own)
 }
 
 /// Which steps the errors count (the reference implementation skips the first two), and the
@@ -128,7 +133,7 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
     let mut first = u64::MAX;
     let mut last = 0;
     let mut seen = std::collections::BTreeSet::new();
-    let mut gaps = GapWatch::new(window.gap_min_m);
+    let mut gaps = GapWatch::new(scenario.road, window.gap_min_m);
     for s in states {
         let k = s.step as usize;
         if k >= scenario.len() || !seen.insert(s.step) {
@@ -183,6 +188,7 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
         collisions: gaps.collisions,
         below_gap_min: gaps.below_gap_min,
         gap_min_m: gaps.gap_min_m,
+        vehicle_length_m: gaps.road.vehicle_length_m,
     }
 }
 
@@ -205,8 +211,8 @@ mod tests {
 
     #[test]
     fn gaps_are_taken_to_the_vehicle_ahead_and_collisions_counted() {
-        assert_eq!(gaps_m(100.0, &[80.0, 70.0, 71.0]).collect::<Vec<_>>(), vec![20.0, 10.0, -1.0]);
-        let mut w = GapWatch::new(12.0);
+        assert_eq!(gaps_m(&Road::default(), 100.0, &[80.0, 70.0, 71.0]).collect::<Vec<_>>(), vec![20.0, 10.0, -1.0]);
+        let mut w = GapWatch::new(Road::default(), 12.0);
         assert_eq!(w.observe(100.0, &[80.0, 70.0]), 0);
         assert_eq!(w.below_gap_min, 1, "10 m < 12 m");
         assert_eq!(w.observe(100.0, &[100.0, 101.0]), 2, "touching counts, and so does passing");
@@ -216,11 +222,31 @@ mod tests {
     }
 
     #[test]
+    fn on_a_ring_the_first_follower_is_behind_the_last_and_vehicles_touch_at_their_length() {
+        let ring = Road { ring_length_m: Some(10.0), vehicle_length_m: 0.1 };
+        let gaps = |leader_m: f64, positions_m: &[f64]| gaps_m(&ring, leader_m, positions_m).map(|g| (g * 1e9).round() / 1e9).collect::<Vec<_>>();
+        // The leader is a reference only: 1 m behind the first follower is no collision.
+        assert_eq!(gaps(4.0, &[5.0, 4.7, 4.4]), vec![9.4, 0.3, 0.3]);
+        let mut w = GapWatch::new(ring, 0.15);
+        assert_eq!(w.observe(4.0, &[5.0, 4.7, 4.4]), 0);
+        // Fronts 0.05 m apart: the follower's front is inside the robot ahead.
+        assert_eq!(w.observe(5.3, &[5.0, 4.95, 4.4]), 1);
+        // The first follower reaches the last one a lap on, with its reference leader 0.3 m
+        // ahead of it.
+        assert_eq!(w.observe(10.25, &[9.95, 5.0, 0.0]), 1);
+        assert_eq!((w.collisions, w.below_gap_min), (2, 2));
+        assert!((w.min_gap_m - 0.05).abs() < 1e-9, "{}", w.min_gap_m);
+        // On an open road the same fronts 0.05 m apart are a collision only with a length.
+        let mut point_masses = GapWatch::new(Road::default(), 0.15);
+        assert_eq!(point_masses.observe(5.3, &[5.0, 4.95, 4.4]), 0);
+    }
+
+    #[test]
     fn a_position_that_is_not_a_number_makes_every_metric_it_enters_nan() {
         use crate::scenario::Track;
         use platoon_msgs::VehicleState;
         let track = |start: f64| Track { position_m: vec![start, start + 1.0, start + 2.0], speed_mps: vec![10.0; 3], acceleration_mps2: vec![0.0; 3] };
-        let scenario = Scenario { source: "test".into(), dt_s: 0.1, leader: track(40.0), followers: vec![track(20.0), track(0.0)] };
+        let scenario = Scenario { source: "test".into(), dt_s: 0.1, leader: track(40.0), followers: vec![track(20.0), track(0.0)], road: Road::default() };
         let state = |step: u64, first_m: f64| PlatoonState {
             step,
             vehicles: vec![

@@ -32,6 +32,32 @@ pub struct Scenario {
     pub dt_s: f64,
     pub leader: Track,
     pub followers: Vec<Track>,
+    /// What the vehicles drive on, for the gaps between them.
+    #[serde(default)]
+    pub road: Road,
+}
+
+/// Where the vehicles drive and how long they are: what a gap to the vehicle ahead is, and
+/// when two vehicles touch.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Road {
+    /// Length of the closed track the platoon drives around (the robots' ring) [m]: ahead
+    /// of the first follower is then the last one, a lap on, and the leader is a reference
+    /// only. `None`: an open road, where the leader is ahead of the first follower.
+    pub ring_length_m: Option<f64>,
+    /// Length of a vehicle [m]: positions are fronts, so a follower whose front is this
+    /// close to the front ahead touches it. 0 for point masses, as the paper's.
+    pub vehicle_length_m: f64,
+}
+
+impl Road {
+    /// The road of a reference message (`ring_length_m` 0: an open road); `None` where a
+    /// length is negative or not a number.
+    pub fn of_reference(reference: &PlatoonReference) -> Option<Self> {
+        let (ring, vehicle) = (reference.ring_length_m, reference.vehicle_length_m);
+        let length = |x: f64| x.is_finite() && x >= 0.0;
+        (length(ring) && length(vehicle)).then_some(Self { ring_length_m: (ring > 0.0).then_some(ring), vehicle_length_m: vehicle })
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -95,7 +121,7 @@ impl Scenario {
         }
         let mut tracks: Vec<Track> = speeds.into_iter().zip(initial_positions_m).map(|(v, &p0)| track_from_speed(v, p0, dt_s)).collect();
         let leader = tracks.remove(0);
-        Ok(Self { source, dt_s, leader, followers: tracks })
+        Ok(Self { source, dt_s, leader, followers: tracks, road: Road::default() })
     }
 
     /// The reference message of steps `step .. step + preview_steps` (which must exist).
@@ -114,6 +140,8 @@ impl Scenario {
             dt_s: self.dt_s,
             leader: slice(0, &self.leader),
             followers: self.followers.iter().enumerate().map(|(i, t)| slice(i as u32 + 1, t)).collect(),
+            ring_length_m: self.road.ring_length_m.unwrap_or(0.0),
+            vehicle_length_m: self.road.vehicle_length_m,
         }
     }
 

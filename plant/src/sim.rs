@@ -96,7 +96,7 @@ fn parameter_error(key: &str, value: impl std::fmt::Debug, allowed: impl Into<St
 impl SimCore {
     pub fn new(params: SimParams, scenario: Scenario) -> Result<Self, SimError> {
         param_schema::check(&params)?;
-        let (gap_min_m, safety) = (params.gap_min_m, params.safety);
+        let (gap_min_m, safety, road) = (params.gap_min_m, params.safety, scenario.road);
         let n = scenario.followers.len();
         let tau_s = match params.tau_s.len() {
             1 => vec![params.tau_s[0]; n],
@@ -136,7 +136,7 @@ impl SimCore {
             scenario,
             step: 0,
             steps,
-            gaps: GapWatch::new(gap_min_m),
+            gaps: GapWatch::new(road, gap_min_m),
             safety: SafetyLayer::new(safety).map_err(|e| RangeError { key: format!("safety.{}", e.key), ..e })?,
         })
     }

@@ -9,7 +9,7 @@ use platoon_bag::Bag;
 use platoon_control::learner::ResidualLearner;
 use platoon_control::mpc::SolveStatus;
 use platoon_msgs::{LearnerStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, RosMessage};
-use platoon_plant::scenario::{Scenario, Track};
+use platoon_plant::scenario::{Road, Scenario, Track};
 use serde::Serialize;
 
 use crate::pipeline::RunRecord;
@@ -69,9 +69,24 @@ fn scenario_of(bag: &Bag, references: &[PlatoonReference]) -> anyhow::Result<Sce
     let empty = || Track { position_m: vec![f64::NAN; len], speed_mps: vec![f64::NAN; len], acceleration_mps2: vec![f64::NAN; len] };
     let mut leader = empty();
     let mut followers = vec![empty(); first.followers.len()];
+    let road_of = |r: &PlatoonReference| {
+        Road::of_reference(r).with_context(|| {
+            format!(
+                "{}: reference of step {}: ring_length_m {} and vehicle_length_m {} must be lengths (at least 0)",
+                bag.path.display(),
+                r.step,
+                r.ring_length_m,
+                r.vehicle_length_m
+            )
+        })
+    };
+    let road = road_of(first)?;
     for r in references {
         if r.followers.len() != followers.len() {
             bail!("{}: reference of step {} has {} followers, the first has {}", bag.path.display(), r.step, r.followers.len(), followers.len());
+        }
+        if road_of(r)? != road {
+            bail!("{}: reference of step {} is of another road than the first ({:?} against {road:?})", bag.path.display(), r.step, road_of(r)?);
         }
         let k = r.step as usize;
         for (track, v) in std::iter::once((&mut leader, &r.leader)).chain(followers.iter_mut().zip(&r.followers)) {
@@ -81,7 +96,7 @@ fn scenario_of(bag: &Bag, references: &[PlatoonReference]) -> anyhow::Result<Sce
             track.acceleration_mps2[k] = entry(&v.acceleration_mps2);
         }
     }
-    Ok(Scenario { source: bag.path.display().to_string(), dt_s: first.dt_s, leader, followers })
+    Ok(Scenario { source: bag.path.display().to_string(), dt_s: first.dt_s, leader, followers, road })
 }
 
 /// What the MPC reported over a run.
@@ -367,7 +382,7 @@ pub fn render(evals: &[BagEvaluation]) -> String {
     }
     row("min gap [m]", evals.iter().map(|e| format!("{:.2}", e.metrics.min_gap_m)).collect());
     row("below d_min", evals.iter().map(|e| format!("{} (d_min {} m)", e.metrics.below_gap_min, e.metrics.gap_min_m)).collect());
-    row("collisions (gap <= 0)", evals.iter().map(|e| e.metrics.collisions.to_string()).collect());
+    row("collisions", evals.iter().map(|e| format!("{} (gap <= {} m)", e.metrics.collisions, e.metrics.vehicle_length_m)).collect());
     let vehicles = evals.iter().map(|e| e.metrics.per_vehicle.len()).max().unwrap_or(0);
     // Per vehicle: CAE as Table 2 reports it, MSE as Table 4 does.
     for i in 0..vehicles {
@@ -423,6 +438,7 @@ mod tests {
                 collisions: 0,
                 below_gap_min: 1,
                 gap_min_m: 5.0,
+                vehicle_length_m: 0.0,
             },
             solver: solver_stats(&RunRecord::default()),
             learner: None,

@@ -527,8 +527,8 @@ fn report(o: &Outcome) {
     }
     row("total".into(), &m.total);
     println!(
-        "min gap to the vehicle ahead: {:.2} m; below d_min = {} m: {}; collisions (gap <= 0): {}",
-        m.min_gap_m, m.gap_min_m, m.below_gap_min, m.collisions
+        "min gap to the vehicle ahead: {:.2} m; below d_min = {} m: {}; collisions (gap <= {} m): {}",
+        m.min_gap_m, m.gap_min_m, m.below_gap_min, m.vehicle_length_m, m.collisions
     );
     println!(
         "MPC solve time: median {:.0} us, p99 {:.0} us; relaxed solves: {}; fallback commands: {}; full braking: {} follower-steps",
@@ -1289,9 +1289,10 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
     for o in &outcomes {
         if o.metrics.collisions > 0 {
             anyhow::bail!(
-                "{}: {} follower-steps at or past the vehicle ahead (gap <= 0; min gap {:.2} m): the run collided",
+                "{}: {} follower-steps touching or past the vehicle ahead (gap <= {} m; min gap {:.2} m): the run collided",
                 o.controller.name,
                 o.metrics.collisions,
+                o.metrics.vehicle_length_m,
                 o.metrics.min_gap_m
             );
         }

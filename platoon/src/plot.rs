@@ -264,14 +264,14 @@ fn position_and_speed(run: &RecordedRun) -> [Quantity; 2] {
 }
 
 /// Per follower over time [s]: (desired, actual) gap to the vehicle ahead, the leader on
-/// its reference.
+/// its reference (on a ring, the last follower a lap on).
 fn gaps(run: &RecordedRun) -> Tracked {
     let s = &run.scenario;
     // Per state, its time and the gaps of the positions `of` it gives.
     let rows = |of: &dyn Fn(&platoon_msgs::PlatoonState) -> Vec<f64>| -> Vec<(f64, Vec<f64>)> {
         let gaps = |state: &platoon_msgs::PlatoonState| {
             let k = state.step as usize;
-            (k as f64 * s.dt_s, platoon_plant::metrics::gaps_m(s.leader.position_m[k], &of(state)).collect())
+            (k as f64 * s.dt_s, platoon_plant::metrics::gaps_m(&s.road, s.leader.position_m[k], &of(state)).collect())
         };
         run.record.states.iter().map(gaps).collect()
     };

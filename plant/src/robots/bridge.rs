@@ -4,7 +4,7 @@
 
 use crate::arbiter::{ResidualParams, TimingMode, TimingParams};
 use crate::safety::{Follower, Lag, SafetyLayer, SafetyParams, Timing};
-use crate::scenario::{Scenario, ScenarioError};
+use crate::scenario::{Road, Scenario, ScenarioError};
 use crate::vehicle::{MotorModel, VehicleKinematics};
 use param_schema::RangeError;
 use platoon_msgs::VehicleState;
@@ -112,6 +112,10 @@ pub struct BridgeParams {
     /// address.
     #[schemars(extend("items" = {"type": "number", "x-unit": "m"}))]
     pub robot_start_m: Vec<f64>,
+    /// Length of a robot, front to back: robots whose fronts are this close touch, which
+    /// the run's metrics count as a collision. A Zumo 32U4: 0.10.
+    #[schemars(range(max = 1.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m"))]
+    pub robot_length_m: f64,
     /// Control period. The paper's robots: 0.08.
     #[schemars(range(min = 0.01, max = 1.0), extend("x-unit" = "s"))]
     pub control_period_s: f64,
@@ -145,7 +149,7 @@ pub struct BridgeParams {
     pub residual: ResidualParams,
     /// The braking rule every command sent passes, as in `sim_node`, on the robots'
     /// odometry; ahead of the first robot is the last one, a lap on. Positions are the
-    /// robots' fronts: `gap_min_m` includes a robot's length (0.10 m).
+    /// robots' fronts: `gap_min_m` includes a robot's length (above robot_length_m).
     pub safety: SafetyParams,
     /// The robots' speed lag as the braking rule models it: a first-order lag in continuous
     /// time (a Zumo settles within about 40 ms of a new duty). Take it no longer than the
@@ -164,6 +168,7 @@ impl Default for BridgeParams {
         Self {
             robot_addresses: vec!["127.0.0.1:47001".into()],
             robot_start_m: vec![0.0],
+            robot_length_m: 0.10,
             control_period_s: 0.08,
             watchdog_ms: 300,
             stale_after_s: 0.25,
@@ -197,6 +202,13 @@ impl BridgeParams {
         }
         if self.timing.mode != TimingMode::RealTime {
             return bad("timing.mode", "lockstep".into(), "real_time: robots do not wait for their commands");
+        }
+        if self.safety.gap_min_m <= self.robot_length_m {
+            return bad(
+                "safety.gap_min_m",
+                format!("{:?}", self.safety.gap_min_m),
+                "above robot_length_m: the braking rule's distance is between the robots' fronts",
+            );
         }
         if self.robot_addresses.len() != self.robot_start_m.len() {
             return bad("robot_start_m", format!("{:?}", self.robot_start_m), "one start position per entry of robot_addresses");
@@ -254,14 +266,16 @@ impl BridgeParams {
     }
 
     /// The reference of the run (with `preview_steps` rows to spare at the end): the virtual
-    /// leader `leader_gap_m` ahead of the first robot, every vehicle at the same speed.
+    /// leader `leader_gap_m` ahead of the first robot, every vehicle at the same speed, on
+    /// the ring (ahead of the first robot is the last, a lap on).
     pub fn scenario(&self) -> Result<Scenario, ScenarioError> {
         let r = &self.reference;
         let rows = self.steps() + r.preview_steps;
         let speed: Vec<f64> = (0..rows).map(|k| (k as f64 * self.control_period_s * r.acceleration_mps2).min(r.target_speed_mps)).collect();
         let mut starts = vec![self.robot_start_m[0] + r.leader_gap_m];
         starts.extend(&self.robot_start_m);
-        Scenario::from_speeds("robot ring reference".into(), self.control_period_s, vec![speed; starts.len()], &starts)
+        let scenario = Scenario::from_speeds("robot ring reference".into(), self.control_period_s, vec![speed; starts.len()], &starts)?;
+        Ok(Scenario { road: Road { ring_length_m: Some(self.track.length_m()), vehicle_length_m: self.robot_length_m }, ..scenario })
     }
 }
 
@@ -518,6 +532,11 @@ mod tests {
         let last = steps - 1;
         assert!((s.followers[0].position_m[last] - 0.6 - 10.0 * p.track.length_m()).abs() < 0.05);
         assert!((s.followers[0].position_m[last] - s.followers[1].position_m[last] - 0.3).abs() < 1e-9);
+        assert_eq!(s.road, Road { ring_length_m: Some(p.track.length_m()), vehicle_length_m: 0.10 });
+        let reference = s.reference(0, 1, Default::default());
+        assert_eq!((reference.ring_length_m, reference.vehicle_length_m), (p.track.length_m(), 0.10));
+        let bad = BridgeParams { robot_length_m: 0.15, ..p.clone() };
+        assert_eq!(bad.validate().unwrap_err().key, "safety.gap_min_m");
         let bad = BridgeParams { robot_start_m: vec![], ..Default::default() };
         assert_eq!(bad.validate().unwrap_err().key, "robot_start_m");
         let bad = BridgeParams { robot_addresses: vec!["robot.local".into()], ..Default::default() };
