@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 
 pub use crate::log::LogLevel;
 use anyhow::{bail, Context as _};
-use platoon_msgs::{Clock, RosMessage, Time};
+use platoon_msgs::{RosMessage, Time};
 use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, Publisher, QosProfile, RosoutRaw, Subscription};
 use rustdds::DomainParticipantBuilder;
 use serde::de::DeserializeOwned;
@@ -207,8 +207,9 @@ pub struct RosNode {
     pub use_sim_time: bool,
     pub context: Context,
     pub node: Node,
-    /// Latest `/clock` time [ns] under `use_sim_time` (0 before the first message).
-    sim_time_ns: Arc<AtomicI64>,
+    /// The simulation time this node published itself [ns] (`set_sim_time`), or
+    /// `i64::MIN` while it published none.
+    sim_time_ns: AtomicI64,
     /// The node's logger name (`p1.sim_node`), as ROS 2 names it.
     logger: String,
     throttle: Throttle,
@@ -357,21 +358,9 @@ impl RosNode {
                 crate::log::console(LogLevel::Error, &who, &format!("the ROS 2 spinner stopped (parameter services, graph): {e}"));
             }
         });
-        let mut this =
-            Self { args, use_sim_time, context, node, sim_time_ns: Arc::new(AtomicI64::new(0)), logger, throttle: Throttle::default(), peers, health };
+        let this = Self { args, use_sim_time, context, node, sim_time_ns: AtomicI64::new(i64::MIN), logger, throttle: Throttle::default(), peers, health };
         if let Some(e) = &enclave {
             this.log(LogLevel::Info, &format!("DDS Security: enclave {} of keystore {}", e.name, e.keystore.display()));
-        }
-        if use_sim_time {
-            let clock = this.subscription::<Clock>("/clock", TopicKind::Clock)?;
-            let sim_time_ns = this.sim_time_ns.clone();
-            tokio::spawn(async move {
-                loop {
-                    if let Ok((c, _)) = clock.async_take().await {
-                        sim_time_ns.store(c.clock.to_nanos(), Ordering::Relaxed);
-                    }
-                }
-            });
         }
         Ok(this)
     }
@@ -424,10 +413,15 @@ impl RosNode {
     }
 
     /// The node's time: the latest `/clock` (rosgraph_msgs/Clock) under `use_sim_time`,
-    /// else the system clock.
+    /// else the system clock. The `/clock` is the one ros2-client's spinner reads for
+    /// every node: a second reader of it in the participant would, under DDS Security, keep
+    /// the clock's writer from reaching anyone (RustDDS 0.15.1, RELIABILITY.md).
     pub fn now(&self) -> Time {
         if self.use_sim_time {
-            Time::from_nanos(self.sim_time_ns.load(Ordering::Relaxed))
+            match self.sim_time_ns.load(Ordering::Relaxed) {
+                i64::MIN => Time::from_nanos(self.node.time_now().to_nanos()),
+                own => Time::from_nanos(own),
+            }
         } else {
             let since_epoch = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
             Time::from_nanos(since_epoch.as_nanos() as i64)

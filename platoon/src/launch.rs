@@ -636,7 +636,10 @@ pub async fn run_dds(
     let states = node.observer::<PlatoonState>("platoon/state", TopicKind::Data)?;
     let commands = node.observer::<PlatoonCommand>("platoon/physics_command", TopicKind::Data)?;
     let diagnostics = node.observer::<DiagnosticArray>("/diagnostics", TopicKind::Diagnostics)?;
-    let clock = node.observer::<Clock>("/clock", TopicKind::Clock)?;
+    // Under DDS Security the spinner's `/clock` reader must stay the participant's only one
+    // (a second never gets its keys, and the clock's writer then reaches no one: RustDDS
+    // 0.15.1, RELIABILITY.md), so a secured run's `clock_ns` stays empty.
+    let clock = if node_runtime::security::enabled() { None } else { Some(node.observer::<Clock>("/clock", TopicKind::Clock)?) };
     let residuals = node.observer::<ResidualCorrection>("platoon/residual", TopicKind::Data)?;
     let statuses = node.observer::<LearnerStatus>("platoon/learner_status", TopicKind::Latched)?;
     let rosout = node.node.create_subscription::<Log>(&node.context.get_rosout_topic(), None)?;
@@ -651,7 +654,10 @@ pub async fn run_dds(
     let mut diag_stream = std::pin::pin!(diagnostics.async_stream());
     let mut state_stream = std::pin::pin!(states.async_stream());
     let mut command_stream = std::pin::pin!(commands.async_stream());
-    let mut clock_stream = std::pin::pin!(clock.async_stream());
+    let mut clock_stream = std::pin::pin!(match &clock {
+        Some(c) => c.async_stream().left_stream(),
+        None => futures::stream::pending().right_stream(),
+    });
     let mut rosout_stream = std::pin::pin!(rosout.async_stream());
     let mut residual_stream = std::pin::pin!(residuals.async_stream());
     let mut status_stream = std::pin::pin!(statuses.async_stream());
@@ -666,9 +672,8 @@ pub async fn run_dds(
     let mut recorder = match recording {
         Some(Recording { path, overwrite }) => {
             let mut args = node_args(RECORDER_NODE, config);
-            // The simulator is the clock: log times are simulation times. Under DDS Security
-            // no `/clock` reaches another participant (RustDDS 0.15.1): wall-clock times.
-            let sim_time = *plant == Plant::Sim && !node_runtime::security::enabled();
+            // The simulator is the clock: log times are simulation times.
+            let sim_time = *plant == Plant::Sim;
             // The run's own topics and the global ones: a platoon under another namespace in
             // the same domain is another run.
             let own = format!("^({}/platoon/.*|/clock|/diagnostics|/rosout|/parameter_events)$", namespace.trim_end_matches('/'));

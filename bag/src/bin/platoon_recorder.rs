@@ -79,6 +79,14 @@ struct Recorder {
 impl Recorder {
     /// Subscribes to `topic` and forwards what arrives, tagged with the channel index.
     fn subscribe(&mut self, topic: &str, type_name: &str, offered: &QosProfile) -> anyhow::Result<()> {
+        if topic == "/clock" && node_runtime::security::enabled() {
+            // ros2-client's spinner reads `/clock` in every participant already; under DDS
+            // Security a second reader never gets its keys, and the clock's writer then
+            // reaches no one (RustDDS 0.15.1, RELIABILITY.md): the bag would lose the
+            // clock, and every node its time.
+            self.node.log(LogLevel::Info, "not recording /clock under DDS Security: a second /clock reader in one participant would keep the clock from every node (RustDDS 0.15.1); log times are still /clock times under use_sim_time");
+            return Ok(());
+        }
         let qos = match self.reliability {
             ReadReliability::BestEffort => raw::passive_qos(offered),
             ReadReliability::Offered => raw::observer_qos(offered),
@@ -241,7 +249,7 @@ async fn main() -> anyhow::Result<()> {
             rec.subscribe(&topic, type_name, &kind.qos())?;
         }
     }
-    let mut known: BTreeSet<String> = rec.channels.iter().map(|c| c.topic.clone()).collect();
+    let mut known: BTreeSet<String> = PLATOON_TOPICS.iter().map(|(name, _, _)| rec.node.args.resolve_topic(name)).filter(|t| selection.matches(t)).collect();
 
     let mut discovery = tokio::time::interval(Duration::from_secs_f64(params.discovery_period_s));
     let mut flush = tokio::time::interval(Duration::from_secs_f64(params.flush_period_s));
