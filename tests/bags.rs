@@ -384,6 +384,26 @@ fn corrupt_truncated_and_unfinished_bags_are_told_apart_with_their_exit_codes() 
     assert_eq!(status, Some(4));
     let (status, text) = code(&["bag", "eval", &path("good.mcap")]);
     assert_eq!(status, Some(0), "{text}");
+    // A recording stopped between a step's state and its reference (a run killed): the
+    // states with a reference are evaluated, the other is left out and said so.
+    let recorded = platoon_bag::Bag::open(&good).unwrap();
+    let reference = recorded.channel_of("/platoon/reference").unwrap();
+    let last_reference = recorded.messages.iter().rposition(|m| m.channel == reference).unwrap();
+    let mut writer = platoon_bag::BagWriter::create(&dir.join("unreferenced.mcap"), platoon_bag::WriterOptions::default()).unwrap();
+    for (_, m) in recorded.messages.iter().enumerate().filter(|(i, _)| *i != last_reference) {
+        let c = &recorded.channels[m.channel];
+        writer.write_raw(&c.topic, &c.type_name, c.qos, &m.data, m.log_time_ns, m.publish_time_ns).unwrap();
+    }
+    writer.finish().unwrap();
+    let eval = |bag: &str| -> serde_json::Value {
+        let (status, text) = code(&["bag", "eval", "--json", &path(bag)]);
+        assert_eq!(status, Some(0), "{text}");
+        serde_json::from_str::<serde_json::Value>(text.lines().find(|l| l.starts_with('[')).unwrap()).unwrap()[0].clone()
+    };
+    let (all, cut) = (eval("good.mcap"), eval("unreferenced.mcap"));
+    assert_eq!((cut["steps"].as_u64().unwrap() + 1, cut["unreferenced_states"].as_u64()), (all["steps"].as_u64().unwrap(), Some(1)), "{cut}");
+    let (_, text) = code(&["bag", "eval", &path("unreferenced.mcap")]);
+    assert!(text.contains("1 states have no reference of their step in the bag"), "{text}");
     // A rate that would overflow the player's timers.
     let (status, text) = code(&["bag", "play", "--rate", "1e-300", &path("good.mcap")]);
     assert_eq!(status, Some(1), "{text}");

@@ -25,6 +25,9 @@ pub struct RecordedRun {
     pub residual_by_step: BTreeMap<u64, Vec<f64>>,
     /// Physics commands by step.
     pub command_by_step: BTreeMap<u64, Vec<f64>>,
+    /// States left out of the record because their step's reference is not in the bag (a
+    /// recording stopped between the two, or a reference lost).
+    pub unreferenced_states: usize,
 }
 
 /// The one topic of type `M` in `bag` (a bag of several platoons must be split first).
@@ -50,13 +53,23 @@ impl RecordedRun {
         let scenario = scenario_of(bag, &references)?;
         let residual_by_step = residuals.iter().map(|r| (r.step, r.residual_mps.clone())).collect();
         let command_by_step = commands.iter().map(|c| (c.step, c.speed_command_mps.clone())).collect();
-        let record = RunRecord::from_messages(states, commands, residuals, statuses);
-        if let Some(s) =
-            record.states.iter().find(|s| s.step as usize >= scenario.len() || !scenario.followers.iter().all(|f| f.position_m[s.step as usize].is_finite()))
-        {
-            bail!("{}: the reference of step {} is not in the bag", bag.path.display(), s.step);
+        let referenced = |s: &PlatoonState| (s.step as usize) < scenario.len() && scenario.followers.iter().all(|f| f.position_m[s.step as usize].is_finite());
+        let (states, unreferenced): (Vec<PlatoonState>, Vec<PlatoonState>) = states.into_iter().partition(referenced);
+        if states.is_empty() {
+            bail!("{}: no state has its step's reference in the bag (step {} the first)", bag.path.display(), unreferenced[0].step);
         }
-        Ok(Self { record, scenario, residual_by_step, command_by_step })
+        let record = RunRecord::from_messages(states, commands, residuals, statuses);
+        Ok(Self { record, scenario, residual_by_step, command_by_step, unreferenced_states: unreferenced.len() })
+    }
+}
+
+/// Warns that `states` states of the bag `file` were left out for want of their step's
+/// reference.
+pub fn warn_unreferenced(file: &str, states: usize) {
+    if states > 0 {
+        let text =
+            format!("{file}: {states} states have no reference of their step in the bag (a recording stopped between the two, or a reference lost): left out");
+        node_runtime::log::console(node_runtime::log::LogLevel::Warn, "bag", &text);
     }
 }
 
@@ -151,6 +164,8 @@ pub struct BagEvaluation {
     /// Steps from 0 to the last recorded one without a state in the bag: a recording that
     /// began late or lost messages (the metrics are those of the steps it holds).
     pub missing_steps: u64,
+    /// States without their step's reference in the bag, left out of the metrics.
+    pub unreferenced_states: usize,
 }
 
 /// Follower-steps whose applied command, as the next state carries it, is below the MPC's
@@ -212,6 +227,7 @@ pub fn evaluate(bag: &Bag, window: MetricWindow) -> anyhow::Result<BagEvaluation
     let missing_steps = steps.last().map_or(0, |last| last + 1 - steps.len() as u64);
     Ok(BagEvaluation {
         missing_steps,
+        unreferenced_states: run.unreferenced_states,
         file: bag.path.display().to_string(),
         steps: run.record.states.len(),
         metrics: metrics::evaluate(&run.record.states, &run.scenario, window),
@@ -427,6 +443,7 @@ mod tests {
         let total = ErrorMetrics { cae_p, cae_v: 10.0, max_e_p: 1.0, max_e_v: 1.0, mse_p: 0.1, mse_v: 0.1 };
         BagEvaluation {
             missing_steps: 0,
+            unreferenced_states: 0,
             file: file.into(),
             steps: 100,
             metrics: RunMetrics {

@@ -813,6 +813,9 @@ fn run() -> anyhow::Result<()> {
                     format!("{}: {} of the steps up to its last have no state: the metrics are those of the {} it holds", e.file, e.missing_steps, e.steps);
                 node_runtime::log::console(node_runtime::log::LogLevel::Warn, "bag eval", &text);
             }
+            for e in &evals {
+                platoon::bag_eval::warn_unreferenced(&e.file, e.unreferenced_states);
+            }
             if json {
                 println!("{}", serde_json::to_string(&evals)?);
             } else {
@@ -825,7 +828,9 @@ fn run() -> anyhow::Result<()> {
             for f in &files {
                 let bag = platoon::bag_eval::open(f)?;
                 let name = f.file_stem().map_or_else(|| "bag".into(), |s| s.to_string_lossy().into_owned());
-                runs.push((name, platoon::bag_eval::RecordedRun::from_bag(&bag)?));
+                let run = platoon::bag_eval::RecordedRun::from_bag(&bag)?;
+                platoon::bag_eval::warn_unreferenced(&f.display().to_string(), run.unreferenced_states);
+                runs.push((name, run));
                 findings.push(bag.finding);
             }
             for f in platoon::plot::plot(&runs, &out)? {
