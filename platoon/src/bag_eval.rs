@@ -98,8 +98,9 @@ fn scenario_of(bag: &Bag, references: &[PlatoonReference]) -> anyhow::Result<Sce
         if r.followers.len() != followers.len() {
             bail!("{}: reference of step {} has {} followers, the first has {}", bag.path.display(), r.step, r.followers.len(), followers.len());
         }
-        if road_of(r)? != road {
-            bail!("{}: reference of step {} is of another road than the first ({:?} against {road:?})", bag.path.display(), r.step, road_of(r)?);
+        let this_road = road_of(r)?;
+        if this_road != road {
+            bail!("{}: reference of step {} is of another road than the first ({this_road:?} against {road:?})", bag.path.display(), r.step);
         }
         let k = r.step as usize;
         for (track, v) in std::iter::once((&mut leader, &r.leader)).chain(followers.iter_mut().zip(&r.followers)) {
