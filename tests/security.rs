@@ -150,6 +150,51 @@ echo "left_in_tmp $(ls "$TMPDIR" | wc -l)"
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// A secured participant of another CA stalls a run's own handshakes (RustDDS 0.15.1,
+/// RELIABILITY.md "Handshakes that stall"): a run that chooses its domain leaves one where
+/// such a participant is, and a run pinned there says so. Open participants do not count:
+/// they are refused at once and start no handshake.
+#[test]
+fn a_secured_run_leaves_a_domain_with_a_participant_of_another_ca_and_says_so_where_it_is_pinned() {
+    if !common::can_unshare() {
+        common::skip("not root, so no network namespace whose domain 0 is this test's own");
+        return;
+    }
+    let (report, dir) = common::scratch_script(
+        "security_stranger",
+        0,
+        r#"
+"$BIN/platoon" security create-keystore "$DIR/ks" > /dev/null || exit 1
+"$BIN/platoon" security create-enclaves "$DIR/ks" > /dev/null || exit 1
+"$BIN/platoon" security create-keystore "$DIR/other" > /dev/null || exit 1
+"$BIN/platoon" security create-enclaves "$DIR/other" > /dev/null || exit 1
+ROS_SECURITY_ENABLE=true ROS_SECURITY_STRATEGY=Enforce ROS_SECURITY_KEYSTORE="$DIR/other"     "$BIN/platoon" bag record -a -o "$DIR/stranger.mcap" > /dev/null 2> "$DIR/stranger.err" &
+stranger=$!
+"$BIN/platoon" bag record -a -o "$DIR/open.mcap" > /dev/null 2> "$DIR/open.err" &
+open=$!
+wait_for "recording to" "$DIR/stranger.err"
+wait_for "recording to" "$DIR/open.err"
+env -u ROS_DOMAIN_ID "$BIN/platoon" run --secure "$DIR/ks" --set sim_node.scenario.idm.rows=300 --no-record > /dev/null 2> "$DIR/unset.err"
+echo "unset_exit $?"
+"$BIN/platoon" run --secure "$DIR/ks" --no-record > /dev/null 2> "$DIR/pinned.err" &
+pinned=$!
+wait_for "outside this run" "$DIR/pinned.err"
+kill -INT $pinned; wait $pinned
+echo "pinned_exit $?"
+kill -INT $stranger $open; wait $stranger $open
+"#,
+    );
+    let unset = text(&dir, "unset.err");
+    assert_eq!(common::field(&report, "unset_exit"), "0", "{report}\n{unset}");
+    assert!(unset.contains("domain 0 has 1 participant(s) with DDS Security outside this run"), "{unset}");
+    assert!(unset.contains("DDS domain 1, namespace /"), "{unset}");
+    let pinned = text(&dir, "pinned.err");
+    assert!(pinned.contains("ROS_DOMAIN_ID=0: 1 participant(s) with DDS Security outside this run"), "{pinned}");
+    assert!(pinned.contains("leave ROS_DOMAIN_ID unset"), "{pinned}");
+    assert_eq!(common::field(&report, "pinned_exit"), "130", "{report}\n{pinned}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn an_expired_certificate_another_cas_certificate_and_altered_permissions_are_refused_by_name() {
     let (report, dir) = common::scratch_script(

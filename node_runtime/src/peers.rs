@@ -36,14 +36,17 @@ pub struct Participant(pub [u8; 12]);
 impl Participant {
     /// The participant of a writer (a message's publisher).
     pub fn of_gid(gid: &Gid) -> Self {
-        let mut prefix = [0; 12];
-        prefix.copy_from_slice(&gid.as_bytes()[..12]);
-        Self(prefix)
+        Self::of_prefix(&gid.as_bytes()[..12])
     }
 
     pub fn of_guid(guid: rustdds::GUID) -> Self {
+        Self::of_prefix(guid.prefix.as_ref())
+    }
+
+    /// The participant of a GUID prefix's 12 bytes.
+    pub fn of_prefix(bytes: &[u8]) -> Self {
         let mut prefix = [0; 12];
-        prefix.copy_from_slice(guid.prefix.as_ref());
+        prefix.copy_from_slice(bytes);
         Self(prefix)
     }
 

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _};
 use futures::{FutureExt as _, StreamExt};
@@ -19,6 +19,7 @@ use crate::controllers::Controller;
 use crate::nodes::{BRIDGE_NODE, EMULATOR, RECORDER_NODE, SIM_NODE};
 use crate::pipeline::RunRecord;
 use node_runtime::peers::Participant;
+use node_runtime::security::SecuredParticipants;
 
 /// Where the node binaries are: next to this executable (cargo puts them together).
 pub fn node_binary(name: &str) -> anyhow::Result<PathBuf> {
@@ -126,10 +127,15 @@ async fn hand_over(launcher: &RosNode, links: &mut [(Participant, tokio::process
 }
 
 /// How long the plant's first step waits for the launcher and the recorder [s]: under DDS
-/// Security the keys that never come are the usual cause, and another start the cure.
+/// Security handshakes or keys that never come are the usual cause, and another start the
+/// cure.
 fn first_step_s() -> f64 {
     if node_runtime::security::enabled() {
-        5.0
+        // RustDDS 0.15.1 completes a participant's pending handshakes about one a second
+        // (RELIABILITY.md, "Handshakes that stall"): the plant, started last, takes 4-5 s
+        // with four peers. It resends an unanswered handshake message 10 times, once a
+        // second, and then gives up: a start not cleared by then will not be.
+        12.0
     } else {
         30.0
     }
@@ -147,6 +153,8 @@ struct FirstStep {
     /// Topics (resolved) the recorder has no message of yet.
     recorder: Vec<String>,
     said: bool,
+    /// When the plant was started.
+    since: Instant,
 }
 
 impl FirstStep {
@@ -157,7 +165,7 @@ impl FirstStep {
         }
         let resolved = |t: &str| format!("{}/{t}", namespace.trim_end_matches('/'));
         let recorder = if recording { launcher.iter().map(|t| resolved(t)).chain([resolved("platoon/reference")]).collect() } else { Vec::new() };
-        Self { launcher, recorder, said: false }
+        Self { launcher, recorder, said: false, since: Instant::now() }
     }
 
     /// The launcher has a message of `topic`.
@@ -185,6 +193,10 @@ impl FirstStep {
             return;
         }
         self.said = true;
+        if node_runtime::security::enabled() {
+            // The time the run's handshakes and key exchanges took: what a held start waits out.
+            log(LogLevel::Info, &format!("the first step reached every observer {:.2} s after the plant started", self.since.elapsed().as_secs_f64()));
+        }
         if let Some((_, link)) = links.iter_mut().find(|(p, _)| *p == plant) {
             // A plant that cannot be reached has exited, which the launcher sees by its exit.
             if link.write_all(format!("{}\n", node_runtime::peers::GO).as_bytes()).await.is_ok() {
@@ -221,8 +233,8 @@ const STOP_GRACE_S: u64 = 5;
 /// a run is; the nodes' own lines pass between them, so a bar redrawn in place would break.
 struct Progress {
     steps: u64,
-    started: std::time::Instant,
-    last: std::time::Instant,
+    started: Instant,
+    last: Instant,
     on_terminal: bool,
 }
 
@@ -393,7 +405,9 @@ async fn foreign_publishers(node: &RosNode, namespace: &str) -> Vec<String> {
 
 /// The domain of a run and the launcher's node in it. With `ROS_DOMAIN_ID` set, that domain,
 /// or an error if another run (of this machine, or any publisher of the run's topics) is in
-/// it under `namespace`; unset, the first domain from 0 on that has none.
+/// it under `namespace`; unset, the first domain from 0 on that has none. Under DDS
+/// Security a domain with other secured participants is left too where the domain is the
+/// launcher's choice, and taken with a warning where it is set ([`SecuredParticipants`]).
 async fn claim_domain(args: &NodeArgs, namespace: &str) -> anyhow::Result<(RosNode, u16, std::os::unix::net::UnixListener)> {
     let explicit = std::env::var("ROS_DOMAIN_ID").is_ok_and(|v| !v.trim().is_empty());
     let first = node_runtime::node::domain_id()?;
@@ -407,9 +421,30 @@ async fn claim_domain(args: &NodeArgs, namespace: &str) -> anyhow::Result<(RosNo
             None => continue,
         };
         let node = RosNode::start(NodeArgs { domain: Some(domain), ..args.clone() }, ParamSet::default(), &())?;
+        let mut secured = if node_runtime::security::enabled() {
+            Some(SecuredParticipants::watch(domain, node_runtime::node::dds_interfaces(&ParamSet::default())?)?)
+        } else {
+            None
+        };
         let foreign = foreign_publishers(&node, namespace).await;
         if foreign.is_empty() {
-            return Ok((node, domain, lock));
+            // Before any node of the run starts, every other secured participant is a stranger.
+            let launcher = Participant::of_guid(rustdds::RTPSEntity::guid(&node.context.domain_participant()));
+            let strangers = secured.as_mut().map(|s| s.found(&[launcher])).unwrap_or_default();
+            if strangers.is_empty() {
+                return Ok((node, domain, lock));
+            }
+            let what = format!(
+                "{} participant(s) with DDS Security outside this run ({}): RustDDS 0.15.1 can stall a run's handshakes while one that cannot complete is pending (RELIABILITY.md, \"Handshakes that stall\")",
+                strangers.len(),
+                strangers.iter().map(Participant::to_string).collect::<Vec<_>>().join(", ")
+            );
+            if explicit {
+                log(LogLevel::Warn, &format!("ROS_DOMAIN_ID={domain}: {what}; the start may be held and made again: leave ROS_DOMAIN_ID unset to take a domain without them, or give --isolate-network"));
+                return Ok((node, domain, lock));
+            }
+            log(LogLevel::Info, &format!("domain {domain} has {what}: trying the next domain"));
+            continue;
         }
         if explicit {
             bail!(
@@ -419,7 +454,8 @@ async fn claim_domain(args: &NodeArgs, namespace: &str) -> anyhow::Result<(RosNo
         }
         log(LogLevel::Info, &format!("domain {domain} has publishers of {}: trying the next domain", foreign.join(", ")));
     }
-    bail!("no DDS domain in {first}..={last} is free of other platoon runs in namespace {namespace}")
+    let secured = if node_runtime::security::enabled() { " and of other participants with DDS Security" } else { "" };
+    bail!("no DDS domain in {first}..={last} is free of other platoon runs in namespace {namespace}{secured}")
 }
 
 /// Moves this process into a network namespace of its own whose only interface is

@@ -23,6 +23,8 @@ use openssl::asn1::Asn1Time;
 use openssl::x509::X509;
 use rustdds::DomainParticipantBuilder;
 
+use crate::peers::Participant;
+
 pub const ENABLE_ENV: &str = "ROS_SECURITY_ENABLE";
 pub const KEYSTORE_ENV: &str = "ROS_SECURITY_KEYSTORE";
 pub const STRATEGY_ENV: &str = "ROS_SECURITY_STRATEGY";
@@ -92,6 +94,51 @@ pub fn export(keystore: &Path) {
     std::env::set_var(STRATEGY_ENV, "Enforce");
     std::env::set_var(KEYSTORE_ENV, keystore);
     std::env::remove_var(ENCLAVE_OVERRIDE_ENV);
+}
+
+/// The participants of a domain that speak DDS Security, as an unsecured participant there
+/// discovers them. Under DDS Security each one starts a handshake with every secured
+/// participant; RustDDS 0.15.1 keeps one handshake message at a time per participant
+/// (RELIABILITY.md, "Handshakes that stall"), so one that cannot complete (another CA's
+/// identity) can stall a run's own handshakes for good: a run looks for such participants
+/// before it takes a domain. The secured participants refuse this one at once (it has no
+/// identity), so it starts no handshake of its own.
+pub struct SecuredParticipants {
+    participant: rustdds::DomainParticipant,
+    listener: rustdds::DomainParticipantStatusListener,
+    seen: std::collections::BTreeSet<Participant>,
+}
+
+impl SecuredParticipants {
+    /// Starts watching `domain` on the `networks` given (`None`: every interface).
+    pub fn watch(domain: u16, networks: Option<Vec<std::net::IpAddr>>) -> anyhow::Result<Self> {
+        use anyhow::Context as _;
+        let mut builder = DomainParticipantBuilder::new(domain);
+        if let Some(addrs) = networks {
+            builder = builder.with_only_networks(addrs);
+        }
+        let participant = builder.build().with_context(|| format!("cannot create a DDS participant to look for secured participants in domain {domain}"))?;
+        let listener = participant.status_listener();
+        Ok(Self { participant, listener, seen: Default::default() })
+    }
+
+    /// The secured participants discovered so far, less those that left and `except`.
+    pub fn found(&mut self, except: &[Participant]) -> Vec<Participant> {
+        use rustdds::dds::statusevents::{DomainParticipantStatusEvent as Event, StatusEvented as _};
+        while let Some(event) = self.listener.try_recv_status() {
+            match event {
+                Event::ParticipantDiscovered { dpd } if dpd.supports_security => {
+                    self.seen.insert(Participant::of_guid(dpd.guid));
+                }
+                Event::ParticipantLost { id, .. } => {
+                    self.seen.remove(&Participant::of_prefix(id.as_ref()));
+                }
+                _ => {}
+            }
+        }
+        let own = Participant::of_guid(rustdds::RTPSEntity::guid(&self.participant));
+        self.seen.iter().copied().filter(|p| *p != own && !except.contains(p)).collect()
+    }
 }
 
 fn certificate(path: &Path) -> Result<X509, SecurityError> {
