@@ -132,7 +132,7 @@ async fn hand_over(launcher: &RosNode, links: &mut [(Participant, tokio::process
 fn first_step_s() -> f64 {
     if node_runtime::security::enabled() {
         // RustDDS 0.15.1 completes a participant's pending handshakes about one a second
-        // (RELIABILITY.md, "Handshakes that stall"): the plant, started last, takes 4-5 s
+        // (RELIABILITY.md, "Handshakes that stall"): the plant, started last, takes 3-5 s
         // with four peers. It resends an unanswered handshake message 10 times, once a
         // second, and then gives up: a start not cleared by then will not be.
         12.0
