@@ -123,9 +123,28 @@ print("ok", total)
     assert!(ok, "{err}");
     let eval: Value = serde_json::from_str(&text).unwrap();
     let eval = &eval[0];
-    for k in ["cae_p", "cae_v", "max_e_p", "max_e_v", "mse_p", "mse_v", "per_vehicle", "steps"] {
+    for k in [
+        "cae_p",
+        "cae_v",
+        "max_e_p",
+        "max_e_v",
+        "mse_p",
+        "mse_v",
+        "per_vehicle",
+        "steps",
+        "min_time_to_collision_s",
+        "string_stability",
+        "rms_acceleration_mps2",
+        "rms_jerk_mps3",
+    ] {
         assert_eq!(eval[k].to_string(), run[k].to_string(), "metric {k}");
     }
+    assert_eq!(
+        run["string_stability"]["gains_l2"].as_array().map(Vec::len),
+        Some(run["per_vehicle"].as_array().unwrap().len() - 1),
+        "{}",
+        run["string_stability"]
+    );
     assert_eq!(eval["solver"]["fallbacks"], run["fallbacks"]);
     assert_eq!(eval["solver"]["solve_time_median_s"], run["solve_time_median_s"]);
     assert_eq!(eval["solver"]["commands"], 30);

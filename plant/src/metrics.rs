@@ -1,7 +1,8 @@
 //! The paper's metrics: cumulative absolute error (CAE), maximum absolute error (the paper's
-//! "MAE") and mean squared error of position and speed against the reference; and the gaps
-//! the followers kept to the vehicle ahead, with the collisions (the vehicles touch) and the
-//! gaps below d_min.
+//! "MAE") and mean squared error of position and speed against the reference; the gaps
+//! the followers kept to the vehicle ahead, with the collisions (the vehicles touch), the
+//! gaps below d_min and the time to collision; how spacing errors grow along the platoon
+//! (string stability); and the comfort of the ride (acceleration and jerk).
 
 use crate::scenario::{Road, Scenario};
 use platoon_msgs::PlatoonState;
@@ -46,6 +47,76 @@ pub struct RunMetrics {
     pub gap_min_m: f64,
     /// The gap at which vehicles touch: the scenario's vehicle length [m].
     pub vehicle_length_m: f64,
+    /// Time the followers spent below d_min, summed over followers [s]: `below_gap_min`
+    /// follower-steps times the step.
+    #[serde(default)]
+    pub below_gap_min_s: f64,
+    /// Smallest time to collision of any follower over every step: its gap to the vehicle
+    /// ahead (less the vehicle length) over the speed it closes that gap at [s]; `None` when
+    /// no follower ever closed on the vehicle ahead.
+    #[serde(default)]
+    pub min_time_to_collision_s: Option<f64>,
+    /// How the spacing errors grow along the platoon over the window.
+    #[serde(default)]
+    pub string_stability: StringStability,
+    /// Root mean square of the followers' accelerations over the window, from their speeds'
+    /// step-to-step change [m/s^2].
+    #[serde(default)]
+    pub rms_acceleration_mps2: f64,
+    /// Root mean square of the followers' jerk over the window, from the acceleration's
+    /// step-to-step change [m/s^3].
+    #[serde(default)]
+    pub rms_jerk_mps3: f64,
+}
+
+/// How the followers' spacing errors grow along the platoon over the window. A follower's
+/// spacing error is its gap to its predecessor less the reference's gap (for the first
+/// follower, to the leader's reference): the error of the spacing policy the references
+/// encode. A platoon whose gains stay at or below 1 is string stable in the L2 sense on
+/// that run.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct StringStability {
+    /// Per follower: sqrt(sum of e^2 dt) over the window [m s^0.5].
+    pub spacing_l2: Vec<f64>,
+    /// Per follower: max |e| over the window [m].
+    pub spacing_max_m: Vec<f64>,
+    /// Per follower from the second: its `spacing_l2` over its predecessor's [-] (`None`
+    /// where the predecessor's is 0).
+    pub gains_l2: Vec<Option<f64>>,
+    /// The last follower's `spacing_l2` over the first's [-] (`None` where the first's is 0).
+    pub head_to_tail_l2: Option<f64>,
+}
+
+impl StringStability {
+    /// From each follower's sum of squared spacing errors and largest one, at step `dt_s`.
+    fn from_sums(squares: &[f64], max_m: Vec<f64>, dt_s: f64) -> Self {
+        let spacing_l2: Vec<f64> = squares.iter().map(|s| (s * dt_s).sqrt()).collect();
+        let ratio = |num: f64, den: f64| if den == 0.0 { None } else { Some(num / den) };
+        let gains_l2 = spacing_l2.windows(2).map(|w| ratio(w[1], w[0])).collect();
+        let head_to_tail_l2 = match (spacing_l2.first(), spacing_l2.last()) {
+            (Some(&head), Some(&tail)) => ratio(tail, head),
+            _ => None,
+        };
+        Self { spacing_l2, spacing_max_m: max_m, gains_l2, head_to_tail_l2 }
+    }
+
+    /// The gains follower to follower, for a report: `2.42 / 1.11 / 1.29`; `-` for a gain
+    /// that is not defined, or where there is none (one follower).
+    pub fn gains_text(&self) -> String {
+        if self.gains_l2.is_empty() {
+            return "-".into();
+        }
+        self.gains_l2.iter().map(|g| gain_text(*g)).collect::<Vec<_>>().join(" / ")
+    }
+
+    /// [`StringStability::head_to_tail_l2`] for a report.
+    pub fn head_to_tail_text(&self) -> String {
+        gain_text(self.head_to_tail_l2)
+    }
+}
+
+fn gain_text(gain: Option<f64>) -> String {
+    gain.map_or_else(|| "-".into(), |g| format!("{g:.2}"))
 }
 
 /// The gap below which a follower counts as too close when nothing else is said: the MPC's
@@ -134,6 +205,9 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
     let mut last = 0;
     let mut seen = std::collections::BTreeSet::new();
     let mut gaps = GapWatch::new(scenario.road, window.gap_min_m);
+    let mut ttc = f64::INFINITY;
+    let (mut spacing_squares, mut spacing_max) = (vec![0.0; followers], vec![0.0; followers]);
+    let mut speeds_by_step = std::collections::BTreeMap::new();
     for s in states {
         let k = s.step as usize;
         if k >= scenario.len() || !seen.insert(s.step) {
@@ -141,11 +215,24 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
         }
         let positions: Vec<f64> = s.vehicles.iter().map(|v| v.position_m).collect();
         gaps.observe(scenario.leader.position_m[k], &positions);
+        let speeds: Vec<f64> = s.vehicles.iter().map(|v| v.speed_mps).collect();
+        ttc = min_nan(ttc, time_to_collision_s(&scenario.road, scenario.leader.speed_mps[k], &speeds, &positions, scenario.leader.position_m[k]));
         if s.step < window.first_step {
             continue;
         }
         first = first.min(s.step);
         last = last.max(s.step);
+        speeds_by_step.insert(s.step, speeds);
+        // Spacing errors: the gap's error is the difference of the position errors.
+        let mut ahead_error_m = 0.0;
+        for v in &s.vehicles {
+            let Some(i) = (v.id as usize).checked_sub(1).filter(|i| *i < followers) else { continue };
+            let own_error_m = v.position_m - scenario.followers[i].position_m[k];
+            let e = ahead_error_m - own_error_m;
+            spacing_squares[i] += e * e;
+            spacing_max[i] = max_nan(spacing_max[i], e.abs());
+            ahead_error_m = own_error_m;
+        }
         for v in &s.vehicles {
             let Some(i) = (v.id as usize).checked_sub(1).filter(|i| *i < followers) else { continue };
             let r = &scenario.followers[i];
@@ -189,6 +276,62 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
         below_gap_min: gaps.below_gap_min,
         gap_min_m: gaps.gap_min_m,
         vehicle_length_m: gaps.road.vehicle_length_m,
+        below_gap_min_s: gaps.below_gap_min as f64 * scenario.dt_s,
+        min_time_to_collision_s: (ttc != f64::INFINITY).then_some(ttc),
+        string_stability: StringStability::from_sums(&spacing_squares, spacing_max, scenario.dt_s),
+        rms_acceleration_mps2: rms(&differences(&speeds_by_step, scenario.dt_s)),
+        rms_jerk_mps3: rms(&differences(&differences(&speeds_by_step, scenario.dt_s), scenario.dt_s)),
+    }
+}
+
+/// The smaller of two values, NaN if either is (see [`max_nan`]).
+fn min_nan(a: f64, b: f64) -> f64 {
+    if a.is_nan() || b.is_nan() {
+        f64::NAN
+    } else {
+        a.min(b)
+    }
+}
+
+/// The smallest time to collision of one step [s]: each follower's gap to the vehicle ahead
+/// (as [`gaps_m`] takes it) less the vehicle length, over the speed it closes at; infinite
+/// where no follower closes in. The leader is at `leader_m` with `leader_mps`.
+fn time_to_collision_s(road: &Road, leader_mps: f64, speeds_mps: &[f64], positions_m: &[f64], leader_m: f64) -> f64 {
+    let ahead_of_first_mps = match road.ring_length_m {
+        Some(_) => speeds_mps.last().copied().unwrap_or(leader_mps),
+        None => leader_mps,
+    };
+    let ahead_mps = std::iter::once(ahead_of_first_mps).chain(speeds_mps.iter().copied());
+    gaps_m(road, leader_m, positions_m).zip(ahead_mps.zip(speeds_mps)).fold(f64::INFINITY, |min, (gap, (ahead, own))| {
+        let closing = own - ahead;
+        if gap.is_nan() || closing.is_nan() {
+            f64::NAN
+        } else if closing > 0.0 {
+            min_nan(min, ((gap - road.vehicle_length_m) / closing).max(0.0))
+        } else {
+            min
+        }
+    })
+}
+
+/// Each vehicle's change from one step to the next over `dt_s`, kept by the later step,
+/// where both steps are there.
+fn differences(by_step: &std::collections::BTreeMap<u64, Vec<f64>>, dt_s: f64) -> std::collections::BTreeMap<u64, Vec<f64>> {
+    by_step
+        .iter()
+        .zip(by_step.iter().skip(1))
+        .filter(|((k, a), (k1, b))| **k1 == **k + 1 && a.len() == b.len())
+        .map(|((_, a), (k1, b))| (*k1, a.iter().zip(b).map(|(a, b)| (b - a) / dt_s).collect()))
+        .collect()
+}
+
+/// The root mean square of every value; 0 when there is none.
+fn rms(by_step: &std::collections::BTreeMap<u64, Vec<f64>>) -> f64 {
+    let (sum, n) = by_step.values().flatten().fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
+    if n == 0 {
+        0.0
+    } else {
+        (sum / n as f64).sqrt()
     }
 }
 
@@ -261,5 +404,101 @@ mod tests {
         assert!(m.total.max_e_p.is_nan() && m.total.cae_p.is_nan());
         // The other follower's errors stay its own.
         assert_eq!((m.per_vehicle[1].max_e_p, m.per_vehicle[1].cae_p), (0.5, 1.5));
+        assert!(m.string_stability.spacing_l2.iter().all(|l2| l2.is_nan()), "both gaps involve the NaN: {:?}", m.string_stability);
+        assert!(m.min_time_to_collision_s.is_some_and(f64::is_nan));
+    }
+
+    /// Followers whose position errors are 1, 3 and 6 times one sinusoid: their spacing
+    /// errors are 1, 2 and 3 times it (each the difference of its own and its predecessor's
+    /// error), so the L2 gains are 2 and 1.5, head to tail 3; over whole periods sampled
+    /// N times a period, the sum of sin^2 is N/2 a period, so the first's L2 norm is
+    /// sqrt(T/2).
+    #[test]
+    fn spacing_errors_growing_along_the_platoon_give_their_l2_gains() {
+        use crate::scenario::Track;
+        use platoon_msgs::VehicleState;
+        let (dt_s, steps, period_s) = (0.1, 100, 2.0);
+        let wave = |k: usize| (2.0 * std::f64::consts::PI * k as f64 * dt_s / period_s).sin();
+        let track = |gap_m: f64| Track {
+            position_m: (0..steps).map(|k| 15.0 * k as f64 * dt_s - gap_m).collect(),
+            speed_mps: vec![15.0; steps],
+            acceleration_mps2: vec![0.0; steps],
+        };
+        let amplitudes = [1.0, 3.0, 6.0];
+        let scenario =
+            Scenario { source: "test".into(), dt_s, leader: track(0.0), followers: (1..=3).map(|i| track(20.0 * i as f64)).collect(), road: Road::default() };
+        let states: Vec<PlatoonState> = (0..steps)
+            .map(|k| PlatoonState {
+                step: k as u64,
+                vehicles: (0..3)
+                    .map(|i| VehicleState {
+                        id: i as u32 + 1,
+                        position_m: scenario.followers[i].position_m[k] + amplitudes[i] * wave(k),
+                        speed_mps: 15.0,
+                        ..Default::default()
+                    })
+                    .collect(),
+                ..Default::default()
+            })
+            .collect();
+        let m = evaluate(&states, &scenario, MetricWindow { first_step: 0, ..Default::default() });
+        let s = &m.string_stability;
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-9;
+        assert!(close(s.spacing_l2[0], (steps as f64 * dt_s / 2.0).sqrt()), "{s:?}");
+        assert!(s.spacing_l2.iter().zip([1.0, 2.0, 3.0]).all(|(l2, n)| close(*l2, n * s.spacing_l2[0])), "{s:?}");
+        assert!(s.spacing_max_m.iter().zip([1.0, 2.0, 3.0]).all(|(max, n)| close(*max, n)), "{s:?}");
+        assert!(close(s.gains_l2[0].unwrap(), 2.0) && close(s.gains_l2[1].unwrap(), 1.5), "{s:?}");
+        assert!(close(s.head_to_tail_l2.unwrap(), 3.0), "{s:?}");
+        assert_eq!((s.gains_text(), s.head_to_tail_text()), ("2.00 / 1.50".to_owned(), "3.00".to_owned()));
+        // Every vehicle at 15 m/s: nobody closes in, no acceleration.
+        assert_eq!((m.min_time_to_collision_s, m.rms_acceleration_mps2, m.rms_jerk_mps3), (None, 0.0, 0.0));
+
+        // On their references exactly: no spacing error, and no gain to speak of.
+        let exact: Vec<PlatoonState> = states
+            .iter()
+            .map(|st| {
+                let k = st.step as usize;
+                let vehicles =
+                    st.vehicles.iter().map(|v| VehicleState { position_m: scenario.followers[v.id as usize - 1].position_m[k], ..v.clone() }).collect();
+                PlatoonState { vehicles, ..st.clone() }
+            })
+            .collect();
+        let s = evaluate(&exact, &scenario, MetricWindow { first_step: 0, ..Default::default() }).string_stability;
+        assert_eq!((s.gains_text(), s.head_to_tail_text()), ("- / -".to_owned(), "-".to_owned()));
+        assert_eq!((s.spacing_l2, s.gains_l2, s.head_to_tail_l2), (vec![0.0; 3], vec![None, None], None));
+    }
+
+    #[test]
+    fn time_to_collision_is_the_gap_over_the_closing_speed() {
+        // The first follower 20 m behind the leader, closing at 2 m/s: 10 s; the second
+        // 10 m behind it, closing at 3 m/s: 3.33 s; a third falling back does not count.
+        let open = Road::default();
+        let ttc = time_to_collision_s(&open, 10.0, &[12.0, 15.0, 11.0], &[80.0, 70.0, 50.0], 100.0);
+        assert!((ttc - 10.0 / 3.0).abs() < 1e-12, "{ttc}");
+        // With a length, the time until the vehicles touch.
+        let long = Road { ring_length_m: None, vehicle_length_m: 4.0 };
+        assert!((time_to_collision_s(&long, 10.0, &[12.0], &[80.0], 100.0) - 8.0).abs() < 1e-12);
+        // On a ring the first follower closes on the last, a lap on (9.4 m at 1 m/s).
+        let ring = Road { ring_length_m: Some(10.0), vehicle_length_m: 0.0 };
+        assert!((time_to_collision_s(&ring, 0.0, &[1.5, 0.5, 0.5], &[5.0, 4.7, 4.4], 4.0) - 9.4).abs() < 1e-9);
+        assert_eq!(time_to_collision_s(&open, 10.0, &[10.0, 9.0], &[80.0, 70.0], 100.0), f64::INFINITY);
+    }
+
+    #[test]
+    fn acceleration_and_jerk_are_taken_from_consecutive_steps() {
+        // v = c t^2: a = c dt (2k + 1) between steps k and k + 1, a jerk of 2c throughout.
+        let (c, dt_s) = (0.5, 0.1);
+        let speeds: std::collections::BTreeMap<u64, Vec<f64>> = (0..50u64).map(|k| (k, vec![c * (k as f64 * dt_s).powi(2); 2])).collect();
+        let jerk = differences(&differences(&speeds, dt_s), dt_s);
+        assert_eq!(jerk.len(), 48);
+        assert!((rms(&jerk) - 2.0 * c).abs() < 1e-9, "{}", rms(&jerk));
+        let a = differences(&speeds, dt_s);
+        let expected = ((0..49).map(|k| (c * dt_s * (2 * k + 1) as f64).powi(2)).sum::<f64>() / 49.0).sqrt();
+        assert!((rms(&a) - expected).abs() < 1e-9);
+        // A missing step breaks the chain there: no difference across it.
+        let mut gappy = speeds.clone();
+        gappy.remove(&10);
+        assert_eq!(differences(&gappy, dt_s).len(), 47);
+        assert_eq!(rms(&Default::default()), 0.0);
     }
 }

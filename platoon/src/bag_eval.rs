@@ -400,6 +400,11 @@ pub fn render(evals: &[BagEvaluation]) -> String {
     row("min gap [m]", evals.iter().map(|e| format!("{:.2}", e.metrics.min_gap_m)).collect());
     row("below d_min", evals.iter().map(|e| format!("{} (d_min {} m)", e.metrics.below_gap_min, e.metrics.gap_min_m)).collect());
     row("collisions", evals.iter().map(|e| format!("{} (gap <= {} m)", e.metrics.collisions, e.metrics.vehicle_length_m)).collect());
+    row("min time to collision [s]", evals.iter().map(|e| e.metrics.min_time_to_collision_s.map_or_else(|| "-".into(), |t| format!("{t:.2}"))).collect());
+    row("spacing L2 gains", evals.iter().map(|e| e.metrics.string_stability.gains_text()).collect());
+    row("spacing L2 head to tail", evals.iter().map(|e| e.metrics.string_stability.head_to_tail_text()).collect());
+    row("RMS acceleration [m/s^2]", evals.iter().map(|e| format!("{:.3}", e.metrics.rms_acceleration_mps2)).collect());
+    row("RMS jerk [m/s^3]", evals.iter().map(|e| format!("{:.3}", e.metrics.rms_jerk_mps3)).collect());
     let vehicles = evals.iter().map(|e| e.metrics.per_vehicle.len()).max().unwrap_or(0);
     // Per vehicle: CAE as Table 2 reports it, MSE as Table 4 does.
     for i in 0..vehicles {
@@ -457,6 +462,7 @@ mod tests {
                 below_gap_min: 1,
                 gap_min_m: 5.0,
                 vehicle_length_m: 0.0,
+                ..Default::default()
             },
             solver: solver_stats(&RunRecord::default()),
             learner: None,

@@ -527,8 +527,22 @@ fn report(o: &Outcome) {
     }
     row("total".into(), &m.total);
     println!(
-        "min gap to the vehicle ahead: {:.2} m; below d_min = {} m: {}; collisions (gap <= {} m): {}",
-        m.min_gap_m, m.gap_min_m, m.below_gap_min, m.vehicle_length_m, m.collisions
+        "min gap to the vehicle ahead: {:.2} m; below d_min = {} m: {} ({:.1} s); collisions (gap <= {} m): {}; min time to collision: {}",
+        m.min_gap_m,
+        m.gap_min_m,
+        m.below_gap_min,
+        m.below_gap_min_s,
+        m.vehicle_length_m,
+        m.collisions,
+        m.min_time_to_collision_s.map_or_else(|| "none closed in".into(), |t| format!("{t:.2} s"))
+    );
+    let s = &m.string_stability;
+    println!(
+        "spacing error L2 gain, follower to follower: {}; head to tail: {}; RMS acceleration {:.3} m/s^2, jerk {:.3} m/s^3",
+        s.gains_text(),
+        s.head_to_tail_text(),
+        m.rms_acceleration_mps2,
+        m.rms_jerk_mps3
     );
     println!(
         "MPC solve time: median {:.0} us, p99 {:.0} us; relaxed solves: {}; fallback commands: {}; full braking: {} follower-steps",
@@ -574,13 +588,13 @@ fn compare(outcomes: &[Outcome]) {
         first.metrics.last_step
     );
     println!(
-        "{:<12} {:>10} {:>10} {:>9} {:>9} {:>11} {:>11} {:>9}  bag",
-        "controller", "CAE_p [m]", "CAE_v[m/s]", "max|e_p|", "max|e_v|", "MSE_p", "MSE_v", "min gap"
+        "{:<12} {:>10} {:>10} {:>9} {:>9} {:>11} {:>11} {:>9} {:>9}  bag",
+        "controller", "CAE_p [m]", "CAE_v[m/s]", "max|e_p|", "max|e_v|", "MSE_p", "MSE_v", "min gap", "L2 h->t"
     );
     for o in outcomes {
         let e = &o.metrics.total;
         println!(
-            "{:<12} {:>10.1} {:>10.1} {:>9.3} {:>9.3} {:>11} {:>11} {:>9.2}  {}",
+            "{:<12} {:>10.1} {:>10.1} {:>9.3} {:>9.3} {:>11} {:>11} {:>9.2} {:>9}  {}",
             o.controller.name,
             e.cae_p,
             e.cae_v,
@@ -589,6 +603,7 @@ fn compare(outcomes: &[Outcome]) {
             significant(e.mse_p),
             significant(e.mse_v),
             o.metrics.min_gap_m,
+            o.metrics.string_stability.head_to_tail_text(),
             o.bag.as_ref().map_or_else(|| "-".into(), |b| b.display().to_string())
         );
     }
