@@ -89,5 +89,23 @@ fn references_that_cost_too_much_or_mean_nothing_are_refused_before_the_run() {
     let (ok, _, err) = run(&["--reference", slow.to_str().unwrap()]);
     assert!(ok, "{err}");
     assert!(err.contains("vehicle 1: reference speed outside [5, 50] m/s at 60 of 60 steps (first at step 0: 3.00 m/s)"), "{err}");
+    // A reference braking at 8 m/s^2 from step 30 to 34 (20 to 16.8 m/s) for the second
+    // follower, beyond the MPC's a_min of -5: a warning naming the first step and the
+    // value, before the run, which then runs.
+    let speed = |k: u32| {
+        if (31..=34).contains(&k) {
+            20.0 - 0.8 * f64::from(k - 30)
+        } else if k > 34 {
+            16.8
+        } else {
+            20.0
+        }
+    };
+    let braking: String = (0..60).map(|k| format!("{},20,20,{}\n", 0.1 * f64::from(k), speed(k))).collect();
+    let braking = write(&dir, "braking.csv", &format!("Time,Speed_1,Speed_2,Speed_3\n{braking}"));
+    let (ok, _, err) = run(&["--reference", braking.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(err.contains("vehicle 2: reference acceleration outside [-5, 5] m/s^2 at 4 of 60 steps (first at step 30: -8.00 m/s^2)"), "{err}");
+    assert!(!err.contains("vehicle 1: reference acceleration"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }

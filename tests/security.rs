@@ -117,17 +117,19 @@ echo "left_in_tmp $(ls "$TMPDIR" | wc -l)"
     let run_states = payloads("secure.mcap");
     assert_eq!(Some(run_states.len() as u64), secure["steps"].as_u64(), "the run's own recorder");
     // The simulator's `/clock` reaches the secured recorder, which logs at simulation time
-    // as the open one does (within a second: a state may be taken a few steps after the
-    // clock moved on, and the first steps may come before the first `/clock`), and records
-    // no `/clock` of its own (a participant's second reader of it would keep the clock from
-    // everyone).
+    // as the open one does, and records no `/clock` of its own (a participant's second
+    // reader of it would keep the clock from everyone). A log time is the time of reception:
+    // the first steps may come before the first `/clock`, and a lockstep run takes a step in
+    // under a millisecond, so a recorder a few tens of milliseconds behind on its states
+    // (two CPUs, three tests at once) logs them 100 steps late (measured: 16.9 s). Within
+    // 60 s, then: the wall clock would be 56 years off.
     let bag = platoon_bag::Bag::open(&dir.join("secure.mcap")).unwrap();
     let channel = bag.channel_of("/platoon/state").unwrap();
     let states = bag.decode::<platoon_msgs::PlatoonState>("/platoon/state").unwrap();
-    let (step_ns, second_ns) = (100_000_000, 1_000_000_000);
+    let (step_ns, bound_ns) = (100_000_000, 60_000_000_000);
     let log_times = bag.messages.iter().filter(|m| m.channel == channel).map(|m| m.log_time_ns as i64);
     let off: Vec<(u64, i64)> =
-        states.iter().zip(log_times).filter(|(s, t)| s.step >= 5 && (t - s.step as i64 * step_ns).abs() > second_ns).map(|(s, t)| (s.step, t)).collect();
+        states.iter().zip(log_times).filter(|(s, t)| s.step >= 5 && (t - s.step as i64 * step_ns).abs() > bound_ns).map(|(s, t)| (s.step, t)).collect();
     assert!(off.is_empty(), "{} states logged away from their step's simulation time, first {:?}", off.len(), off.first());
     assert!(bag.channel_of("/clock").is_none());
     assert!(secure_err.contains("not recording /clock under DDS Security"), "{secure_err}");

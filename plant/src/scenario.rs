@@ -182,14 +182,25 @@ impl Scenario {
     /// Where a follower's reference speed leaves `[v_min, v_max]`, which the MPC can then not
     /// follow: one line per such follower (its steps outside, the first with its speed).
     pub fn speeds_outside(&self, v_min_mps: f64, v_max_mps: f64) -> Vec<String> {
+        self.outside("speed", "m/s", |t| &t.speed_mps, v_min_mps, v_max_mps)
+    }
+
+    /// Where a follower's reference acceleration (the speed's change to the next step) leaves
+    /// `[a_min, a_max]`, the MPC's comfort limits: one line per such follower, as
+    /// [`Scenario::speeds_outside`].
+    pub fn accelerations_outside(&self, a_min_mps2: f64, a_max_mps2: f64) -> Vec<String> {
+        self.outside("acceleration", "m/s^2", |t| &t.acceleration_mps2, a_min_mps2, a_max_mps2)
+    }
+
+    fn outside(&self, what: &str, unit: &str, values: impl Fn(&Track) -> &[f64], low: f64, high: f64) -> Vec<String> {
         self.followers
             .iter()
             .enumerate()
             .filter_map(|(i, t)| {
-                let outside: Vec<(usize, f64)> = t.speed_mps.iter().copied().enumerate().filter(|(_, v)| *v < v_min_mps || *v > v_max_mps).collect();
-                let &(first, speed) = outside.first()?;
+                let outside: Vec<(usize, f64)> = values(t).iter().copied().enumerate().filter(|(_, x)| *x < low || *x > high).collect();
+                let &(first, value) = outside.first()?;
                 Some(format!(
-                    "vehicle {}: reference speed outside [{v_min_mps}, {v_max_mps}] m/s at {} of {} steps (first at step {first}: {speed:.2} m/s)",
+                    "vehicle {}: reference {what} outside [{low}, {high}] {unit} at {} of {} steps (first at step {first}: {value:.2} {unit})",
                     i + 1,
                     outside.len(),
                     self.len()

@@ -435,7 +435,7 @@ async fn claim_domain(args: &NodeArgs, namespace: &str) -> anyhow::Result<(RosNo
                 return Ok((node, domain, lock));
             }
             let what = format!(
-                "{} participant(s) with DDS Security outside this run ({}): RustDDS 0.15.1 can stall a run's handshakes while one that cannot complete is pending (RELIABILITY.md, \"Handshakes that stall\")",
+                "{} participant(s) with DDS Security outside this run ({}): where a handshake with one cannot complete (an identity of another CA), RustDDS 0.15.1 can stall the run's own (RELIABILITY.md, \"Handshakes that stall\")",
                 strangers.len(),
                 strangers.iter().map(Participant::to_string).collect::<Vec<_>>().join(", ")
             );

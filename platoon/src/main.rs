@@ -1264,6 +1264,9 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
     for w in &outside {
         eprintln!("warning: {}: {w}: the MPC keeps its speed bounds, so it cannot follow it there", first.scenario.source);
     }
+    for w in first.scenario.accelerations_outside(first.params.mpc.accel_min_mps2, first.params.mpc.accel_max_mps2) {
+        eprintln!("warning: {}: {w}: the MPC keeps its acceleration bounds (comfort limits), so it cannot follow it there", first.scenario.source);
+    }
     if !outside.is_empty() && args.plant == PlantKind::Robots {
         eprintln!(
             "warning: the MPC's parameters are for cars; robots need theirs: --params params/robots_platoon.yaml (and params/robots_single.yaml for one robot)"
