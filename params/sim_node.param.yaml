@@ -34,6 +34,42 @@ sim_node:
         leader_amplitude_mps: 5.0
         # Leader speed frequency per step. Unit: rad/step.
         leader_frequency_per_step: 0.02
+      manoeuvre:
+        # `none` (the IDM generator or `reference_csv`), `sinusoid`, `braking`, `stop_and_go` or `speed_step`. Range: one of none, sinusoid, braking, stop_and_go, speed_step.
+        profile: "none"
+        # Followers behind the leader. Range: [1, 1000].
+        followers: 4
+        # Length of the reference. Range: (0, 100000] s.
+        duration_s: 60.0
+        # Control period. Range: [0.001, 10] s.
+        dt_s: 0.1
+        # The leader's speed before the manoeuvre, the sinusoid's mean (100 km/h). Range: [0, 100] m/s.
+        speed_mps: 27.77777777777778
+        # When the manoeuvre begins. Range: [0, 100000] s.
+        start_s: 5.0
+        # `sinusoid`: amplitude (10 km/h; at most `speed_mps`: the leader does not reverse). Range: [0, 100] m/s.
+        amplitude_mps: 2.7777777777777777
+        # `sinusoid`: frequency. Range: (0, 10] Hz.
+        frequency_hz: 0.2
+        # `braking` and `stop_and_go`: deceleration, positive. Range: (0, 20] m/s^2.
+        deceleration_mps2: 8.0
+        # `braking`: the speed braked to (18 km/h; below `speed_mps`). Range: [0, 100] m/s.
+        target_speed_mps: 5.0
+        # `stop_and_go`: time at a standstill. Range: [0, 100000] s.
+        stop_s: 5.0
+        # `stop_and_go`: acceleration back to `speed_mps`. Range: (0, 20] m/s^2.
+        acceleration_mps2: 1.5
+        # `speed_step`: the change of speed at `start_s` (10 km/h; `speed_mps + step_mps` at least 0). Range: [-100, 100] m/s.
+        step_mps: 2.7777777777777777
+        spacing:
+          # `constant_distance` or `time_headway`. Range: one of constant_distance, time_headway.
+          policy: "constant_distance"
+          # The gap of `constant_distance`. Range: (0, 1000] m.
+          distance_m: 20.0
+          # The gap of `time_headway` at a standstill, d0. Range: [0, 1000] m.
+          standstill_m: 5.0
+          # The time headway h of `time_headway`. Range: (0, 10] s.
+          time_headway_s: 1.0
       # Reference gaps below this are reported before the run (the MPC's d_min). Unit: m.
       check_gap_min_m: 5.0
       # Reference gaps above this are reported before the run (the MPC's d_max). Unit: m.

@@ -107,5 +107,11 @@ fn references_that_cost_too_much_or_mean_nothing_are_refused_before_the_run() {
     assert!(ok, "{err}");
     assert!(err.contains("vehicle 2: reference acceleration outside [-5, 5] m/s^2 at 4 of 60 steps (first at step 30: -8.00 m/s^2)"), "{err}");
     assert!(!err.contains("vehicle 1: reference acceleration"), "{err}");
+    // A manoeuvre whose leader would reverse, and one beside a reference file.
+    let sinusoid = ["--set", "sim_node.scenario.manoeuvre.profile=sinusoid"];
+    let (ok, _, err) = run(&[&sinusoid[..], &["--set", "sim_node.scenario.manoeuvre.amplitude_mps=40"]].concat());
+    assert!(!ok && err.contains("scenario.manoeuvre.amplitude_mps = 40 is out of range: at most manoeuvre.speed_mps"), "{err}");
+    let (ok, _, err) = run(&[&sinusoid[..], &["--reference", slow.to_str().unwrap()]].concat());
+    assert!(!ok && err.contains("scenario.manoeuvre.profile = sinusoid is out of range: none while scenario.reference_csv is given"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }

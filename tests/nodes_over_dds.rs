@@ -46,6 +46,29 @@ fn default_scenario_gives_bit_identical_metrics_in_process_and_over_dds() {
     assert!(clock.iter().all(|t| t % 100_000_000 == 0), "{clock:?}");
 }
 
+/// A built-in leader manoeuvre (Plexe's sinusoid) with time-headway references, learning
+/// over DDS: the same run, bit for bit, as in one process, string stability included.
+#[test]
+fn a_leader_manoeuvre_gives_bit_identical_metrics_in_process_and_over_dds() {
+    let args = [
+        "--controller",
+        "perl",
+        "--set",
+        "sim_node.scenario.manoeuvre.profile=sinusoid",
+        "--set",
+        "sim_node.scenario.manoeuvre.duration_s=30",
+        "--set",
+        "sim_node.scenario.manoeuvre.spacing.policy=time_headway",
+    ];
+    let inproc = run_json(151, &[&["--in-process"][..], &args].concat());
+    let dds = run_json(151, &args);
+    assert_same_metrics(&inproc, &dds);
+    assert_eq!(dds["steps"], 295);
+    assert_eq!(inproc["string_stability"].to_string(), dds["string_stability"].to_string());
+    assert_eq!(dds["collisions"], 0, "{dds}");
+    assert_eq!(dds["string_stability"]["gains_l2"].as_array().map(Vec::len), Some(3));
+}
+
 #[test]
 fn reference_code_run_over_dds_reproduces_table_2_and_the_in_process_run() {
     // The paper's IDM_trajectory_1.csv, or without it the built-in generator that reproduces

@@ -5,6 +5,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::arbiter::{ResidualParams, TimingParams};
+use crate::manoeuvre::{ManoeuvreParams, Profile};
 use crate::scenario::{self, GapWarning, IdmParams, Scenario, ScenarioError};
 use crate::sim::{SimCore, SimError, SimParams};
 
@@ -19,8 +20,11 @@ pub struct ScenarioParams {
     /// Initial reference gap between consecutive vehicles; the last follower starts at 0 m.
     #[schemars(range(max = 1000.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m"))]
     pub initial_gap_m: f64,
-    /// IDM generator used when `reference_csv` is empty.
+    /// IDM generator used when `reference_csv` is empty and there is no manoeuvre.
     pub idm: IdmParams,
+    /// A built-in leader manoeuvre, with the followers' references from a spacing policy
+    /// (`initial_gap_m` and `idm` then do not apply); none by default.
+    pub manoeuvre: ManoeuvreParams,
     /// Reference gaps below this are reported before the run (the MPC's d_min).
     #[schemars(extend("x-unit" = "m"))]
     pub check_gap_min_m: f64,
@@ -31,7 +35,14 @@ pub struct ScenarioParams {
 
 impl Default for ScenarioParams {
     fn default() -> Self {
-        Self { reference_csv: String::new(), initial_gap_m: 20.0, idm: IdmParams::default(), check_gap_min_m: 5.0, check_gap_max_m: 80.0 }
+        Self {
+            reference_csv: String::new(),
+            initial_gap_m: 20.0,
+            idm: IdmParams::default(),
+            manoeuvre: ManoeuvreParams::default(),
+            check_gap_min_m: 5.0,
+            check_gap_max_m: 80.0,
+        }
     }
 }
 
@@ -76,6 +87,18 @@ impl SimNodeParams {
     pub fn scenario(&self) -> Result<Scenario, ConfigError> {
         self.validate()?;
         let s = &self.scenario;
+        if s.manoeuvre.profile != Profile::None {
+            if !s.reference_csv.is_empty() {
+                return Err(RangeError {
+                    key: "scenario.manoeuvre.profile".into(),
+                    value: param_schema::spelled(&s.manoeuvre.profile),
+                    allowed: format!("none while scenario.reference_csv is given ({})", s.reference_csv),
+                }
+                .into());
+            }
+            let (speeds, positions) = s.manoeuvre.speeds().map_err(|e| RangeError { key: format!("scenario.{}", e.key), ..e })?;
+            return Ok(Scenario::from_speeds(s.manoeuvre.describe(), s.manoeuvre.dt_s, speeds, &positions)?);
+        }
         let (source, dt_s, speeds) = if s.reference_csv.is_empty() {
             let idm = &s.idm;
             ("built-in IDM generator".to_owned(), idm.dt_s, scenario::idm_speeds(idm)?)

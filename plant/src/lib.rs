@@ -6,6 +6,7 @@
 
 pub mod arbiter;
 pub mod config;
+pub mod manoeuvre;
 pub mod metrics;
 pub mod noise;
 pub mod robots;
