@@ -223,15 +223,9 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
         first = first.min(s.step);
         last = last.max(s.step);
         speeds_by_step.insert(s.step, speeds);
-        // Spacing errors: the gap's error is the difference of the position errors.
-        let mut ahead_error_m = 0.0;
-        for v in &s.vehicles {
-            let Some(i) = (v.id as usize).checked_sub(1).filter(|i| *i < followers) else { continue };
-            let own_error_m = v.position_m - scenario.followers[i].position_m[k];
-            let e = ahead_error_m - own_error_m;
+        for (i, e) in spacing_errors_m(s, scenario) {
             spacing_squares[i] += e * e;
             spacing_max[i] = max_nan(spacing_max[i], e.abs());
-            ahead_error_m = own_error_m;
         }
         for v in &s.vehicles {
             let Some(i) = (v.id as usize).checked_sub(1).filter(|i| *i < followers) else { continue };
@@ -282,6 +276,22 @@ pub fn evaluate(states: &[PlatoonState], scenario: &Scenario, window: MetricWind
         rms_acceleration_mps2: rms(&differences(&speeds_by_step, scenario.dt_s)),
         rms_jerk_mps3: rms(&differences(&differences(&speeds_by_step, scenario.dt_s), scenario.dt_s)),
     }
+}
+
+/// Each follower's spacing error in `state` [m], by its index from 0: its gap to the vehicle
+/// ahead less the reference's gap (for the first follower, to the leader's reference), that
+/// is the difference of the two position errors. Nothing for a step beyond the scenario.
+pub fn spacing_errors_m(state: &PlatoonState, scenario: &Scenario) -> Vec<(usize, f64)> {
+    let k = state.step as usize;
+    let mut ahead_error_m = 0.0;
+    let mut errors = Vec::with_capacity(state.vehicles.len());
+    for v in state.vehicles.iter().filter(|_| k < scenario.len()) {
+        let Some(i) = (v.id as usize).checked_sub(1).filter(|i| *i < scenario.followers.len()) else { continue };
+        let own_error_m = v.position_m - scenario.followers[i].position_m[k];
+        errors.push((i, ahead_error_m - own_error_m));
+        ahead_error_m = own_error_m;
+    }
+    errors
 }
 
 /// The smaller of two values, NaN if either is (see [`max_nan`]).
