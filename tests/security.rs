@@ -67,9 +67,11 @@ wait_for "steps of 0.1 s" "$DIR/secure.err"
 play=$!
 "$BIN/platoon" bag record -a -o "$DIR/stranger.mcap" > /dev/null 2>&1 &
 stranger=$!
-# The learner with its own identity, remapped to publish its output as the commands.
+# The learner with its own identity, remapped to publish its output as the commands. It
+# is refused within seconds; once, with three secured tests at once on two CPUs, it had
+# not got that far after 20 s.
 ROS_SECURITY_ENABLE=true ROS_SECURITY_STRATEGY=Enforce ROS_SECURITY_KEYSTORE="$DIR/ks" \
-    timeout 20 "$BIN/residual_learner_node" --ros-args -r platoon/residual:=platoon/physics_command > /dev/null 2> "$DIR/learner.err"
+    timeout 60 "$BIN/residual_learner_node" --ros-args -r platoon/residual:=platoon/physics_command > /dev/null 2> "$DIR/learner.err"
 echo "learner_exit $?"
 wait $run
 echo "secure_exit $?"
