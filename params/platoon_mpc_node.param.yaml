@@ -2,6 +2,24 @@
 # node's parameter struct (schema: params/schema/platoon_mpc_node.schema.json); do not edit by hand.
 platoon_mpc_node:
   ros__parameters:
+    # What computes the commands: `mpc` (the paper's centralized MPC; every key below but `acc` and `cacc` is its), or a classic law per follower, `acc` or `cacc` (`platoon_control::laws`). Range: one of mpc, acc, cacc.
+    law: "mpc"
+    acc:
+      # Time gap h of the spacing policy `d0 + h v`. Range: [0.05, 10] s.
+      time_gap_s: 1.2
+      # Gap d0 at a standstill. Range: [0, 1000] m.
+      standstill_m: 5.0
+      # lambda: how fast the gap error is closed, relative to the speed difference. Range: [0, 100] 1/s.
+      lambda_per_s: 0.1
+    cacc:
+      # Time gap h of the spacing policy `d0 + h v`, also the law's filter time constant. Above dt/2: the discrete filter diverges below. Range: [0.05, 10] s.
+      time_gap_s: 0.5
+      # Gap d0 at a standstill. Range: [0, 1000] m.
+      standstill_m: 5.0
+      # kp, on the gap error. Range: [0, 100] 1/s^2.
+      kp_per_s2: 0.2
+      # kd, on the gap error's rate. Range: [0, 100] 1/s.
+      kd_per_s: 0.7
     # Prediction horizon N. Range: [2, 200] steps.
     horizon: 5
     # Time constant tau of the model per follower; one value applies to all. Range: non-empty, each in (0, 100] s.
@@ -33,6 +51,8 @@ platoon_mpc_node:
     accel_min_mps2: -5.0
     # a_max of (22). Range: [0, 100] m/s^2.
     accel_max_mps2: 5.0
+    # Emergency deceleration, at most a_min: the per-vehicle laws, and the MPC's relaxed problem and fallback, brake up to it where braking at a_min (a comfort limit) could not keep the gap (the laws' standstill gap, the MPC's d_min) behind a vehicle ahead braking at a_min, and never otherwise; a_min itself turns that off (the laws as published, the MPC as the paper has it). Range: [-100, 0] m/s^2.
+    accel_emergency_mps2: -8.0
     # How Clarabel poses the QP: `sparse` or `condensed` (BENCHMARKS.md: why sparse is the default). The active-set backend always solves the condensed form. Range: one of sparse, condensed.
     formulation: "sparse"
     solver:
@@ -63,5 +83,7 @@ platoon_mpc_node:
       gap_min_penalty: 10000.0
       # Price of a speed below v_min, per m/s and step. Range: [0, 1e9] 1/(m/s).
       speed_min_penalty: 100.0
+      # Price of braking beyond a_min, per m/s^2 and step, where the emergency deceleration is allowed (`accel_emergency_mps2`): above the speed's below v_min, below the gap's below d_min, so a follower brakes harder before it gives up any gap. Range: [0, 1e9] 1/(m/s^2).
+      accel_min_penalty: 1000.0
       # Price of the gap above d_max, per m and step. Range: [0, 1e9] 1/m.
       gap_max_penalty: 1.0

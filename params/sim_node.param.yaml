@@ -35,7 +35,7 @@ sim_node:
         # Leader speed frequency per step. Unit: rad/step.
         leader_frequency_per_step: 0.02
       manoeuvre:
-        # `none` (the IDM generator or `reference_csv`), `sinusoid`, `braking`, `stop_and_go` or `speed_step`. Range: one of none, sinusoid, braking, stop_and_go, speed_step.
+        # `none` (the IDM generator or `reference_csv`), `sinusoid`, `braking`, `stop_and_go`, `speed_step`, `emergency` or `leader_csv`. Range: one of none, sinusoid, braking, stop_and_go, speed_step, emergency, leader_csv.
         profile: "none"
         # Followers behind the leader. Range: [1, 1000].
         followers: 4
@@ -61,6 +61,12 @@ sim_node:
         acceleration_mps2: 1.5
         # `speed_step`: the change of speed at `start_s` (10 km/h; `speed_mps + step_mps` at least 0). Range: [-100, 100] m/s.
         step_mps: 2.7777777777777777
+        # `leader_csv`: the file (found as `reference_csv` is: from the working folder, else in the data folder).
+        leader_csv: ""
+        # `leader_csv`: the header of the time column [s].
+        time_column: "Time"
+        # `leader_csv`: the header of the leader's speed column [m/s].
+        speed_column: "Speed_1"
         spacing:
           # `constant_distance` or `time_headway`. Range: one of constant_distance, time_headway.
           policy: "constant_distance"
@@ -106,6 +112,8 @@ sim_node:
         gap_min_m: 2.0
         # The hardest braking the vehicles can do: the rule brakes up to it, never beyond. Range: [1, 15] m/s^2.
         max_decel_mps2: 8.0
+      # The hardest the vehicles brake, their physical limit (an emergency brake's): the lag's deceleration stops there whatever the actuator asks, and the leader of an `emergency` manoeuvre brakes at it. At least `safety.max_decel_mps2`, which the braking rule counts on. Range: (0, 100] m/s^2.
+      braking_limit_mps2: 9.0
     timing:
       # `lockstep` (deterministic; the simulator only) or `real_time`. Range: one of lockstep, real_time.
       mode: "lockstep"

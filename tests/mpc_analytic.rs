@@ -191,42 +191,50 @@ fn unrecoverable_gap() -> MpcInput {
 }
 
 #[test]
-fn an_unrecoverable_gap_is_solved_relaxed_braking_at_the_acceleration_limit() {
-    let p = paper_params();
-    let mut mpc = MpcCore::new(p.clone()).unwrap();
-    let sol = mpc.solve(&unrecoverable_gap()).unwrap();
-    assert!(!sol.fallback);
-    assert_eq!(sol.status.code(), PlatoonCommand::STATUS_RELAXED);
-    // The gap's price outweighs every other term: follower 2 brakes as hard as a_min lets
-    // the lag model brake, a = (dt/tau)(u - v) = a_min.
-    let hardest = 25.0 + p.accel_min_mps2 * p.tau_s[0] / DT;
-    assert!((sol.speed_command_mps[1] - hardest).abs() < 1e-4, "{:?}", sol.speed_command_mps);
-    // So the command flags it full braking, and only it: the plant applies no positive
-    // learned residual there.
-    assert_eq!(sol.full_braking, [false, true]);
-    // The solver recovers on the next feasible input.
-    let ok = mpc.solve(&input(2, p.horizon + 1)).unwrap();
-    assert_eq!(ok.status.code(), PlatoonCommand::STATUS_SOLVED);
+fn an_unrecoverable_gap_is_solved_relaxed_braking_at_the_emergency_deceleration_or_a_min() {
+    // The emergency deceleration off (a_min itself), as the paper's MPC, and on (the
+    // default, -8 m/s^2): braking at a_min could not stop follower 2 d_min behind follower 1.
+    for (emergency, hardest_mps2) in [(-5.0, -5.0), (-8.0, -8.0)] {
+        let p = MpcParams { accel_emergency_mps2: emergency, ..paper_params() };
+        let mut mpc = MpcCore::new(p.clone()).unwrap();
+        let sol = mpc.solve(&unrecoverable_gap()).unwrap();
+        assert!(!sol.fallback);
+        assert_eq!(sol.status.code(), PlatoonCommand::STATUS_RELAXED);
+        // The gap's price outweighs every other term, braking beyond a_min's included:
+        // follower 2 brakes as hard as the floor lets the lag model brake, a = (dt/tau)(u - v).
+        let hardest = 25.0 + hardest_mps2 * p.tau_s[0] / DT;
+        assert!((sol.speed_command_mps[1] - hardest).abs() < 1e-4, "emergency {emergency}: {:?}", sol.speed_command_mps);
+        // So the command flags it full braking, and only it: the plant applies no positive
+        // learned residual there; and emergency braking where it goes beyond a_min.
+        assert_eq!(sol.full_braking, [false, true]);
+        assert_eq!(sol.emergency_braking, [false, emergency < p.accel_min_mps2]);
+        // The solver recovers on the next feasible input.
+        let ok = mpc.solve(&input(2, p.horizon + 1)).unwrap();
+        assert_eq!(ok.status.code(), PlatoonCommand::STATUS_SOLVED);
+        assert_eq!(ok.emergency_braking, [false, false]);
+    }
 }
 
 #[test]
-fn where_the_hard_problem_is_feasible_the_relaxed_one_gives_its_solution() {
-    use platoon_control::mpc::{clarabel::ClarabelBackend, qp::PlatoonQp, QpBackend, SolverParams, RELAXED_MAX_STEP_FRACTION};
+fn where_the_hard_problem_is_feasible_the_relaxed_ones_give_its_solution() {
+    use platoon_control::mpc::{clarabel::ClarabelBackend, qp::PlatoonQp, qp::Problem, QpBackend, SolverParams, RELAXED_MAX_STEP_FRACTION};
     for formulation in [Formulation::Sparse, Formulation::Condensed] {
         let p = MpcParams { formulation, ..paper_params() };
         let inp = input(3, p.horizon + 1);
         let hard = MpcCore::new(p.clone()).unwrap().solve(&inp).unwrap();
         assert_eq!(hard.status.code(), PlatoonCommand::STATUS_SOLVED);
         assert_eq!(hard.full_braking, [false; 3]);
-        let mut qp = PlatoonQp::new(&p, formulation, &[p.tau_s[0]; 3], DT, true);
-        assert!(qp.fill(&p, &inp));
-        let solver = SolverParams { max_step_fraction: RELAXED_MAX_STEP_FRACTION, ..p.solver };
-        let mut backend = ClarabelBackend::new(&qp.qp, &solver).unwrap();
-        let sol = backend.solve(&qp.qp).unwrap();
-        assert!(sol.status.usable(), "{formulation:?}: {:?} after {} iterations", sol.status, sol.iterations);
-        let relaxed = qp.first_commands(sol.x, &inp.previous_input_mps);
-        for (a, b) in relaxed.iter().zip(&hard.speed_command_mps) {
-            assert!((a - b).abs() < 1e-6, "{formulation:?}: {relaxed:?} vs {:?}", hard.speed_command_mps);
+        for problem in [Problem::Relaxed, Problem::Emergency] {
+            let mut qp = PlatoonQp::new(&p, formulation, &[p.tau_s[0]; 3], DT, problem);
+            assert!(qp.fill(&p, &inp));
+            let solver = SolverParams { max_step_fraction: RELAXED_MAX_STEP_FRACTION, ..p.solver };
+            let mut backend = ClarabelBackend::new(&qp.qp, &solver).unwrap();
+            let sol = backend.solve(&qp.qp).unwrap();
+            assert!(sol.status.usable(), "{formulation:?} {problem:?}: {:?} after {} iterations", sol.status, sol.iterations);
+            let relaxed = qp.first_commands(sol.x, &inp.previous_input_mps);
+            for (a, b) in relaxed.iter().zip(&hard.speed_command_mps) {
+                assert!((a - b).abs() < 1e-6, "{formulation:?} {problem:?}: {relaxed:?} vs {:?}", hard.speed_command_mps);
+            }
         }
     }
 }
@@ -252,13 +260,17 @@ fn without_relaxation_the_fallback_keeps_a_stoppable_speed_within_the_accelerati
     assert_eq!(sol.full_braking, [false, false]);
 
     // 10 m/s faster still, follower 2 cannot slow to that speed within a_min: the fallback
-    // brakes at a_min, and says so.
+    // brakes at the emergency deceleration (at a_min where that is off), and says so.
     let mut faster = inp.clone();
     faster.state[1][1] += 10.0;
-    let sol = MpcCore::new(p.clone()).unwrap().solve(&faster).unwrap();
-    let hardest = faster.state[1][1] + p.accel_min_mps2 * p.tau_s[0] / DT;
-    assert!(sol.fallback && (sol.speed_command_mps[1] - hardest).abs() < 1e-9, "{:?}", sol.speed_command_mps);
-    assert_eq!(sol.full_braking, [false, true]);
+    for emergency in [p.accel_min_mps2, p.accel_emergency_mps2] {
+        let p = MpcParams { accel_emergency_mps2: emergency, ..p.clone() };
+        let sol = MpcCore::new(p.clone()).unwrap().solve(&faster).unwrap();
+        let hardest = faster.state[1][1] + emergency * p.tau_s[0] / DT;
+        assert!(sol.fallback && (sol.speed_command_mps[1] - hardest).abs() < 1e-9, "{:?}", sol.speed_command_mps);
+        assert_eq!(sol.full_braking, [false, true]);
+        assert_eq!(sol.emergency_braking, [false, emergency < p.accel_min_mps2]);
+    }
 }
 
 #[test]
@@ -274,6 +286,7 @@ fn a_follower_closing_on_a_standing_vehicle_slows_below_v_min_without_relaxation
         previous_input_mps: vec![5.0],
         leader_position_m: vec![7.5; len],
         reference: vec![ReferenceWindow { position_m: vec![-20.0; len], speed_mps: vec![0.0; len], acceleration_mps2: vec![0.0; len] }],
+        ..Default::default()
     };
     // At 5 m/s it could not stop (2 dt v + v^2/(2A) = 3.5 m > 2.5 m of room): the lower
     // speed bound gives way, the hard problem stays feasible and the follower brakes.
@@ -285,6 +298,36 @@ fn a_follower_closing_on_a_standing_vehicle_slows_below_v_min_without_relaxation
     let sol = MpcCore::new(p).unwrap().solve(&far).unwrap();
     assert_eq!(sol.status.code(), PlatoonCommand::STATUS_SOLVED);
     assert!(sol.speed_command_mps[0] >= 5.0 - 1e-6, "{:?}", sol.speed_command_mps);
+}
+
+#[test]
+fn a_stopped_follower_too_close_to_the_vehicle_ahead_stands_instead_of_backing_up() {
+    use platoon_control::mpc::{clarabel::ClarabelBackend, qp::PlatoonQp, qp::Problem, QpBackend, SolverParams, RELAXED_MAX_STEP_FRACTION};
+    // It stands 1 m behind a standing leader (d_min = 2 m: the hard problem is infeasible),
+    // its reference 20 m behind the leader.
+    let p = paper_params();
+    let len = p.horizon + 1;
+    let inp = MpcInput {
+        step: 0,
+        dt_s: DT,
+        state: vec![[0.0, 0.0, 0.0]],
+        previous_input_mps: vec![0.0],
+        leader_position_m: vec![1.0; len],
+        reference: vec![ReferenceWindow { position_m: vec![-19.0; len], speed_mps: vec![0.0; len], acceleration_mps2: vec![0.0; len] }],
+        ..Default::default()
+    };
+    let sol = MpcCore::new(p.clone()).unwrap().solve(&inp).unwrap();
+    assert_eq!(sol.status.code(), PlatoonCommand::STATUS_RELAXED, "{sol:?}");
+    // Its speed two steps on is (dt/tau) dt u: u < 0 would back it up, towards its reference.
+    assert!(sol.speed_command_mps[0].abs() < 1e-6, "{:?}", sol.speed_command_mps);
+    // The relaxed problem without the standstill row does back it up: the speed's slack is
+    // cheaper than the position error.
+    let mut qp = PlatoonQp::new(&p, p.formulation, &p.tau_s, DT, Problem::Relaxed);
+    assert!(qp.fill(&p, &inp));
+    let solver = SolverParams { max_step_fraction: RELAXED_MAX_STEP_FRACTION, ..p.solver };
+    let mut backend = ClarabelBackend::new(&qp.qp, &solver).unwrap();
+    let backing = qp.first_commands(backend.solve(&qp.qp).unwrap().x, &inp.previous_input_mps);
+    assert!(backing[0] < -1.0, "{backing:?}");
 }
 
 #[test]

@@ -47,26 +47,29 @@ fn default_scenario_gives_bit_identical_metrics_in_process_and_over_dds() {
 }
 
 /// A built-in leader manoeuvre (Plexe's sinusoid) with time-headway references, learning
-/// over DDS: the same run, bit for bit, as in one process, string stability included.
+/// over DDS, and CACC, whose law carries a filter state from step to step: the same runs,
+/// bit for bit, as in one process, string stability included.
 #[test]
 fn a_leader_manoeuvre_gives_bit_identical_metrics_in_process_and_over_dds() {
-    let args = [
-        "--controller",
-        "perl",
-        "--set",
-        "sim_node.scenario.manoeuvre.profile=sinusoid",
-        "--set",
-        "sim_node.scenario.manoeuvre.duration_s=30",
-        "--set",
-        "sim_node.scenario.manoeuvre.spacing.policy=time_headway",
-    ];
-    let inproc = run_json(151, &[&["--in-process"][..], &args].concat());
-    let dds = run_json(151, &args);
-    assert_same_metrics(&inproc, &dds);
-    assert_eq!(dds["steps"], 295);
-    assert_eq!(inproc["string_stability"].to_string(), dds["string_stability"].to_string());
-    assert_eq!(dds["collisions"], 0, "{dds}");
-    assert_eq!(dds["string_stability"]["gains_l2"].as_array().map(Vec::len), Some(3));
+    for controller in ["perl", "cacc"] {
+        let args = [
+            "--controller",
+            controller,
+            "--set",
+            "sim_node.scenario.manoeuvre.profile=sinusoid",
+            "--set",
+            "sim_node.scenario.manoeuvre.duration_s=30",
+            "--set",
+            "sim_node.scenario.manoeuvre.spacing.policy=time_headway",
+        ];
+        let inproc = run_json(151, &[&["--in-process"][..], &args].concat());
+        let dds = run_json(151, &args);
+        assert_same_metrics(&inproc, &dds);
+        assert_eq!(dds["steps"], 295);
+        assert_eq!(inproc["string_stability"].to_string(), dds["string_stability"].to_string());
+        assert_eq!(dds["collisions"], 0, "{controller}: {dds}");
+        assert_eq!(dds["string_stability"]["gains_l2"].as_array().map(Vec::len), Some(3));
+    }
 }
 
 #[test]

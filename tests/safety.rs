@@ -259,3 +259,45 @@ fn a_command_that_would_close_a_gap_is_braked_by_the_plant_whatever_the_controll
         assert!(err.contains("the plant braked (up to 8 m/s^2)"), "{backend}: {err}");
     }
 }
+
+#[test]
+fn every_controller_brakes_harder_than_a_min_without_a_collision_where_the_leader_does() {
+    // The leader at 100 km/h, 20 m gaps, braking from 5 s on: to 18 km/h at 8 m/s^2, to a
+    // stop at 8 m/s^2 and at the plant's physical limit (9 m/s^2, the `emergency`
+    // manoeuvre), and stop-and-go at 8 m/s^2. The MPC's comfort limit a_min is 5 m/s^2:
+    // each run is warned of before it starts, at the step the reference first exceeds it.
+    let manoeuvres: [(&str, &[&str]); 4] = [
+        ("braking to 18 km/h", &["sim_node.scenario.manoeuvre.profile=braking"]),
+        ("braking to a stop", &["sim_node.scenario.manoeuvre.profile=braking", "sim_node.scenario.manoeuvre.target_speed_mps=0"]),
+        ("emergency", &["sim_node.scenario.manoeuvre.profile=emergency"]),
+        ("stop_and_go", &["sim_node.scenario.manoeuvre.profile=stop_and_go"]),
+    ];
+    let mut failures = Vec::new();
+    let mut emergency_braking = 0;
+    for (manoeuvre, sets) in manoeuvres {
+        for controller in &platoon::controllers::CONTROLLERS {
+            let mut args = vec!["run", "--no-record", "--in-process", "--json", "--controller", controller.name];
+            args.extend(sets.iter().flat_map(|s| ["--set", s]));
+            let out = Command::new(common::bin("platoon")).args(&args).output().unwrap();
+            let err = String::from_utf8_lossy(&out.stderr);
+            let decel = if manoeuvre == "emergency" { "9.00" } else { "8.00" };
+            let warning = "reference acceleration outside [-5, 5] m/s^2 at ";
+            if !err.lines().any(|l| l.contains(warning) && l.contains(&format!("(first at step 50: -{decel} m/s^2)"))) {
+                failures.push(format!("{} on {manoeuvre}: no warning naming step 50: {err}", controller.name));
+            }
+            let m: Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+            let (collisions, min_gap) = (m["collisions"].as_u64(), m["min_gap_m"].as_f64().unwrap_or(f64::NAN));
+            if !out.status.success() || collisions != Some(0) || min_gap.is_nan() || min_gap <= 0.0 {
+                failures.push(format!(
+                    "{} on {manoeuvre}: collisions {collisions:?}, min gap {min_gap:.2} m: {}",
+                    controller.name,
+                    err.lines().last().unwrap_or_default()
+                ));
+            }
+            emergency_braking += m["emergency_braking"].as_u64().unwrap_or_default();
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+    // Somewhere the MPC or a law braked beyond a_min, and counted it.
+    assert!(emergency_braking > 0);
+}

@@ -74,3 +74,50 @@ fn bad_csv_files_are_refused_with_line_column_and_value() {
     let e = parse_speed_csv(p, "Time,Speed_1,Speed_2\n0,1,2\n0.1,1\n").unwrap_err().to_string();
     assert!(e.contains("bad.csv: line"), "{e}");
 }
+
+#[test]
+fn a_leaders_csv_drives_the_platoon_sampled_at_the_step_with_the_followers_from_the_policy() {
+    let Some(data) = common::reference_data() else { return };
+    // OpenACC's third vehicle as the leader, sampled every 0.05 s (the file: every 0.1 s).
+    let dir = common::scratch("leader_csv");
+    let bag = dir.join("run.mcap");
+    let manoeuvre = |key: &str, value: &str| format!("sim_node.scenario.manoeuvre.{key}={value}");
+    let sets = [
+        manoeuvre("profile", "leader_csv"),
+        manoeuvre("leader_csv", "OpenACC_trajectory_1.csv"),
+        manoeuvre("speed_column", "Speed_3"),
+        manoeuvre("dt_s", "0.05"),
+    ];
+    let mut args = vec!["run", "--in-process", "--json", "--controller", "offset_free", "--data", data.to_str().unwrap(), "--record", bag.to_str().unwrap()];
+    args.extend(sets.iter().flat_map(|s| ["--set", s.as_str()]));
+    let out = std::process::Command::new(common::bin("platoon")).args(&args).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let m: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(m["collisions"], 0, "{m}");
+
+    let (_, file) = read_speed_csv(&data.join("OpenACC_trajectory_1.csv")).unwrap();
+    let column = &file[2];
+    let references = platoon_bag::Bag::open(&bag).unwrap().decode::<platoon_msgs::PlatoonReference>("/platoon/reference").unwrap();
+    assert!(references.len() > 500, "{}", references.len());
+    for r in &references {
+        let k = r.step as usize;
+        // Even steps fall on the file's rows, odd ones halfway between two.
+        let expected = if k.is_multiple_of(2) { column[k / 2] } else { (column[k / 2] + column[k / 2 + 1]) / 2.0 };
+        assert!((r.leader.speed_mps[0] - expected).abs() < 1e-9, "step {k}: {} vs {expected}", r.leader.speed_mps[0]);
+        // The paper's spacing: 20 m behind the vehicle ahead, at the leader's speed.
+        for (i, f) in r.followers.iter().enumerate() {
+            assert!((r.leader.position_m[0] - 20.0 * (i + 1) as f64 - f.position_m[0]).abs() < 1e-6, "step {k} follower {}", i + 1);
+            assert_eq!(f.speed_mps[0], r.leader.speed_mps[0]);
+        }
+    }
+
+    // A column the file does not have is refused, naming the parameter and the header.
+    let mut args = vec!["run", "--in-process", "--no-record", "--data", data.to_str().unwrap()];
+    let wrong = manoeuvre("speed_column", "Speed1");
+    args.extend(sets[..2].iter().chain([&wrong]).flat_map(|s| ["--set", s.as_str()]));
+    let out = std::process::Command::new(common::bin("platoon")).args(&args).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("scenario.manoeuvre.speed_column = Speed1") && err.contains("Time,Speed_1,Speed_2,Speed_3,Speed_4,Speed_5"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

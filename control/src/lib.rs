@@ -4,5 +4,6 @@
 //! `platoon_mpc_node` and `residual_learner_node` wrap them; the in-process pipeline calls
 //! them directly.
 
+pub mod laws;
 pub mod learner;
 pub mod mpc;

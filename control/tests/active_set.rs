@@ -3,7 +3,7 @@
 
 use platoon_control::mpc::active_set::{ActiveSetBackend, ActiveSetSettings, NotApplicable};
 use platoon_control::mpc::clarabel::ClarabelBackend;
-use platoon_control::mpc::qp::{PlatoonQp, Qp, Triplets};
+use platoon_control::mpc::qp::{PlatoonQp, Problem, Qp, Triplets};
 use platoon_control::mpc::{ControlChangeCost, Formulation, MpcInput, MpcParams, QpBackend, ReferenceWindow, SolveStatus, SolverParams, Weights};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -228,8 +228,8 @@ fn on_random_platoon_qps_the_active_set_backend_agrees_with_clarabel() {
         let (params, input) = random_problem(&mut rng);
         params.validate().unwrap();
         let tau = if params.tau_s.len() == 1 { vec![params.tau_s[0]; input.state.len()] } else { params.tau_s.clone() };
-        let mut condensed = PlatoonQp::new(&params, Formulation::Condensed, &tau, input.dt_s, false);
-        let mut sparse = PlatoonQp::new(&params, Formulation::Sparse, &tau, input.dt_s, false);
+        let mut condensed = PlatoonQp::new(&params, Formulation::Condensed, &tau, input.dt_s, Problem::Hard);
+        let mut sparse = PlatoonQp::new(&params, Formulation::Sparse, &tau, input.dt_s, Problem::Hard);
         // A bound no input can move is violated: both backends are spared the problem.
         if !condensed.fill(&params, &input) {
             assert!(!sparse.fill(&params, &input));
@@ -294,7 +294,7 @@ fn a_warm_started_closed_loop_gives_the_cold_solutions() {
     let (mut params, mut input) = random_problem(&mut rng);
     params.control_change_cost = ControlChangeCost::SumOfSquares;
     let tau = vec![params.tau_s[0]; input.state.len()];
-    let mut qp = PlatoonQp::new(&params, Formulation::Condensed, &tau, input.dt_s, false);
+    let mut qp = PlatoonQp::new(&params, Formulation::Condensed, &tau, input.dt_s, Problem::Hard);
     let mut warm = ActiveSetBackend::new(&qp.qp, SETTINGS).unwrap();
     let mut cold = ActiveSetBackend::new(&qp.qp, ActiveSetSettings { warm_start: false, ..SETTINGS }).unwrap();
     let (mut warm_iterations, mut cold_iterations) = (0, 0);

@@ -27,3 +27,7 @@ bool fallback
 # There the plant applies a learned residual only where it lowers the command: no learned
 # correction weakens braking the MPC needs. Empty: false for all.
 bool[] full_braking
+# Per follower, in platoon order: true where the command brakes harder than a_min (at most
+# at the MPC's emergency deceleration), because braking at a_min could no longer keep the
+# gap to the vehicle ahead. Empty: false for all.
+bool[] emergency_braking

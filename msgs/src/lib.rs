@@ -293,6 +293,9 @@ ros_message! {
         /// Per follower: the command brakes at the MPC's a_min; the plant then applies
         /// only a residual that lowers the command. Empty: false for all.
         pub full_braking: Vec<bool>,
+        /// Per follower: the command brakes harder than a_min, where a_min could not keep
+        /// the gap. Empty: false for all.
+        pub emergency_braking: Vec<bool>,
     }
 }
 

@@ -96,7 +96,10 @@ impl SimNodeParams {
                 }
                 .into());
             }
-            let (speeds, positions) = s.manoeuvre.speeds().map_err(|e| RangeError { key: format!("scenario.{}", e.key), ..e })?;
+            let (speeds, positions) = s.manoeuvre.speeds(self.sim.braking_limit_mps2).map_err(|e| match e {
+                ScenarioError::Parameter(e) => ConfigError::Parameter(RangeError { key: format!("scenario.{}", e.key), ..e }),
+                e => e.into(),
+            })?;
             return Ok(Scenario::from_speeds(s.manoeuvre.describe(), s.manoeuvre.dt_s, speeds, &positions)?);
         }
         let (source, dt_s, speeds) = if s.reference_csv.is_empty() {

@@ -43,7 +43,8 @@ impl Default for SafetyParams {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Lag {
     /// Equation (1) stepped at the control period, as `sim_node`'s plant moves: the
-    /// acceleration is a state, and a command moves the vehicle from the step after next.
+    /// acceleration is a state, and a command moves the vehicle from the step after next;
+    /// brakes stop it, they do not back it up ([`VehicleKinematics::braked_step`]).
     Equation1 { tau_s: f64 },
     /// A first-order lag in continuous time, `dv/dt = (s - v) / tau`, as a robot's motors
     /// answer a new duty: a command moves the vehicle at once. The rule steps it exactly,
@@ -77,7 +78,7 @@ impl Lag {
     /// `k` after `h_s` with the actuator at `actuator_mps`.
     pub fn advance(&self, k: &VehicleKinematics, actuator_mps: f64, h_s: f64) -> VehicleKinematics {
         match *self {
-            Lag::Equation1 { tau_s } => k.step(actuator_mps, h_s, tau_s),
+            Lag::Equation1 { tau_s } => k.braked_step(actuator_mps, h_s, tau_s, f64::INFINITY).0,
             Lag::FirstOrder { tau_s } => first_order_advance(k, actuator_mps, h_s, tau_s),
         }
     }
@@ -85,16 +86,13 @@ impl Lag {
     /// The actuator speed [m/s] that brakes a vehicle `now` as hard as the limit allows
     /// over a period of `period_s`, without reversing (the target may lie below 0: the lag
     /// brakes towards it). Equation (1): the acceleration of the next step,
-    /// `a' = (dt/tau)(s - v)`, is `-max_decel_mps2`, or what brings the speed of the step
-    /// after to 0 where that is less. First order: the period's mean deceleration is the
-    /// limit, or what stops it.
+    /// `a' = (dt/tau)(s - v)`, is `-max_decel_mps2`, also where that stops the vehicle
+    /// within the step: the brakes then hold it (a target of a standstill would leave a
+    /// standing vehicle to its actuator's noise, which moves it forward, never back).
+    /// First order: the period's mean deceleration is the limit, or what stops it.
     fn full_braking_actuator_mps(&self, p: &SafetyParams, now: &VehicleKinematics, period_s: f64) -> f64 {
         match *self {
-            Lag::Equation1 { tau_s } => {
-                let next_speed = now.speed_mps + now.acceleration_mps2 * period_s;
-                let decel = (-p.max_decel_mps2).max(-next_speed / period_s);
-                now.speed_mps + decel * tau_s / period_s
-            }
+            Lag::Equation1 { tau_s } => now.speed_mps - p.max_decel_mps2 * tau_s / period_s,
             Lag::FirstOrder { tau_s } => first_order_full_braking_mps(p, now, period_s, tau_s),
         }
     }
@@ -389,7 +387,7 @@ mod tests {
         for _ in 0..400 {
             let view = Follower { now: f, lag: Lag::Equation1 { tau_s: tau }, actuator_error_mps: 0.0, previous_actuator_mps: f.speed_mps };
             let u = layer.limit(&[20.0], at(60.0, 0.0), &[view], Timing { period_s: dt, delay_s: 0.0 })[0];
-            f = f.step(u, dt, tau);
+            f = view.lag.advance(&f, u, dt);
             smallest = smallest.min(60.0 - f.position_m);
             assert!(f.acceleration_mps2 >= -p.max_decel_mps2 - 1e-9, "{f:?}");
         }

@@ -74,6 +74,12 @@ pub enum ScenarioError {
     Csv { path: PathBuf, line: u64, message: String },
     #[error("{path}: header must be `Time,Speed_1,...` (or `Speed1,...`) with a leader and at least one follower, found `{}`", param_schema::shown(.header))]
     Header { path: PathBuf, header: String },
+    #[error("{path}: no column `{}` in the header `{}`", param_schema::shown(.column), param_schema::shown(.header))]
+    Column { path: PathBuf, column: String, header: String },
+    #[error("{path}: line {line}, column `{column}`: speed {value} m/s is below 0: the leader does not reverse")]
+    Reversing { path: PathBuf, line: u64, column: String, value: f64 },
+    #[error("{path}: {rows} rows of the leader's speed at steps of {dt_s} s, at most {MAX_ROWS}")]
+    TooLong { path: PathBuf, rows: f64, dt_s: f64 },
     #[error("{path}: line {line}, column `{column}`: value `{}` is not a finite number", param_schema::shown(.value))]
     Value { path: PathBuf, line: u64, column: String, value: String },
     #[error("{path}: line {line}: time step {dt_s} s differs from the first step {first_dt_s} s (the control period must be constant)")]
@@ -232,6 +238,9 @@ pub fn evenly_spaced(followers: usize, gap_m: f64) -> Vec<f64> {
 /// The control periods a reference may have [s]: below a millisecond no step of the
 /// pipeline keeps up (and the MPC's model degenerates); above 10 s the MPC refuses it.
 pub const MIN_DT_S: f64 = 1e-3;
+/// Most rows a leader profile is sampled at (a built-in manoeuvre or a leader's CSV): a
+/// million rows of five vehicles are 40 MB of reference.
+pub const MAX_ROWS: usize = 1_000_000;
 pub const MAX_DT_S: f64 = 10.0;
 
 /// Speed profiles of a reference CSV in the sample format: `Time,Speed_1,...,Speed_n`
@@ -315,6 +324,65 @@ pub fn parse_speed_csv(path: &Path, text: &str) -> Result<(f64, Vec<Vec<f64>>), 
     // Sample times are written with rounding noise; the nominal period is what was meant.
     let dt_s = (first_dt_s * 1e6).round() / 1e6;
     Ok((dt_s, speeds))
+}
+
+/// The leader's speed [m/s] of a CSV file of any columns, from the columns headed
+/// `time_column` [s] and `speed_column` [m/s]: its first row at 0 s, sampled every `dt_s`
+/// [s] by linear interpolation up to its last row. Times must increase; the rows need not
+/// be evenly spaced (real recordings drop samples).
+pub fn read_leader_csv(path: &Path, time_column: &str, speed_column: &str, dt_s: f64) -> Result<Vec<f64>, ScenarioError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Io { path: path.to_owned(), source })?;
+    let csv_err = |e: csv::Error| ScenarioError::Csv { path: path.to_owned(), line: e.position().map_or(0, |p| p.line()), message: e.to_string() };
+    let mut reader = csv::ReaderBuilder::new().trim(csv::Trim::All).from_reader(text.as_bytes());
+    let header: Vec<String> = reader.headers().map_err(csv_err)?.iter().map(str::to_owned).collect();
+    let column = |name: &str| {
+        header.iter().position(|h| h == name).ok_or_else(|| ScenarioError::Column { path: path.to_owned(), column: name.to_owned(), header: header.join(",") })
+    };
+    let (time_at, speed_at) = (column(time_column)?, column(speed_column)?);
+    let mut rows: Vec<(f64, f64)> = Vec::new();
+    for record in reader.records() {
+        let record = record.map_err(csv_err)?;
+        let line = record.position().map_or(0, |p| p.line());
+        let value = |at: usize| {
+            let field = record.get(at).unwrap_or("");
+            field.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| ScenarioError::Value {
+                path: path.to_owned(),
+                line,
+                column: header[at].clone(),
+                value: field.to_owned(),
+            })
+        };
+        let (time_s, speed_mps) = (value(time_at)?, value(speed_at)?);
+        if speed_mps < 0.0 {
+            return Err(ScenarioError::Reversing { path: path.to_owned(), line, column: header[speed_at].clone(), value: speed_mps });
+        }
+        if let Some(&(previous_s, _)) = rows.last() {
+            if time_s <= previous_s {
+                return Err(ScenarioError::TimeOrder { path: path.to_owned(), line, time_s, previous_s });
+            }
+        }
+        rows.push((time_s, speed_mps));
+    }
+    if rows.len() < 2 {
+        return Err(ScenarioError::TooShort { source_name: path.display().to_string(), rows: rows.len(), needed: 2 });
+    }
+    let (t0, t_last) = (rows[0].0, rows[rows.len() - 1].0);
+    // The rounding noise of written times (0.30000000000000004) must not drop the last row.
+    let steps = ((t_last - t0) / dt_s * (1.0 + 1e-9)).floor();
+    if steps + 1.0 > MAX_ROWS as f64 {
+        return Err(ScenarioError::TooLong { path: path.to_owned(), rows: steps + 1.0, dt_s });
+    }
+    let mut row = 0;
+    Ok((0..=steps as usize)
+        .map(|k| {
+            let t = (t0 + k as f64 * dt_s).min(t_last);
+            while rows[row + 1].0 < t {
+                row += 1;
+            }
+            let ((ta, va), (tb, vb)) = (rows[row], rows[row + 1]);
+            va + (vb - va) * (t - ta) / (tb - ta)
+        })
+        .collect())
 }
 
 /// Parameters of the IDM reference generator (equations 30-31, Table 1).

@@ -38,6 +38,12 @@ pub struct SimParams {
     pub gap_min_m: f64,
     /// The braking rule every applied command passes ([`crate::safety`]).
     pub safety: SafetyParams,
+    /// The hardest the vehicles brake, their physical limit (an emergency brake's): the
+    /// lag's deceleration stops there whatever the actuator asks, and the leader of an
+    /// `emergency` manoeuvre brakes at it. At least `safety.max_decel_mps2`, which the
+    /// braking rule counts on.
+    #[schemars(range(max = 100.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s^2"))]
+    pub braking_limit_mps2: f64,
 }
 
 impl Default for SimParams {
@@ -51,6 +57,7 @@ impl Default for SimParams {
             preview_steps: 6,
             gap_min_m: crate::metrics::DEFAULT_GAP_MIN_M,
             safety: SafetyParams::default(),
+            braking_limit_mps2: 9.0,
         }
     }
 }
@@ -80,6 +87,7 @@ pub struct SimCore {
     steps: u64,
     gaps: GapWatch,
     safety: SafetyLayer,
+    braking_limited: u64,
 }
 
 /// Whether the discrete lag of equation (1) settles for a time constant `tau_s` and step
@@ -97,6 +105,13 @@ impl SimCore {
     pub fn new(params: SimParams, scenario: Scenario) -> Result<Self, SimError> {
         param_schema::check(&params)?;
         let (gap_min_m, safety, road) = (params.gap_min_m, params.safety, scenario.road);
+        if params.braking_limit_mps2 < safety.max_decel_mps2 {
+            return Err(parameter_error(
+                "braking_limit_mps2",
+                params.braking_limit_mps2,
+                format!("at least safety.max_decel_mps2 = {} m/s^2, the braking the rule counts on", safety.max_decel_mps2),
+            ));
+        }
         let n = scenario.followers.len();
         let tau_s = match params.tau_s.len() {
             1 => vec![params.tau_s[0]; n],
@@ -138,6 +153,7 @@ impl SimCore {
             steps,
             gaps: GapWatch::new(road, gap_min_m),
             safety: SafetyLayer::new(safety).map_err(|e| RangeError { key: format!("safety.{}", e.key), ..e })?,
+            braking_limited: 0,
         })
     }
 
@@ -163,6 +179,16 @@ impl SimCore {
     /// Follower-steps whose command the braking rule lowered so far.
     pub fn safety_interventions(&self) -> u64 {
         self.safety.interventions
+    }
+
+    /// The physical braking limit [m/s^2, positive].
+    pub fn braking_limit_mps2(&self) -> f64 {
+        self.params.braking_limit_mps2
+    }
+
+    /// Follower-steps whose deceleration the physical limit (`braking_limit_mps2`) cut so far.
+    pub fn braking_limited(&self) -> u64 {
+        self.braking_limited
     }
 
     /// The smallest gap, the collisions and the gaps below d_min of the states so far.
@@ -247,7 +273,9 @@ impl SimCore {
             let motor = self.params.motor;
             let q = motor.to_speed(motor.to_motor(command));
             let s = self.params.error_model.apply(q, &mut self.noise);
-            self.vehicles[i] = self.vehicles[i].step(s, dt, self.tau_s[i]);
+            let (next, limited) = self.vehicles[i].braked_step(s, dt, self.tau_s[i], self.params.braking_limit_mps2);
+            self.braking_limited += u64::from(limited);
+            self.vehicles[i] = next;
             self.actuator_speed_mps[i] = s;
             self.applied_command_mps[i] = command;
             self.residual_mps[i] = residual_mps.map_or(0.0, |r| r[i]);
@@ -259,5 +287,51 @@ impl SimCore {
             self.gaps.observe(self.scenario.leader.position_m[self.step as usize], &positions);
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::vehicle::ErrorModelKind;
+
+    /// One follower 50 m behind a leader standing still, at `speed_mps`, on an ideal actuator.
+    fn standing_leader(speed_mps: f64) -> SimCore {
+        let speeds = vec![vec![0.0; 100], vec![speed_mps; 100]];
+        let scenario = Scenario::from_speeds("test".into(), 0.1, speeds, &[50.0, 0.0]).unwrap();
+        let params = SimParams {
+            error_model: ErrorModel { kind: ErrorModelKind::None, ..Default::default() },
+            safety: SafetyParams { gap_min_m: 0.01, max_decel_mps2: 1.0 },
+            ..Default::default()
+        };
+        SimCore::new(params, scenario).unwrap()
+    }
+
+    #[test]
+    fn the_plant_brakes_no_harder_than_its_limit_and_stops_without_backing_up() {
+        let mut sim = standing_leader(10.0);
+        let tau = sim.params.tau_s[0];
+        // A command 100 m/s below the speed asks for (dt/tau) 100 m/s^2 of deceleration.
+        sim.apply(&[-90.0], None).unwrap();
+        assert_eq!(sim.vehicles[0].acceleration_mps2, -sim.braking_limit_mps2());
+        assert_eq!(sim.braking_limited(), 1);
+        // Then it stops, within a step, where v^2 / (2 a) puts it, and stands however far
+        // below 0 the command stays.
+        let mut stopped_at = None;
+        for _ in 0..30 {
+            let before = sim.vehicles[0];
+            sim.apply(&[-20.0], None).unwrap();
+            let now = sim.vehicles[0];
+            assert!(now.speed_mps >= 0.0 && now.position_m >= before.position_m, "{before:?} -> {now:?}");
+            if now.speed_mps == 0.0 && stopped_at.is_none() {
+                stopped_at = Some(before.position_m + before.speed_mps.powi(2) / (-2.0 * before.acceleration_mps2));
+                assert!((now.position_m - stopped_at.unwrap()).abs() < 1e-12);
+            }
+        }
+        let stopped_at = stopped_at.expect("stopped");
+        assert_eq!(sim.vehicles[0], VehicleKinematics { position_m: stopped_at, speed_mps: 0.0, acceleration_mps2: 0.0 });
+        // A command above 0 pulls it forward through the lag again.
+        sim.apply(&[2.0], None).unwrap();
+        assert!((sim.vehicles[0].acceleration_mps2 - 0.1 / tau * 2.0).abs() < 1e-12);
     }
 }

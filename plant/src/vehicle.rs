@@ -23,6 +23,25 @@ impl VehicleKinematics {
             acceleration_mps2: dt_s / tau_s * (actuator_speed_mps - self.speed_mps),
         }
     }
+
+    /// One step of equation (1) as a vehicle with brakes moves: its deceleration no harder
+    /// than `braking_limit_mps2` (positive), and where the step would take its speed below
+    /// 0 it stops where the speed reaches 0 and stands until the actuator pulls it forward
+    /// (brakes stop a vehicle, they do not drive it backwards; equation (1) alone would,
+    /// under an actuator speed below 0). Also whether the limit cut the deceleration.
+    pub fn braked_step(&self, actuator_speed_mps: f64, dt_s: f64, tau_s: f64, braking_limit_mps2: f64) -> (Self, bool) {
+        let mut next = self.step(actuator_speed_mps, dt_s, tau_s);
+        let limited = next.acceleration_mps2 < -braking_limit_mps2;
+        if limited {
+            next.acceleration_mps2 = -braking_limit_mps2;
+        }
+        if next.speed_mps < 0.0 || (next.speed_mps == 0.0 && next.acceleration_mps2 < 0.0) {
+            let travel_m = if self.acceleration_mps2 < 0.0 { self.speed_mps.max(0.0).powi(2) / (-2.0 * self.acceleration_mps2) } else { 0.0 };
+            let pull_mps2 = (dt_s / tau_s * actuator_speed_mps).max(0.0);
+            next = Self { position_m: self.position_m + travel_m, speed_mps: 0.0, acceleration_mps2: pull_mps2 };
+        }
+        (next, limited)
+    }
 }
 
 /// How the actuator distorts a speed command (the unknown the residual learner must learn).

@@ -127,6 +127,9 @@ pub struct SolverStats {
     /// Follower-steps commanded to brake at a_min, where the plant applies only a residual
     /// that lowers the command (`PlatoonCommand.full_braking`).
     pub full_braking: usize,
+    /// Follower-steps commanded to brake harder than a_min, where a_min could not keep the
+    /// gap (`PlatoonCommand.emergency_braking`).
+    pub emergency_braking: usize,
     /// Follower-steps whose applied command (in the state after) is below the command sent
     /// plus the residual applied: the plant's braking rule lowered it ([`platoon_plant::safety`]),
     /// or, in real time without commands, the hold's ramp.
@@ -197,6 +200,7 @@ pub fn solver_stats(record: &RunRecord) -> SolverStats {
         fallbacks: record.solutions.iter().filter(|s| s.fallback).count(),
         relaxed: record.solutions.iter().filter(|s| s.status == SolveStatus::Relaxed).count(),
         full_braking: record.solutions.iter().map(|s| s.full_braking.iter().filter(|&&b| b).count()).sum(),
+        emergency_braking: record.solutions.iter().map(|s| s.emergency_braking.iter().filter(|&&b| b).count()).sum(),
         safety_braking: lowered_commands(record),
         statuses,
     }
@@ -418,6 +422,7 @@ pub fn render(evals: &[BagEvaluation]) -> String {
     row("solver iterations", evals.iter().map(|e| format!("{:.1}", e.solver.mean_iterations)).collect());
     row("relaxed solves", evals.iter().map(|e| e.solver.relaxed.to_string()).collect());
     row("full braking", evals.iter().map(|e| e.solver.full_braking.to_string()).collect());
+    row("emergency braking", evals.iter().map(|e| e.solver.emergency_braking.to_string()).collect());
     row("braked by the plant", evals.iter().map(|e| e.solver.safety_braking.to_string()).collect());
     row("fallback commands", evals.iter().map(|e| e.solver.fallbacks.to_string()).collect());
     let learner = |f: fn(&LearnerStats) -> String| evals.iter().map(|e| e.learner.as_ref().map_or_else(|| "-".into(), f)).collect::<Vec<_>>();

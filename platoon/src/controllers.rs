@@ -22,8 +22,12 @@ pub struct Controller {
     pub oracle: bool,
 }
 
+/// The learner's settings of `offset_free`, also the low-level controller under the classic
+/// laws.
+const OFFSET_FREE: [(&str, &str, &str); 3] = [(LEARNER_NODE, "estimator", "rls"), (LEARNER_NODE, "rls.pooled", "true"), (LEARNER_NODE, "feedback_gain", "1.0")];
+
 /// Every controller, in the order tables show them.
-pub const CONTROLLERS: [Controller; 7] = [
+pub const CONTROLLERS: [Controller; 9] = [
     Controller { name: "physics", label: "Physics", description: "The MPC with the physics model alone.", nodes: &[MPC_NODE], settings: &[], oracle: false },
     Controller {
         name: "nn",
@@ -65,7 +69,7 @@ pub const CONTROLLERS: [Controller; 7] = [
         label: "Offset-free",
         description: "The recommended one: an RLS residual map, one for the platoon, plus feedback of its newest error (gain 1), so the correction cancels what the map missed a step ago.",
         nodes: &[MPC_NODE, LEARNER_NODE],
-        settings: &[(LEARNER_NODE, "estimator", "rls"), (LEARNER_NODE, "rls.pooled", "true"), (LEARNER_NODE, "feedback_gain", "1.0")],
+        settings: &OFFSET_FREE,
         oracle: false,
     },
     Controller {
@@ -75,6 +79,22 @@ pub const CONTROLLERS: [Controller; 7] = [
         nodes: &[MPC_NODE, LEARNER_NODE],
         settings: &[(LEARNER_NODE, "estimator", "oracle")],
         oracle: true,
+    },
+    Controller {
+        name: "acc",
+        label: "ACC",
+        description: "Constant-time-gap ACC per follower, radar only: gap and speed of the vehicle ahead (Rajamani; platoon_mpc_node.acc.*), on offset_free's correction as its low-level controller.",
+        nodes: &[MPC_NODE, LEARNER_NODE],
+        settings: &[(MPC_NODE, "law", "acc"), OFFSET_FREE[0], OFFSET_FREE[1], OFFSET_FREE[2]],
+        oracle: false,
+    },
+    Controller {
+        name: "cacc",
+        label: "CACC",
+        description: "Ploeg et al.'s CACC per follower: ACC plus the desired acceleration of the vehicle ahead over V2V (platoon_mpc_node.cacc.*), on offset_free's correction as its low-level controller.",
+        nodes: &[MPC_NODE, LEARNER_NODE],
+        settings: &[(MPC_NODE, "law", "cacc"), OFFSET_FREE[0], OFFSET_FREE[1], OFFSET_FREE[2]],
+        oracle: false,
     },
 ];
 

@@ -14,5 +14,6 @@ pub mod play;
 pub mod plot;
 pub mod run_bag;
 pub mod secure;
+pub mod string_stability;
 pub mod sweep;
 pub mod tune;

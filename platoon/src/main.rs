@@ -34,6 +34,17 @@ enum ErrorModel {
     Quadratic,
 }
 
+impl ErrorModel {
+    /// Its value of `sim_node.sim.error_model.kind`.
+    fn name(self) -> &'static str {
+        match self {
+            ErrorModel::None => "none",
+            ErrorModel::Affine => "affine",
+            ErrorModel::Quadratic => "quadratic",
+        }
+    }
+}
+
 #[derive(Clone, Copy, PartialEq, ValueEnum)]
 enum PlantKind {
     Sim,
@@ -453,6 +464,62 @@ enum Cmd {
     /// Run a scenario in lockstep and print CAE, maximum error and MSE of position and speed;
     /// with several controllers, one after the other and side by side.
     Run(RunArgs),
+    /// The measured string-stability gain |Gamma(jw)| of every pair of vehicles: the leader
+    /// drives a sinusoid at each frequency of a sweep (in-process runs); with the analytic
+    /// gain of the per-vehicle laws.
+    StringStability(StringStabilityArgs),
+}
+
+/// `platoon string-stability`'s options.
+#[derive(clap::Args)]
+struct StringStabilityArgs {
+    /// The controllers swept, one table each.
+    #[arg(long, default_value = "physics", value_delimiter = ',', value_parser = Controller::value_parser())]
+    controller: Vec<&'static Controller>,
+    /// The leader's frequencies [Hz].
+    #[arg(long, value_delimiter = ',', default_value = "0.02,0.05,0.1,0.2,0.5,1")]
+    frequencies_hz: Vec<f64>,
+    /// The leader's mean speed [m/s] (100 km/h).
+    #[arg(long, default_value_t = 100.0 / 3.6)]
+    speed_mps: f64,
+    /// The leader's largest amplitude [m/s] (10 km/h); at a frequency f it is at most
+    /// --peak-acceleration-mps2 / (2 pi f).
+    #[arg(long, default_value_t = 10.0 / 3.6)]
+    amplitude_mps: f64,
+    /// The leader's largest acceleration [m/s^2].
+    #[arg(long, default_value_t = 1.0)]
+    peak_acceleration_mps2: f64,
+    /// Time before the fit [s]: a slow mode of the start (ACC's lambda = 0.1 /s) has to have
+    /// died out below the motion of the last follower at the highest frequency.
+    #[arg(long, default_value_t = 150.0)]
+    settle_s: f64,
+    /// Periods fitted (at least 20 s of them).
+    #[arg(long, default_value_t = 10)]
+    periods: u32,
+    /// Followers.
+    #[arg(long, default_value_t = 4)]
+    followers: usize,
+    /// Seed of the actuator noise and the learner.
+    #[arg(long, default_value_t = 1)]
+    seed: u32,
+    /// Actuator error model of the simulator (default: the parameter files').
+    #[arg(long, value_enum)]
+    error_model: Option<ErrorModel>,
+    /// ROS 2 parameter file(s), applied in order (later wins).
+    #[arg(long = "params", value_name = "FILE")]
+    params: Vec<PathBuf>,
+    /// Override one parameter: NODE.PARAM=VALUE.
+    #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
+    set: Vec<String>,
+    /// Parallel runs (default: the number of cores).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Draw the gains against frequency into DIR (string_stability.png and .svg).
+    #[arg(long, value_name = "DIR")]
+    plot: Option<PathBuf>,
+    /// Print JSON instead of tables: an object per controller.
+    #[arg(long)]
+    json: bool,
 }
 
 /// One run as the JSON object `--json` prints.
@@ -470,6 +537,7 @@ fn run_json(o: &Outcome) -> serde_json::Value {
     obj.insert("fallbacks".into(), solver.fallbacks.into());
     obj.insert("relaxed".into(), solver.relaxed.into());
     obj.insert("full_braking".into(), solver.full_braking.into());
+    obj.insert("emergency_braking".into(), solver.emergency_braking.into());
     obj.insert("safety_braking".into(), solver.safety_braking.into());
     obj.insert("bag".into(), o.bag.as_ref().map(|b| b.display().to_string()).into());
     let retrains: Vec<serde_json::Value> = record
@@ -552,6 +620,12 @@ fn report(o: &Outcome) {
         solver.fallbacks,
         solver.full_braking
     );
+    if solver.emergency_braking > 0 {
+        println!(
+            "braked beyond the comfort limit a_min (a_min could not keep the gap; at most accel_emergency_mps2): {} follower-steps",
+            solver.emergency_braking
+        );
+    }
     if solver.safety_braking > 0 {
         println!("braked by the plant's rule (the command would have closed the gap below its minimum): {} follower-steps", solver.safety_braking);
     }
@@ -982,7 +1056,49 @@ fn run() -> anyhow::Result<()> {
             }
         }
         Cmd::Run(args) => run_cmd(args)?,
+        Cmd::StringStability(args) => string_stability(args)?,
         Cmd::Security(cmd) => security(cmd)?,
+    }
+    Ok(())
+}
+
+fn string_stability(args: StringStabilityArgs) -> anyhow::Result<()> {
+    use platoon::string_stability::{sweep, table, SweepSpec};
+    let mut config = RunConfig { param_files: project_files(&args.params), ..Default::default() };
+    if let Some(e) = args.error_model {
+        config.set(SIM_NODE, "sim.error_model.kind", e.name());
+    }
+    for s in &args.set {
+        config.add_set(s)?;
+    }
+    let spec = SweepSpec {
+        frequencies_hz: args.frequencies_hz,
+        speed_mps: args.speed_mps,
+        amplitude_mps: args.amplitude_mps,
+        peak_acceleration_mps2: args.peak_acceleration_mps2,
+        settle_s: args.settle_s,
+        periods: args.periods,
+        followers: args.followers,
+        seed: args.seed,
+    };
+    let jobs = args.jobs.unwrap_or_else(sweep::cores);
+    let mut results = Vec::new();
+    for controller in &args.controller {
+        let swept = sweep(&config, controller, &spec, jobs).with_context(|| format!("string stability of {}", controller.name))?;
+        results.push((*controller, swept));
+    }
+    if args.json {
+        let all: Vec<&platoon::string_stability::Sweep> = results.iter().map(|(_, s)| s).collect();
+        println!("{}", serde_json::to_string_pretty(&all)?);
+    } else {
+        for (c, swept) in &results {
+            println!("{}", table(c, swept));
+        }
+    }
+    if let Some(dir) = &args.plot {
+        for file in platoon::plot::string_stability(&results, dir)? {
+            eprintln!("wrote {}", file.display());
+        }
     }
     Ok(())
 }
@@ -1041,12 +1157,7 @@ fn base_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
         config.set(SIM_NODE, "scenario.reference_csv", &serde_json::to_string(&path.display().to_string())?);
     }
     if let Some(e) = args.error_model {
-        let name = match e {
-            ErrorModel::None => "none",
-            ErrorModel::Affine => "affine",
-            ErrorModel::Quadratic => "quadratic",
-        };
-        config.set(SIM_NODE, "sim.error_model.kind", name);
+        config.set(SIM_NODE, "sim.error_model.kind", e.name());
     }
     if let Some(s) = args.seed {
         config.set(SIM_NODE, "sim.seed", &s.to_string());

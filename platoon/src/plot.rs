@@ -13,6 +13,8 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::bag_eval::RecordedRun;
+use crate::controllers::Controller;
+use crate::string_stability::{FrequencyGains, Sweep};
 
 const SIZE: (u32, u32) = (1200, 800);
 /// Width of the legend beside each panel [px].
@@ -26,6 +28,8 @@ struct Series {
     points: Vec<(f64, f64)>,
     color: RGBColor,
     dashed: bool,
+    /// A circle at each point (a measurement).
+    markers: bool,
 }
 
 /// One chart of a figure.
@@ -34,6 +38,8 @@ struct Panel {
     x_label: &'static str,
     y_label: &'static str,
     series: Vec<Series>,
+    /// The x values are log10 of what the ticks show.
+    log_x: bool,
 }
 
 fn color(i: usize) -> RGBColor {
@@ -70,6 +76,12 @@ fn tick(v: f64, step: f64) -> String {
     } else {
         text
     }
+}
+
+/// The values 1, 2 and 5 times a power of ten between `10^lo` and `10^hi`.
+fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
+    let decades = lo.floor() as i32..=hi.ceil() as i32;
+    decades.flat_map(|d| [1.0, 2.0, 5.0].map(|m| m * 10f64.powi(d))).filter(|v| (lo..=hi).contains(&v.log10())).collect()
 }
 
 /// The parts of the polyline `points` inside `[x0, x1] x [y0, y1]`, each segment cut where
@@ -161,15 +173,28 @@ where
         .build_cartesian_2d(x0..x1, y0..y1)?;
     // About ten ticks per axis: their spacing sets the decimals shown.
     let (x_step, y_step) = ((x1 - x0) / 10.0, (y1 - y0) / 10.0);
+    // A log axis has its ticks at 1, 2 and 5 of each decade, drawn here: the mesh's own
+    // are evenly spaced in log10, at values such as 0.0251.
     chart
         .configure_mesh()
         .x_desc(panel.x_label)
         .y_desc(panel.y_label)
+        .x_labels(if panel.log_x { 0 } else { 10 })
         .x_label_formatter(&|v| tick(*v, x_step))
         .y_label_formatter(&|v| tick(*v, y_step))
         .label_style(("sans-serif", 16))
         .axis_desc_style(("sans-serif", 18))
         .draw()?;
+    if panel.log_x {
+        for v in log_ticks(x0, x1) {
+            let x = v.log10();
+            chart.draw_series(std::iter::once(PathElement::new(vec![(x, y0), (x, y1)], RGBColor(220, 220, 220).stroke_width(1))))?;
+            // The chart's pixels are the figure's; the text goes into this panel's area.
+            let ((px, py), (bx, by)) = (chart.backend_coord(&(x, y0)), data_area.get_base_pixel());
+            let label = tick(v, v / 10.0);
+            data_area.draw(&Text::new(label.clone(), (px - bx - 4 * label.len() as i32, py - by + 8), ("sans-serif", 16)))?;
+        }
+    }
     for s in &panel.series {
         let style = s.color.stroke_width(2);
         for run in clipped(&s.points, (x0, x1), (y0, y1)) {
@@ -178,6 +203,10 @@ where
             } else {
                 chart.draw_series(LineSeries::new(run, style))?;
             }
+        }
+        if s.markers {
+            let inside = s.points.iter().filter(|(x, y)| (x0..=x1).contains(x) && (y0..=y1).contains(y));
+            chart.draw_series(inside.map(|&p| Circle::new(p, 4, s.color.stroke_width(2))))?;
         }
     }
     for (j, (label, color, dashed)) in legend_entries(panel).into_iter().enumerate() {
@@ -294,11 +323,12 @@ fn trajectories(run: &RecordedRun, name: &str) -> Vec<Panel> {
                 .enumerate()
                 .flat_map(|(i, (desired, actual))| {
                     [
-                        Series { label: format!("vehicle {}", i + 1), points: desired, color: color(i), dashed: true },
-                        Series { label: format!("vehicle {}", i + 1), points: actual, color: color(i), dashed: false },
+                        Series { label: format!("vehicle {}", i + 1), points: desired, color: color(i), dashed: true, markers: false },
+                        Series { label: format!("vehicle {}", i + 1), points: actual, color: color(i), dashed: false, markers: false },
                     ]
                 })
                 .collect(),
+            log_x: false,
         })
         .collect()
 }
@@ -319,8 +349,10 @@ fn errors(run: &RecordedRun, name: &str) -> Vec<Panel> {
                     points: actual.iter().zip(&desired).map(|(a, d)| (a.0, a.1 - d.1)).collect(),
                     color: color(i),
                     dashed: false,
+                    markers: false,
                 })
                 .collect(),
+            log_x: false,
         })
         .collect()
 }
@@ -338,8 +370,10 @@ fn learner(run: &RecordedRun, name: &str) -> Vec<Panel> {
                 points: run.residual_by_step.iter().filter_map(|(k, r)| r.get(i).map(|x| (*k as f64 * dt, *x))).collect(),
                 color: color(i),
                 dashed: false,
+                markers: false,
             })
             .collect(),
+        log_x: false,
     };
     let trained: Vec<&platoon_msgs::LearnerStatus> = run.record.retrains.iter().filter(|r| r.epochs > 0).collect();
     let loss = |label: &str, i: usize, pick: fn(&platoon_msgs::LearnerStatus) -> f64| Series {
@@ -347,12 +381,14 @@ fn learner(run: &RecordedRun, name: &str) -> Vec<Panel> {
         points: trained.iter().map(|r| (r.step as f64 * dt, pick(r))).collect(),
         color: color(i),
         dashed: false,
+        markers: false,
     };
     let losses = Panel {
         title: format!("{name}: learner losses at each retrain"),
         x_label: "time [s]",
         y_label: "loss (MSE) [(m/s)^2]",
         series: vec![loss("training", 0, |r| r.train_loss), loss("validation", 1, |r| r.validation_loss)],
+        log_x: false,
     };
     vec![residual, losses]
 }
@@ -384,10 +420,56 @@ fn comparison(runs: &[(String, RecordedRun)]) -> Vec<Panel> {
                     .collect(),
                 color: color(j),
                 dashed: false,
+                markers: false,
             })
             .collect(),
+        log_x: false,
     };
     vec![panel("position", "|position error| [m]", true), panel("speed", "|speed error| [m/s]", false)]
+}
+
+/// The string-stability sweeps as the literature draws them: per controller, the gain of
+/// every pair of vehicles against frequency (log scale), the law's analytic gain where it
+/// has one, and the line 1 above which a pair amplifies. Writes `dir/string_stability.png`
+/// and `.svg`; returns the files written.
+pub fn string_stability(results: &[(&Controller, Sweep)], dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let panels: Vec<Panel> = results
+        .iter()
+        .map(|(controller, sweep)| {
+            let rows = &sweep.frequencies;
+            let x = |r: &FrequencyGains| r.frequency_hz.log10();
+            let pairs = rows.first().map_or(0, |r| r.gains.len());
+            let mut series: Vec<Series> = Vec::new();
+            if rows.iter().all(|r| r.analytic.is_some()) {
+                let points = rows.iter().filter_map(|r| r.analytic.map(|a| (x(r), a))).collect();
+                series.push(Series { label: "analytic".to_owned(), points, color: RGBColor(0, 0, 0), dashed: false, markers: false });
+            }
+            series.extend((0..pairs).map(|i| Series {
+                label: if i == 0 { "leader -> 1".to_owned() } else { format!("{i} -> {}", i + 1) },
+                points: rows.iter().filter_map(|r| r.gains[i].map(|g| (x(r), g))).collect(),
+                color: color(i),
+                dashed: false,
+                markers: true,
+            }));
+            let ends = rows.iter().map(x).fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+            series.push(Series {
+                label: "|gain| = 1".to_owned(),
+                points: vec![(ends.0, 1.0), (ends.1, 1.0)],
+                color: RGBColor(160, 160, 160),
+                dashed: false,
+                markers: false,
+            });
+            Panel {
+                title: format!("{}: string stability, speed amplitude over the vehicle ahead's", controller.label),
+                x_label: "leader's frequency [Hz]",
+                y_label: "gain |Gamma(jw)|",
+                series,
+                log_x: true,
+            }
+        })
+        .collect();
+    write_figure(dir, "string_stability", &panels)
 }
 
 /// Draws the figures of `runs` (name, run) into `dir`; returns the files written.

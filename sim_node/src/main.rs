@@ -119,7 +119,7 @@ async fn run(node: &RosNode, io: &Io, sim: &mut SimCore, arbiter: &mut StepArbit
                 // controllers answer a repeated state with their cached reply.
                 Decision::Resend => publish_step(node, io, sim).await?,
                 Decision::Apply(a) => {
-                    let (before, braked) = (sim.gaps().collisions, sim.safety_interventions());
+                    let (before, braked, limited) = (sim.gaps().collisions, sim.safety_interventions(), sim.braking_limited());
                     sim.apply(&a.physics_mps, a.residual_mps.as_deref())?;
                     if braked == 0 && sim.safety_interventions() > 0 {
                         let p = sim.safety();
@@ -128,6 +128,14 @@ async fn run(node: &RosNode, io: &Io, sim: &mut SimCore, arbiter: &mut StepArbit
                             sim.step_index() - 1,
                             p.gap_min_m,
                             p.max_decel_mps2
+                        );
+                        node.log(LogLevel::Warn, &text);
+                    }
+                    if limited == 0 && sim.braking_limited() > 0 {
+                        let text = format!(
+                            "step {}: a follower would brake harder than the plant's limit of {} m/s^2 and brakes at it; every such step is counted as braking_limited",
+                            sim.step_index() - 1,
+                            sim.braking_limit_mps2()
                         );
                         node.log(LogLevel::Warn, &text);
                     }
@@ -238,6 +246,7 @@ async fn main() -> anyhow::Result<()> {
     values.push(("collisions", gaps.collisions.to_string()));
     values.push(("below_gap_min", gaps.below_gap_min.to_string()));
     values.push(("safety_braking", sim.safety_interventions().to_string()));
+    values.push(("braking_limited", sim.braking_limited().to_string()));
     node.log(if result.is_ok() { LogLevel::Info } else { LogLevel::Error }, &message);
     let diag = diagnostics::status(&node.args.fully_qualified_name(), sim.stamp(sim.step_index()), level, message, &values);
     io.diagnostics.async_publish(diag).await.ok();

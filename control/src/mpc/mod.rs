@@ -10,6 +10,9 @@ pub mod qp;
 
 use std::time::Instant;
 
+use qp::Problem;
+
+use crate::laws::{AccParams, CaccParams, Law, LawCore, Limits, Sensed};
 use param_schema::RangeError;
 use platoon_msgs::{PlatoonCommand, PlatoonReference, PlatoonState};
 use schemars::JsonSchema;
@@ -158,11 +161,13 @@ impl SolverParams {
 
 /// The relaxed problem, solved when the hard one has no usable solution (infeasible, or
 /// the solver failed): every speed bound (21) and gap bound (20) of every follower and
-/// predicted step gets a slack, priced per unit of violation; the acceleration bounds (22)
-/// stay hard (some command always meets them). The prices rank what gives way first: the
-/// gap above d_max, then the speed above v_min, then the gap below d_min, and v_max last,
-/// so a follower slows below v_min, down to a stop, rather than close in on the vehicle
-/// ahead, and never speeds to make room. Where the hard problem is feasible the default
+/// predicted step gets a slack, priced per unit of violation, and so does a_min (22) down
+/// to the emergency deceleration where a_min could not keep the gap
+/// ([`MpcInput::braking_floor_mps2`]); a_max and that floor stay hard (some command always
+/// meets them). The prices rank what gives way first: the gap above d_max, then the speed
+/// above v_min, then a_min, then the gap below d_min, and v_max last, so a follower slows
+/// below v_min, down to a stop, and brakes beyond its comfort limit rather than close in
+/// on the vehicle ahead, and never speeds to make room. Where the hard problem is feasible the default
 /// prices change nothing (they exceed its multipliers).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
@@ -178,6 +183,11 @@ pub struct RelaxationParams {
     /// Price of a speed below v_min, per m/s and step.
     #[schemars(range(min = 0.0, max = 1e9), extend("x-unit" = "1/(m/s)"))]
     pub speed_min_penalty: f64,
+    /// Price of braking beyond a_min, per m/s^2 and step, where the emergency deceleration
+    /// is allowed (`accel_emergency_mps2`): above the speed's below v_min, below the gap's
+    /// below d_min, so a follower brakes harder before it gives up any gap.
+    #[schemars(range(min = 0.0, max = 1e9), extend("x-unit" = "1/(m/s^2)"))]
+    pub accel_min_penalty: f64,
     /// Price of the gap above d_max, per m and step.
     #[schemars(range(min = 0.0, max = 1e9), extend("x-unit" = "1/m"))]
     pub gap_max_penalty: f64,
@@ -185,7 +195,7 @@ pub struct RelaxationParams {
 
 impl Default for RelaxationParams {
     fn default() -> Self {
-        Self { enabled: true, speed_max_penalty: 1e5, gap_min_penalty: 1e4, speed_min_penalty: 1e2, gap_max_penalty: 1.0 }
+        Self { enabled: true, speed_max_penalty: 1e5, gap_min_penalty: 1e4, speed_min_penalty: 1e2, accel_min_penalty: 1e3, gap_max_penalty: 1.0 }
     }
 }
 
@@ -194,6 +204,12 @@ impl Default for RelaxationParams {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct MpcParams {
+    /// What computes the commands: `mpc` (the paper's centralized MPC; every key below but
+    /// `acc` and `cacc` is its), or a classic law per follower, `acc` or `cacc`
+    /// (`platoon_control::laws`).
+    pub law: Law,
+    pub acc: AccParams,
+    pub cacc: CaccParams,
     /// Prediction horizon N.
     #[schemars(range(min = 2, max = 200), extend("x-unit" = "steps"))]
     pub horizon: usize,
@@ -228,6 +244,13 @@ pub struct MpcParams {
     /// a_max of (22).
     #[schemars(range(min = 0.0, max = 100.0), extend("x-unit" = "m/s^2"))]
     pub accel_max_mps2: f64,
+    /// Emergency deceleration, at most a_min: the per-vehicle laws, and the MPC's relaxed
+    /// problem and fallback, brake up to it where braking at a_min (a comfort limit) could
+    /// not keep the gap (the laws' standstill gap, the MPC's d_min) behind a vehicle ahead
+    /// braking at a_min, and never otherwise; a_min itself turns that off (the laws as
+    /// published, the MPC as the paper has it).
+    #[schemars(range(min = -100.0, max = 0.0), extend("x-unit" = "m/s^2"))]
+    pub accel_emergency_mps2: f64,
     /// How Clarabel poses the QP: `sparse` or `condensed` (BENCHMARKS.md: why sparse is
     /// the default). The active-set backend always solves the condensed form.
     pub formulation: Formulation,
@@ -238,6 +261,9 @@ pub struct MpcParams {
 impl Default for MpcParams {
     fn default() -> Self {
         Self {
+            law: Law::Mpc,
+            acc: AccParams::default(),
+            cacc: CaccParams::default(),
             horizon: 5,
             tau_s: vec![0.15],
             weights: Weights::default(),
@@ -249,6 +275,7 @@ impl Default for MpcParams {
             speed_min_mps: 5.0,
             speed_max_mps: 50.0,
             accel_min_mps2: -5.0,
+            accel_emergency_mps2: -8.0,
             accel_max_mps2: 5.0,
             formulation: Formulation::Sparse,
             solver: SolverParams::default(),
@@ -278,6 +305,11 @@ impl MpcError {
 }
 
 impl MpcParams {
+    /// The acceleration limits as the laws and the emergency braking take them.
+    pub fn limits(&self) -> Limits {
+        Limits { comfort_min_mps2: self.accel_min_mps2, max_mps2: self.accel_max_mps2, emergency_min_mps2: self.accel_emergency_mps2 }
+    }
+
     /// Predicted states carried as variables: x[1..=M].
     pub(crate) fn predicted_states(&self) -> usize {
         if self.constrain_terminal_state {
@@ -301,6 +333,14 @@ impl MpcParams {
         }
         if self.speed_min_mps >= self.speed_max_mps {
             return Err(below("speed_min_mps", self.speed_min_mps, "speed_max_mps").into());
+        }
+        if self.accel_emergency_mps2 > self.accel_min_mps2 {
+            return Err(RangeError {
+                key: "accel_emergency_mps2".into(),
+                value: format!("{:?}", self.accel_emergency_mps2),
+                allowed: format!("at most accel_min_mps2 = {}", self.accel_min_mps2),
+            }
+            .into());
         }
         Ok(())
     }
@@ -326,6 +366,10 @@ pub struct MpcInput {
     pub previous_input_mps: Vec<f64>,
     /// Reference position of the leader from step k on [m].
     pub leader_position_m: Vec<f64>,
+    /// The leader's reference speed [m/s] and acceleration [m/s^2] from step k on, where
+    /// the reference carries them (the per-vehicle laws need them; the MPC does not).
+    pub leader_speed_mps: Vec<f64>,
+    pub leader_acceleration_mps2: Vec<f64>,
     /// Reference per follower from step k on.
     pub reference: Vec<ReferenceWindow>,
 }
@@ -358,13 +402,34 @@ impl MpcInput {
         if decel <= 0.0 {
             return f64::INFINITY;
         }
-        let (ahead_m, ahead_mps) = match i {
-            0 => (self.leader_position_m[0], (self.leader_position_m[1] - self.leader_position_m[0]) / self.dt_s),
-            _ => (self.state[i - 1][0], self.state[i - 1][1]),
-        };
+        let (ahead_m, ahead_mps) = self.ahead(i);
         let room = 2.0 * decel * (ahead_m - self.state[i][0] - params.gap_min_m) + ahead_mps.max(0.0).powi(2);
         let reaction = 2.0 * decel * self.dt_s;
         (reaction.mul_add(reaction, room).max(0.0).sqrt() - reaction).max(0.0)
+    }
+
+    /// The position [m] and speed [m/s] of the vehicle ahead of follower `i` now (the
+    /// leader's from its reference positions).
+    fn ahead(&self, i: usize) -> (f64, f64) {
+        match i {
+            0 => (self.leader_position_m[0], (self.leader_position_m[1] - self.leader_position_m[0]) / self.dt_s),
+            _ => (self.state[i - 1][0], self.state[i - 1][1]),
+        }
+    }
+
+    /// The hardest the relaxed problem and the fallback may brake follower `i` [m/s^2]:
+    /// `accel_emergency_mps2` where braking at a_min could no longer stop it d_min behind
+    /// the vehicle ahead braking at a_min ([`Limits::needed_deceleration`], as the laws
+    /// decide it), a_min everywhere else.
+    pub fn braking_floor_mps2(&self, params: &MpcParams, i: usize) -> f64 {
+        let (ahead_m, ahead_mps) = self.ahead(i);
+        let [position_m, speed_mps, acceleration_mps2] = self.state[i];
+        let sensed = Sensed { gap_m: ahead_m - position_m, ahead_speed_mps: ahead_mps, ahead_desired_mps2: 0.0, speed_mps, acceleration_mps2 };
+        if params.limits().needed_deceleration(&sensed, params.gap_min_m, self.dt_s) > -params.accel_min_mps2 {
+            params.accel_emergency_mps2
+        } else {
+            params.accel_min_mps2
+        }
     }
 
     /// Checks and converts a state and a reference message of the same step.
@@ -393,6 +458,11 @@ impl MpcInput {
         };
         let leader_position_m = check_window("leader reference position".into(), &reference.leader.position_m, MAX_ABS_POSITION_M)?;
         let mut out = MpcInput { step, dt_s: reference.dt_s, leader_position_m, ..Default::default() };
+        let leader = &reference.leader;
+        if leader.speed_mps.len() >= need && leader.acceleration_mps2.len() >= need {
+            out.leader_speed_mps = check_window("leader reference speed".into(), &leader.speed_mps, MAX_ABS_RATE)?;
+            out.leader_acceleration_mps2 = check_window("leader reference acceleration".into(), &leader.acceleration_mps2, MAX_ABS_RATE)?;
+        }
         for (i, (v, r)) in state.vehicles.iter().zip(&reference.followers).enumerate() {
             let id = i + 1;
             if v.id as usize != id || r.id as usize != id {
@@ -433,6 +503,10 @@ pub struct MpcSolution {
     /// within [`FULL_BRAKING_TOLERANCE`] of it, whether solved, relaxed or the fallback. The
     /// plant then applies only a learned residual that lowers the command.
     pub full_braking: Vec<bool>,
+    /// Per follower: the command brakes harder than a_min (beyond [`FULL_BRAKING_TOLERANCE`]
+    /// of it), which the MPC and the laws do only where a_min could not keep the gap, down
+    /// to `accel_emergency_mps2`.
+    pub emergency_braking: Vec<bool>,
 }
 
 /// How close to a_min (as a fraction of |a_min|) the first planned acceleration counts as
@@ -449,6 +523,7 @@ impl MpcSolution {
             solve_time_s: c.solve_time_s,
             fallback: c.fallback,
             full_braking: c.full_braking.clone(),
+            emergency_braking: c.emergency_braking.clone(),
         }
     }
 
@@ -462,6 +537,7 @@ impl MpcSolution {
             solve_time_s: self.solve_time_s,
             fallback: self.fallback,
             full_braking: self.full_braking.clone(),
+            emergency_braking: self.emergency_braking.clone(),
         }
     }
 }
@@ -566,7 +642,7 @@ impl Stage {
     fn hard(params: &MpcParams, tau_s: &[f64], dt_s: f64) -> Result<Self, MpcError> {
         let solver = &params.solver;
         if solver.backend != Backend::Clarabel {
-            let qp = qp::PlatoonQp::new(params, Formulation::Condensed, tau_s, dt_s, false);
+            let qp = qp::PlatoonQp::new(params, Formulation::Condensed, tau_s, dt_s, Problem::Hard);
             let settings = active_set::ActiveSetSettings { max_iter: solver.active_set_max_iter, tol_feas: solver.tol_feas, warm_start: solver.warm_start };
             match active_set::ActiveSetBackend::new(&qp.qp, settings) {
                 Ok(backend) => return Ok(Self { qp, backend: Box::new(backend), name: Backend::ActiveSet }),
@@ -576,13 +652,13 @@ impl Stage {
                 Err(_) => {}
             }
         }
-        Self::clarabel(params, tau_s, dt_s, false)
+        Self::clarabel(params, tau_s, dt_s, Problem::Hard)
     }
 
-    fn clarabel(params: &MpcParams, tau_s: &[f64], dt_s: f64, relaxed: bool) -> Result<Self, MpcError> {
-        let qp = qp::PlatoonQp::new(params, params.formulation, tau_s, dt_s, relaxed);
+    fn clarabel(params: &MpcParams, tau_s: &[f64], dt_s: f64, problem: Problem) -> Result<Self, MpcError> {
+        let qp = qp::PlatoonQp::new(params, params.formulation, tau_s, dt_s, problem);
         let mut solver = params.solver;
-        if relaxed {
+        if problem != Problem::Hard {
             // Steps closer to the boundary than Clarabel's default stall on the slacks'
             // linear prices (measured: 100 iterations without convergence at 0.999).
             solver.max_step_fraction = solver.max_step_fraction.min(RELAXED_MAX_STEP_FRACTION);
@@ -603,17 +679,20 @@ impl Stage {
     }
 }
 
-/// The hard problem of one shape and, once it was needed, the relaxed one.
+/// The hard problem of one shape and, once they were needed, the relaxed ones.
 struct Prepared {
     tau_s: Vec<f64>,
     hard: Stage,
     relaxed: Option<Stage>,
+    emergency: Option<Stage>,
 }
 
 /// The MPC: parameters plus the QPs and solvers it keeps between steps.
 pub struct MpcCore {
     params: MpcParams,
     prepared: Option<Prepared>,
+    /// The per-vehicle law, where `law` is not `mpc`.
+    laws: LawCore,
 }
 
 impl std::fmt::Debug for MpcCore {
@@ -625,7 +704,8 @@ impl std::fmt::Debug for MpcCore {
 impl MpcCore {
     pub fn new(params: MpcParams) -> Result<Self, MpcError> {
         params.validate()?;
-        Ok(Self { params, prepared: None })
+        let laws = LawCore::new(params.law, params.acc, params.cacc);
+        Ok(Self { params, prepared: None, laws })
     }
 
     pub fn params(&self) -> &MpcParams {
@@ -655,14 +735,15 @@ impl MpcCore {
     /// usable solution. Each follower is commanded its reference speed of the next step
     /// within [v_min, v_max], but never more than [`MpcInput::stoppable_speed_mps`], and
     /// changed from its measured speed no faster than [a_min, a_max] allow through the lag
-    /// model (`a = (dt/tau)(u - v)`).
+    /// model (`a = (dt/tau)(u - v)`), braking down to the emergency deceleration where a_min
+    /// could not keep the gap ([`MpcInput::braking_floor_mps2`]).
     fn fallback(p: &MpcParams, input: &MpcInput, tau_s: &[f64]) -> Vec<f64> {
         (0..input.state.len())
             .map(|i| {
                 let target = input.reference[i].speed_mps[1].clamp(p.speed_min_mps, p.speed_max_mps).min(input.stoppable_speed_mps(p, i));
                 let speed = input.state[i][1];
                 let lag = tau_s[i] / input.dt_s;
-                target.clamp(speed + p.accel_min_mps2 * lag, speed + p.accel_max_mps2 * lag)
+                target.clamp(speed + input.braking_floor_mps2(p, i) * lag, speed + p.accel_max_mps2 * lag)
             })
             .collect()
     }
@@ -672,6 +753,15 @@ impl MpcCore {
     /// another length, a forced backend that does not apply). A run checks it before it
     /// starts, and a live change before it is accepted.
     pub fn prepare(&mut self, vehicles: usize, dt_s: f64) -> Result<(), MpcError> {
+        let cacc_gap_s = self.params.cacc.time_gap_s;
+        if self.params.law == Law::Cacc && cacc_gap_s <= dt_s / 2.0 {
+            return Err(RangeError {
+                key: "cacc.time_gap_s".into(),
+                value: format!("{cacc_gap_s:?}"),
+                allowed: format!("above dt/2 = {} s for steps of {dt_s} s: the law's filter diverges from there down", dt_s / 2.0),
+            }
+            .into());
+        }
         let reuse = matches!(&self.prepared, Some(p) if p.hard.qp.vehicles() == vehicles && p.hard.qp.dt_s == dt_s);
         if !reuse {
             let tau_s = self.tau_for(vehicles)?;
@@ -684,7 +774,7 @@ impl MpcCore {
                 .into());
             }
             let hard = Stage::hard(&self.params, &tau_s, dt_s)?;
-            self.prepared = Some(Prepared { tau_s, hard, relaxed: None });
+            self.prepared = Some(Prepared { tau_s, hard, relaxed: None, emergency: None });
         }
         Ok(())
     }
@@ -693,6 +783,9 @@ impl MpcCore {
     /// usable solution, then the fallback. Errors only for an input whose shape does not
     /// fit the parameters.
     pub fn solve(&mut self, input: &MpcInput) -> Result<MpcSolution, MpcError> {
+        if self.params.law != Law::Mpc {
+            return self.solve_law(input);
+        }
         let vehicles = input.state.len();
         let need = self.params.reference_len();
         let shape_ok = vehicles > 0
@@ -708,11 +801,25 @@ impl MpcCore {
         let start = Instant::now();
         let (mut status, mut command, mut iterations) = prep.hard.solve(&self.params, input)?;
         if command.is_none() && self.params.relaxation.enabled {
-            if prep.relaxed.is_none() {
-                prep.relaxed = Some(Stage::clarabel(&self.params, &prep.tau_s, input.dt_s, true)?);
-            }
-            let (_, relaxed, more) = prep.relaxed.as_mut().expect("prepared above").solve(&self.params, input)?;
+            // The relaxed problem as the paper's bounds have it, and its emergency form only
+            // where that has no solution, or one that brakes at a_min a follower needing
+            // harder braking or backs one up; of the two, the emergency form's where it
+            // brakes beyond a_min or the other backs up (elsewhere they agree but for the
+            // last bits, and runs that never need the emergency form stay the same runs).
+            let p = &self.params;
+            let (comfort, more) = Self::solve_relaxed(&mut prep.relaxed, Problem::Relaxed, p, &prep.tau_s, input)?;
             iterations += more;
+            let relaxed = match comfort {
+                Some(u) if !Self::brakes_at_a_min_too_close(p, input, &prep.tau_s, &u) && !Self::backs_up(input, &prep.tau_s, &u) => Some(u),
+                comfort => {
+                    let (emergency, more) = Self::solve_relaxed(&mut prep.emergency, Problem::Emergency, p, &prep.tau_s, input)?;
+                    iterations += more;
+                    match (comfort, emergency) {
+                        (Some(u), Some(e)) if !Self::backs_up(input, &prep.tau_s, &u) && !Self::braking(p, input, &prep.tau_s, &e).1.contains(&true) => Some(u),
+                        (comfort, emergency) => emergency.or(comfort),
+                    }
+                }
+            };
             if relaxed.is_some() {
                 (status, command) = (SolveStatus::Relaxed, relaxed);
             }
@@ -720,10 +827,96 @@ impl MpcCore {
         let solve_time_s = start.elapsed().as_secs_f64();
         let fallback = command.is_none();
         let speed_command_mps = command.unwrap_or_else(|| Self::fallback(&self.params, input, &prep.tau_s));
-        let limit_mps2 = self.params.accel_min_mps2 * (1.0 - FULL_BRAKING_TOLERANCE);
-        let full_braking =
-            speed_command_mps.iter().zip(&input.state).zip(&prep.tau_s).map(|((u, x), tau)| input.dt_s / tau * (u - x[1]) <= limit_mps2).collect();
-        Ok(MpcSolution { step: input.step, speed_command_mps, status, iterations, solve_time_s, fallback, full_braking })
+        let (full_braking, emergency_braking) = Self::braking(&self.params, input, &prep.tau_s, &speed_command_mps);
+        Ok(MpcSolution { step: input.step, speed_command_mps, status, iterations, solve_time_s, fallback, full_braking, emergency_braking })
+    }
+
+    /// The commands of the relaxed `problem`, set up in `stage` once needed, with the
+    /// iterations used.
+    fn solve_relaxed(
+        stage: &mut Option<Stage>,
+        problem: Problem,
+        params: &MpcParams,
+        tau_s: &[f64],
+        input: &MpcInput,
+    ) -> Result<(Option<Vec<f64>>, u32), MpcError> {
+        if stage.is_none() {
+            *stage = Some(Stage::clarabel(params, tau_s, input.dt_s, problem)?);
+        }
+        let (_, commands, iterations) = stage.as_mut().expect("set up above").solve(params, input)?;
+        Ok((commands, iterations))
+    }
+
+    /// Whether `commands` brake a follower at a_min where braking at a_min cannot keep its
+    /// gap ([`MpcInput::braking_floor_mps2`]).
+    fn brakes_at_a_min_too_close(params: &MpcParams, input: &MpcInput, tau_s: &[f64], commands: &[f64]) -> bool {
+        let (full, _) = Self::braking(params, input, tau_s, commands);
+        (0..commands.len()).any(|i| full[i] && input.braking_floor_mps2(params, i) < params.accel_min_mps2)
+    }
+
+    /// Whether `commands` take a follower's speed below 0 two steps on (the first step its
+    /// command moves, through the lag model).
+    fn backs_up(input: &MpcInput, tau_s: &[f64], commands: &[f64]) -> bool {
+        commands
+            .iter()
+            .zip(&input.state)
+            .zip(tau_s)
+            .any(|((u, &[_, speed_mps, acceleration_mps2]), tau)| speed_mps + (acceleration_mps2 + input.dt_s / tau * (u - speed_mps)) * input.dt_s < 0.0)
+    }
+
+    /// Per follower: whether `commands` brake at a_min (or harder) through the lag model,
+    /// and whether harder.
+    fn braking(params: &MpcParams, input: &MpcInput, tau_s: &[f64], commands: &[f64]) -> (Vec<bool>, Vec<bool>) {
+        let accel: Vec<f64> = commands.iter().zip(&input.state).zip(tau_s).map(|((u, x), tau)| input.dt_s / tau * (u - x[1])).collect();
+        let a_min = params.accel_min_mps2;
+        let full = accel.iter().map(|&a| a <= a_min * (1.0 - FULL_BRAKING_TOLERANCE)).collect();
+        (full, accel.iter().map(|&a| a < a_min * (1.0 + FULL_BRAKING_TOLERANCE)).collect())
+    }
+
+    /// One step of the per-vehicle law: each follower's desired acceleration from its gap
+    /// to the vehicle ahead (the leader's reference for the first), the speeds, its own
+    /// acceleration and the desired acceleration ahead, as the speed command that gives it
+    /// through the lag model.
+    fn solve_law(&mut self, input: &MpcInput) -> Result<MpcSolution, MpcError> {
+        let vehicles = input.state.len();
+        if vehicles == 0 || input.leader_position_m.is_empty() || input.leader_speed_mps.len() < 2 || input.leader_acceleration_mps2.len() < 2 {
+            return Err(MpcError::Input {
+                step: input.step,
+                message: format!(
+                    "law {} needs the leader's reference position, speed and acceleration of this step and the next",
+                    param_schema::spelled(&self.params.law)
+                ),
+            });
+        }
+        self.prepare(vehicles, input.dt_s)?;
+        let tau_s = self.tau_for(vehicles)?;
+        if input.step == 0 {
+            self.laws.reset();
+        }
+        let start = Instant::now();
+        let (dt, x) = (input.dt_s, &input.state);
+        let p = &self.params;
+        let desired = self.laws.desired(vehicles, dt, p.limits(), |i, ahead| {
+            let (position_m, speed_mps, desired_mps2) = match i {
+                // The leader's desired acceleration is the acceleration it will have.
+                0 => (input.leader_position_m[0], input.leader_speed_mps[0], input.leader_acceleration_mps2[1]),
+                _ => (x[i - 1][0], x[i - 1][1], ahead),
+            };
+            Sensed { gap_m: position_m - x[i][0], ahead_speed_mps: speed_mps, ahead_desired_mps2: desired_mps2, speed_mps: x[i][1], acceleration_mps2: x[i][2] }
+        });
+        let speed_command_mps: Vec<f64> = desired.iter().zip(x).zip(&tau_s).map(|((a, x), tau)| x[1] + a * tau / dt).collect();
+        let solve_time_s = start.elapsed().as_secs_f64();
+        let (full_braking, emergency_braking) = Self::braking(&self.params, input, &tau_s, &speed_command_mps);
+        Ok(MpcSolution {
+            step: input.step,
+            speed_command_mps,
+            status: SolveStatus::Solved,
+            iterations: 0,
+            solve_time_s,
+            fallback: false,
+            full_braking,
+            emergency_braking,
+        })
     }
 }
 

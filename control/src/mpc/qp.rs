@@ -13,7 +13,11 @@
 //! A relaxed problem (solved when the hard one has no usable solution) gives each speed
 //! bound (21) and gap bound (20) of every vehicle and predicted step a nonnegative slack
 //! with a linear price (an exact penalty: the violations are summed over the horizon, so
-//! every step's counts).
+//! every step's counts). Its emergency form, solved where some follower may have to brake
+//! beyond a_min or to a stop, gives a_min (22) a slack too, and keeps two rows hard: each
+//! acceleration above the vehicle's braking floor (the emergency deceleration, or a_min
+//! where none is needed), and each speed at least 0 (a vehicle stops, it does not back
+//! up to reach its reference).
 //!
 //! Cost, as in equations (19) and (23): `sum_{n=1}^{N-1} sum_i q1 e_p^2 + q2 e_v^2 + q3 e_a^2`
 //! (n = 0 is the measured state, a constant; Omega's last block is zero) plus the
@@ -28,18 +32,31 @@ struct Shape {
     vehicles: usize,
     horizon: usize,
     states: usize,
-    /// The relaxed problem: [`SLACKS`] slack variables per vehicle and predicted step,
-    /// after all vehicle blocks.
-    relaxed: bool,
+    /// Which problem; a relaxed one has [`Shape::slacks`] slack variables per vehicle and
+    /// predicted step, after all vehicle blocks.
+    problem: Problem,
+}
+
+/// The problems of one shape.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Problem {
+    /// (20)-(22) hard.
+    Hard,
+    /// The speed and gap bounds with slacks.
+    Relaxed,
+    /// As `Relaxed`, a_min with a slack too, above the braking floor and a standstill.
+    Emergency,
 }
 
 /// The slacks of a relaxed problem, per vehicle and predicted step: speed below v_max,
-/// above v_min, gap above d_min, below d_max ([`super::RelaxationParams`]).
-const SLACKS: usize = 4;
+/// above v_min, gap above d_min, below d_max, and in the emergency form acceleration above
+/// a_min ([`super::RelaxationParams`]).
+const SLACKS: usize = 5;
 const SPEED_MAX: usize = 0;
 const SPEED_MIN: usize = 1;
 const GAP_MIN: usize = 2;
 const GAP_MAX: usize = 3;
+const ACCEL_MIN: usize = 4;
 
 impl Shape {
     /// State variables per vehicle: the sparse form's position and speed errors of
@@ -54,12 +71,20 @@ impl Shape {
     fn block(&self) -> usize {
         self.horizon + self.state_vars()
     }
-    fn n_vars(&self) -> usize {
-        self.vehicles * self.block() + if self.relaxed { SLACKS * self.vehicles * self.states } else { 0 }
+    /// Slack variables per vehicle and predicted step.
+    fn slacks(&self) -> usize {
+        match self.problem {
+            Problem::Hard => 0,
+            Problem::Relaxed => ACCEL_MIN,
+            Problem::Emergency => SLACKS,
+        }
     }
-    /// Slack `kind` of vehicle i at predicted step `step` (1..=M), if the problem is relaxed.
+    fn n_vars(&self) -> usize {
+        self.vehicles * self.block() + self.slacks() * self.vehicles * self.states
+    }
+    /// Slack `kind` of vehicle i at predicted step `step` (1..=M), if the problem has it.
     fn slack(&self, i: usize, step: usize, kind: usize) -> Option<usize> {
-        self.relaxed.then(|| self.vehicles * self.block() + SLACKS * ((step - 1) * self.vehicles + i) + kind)
+        (kind < self.slacks()).then(|| self.vehicles * self.block() + self.slacks() * ((step - 1) * self.vehicles + i) + kind)
     }
     /// Input deviation w[n] of vehicle i.
     fn w(&self, i: usize, n: usize) -> usize {
@@ -251,17 +276,31 @@ struct Row {
     slack: Option<usize>,
 }
 
+/// Inequality rows per vehicle and predicted step: those of (20)-(22), and in the
+/// emergency form the braking floor and the standstill.
+fn rows_per_state(shape: &Shape) -> usize {
+    if shape.problem == Problem::Emergency {
+        8
+    } else {
+        6
+    }
+}
+
 /// The inequality rows in the order [`fill_bounds`] writes their bounds; a relaxed problem
 /// adds `-slack <= 0` for each slack at the end.
 fn ineq_rows(shape: &Shape) -> Vec<Row> {
-    let mut rows = Vec::with_capacity((shape.states * 6 + SLACKS) * shape.vehicles);
+    let mut rows = Vec::with_capacity((shape.states * rows_per_state(shape) + shape.slacks()) * shape.vehicles);
     for step in 1..=shape.states {
         for i in 0..shape.vehicles {
             let at = |vehicle, component| StateRef { vehicle, step, component };
             rows.push(Row { terms: vec![(at(i, 1), 1.0)], slack: shape.slack(i, step, SPEED_MAX) });
             rows.push(Row { terms: vec![(at(i, 1), -1.0)], slack: shape.slack(i, step, SPEED_MIN) });
             rows.push(Row { terms: vec![(at(i, 2), 1.0)], slack: None });
-            rows.push(Row { terms: vec![(at(i, 2), -1.0)], slack: None });
+            rows.push(Row { terms: vec![(at(i, 2), -1.0)], slack: shape.slack(i, step, ACCEL_MIN) });
+            if shape.problem == Problem::Emergency {
+                rows.push(Row { terms: vec![(at(i, 2), -1.0)], slack: None });
+                rows.push(Row { terms: vec![(at(i, 1), -1.0)], slack: None });
+            }
             // Gap g = c + e_ahead - e_i to the vehicle ahead (e_ahead = 0 for the leader).
             let (mut lower, mut upper) = (vec![(at(i, 0), 1.0)], vec![(at(i, 0), -1.0)]);
             if i > 0 {
@@ -273,7 +312,7 @@ fn ineq_rows(shape: &Shape) -> Vec<Row> {
             rows.push(Row { terms: upper, slack: shape.slack(i, step, GAP_MAX) });
         }
     }
-    if shape.relaxed {
+    if shape.problem != Problem::Hard {
         let slacks = shape.vehicles * shape.block()..shape.n_vars();
         rows.extend(slacks.map(|v| Row { terms: Vec::new(), slack: Some(v) }));
     }
@@ -346,12 +385,11 @@ pub struct PlatoonQp {
 
 impl PlatoonQp {
     /// The QP of `params` in `formulation` for vehicles with the lag time constants `tau_s`,
-    /// stepped every `dt_s`; `relaxed` gives the speed and gap bounds slacks
-    /// ([`super::RelaxationParams`]).
-    pub fn new(params: &MpcParams, formulation: Formulation, tau_s: &[f64], dt_s: f64, relaxed: bool) -> Self {
+    /// stepped every `dt_s`, as `problem` bounds it ([`super::RelaxationParams`]).
+    pub fn new(params: &MpcParams, formulation: Formulation, tau_s: &[f64], dt_s: f64, problem: Problem) -> Self {
         let p = params;
         let vehicles = tau_s.len();
-        let shape = Shape { formulation, vehicles, horizon: p.horizon, states: p.predicted_states(), relaxed };
+        let shape = Shape { formulation, vehicles, horizon: p.horizon, states: p.predicted_states(), problem };
         let models: Vec<Model> = tau_s.iter().map(|&tau| Model::new(dt_s, tau)).collect();
         let ex = expressions(&shape, &models);
         let n = shape.n_vars();
@@ -429,7 +467,7 @@ impl PlatoonQp {
         }
         let bounds = vec![0.0; rows.len()];
         let r = &p.relaxation;
-        let penalties = [r.speed_max_penalty, r.speed_min_penalty, r.gap_min_penalty, r.gap_max_penalty];
+        let penalties = [r.speed_max_penalty, r.speed_min_penalty, r.gap_min_penalty, r.gap_max_penalty, r.accel_min_penalty];
         // Placeholders: the real q and b are written before every solve.
         let qp = Qp { n_eq, n_ineq, p: pm, a: am, q: vec![0.0; n], b: vec![1.0; m] };
         Self { shape, dt_s, models, ex, constants: Constants::default(), rows, constant_rows, bounds, penalties, qp }
@@ -517,20 +555,30 @@ fn fill_bounds(params: &MpcParams, shape: &Shape, input: &MpcInput, out: &mut [f
     // ahead from it.
     let speed_min: Vec<f64> =
         (0..shape.vehicles).map(|i| if input.stoppable_speed_mps(p, i) < p.speed_min_mps { p.speed_min_mps.min(0.0) } else { p.speed_min_mps }).collect();
+    let emergency = shape.problem == Problem::Emergency;
+    let floor: Vec<f64> = if emergency { (0..shape.vehicles).map(|i| input.braking_floor_mps2(p, i)).collect() } else { Vec::new() };
     let mut row = 0;
     for step in 1..=shape.states {
         for (i, (r, speed_min)) in input.reference.iter().zip(&speed_min).enumerate() {
             let ahead = if i == 0 { input.leader_position_m[step] } else { input.reference[i - 1].position_m[step] };
             let gap = ahead - r.position_m[step];
-            out[row..row + 6].copy_from_slice(&[
+            let accel = r.acceleration_mps2[step];
+            out[row..row + 4].copy_from_slice(&[
                 p.speed_max_mps - r.speed_mps[step],
                 r.speed_mps[step] - speed_min,
-                p.accel_max_mps2 - r.acceleration_mps2[step],
-                r.acceleration_mps2[step] - p.accel_min_mps2,
-                gap - p.gap_min_m,
-                p.gap_max_m - gap,
+                p.accel_max_mps2 - accel,
+                accel - p.accel_min_mps2,
             ]);
-            row += 6;
+            row += 4;
+            if let Some(floor) = floor.get(i) {
+                // The speed of step 1 is the measured state's (its acceleration acts
+                // already): from below 0 there, the standstill is the speed it has.
+                let standstill = speed_min.min(0.0).min(input.state[i][1] + input.state[i][2] * input.dt_s);
+                out[row..row + 2].copy_from_slice(&[accel - floor, r.speed_mps[step] - standstill]);
+                row += 2;
+            }
+            out[row..row + 2].copy_from_slice(&[gap - p.gap_min_m, p.gap_max_m - gap]);
+            row += 2;
         }
     }
 }
