@@ -115,3 +115,16 @@ fn references_that_cost_too_much_or_mean_nothing_are_refused_before_the_run() {
     assert!(!ok && err.contains("scenario.manoeuvre.profile = sinusoid is out of range: none while scenario.reference_csv is given"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn links_out_of_range_or_outages_that_do_not_line_up_are_refused_naming_the_key() {
+    let (ok, _, err) = run(&["--set", "sim_node.sim.channel.command.latency_s=2"]);
+    assert!(!ok && err.contains("sim.channel.command.latency_s = 2.0 is out of range: [0, 1] s"), "{err}");
+    let (ok, _, err) = run(&["--set", "sim_node.sim.channel.command.burst.bad_to_good=0"]);
+    assert!(!ok && err.contains("sim.channel.command.burst.bad_to_good = 0.0 is out of range: (0, 1]"), "{err}");
+    let outages = ["sim_node.sim.channel.outages.vehicle=[1,2]", "sim_node.sim.channel.outages.start_s=[1.0,3.0]"];
+    let (ok, _, err) = run(&["--set", outages[0], "--set", outages[1], "--set", "sim_node.sim.channel.outages.end_s=[2.0]"]);
+    assert!(!ok && err.contains("outages.end_s = 1 values is out of range: one per entry of outages.vehicle (2)"), "{err}");
+    let (ok, _, err) = run(&["--set", outages[0], "--set", outages[1], "--set", "sim_node.sim.channel.outages.end_s=[2.0,2.5]"]);
+    assert!(!ok && err.contains("outages.end_s[1] = 2.5 is out of range: after start_s[1] = 3 s"), "{err}");
+}

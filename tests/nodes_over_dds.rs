@@ -73,6 +73,38 @@ fn a_leader_manoeuvre_gives_bit_identical_metrics_in_process_and_over_dds() {
 }
 
 #[test]
+fn commands_over_a_late_bursty_link_with_an_outage_give_the_same_run_in_process_and_over_dds() {
+    // 0.15 s latency with up to 0.05 s of jitter (off the 0.1 s step: commands arrive within
+    // steps), bursty loss of 10 % in bursts of 5 commands on average, follower 2 cut off
+    // from 10 s to 12 s.
+    let sets = [
+        "sim_node.sim.channel.command.latency_s=0.15",
+        "sim_node.sim.channel.command.jitter_s=0.05",
+        "sim_node.sim.channel.command.burst.good_to_bad=0.0222",
+        "sim_node.sim.channel.command.burst.bad_to_good=0.2",
+        "sim_node.sim.channel.outages.vehicle=[2]",
+        "sim_node.sim.channel.outages.start_s=[10.0]",
+        "sim_node.sim.channel.outages.end_s=[12.0]",
+    ];
+    let mut args = vec!["--controller", "offset_free"];
+    args.extend(sets.iter().flat_map(|s| ["--set", s]));
+    let inproc = run_json(152, &[&["--in-process"][..], &args].concat());
+    let dds = run_json(152, &args);
+    assert_same_metrics(&inproc, &dds);
+    for key in ["commands_sent", "commands_lost", "collisions"] {
+        assert_eq!(inproc[key], dds[key], "{key}");
+    }
+    // 295 steps of 4 followers; the outage alone loses 20 commands, the bursts about 10 %.
+    let (sent, lost) = (dds["commands_sent"].as_u64().unwrap(), dds["commands_lost"].as_u64().unwrap());
+    assert_eq!(sent, 4 * 295);
+    assert!((20 + 60..20 + 180).contains(&lost), "{lost} of {sent}");
+    assert_eq!(dds["collisions"], 0, "{dds}");
+    // The links cost tracking: the ideal run tracks better.
+    let ideal = run_json(152, &["--in-process", "--controller", "offset_free"]);
+    assert!(ideal["cae_p"].as_f64().unwrap() < inproc["cae_p"].as_f64().unwrap(), "{ideal} {inproc}");
+}
+
+#[test]
 fn reference_code_run_over_dds_reproduces_table_2_and_the_in_process_run() {
     // The paper's IDM_trajectory_1.csv, or without it the built-in generator that reproduces
     // it to its two decimals.

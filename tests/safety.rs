@@ -301,3 +301,34 @@ fn every_controller_brakes_harder_than_a_min_without_a_collision_where_the_leade
     // Somewhere the MPC or a law braked beyond a_min, and counted it.
     assert!(emergency_braking > 0);
 }
+
+#[test]
+fn a_platoon_cut_off_from_its_controller_while_the_leader_brakes_stops_without_a_collision() {
+    // The leader brakes from 100 km/h to a stop at 8 m/s^2 from 5 s on; every follower's
+    // commands arrive 0.1 s late, 10 % of them lost in bursts of 0.5 s, and none between
+    // 5 s and 7 s: each holds its last command, and its braking rule stops it.
+    let sets = [
+        "sim_node.scenario.manoeuvre.profile=braking",
+        "sim_node.scenario.manoeuvre.target_speed_mps=0",
+        "sim_node.sim.channel.command.latency_s=0.1",
+        "sim_node.sim.channel.command.burst.good_to_bad=0.0222",
+        "sim_node.sim.channel.command.burst.bad_to_good=0.2",
+        "sim_node.sim.channel.outages.vehicle=[1,2,3,4]",
+        "sim_node.sim.channel.outages.start_s=[5,5,5,5]",
+        "sim_node.sim.channel.outages.end_s=[7,7,7,7]",
+    ];
+    let mut failures = Vec::new();
+    for controller in &platoon::controllers::CONTROLLERS {
+        let mut args = vec!["run", "--no-record", "--in-process", "--json", "--controller", controller.name];
+        args.extend(sets.iter().flat_map(|s| ["--set", s]));
+        let out = Command::new(common::bin("platoon")).args(&args).output().unwrap();
+        let m: Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+        let (collisions, min_gap) = (m["collisions"].as_u64(), m["min_gap_m"].as_f64().unwrap_or(f64::NAN));
+        // The outage alone: 20 steps of 4 followers.
+        let lost = m["commands_lost"].as_u64().unwrap_or_default();
+        if !out.status.success() || collisions != Some(0) || min_gap.is_nan() || min_gap <= 0.0 || lost < 80 || m["safety_braking"].as_u64() == Some(0) {
+            failures.push(format!("{}: collisions {collisions:?}, min gap {min_gap:.2} m, {lost} lost, {m}", controller.name));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}

@@ -5,6 +5,7 @@
 //! arbiter ([`arbiter`]) that decides each step what to apply, and the paper's metrics.
 
 pub mod arbiter;
+pub mod channel;
 pub mod config;
 pub mod manoeuvre;
 pub mod metrics;

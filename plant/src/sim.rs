@@ -7,6 +7,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::arbiter::{check_speeds, SpeedsError};
+use crate::channel::{ChannelParams, Link};
 use crate::metrics::GapWatch;
 use crate::noise::NumpyLegacyNormal;
 use crate::safety::{Follower, Lag, SafetyLayer, SafetyParams, Timing};
@@ -44,6 +45,9 @@ pub struct SimParams {
     /// braking rule counts on.
     #[schemars(range(max = 100.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s^2"))]
     pub braking_limit_mps2: f64,
+    /// The links between the controller and the followers (ideal by default), seeded by
+    /// `seed` ([`crate::channel`]).
+    pub channel: ChannelParams,
 }
 
 impl Default for SimParams {
@@ -58,6 +62,7 @@ impl Default for SimParams {
             gap_min_m: crate::metrics::DEFAULT_GAP_MIN_M,
             safety: SafetyParams::default(),
             braking_limit_mps2: 9.0,
+            channel: ChannelParams::default(),
         }
     }
 }
@@ -88,6 +93,10 @@ pub struct SimCore {
     gaps: GapWatch,
     safety: SafetyLayer,
     braking_limited: u64,
+    /// Each follower's command link, carrying (physics, residual) [m/s].
+    links: Vec<Link<(f64, f64)>>,
+    /// The (physics, residual) each follower executes until a newer one arrives [m/s].
+    held: Vec<(f64, f64)>,
 }
 
 /// Whether the discrete lag of equation (1) settles for a time constant `tau_s` and step
@@ -138,9 +147,15 @@ impl SimCore {
                 format!("[1, {available}] for a reference of {} rows and preview_steps {} (0 = all)", scenario.len(), params.preview_steps),
             ));
         }
+        params.channel.check().map_err(|e| RangeError { key: format!("channel.{}", e.key), ..e })?;
         let vehicles = scenario.followers.iter().map(|t| t.at(0)).collect();
         let start_speed: Vec<f64> = scenario.followers.iter().map(|t| t.speed_mps[0]).collect();
+        // Before any command arrives a follower holds its speed.
+        let held = start_speed.iter().map(|&v| (v, 0.0)).collect();
+        let links = (0..n as u64).map(|i| Link::new(params.channel.command, u64::from(params.seed), i)).collect();
         Ok(Self {
+            links,
+            held,
             noise: NumpyLegacyNormal::new(params.seed),
             params,
             tau_s,
@@ -254,6 +269,46 @@ impl SimCore {
             .collect()
     }
 
+    /// Commands sent on the links so far, and those lost (by the loss models or an outage).
+    pub fn commands_lost(&self) -> (u64, u64) {
+        self.links.iter().fold((0, 0), |(sent, lost), l| (sent + l.sent, lost + l.lost))
+    }
+
+    /// What each follower executes during the current step, (physics, residual) [m/s]:
+    /// sends this step's commands on the links, then the time average over the step of the
+    /// command it holds and those that arrive within the step, each from its arrival on
+    /// (equation (1) takes the actuator's speed over a step; a command arriving mid-step
+    /// acts for the rest of it).
+    fn through_links(&mut self, physics_mps: &[f64], residual_mps: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let dt = self.scenario.dt_s;
+        let (start_s, end_s) = (self.step as f64 * dt, (self.step + 1) as f64 * dt);
+        let mut out = (Vec::with_capacity(physics_mps.len()), Vec::with_capacity(physics_mps.len()));
+        for (i, link) in self.links.iter_mut().enumerate() {
+            link.send(start_s, self.params.channel.is_out(i as u32 + 1, start_s), (physics_mps[i], residual_mps[i]));
+            let mut segments = vec![(start_s, self.held[i])];
+            for d in link.deliver_before(end_s) {
+                segments.push((d.arrival_s.max(start_s), d.content));
+            }
+            self.held[i] = segments[segments.len() - 1].1;
+            // One command over the whole step is that command, to the bit.
+            let (physics, residual) = match segments.as_slice() {
+                [.., (at, only)] if *at == start_s => *only,
+                _ => {
+                    let mut sum = (0.0, 0.0);
+                    for (k, &(from_s, (p, r))) in segments.iter().enumerate() {
+                        let to_s = segments.get(k + 1).map_or(end_s, |s| s.0);
+                        let w = (to_s - from_s) / dt;
+                        sum = (sum.0 + w * p, sum.1 + w * r);
+                    }
+                    sum
+                }
+            };
+            out.0.push(physics);
+            out.1.push(residual);
+        }
+        out
+    }
+
     /// Applies `physics + residual` (the residual may be absent) as the speed command of the
     /// current step to every follower and advances one step. An invalid command is refused
     /// and leaves the simulation as it was.
@@ -266,7 +321,9 @@ impl SimCore {
             check_speeds(speeds, n).map_err(|source| SimError::Command { step: self.step, source })?;
         }
         let dt = self.scenario.dt_s;
-        let commands: Vec<f64> = physics_mps.iter().enumerate().map(|(i, p)| p + residual_mps.map_or(0.0, |r| r[i])).collect();
+        let residuals: Vec<f64> = (0..n).map(|i| residual_mps.map_or(0.0, |r| r[i])).collect();
+        let (physics, residuals) = if self.params.channel.is_ideal() { (physics_mps.to_vec(), residuals) } else { self.through_links(physics_mps, &residuals) };
+        let commands: Vec<f64> = physics.iter().zip(&residuals).map(|(p, r)| p + r).collect();
         let commands = self.safety.limit(&commands, self.leader_now(), &self.followers_now(), Timing { period_s: dt, delay_s: 0.0 });
         for (i, &command) in commands.iter().enumerate() {
             // The reference code converts speed + residual to a motor command and back.
@@ -278,7 +335,7 @@ impl SimCore {
             self.vehicles[i] = next;
             self.actuator_speed_mps[i] = s;
             self.applied_command_mps[i] = command;
-            self.residual_mps[i] = residual_mps.map_or(0.0, |r| r[i]);
+            self.residual_mps[i] = residuals[i];
         }
         self.step += 1;
         // The states of the run (the one after the last step is never published).
@@ -293,6 +350,7 @@ impl SimCore {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::channel::LinkParams;
     use crate::vehicle::ErrorModelKind;
 
     /// One follower 50 m behind a leader standing still, at `speed_mps`, on an ideal actuator.
@@ -305,6 +363,48 @@ mod tests {
             ..Default::default()
         };
         SimCore::new(params, scenario).unwrap()
+    }
+
+    /// One follower at 10 m/s, 1 km behind a leader at 10 m/s, on an ideal actuator, with
+    /// `channel` as its links.
+    fn cruising(channel: ChannelParams) -> SimCore {
+        let speeds = vec![vec![10.0; 100], vec![10.0; 100]];
+        let scenario = Scenario::from_speeds("test".into(), 0.1, speeds, &[1000.0, 0.0]).unwrap();
+        let params = SimParams { error_model: ErrorModel { kind: ErrorModelKind::None, ..Default::default() }, channel, ..Default::default() };
+        SimCore::new(params, scenario).unwrap()
+    }
+
+    /// The commands the follower executed at steps 0..n, given `command(k)` at step k.
+    fn executed(sim: &mut SimCore, n: u64, command: impl Fn(u64) -> f64) -> Vec<f64> {
+        (0..n)
+            .map(|k| {
+                sim.apply(&[command(k)], None).unwrap();
+                sim.state().vehicles[0].applied_command_mps
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_late_command_acts_from_its_arrival_within_the_step_and_a_lost_one_is_held() {
+        let link = |latency_s, loss| ChannelParams { command: LinkParams { latency_s, loss, ..Default::default() }, ..Default::default() };
+        let step_up = |k: u64| if k < 5 { 10.0 } else { 12.0 };
+        // 0.25 s: the command of step 5 (sent at 0.5 s) arrives halfway through step 7.
+        let late = executed(&mut cruising(link(0.25, 0.0)), 10, step_up);
+        let expected = [10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 11.0, 12.0, 12.0];
+        assert!(late.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-12), "{late:?}");
+        // Exactly one step late: one step's delay.
+        let one = executed(&mut cruising(link(0.1, 0.0)), 10, step_up);
+        assert!(one.iter().zip((0..10).map(|k| step_up(k.max(1) - 1))).all(|(a, b)| (a - b).abs() < 1e-12), "{one:?}");
+        // Nothing arrives: the follower holds its speed.
+        let mut lost = cruising(link(0.0, 1.0));
+        assert_eq!(executed(&mut lost, 10, step_up), [10.0; 10]);
+        assert_eq!(lost.commands_lost(), (10, 10));
+        // Its links down from 0.3 s to 0.6 s: the command of step 2 holds for steps 3 to 5.
+        let out = ChannelParams { outages: crate::channel::Outages { vehicle: vec![1], start_s: vec![0.3], end_s: vec![0.6] }, ..Default::default() };
+        let mut sim = cruising(out);
+        let executed = executed(&mut sim, 8, |k| 10.0 + k as f64);
+        assert_eq!(executed, [10.0, 11.0, 12.0, 12.0, 12.0, 12.0, 16.0, 17.0]);
+        assert_eq!(sim.commands_lost(), (8, 3));
     }
 
     #[test]

@@ -566,7 +566,18 @@ fn run_json(o: &Outcome) -> serde_json::Value {
         obj.insert("rosout".into(), rosout.into());
         obj.insert("foreign_messages".into(), serde_json::to_value(&seen.foreign).expect("counts serialize"));
     }
+    let (sent, lost) = commands_sent_lost(o);
+    obj.insert("commands_sent".into(), sent.into());
+    obj.insert("commands_lost".into(), lost.into());
     v
+}
+
+/// The commands the simulator's links carried and lost: counted in one process, from the
+/// simulator's `/diagnostics` over DDS.
+fn commands_sent_lost(o: &Outcome) -> (u64, u64) {
+    let Some(status) = o.seen.as_ref().and_then(|s| s.sim_status.as_ref()) else { return o.record.commands_sent_lost };
+    let count = |key: &str| status.values.iter().find(|kv| kv.key == key).and_then(|kv| kv.value.parse().ok()).unwrap_or_default();
+    (count("commands_sent"), count("commands_lost"))
 }
 
 /// One run as a table per vehicle, with the run's statistics.
@@ -628,6 +639,10 @@ fn report(o: &Outcome) {
     }
     if solver.safety_braking > 0 {
         println!("braked by the plant's rule (the command would have closed the gap below its minimum): {} follower-steps", solver.safety_braking);
+    }
+    let (sent, lost) = commands_sent_lost(o);
+    if lost > 0 {
+        println!("commands lost on the links (sim.channel; the follower held the one before): {lost} of {sent}");
     }
     if let Some(status) = seen.and_then(|s| s.sim_status.as_ref()) {
         println!("{}: {}", status.name.trim_start_matches('/'), status.message);

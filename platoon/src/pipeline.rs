@@ -23,6 +23,9 @@ pub struct RunRecord {
     pub model_versions: Vec<u64>,
     /// Retrains, at the step their outcome took effect.
     pub retrains: Vec<LearnerStatus>,
+    /// The commands the simulator's links carried and lost, in one process (a DDS run's
+    /// simulator reports them on `/diagnostics`).
+    pub commands_sent_lost: (u64, u64),
 }
 
 impl RunRecord {
@@ -47,6 +50,7 @@ impl RunRecord {
             model_versions: residuals.iter().map(|r| r.model_version).collect(),
             residuals: residuals.into_iter().map(|r| r.residual_mps).collect(),
             retrains,
+            commands_sent_lost: (0, 0),
         }
     }
 }
@@ -114,6 +118,7 @@ pub fn run(mut sim: SimCore, mpc: MpcCore, learner: Option<ResidualLearner>) -> 
         record.states.push(state);
         record.solutions.push(solution);
     }
+    record.commands_sent_lost = sim.commands_lost();
     Ok(record)
 }
 

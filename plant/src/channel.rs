@@ -1,0 +1,353 @@
+//! The links between the vehicles and what controls them: latency, jitter, independent and
+//! bursty loss, outages. A link carries messages one way (the controller's command to a
+//! follower); each message is lost or arrives
+//! `latency + jitter` after it was sent, stamped with the time its content was measured, and
+//! a receiver keeps the newest content (one overtaken by a newer message is dropped, as a
+//! receiver of periodic state does). Bursty loss is the Gilbert-Elliott two-state Markov
+//! model, which fits measured V2V links (Blazek and Mecklenbräuker, 2017): a good and a
+//! bad state, a transition drawn per message, a loss probability in each.
+//!
+//! Every link draws its own seeded stream, three uniforms per message whatever the
+//! parameters, so the same seed gives the same losses and delays on every run, in one
+//! process as over DDS, and changing one link's parameters leaves the others' draws alone.
+
+use param_schema::RangeError;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+/// The Gilbert-Elliott model of a link: the loss probability depends on a hidden state,
+/// good or bad, that changes per message. The stationary share of bad messages is
+/// `good_to_bad / (good_to_bad + bad_to_good)`, a burst in the bad state lasts
+/// `1 / bad_to_good` messages on average. The default never leaves the good state.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct GilbertElliott {
+    /// Probability per message of going from the good state to the bad one (0: never).
+    #[schemars(range(min = 0.0, max = 1.0))]
+    pub good_to_bad: f64,
+    /// Probability per message of going from the bad state back to the good one.
+    #[schemars(range(max = 1.0), extend("exclusiveMinimum" = 0.0))]
+    pub bad_to_good: f64,
+    /// Loss probability in the good state.
+    #[schemars(range(min = 0.0, max = 1.0))]
+    pub loss_good: f64,
+    /// Loss probability in the bad state.
+    #[schemars(range(min = 0.0, max = 1.0))]
+    pub loss_bad: f64,
+}
+
+impl Default for GilbertElliott {
+    fn default() -> Self {
+        Self { good_to_bad: 0.0, bad_to_good: 1.0, loss_good: 0.0, loss_bad: 1.0 }
+    }
+}
+
+impl GilbertElliott {
+    /// Bursts of all-lost messages (none lost between them) with the mean loss `mean_loss`
+    /// (below 1) and bursts of `mean_burst_messages` (at least 1) on average.
+    pub fn bursts(mean_loss: f64, mean_burst_messages: f64) -> Self {
+        let bad_to_good = 1.0 / mean_burst_messages;
+        Self { good_to_bad: bad_to_good * mean_loss / (1.0 - mean_loss), bad_to_good, loss_good: 0.0, loss_bad: 1.0 }
+    }
+
+    /// The long-run share of messages lost.
+    pub fn mean_loss(&self) -> f64 {
+        let bad = self.good_to_bad / (self.good_to_bad + self.bad_to_good);
+        bad * self.loss_bad + (1.0 - bad) * self.loss_good
+    }
+}
+
+/// One direction of one vehicle's link.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct LinkParams {
+    /// Delay of every message, any value (not only multiples of the control period).
+    #[schemars(range(min = 0.0, max = 1.0), extend("x-unit" = "s"))]
+    pub latency_s: f64,
+    /// Extra delay per message, uniform in [0, jitter_s]; a message overtaken by a newer
+    /// one is dropped on arrival.
+    #[schemars(range(min = 0.0, max = 1.0), extend("x-unit" = "s"))]
+    pub jitter_s: f64,
+    /// Probability that a message is lost, independently of any other (on top of `burst`).
+    #[schemars(range(min = 0.0, max = 1.0))]
+    pub loss: f64,
+    /// Bursty loss (Gilbert-Elliott).
+    pub burst: GilbertElliott,
+}
+
+impl Default for LinkParams {
+    fn default() -> Self {
+        Self { latency_s: 0.0, jitter_s: 0.0, loss: 0.0, burst: GilbertElliott::default() }
+    }
+}
+
+impl LinkParams {
+    /// Every message arrives at once.
+    pub fn is_ideal(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
+/// Followers whose links are all down for a while (a tunnel, a jammed channel): follower
+/// `vehicle[i]` from `start_s[i]` to `end_s[i]`, as three lists (ROS 2 parameters hold no
+/// lists of structures).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct Outages {
+    /// The followers (1 is the first).
+    #[schemars(extend("items" = {"type": "integer", "minimum": 1}))]
+    pub vehicle: Vec<u32>,
+    /// When each outage begins.
+    #[schemars(extend("items" = {"type": "number", "minimum": 0.0, "x-unit": "s"}))]
+    pub start_s: Vec<f64>,
+    /// When each ends, after it began.
+    #[schemars(extend("items" = {"type": "number", "minimum": 0.0, "x-unit": "s"}))]
+    pub end_s: Vec<f64>,
+}
+
+/// The links of the platoon that are simulated: the same parameters for every follower's.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct ChannelParams {
+    /// The controller's command to a follower: a follower executes the newest command that
+    /// arrived, from the instant it arrived (within the step as well), and holds it while
+    /// none comes.
+    pub command: LinkParams,
+    pub outages: Outages,
+}
+
+impl ChannelParams {
+    /// No link delays or loses anything.
+    pub fn is_ideal(&self) -> bool {
+        self.command.is_ideal() && self.outages.vehicle.is_empty()
+    }
+
+    /// Checks the ranges (the schema's) and that every outage ends after it starts, with
+    /// the parameter's key.
+    pub fn check(&self) -> Result<(), RangeError> {
+        param_schema::check(self)?;
+        let o = &self.outages;
+        let n = o.vehicle.len();
+        for (key, len) in [("start_s", o.start_s.len()), ("end_s", o.end_s.len())] {
+            if len != n {
+                return Err(RangeError {
+                    key: format!("outages.{key}"),
+                    value: format!("{len} values"),
+                    allowed: format!("one per entry of outages.vehicle ({n})"),
+                });
+            }
+        }
+        if let Some(i) = (0..n).find(|&i| o.end_s[i] <= o.start_s[i]) {
+            return Err(RangeError {
+                key: format!("outages.end_s[{i}]"),
+                value: o.end_s[i].to_string(),
+                allowed: format!("after start_s[{i}] = {} s", o.start_s[i]),
+            });
+        }
+        Ok(())
+    }
+
+    /// Whether vehicle `vehicle`'s links are down at `t_s`.
+    pub fn is_out(&self, vehicle: u32, t_s: f64) -> bool {
+        let o = &self.outages;
+        (0..o.vehicle.len()).any(|i| o.vehicle[i] == vehicle && (o.start_s[i]..o.end_s[i]).contains(&t_s))
+    }
+}
+
+/// A message that arrived: its content, when it was measured, when it arrived [s].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Delivery<T> {
+    pub content: T,
+    pub measured_s: f64,
+    pub arrival_s: f64,
+}
+
+/// One direction of one link with the messages in flight on it.
+#[derive(Debug, Clone)]
+pub struct Link<T> {
+    params: LinkParams,
+    rng: ChaCha8Rng,
+    bad: bool,
+    in_flight: Vec<Delivery<T>>,
+    /// The measurement time of the newest content delivered [s].
+    newest_s: f64,
+    /// Messages sent, lost (by the loss models or an outage), and dropped on arrival as
+    /// overtaken.
+    pub sent: u64,
+    pub lost: u64,
+    pub overtaken: u64,
+}
+
+impl<T> Link<T> {
+    /// A link drawing from stream `stream` of `seed` (one stream per link of a run).
+    pub fn new(params: LinkParams, seed: u64, stream: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(stream);
+        Self { params, rng, bad: false, in_flight: Vec::new(), newest_s: f64::NEG_INFINITY, sent: 0, lost: 0, overtaken: 0 }
+    }
+
+    /// Sends `content`, measured at `now_s`, unless the link is `down` (an outage): lost, or
+    /// in flight until `now_s + latency + jitter`.
+    pub fn send(&mut self, now_s: f64, down: bool, content: T) {
+        let [transition, loss, jitter]: [f64; 3] = [self.rng.gen(), self.rng.gen(), self.rng.gen()];
+        let burst = &self.params.burst;
+        self.bad = if self.bad { transition >= burst.bad_to_good } else { transition < burst.good_to_bad };
+        let burst_loss = if self.bad { burst.loss_bad } else { burst.loss_good };
+        // One draw for both loss models: lost with 1 - (1 - p)(1 - q), each independent.
+        let kept = (1.0 - self.params.loss) * (1.0 - burst_loss);
+        self.sent += 1;
+        if down || loss >= kept {
+            self.lost += 1;
+            return;
+        }
+        let arrival_s = now_s + self.params.latency_s + jitter * self.params.jitter_s;
+        self.in_flight.push(Delivery { content, measured_s: now_s, arrival_s });
+    }
+
+    /// The messages arrived before `until_s`, in arrival order, each newer than any
+    /// delivered before it.
+    pub fn deliver_before(&mut self, until_s: f64) -> Vec<Delivery<T>> {
+        let (mut arrived, flying): (Vec<_>, Vec<_>) = std::mem::take(&mut self.in_flight).into_iter().partition(|d| d.arrival_s < until_s);
+        self.in_flight = flying;
+        arrived.sort_by(|a, b| a.arrival_s.total_cmp(&b.arrival_s));
+        let mut out = Vec::with_capacity(arrived.len());
+        for d in arrived {
+            if d.measured_s > self.newest_s {
+                self.newest_s = d.measured_s;
+                out.push(d);
+            } else {
+                self.overtaken += 1;
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `n` messages every 0.1 s; which arrived, and when.
+    fn run(params: LinkParams, n: usize, seed: u64) -> Vec<Option<f64>> {
+        let mut link = Link::new(params, seed, 0);
+        let mut arrivals = vec![None; n];
+        for k in 0..n {
+            link.send(k as f64 * 0.1, false, k);
+            for d in link.deliver_before(k as f64 * 0.1 + 2.0) {
+                arrivals[d.content] = Some(d.arrival_s);
+            }
+        }
+        for d in link.deliver_before(f64::INFINITY) {
+            arrivals[d.content] = Some(d.arrival_s);
+        }
+        arrivals
+    }
+
+    #[test]
+    fn an_ideal_link_delivers_every_message_at_once() {
+        let mut link = Link::new(LinkParams::default(), 1, 0);
+        link.send(0.3, false, "a");
+        assert!(link.deliver_before(0.3).is_empty());
+        assert_eq!(link.deliver_before(0.4), [Delivery { content: "a", measured_s: 0.3, arrival_s: 0.3 }]);
+        assert!(LinkParams::default().is_ideal() && ChannelParams::default().is_ideal());
+    }
+
+    #[test]
+    fn a_latency_off_the_step_delivers_between_steps() {
+        let mut link = Link::new(LinkParams { latency_s: 0.137, ..Default::default() }, 1, 0);
+        link.send(1.0, false, 7);
+        assert!(link.deliver_before(1.1).is_empty());
+        let d = link.deliver_before(1.2);
+        assert_eq!((d[0].content, d[0].measured_s), (7, 1.0));
+        assert!((d[0].arrival_s - 1.137).abs() < 1e-12);
+    }
+
+    #[test]
+    fn jitter_spreads_the_delays_uniformly_and_a_receiver_drops_what_was_overtaken() {
+        let params = LinkParams { latency_s: 0.05, jitter_s: 0.3, ..Default::default() };
+        let arrivals = run(params, 20_000, 3);
+        let delays: Vec<f64> = arrivals.iter().enumerate().filter_map(|(k, a)| a.map(|a| a - k as f64 * 0.1)).collect();
+        assert!(delays.iter().all(|&d| (0.05..=0.35).contains(&d)));
+        // Delays 3 steps wide: a message is overtaken where a later one arrives first.
+        let mut link = Link::new(params, 3, 0);
+        let mut delivered = Vec::new();
+        for k in 0..20_000 {
+            link.send(k as f64 * 0.1, false, k);
+            delivered.extend(link.deliver_before(k as f64 * 0.1).into_iter().map(|d| d.content));
+        }
+        delivered.extend(link.deliver_before(f64::INFINITY).into_iter().map(|d| d.content));
+        assert_eq!(link.sent, 20_000);
+        assert!(link.overtaken > 0 && link.overtaken + delivered.len() as u64 == 20_000, "{} {}", link.overtaken, delivered.len());
+        assert!(delivered.windows(2).all(|w| w[0] < w[1]));
+        // The kept ones: uniform on [0.05, 0.35] before the overtaking; the mean of all
+        // delays is 0.2 within its standard error (0.3/sqrt(12 n)).
+        let mut all = Link::new(params, 3, 0);
+        let mut sum = 0.0;
+        for k in 0..20_000 {
+            all.send(k as f64 * 0.1, false, ());
+            sum += all.in_flight.pop().map(|d| d.arrival_s - d.measured_s).unwrap();
+        }
+        let mean = sum / 20_000.0;
+        assert!((mean - 0.2).abs() < 4.0 * 0.3 / (12.0f64 * 20_000.0).sqrt(), "{mean}");
+    }
+
+    #[test]
+    fn independent_loss_drops_its_share() {
+        let lost = run(LinkParams { loss: 0.2, ..Default::default() }, 50_000, 5).iter().filter(|a| a.is_none()).count() as f64 / 50_000.0;
+        // Binomial standard error sqrt(0.2 * 0.8 / n) = 0.0018.
+        assert!((lost - 0.2).abs() < 0.008, "{lost}");
+    }
+
+    #[test]
+    fn bursty_loss_has_the_mean_loss_and_burst_length_of_the_markov_chain() {
+        // 10 % of messages lost in bursts of 5 messages (0.5 s at 10 Hz) on average.
+        let burst = GilbertElliott::bursts(0.1, 5.0);
+        assert!((burst.mean_loss() - 0.1).abs() < 1e-12);
+        let arrivals = run(LinkParams { burst, ..Default::default() }, 200_000, 7);
+        let lost = arrivals.iter().filter(|a| a.is_none()).count() as f64 / arrivals.len() as f64;
+        let mut bursts = Vec::new();
+        let mut length = 0;
+        for a in &arrivals {
+            match a {
+                None => length += 1,
+                Some(_) if length > 0 => {
+                    bursts.push(length as f64);
+                    length = 0;
+                }
+                Some(_) => {}
+            }
+        }
+        let mean_burst = bursts.iter().sum::<f64>() / bursts.len() as f64;
+        assert!((lost - 0.1).abs() < 0.01, "{lost}");
+        assert!((mean_burst - 5.0).abs() < 0.25, "{mean_burst}");
+        // Independent loss of the same mean has bursts of 1 / (1 - 0.1) = 1.11 messages.
+        assert!(mean_burst > 4.0);
+    }
+
+    #[test]
+    fn an_outage_loses_every_message_and_the_same_seed_gives_the_same_losses() {
+        let params = LinkParams { loss: 0.3, jitter_s: 0.2, ..Default::default() };
+        let mut link = Link::new(params, 9, 2);
+        for k in 0..10 {
+            link.send(k as f64, true, k);
+        }
+        assert!(link.deliver_before(f64::INFINITY).is_empty());
+        assert_eq!((link.sent, link.lost), (10, 10));
+        assert_eq!(run(params, 1000, 11), run(params, 1000, 11));
+        assert_ne!(run(params, 1000, 11), run(params, 1000, 12));
+        let channel = ChannelParams { outages: Outages { vehicle: vec![2], start_s: vec![1.0], end_s: vec![3.0] }, ..Default::default() };
+        assert!(channel.is_out(2, 1.0) && channel.is_out(2, 2.9) && !channel.is_out(2, 3.0) && !channel.is_out(1, 2.0));
+    }
+
+    #[test]
+    fn out_of_range_links_and_backward_outages_are_refused_with_their_key() {
+        let bad = ChannelParams { command: LinkParams { latency_s: 1.5, ..Default::default() }, ..Default::default() };
+        assert_eq!(bad.check().unwrap_err().key, "command.latency_s");
+        let bad = ChannelParams { outages: Outages { vehicle: vec![1, 2], start_s: vec![1.0, 4.0], end_s: vec![2.0, 2.0] }, ..Default::default() };
+        assert_eq!(bad.check().unwrap_err().key, "outages.end_s[1]");
+        let bad = ChannelParams { outages: Outages { vehicle: vec![1, 2], start_s: vec![1.0], end_s: vec![2.0, 3.0] }, ..Default::default() };
+        assert_eq!(bad.check().unwrap_err().key, "outages.start_s");
+    }
+}
