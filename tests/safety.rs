@@ -332,3 +332,37 @@ fn a_platoon_cut_off_from_its_controller_while_the_leader_brakes_stops_without_a
     }
     assert!(failures.is_empty(), "{failures:#?}");
 }
+
+#[test]
+fn twenty_followers_of_five_time_constants_follow_a_sinusoid_without_a_collision() {
+    // Plexe's sinusoid with time-headway references, 20 followers whose lags cycle through
+    // 0.1-0.3 s (the MPC told each one's): the tail of a CACC platoon closing to its own
+    // gaps once ran away on the actuator's error beyond the correction's bound and collided.
+    let taus: Vec<String> = (0..20).map(|i| format!("{}", 0.1 + 0.05 * (i % 5) as f64)).collect();
+    let taus = format!("[{}]", taus.join(","));
+    let sets = [
+        "sim_node.scenario.manoeuvre.profile=sinusoid".to_string(),
+        "sim_node.scenario.manoeuvre.followers=20".into(),
+        "sim_node.scenario.manoeuvre.spacing.policy=time_headway".into(),
+        format!("sim_node.sim.tau_s={taus}"),
+        format!("platoon_mpc_node.tau_s={taus}"),
+    ];
+    let mut failures = Vec::new();
+    for controller in &platoon::controllers::CONTROLLERS {
+        let mut args = vec!["run", "--no-record", "--in-process", "--json", "--controller", controller.name];
+        args.extend(sets.iter().flat_map(|s| ["--set", s.as_str()]));
+        let out = Command::new(common::bin("platoon")).args(&args).output().unwrap();
+        let m: Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+        let (collisions, min_gap) = (m["collisions"].as_u64(), m["min_gap_m"].as_f64().unwrap_or(f64::NAN));
+        let followers = m["per_vehicle"].as_array().map_or(0, Vec::len);
+        if !out.status.success() || collisions != Some(0) || min_gap.is_nan() || min_gap <= 0.0 || followers != 20 {
+            let err = String::from_utf8_lossy(&out.stderr);
+            failures.push(format!(
+                "{}: collisions {collisions:?}, min gap {min_gap:.2} m, {followers} followers: {}",
+                controller.name,
+                err.lines().next().unwrap_or_default()
+            ));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}

@@ -26,6 +26,13 @@ pub struct Controller {
 /// laws.
 const OFFSET_FREE: [(&str, &str, &str); 3] = [(LEARNER_NODE, "estimator", "rls"), (LEARNER_NODE, "rls.pooled", "true"), (LEARNER_NODE, "feedback_gain", "1.0")];
 
+/// The laws' low-level correction may cancel as much as the paper's actuator errs up to
+/// v_max (0.01 q^2 - 3 = 22 m/s at 50 m/s, and its noise). A law commands its speed relative to the one it
+/// has (`v + a tau / dt`), so where the actuator's error outgrows the correction's bound
+/// (5 m/s, offset_free's, from 28 m/s on) no command brakes it: tail followers of a
+/// 12-vehicle CACC platoon closing to its own gaps ran away to 70 m/s and collided.
+const LAW_RESIDUAL_BOUND: (&str, &str, &str) = (LEARNER_NODE, "residual_bound_mps", "25");
+
 /// Every controller, in the order tables show them.
 pub const CONTROLLERS: [Controller; 9] = [
     Controller { name: "physics", label: "Physics", description: "The MPC with the physics model alone.", nodes: &[MPC_NODE], settings: &[], oracle: false },
@@ -85,7 +92,7 @@ pub const CONTROLLERS: [Controller; 9] = [
         label: "ACC",
         description: "Constant-time-gap ACC per follower, radar only: gap and speed of the vehicle ahead (Rajamani; platoon_mpc_node.acc.*), on offset_free's correction as its low-level controller.",
         nodes: &[MPC_NODE, LEARNER_NODE],
-        settings: &[(MPC_NODE, "law", "acc"), OFFSET_FREE[0], OFFSET_FREE[1], OFFSET_FREE[2]],
+        settings: &[(MPC_NODE, "law", "acc"), OFFSET_FREE[0], OFFSET_FREE[1], OFFSET_FREE[2], LAW_RESIDUAL_BOUND],
         oracle: false,
     },
     Controller {
@@ -93,7 +100,7 @@ pub const CONTROLLERS: [Controller; 9] = [
         label: "CACC",
         description: "Ploeg et al.'s CACC per follower: ACC plus the desired acceleration of the vehicle ahead over V2V (platoon_mpc_node.cacc.*), on offset_free's correction as its low-level controller.",
         nodes: &[MPC_NODE, LEARNER_NODE],
-        settings: &[(MPC_NODE, "law", "cacc"), OFFSET_FREE[0], OFFSET_FREE[1], OFFSET_FREE[2]],
+        settings: &[(MPC_NODE, "law", "cacc"), OFFSET_FREE[0], OFFSET_FREE[1], OFFSET_FREE[2], LAW_RESIDUAL_BOUND],
         oracle: false,
     },
 ];
