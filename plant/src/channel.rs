@@ -44,21 +44,6 @@ impl Default for GilbertElliott {
     }
 }
 
-impl GilbertElliott {
-    /// Bursts of all-lost messages (none lost between them) with the mean loss `mean_loss`
-    /// (below 1) and bursts of `mean_burst_messages` (at least 1) on average.
-    pub fn bursts(mean_loss: f64, mean_burst_messages: f64) -> Self {
-        let bad_to_good = 1.0 / mean_burst_messages;
-        Self { good_to_bad: bad_to_good * mean_loss / (1.0 - mean_loss), bad_to_good, loss_good: 0.0, loss_bad: 1.0 }
-    }
-
-    /// The long-run share of messages lost.
-    pub fn mean_loss(&self) -> f64 {
-        let bad = self.good_to_bad / (self.good_to_bad + self.bad_to_good);
-        bad * self.loss_bad + (1.0 - bad) * self.loss_good
-    }
-}
-
 /// One direction of one vehicle's link.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
@@ -229,6 +214,19 @@ impl<T> Link<T> {
 mod tests {
     use super::*;
 
+    /// Bursts of all-lost messages (none lost between them) with the mean loss `mean_loss`
+    /// and bursts of `mean_burst_messages` on average.
+    fn bursts(mean_loss: f64, mean_burst_messages: f64) -> GilbertElliott {
+        let bad_to_good = 1.0 / mean_burst_messages;
+        GilbertElliott { good_to_bad: bad_to_good * mean_loss / (1.0 - mean_loss), bad_to_good, loss_good: 0.0, loss_bad: 1.0 }
+    }
+
+    /// The long-run share of messages the chain loses.
+    fn mean_loss(b: &GilbertElliott) -> f64 {
+        let bad = b.good_to_bad / (b.good_to_bad + b.bad_to_good);
+        bad * b.loss_bad + (1.0 - bad) * b.loss_good
+    }
+
     /// `n` messages every 0.1 s; which arrived, and when.
     fn run(params: LinkParams, n: usize, seed: u64) -> Vec<Option<f64>> {
         let mut link = Link::new(params, seed, 0);
@@ -303,8 +301,8 @@ mod tests {
     #[test]
     fn bursty_loss_has_the_mean_loss_and_burst_length_of_the_markov_chain() {
         // 10 % of messages lost in bursts of 5 messages (0.5 s at 10 Hz) on average.
-        let burst = GilbertElliott::bursts(0.1, 5.0);
-        assert!((burst.mean_loss() - 0.1).abs() < 1e-12);
+        let burst = bursts(0.1, 5.0);
+        assert!((mean_loss(&burst) - 0.1).abs() < 1e-12);
         let arrivals = run(LinkParams { burst, ..Default::default() }, 200_000, 7);
         let lost = arrivals.iter().filter(|a| a.is_none()).count() as f64 / arrivals.len() as f64;
         let mut bursts = Vec::new();

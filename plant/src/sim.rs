@@ -270,7 +270,7 @@ impl SimCore {
     }
 
     /// Commands sent on the links so far, and those lost (by the loss models or an outage).
-    pub fn commands_lost(&self) -> (u64, u64) {
+    pub fn commands_sent_lost(&self) -> (u64, u64) {
         self.links.iter().fold((0, 0), |(sent, lost), l| (sent + l.sent, lost + l.lost))
     }
 
@@ -398,13 +398,13 @@ mod tests {
         // Nothing arrives: the follower holds its speed.
         let mut lost = cruising(link(0.0, 1.0));
         assert_eq!(executed(&mut lost, 10, step_up), [10.0; 10]);
-        assert_eq!(lost.commands_lost(), (10, 10));
+        assert_eq!(lost.commands_sent_lost(), (10, 10));
         // Its links down from 0.3 s to 0.6 s: the command of step 2 holds for steps 3 to 5.
         let out = ChannelParams { outages: crate::channel::Outages { vehicle: vec![1], start_s: vec![0.3], end_s: vec![0.6] }, ..Default::default() };
         let mut sim = cruising(out);
         let executed = executed(&mut sim, 8, |k| 10.0 + k as f64);
         assert_eq!(executed, [10.0, 11.0, 12.0, 12.0, 12.0, 12.0, 16.0, 17.0]);
-        assert_eq!(sim.commands_lost(), (8, 3));
+        assert_eq!(sim.commands_sent_lost(), (8, 3));
     }
 
     #[test]

@@ -118,7 +118,7 @@ pub fn run(mut sim: SimCore, mpc: MpcCore, learner: Option<ResidualLearner>) -> 
         record.states.push(state);
         record.solutions.push(solution);
     }
-    record.commands_sent_lost = sim.commands_lost();
+    record.commands_sent_lost = sim.commands_sent_lost();
     Ok(record)
 }
 

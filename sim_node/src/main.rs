@@ -247,7 +247,7 @@ async fn main() -> anyhow::Result<()> {
     values.push(("below_gap_min", gaps.below_gap_min.to_string()));
     values.push(("safety_braking", sim.safety_interventions().to_string()));
     values.push(("braking_limited", sim.braking_limited().to_string()));
-    let (sent, lost) = sim.commands_lost();
+    let (sent, lost) = sim.commands_sent_lost();
     values.push(("commands_sent", sent.to_string()));
     values.push(("commands_lost", lost.to_string()));
     node.log(if result.is_ok() { LogLevel::Info } else { LogLevel::Error }, &message);
