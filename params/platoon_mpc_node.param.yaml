@@ -87,3 +87,8 @@ platoon_mpc_node:
       accel_min_penalty: 1000.0
       # Price of the gap above d_max, per m and step. Range: [0, 1e9] 1/m.
       gap_max_penalty: 1.0
+    delay_compensation:
+      # Take each follower's state as of when it was measured (`VehicleState.measured`, older than the message over a delaying state link) and predict it to now with the lag model and the inputs planned for the steps since; and plan ahead over `command_latency_s`. Off: every state taken as of now and every plan for the step it answers, to measure what the compensation gives.
+      enabled: true
+      # Latency of the command link: the plan starts ceil(latency / dt) steps after the state's step, the inputs before it those planned already (they are on their way). `platoon run` copies `sim.channel.command.latency_s` here unless it is given. Range: [0, 1] s.
+      command_latency_s: 0.0

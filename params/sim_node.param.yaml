@@ -115,6 +115,22 @@ sim_node:
       # The hardest the vehicles brake, their physical limit (an emergency brake's): the lag's deceleration stops there whatever the actuator asks, and the leader of an `emergency` manoeuvre brakes at it. At least `safety.max_decel_mps2`, which the braking rule counts on. Range: (0, 100] m/s^2.
       braking_limit_mps2: 9.0
       channel:
+        state:
+          # Delay of every message, any value (not only multiples of the control period). Range: [0, 1] s.
+          latency_s: 0.0
+          # Extra delay per message, uniform in [0, jitter_s]; a message overtaken by a newer one is dropped on arrival. Range: [0, 1] s.
+          jitter_s: 0.0
+          # Probability that a message is lost, independently of any other (on top of `burst`). Range: [0, 1].
+          loss: 0.0
+          burst:
+            # Probability per message of going from the good state to the bad one (0: never). Range: [0, 1].
+            good_to_bad: 0.0
+            # Probability per message of going from the bad state back to the good one. Range: (0, 1].
+            bad_to_good: 1.0
+            # Loss probability in the good state. Range: [0, 1].
+            loss_good: 0.0
+            # Loss probability in the bad state. Range: [0, 1].
+            loss_bad: 1.0
         command:
           # Delay of every message, any value (not only multiples of the control period). Range: [0, 1] s.
           latency_s: 0.0
@@ -131,6 +147,8 @@ sim_node:
             loss_good: 0.0
             # Loss probability in the bad state. Range: [0, 1].
             loss_bad: 1.0
+        # A follower whose plan ran out (newer commands late or lost) ramps the plan's last entry down at this rate to a stop, as the step arbiter does without commands (`timing.stop_decel_mps2`); the braking rule stays above it. Range: (0, 10] m/s^2.
+        stop_decel_mps2: 2.0
         outages:
           # The followers (1 is the first). Range: each in >= 1.
           vehicle: []

@@ -73,11 +73,15 @@ fn a_leader_manoeuvre_gives_bit_identical_metrics_in_process_and_over_dds() {
 }
 
 #[test]
-fn commands_over_a_late_bursty_link_with_an_outage_give_the_same_run_in_process_and_over_dds() {
-    // 0.15 s latency with up to 0.05 s of jitter (off the 0.1 s step: commands arrive within
-    // steps), bursty loss of 10 % in bursts of 5 commands on average, follower 2 cut off
-    // from 10 s to 12 s.
+fn states_and_commands_over_late_bursty_links_with_an_outage_give_the_same_run_in_process_and_over_dds() {
+    // Commands: 0.15 s latency with up to 0.05 s of jitter (off the 0.1 s step: commands
+    // arrive within steps), bursty loss of 10 % in bursts of 5 commands on average; states:
+    // 0.1 s and bursty loss too (the controllers take them from platoon/state_received);
+    // follower 2 cut off from 10 s to 12 s.
     let sets = [
+        "sim_node.sim.channel.state.latency_s=0.1",
+        "sim_node.sim.channel.state.burst.good_to_bad=0.0222",
+        "sim_node.sim.channel.state.burst.bad_to_good=0.2",
         "sim_node.sim.channel.command.latency_s=0.15",
         "sim_node.sim.channel.command.jitter_s=0.05",
         "sim_node.sim.channel.command.burst.good_to_bad=0.0222",
@@ -91,12 +95,19 @@ fn commands_over_a_late_bursty_link_with_an_outage_give_the_same_run_in_process_
     let inproc = run_json(152, &[&["--in-process"][..], &args].concat());
     let dds = run_json(152, &args);
     assert_same_metrics(&inproc, &dds);
-    for key in ["commands_sent", "commands_lost", "collisions"] {
+    for key in ["commands_sent", "commands_lost", "states_sent", "states_lost", "collisions"] {
         assert_eq!(inproc[key], dds[key], "{key}");
     }
-    // 295 steps of 4 followers; the outage alone loses 20 commands, the bursts about 10 %.
+    // 293 steps of 4 followers (the plans start two steps on, ceil(0.15 / 0.1), which takes
+    // two more reference entries); the outage alone loses 20 commands (and states), the
+    // bursts about 10 %. A state goes out at every step but the first, which the controller
+    // has.
+    assert_eq!(dds["steps"], 293);
     let (sent, lost) = (dds["commands_sent"].as_u64().unwrap(), dds["commands_lost"].as_u64().unwrap());
-    assert_eq!(sent, 4 * 295);
+    assert_eq!(sent, 4 * 293);
+    assert!((20 + 60..20 + 180).contains(&lost), "{lost} of {sent}");
+    let (sent, lost) = (dds["states_sent"].as_u64().unwrap(), dds["states_lost"].as_u64().unwrap());
+    assert_eq!(sent, 4 * 292);
     assert!((20 + 60..20 + 180).contains(&lost), "{lost} of {sent}");
     assert_eq!(dds["collisions"], 0, "{dds}");
     // The links cost tracking: the ideal run tracks better.

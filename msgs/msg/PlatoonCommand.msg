@@ -31,3 +31,11 @@ bool[] full_braking
 # at the MPC's emergency deceleration), because braking at a_min could no longer keep the
 # gap to the vehicle ahead. Empty: false for all.
 bool[] emergency_braking
+# The whole planned input sequence [m/s], follower by follower in platoon order (the same
+# number of entries each), the first of each for step plan_step: a vehicle whose newer
+# command is late or lost executes the entry of the current step, and brakes to a stop when
+# the plan runs out. Empty: no plan; the vehicle holds speed_command_mps.
+float64[] plan_mps
+# Step of each follower's first plan entry (after step where the planner plans ahead over
+# a known command latency).
+uint64 plan_step

@@ -17,5 +17,10 @@ float64 residual_mps
 # Measured distance to the vehicle ahead, rear to front (the robots' infrared sensor) [m];
 # NaN when not measured or nothing is in range.
 float64 gap_ahead_m
-# True when this vehicle's measurement is not current (e.g. a robot that disconnected).
+# True when this vehicle's measurement is not current (a robot that disconnected), or is the
+# one the previous state carried (nothing newer came over the link).
 bool stale
+# When this state was measured: the header's stamp, or earlier where it came over a link
+# with delay or loss. Zero on a state that is not stale: not given, taken as the header's
+# stamp.
+builtin_interfaces/Time measured

@@ -229,6 +229,21 @@ ros_message! {
         pub gap_ahead_m: f64,
         /// The measurement is not current.
         pub stale: bool,
+        /// When it was measured (the header's stamp unless it came late; zero: not given).
+        pub measured: Time,
+    }
+}
+
+impl VehicleState {
+    /// When it was measured [ns]: `measured`, or `header_stamp` where that is not given
+    /// (zero on a state that is not stale, as a publisher that does not know the field leaves
+    /// it; a stale one may be of time zero, a simulation's first step).
+    pub fn measured_ns(&self, header_stamp: &Time) -> i64 {
+        if self.measured == Time::default() && !self.stale {
+            header_stamp.to_nanos()
+        } else {
+            self.measured.to_nanos()
+        }
     }
 }
 
@@ -296,6 +311,10 @@ ros_message! {
         /// Per follower: the command brakes harder than a_min, where a_min could not keep
         /// the gap. Empty: false for all.
         pub emergency_braking: Vec<bool>,
+        /// Planned inputs [m/s], follower by follower, each from step `plan_step`; empty:
+        /// none (the vehicle holds `speed_command_mps`).
+        pub plan_mps: Vec<f64>,
+        pub plan_step: u64,
     }
 }
 

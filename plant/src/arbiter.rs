@@ -20,6 +20,8 @@
 
 use param_schema::RangeError;
 use platoon_msgs::PlatoonCommand;
+
+use crate::channel::Plan;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -35,6 +37,8 @@ pub enum SpeedsError {
     Value { vehicle: usize, value: f64 },
     #[error("full_braking has {got} entries for {expected} followers (none, or one each)")]
     FullBraking { got: usize, expected: usize },
+    #[error("plan_mps has {len} entries for {followers} followers (none, or the same number for each)")]
+    Plan { len: usize, followers: usize },
 }
 
 /// Whether `speeds_mps` fits `followers` vehicles: one value each, finite and within
@@ -136,7 +140,14 @@ impl Default for ResidualParams {
 pub fn command_without_controller(t: &TimingParams, missing_s: f64, last: Option<&[f64]>, speeds_mps: &[f64]) -> Vec<f64> {
     let held = last.unwrap_or(speeds_mps);
     let slowing_s = (missing_s - t.command_hold_s).max(0.0);
-    held.iter().map(|c| (c - t.stop_decel_mps2 * slowing_s).max(0.0)).collect()
+    held.iter().map(|&c| ramped_down(c, t.stop_decel_mps2, slowing_s)).collect()
+}
+
+/// `command_mps` [m/s] ramped down at `decel_mps2` [m/s^2] for `for_s` [s], not below 0: what
+/// a vehicle without a current command is told, here and where its plan ran out
+/// ([`crate::channel::Order`]).
+pub fn ramped_down(command_mps: f64, decel_mps2: f64, for_s: f64) -> f64 {
+    (command_mps - decel_mps2 * for_s).max(0.0)
 }
 
 /// What is connected when a plant starts.
@@ -204,6 +215,8 @@ pub struct Applied {
     pub step: u64,
     pub physics_mps: Vec<f64>,
     pub residual_mps: Option<Vec<f64>>,
+    /// The controller's plan, where its command carried one.
+    pub plan: Option<Plan>,
     pub source: Source,
 }
 
@@ -284,6 +297,7 @@ struct StepInputs {
     full_braking: Vec<bool>,
     command_at_s: f64,
     residual_mps: Option<Vec<f64>>,
+    plan: Option<Plan>,
 }
 
 /// The step policy of one plant (see the module documentation).
@@ -367,6 +381,7 @@ impl StepArbiter {
 
     /// A physics command, taken if it is the first sound one of the current step.
     pub fn offer_command(&mut self, command: PlatoonCommand, now_s: f64) -> Result<(), Refused> {
+        let plan = Plan::from_msg(&command);
         let PlatoonCommand { step, speed_command_mps: speeds_mps, fallback, full_braking, .. } = command;
         self.counters.commands_received += 1;
         if step < self.step {
@@ -384,11 +399,13 @@ impl StepArbiter {
             n if n == self.followers => Ok(()),
             got => Err(SpeedsError::FullBraking { got, expected: self.followers }),
         };
-        if let Err(source) = check_speeds(&speeds_mps, self.followers).and(flags) {
+        let plan_ok = plan.as_ref().map_or(Ok(()), |p| p.check(self.followers));
+        if let Err(source) = check_speeds(&speeds_mps, self.followers).and(flags).and(plan_ok) {
             self.counters.commands_rejected += 1;
             return Err(Refused { what: "command", step, source });
         }
         self.inputs.physics_mps = Some(speeds_mps);
+        self.inputs.plan = plan;
         self.inputs.fallback = fallback;
         self.inputs.full_braking = full_braking;
         self.inputs.command_at_s = now_s;
@@ -533,7 +550,7 @@ impl StepArbiter {
                 self.counters.residuals_capped += 1;
             }
         }
-        Applied { step: self.step, physics_mps: inputs.physics_mps.expect("a command to apply"), residual_mps, source }
+        Applied { step: self.step, physics_mps: inputs.physics_mps.expect("a command to apply"), residual_mps, plan: inputs.plan, source }
     }
 }
 

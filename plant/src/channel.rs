@@ -1,6 +1,6 @@
 //! The links between the vehicles and what controls them: latency, jitter, independent and
-//! bursty loss, outages. A link carries messages one way (the controller's command to a
-//! follower); each message is lost or arrives
+//! bursty loss, outages. A link carries messages one way (a follower's state to the
+//! controller, the controller's command back); each message is lost or arrives
 //! `latency + jitter` after it was sent, stamped with the time its content was measured, and
 //! a receiver keeps the newest content (one overtaken by a newer message is dropped, as a
 //! receiver of periodic state does). Bursty loss is the Gilbert-Elliott two-state Markov
@@ -12,10 +12,13 @@
 //! process as over DDS, and changing one link's parameters leaves the others' draws alone.
 
 use param_schema::RangeError;
+use platoon_msgs::PlatoonCommand;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
+
+use crate::arbiter::{SpeedsError, MAX_ABS_COMMAND_MPS};
 
 /// The Gilbert-Elliott model of a link: the loss probability depends on a hidden state,
 /// good or bad, that changes per message. The stationary share of bad messages is
@@ -93,20 +96,40 @@ pub struct Outages {
 }
 
 /// The links of the platoon that are simulated: the same parameters for every follower's.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ChannelParams {
+    /// A follower's measured state to the controller, sent at the start of every step: the
+    /// controller acts on the newest state it has of each follower, stamped with the time it
+    /// was measured (`platoon/state_received`; `platoon/state` stays the ground truth).
+    pub state: LinkParams,
     /// The controller's command to a follower: a follower executes the newest command that
-    /// arrived, from the instant it arrived (within the step as well), and holds it while
-    /// none comes.
+    /// arrived, from the instant it arrived (within the step as well): of a plan, the entry
+    /// of the current step; of a command without one, the command, held while none comes.
     pub command: LinkParams,
+    /// A follower whose plan ran out (newer commands late or lost) ramps the plan's last
+    /// entry down at this rate to a stop, as the step arbiter does without commands
+    /// (`timing.stop_decel_mps2`); the braking rule stays above it.
+    #[schemars(range(max = 10.0), extend("exclusiveMinimum" = 0.0, "x-unit" = "m/s^2"))]
+    pub stop_decel_mps2: f64,
     pub outages: Outages,
+}
+
+impl Default for ChannelParams {
+    fn default() -> Self {
+        Self { state: LinkParams::default(), command: LinkParams::default(), stop_decel_mps2: 2.0, outages: Outages::default() }
+    }
 }
 
 impl ChannelParams {
     /// No link delays or loses anything.
     pub fn is_ideal(&self) -> bool {
-        self.command.is_ideal() && self.outages.vehicle.is_empty()
+        self.state.is_ideal() && self.command.is_ideal() && self.outages.vehicle.is_empty()
+    }
+
+    /// The controller receives every state at once.
+    pub fn state_is_ideal(&self) -> bool {
+        self.state.is_ideal() && self.outages.vehicle.is_empty()
     }
 
     /// Checks the ranges (the schema's) and that every outage ends after it starts, with
@@ -139,6 +162,99 @@ impl ChannelParams {
         let o = &self.outages;
         (0..o.vehicle.len()).any(|i| o.vehicle[i] == vehicle && (o.start_s[i]..o.end_s[i]).contains(&t_s))
     }
+}
+
+/// A controller's plan for the platoon: `speeds_mps` follower by follower, the same number
+/// of entries each, the first for step `first_step` [m/s] (`PlatoonCommand.plan_mps`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    pub first_step: u64,
+    pub speeds_mps: Vec<f64>,
+}
+
+impl Plan {
+    /// The plan a command carries, if any.
+    pub fn from_msg(command: &PlatoonCommand) -> Option<Self> {
+        (!command.plan_mps.is_empty()).then(|| Self { first_step: command.plan_step, speeds_mps: command.plan_mps.clone() })
+    }
+
+    /// Whether it fits `followers` vehicles: entries for each, every value a speed.
+    pub fn check(&self, followers: usize) -> Result<(), SpeedsError> {
+        let len = self.speeds_mps.len();
+        if followers == 0 || len == 0 || !len.is_multiple_of(followers) {
+            return Err(SpeedsError::Plan { len, followers });
+        }
+        match self.speeds_mps.iter().copied().enumerate().find(|(_, v)| v.is_nan() || v.abs() > MAX_ABS_COMMAND_MPS) {
+            Some((k, value)) => Err(SpeedsError::Value { vehicle: k / (len / followers) + 1, value }),
+            None => Ok(()),
+        }
+    }
+
+    /// Follower `i`'s entries, of `followers`.
+    pub fn of(&self, i: usize, followers: usize) -> &[f64] {
+        let m = self.speeds_mps.len() / followers;
+        &self.speeds_mps[i * m..(i + 1) * m]
+    }
+}
+
+/// What a follower holds from its controller: speed commands for the steps from
+/// `first_step` on (a plan; one entry for a command without one) and the residual that came
+/// with them [m/s].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Order {
+    pub first_step: u64,
+    /// At least one entry.
+    pub physics_mps: Vec<f64>,
+    pub residual_mps: f64,
+    /// After the last entry: hold it (a command without a plan), or ramp it down.
+    pub hold: bool,
+}
+
+impl Order {
+    /// The physics command for `step` [m/s]: the plan's entry, the first one before it
+    /// starts; after its end the last entry, held or ramped down at `stop_decel_mps2` from
+    /// the step after it ([`crate::arbiter::ramped_down`]).
+    pub fn physics_at(&self, step: u64, dt_s: f64, stop_decel_mps2: f64) -> f64 {
+        let n = step.saturating_sub(self.first_step) as usize;
+        let last = self.physics_mps.len() - 1;
+        match self.physics_mps.get(n) {
+            Some(&u) => u,
+            None if self.hold => self.physics_mps[last],
+            None => crate::arbiter::ramped_down(self.physics_mps[last], stop_decel_mps2, (n - last) as f64 * dt_s),
+        }
+    }
+}
+
+/// The orders a follower holds, newest last: it executes the newest one that has begun.
+#[derive(Debug, Clone)]
+pub struct Orders(Vec<Order>);
+
+impl Orders {
+    /// Before anything arrives a follower holds `speed_mps`.
+    pub fn new(speed_mps: f64) -> Self {
+        Self(vec![Order { first_step: 0, physics_mps: vec![speed_mps], residual_mps: 0.0, hold: true }])
+    }
+
+    /// Takes `order`, newer than any held.
+    pub fn push(&mut self, order: Order) {
+        self.0.push(order);
+    }
+
+    /// (physics, residual) for `step` [m/s] from the newest order begun by then (the
+    /// oldest held if none has), and forgets those older than it.
+    pub fn at(&mut self, step: u64, dt_s: f64, stop_decel_mps2: f64) -> (f64, f64) {
+        let current = self.0.iter().rposition(|o| o.first_step <= step).unwrap_or(0);
+        self.0.drain(..current);
+        let o = &self.0[0];
+        (o.physics_at(step, dt_s, stop_decel_mps2), o.residual_mps)
+    }
+}
+
+/// `t_s` [s] rounded to whole nanoseconds (the resolution of a ROS 2 stamp): the times of
+/// the links, so that a latency of whole steps ends exactly at a step, not a rounding error
+/// before or after it.
+pub fn whole_nanoseconds(t_s: f64) -> f64 {
+    (t_s * 1e9).round() / 1e9
 }
 
 /// A message that arrived: its content, when it was measured, when it arrived [s].
@@ -187,14 +303,23 @@ impl<T> Link<T> {
             self.lost += 1;
             return;
         }
-        let arrival_s = now_s + self.params.latency_s + jitter * self.params.jitter_s;
+        let arrival_s = whole_nanoseconds(now_s + self.params.latency_s + jitter * self.params.jitter_s);
         self.in_flight.push(Delivery { content, measured_s: now_s, arrival_s });
     }
 
     /// The messages arrived before `until_s`, in arrival order, each newer than any
     /// delivered before it.
     pub fn deliver_before(&mut self, until_s: f64) -> Vec<Delivery<T>> {
-        let (mut arrived, flying): (Vec<_>, Vec<_>) = std::mem::take(&mut self.in_flight).into_iter().partition(|d| d.arrival_s < until_s);
+        self.deliver(|arrival_s| arrival_s < until_s)
+    }
+
+    /// As [`Link::deliver_before`], with those arriving at `until_s` too.
+    pub fn deliver_by(&mut self, until_s: f64) -> Vec<Delivery<T>> {
+        self.deliver(|arrival_s| arrival_s <= until_s)
+    }
+
+    fn deliver(&mut self, arrived_by: impl Fn(f64) -> bool) -> Vec<Delivery<T>> {
+        let (mut arrived, flying): (Vec<_>, Vec<_>) = std::mem::take(&mut self.in_flight).into_iter().partition(|d| arrived_by(d.arrival_s));
         self.in_flight = flying;
         arrived.sort_by(|a, b| a.arrival_s.total_cmp(&b.arrival_s));
         let mut out = Vec::with_capacity(arrived.len());

@@ -17,4 +17,4 @@ pub mod sim;
 pub mod vehicle;
 
 pub use crate::config::SimNodeParams;
-pub use crate::sim::{SimCore, SimParams};
+pub use crate::sim::{SimCore, SimParams, RECEIVED_STATE};

@@ -7,7 +7,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::arbiter::{check_speeds, SpeedsError};
-use crate::channel::{ChannelParams, Link};
+use crate::channel::{ChannelParams, Link, Order, Orders, Plan};
 use crate::metrics::GapWatch;
 use crate::noise::NumpyLegacyNormal;
 use crate::safety::{Follower, Lag, SafetyLayer, SafetyParams, Timing};
@@ -93,11 +93,22 @@ pub struct SimCore {
     gaps: GapWatch,
     safety: SafetyLayer,
     braking_limited: u64,
-    /// Each follower's command link, carrying (physics, residual) [m/s].
-    links: Vec<Link<(f64, f64)>>,
-    /// The (physics, residual) each follower executes until a newer one arrives [m/s].
-    held: Vec<(f64, f64)>,
+    /// Each follower's command link.
+    links: Vec<Link<Order>>,
+    /// What each follower holds from its controller.
+    held: Vec<Orders>,
+    /// Each follower's state link to the controller.
+    state_links: Vec<Link<VehicleState>>,
+    /// The newest state of each follower the controller has.
+    received: Vec<VehicleState>,
 }
+
+/// The topic of the state as the controllers receive it, where the state links are not
+/// ideal (they remap `platoon/state`, the ground truth, to it).
+pub const RECEIVED_STATE: &str = "platoon/state_received";
+
+/// Stream of follower `i`'s state link: apart from the command links' streams `i`.
+const STATE_STREAMS: u64 = 1 << 32;
 
 /// Whether the discrete lag of equation (1) settles for a time constant `tau_s` and step
 /// `dt_s` [s]: `v[k+1] = v[k] + (dt^2/tau)(s - v[k-1])` has characteristic roots of product
@@ -151,11 +162,15 @@ impl SimCore {
         let vehicles = scenario.followers.iter().map(|t| t.at(0)).collect();
         let start_speed: Vec<f64> = scenario.followers.iter().map(|t| t.speed_mps[0]).collect();
         // Before any command arrives a follower holds its speed.
-        let held = start_speed.iter().map(|&v| (v, 0.0)).collect();
-        let links = (0..n as u64).map(|i| Link::new(params.channel.command, u64::from(params.seed), i)).collect();
-        Ok(Self {
+        let held = start_speed.iter().map(|&v| Orders::new(v)).collect();
+        let seed = u64::from(params.seed);
+        let links = (0..n as u64).map(|i| Link::new(params.channel.command, seed, i)).collect();
+        let state_links = (0..n as u64).map(|i| Link::new(params.channel.state, seed, STATE_STREAMS + i)).collect();
+        let mut sim = Self {
             links,
             held,
+            state_links,
+            received: Vec::new(),
             noise: NumpyLegacyNormal::new(params.seed),
             params,
             tau_s,
@@ -169,7 +184,10 @@ impl SimCore {
             gaps: GapWatch::new(road, gap_min_m),
             safety: SafetyLayer::new(safety).map_err(|e| RangeError { key: format!("safety.{}", e.key), ..e })?,
             braking_limited: 0,
-        })
+        };
+        // The controller knows the platoon it starts with.
+        sim.received = sim.state().vehicles;
+        Ok(sim)
     }
 
     pub fn scenario(&self) -> &Scenario {
@@ -220,6 +238,12 @@ impl SimCore {
         Time::from_nanos((step as f64 * self.scenario.dt_s * 1e9).round() as i64)
     }
 
+    /// [`SimCore::stamp`] in seconds, as the links time their messages
+    /// ([`crate::channel::Link::send`]): a latency of whole steps arrives at a step's start.
+    fn time_s(&self, step: u64) -> f64 {
+        crate::channel::whole_nanoseconds(self.stamp(step).to_nanos() as f64 * 1e-9)
+    }
+
     pub fn state(&self) -> PlatoonState {
         PlatoonState {
             header: Header { stamp: self.stamp(self.step), frame_id: "platoon".into() },
@@ -239,9 +263,40 @@ impl SimCore {
                     // The simulated vehicles carry no distance sensor.
                     gap_ahead_m: f64::NAN,
                     stale: false,
+                    measured: self.stamp(self.step),
                 })
                 .collect(),
         }
+    }
+
+    /// The state as the controller has it: of each follower the newest that came over its
+    /// state link, `measured` when it was, `stale` where nothing newer came since the
+    /// previous step. The ground truth ([`SimCore::state`]) where the state links are ideal.
+    pub fn received_state(&self) -> PlatoonState {
+        let mut state = self.state();
+        if !self.params.channel.state_is_ideal() {
+            state.vehicles.clone_from(&self.received);
+        }
+        state
+    }
+
+    /// Sends every follower's state of the current step on its link and takes in what has
+    /// arrived by now.
+    fn exchange_states(&mut self) {
+        let now_s = self.time_s(self.step);
+        let state = self.state();
+        for (i, (link, v)) in self.state_links.iter_mut().zip(state.vehicles).enumerate() {
+            link.send(now_s, self.params.channel.is_out(i as u32 + 1, now_s), v);
+            self.received[i].stale = true;
+            if let Some(d) = link.deliver_by(now_s).pop() {
+                self.received[i] = d.content;
+            }
+        }
+    }
+
+    /// States the links carried to the controller so far, and those lost.
+    pub fn states_sent_lost(&self) -> (u64, u64) {
+        self.state_links.iter().fold((0, 0), |(sent, lost), l| (sent + l.sent, lost + l.lost))
     }
 
     /// Reference for steps `step .. step + preview_steps`.
@@ -275,21 +330,25 @@ impl SimCore {
     }
 
     /// What each follower executes during the current step, (physics, residual) [m/s]:
-    /// sends this step's commands on the links, then the time average over the step of the
-    /// command it holds and those that arrive within the step, each from its arrival on
-    /// (equation (1) takes the actuator's speed over a step; a command arriving mid-step
-    /// acts for the rest of it).
-    fn through_links(&mut self, physics_mps: &[f64], residual_mps: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    /// sends this step's `orders` on the links, then the time average over the step of what
+    /// the orders it holds and those that arrive within the step give for it, each from its
+    /// arrival on (equation (1) takes the actuator's speed over a step; a command arriving
+    /// mid-step acts for the rest of it).
+    fn through_links(&mut self, orders: Vec<Order>) -> (Vec<f64>, Vec<f64>) {
         let dt = self.scenario.dt_s;
-        let (start_s, end_s) = (self.step as f64 * dt, (self.step + 1) as f64 * dt);
-        let mut out = (Vec::with_capacity(physics_mps.len()), Vec::with_capacity(physics_mps.len()));
-        for (i, link) in self.links.iter_mut().enumerate() {
-            link.send(start_s, self.params.channel.is_out(i as u32 + 1, start_s), (physics_mps[i], residual_mps[i]));
-            let mut segments = vec![(start_s, self.held[i])];
+        let (step, decel) = (self.step, self.params.channel.stop_decel_mps2);
+        let (start_s, end_s) = (self.time_s(step), self.time_s(step + 1));
+        let mut out = (Vec::with_capacity(orders.len()), Vec::with_capacity(orders.len()));
+        for (i, ((link, held), order)) in self.links.iter_mut().zip(&mut self.held).zip(orders).enumerate() {
+            link.send(start_s, self.params.channel.is_out(i as u32 + 1, start_s), order);
+            let mut segments = vec![(start_s, held.at(step, dt, decel))];
             for d in link.deliver_before(end_s) {
-                segments.push((d.arrival_s.max(start_s), d.content));
+                held.push(d.content);
+                let now = held.at(step, dt, decel);
+                if now != segments[segments.len() - 1].1 {
+                    segments.push((d.arrival_s.max(start_s), now));
+                }
             }
-            self.held[i] = segments[segments.len() - 1].1;
             // One command over the whole step is that command, to the bit.
             let (physics, residual) = match segments.as_slice() {
                 [.., (at, only)] if *at == start_s => *only,
@@ -313,6 +372,13 @@ impl SimCore {
     /// current step to every follower and advances one step. An invalid command is refused
     /// and leaves the simulation as it was.
     pub fn apply(&mut self, physics_mps: &[f64], residual_mps: Option<&[f64]>) -> Result<(), SimError> {
+        self.apply_planned(physics_mps, residual_mps, None)
+    }
+
+    /// As [`SimCore::apply`], with the controller's `plan` ([`Plan`]) where it sent one: over
+    /// ideal links the physics command of this step applies, over others what the newest
+    /// command that arrived gives for each step.
+    pub fn apply_planned(&mut self, physics_mps: &[f64], residual_mps: Option<&[f64]>, plan: Option<&Plan>) -> Result<(), SimError> {
         if self.is_finished() {
             return Err(SimError::Finished { steps: self.steps });
         }
@@ -320,9 +386,22 @@ impl SimCore {
         for speeds in std::iter::once(physics_mps).chain(residual_mps) {
             check_speeds(speeds, n).map_err(|source| SimError::Command { step: self.step, source })?;
         }
+        if let Some(plan) = plan {
+            plan.check(n).map_err(|source| SimError::Command { step: self.step, source })?;
+        }
         let dt = self.scenario.dt_s;
         let residuals: Vec<f64> = (0..n).map(|i| residual_mps.map_or(0.0, |r| r[i])).collect();
-        let (physics, residuals) = if self.params.channel.is_ideal() { (physics_mps.to_vec(), residuals) } else { self.through_links(physics_mps, &residuals) };
+        let (physics, residuals) = if self.params.channel.is_ideal() {
+            (physics_mps.to_vec(), residuals)
+        } else {
+            let orders = (0..n)
+                .map(|i| match plan {
+                    Some(p) => Order { first_step: p.first_step, physics_mps: p.of(i, n).to_vec(), residual_mps: residuals[i], hold: false },
+                    None => Order { first_step: self.step, physics_mps: vec![physics_mps[i]], residual_mps: residuals[i], hold: true },
+                })
+                .collect();
+            self.through_links(orders)
+        };
         let commands: Vec<f64> = physics.iter().zip(&residuals).map(|(p, r)| p + r).collect();
         let commands = self.safety.limit(&commands, self.leader_now(), &self.followers_now(), Timing { period_s: dt, delay_s: 0.0 });
         for (i, &command) in commands.iter().enumerate() {
@@ -342,6 +421,9 @@ impl SimCore {
         if !self.is_finished() {
             let positions: Vec<f64> = self.vehicles.iter().map(|v| v.position_m).collect();
             self.gaps.observe(self.scenario.leader.position_m[self.step as usize], &positions);
+            if !self.params.channel.state_is_ideal() {
+                self.exchange_states();
+            }
         }
         Ok(())
     }
@@ -405,6 +487,65 @@ mod tests {
         let executed = executed(&mut sim, 8, |k| 10.0 + k as f64);
         assert_eq!(executed, [10.0, 11.0, 12.0, 12.0, 12.0, 12.0, 16.0, 17.0]);
         assert_eq!(sim.commands_sent_lost(), (8, 3));
+    }
+
+    #[test]
+    fn a_follower_executes_its_plan_step_by_step_and_ramps_down_once_it_runs_out() {
+        // Cut off from 0.1 s on: the plan of step 0 is all the follower gets.
+        let out = crate::channel::Outages { vehicle: vec![1], start_s: vec![0.1], end_s: vec![9.0] };
+        let mut sim = cruising(ChannelParams { outages: out, ..Default::default() });
+        let mut executed = Vec::new();
+        for k in 0..6 {
+            let plan = Plan { first_step: k, speeds_mps: vec![11.0, 12.0, 13.0] };
+            sim.apply_planned(&[11.0], None, Some(&plan)).unwrap();
+            executed.push(sim.state().vehicles[0].applied_command_mps);
+        }
+        // Then 2 m/s^2 (stop_decel_mps2) down from the last entry, 0.2 m/s a step.
+        let expected = [11.0, 12.0, 13.0, 12.8, 12.6, 12.4];
+        assert!(executed.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-12), "{executed:?}");
+        // A plan that starts later waits for its first step: until then the one before runs.
+        let mut sim = cruising(ChannelParams { command: LinkParams { latency_s: 0.05, ..Default::default() }, ..Default::default() });
+        let mut executed = Vec::new();
+        for k in 0..4 {
+            let plan = Plan { first_step: k + 1, speeds_mps: vec![20.0 + k as f64, 30.0 + k as f64] };
+            sim.apply_planned(&[20.0 + k as f64], None, Some(&plan)).unwrap();
+            executed.push(sim.state().vehicles[0].applied_command_mps);
+        }
+        assert_eq!(executed, [10.0, 20.0, 21.0, 22.0]);
+        // A plan that does not fit the platoon is refused.
+        let odd = Plan { first_step: 4, speeds_mps: vec![] };
+        assert!(matches!(sim.apply_planned(&[1.0], None, Some(&odd)), Err(SimError::Command { step: 4, .. })));
+    }
+
+    #[test]
+    fn the_controller_sees_each_state_as_late_as_its_link_brings_it_stamped_when_it_was_measured() {
+        let speeds = vec![vec![10.0; 100], (0..100).map(|k| 10.0 + k as f64 * 0.1).collect()];
+        let scenario = Scenario::from_speeds("test".into(), 0.1, speeds, &[1000.0, 0.0]).unwrap();
+        let out = crate::channel::Outages { vehicle: vec![1], start_s: vec![0.75], end_s: vec![1.05] };
+        let channel = ChannelParams { state: LinkParams { latency_s: 0.2, ..Default::default() }, outages: out, ..Default::default() };
+        let params = SimParams { error_model: ErrorModel { kind: ErrorModelKind::None, ..Default::default() }, channel, ..Default::default() };
+        let mut sim = SimCore::new(params, scenario).unwrap();
+        let mut truth = vec![sim.state()];
+        for k in 0..14 {
+            let v = 10.0 + k as f64 * 0.1;
+            sim.apply(&[v], None).unwrap();
+            truth.push(sim.state());
+            let seen = &sim.received_state().vehicles[0];
+            let k = k + 1;
+            // Two steps late (steps 1 and 2 still see step 0's, which the controller starts
+            // with, stale); the states sent in the outage (steps 8 to 10) never come, so
+            // steps 10 to 12 see step 7's, stale.
+            let measured = match k {
+                0..=2 => 0,
+                10..=12 => 7,
+                _ => k - 2,
+            };
+            let expected = VehicleState { stale: k <= 2 || (10..=12).contains(&k), ..truth[measured].vehicles[0].clone() };
+            // (gap_ahead_m is NaN: compared as printed.)
+            assert_eq!(format!("{seen:?}"), format!("{expected:?}"), "step {k}");
+            assert_eq!(seen.measured, sim.stamp(measured as u64));
+        }
+        assert_eq!(sim.states_sent_lost(), (14, 3));
     }
 
     #[test]

@@ -147,16 +147,29 @@ impl RunConfig {
             self.derive(&mut params, SIM_NODE, "sim.gap_min_m", d_min)?;
             params.sim.sim.gap_min_m = d_min;
         }
+        // Only a latency the simulator takes: it names its own key for one it refuses.
+        let latency_s = params.sim.sim.channel.command.latency_s;
+        let takes = latency_s > 0.0 && latency_s <= 1.0;
+        if takes && params.origin_of(MPC_NODE, "delay_compensation.command_latency_s") == "default" {
+            self.derive(&mut params, MPC_NODE, "delay_compensation.command_latency_s", latency_s)?;
+            params.mpc.delay_compensation.command_latency_s = latency_s;
+        }
         // The MPC's own values first: an error names them, not what is derived from them.
         params.mpc()?;
-        let need = params.mpc.reference_len();
+        let need = if params.mpc.delay_compensation.command_latency_s == 0.0 {
+            params.mpc.reference_len()
+        } else {
+            // A plan starting later needs the reference further on.
+            let scenario = params.sim.scenario().map_err(|e| params.sets[SIM_NODE].blame(e.key().as_deref(), format!("{SIM_NODE}: {e}")))?;
+            params.mpc.reference_len_for(scenario.dt_s)
+        };
         let origin = params.origin_of(SIM_NODE, "sim.preview_steps");
         if origin == "default" {
             self.derive(&mut params, SIM_NODE, "sim.preview_steps", need)?;
             params.sim.sim.preview_steps = need;
         } else if params.sim.sim.preview_steps < need {
             anyhow::bail!(
-                "{origin}: {SIM_NODE} sim.preview_steps = {}, but {MPC_NODE} needs {need} reference entries for its horizon (horizon + 1, or horizon without constrain_terminal_state)",
+                "{origin}: {SIM_NODE} sim.preview_steps = {}, but {MPC_NODE} needs {need} reference entries for its horizon (horizon + 1, or horizon without constrain_terminal_state, plus the steps of delay_compensation.command_latency_s)",
                 params.sim.sim.preview_steps
             );
         }

@@ -11,6 +11,7 @@ use node_runtime::log::LogLevel;
 use node_runtime::stop::{Stop, StopSignals};
 use node_runtime::{NodeArgs, ParamSet, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, LearnerStatus, PlatoonCommand, PlatoonState, ResidualCorrection};
+use platoon_plant::RECEIVED_STATE;
 use ros2_client::Log;
 use tokio::process::{Child, Command};
 
@@ -680,9 +681,14 @@ pub async fn run_dds(
     let statuses = node.observer::<LearnerStatus>("platoon/learner_status", TopicKind::Latched)?;
     let rosout = node.node.create_subscription::<Log>(&node.context.get_rosout_topic(), None)?;
 
+    // Over delaying state links the controllers act on the state as it reaches them.
+    let received = *plant == Plant::Sim && !config.resolve()?.sim.sim.channel.state_is_ideal();
     let node_args = |name: &str, cfg: &RunConfig| {
         let mut args = cfg.node_args(name);
         args.extend(["-r".to_owned(), ns_remap.clone()]);
+        if received && controller.nodes.contains(&name) {
+            args.extend(["-r".to_owned(), format!("platoon/state:={RECEIVED_STATE}")]);
+        }
         args
     };
     // The streams from the start: the plant may step while the launcher still waits for the

@@ -566,18 +566,21 @@ fn run_json(o: &Outcome) -> serde_json::Value {
         obj.insert("rosout".into(), rosout.into());
         obj.insert("foreign_messages".into(), serde_json::to_value(&seen.foreign).expect("counts serialize"));
     }
-    let (sent, lost) = commands_sent_lost(o);
-    obj.insert("commands_sent".into(), sent.into());
-    obj.insert("commands_lost".into(), lost.into());
+    for (what, (sent, lost)) in [("commands", sent_lost(o, "commands")), ("states", sent_lost(o, "states"))] {
+        obj.insert(format!("{what}_sent"), sent.into());
+        obj.insert(format!("{what}_lost"), lost.into());
+    }
     v
 }
 
-/// The commands the simulator's links carried and lost: counted in one process, from the
-/// simulator's `/diagnostics` over DDS.
-fn commands_sent_lost(o: &Outcome) -> (u64, u64) {
-    let Some(status) = o.seen.as_ref().and_then(|s| s.sim_status.as_ref()) else { return o.record.commands_sent_lost };
-    let count = |key: &str| status.values.iter().find(|kv| kv.key == key).and_then(|kv| kv.value.parse().ok()).unwrap_or_default();
-    (count("commands_sent"), count("commands_lost"))
+/// The `what` (`commands` or `states`) the simulator's links carried and lost: counted in
+/// one process, from the simulator's `/diagnostics` over DDS.
+fn sent_lost(o: &Outcome, what: &str) -> (u64, u64) {
+    let Some(status) = o.seen.as_ref().and_then(|s| s.sim_status.as_ref()) else {
+        return if what == "commands" { o.record.commands_sent_lost } else { o.record.states_sent_lost };
+    };
+    let count = |key: String| status.values.iter().find(|kv| kv.key == key).and_then(|kv| kv.value.parse().ok()).unwrap_or_default();
+    (count(format!("{what}_sent")), count(format!("{what}_lost")))
 }
 
 /// One run as a table per vehicle, with the run's statistics.
@@ -640,9 +643,13 @@ fn report(o: &Outcome) {
     if solver.safety_braking > 0 {
         println!("braked by the plant's rule (the command would have closed the gap below its minimum): {} follower-steps", solver.safety_braking);
     }
-    let (sent, lost) = commands_sent_lost(o);
+    let (sent, lost) = sent_lost(o, "commands");
     if lost > 0 {
-        println!("commands lost on the links (sim.channel; the follower held the one before): {lost} of {sent}");
+        println!("commands lost on the links (sim.channel; the follower drove on its last plan, or held its last command): {lost} of {sent}");
+    }
+    let (sent, lost) = sent_lost(o, "states");
+    if lost > 0 {
+        println!("states lost on the links (sim.channel; the controller predicted from the newest it had): {lost} of {sent}");
     }
     if let Some(status) = seen.and_then(|s| s.sim_status.as_ref()) {
         println!("{}: {}", status.name.trim_start_matches('/'), status.message);

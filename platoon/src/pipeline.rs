@@ -13,7 +13,8 @@ use platoon_plant::SimCore;
 /// Everything a run produced, in step order.
 #[derive(Debug, Clone, Default)]
 pub struct RunRecord {
-    /// States of steps 0..steps, each the one the controller acted on.
+    /// States of steps 0..steps, the ground truth (over delaying state links the
+    /// controller acted on older ones).
     pub states: Vec<PlatoonState>,
     /// MPC results of steps 0..steps.
     pub solutions: Vec<MpcSolution>,
@@ -26,6 +27,8 @@ pub struct RunRecord {
     /// The commands the simulator's links carried and lost, in one process (a DDS run's
     /// simulator reports them on `/diagnostics`).
     pub commands_sent_lost: (u64, u64),
+    /// The same of the states.
+    pub states_sent_lost: (u64, u64),
 }
 
 impl RunRecord {
@@ -51,6 +54,7 @@ impl RunRecord {
             residuals: residuals.into_iter().map(|r| r.residual_mps).collect(),
             retrains,
             commands_sent_lost: (0, 0),
+            states_sent_lost: (0, 0),
         }
     }
 }
@@ -112,13 +116,14 @@ pub fn run(mut sim: SimCore, mpc: MpcCore, learner: Option<ResidualLearner>) -> 
     let mut controller = Cores { mpc, learner };
     while !sim.is_finished() {
         let state = sim.state();
-        let (solution, residual) = controller.step(&state, &sim.reference(), &mut record)?;
+        let (solution, residual) = controller.step(&sim.received_state(), &sim.reference(), &mut record)?;
         let applied = arbitrate(&mut arbiter, state.step, 0.0, f64::INFINITY, &solution, residual, &[])?;
-        sim.apply(&applied.physics_mps, applied.residual_mps.as_deref())?;
+        sim.apply_planned(&applied.physics_mps, applied.residual_mps.as_deref(), applied.plan.as_ref())?;
         record.states.push(state);
         record.solutions.push(solution);
     }
     record.commands_sent_lost = sim.commands_sent_lost();
+    record.states_sent_lost = sim.states_sent_lost();
     Ok(record)
 }
 
@@ -160,7 +165,7 @@ pub fn run_robots(bridge: &BridgeParams, emulator: EmulatorConfig, mpc: MpcCore,
     for k in 0..bridge.steps() {
         let header = Header { stamp: Time::from_nanos((k as f64 * dt * 1e9).round() as i64), frame_id: "ring".into() };
         let views: Vec<(Option<&Odometry>, bool)> = odometry.iter().map(|o| (Some(o), true)).collect();
-        let state = PlatoonState { header: header.clone(), step: k as u64, vehicles: core.vehicles(&views) };
+        let state = PlatoonState { header: header.clone(), step: k as u64, vehicles: core.vehicles(&views, &header.stamp) };
         let (solution, residual) = controller.step(&state, &scenario.reference(k as u64, bridge.reference.preview_steps, header), &mut record)?;
         let now_s = k as f64 * dt;
         let speeds: Vec<f64> = state.vehicles.iter().map(|v| v.speed_mps).collect();

@@ -18,7 +18,7 @@ use futures::StreamExt;
 use node_runtime::node::LogLevel;
 use node_runtime::writers::WriterPin;
 use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
-use platoon_msgs::{DiagnosticArray, DiagnosticStatus, Header, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection};
+use platoon_msgs::{DiagnosticArray, DiagnosticStatus, Header, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection, Time};
 use platoon_plant::arbiter::{peers_ready, startup_failure, Decision, Peers, StepArbiter, StepCounters};
 use platoon_plant::robots::bridge::{duty, BridgeCore, BridgeParams, CommandTiming, LinkSetupError, Odometry};
 use platoon_plant::robots::link::{LinkCounters, LinkEnd, LinkError, Opened, Security};
@@ -287,20 +287,20 @@ async fn main() -> anyhow::Result<()> {
     let now_s = || origin.elapsed().as_secs_f64();
     // Each robot from its latest telemetry, stale where that is older than stale_after_s,
     // and how old that telemetry is [s].
-    let observe = |core: &BridgeCore| {
+    let observe = |core: &BridgeCore, stamp: &Time| {
         let statuses: Vec<_> = robots.iter().map(|r| r.status.lock().expect("status lock")).collect();
         let views: Vec<(Option<&Odometry>, bool)> =
             statuses.iter().map(|s| (s.odometry.as_ref(), s.connected && s.telemetry_at.is_some_and(|t| t.elapsed() <= stale_after))).collect();
         let ages_s: Vec<f64> = statuses.iter().map(|s| s.telemetry_at.map_or(0.0, |t| t.elapsed().as_secs_f64())).collect();
-        (core.vehicles(&views), ages_s)
+        (core.vehicles(&views, stamp), ages_s)
     };
     // The robots are driven until the last step, or until the node's DDS ends.
     let drive = async {
         for k in 0..steps {
             ticker.tick().await;
             let stamp = node.now();
+            let (vehicles, _) = observe(&core, &stamp);
             let header = Header { stamp, frame_id: "ring".into() };
-            let (vehicles, _) = observe(&core);
             stale_states += vehicles.iter().filter(|v| v.stale).count() as u64;
             let speeds: Vec<f64> = vehicles.iter().map(|v| v.speed_mps).collect();
             let (reference, state) = (scenario.reference(k, params.reference.preview_steps, header.clone()), PlatoonState { header, step: k, vehicles });
@@ -348,7 +348,7 @@ async fn main() -> anyhow::Result<()> {
             let braked = core.safety_interventions();
             // The braking rule on the robots as they are now, the commands holding until the
             // next step's are sent at the latest.
-            let (now, ages) = observe(&core);
+            let (now, ages) = observe(&core, &node.now());
             let timing = CommandTiming {
                 telemetry_age_s: &ages,
                 period_s: started + (1.0 + DECIDE_WITHIN) * params.control_period_s - now_s(),

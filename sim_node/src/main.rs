@@ -12,15 +12,17 @@ use node_runtime::{diagnostics, NodeArgs, RosNode, TopicKind};
 use platoon_msgs::{Clock, DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonReference, PlatoonState, ResidualCorrection};
 use platoon_plant::arbiter::{peers_ready, startup_failure, Decision, Peers, StepArbiter, TimingMode};
 use platoon_plant::scenario::GapWarning;
-use platoon_plant::{SimCore, SimNodeParams};
+use platoon_plant::{SimCore, SimNodeParams, RECEIVED_STATE};
 use ros2_client::{MessageInfo, Publisher, Subscription};
 
 /// What `--help` says the node does.
-const ABOUT: &str = "the platoon simulator. Publishes /clock, platoon/state and platoon/reference each step; applies\nplatoon/physics_command plus, with residual.enabled, platoon/residual; reports on /diagnostics.";
+const ABOUT: &str = "the platoon simulator. Publishes /clock, platoon/state and platoon/reference each step (and, where\nsim.channel.state delays or loses states, the controllers' view on platoon/state_received); applies\nplatoon/physics_command plus, with residual.enabled, platoon/residual; reports on /diagnostics.";
 
 struct Io {
     clock: Publisher<Clock>,
     state: Publisher<PlatoonState>,
+    /// The state as the controller has it, where the state links delay or lose it.
+    received: Option<Publisher<PlatoonState>>,
     reference: Publisher<PlatoonReference>,
     diagnostics: Publisher<DiagnosticArray>,
     command: Subscription<PlatoonCommand>,
@@ -44,6 +46,9 @@ async fn publish_step(node: &RosNode, io: &Io, sim: &SimCore) -> anyhow::Result<
     // The reference goes first so a controller holding a state always has its reference.
     node.publish_reliably(&io.reference, "platoon/reference", sim.reference()).await?;
     node.publish_reliably(&io.state, "platoon/state", sim.state()).await?;
+    if let Some(received) = &io.received {
+        node.publish_reliably(received, RECEIVED_STATE, sim.received_state()).await?;
+    }
     Ok(())
 }
 
@@ -120,7 +125,7 @@ async fn run(node: &RosNode, io: &Io, sim: &mut SimCore, arbiter: &mut StepArbit
                 Decision::Resend => publish_step(node, io, sim).await?,
                 Decision::Apply(a) => {
                     let (before, braked, limited) = (sim.gaps().collisions, sim.safety_interventions(), sim.braking_limited());
-                    sim.apply(&a.physics_mps, a.residual_mps.as_deref())?;
+                    sim.apply_planned(&a.physics_mps, a.residual_mps.as_deref(), a.plan.as_ref())?;
                     if braked == 0 && sim.safety_interventions() > 0 {
                         let p = sim.safety();
                         let text = format!(
@@ -168,7 +173,8 @@ async fn wait_for_peers(io: &Io, node: &RosNode, p: &SimNodeParams) -> anyhow::R
     let deadline = Instant::now() + Duration::from_secs_f64(p.timing.startup_timeout_s);
     loop {
         let peers = Peers {
-            state_subscribers: io.state.get_subscription_count(&node.node),
+            // The controllers subscribe to the state they receive, the others to the truth.
+            state_subscribers: io.state.get_subscription_count(&node.node) + io.received.as_ref().map_or(0, |r| r.get_subscription_count(&node.node)),
             command_publishers: io.command.get_publisher_count(&node.node),
             residual_publishers: io.residual.as_ref().map_or(0, |r| r.get_publisher_count(&node.node)),
         };
@@ -205,6 +211,7 @@ async fn main() -> anyhow::Result<()> {
     let io = Io {
         clock: node.publisher("/clock", TopicKind::Clock)?,
         state: node.publisher("platoon/state", TopicKind::Data)?,
+        received: if p.sim.channel.state_is_ideal() { None } else { Some(node.publisher(RECEIVED_STATE, TopicKind::Data)?) },
         reference: node.publisher("platoon/reference", TopicKind::Data)?,
         diagnostics: node.publisher("/diagnostics", TopicKind::Diagnostics)?,
         command: node.subscription("platoon/physics_command", TopicKind::Data)?,
@@ -250,6 +257,9 @@ async fn main() -> anyhow::Result<()> {
     let (sent, lost) = sim.commands_sent_lost();
     values.push(("commands_sent", sent.to_string()));
     values.push(("commands_lost", lost.to_string()));
+    let (sent, lost) = sim.states_sent_lost();
+    values.push(("states_sent", sent.to_string()));
+    values.push(("states_lost", lost.to_string()));
     node.log(if result.is_ok() { LogLevel::Info } else { LogLevel::Error }, &message);
     let diag = diagnostics::status(&node.args.fully_qualified_name(), sim.stamp(sim.step_index()), level, message, &values);
     io.diagnostics.async_publish(diag).await.ok();

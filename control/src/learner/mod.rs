@@ -407,6 +407,9 @@ pub struct LearnerCounters {
 #[derive(Debug, Clone)]
 struct Previous {
     step: u64,
+    /// The step's stamp, and when each vehicle's state was measured [ns].
+    stamp_ns: i64,
+    measured_ns: Vec<i64>,
     speed_mps: Vec<f64>,
     /// The third input at that step: last residual (PERL) or last command (NN).
     last_mps: Vec<f64>,
@@ -482,9 +485,13 @@ impl ResidualLearner {
     pub fn observe(&mut self, state: &PlatoonState) -> Option<TrainJob> {
         if let Some(prev) = self.previous.as_ref().filter(|p| p.step + 1 == state.step && p.speed_mps.len() == state.vehicles.len()) {
             self.newest.resize(state.vehicles.len(), None);
+            let step_ns = state.header.stamp.to_nanos() - prev.stamp_ns;
             for (i, v) in state.vehicles.iter().enumerate() {
                 let values = [v.actuator_speed_mps, v.applied_command_mps, prev.speed_mps[i], prev.last_mps[i]];
-                if v.stale || values.iter().any(|x| !x.is_finite()) {
+                // A sample pairs a response with the speed a step before it: over a link
+                // that delays states, of the measurements a step apart (1 µs of rounding).
+                let paired = (v.measured_ns(&state.header.stamp) - prev.measured_ns[i] - step_ns).abs() <= 1_000;
+                if v.stale || !paired || values.iter().any(|x| !x.is_finite()) {
                     self.newest[i] = None;
                     continue;
                 }
@@ -633,7 +640,14 @@ impl ResidualLearner {
                 })
                 .collect()
         };
-        self.previous = Some(Previous { step: state.step, speed_mps: state.vehicles.iter().map(|v| v.speed_mps).collect(), last_mps: last });
+        let stamp = &state.header.stamp;
+        self.previous = Some(Previous {
+            step: state.step,
+            stamp_ns: stamp.to_nanos(),
+            measured_ns: state.vehicles.iter().map(|v| v.measured_ns(stamp)).collect(),
+            speed_mps: state.vehicles.iter().map(|v| v.speed_mps).collect(),
+            last_mps: last,
+        });
         (residual, report)
     }
 }

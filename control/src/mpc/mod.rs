@@ -199,6 +199,28 @@ impl Default for RelaxationParams {
     }
 }
 
+/// How the MPC answers links that delay states and commands (`sim.channel`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct DelayCompensation {
+    /// Take each follower's state as of when it was measured (`VehicleState.measured`, older
+    /// than the message over a delaying state link) and predict it to now with the lag model
+    /// and the inputs planned for the steps since; and plan ahead over `command_latency_s`. Off: every state taken as of
+    /// now and every plan for the step it answers, to measure what the compensation gives.
+    pub enabled: bool,
+    /// Latency of the command link: the plan starts ceil(latency / dt) steps after the
+    /// state's step, the inputs before it those planned already (they are on their way).
+    /// `platoon run` copies `sim.channel.command.latency_s` here unless it is given.
+    #[schemars(range(min = 0.0, max = 1.0), extend("x-unit" = "s"))]
+    pub command_latency_s: f64,
+}
+
+impl Default for DelayCompensation {
+    fn default() -> Self {
+        Self { enabled: true, command_latency_s: 0.0 }
+    }
+}
+
 /// Parameters of the MPC. Defaults follow the paper's equations; `params/reference_code.yaml`
 /// selects the reference implementation's variants.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -256,6 +278,7 @@ pub struct MpcParams {
     pub formulation: Formulation,
     pub solver: SolverParams,
     pub relaxation: RelaxationParams,
+    pub delay_compensation: DelayCompensation,
 }
 
 impl Default for MpcParams {
@@ -280,6 +303,7 @@ impl Default for MpcParams {
             formulation: Formulation::Sparse,
             solver: SolverParams::default(),
             relaxation: RelaxationParams::default(),
+            delay_compensation: DelayCompensation::default(),
         }
     }
 }
@@ -322,6 +346,24 @@ impl MpcParams {
     /// Reference entries (steps k..k+M) an input must carry.
     pub fn reference_len(&self) -> usize {
         self.predicted_states() + 1
+    }
+
+    /// Steps the plan starts after the state's step, for steps of `dt_s` [s]: the command
+    /// latency's, rounded up, when compensating it.
+    pub fn plan_delay_steps(&self, dt_s: f64) -> usize {
+        let c = &self.delay_compensation;
+        if c.enabled {
+            // A latency a rounding error above a whole number of steps is that number.
+            (c.command_latency_s / dt_s - 1e-9).ceil().max(0.0) as usize
+        } else {
+            0
+        }
+    }
+
+    /// Reference entries a state of steps of `dt_s` needs: the horizon's, after the plan's
+    /// delay.
+    pub fn reference_len_for(&self, dt_s: f64) -> usize {
+        self.reference_len() + self.plan_delay_steps(dt_s)
     }
 
     /// Every value within its schema's range, and the lower bounds below the upper ones.
@@ -372,6 +414,9 @@ pub struct MpcInput {
     pub leader_acceleration_mps2: Vec<f64>,
     /// Reference per follower from step k on.
     pub reference: Vec<ReferenceWindow>,
+    /// The step each follower's state was measured at, where it is older than step k (a
+    /// stale state from a delaying link); empty: all of step k.
+    pub measured_step: Vec<u64>,
 }
 
 /// Largest magnitudes taken as measurements or references: beyond them a value is refused
@@ -448,7 +493,7 @@ impl MpcInput {
         if !(reference.dt_s.is_finite() && reference.dt_s > 0.0 && reference.dt_s <= 10.0) {
             return Err(fail(format!("reference dt_s = {} is not in (0, 10] s", reference.dt_s)));
         }
-        let need = params.reference_len();
+        let need = params.reference_len_for(reference.dt_s);
         let check_window = |name: String, values: &[f64], limit: f64| -> Result<Vec<f64>, MpcError> {
             if values.len() < need {
                 return Err(fail(format!("{name} has {} entries, the horizon needs {need}", values.len())));
@@ -477,6 +522,8 @@ impl MpcInput {
                 .map_err(|x| fail(format!("state of vehicle {id} contains {x}")))?;
             out.state.push([v.position_m, v.speed_mps, v.acceleration_mps2]);
             out.previous_input_mps.push(prev);
+            let age_s = (state.header.stamp.to_nanos() - v.measured_ns(&state.header.stamp)) as f64 * 1e-9;
+            out.measured_step.push(step - ((age_s / reference.dt_s).round().max(0.0) as u64).min(step));
             out.reference.push(ReferenceWindow {
                 position_m: check_window(format!("reference position of vehicle {id}"), &r.position_m, MAX_ABS_POSITION_M)?,
                 speed_mps: check_window(format!("reference speed of vehicle {id}"), &r.speed_mps, MAX_ABS_RATE)?,
@@ -507,6 +554,13 @@ pub struct MpcSolution {
     /// of it), which the MPC and the laws do only where a_min could not keep the gap, down
     /// to `accel_emergency_mps2`.
     pub emergency_braking: Vec<bool>,
+    /// The whole planned input sequence [m/s], follower by follower (the horizon's N
+    /// entries each), the first for step `plan_step`; empty where the command is the
+    /// fallback or a law's.
+    pub plan_mps: Vec<f64>,
+    /// The step of the plan's first entry, and of `speed_command_mps`: the step solved,
+    /// plus the command latency's steps where the MPC plans ahead over it.
+    pub plan_step: u64,
 }
 
 /// How close to a_min (as a fraction of |a_min|) the first planned acceleration counts as
@@ -524,6 +578,8 @@ impl MpcSolution {
             fallback: c.fallback,
             full_braking: c.full_braking.clone(),
             emergency_braking: c.emergency_braking.clone(),
+            plan_mps: c.plan_mps.clone(),
+            plan_step: c.plan_step,
         }
     }
 
@@ -538,6 +594,8 @@ impl MpcSolution {
             fallback: self.fallback,
             full_braking: self.full_braking.clone(),
             emergency_braking: self.emergency_braking.clone(),
+            plan_mps: self.plan_mps.clone(),
+            plan_step: self.plan_step,
         }
     }
 }
@@ -667,17 +725,28 @@ impl Stage {
         Ok(Self { qp, backend, name: Backend::Clarabel })
     }
 
-    /// The status and, when usable, the first commands, with the iterations used.
-    fn solve(&mut self, params: &MpcParams, input: &MpcInput) -> Result<(SolveStatus, Option<Vec<f64>>, u32), MpcError> {
+    /// The status and, when usable, the commands, with the iterations used.
+    fn solve(&mut self, params: &MpcParams, input: &MpcInput) -> Result<(SolveStatus, Option<Planned>, u32), MpcError> {
         if !self.qp.fill(params, input) {
             return Ok((SolveStatus::Infeasible, None, 0));
         }
         let sol = self.backend.solve(&self.qp.qp)?;
-        let command = self.qp.first_commands(sol.x, &input.previous_input_mps);
-        let usable = sol.status.usable() && command.iter().all(|c| c.is_finite());
-        Ok((sol.status, usable.then_some(command), sol.iterations))
+        let plan = self.qp.planned_commands(sol.x, &input.previous_input_mps);
+        let usable = sol.status.usable() && plan.iter().all(|c| c.is_finite());
+        let first = self.qp.first_commands(sol.x, &input.previous_input_mps);
+        Ok((sol.status, usable.then_some(Planned { first, plan }), sol.iterations))
     }
 }
+
+/// A usable solution's commands: each follower's first, and the whole plan follower by
+/// follower [m/s].
+struct Planned {
+    first: Vec<f64>,
+    plan: Vec<f64>,
+}
+
+/// Steps of planned inputs kept for predicting stale states (a second of steps of 4 ms).
+const PLANNED_STEPS_KEPT: usize = 256;
 
 /// The hard problem of one shape and, once they were needed, the relaxed ones.
 struct Prepared {
@@ -693,6 +762,9 @@ pub struct MpcCore {
     prepared: Option<Prepared>,
     /// The per-vehicle law, where `law` is not `mpc`.
     laws: LawCore,
+    /// The input planned for each recent step (the first of the plan starting there), per
+    /// follower [m/s], oldest first.
+    planned: std::collections::VecDeque<(u64, Vec<f64>)>,
 }
 
 impl std::fmt::Debug for MpcCore {
@@ -705,7 +777,7 @@ impl MpcCore {
     pub fn new(params: MpcParams) -> Result<Self, MpcError> {
         params.validate()?;
         let laws = LawCore::new(params.law, params.acc, params.cacc);
-        Ok(Self { params, prepared: None, laws })
+        Ok(Self { params, prepared: None, laws, planned: Default::default() })
     }
 
     pub fn params(&self) -> &MpcParams {
@@ -780,12 +852,78 @@ impl MpcCore {
     }
 
     /// Solves one step: the hard problem, then the relaxed one if the hard one has no
-    /// usable solution, then the fallback. Errors only for an input whose shape does not
-    /// fit the parameters.
+    /// usable solution, then the fallback (or the law, where `law` is one), for the states
+    /// predicted to the plan's first step where they are stale or the plan starts later
+    /// ([`DelayCompensation`]). Errors only for an input whose shape does not fit the
+    /// parameters.
     pub fn solve(&mut self, input: &MpcInput) -> Result<MpcSolution, MpcError> {
-        if self.params.law != Law::Mpc {
-            return self.solve_law(input);
+        if input.step == 0 {
+            self.planned.clear();
+            self.laws.reset();
         }
+        let delay = self.params.plan_delay_steps(input.dt_s);
+        let compensated = self.compensated(input, delay)?;
+        let at = compensated.as_ref().unwrap_or(input);
+        let mut solution = if self.params.law == Law::Mpc { self.solve_mpc(at)? } else { self.solve_law(at)? };
+        solution.step = input.step;
+        solution.plan_step = input.step + delay as u64;
+        while self.planned.back().is_some_and(|&(step, _)| step >= solution.plan_step) {
+            self.planned.pop_back();
+        }
+        if self.planned.len() == PLANNED_STEPS_KEPT {
+            self.planned.pop_front();
+        }
+        self.planned.push_back((solution.plan_step, solution.speed_command_mps.clone()));
+        Ok(solution)
+    }
+
+    /// The input planned for follower `i` at `step`, if it is remembered.
+    fn planned_at(&self, step: u64, i: usize) -> Option<f64> {
+        let first = self.planned.front()?.0;
+        let (at, u) = self.planned.get(step.checked_sub(first)? as usize)?;
+        (*at == step).then(|| u.get(i).copied()).flatten()
+    }
+
+    /// `input` as of `delay` steps on, where the compensation is on and that or a stale
+    /// state changes it (none otherwise): each follower's state predicted from its
+    /// measurement by the lag model on the inputs planned for the steps since (the previous
+    /// input where none is remembered), the previous input the one planned for the step
+    /// before, the reference windows from that step.
+    fn compensated(&self, input: &MpcInput, delay: usize) -> Result<Option<MpcInput>, MpcError> {
+        let k = input.step;
+        let current = input.measured_step.iter().all(|&m| m == k);
+        if !self.params.delay_compensation.enabled || (delay == 0 && current) {
+            return Ok(None);
+        }
+        let n = input.state.len();
+        let need = self.params.reference_len() + delay;
+        let windows_ok = input.leader_position_m.len() >= need && input.reference.iter().all(|r| r.position_m.len() >= need);
+        if input.previous_input_mps.len() != n || input.reference.len() != n || !windows_ok {
+            return Err(MpcError::Input { step: k, message: format!("input shape does not fit {n} vehicles and {need} reference entries") });
+        }
+        let tau_s = self.tau_for(n)?;
+        let to = k + delay as u64;
+        let mut out = input.clone();
+        for (i, &tau) in tau_s.iter().enumerate() {
+            let model = qp::Model::new(input.dt_s, tau);
+            let measured = input.measured_step.get(i).copied().unwrap_or(k);
+            let held = input.previous_input_mps[i];
+            out.state[i] = (measured..to).fold(input.state[i], |x, j| model.step(x, self.planned_at(j, i).unwrap_or(held)));
+            out.previous_input_mps[i] = to.checked_sub(1).and_then(|j| self.planned_at(j, i)).unwrap_or(held);
+            let r = &mut out.reference[i];
+            for w in [&mut r.position_m, &mut r.speed_mps, &mut r.acceleration_mps2] {
+                w.drain(..delay.min(w.len()));
+            }
+        }
+        for w in [&mut out.leader_position_m, &mut out.leader_speed_mps, &mut out.leader_acceleration_mps2] {
+            w.drain(..delay.min(w.len()));
+        }
+        out.measured_step.clear();
+        Ok(Some(out))
+    }
+
+    /// [`MpcCore::solve`] of the centralized MPC.
+    fn solve_mpc(&mut self, input: &MpcInput) -> Result<MpcSolution, MpcError> {
         let vehicles = input.state.len();
         let need = self.params.reference_len();
         let shape_ok = vehicles > 0
@@ -810,12 +948,16 @@ impl MpcCore {
             let (comfort, more) = Self::solve_relaxed(&mut prep.relaxed, Problem::Relaxed, p, &prep.tau_s, input)?;
             iterations += more;
             let relaxed = match comfort {
-                Some(u) if !Self::brakes_at_a_min_too_close(p, input, &prep.tau_s, &u) && !Self::backs_up(input, &prep.tau_s, &u) => Some(u),
+                Some(u) if !Self::brakes_at_a_min_too_close(p, input, &prep.tau_s, &u.first) && !Self::backs_up(input, &prep.tau_s, &u.first) => Some(u),
                 comfort => {
                     let (emergency, more) = Self::solve_relaxed(&mut prep.emergency, Problem::Emergency, p, &prep.tau_s, input)?;
                     iterations += more;
                     match (comfort, emergency) {
-                        (Some(u), Some(e)) if !Self::backs_up(input, &prep.tau_s, &u) && !Self::braking(p, input, &prep.tau_s, &e).1.contains(&true) => Some(u),
+                        (Some(u), Some(e))
+                            if !Self::backs_up(input, &prep.tau_s, &u.first) && !Self::braking(p, input, &prep.tau_s, &e.first).1.contains(&true) =>
+                        {
+                            Some(u)
+                        }
                         (comfort, emergency) => emergency.or(comfort),
                     }
                 }
@@ -826,9 +968,23 @@ impl MpcCore {
         }
         let solve_time_s = start.elapsed().as_secs_f64();
         let fallback = command.is_none();
-        let speed_command_mps = command.unwrap_or_else(|| Self::fallback(&self.params, input, &prep.tau_s));
+        let (speed_command_mps, plan_mps) = match command {
+            Some(c) => (c.first, c.plan),
+            None => (Self::fallback(&self.params, input, &prep.tau_s), Vec::new()),
+        };
         let (full_braking, emergency_braking) = Self::braking(&self.params, input, &prep.tau_s, &speed_command_mps);
-        Ok(MpcSolution { step: input.step, speed_command_mps, status, iterations, solve_time_s, fallback, full_braking, emergency_braking })
+        Ok(MpcSolution {
+            step: input.step,
+            speed_command_mps,
+            status,
+            iterations,
+            solve_time_s,
+            fallback,
+            full_braking,
+            emergency_braking,
+            plan_mps,
+            plan_step: input.step,
+        })
     }
 
     /// The commands of the relaxed `problem`, set up in `stage` once needed, with the
@@ -839,7 +995,7 @@ impl MpcCore {
         params: &MpcParams,
         tau_s: &[f64],
         input: &MpcInput,
-    ) -> Result<(Option<Vec<f64>>, u32), MpcError> {
+    ) -> Result<(Option<Planned>, u32), MpcError> {
         if stage.is_none() {
             *stage = Some(Stage::clarabel(params, tau_s, input.dt_s, problem)?);
         }
@@ -890,9 +1046,6 @@ impl MpcCore {
         }
         self.prepare(vehicles, input.dt_s)?;
         let tau_s = self.tau_for(vehicles)?;
-        if input.step == 0 {
-            self.laws.reset();
-        }
         let start = Instant::now();
         let (dt, x) = (input.dt_s, &input.state);
         let p = &self.params;
@@ -916,6 +1069,8 @@ impl MpcCore {
             fallback: false,
             full_braking,
             emergency_braking,
+            plan_mps: Vec::new(),
+            plan_step: input.step,
         })
     }
 }

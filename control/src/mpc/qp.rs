@@ -254,14 +254,20 @@ impl Constants {
 
 /// Discrete model of equation (3) with alpha = 1, beta = 0 (the command is a speed).
 #[derive(Debug, Clone, Copy)]
-struct Model {
+pub(crate) struct Model {
     a: [[f64; 3]; 3],
     b: [f64; 3],
 }
 
 impl Model {
-    fn new(dt: f64, tau: f64) -> Self {
+    pub(crate) fn new(dt: f64, tau: f64) -> Self {
         Self { a: [[1.0, dt, dt * dt / 2.0], [0.0, 1.0, dt], [0.0, -dt / tau, 0.0]], b: [0.0, 0.0, dt / tau] }
+    }
+
+    /// The state [position, speed, acceleration] a step after `x`, on input `u` [m/s].
+    pub(crate) fn step(&self, x: [f64; 3], u: f64) -> [f64; 3] {
+        let ax = mat_vec(&self.a, &x);
+        [0, 1, 2].map(|c| ax[c] + self.b[c] * u)
     }
 }
 
@@ -540,6 +546,13 @@ impl PlatoonQp {
     /// The first speed command of each vehicle in a solution `x`: `w[0] + u_prev`.
     pub fn first_commands(&self, x: &[f64], previous_input_mps: &[f64]) -> Vec<f64> {
         (0..self.shape.vehicles).map(|i| x[self.shape.w(i, 0)] + previous_input_mps[i]).collect()
+    }
+
+    /// Every planned speed command `w[n] + u_prev` of a solution `x`, vehicle by vehicle (N
+    /// each).
+    pub fn planned_commands(&self, x: &[f64], previous_input_mps: &[f64]) -> Vec<f64> {
+        let n = self.shape.horizon;
+        (0..self.shape.vehicles).flat_map(|i| (0..n).map(move |k| x[self.shape.w(i, k)] + previous_input_mps[i])).collect()
     }
 }
 

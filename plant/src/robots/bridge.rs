@@ -7,7 +7,7 @@ use crate::safety::{Follower, Lag, SafetyLayer, SafetyParams, Timing};
 use crate::scenario::{Road, Scenario, ScenarioError};
 use crate::vehicle::{MotorModel, VehicleKinematics};
 use param_schema::RangeError;
-use platoon_msgs::VehicleState;
+use platoon_msgs::{Time, VehicleState};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -402,9 +402,9 @@ impl BridgeCore {
         })
     }
 
-    /// The vehicles of this period's state, from each robot's odometry (none before its
-    /// HELLO) and whether its telemetry is fresh.
-    pub fn vehicles(&self, robots: &[(Option<&Odometry>, bool)]) -> Vec<VehicleState> {
+    /// The vehicles of this period's state, stamped `stamp`, from each robot's odometry
+    /// (none before its HELLO) and whether its telemetry is fresh.
+    pub fn vehicles(&self, robots: &[(Option<&Odometry>, bool)], stamp: &Time) -> Vec<VehicleState> {
         robots
             .iter()
             .enumerate()
@@ -419,6 +419,7 @@ impl BridgeCore {
                 residual_mps: self.applied_residual_mps[i],
                 gap_ahead_m: o.map_or(f64::NAN, |o| o.gap_ahead_m),
                 stale: !fresh,
+                measured: stamp.clone(),
             })
             .collect()
     }
@@ -559,6 +560,7 @@ mod tests {
             residual_mps: 0.0,
             gap_ahead_m: f64::NAN,
             stale: false,
+            measured: Time::default(),
         };
         let fresh = CommandTiming { telemetry_age_s: &[0.0, 0.0], period_s: 0.08, link_delay_s: 0.01 };
         // At the start, 0.3 m apart and at rest: the reference's speeds pass unchanged; so
@@ -576,7 +578,7 @@ mod tests {
         assert!(applied[1] < 0.4, "{applied:?}");
         assert_eq!(core.safety_interventions(), 1);
         // The state reports what was applied, and the residual as given.
-        let v = core.vehicles(&[(None, true), (None, true)]);
+        let v = core.vehicles(&[(None, true), (None, true)], &Time::default());
         assert_eq!((v[1].applied_command_mps, v[1].residual_mps), (applied[1], 0.1));
         // 0.25 m behind at 0.4 m/s, told to keep it: 32 mm in the period, 40 mm braking at
         // 2 m/s^2 and 4 mm over the link leave more than 0.15 m; from telemetry 0.1 s old
