@@ -20,6 +20,24 @@ platoon_mpc_node:
       kp_per_s2: 0.2
       # kd, on the gap error's rate. Range: [0, 100] 1/s.
       kd_per_s: 0.7
+      v2v:
+        # Delay of every message, any value (not only multiples of the control period). Range: [0, 1] s.
+        latency_s: 0.0
+        # Extra delay per message, uniform in [0, jitter_s]; a message overtaken by a newer one is dropped on arrival. Range: [0, 1] s.
+        jitter_s: 0.0
+        # Probability that a message is lost, independently of any other (on top of `burst`). Range: [0, 1].
+        loss: 0.0
+        burst:
+          # Probability per message of going from the good state to the bad one (0: never). Range: [0, 1].
+          good_to_bad: 0.0
+          # Probability per message of going from the bad state back to the good one. Range: (0, 1].
+          bad_to_good: 1.0
+          # Loss probability in the good state. Range: [0, 1].
+          loss_good: 0.0
+          # Loss probability in the bad state. Range: [0, 1].
+          loss_bad: 1.0
+      # Seed of the V2V links' draws (a stream per follower); `platoon run` copies `sim.seed` here unless it is given. Range: >= 0.
+      v2v_seed: 1
     # Prediction horizon N. Range: [2, 200] steps.
     horizon: 5
     # Time constant tau of the model per follower; one value applies to all. Range: non-empty, each in (0, 100] s.

@@ -93,7 +93,11 @@ fn states_and_commands_over_late_bursty_links_with_an_outage_give_the_same_run_i
     let mut args = vec!["--controller", "offset_free"];
     args.extend(sets.iter().flat_map(|s| ["--set", s]));
     let inproc = run_json(152, &[&["--in-process"][..], &args].concat());
-    let dds = run_json(152, &args);
+    let dir = common::scratch("nodes_over_dds_links");
+    let bag_path = dir.join("links.mcap");
+    let out = isolated(152, &common::bin("platoon"), &[&["run", "--json", "--record", bag_path.to_str().unwrap()][..], &args].concat());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let dds: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_same_metrics(&inproc, &dds);
     for key in ["commands_sent", "commands_lost", "states_sent", "states_lost", "collisions"] {
         assert_eq!(inproc[key], dds[key], "{key}");
@@ -109,6 +113,20 @@ fn states_and_commands_over_late_bursty_links_with_an_outage_give_the_same_run_i
     let (sent, lost) = (dds["states_sent"].as_u64().unwrap(), dds["states_lost"].as_u64().unwrap());
     assert_eq!(sent, 4 * 292);
     assert!((20 + 60..20 + 180).contains(&lost), "{lost} of {sent}");
+    // The MPC says on /diagnostics, about once a second, how old each follower's state is:
+    // 0.1 s, more in a burst, and follower 2's, from before its outage, near 2 s at its end.
+    let bag = platoon_bag::Bag::open(&bag_path).unwrap();
+    let ages: Vec<(u64, f64)> = bag
+        .decode::<platoon_msgs::DiagnosticArray>("/diagnostics")
+        .unwrap()
+        .into_iter()
+        .flat_map(|d| d.status)
+        .filter(|s| s.name.ends_with("platoon_mpc_node") && s.message.contains("states up to"))
+        .flat_map(|s| s.values.into_iter().map(|kv| (kv.key.trim_start_matches("state_age_s.vehicle_").parse().unwrap(), kv.value.parse().unwrap())))
+        .collect();
+    assert!(ages.iter().any(|&(_, age)| age == 0.1), "{ages:?}");
+    assert!(ages.iter().any(|&(vehicle, age)| vehicle == 2 && (1.5..=2.2).contains(&age)), "{ages:?}");
+    std::fs::remove_dir_all(&dir).ok();
     assert_eq!(dds["collisions"], 0, "{dds}");
     // The links cost tracking: the ideal run tracks better.
     let ideal = run_json(152, &["--in-process", "--controller", "offset_free"]);

@@ -2,7 +2,7 @@
 //! whole in-process pipeline: the simulator's plant, the law in the MPC's seat, the step
 //! arbiter) match each law's transfer function on the lag plant, derived here a second way,
 //! from the closed loop's state-space matrices, and the time gap from which each is string
-//! stable matches the analytic one.
+//! stable matches the analytic one, for CACC also hearing the vehicle ahead late over V2V.
 
 mod common;
 
@@ -20,9 +20,9 @@ const CACC_KD: f64 = 0.7;
 /// closed loop `xi' = A xi + B xi_ahead + b u_ahead` of the follower's [position, speed,
 /// acceleration]: the plant of equation (1) makes the next acceleration the law's output,
 /// and the vehicle ahead moves as `[1, S, D S] X` with its desired acceleration `z D S X`
-/// (what it will accelerate at a step on), S the trapezoid differentiator and D the forward
-/// difference.
-fn state_space_gain(law: &str, time_gap_s: f64, frequency_hz: f64) -> f64 {
+/// (what it will accelerate at a step on), heard `delay_steps` steps late over V2V, S the
+/// trapezoid differentiator and D the forward difference.
+fn state_space_gain(law: &str, time_gap_s: f64, delay_steps: i32, frequency_hz: f64) -> f64 {
     let z = Complex::from_polar(1.0, 2.0 * std::f64::consts::PI * frequency_hz * DT);
     let one = Complex::new(1.0, 0.0);
     let s = 2.0 * (z - one) / (DT * (z + one));
@@ -40,7 +40,11 @@ fn state_space_gain(law: &str, time_gap_s: f64, frequency_hz: f64) -> f64 {
     };
     let a = Matrix3::new(1.0, DT, DT * DT / 2.0, 0.0, 1.0, DT, own[0], own[1], own[2]).map(|x| Complex::new(x, 0.0));
     let w = Vector3::new(one, s, d * s);
-    let drive = Vector3::new(Complex::new(0.0, 0.0), Complex::new(0.0, 0.0), ahead[0] * w[0] + ahead[1] * w[1] + ahead[2] * w[2] + u_ahead * z * d * s);
+    let drive = Vector3::new(
+        Complex::new(0.0, 0.0),
+        Complex::new(0.0, 0.0),
+        ahead[0] * w[0] + ahead[1] * w[1] + ahead[2] * w[2] + u_ahead * z.powi(1 - delay_steps) * d * s,
+    );
     let response = (Matrix3::from_diagonal_element(z) - a).lu().solve(&drive).expect("z is no pole on the unit circle");
     response[0].norm()
 }
@@ -48,8 +52,8 @@ fn state_space_gain(law: &str, time_gap_s: f64, frequency_hz: f64) -> f64 {
 /// The smallest of `time_gaps_s` from which every larger one is string stable by the
 /// state-space gain (within the sweep's tolerance, 1e-3), over a fine frequency grid below
 /// the Nyquist frequency (where the speed of a position is the trapezoid rule's pole).
-fn state_space_critical(law: &str) -> f64 {
-    let peak = |h: f64| (0..599).map(|k| 5.0 * 10f64.powf(-3.0 + 3.0 * k as f64 / 599.0)).map(|f| state_space_gain(law, h, f)).fold(0.0, f64::max);
+fn state_space_critical(law: &str, delay_steps: i32) -> f64 {
+    let peak = |h: f64| (0..599).map(|k| 5.0 * 10f64.powf(-3.0 + 3.0 * k as f64 / 599.0)).map(|f| state_space_gain(law, h, delay_steps, f)).fold(0.0, f64::max);
     let (mut lo, mut hi) = (0.051, 2.0);
     while hi - lo > 1e-4 {
         let mid = (lo + hi) / 2.0;
@@ -82,12 +86,14 @@ fn the_measured_gains_of_acc_and_cacc_are_their_transfer_functions_on_the_lag_pl
     let frequencies = [0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0];
     let list = frequencies.map(|f| f.to_string()).join(",");
     let swept = sweep(&["--controller", "acc,cacc", "--frequencies-hz", &list]);
-    for (law, time_gap_s, result) in [("acc", 1.2, &swept[0]), ("cacc", 0.5, &swept[1])] {
+    // CACC hearing the vehicle ahead 0.2 s (two steps) late over V2V.
+    let late = sweep(&["--controller", "cacc", "--frequencies-hz", &list, "--set", "platoon_mpc_node.cacc.v2v.latency_s=0.2"]);
+    for (law, time_gap_s, delay_steps, result) in [("acc", 1.2, 0, &swept[0]), ("cacc", 0.5, 0, &swept[1]), ("cacc", 0.5, 2, &late[0])] {
         assert_eq!(result["controller"], law);
         let rows = result["frequencies"].as_array().unwrap();
         assert_eq!(rows.len(), frequencies.len());
         for (row, &f) in rows.iter().zip(&frequencies) {
-            let theory = state_space_gain(law, time_gap_s, f);
+            let theory = state_space_gain(law, time_gap_s, delay_steps, f);
             let analytic = row["analytic"].as_f64().unwrap();
             assert!((analytic / theory - 1.0).abs() < 1e-9, "{law} at {f} Hz: the tool's analytic gain {analytic}, the state space's {theory}");
             // Pairs of followers: the first follows the leader's reference, not a vehicle
@@ -109,15 +115,20 @@ fn the_time_gap_from_which_acc_and_cacc_are_string_stable_is_the_analytic_one() 
     // Up to the Nyquist frequency, where CACC's gain peaks for short gaps.
     let frequencies: Vec<String> = (0..16).map(|k| format!("{:.4}", (0.05 * 10f64.powf(2.0 * k as f64 / 15.0)).min(4.9))).collect();
     let frequencies = frequencies.join(",");
-    for (law, grid) in [("acc", (8..=20).map(|k| k as f64 * 0.025).collect::<Vec<f64>>()), ("cacc", (3..=10).map(|k| k as f64 * 0.025).collect())] {
-        let theory = state_space_critical(law);
+    // CACC also with 0.2 s (two steps) of V2V latency, which moves its critical gap to 0.6 s.
+    let acc_grid: Vec<f64> = (8..=20).map(|k| k as f64 * 0.025).collect();
+    let cacc_grid: Vec<f64> = (3..=10).map(|k| k as f64 * 0.025).collect();
+    let late_grid: Vec<f64> = (18..=30).map(|k| k as f64 * 0.025).collect();
+    for (law, delay_steps, grid) in [("acc", 0, acc_grid), ("cacc", 0, cacc_grid), ("cacc", 2, late_grid)] {
+        let theory = state_space_critical(law, delay_steps);
+        let latency = format!("platoon_mpc_node.cacc.v2v.latency_s={}", f64::from(delay_steps) * DT);
         let mut measured = None;
         for &h in grid.iter().rev() {
             let set = format!("platoon_mpc_node.{law}.time_gap_s={h}");
             // The law as published: without the emergency braking, which at time gaps near
             // the step brakes beyond a_min wherever the gap dips.
             let published = "platoon_mpc_node.accel_emergency_mps2=-5";
-            let result = &sweep(&["--controller", law, "--frequencies-hz", &frequencies, "--set", &set, "--set", published])[0];
+            let result = &sweep(&["--controller", law, "--frequencies-hz", &frequencies, "--set", &set, "--set", published, "--set", &latency])[0];
             let tool = result["critical_time_gap_s"].as_f64().unwrap();
             assert!((tool - theory).abs() < 0.002, "{law}: the tool's analytic critical time gap {tool}, the state space's {theory}");
             let worst = result["frequencies"]
@@ -131,8 +142,8 @@ fn the_time_gap_from_which_acc_and_cacc_are_string_stable_is_the_analytic_one() 
             }
             measured = Some(h);
         }
-        let measured = measured.unwrap_or_else(|| panic!("{law}: not string stable at the largest gap tried"));
-        assert!((measured - theory).abs() < 0.05, "{law}: string stable from {measured} s measured, {theory:.3} s in theory");
+        let measured = measured.unwrap_or_else(|| panic!("{law} ({delay_steps} steps late): not string stable at the largest gap tried"));
+        assert!((measured - theory).abs() < 0.05, "{law} ({delay_steps} steps late): string stable from {measured} s measured, {theory:.3} s in theory");
         assert!(measured < grid[grid.len() - 1], "{law}: the grid must reach the unstable gaps");
     }
 }

@@ -14,6 +14,7 @@
 //! that plant; `docs/string_stability.md` derives it.
 
 use nalgebra::Complex;
+use platoon_plant::channel::{whole_nanoseconds, Link, LinkParams};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -70,11 +71,26 @@ pub struct CaccParams {
     /// kd, on the gap error's rate.
     #[schemars(range(min = 0.0, max = 100.0), extend("x-unit" = "1/s"))]
     pub kd_per_s: f64,
+    /// The V2V link over which each follower hears the desired acceleration of the vehicle
+    /// ahead (the first follower the leader's), ideal by default: sent every step, the
+    /// newest arrived by then used, the last one held while none comes (0 before any).
+    pub v2v: LinkParams,
+    /// Seed of the V2V links' draws (a stream per follower); `platoon run` copies
+    /// `sim.seed` here unless it is given.
+    pub v2v_seed: u32,
 }
 
 impl Default for CaccParams {
     fn default() -> Self {
-        Self { time_gap_s: 0.5, standstill_m: 5.0, kp_per_s2: 0.2, kd_per_s: 0.7 }
+        Self { time_gap_s: 0.5, standstill_m: 5.0, kp_per_s2: 0.2, kd_per_s: 0.7, v2v: LinkParams::default(), v2v_seed: 1 }
+    }
+}
+
+impl CaccParams {
+    /// The steps the V2V link delays what a follower hears: its latency's, rounded up (a
+    /// message is used from the first step it has arrived by).
+    pub fn v2v_delay_steps(&self, dt_s: f64) -> u32 {
+        (self.v2v.latency_s / dt_s - 1e-9).ceil().max(0.0) as u32
     }
 }
 
@@ -122,8 +138,9 @@ impl Limits {
     }
 }
 
-/// A law with its per-follower state (CACC's filtered input), kept between steps.
-#[derive(Debug, Clone, PartialEq)]
+/// A law with its per-follower state (CACC's filtered input, its V2V links), kept between
+/// steps.
+#[derive(Debug, Clone)]
 pub struct LawCore {
     law: Law,
     acc: AccParams,
@@ -131,30 +148,62 @@ pub struct LawCore {
     /// CACC's desired acceleration per follower at the last step [m/s^2]; empty before the
     /// first step of a run.
     desired_mps2: Vec<f64>,
+    /// CACC over a V2V link that is not ideal: each follower's link from the vehicle ahead,
+    /// and the newest desired acceleration it heard [m/s^2].
+    v2v: Vec<(Link<f64>, f64)>,
 }
 
 impl LawCore {
     pub fn new(law: Law, acc: AccParams, cacc: CaccParams) -> Self {
-        Self { law, acc, cacc, desired_mps2: Vec::new() }
+        Self { law, acc, cacc, desired_mps2: Vec::new(), v2v: Vec::new() }
     }
 
     /// Forgets the per-follower state: a new run starts.
     pub fn reset(&mut self) {
         self.desired_mps2.clear();
+        self.v2v.clear();
+    }
+
+    /// What follower `i` hears at `now_s` [s] of the vehicle ahead, which sends `sent_mps2`.
+    fn hear(&mut self, i: usize, followers: usize, now_s: f64, sent_mps2: f64) -> f64 {
+        if self.law != Law::Cacc || self.cacc.v2v.is_ideal() {
+            return sent_mps2;
+        }
+        if self.v2v.len() != followers {
+            let (params, seed) = (self.cacc.v2v, u64::from(self.cacc.v2v_seed));
+            self.v2v = (0..followers as u64).map(|k| (Link::new(params, seed, k), 0.0)).collect();
+        }
+        let (link, heard) = &mut self.v2v[i];
+        let now_s = whole_nanoseconds(now_s);
+        link.send(now_s, false, sent_mps2);
+        if let Some(d) = link.deliver_by(now_s).pop() {
+            *heard = d.content;
+        }
+        *heard
     }
 
     /// Desired accelerations [m/s^2] of the followers, front to back, within
-    /// `limits` ([`Limits`]). `sensed(i, ahead_desired)` is follower i's measurement, given
-    /// the desired acceleration of the vehicle ahead (this step's, for the first follower the
-    /// leader's); what CACC's vehicle ahead sends is the value commanded, limits applied, as
-    /// a vehicle sends what it commands.
-    pub fn desired(&mut self, followers: usize, dt_s: f64, limits: Limits, mut sensed: impl FnMut(usize, f64) -> Sensed) -> Vec<f64> {
+    /// `limits` ([`Limits`]), at `now_s` [s] with the leader's desired acceleration
+    /// `leader_desired_mps2`. `sensed(i, ahead_desired)` is follower i's measurement, given
+    /// the desired acceleration it heard of the vehicle ahead over V2V (`cacc.v2v`); what
+    /// CACC's vehicle ahead sends is the value commanded, limits applied, as a vehicle sends
+    /// what it commands.
+    pub fn desired(
+        &mut self,
+        followers: usize,
+        dt_s: f64,
+        now_s: f64,
+        leader_desired_mps2: f64,
+        limits: Limits,
+        mut sensed: impl FnMut(usize, f64) -> Sensed,
+    ) -> Vec<f64> {
         if self.desired_mps2.len() != followers {
             self.desired_mps2.clear();
         }
         let mut out: Vec<f64> = Vec::with_capacity(followers);
         for i in 0..followers {
-            let ahead = if i == 0 { f64::NAN } else { out[i - 1] };
+            let sent = if i == 0 { leader_desired_mps2 } else { out[i - 1] };
+            let ahead = self.hear(i, followers, now_s, sent);
             let s = sensed(i, ahead);
             let a = match self.law {
                 Law::Mpc => unreachable!("the MPC is not a per-vehicle law"),
@@ -223,14 +272,16 @@ pub fn string_gain(law: Law, acc: &AccParams, cacc: &CaccParams, dt_s: f64, freq
             let (h, l) = (acc.time_gap_s, acc.lambda_per_s);
             g * (s + l) / (h + g * (s + l + l * h * s))
         }
-        // U_i = F (kp E_i + kd E'_i + U_{i-1}), F = beta z / (z - 1 + beta), with
-        // E_i = X_{i-1} - (1 + h S) X_i, E'_i = S X_{i-1} - S (1 + h D) X_i, U_{i-1} = X_{i-1} / G.
+        // U_i = F (kp E_i + kd E'_i + z^-m U_{i-1}), F = beta z / (z - 1 + beta), with
+        // E_i = X_{i-1} - (1 + h S) X_i, E'_i = S X_{i-1} - S (1 + h D) X_i, U_{i-1} = X_{i-1} / G,
+        // and m the steps the V2V link delays U_{i-1}.
         Law::Cacc => {
             let (h, kp, kd) = (cacc.time_gap_s, cacc.kp_per_s2, cacc.kd_per_s);
             let beta = dt_s / h;
             let f = beta * z / (z - one + beta);
             let gi = one / g;
-            f * (kp + kd * s + gi) / (gi + f * (kp * (one + h * s) + kd * s * (one + h * d)))
+            let heard = z.powi(-(cacc.v2v_delay_steps(dt_s) as i32));
+            f * (kp + kd * s + heard * gi) / (gi + f * (kp * (one + h * s) + kd * s * (one + h * d)))
         }
     };
     Some(gamma.norm())
@@ -286,9 +337,9 @@ mod tests {
     /// Two followers of `law` behind a leader driving `v(t)`, simulated on the plant of
     /// equation (1) with the law's commands, return the second follower's position per step
     /// over the first's: the transfer function measured by its definition.
-    fn simulate(law: Law, frequency_hz: f64, dt: f64) -> f64 {
+    fn simulate(law: Law, cacc: CaccParams, frequency_hz: f64, dt: f64) -> f64 {
         let tau = 0.15;
-        let mut core = LawCore::new(law, AccParams::default(), CaccParams::default());
+        let mut core = LawCore::new(law, AccParams::default(), cacc);
         let w = 2.0 * std::f64::consts::PI * frequency_hz;
         let (v0, amp) = (20.0, 0.5);
         let leader = |k: usize| v0 + amp * (w * k as f64 * dt).sin();
@@ -304,10 +355,11 @@ mod tests {
         for k in 0..steps {
             let a_lead = (leader(k + 1) - leader(k)) / dt;
             let a_next = (leader(k + 2) - leader(k + 1)) / dt;
-            let desired = core.desired(2, dt, Limits { comfort_min_mps2: -100.0, max_mps2: 100.0, emergency_min_mps2: -100.0 }, |i, ahead| Sensed {
+            let limits = Limits { comfort_min_mps2: -100.0, max_mps2: 100.0, emergency_min_mps2: -100.0 };
+            let desired = core.desired(2, dt, k as f64 * dt, a_next, limits, |i, ahead| Sensed {
                 gap_m: x[i].position_m - x[i + 1].position_m,
                 ahead_speed_mps: x[i].speed_mps,
-                ahead_desired_mps2: if i == 0 { a_next } else { ahead },
+                ahead_desired_mps2: ahead,
                 speed_mps: x[i + 1].speed_mps,
                 acceleration_mps2: x[i + 1].acceleration_mps2,
             });
@@ -334,13 +386,22 @@ mod tests {
     #[test]
     fn the_analytic_gains_are_what_the_laws_do_on_the_lag_plant() {
         let dt = 0.1;
-        for law in [Law::Acc, Law::Cacc] {
+        // CACC also hearing the vehicle ahead a step late, and over 0.25 s (three steps).
+        let late = |latency_s| CaccParams { v2v: LinkParams { latency_s, ..Default::default() }, ..Default::default() };
+        for (law, cacc) in [(Law::Acc, CaccParams::default()), (Law::Cacc, CaccParams::default()), (Law::Cacc, late(0.1)), (Law::Cacc, late(0.25))] {
             for f in [0.05, 0.2, 0.5] {
-                let analytic = string_gain(law, &AccParams::default(), &CaccParams::default(), dt, f).unwrap();
-                let measured = simulate(law, f, dt);
-                assert!((measured / analytic - 1.0).abs() < 1e-3, "{law:?} at {f} Hz: measured {measured}, analytic {analytic}");
+                let analytic = string_gain(law, &AccParams::default(), &cacc, dt, f).unwrap();
+                let measured = simulate(law, cacc, f, dt);
+                assert!((measured / analytic - 1.0).abs() < 1e-3, "{law:?} ({} s) at {f} Hz: measured {measured}, analytic {analytic}", cacc.v2v.latency_s);
             }
         }
+        // Two steps of delay and more cost string stability: CACC needs a longer time gap to
+        // keep it (0.10 s at once, 0.60 s at 0.2 s, 1.17 s at 0.5 s), and the default 0.5 s
+        // amplifies at 0.2 s.
+        let gap = |cacc: CaccParams| critical_time_gap(Law::Cacc, &AccParams::default(), &cacc, dt).unwrap();
+        let (at_once, two, five) = (gap(CaccParams::default()), gap(late(0.2)), gap(late(0.5)));
+        assert!(at_once < 0.11 && (0.55..0.65).contains(&two) && (1.1..1.25).contains(&five), "{at_once} {two} {five}");
+        assert!(peak_gain(Law::Cacc, &AccParams::default(), &late(0.2), dt).unwrap().0 > 1.01);
         assert_eq!(string_gain(Law::Mpc, &AccParams::default(), &CaccParams::default(), dt, 0.1), None);
     }
 

@@ -154,6 +154,11 @@ impl RunConfig {
             self.derive(&mut params, MPC_NODE, "delay_compensation.command_latency_s", latency_s)?;
             params.mpc.delay_compensation.command_latency_s = latency_s;
         }
+        if !params.mpc.cacc.v2v.is_ideal() && params.origin_of(MPC_NODE, "cacc.v2v_seed") == "default" {
+            let seed = params.sim.sim.seed;
+            self.derive(&mut params, MPC_NODE, "cacc.v2v_seed", seed)?;
+            params.mpc.cacc.v2v_seed = seed;
+        }
         // The MPC's own values first: an error names them, not what is derived from them.
         params.mpc()?;
         let need = if params.mpc.delay_compensation.command_latency_s == 0.0 {

@@ -16,7 +16,7 @@ use platoon_msgs::{DiagnosticArray, DiagnosticStatus, PlatoonCommand, PlatoonRef
 const PENDING_STEPS: usize = 64;
 
 /// What `--help` says the node does.
-const ABOUT: &str = "the centralized platoon MPC. For every platoon/state (with platoon/reference of its step) it\npublishes platoon/physics_command; reports fallbacks and refused input on /diagnostics.";
+const ABOUT: &str = "the centralized platoon MPC. For every platoon/state (with platoon/reference of its step) it\npublishes platoon/physics_command; reports fallbacks, refused input and the age of late states on /diagnostics.";
 
 #[derive(Default)]
 struct Counters {
@@ -30,16 +30,31 @@ struct Counters {
     out_of_order: u64,
     /// States and references of another publisher than the node's plant, refused.
     foreign: u64,
+    /// The oldest state a solve took (over a delaying state link) [s].
+    oldest_state_s: f64,
 }
 
 impl Counters {
     /// The counters as the final log line says them.
     fn summary(&self) -> String {
         format!(
-            "{} solved ({} relaxed), {} fallbacks, {} invalid inputs, {} undecodable, {} repeats, {} out of order, {} from another publisher",
-            self.solved, self.relaxed, self.fallbacks, self.invalid_inputs, self.undecodable, self.repeats, self.out_of_order, self.foreign
+            "{} solved ({} relaxed), {} fallbacks, {} invalid inputs, {} undecodable, {} repeats, {} out of order, {} from another publisher, states up to {:.3} s old",
+            self.solved,
+            self.relaxed,
+            self.fallbacks,
+            self.invalid_inputs,
+            self.undecodable,
+            self.repeats,
+            self.out_of_order,
+            self.foreign,
+            self.oldest_state_s
         )
     }
+}
+
+/// How old each follower's state in `input` is [s].
+fn state_ages_s(input: &MpcInput) -> Vec<f64> {
+    input.measured_step.iter().map(|&m| (input.step - m) as f64 * input.dt_s).collect()
 }
 
 #[tokio::main]
@@ -150,10 +165,20 @@ async fn main() -> anyhow::Result<()> {
             let solution = MpcInput::from_msgs(mpc.params(), &state, &reference).and_then(|input| {
                 let solution = mpc.solve(&input)?;
                 *shape.lock().expect("shape lock") = Some((input.state.len(), input.dt_s));
-                Ok(solution)
+                Ok((solution, state_ages_s(&input)))
             });
             match solution {
-                Ok(sol) => {
+                Ok((sol, ages_s)) => {
+                    let oldest_s = ages_s.iter().copied().fold(0.0, f64::max);
+                    counters.oldest_state_s = counters.oldest_state_s.max(oldest_s);
+                    // About once a second, while any state is older than its step.
+                    let every = (1.0 / reference.dt_s).round().max(1.0) as u64;
+                    if oldest_s > 0.0 && step % every == 0 {
+                        let keys: Vec<String> = (1..=ages_s.len()).map(|id| format!("state_age_s.vehicle_{id}")).collect();
+                        let values: Vec<(&str, String)> = keys.iter().map(String::as_str).zip(ages_s.iter().map(|a| format!("{a:.3}"))).collect();
+                        let msg = format!("step {step}: states up to {oldest_s:.3} s old (predicted to now with the lag model)");
+                        diag.async_publish(diagnostics::status(&name, state.header.stamp.clone(), DiagnosticStatus::LEVEL_OK, msg, &values)).await.ok();
+                    }
                     if mpc.backend() != backend_said {
                         backend_said = mpc.backend();
                         if let Some((backend, form)) = backend_said {

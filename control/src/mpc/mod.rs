@@ -1049,13 +1049,14 @@ impl MpcCore {
         let start = Instant::now();
         let (dt, x) = (input.dt_s, &input.state);
         let p = &self.params;
-        let desired = self.laws.desired(vehicles, dt, p.limits(), |i, ahead| {
-            let (position_m, speed_mps, desired_mps2) = match i {
-                // The leader's desired acceleration is the acceleration it will have.
-                0 => (input.leader_position_m[0], input.leader_speed_mps[0], input.leader_acceleration_mps2[1]),
-                _ => (x[i - 1][0], x[i - 1][1], ahead),
+        // The leader's desired acceleration is the acceleration it will have.
+        let leader_desired_mps2 = input.leader_acceleration_mps2[1];
+        let desired = self.laws.desired(vehicles, dt, input.step as f64 * dt, leader_desired_mps2, p.limits(), |i, ahead| {
+            let (position_m, speed_mps) = match i {
+                0 => (input.leader_position_m[0], input.leader_speed_mps[0]),
+                _ => (x[i - 1][0], x[i - 1][1]),
             };
-            Sensed { gap_m: position_m - x[i][0], ahead_speed_mps: speed_mps, ahead_desired_mps2: desired_mps2, speed_mps: x[i][1], acceleration_mps2: x[i][2] }
+            Sensed { gap_m: position_m - x[i][0], ahead_speed_mps: speed_mps, ahead_desired_mps2: ahead, speed_mps: x[i][1], acceleration_mps2: x[i][2] }
         });
         let speed_command_mps: Vec<f64> = desired.iter().zip(x).zip(&tau_s).map(|((a, x), tau)| x[1] + a * tau / dt).collect();
         let solve_time_s = start.elapsed().as_secs_f64();
