@@ -35,7 +35,7 @@ fn every_binary_has_help_with_its_parameters() {
     // Anything else outside --ros-args is refused, not ignored.
     let out = Command::new(common::bin("sim_node")).arg("--bogus").env("ROS_DOMAIN_ID", "999").output().unwrap();
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("unexpected argument `--bogus`"));
-    for sub in [&["run"][..], &["bag", "play"], &["param", "dump"], &["tune"], &["paper-table"]] {
+    for sub in [&["run"][..], &["bag", "play"], &["param", "dump"], &["tune"], &["paper-table"], &["road-table"]] {
         let out = Command::new(common::bin("platoon")).args(sub).arg("--help").output().unwrap();
         assert!(out.status.success() && String::from_utf8_lossy(&out.stdout).contains("Usage:"), "platoon {sub:?} --help");
     }

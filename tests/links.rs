@@ -136,3 +136,28 @@ fn offset_free_stays_string_stable_on_the_sinusoid_with_100_and_200_ms_compensat
         assert_eq!(metrics.collisions, 0);
     }
 }
+
+#[test]
+fn the_readmes_road_tables_are_a_fresh_runs() {
+    let Some(data) = common::reference_data() else { return };
+    let out = std::process::Command::new(common::bin("platoon"))
+        .args(["--data", data.to_str().unwrap(), "road-table", "--check", "README.md", "--jobs", "2"])
+        .current_dir(common::repo())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr).lines().filter(|l| !l.starts_with("warning")).collect::<Vec<_>>().join("\n"));
+    // A table changed by hand is found.
+    let dir = common::scratch("links_road_table");
+    let readme = std::fs::read_to_string(common::repo().join("README.md")).unwrap();
+    let edited = readme.replacen("| offset_free | ", "| offset_free | 1 + ", 1);
+    assert_ne!(edited, readme);
+    std::fs::write(dir.join("README.md"), edited).unwrap();
+    let out = std::process::Command::new(common::bin("platoon"))
+        .args(["--data", data.to_str().unwrap(), "road-table", "--check", dir.join("README.md").to_str().unwrap()])
+        .current_dir(common::repo())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("the road tables differ from a fresh run") && err.contains("| offset_free | 1 + "), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

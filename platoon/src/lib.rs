@@ -12,6 +12,7 @@ pub mod paths;
 pub mod pipeline;
 pub mod play;
 pub mod plot;
+pub mod road_table;
 pub mod run_bag;
 pub mod secure;
 pub mod string_stability;

@@ -468,6 +468,53 @@ enum Cmd {
     /// drives a sinusoid at each frequency of a sweep (in-process runs); with the analytic
     /// gain of the per-vehicle laws.
     StringStability(StringStabilityArgs),
+    /// Every controller on the sinusoid, braking, stop-and-go and the paper's Scenario 1,
+    /// over ideal links and over 0.1 s with bursty loss (in-process runs): CAE_p, CAE_v,
+    /// smallest gap and head-to-tail gain as Markdown tables.
+    RoadTable(RoadTableArgs),
+}
+
+/// The parameters and the parallelism of a command made of in-process runs.
+#[derive(clap::Args)]
+struct RunsArgs {
+    /// ROS 2 parameter file(s), applied in order (later wins).
+    #[arg(long = "params", value_name = "FILE")]
+    params: Vec<PathBuf>,
+    /// Override one parameter: NODE.PARAM=VALUE.
+    #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
+    set: Vec<String>,
+    /// Parallel runs (default: the number of cores).
+    #[arg(long)]
+    jobs: Option<usize>,
+}
+
+impl RunsArgs {
+    /// The parameter files, without the `--set` overrides.
+    fn files(&self) -> RunConfig {
+        RunConfig { param_files: project_files(&self.params), ..Default::default() }
+    }
+
+    /// Applies the `--set` overrides to `config`.
+    fn apply_sets(&self, config: &mut RunConfig) -> anyhow::Result<()> {
+        self.set.iter().try_for_each(|s| config.add_set(s))
+    }
+
+    fn jobs(&self) -> usize {
+        self.jobs.unwrap_or_else(sweep::cores)
+    }
+}
+
+/// `platoon road-table`'s options.
+#[derive(clap::Args)]
+struct RoadTableArgs {
+    #[command(flatten)]
+    runs: RunsArgs,
+    /// Put the tables into FILE between its road-table marker lines.
+    #[arg(long, value_name = "FILE", conflicts_with = "check")]
+    write: Option<PathBuf>,
+    /// Fail, saying where, if FILE's tables differ from this run's.
+    #[arg(long, value_name = "FILE")]
+    check: Option<PathBuf>,
 }
 
 /// `platoon string-stability`'s options.
@@ -505,15 +552,8 @@ struct StringStabilityArgs {
     /// Actuator error model of the simulator (default: the parameter files').
     #[arg(long, value_enum)]
     error_model: Option<ErrorModel>,
-    /// ROS 2 parameter file(s), applied in order (later wins).
-    #[arg(long = "params", value_name = "FILE")]
-    params: Vec<PathBuf>,
-    /// Override one parameter: NODE.PARAM=VALUE.
-    #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
-    set: Vec<String>,
-    /// Parallel runs (default: the number of cores).
-    #[arg(long)]
-    jobs: Option<usize>,
+    #[command(flatten)]
+    runs: RunsArgs,
     /// Draw the gains against frequency into DIR (string_stability.png and .svg).
     #[arg(long, value_name = "DIR")]
     plot: Option<PathBuf>,
@@ -1079,20 +1119,61 @@ fn run() -> anyhow::Result<()> {
         }
         Cmd::Run(args) => run_cmd(args)?,
         Cmd::StringStability(args) => string_stability(args)?,
+        Cmd::RoadTable(args) => road_table(args)?,
         Cmd::Security(cmd) => security(cmd)?,
+    }
+    Ok(())
+}
+
+fn road_table(args: RoadTableArgs) -> anyhow::Result<()> {
+    use platoon::road_table::{replaced, tables};
+    let mut config = args.runs.files();
+    args.runs.apply_sets(&mut config)?;
+    let started = Instant::now();
+    let jobs = args.runs.jobs();
+    let tables = tables(&config, project_file, jobs)?;
+    eprintln!("{} runs in {:.1} s on {jobs} threads", 8 * platoon::controllers::CONTROLLERS.len(), started.elapsed().as_secs_f64());
+    let read = |path: &Path| std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()));
+    match (args.write, args.check) {
+        (Some(path), _) => {
+            let text = read(&path)?;
+            std::fs::write(&path, replaced(&text, &tables).with_context(|| path.display().to_string())?)
+                .with_context(|| format!("cannot write {}", path.display()))?;
+            eprintln!("wrote the tables into {}", path.display());
+        }
+        (None, Some(path)) => {
+            let text = read(&path)?;
+            let fresh = replaced(&text, &tables).with_context(|| path.display().to_string())?;
+            if fresh != text {
+                let differing: Vec<String> = text
+                    .lines()
+                    .zip(fresh.lines())
+                    .enumerate()
+                    .filter(|(_, (a, b))| a != b)
+                    .take(5)
+                    .map(|(i, (a, b))| format!("line {}: `{a}`, a fresh run: `{b}`", i + 1))
+                    .collect();
+                anyhow::bail!(
+                    "{}: the road tables differ from a fresh run (`platoon road-table --write {}` updates them):\n{}",
+                    path.display(),
+                    path.display(),
+                    differing.join("\n")
+                );
+            }
+            eprintln!("{}: the road tables are a fresh run's", path.display());
+        }
+        (None, None) => println!("{tables}"),
     }
     Ok(())
 }
 
 fn string_stability(args: StringStabilityArgs) -> anyhow::Result<()> {
     use platoon::string_stability::{sweep, table, SweepSpec};
-    let mut config = RunConfig { param_files: project_files(&args.params), ..Default::default() };
+    let mut config = args.runs.files();
     if let Some(e) = args.error_model {
         config.set(SIM_NODE, "sim.error_model.kind", e.name());
     }
-    for s in &args.set {
-        config.add_set(s)?;
-    }
+    args.runs.apply_sets(&mut config)?;
     let spec = SweepSpec {
         frequencies_hz: args.frequencies_hz,
         speed_mps: args.speed_mps,
@@ -1103,7 +1184,7 @@ fn string_stability(args: StringStabilityArgs) -> anyhow::Result<()> {
         followers: args.followers,
         seed: args.seed,
     };
-    let jobs = args.jobs.unwrap_or_else(sweep::cores);
+    let jobs = args.runs.jobs();
     let mut results = Vec::new();
     for controller in &args.controller {
         let swept = sweep(&config, controller, &spec, jobs).with_context(|| format!("string stability of {}", controller.name))?;

@@ -8,7 +8,7 @@ use crate::config::RunConfig;
 use crate::controllers::Controller;
 use crate::nodes::{LEARNER_NODE, SIM_NODE};
 use crate::pipeline::run;
-use platoon_plant::metrics::{evaluate, ErrorMetrics, MetricWindow};
+use platoon_plant::metrics::{evaluate, ErrorMetrics, MetricWindow, RunMetrics};
 
 /// What one run gives a sweep.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -21,6 +21,12 @@ pub struct RunOutcome {
 /// `config` run in-process with `controller`, the simulator's noise and the learner seeded
 /// with `seed`, evaluated over the default metric window.
 pub fn run_controller(config: &RunConfig, controller: &Controller, seed: u32) -> anyhow::Result<RunOutcome> {
+    let (metrics, fallbacks) = run_metrics(config, controller, seed)?;
+    Ok(RunOutcome { metrics: metrics.total, fallbacks })
+}
+
+/// [`run_controller`]'s run with all its metrics, and the MPC steps that fell back.
+pub fn run_metrics(config: &RunConfig, controller: &Controller, seed: u32) -> anyhow::Result<(RunMetrics, usize)> {
     let mut config = config.clone();
     config.set(SIM_NODE, "sim.seed", &seed.to_string());
     config.set(LEARNER_NODE, "seed", &seed.to_string());
@@ -29,14 +35,9 @@ pub fn run_controller(config: &RunConfig, controller: &Controller, seed: u32) ->
     let scenario = sim.scenario().clone();
     let learner = if controller.learns() { Some(params.learner()?) } else { None };
     let record = run(sim, params.mpc()?, learner)?;
-    Ok(RunOutcome {
-        metrics: evaluate(&record.states, &scenario, MetricWindow::default()).total,
-        fallbacks: record.solutions.iter().filter(|s| s.fallback).count(),
-    })
+    Ok((evaluate(&record.states, &scenario, MetricWindow::default()), record.solutions.iter().filter(|s| s.fallback).count()))
 }
 
-/// `f` of every job on `jobs` threads, in the jobs' order whatever order they finish in;
-/// `done` is called with the number finished so far after each.
 /// A deterministic part of a sweep, `--shard K/N`: the items (configurations of a search,
 /// runs of the paper's table) whose index (from 0) is K-1 modulo N, so that N machines of a
 /// batch scheduler share a sweep and the files of all N parts merge into the one run's
@@ -98,6 +99,8 @@ pub fn progress_bar(len: usize) -> indicatif::ProgressBar {
         .with_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs, {elapsed} elapsed, about {eta} left").expect("a valid template"))
 }
 
+/// `f` of every job on `jobs` threads, in the jobs' order whatever order they finish in;
+/// `done` is called with the number finished so far after each.
 pub fn parallel_map<J: Sync, R: Send>(work: &[J], jobs: usize, f: impl Fn(&J) -> R + Sync, done: impl Fn(usize) + Sync) -> Vec<R> {
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<R>>> = Mutex::new(work.iter().map(|_| None).collect());
