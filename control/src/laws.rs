@@ -14,7 +14,7 @@
 //! that plant; `docs/string_stability.md` derives it.
 
 use nalgebra::Complex;
-use platoon_plant::channel::{whole_nanoseconds, Link, LinkParams};
+use platoon_plant::channel::{steps_late, whole_nanoseconds, Link, LinkParams};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -90,7 +90,7 @@ impl CaccParams {
     /// The steps the V2V link delays what a follower hears: its latency's, rounded up (a
     /// message is used from the first step it has arrived by).
     pub fn v2v_delay_steps(&self, dt_s: f64) -> u32 {
-        (self.v2v.latency_s / dt_s - 1e-9).ceil().max(0.0) as u32
+        steps_late(self.v2v.latency_s, dt_s)
     }
 }
 

@@ -257,6 +257,13 @@ pub fn whole_nanoseconds(t_s: f64) -> f64 {
     (t_s * 1e9).round() / 1e9
 }
 
+/// The steps of `dt_s` [s] after which a message sent at the start of a step over a link of
+/// `latency_s` [s] has arrived: the latency's, rounded up (a latency a rounding error above
+/// whole steps is those steps).
+pub fn steps_late(latency_s: f64, dt_s: f64) -> u32 {
+    (latency_s / dt_s - 1e-9).ceil().max(0.0) as u32
+}
+
 /// A message that arrived: its content, when it was measured, when it arrived [s].
 #[derive(Debug, Clone, PartialEq)]
 pub struct Delivery<T> {

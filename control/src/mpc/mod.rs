@@ -353,8 +353,7 @@ impl MpcParams {
     pub fn plan_delay_steps(&self, dt_s: f64) -> usize {
         let c = &self.delay_compensation;
         if c.enabled {
-            // A latency a rounding error above a whole number of steps is that number.
-            (c.command_latency_s / dt_s - 1e-9).ceil().max(0.0) as usize
+            platoon_plant::channel::steps_late(c.command_latency_s, dt_s) as usize
         } else {
             0
         }
