@@ -38,6 +38,13 @@ platoon_mpc_node:
           loss_bad: 1.0
       # Seed of the V2V links' draws (a stream per follower); `platoon run` copies `sim.seed` here unless it is given. Range: >= 0.
       v2v_seed: 1
+      v2v_outages:
+        # The followers (1 is the first). Range: each in >= 1.
+        vehicle: []
+        # When each outage begins. Range: each in >= 0 s.
+        start_s: []
+        # When each ends, after it began. Range: each in >= 0 s.
+        end_s: []
     # Prediction horizon N. Range: [2, 200] steps.
     horizon: 5
     # Time constant tau of the model per follower; one value applies to all. Range: non-empty, each in (0, 100] s.

@@ -14,7 +14,7 @@
 //! that plant; `docs/string_stability.md` derives it.
 
 use nalgebra::Complex;
-use platoon_plant::channel::{steps_late, whole_nanoseconds, Link, LinkParams};
+use platoon_plant::channel::{steps_late, whole_nanoseconds, Link, LinkParams, Outages};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -55,7 +55,7 @@ impl Default for AccParams {
 }
 
 /// Ploeg's CACC's parameters.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct CaccParams {
     /// Time gap h of the spacing policy `d0 + h v`, also the law's filter time constant.
@@ -78,11 +78,14 @@ pub struct CaccParams {
     /// Seed of the V2V links' draws (a stream per follower); `platoon run` copies
     /// `sim.seed` here unless it is given.
     pub v2v_seed: u32,
+    /// Followers whose V2V links are down for a while (what they send is lost, and what is
+    /// sent to them); `platoon run` copies `sim.channel.outages` here unless given.
+    pub v2v_outages: Outages,
 }
 
 impl Default for CaccParams {
     fn default() -> Self {
-        Self { time_gap_s: 0.5, standstill_m: 5.0, kp_per_s2: 0.2, kd_per_s: 0.7, v2v: LinkParams::default(), v2v_seed: 1 }
+        Self { time_gap_s: 0.5, standstill_m: 5.0, kp_per_s2: 0.2, kd_per_s: 0.7, v2v: LinkParams::default(), v2v_seed: 1, v2v_outages: Outages::default() }
     }
 }
 
@@ -166,16 +169,19 @@ impl LawCore {
 
     /// What follower `i` hears at `now_s` [s] of the vehicle ahead, which sends `sent_mps2`.
     fn hear(&mut self, i: usize, followers: usize, now_s: f64, sent_mps2: f64) -> f64 {
-        if self.law != Law::Cacc || self.cacc.v2v.is_ideal() {
+        let outages = &self.cacc.v2v_outages;
+        if self.law != Law::Cacc || (self.cacc.v2v.is_ideal() && outages.vehicle.is_empty()) {
             return sent_mps2;
         }
         if self.v2v.len() != followers {
             let (params, seed) = (self.cacc.v2v, u64::from(self.cacc.v2v_seed));
             self.v2v = (0..followers as u64).map(|k| (Link::new(params, seed, k), 0.0)).collect();
         }
-        let (link, heard) = &mut self.v2v[i];
         let now_s = whole_nanoseconds(now_s);
-        link.send(now_s, false, sent_mps2);
+        // Follower i + 1 hears vehicle i (the leader, 0, has no outages).
+        let down = outages.is_out(i as u32 + 1, now_s) || (i > 0 && outages.is_out(i as u32, now_s));
+        let (link, heard) = &mut self.v2v[i];
+        link.send(now_s, down, sent_mps2);
         if let Some(d) = link.deliver_by(now_s).pop() {
             *heard = d.content;
         }
@@ -307,7 +313,7 @@ pub fn peak_gain(law: Law, acc: &AccParams, cacc: &CaccParams, dt_s: f64) -> Opt
 /// it is not even at 10 s. Longer gaps are taken to stay stable, as they do for these laws.
 pub fn critical_time_gap(law: Law, acc: &AccParams, cacc: &CaccParams, dt_s: f64) -> Option<f64> {
     let stable = |h: f64| {
-        let (acc, cacc) = (AccParams { time_gap_s: h, ..*acc }, CaccParams { time_gap_s: h, ..*cacc });
+        let (acc, cacc) = (AccParams { time_gap_s: h, ..*acc }, CaccParams { time_gap_s: h, ..cacc.clone() });
         peak_gain(law, &acc, &cacc, dt_s).map(|(g, _)| g <= 1.0 + STRING_STABLE_TOLERANCE)
     };
     // CACC's filter needs h above dt/2.
@@ -391,7 +397,7 @@ mod tests {
         for (law, cacc) in [(Law::Acc, CaccParams::default()), (Law::Cacc, CaccParams::default()), (Law::Cacc, late(0.1)), (Law::Cacc, late(0.25))] {
             for f in [0.05, 0.2, 0.5] {
                 let analytic = string_gain(law, &AccParams::default(), &cacc, dt, f).unwrap();
-                let measured = simulate(law, cacc, f, dt);
+                let measured = simulate(law, cacc.clone(), f, dt);
                 assert!((measured / analytic - 1.0).abs() < 1e-3, "{law:?} ({} s) at {f} Hz: measured {measured}, analytic {analytic}", cacc.v2v.latency_s);
             }
         }
@@ -403,6 +409,32 @@ mod tests {
         assert!(at_once < 0.11 && (0.55..0.65).contains(&two) && (1.1..1.25).contains(&five), "{at_once} {two} {five}");
         assert!(peak_gain(Law::Cacc, &AccParams::default(), &late(0.2), dt).unwrap().0 > 1.01);
         assert_eq!(string_gain(Law::Mpc, &AccParams::default(), &CaccParams::default(), dt, 0.1), None);
+    }
+
+    #[test]
+    fn a_follower_cut_off_holds_what_it_heard_last_and_the_one_behind_it_too() {
+        // Follower 2's links down from 0.5 s to 1 s: it hears nothing of follower 1, and
+        // follower 3 nothing of it.
+        let outages = Outages { vehicle: vec![2], start_s: vec![0.5], end_s: vec![1.0] };
+        let cacc = CaccParams { v2v_outages: outages, ..Default::default() };
+        let mut core = LawCore::new(Law::Cacc, AccParams::default(), cacc);
+        let limits = Limits { comfort_min_mps2: -100.0, max_mps2: 100.0, emergency_min_mps2: -100.0 };
+        let (mut heard, mut sent) = (Vec::new(), Vec::new());
+        for k in 0..15 {
+            let mut step_heard = [0.0; 3];
+            let out = core.desired(3, 0.1, k as f64 * 0.1, 0.1 * k as f64, limits, |i, ahead| {
+                step_heard[i] = ahead;
+                Sensed { gap_m: 20.0, ahead_speed_mps: 20.0, ahead_desired_mps2: ahead, speed_mps: 20.0, acceleration_mps2: 0.0 }
+            });
+            heard.push(step_heard);
+            sent.push(out);
+        }
+        for k in 0..15 {
+            let cut = (5..10).contains(&k);
+            assert_eq!(heard[k][0], 0.1 * k as f64, "the leader reaches follower 1 at {k}");
+            let (expect_2, expect_3) = if cut { (sent[4][0], sent[4][1]) } else { (sent[k][0], sent[k][1]) };
+            assert_eq!((heard[k][1], heard[k][2]), (expect_2, expect_3), "step {k}");
+        }
     }
 
     #[test]

@@ -136,31 +136,40 @@ impl ChannelParams {
     /// the parameter's key.
     pub fn check(&self) -> Result<(), RangeError> {
         param_schema::check(self)?;
-        let o = &self.outages;
-        let n = o.vehicle.len();
-        for (key, len) in [("start_s", o.start_s.len()), ("end_s", o.end_s.len())] {
+        self.outages.check().map_err(|e| RangeError { key: format!("outages.{}", e.key), ..e })
+    }
+
+    /// Whether vehicle `vehicle`'s links are down at `t_s`.
+    pub fn is_out(&self, vehicle: u32, t_s: f64) -> bool {
+        self.outages.is_out(vehicle, t_s)
+    }
+}
+
+impl Outages {
+    /// Checks that the lists line up and every outage ends after it starts, with the key
+    /// within them.
+    pub fn check(&self) -> Result<(), RangeError> {
+        let n = self.vehicle.len();
+        for (key, len) in [("start_s", self.start_s.len()), ("end_s", self.end_s.len())] {
             if len != n {
-                return Err(RangeError {
-                    key: format!("outages.{key}"),
-                    value: format!("{len} values"),
-                    allowed: format!("one per entry of outages.vehicle ({n})"),
-                });
+                return Err(RangeError { key: key.into(), value: format!("{len} values"), allowed: format!("one per entry of outages.vehicle ({n})") });
             }
         }
-        if let Some(i) = (0..n).find(|&i| o.end_s[i] <= o.start_s[i]) {
+        if let Some(i) = (0..n).find(|&i| self.end_s[i] <= self.start_s[i]) {
             return Err(RangeError {
-                key: format!("outages.end_s[{i}]"),
-                value: o.end_s[i].to_string(),
-                allowed: format!("after start_s[{i}] = {} s", o.start_s[i]),
+                key: format!("end_s[{i}]"),
+                value: self.end_s[i].to_string(),
+                allowed: format!("after start_s[{i}] = {} s", self.start_s[i]),
             });
         }
         Ok(())
     }
 
-    /// Whether vehicle `vehicle`'s links are down at `t_s`.
+    /// Whether vehicle `vehicle`'s links are down at `t_s` (lists that do not line up,
+    /// which [`Outages::check`] refuses, count their common part).
     pub fn is_out(&self, vehicle: u32, t_s: f64) -> bool {
-        let o = &self.outages;
-        (0..o.vehicle.len()).any(|i| o.vehicle[i] == vehicle && (o.start_s[i]..o.end_s[i]).contains(&t_s))
+        let n = self.vehicle.len().min(self.start_s.len()).min(self.end_s.len());
+        (0..n).any(|i| self.vehicle[i] == vehicle && (self.start_s[i]..self.end_s[i]).contains(&t_s))
     }
 }
 

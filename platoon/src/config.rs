@@ -154,7 +154,17 @@ impl RunConfig {
             self.derive(&mut params, MPC_NODE, "delay_compensation.command_latency_s", latency_s)?;
             params.mpc.delay_compensation.command_latency_s = latency_s;
         }
-        if !params.mpc.cacc.v2v.is_ideal() && params.origin_of(MPC_NODE, "cacc.v2v_seed") == "default" {
+        // The outages cut every link of a vehicle, CACC's V2V links too (only outages the
+        // simulator takes: it names its own keys for others).
+        let outages = params.sim.sim.channel.outages.clone();
+        if !outages.vehicle.is_empty() && outages.check().is_ok() && params.origin_of(MPC_NODE, "cacc.v2v_outages.vehicle") == "default" {
+            self.derive(&mut params, MPC_NODE, "cacc.v2v_outages.vehicle", &outages.vehicle)?;
+            self.derive(&mut params, MPC_NODE, "cacc.v2v_outages.start_s", &outages.start_s)?;
+            self.derive(&mut params, MPC_NODE, "cacc.v2v_outages.end_s", &outages.end_s)?;
+            params.mpc.cacc.v2v_outages = outages;
+        }
+        let v2v_used = !params.mpc.cacc.v2v.is_ideal() || !params.mpc.cacc.v2v_outages.vehicle.is_empty();
+        if v2v_used && params.origin_of(MPC_NODE, "cacc.v2v_seed") == "default" {
             let seed = params.sim.sim.seed;
             self.derive(&mut params, MPC_NODE, "cacc.v2v_seed", seed)?;
             params.mpc.cacc.v2v_seed = seed;

@@ -375,6 +375,7 @@ impl MpcParams {
         if self.speed_min_mps >= self.speed_max_mps {
             return Err(below("speed_min_mps", self.speed_min_mps, "speed_max_mps").into());
         }
+        self.cacc.v2v_outages.check().map_err(|e| RangeError { key: format!("cacc.v2v_outages.{}", e.key), ..e })?;
         if self.accel_emergency_mps2 > self.accel_min_mps2 {
             return Err(RangeError {
                 key: "accel_emergency_mps2".into(),
@@ -775,7 +776,7 @@ impl std::fmt::Debug for MpcCore {
 impl MpcCore {
     pub fn new(params: MpcParams) -> Result<Self, MpcError> {
         params.validate()?;
-        let laws = LawCore::new(params.law, params.acc, params.cacc);
+        let laws = LawCore::new(params.law, params.acc, params.cacc.clone());
         Ok(Self { params, prepared: None, laws, planned: Default::default() })
     }
 
