@@ -305,6 +305,11 @@ impl<T> Link<T> {
         Self { params, rng, bad: false, in_flight: Vec::new(), newest_s: f64::NEG_INFINITY, sent: 0, lost: 0, overtaken: 0 }
     }
 
+    /// The messages `links` sent in all, and those they lost.
+    pub fn sent_lost(links: &[Self]) -> (u64, u64) {
+        links.iter().fold((0, 0), |(sent, lost), l| (sent + l.sent, lost + l.lost))
+    }
+
     /// Sends `content`, measured at `now_s`, unless the link is `down` (an outage): lost, or
     /// in flight until `now_s + latency + jitter`.
     pub fn send(&mut self, now_s: f64, down: bool, content: T) {

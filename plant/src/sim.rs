@@ -244,9 +244,14 @@ impl SimCore {
         crate::channel::whole_nanoseconds(self.stamp(step).to_nanos() as f64 * 1e-9)
     }
 
+    /// The header of the current step's messages.
+    fn header(&self) -> Header {
+        Header { stamp: self.stamp(self.step), frame_id: "platoon".into() }
+    }
+
     pub fn state(&self) -> PlatoonState {
         PlatoonState {
-            header: Header { stamp: self.stamp(self.step), frame_id: "platoon".into() },
+            header: self.header(),
             step: self.step,
             vehicles: self
                 .vehicles
@@ -269,15 +274,12 @@ impl SimCore {
         }
     }
 
-    /// The state as the controller has it: of each follower the newest that came over its
-    /// state link, `measured` when it was, `stale` where nothing newer came since the
-    /// previous step. The ground truth ([`SimCore::state`]) where the state links are ideal.
-    pub fn received_state(&self) -> PlatoonState {
-        let mut state = self.state();
-        if !self.params.channel.state_is_ideal() {
-            state.vehicles.clone_from(&self.received);
-        }
-        state
+    /// The state as the controller has it where the state links delay or lose states: of
+    /// each follower the newest that came over its state link, `measured` when it was,
+    /// `stale` where nothing newer came since the previous step. None where they are ideal:
+    /// the controller has the ground truth ([`SimCore::state`]).
+    pub fn received_state(&self) -> Option<PlatoonState> {
+        (!self.params.channel.state_is_ideal()).then(|| PlatoonState { header: self.header(), step: self.step, vehicles: self.received.clone() })
     }
 
     /// Sends every follower's state of the current step on its link and takes in what has
@@ -296,12 +298,12 @@ impl SimCore {
 
     /// States the links carried to the controller so far, and those lost.
     pub fn states_sent_lost(&self) -> (u64, u64) {
-        self.state_links.iter().fold((0, 0), |(sent, lost), l| (sent + l.sent, lost + l.lost))
+        Link::sent_lost(&self.state_links)
     }
 
     /// Reference for steps `step .. step + preview_steps`.
     pub fn reference(&self) -> PlatoonReference {
-        self.scenario.reference(self.step, self.params.preview_steps, Header { stamp: self.stamp(self.step), frame_id: "platoon".into() })
+        self.scenario.reference(self.step, self.params.preview_steps, self.header())
     }
 
     /// The leader now, as the braking rule sees the vehicle ahead of the first follower.
@@ -326,7 +328,7 @@ impl SimCore {
 
     /// Commands sent on the links so far, and those lost (by the loss models or an outage).
     pub fn commands_sent_lost(&self) -> (u64, u64) {
-        self.links.iter().fold((0, 0), |(sent, lost), l| (sent + l.sent, lost + l.lost))
+        Link::sent_lost(&self.links)
     }
 
     /// What each follower executes during the current step, (physics, residual) [m/s]:
@@ -530,7 +532,7 @@ mod tests {
             let v = 10.0 + k as f64 * 0.1;
             sim.apply(&[v], None).unwrap();
             truth.push(sim.state());
-            let seen = &sim.received_state().vehicles[0];
+            let seen = &sim.received_state().expect("a delaying state link").vehicles[0];
             let k = k + 1;
             // Two steps late (steps 1 and 2 still see step 0's, which the controller starts
             // with, stale); the states sent in the outage (steps 8 to 10) never come, so

@@ -606,19 +606,18 @@ fn run_json(o: &Outcome) -> serde_json::Value {
         obj.insert("rosout".into(), rosout.into());
         obj.insert("foreign_messages".into(), serde_json::to_value(&seen.foreign).expect("counts serialize"));
     }
-    for (what, (sent, lost)) in [("commands", sent_lost(o, "commands")), ("states", sent_lost(o, "states"))] {
+    for (what, in_process) in [("commands", o.record.commands_sent_lost), ("states", o.record.states_sent_lost)] {
+        let (sent, lost) = sent_lost(o, what, in_process);
         obj.insert(format!("{what}_sent"), sent.into());
         obj.insert(format!("{what}_lost"), lost.into());
     }
     v
 }
 
-/// The `what` (`commands` or `states`) the simulator's links carried and lost: counted in
-/// one process, from the simulator's `/diagnostics` over DDS.
-fn sent_lost(o: &Outcome, what: &str) -> (u64, u64) {
-    let Some(status) = o.seen.as_ref().and_then(|s| s.sim_status.as_ref()) else {
-        return if what == "commands" { o.record.commands_sent_lost } else { o.record.states_sent_lost };
-    };
+/// The `what` (`commands` or `states`) the simulator's links carried and lost: `in_process`
+/// as one process counted them, from the simulator's `/diagnostics` over DDS.
+fn sent_lost(o: &Outcome, what: &str, in_process: (u64, u64)) -> (u64, u64) {
+    let Some(status) = o.seen.as_ref().and_then(|s| s.sim_status.as_ref()) else { return in_process };
     let count = |key: String| status.values.iter().find(|kv| kv.key == key).and_then(|kv| kv.value.parse().ok()).unwrap_or_default();
     (count(format!("{what}_sent")), count(format!("{what}_lost")))
 }
@@ -683,11 +682,11 @@ fn report(o: &Outcome) {
     if solver.safety_braking > 0 {
         println!("braked by the plant's rule (the command would have closed the gap below its minimum): {} follower-steps", solver.safety_braking);
     }
-    let (sent, lost) = sent_lost(o, "commands");
+    let (sent, lost) = sent_lost(o, "commands", record.commands_sent_lost);
     if lost > 0 {
         println!("commands lost on the links (sim.channel; the follower drove on its last plan, or held its last command): {lost} of {sent}");
     }
-    let (sent, lost) = sent_lost(o, "states");
+    let (sent, lost) = sent_lost(o, "states", record.states_sent_lost);
     if lost > 0 {
         println!("states lost on the links (sim.channel; the controller predicted from the newest it had): {lost} of {sent}");
     }

@@ -116,7 +116,8 @@ pub fn run(mut sim: SimCore, mpc: MpcCore, learner: Option<ResidualLearner>) -> 
     let mut controller = Cores { mpc, learner };
     while !sim.is_finished() {
         let state = sim.state();
-        let (solution, residual) = controller.step(&sim.received_state(), &sim.reference(), &mut record)?;
+        let received = sim.received_state();
+        let (solution, residual) = controller.step(received.as_ref().unwrap_or(&state), &sim.reference(), &mut record)?;
         let applied = arbitrate(&mut arbiter, state.step, 0.0, f64::INFINITY, &solution, residual, &[])?;
         sim.apply_planned(&applied.physics_mps, applied.residual_mps.as_deref(), applied.plan.as_ref())?;
         record.states.push(state);

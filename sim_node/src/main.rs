@@ -46,8 +46,8 @@ async fn publish_step(node: &RosNode, io: &Io, sim: &SimCore) -> anyhow::Result<
     // The reference goes first so a controller holding a state always has its reference.
     node.publish_reliably(&io.reference, "platoon/reference", sim.reference()).await?;
     node.publish_reliably(&io.state, "platoon/state", sim.state()).await?;
-    if let Some(received) = &io.received {
-        node.publish_reliably(received, RECEIVED_STATE, sim.received_state()).await?;
+    if let (Some(publisher), Some(received)) = (&io.received, sim.received_state()) {
+        node.publish_reliably(publisher, RECEIVED_STATE, received).await?;
     }
     Ok(())
 }
