@@ -7,6 +7,15 @@ mod common;
 
 use serde_json::Value;
 
+/// The load tests run one at a time. What RustDDS holds grows with the message rate (see
+/// the memory check below), so a run sharing the two cores with ten other platoons for its
+/// first half only runs faster in its second half and seems to grow.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 fn json(out: &std::process::Output) -> Value {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("bad JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
@@ -14,6 +23,7 @@ fn json(out: &std::process::Output) -> Value {
 
 #[test]
 fn a_100_vehicle_platoon_runs_20000_lockstep_steps_over_dds_without_loss_in_flat_memory() {
+    let _alone = one_at_a_time();
     let args =
         ["run", "--no-record", "--json", "--controller", "perl", "--set", "sim_node.scenario.idm.vehicles=101", "--set", "sim_node.scenario.idm.rows=20006"];
     let run = json(&common::isolated(87, &common::bin("platoon"), &args));
@@ -34,9 +44,9 @@ fn a_100_vehicle_platoon_runs_20000_lockstep_steps_over_dds_without_loss_in_flat
     eprintln!("step time: median {} ms, p99 {} ms, max {} ms", d["step_time_p50_ms"], d["step_time_p99_ms"], d["step_time_max_ms"]);
     // Memory: whatever the start-up and warm-up take (buffers for 21 KB messages), the
     // second half adds little; keeping each step's messages would add over 300 MB. RustDDS
-    // frees a writer's sent samples on a 6 s timer, so what it holds grows with the message
-    // rate for the first seconds: each half of the run is longer than that (20000 steps at
-    // under 1 ms each).
+    // frees a writer's sent samples on a 6 s timer, so it holds the last 6 s of messages:
+    // each half of the run is longer than that here (steps take 0.6-0.7 ms), and nothing
+    // else runs beside it to change the message rate between the halves.
     let memory = run["memory"].as_array().unwrap();
     assert_eq!(memory.len(), 3, "{memory:?}");
     for m in memory {
@@ -48,6 +58,7 @@ fn a_100_vehicle_platoon_runs_20000_lockstep_steps_over_dds_without_loss_in_flat
 
 #[test]
 fn ten_platoons_in_parallel_domains_each_give_the_metrics_of_their_run_alone() {
+    let _alone = one_at_a_time();
     let dir = std::env::temp_dir().join(format!("platoon_load_{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     // One network namespace, ten domains, ten launchers (40 processes) at once.
