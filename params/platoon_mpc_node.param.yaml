@@ -2,7 +2,7 @@
 # node's parameter struct (schema: params/schema/platoon_mpc_node.schema.json); do not edit by hand.
 platoon_mpc_node:
   ros__parameters:
-    # What computes the commands: `mpc` (the paper's centralized MPC; every key below but `acc` and `cacc` is its), or a classic law per follower, `acc` or `cacc` (`platoon_control::laws`). Range: one of mpc, acc, cacc.
+    # What computes the commands: `mpc` (the paper's centralized MPC; every key below but `acc`, `cacc`, `path_cacc` and `consensus` is its), or a classic law per follower, `acc`, `cacc`, `path_cacc` or `consensus` (`platoon_control::laws`). Range: one of mpc, acc, cacc, path_cacc, consensus.
     law: "mpc"
     acc:
       # Time gap h of the spacing policy `d0 + h v`. Range: [0.05, 10] s.
@@ -45,6 +45,30 @@ platoon_mpc_node:
         start_s: []
         # When each ends, after it began. Range: each in >= 0 s.
         end_s: []
+    path_cacc:
+      # Time gap h of the spacing policy `d0 + h v` (the paper's 0.6 s). Range: [0.05, 10] s.
+      time_gap_s: 0.6
+      # Gap d0 at a standstill (the published law counts the vehicle length there). Range: [0, 1000] m.
+      standstill_m: 5.0
+      # kp, from the gap error to the speed command (the paper's 0.45). Range: [0, 100] 1/s.
+      kp_per_s: 0.45
+      # kd, from the gap error's rate to the speed command (the paper's 0.25). Range: [0, 100].
+      kd: 0.25
+    consensus:
+      # Time gap h of the spacing policy `d0 + h v_0`, on the leader's speed. Range: [0, 10] s.
+      time_gap_s: 0.8
+      # Gap d0 at a standstill. Range: [0, 1000] m.
+      standstill_m: 15.0
+      # b per unit mass: the gain on the speed difference to the leader. Range: [0, 100] 1/s.
+      speed_gain_per_s: 1.8
+      # k per unit mass from the first follower to the leader. Range: [0, 100] 1/s^2.
+      first_follower_gain_per_s2: 0.46
+      # k per unit mass from the other followers to the leader. Range: [0, 100] 1/s^2.
+      leader_gain_per_s2: 0.08
+      # k per unit mass from the other followers to their predecessor. Range: [0, 100] 1/s^2.
+      predecessor_gain_per_s2: 0.86
+    # The time constant through which the per-vehicle laws turn a desired acceleration `a` into the speed command `u = v + a tau / dt`; 0: `tau_s`, the MPC's model (a plant that answers faster than the model, as a robot does, takes a shorter one). Range: [0, 100] s.
+    law_tau_s: 0.0
     # Prediction horizon N. Range: [2, 200] steps.
     horizon: 5
     # Time constant tau of the model per follower; one value applies to all. Range: non-empty, each in (0, 100] s.

@@ -35,6 +35,23 @@ platoon_mpc_node:
     speed_max_mps: 1.0
     accel_min_mps2: -5.0
     accel_max_mps2: 5.0
+    # The per-vehicle laws (`--controller acc`, `cacc`, `path_cacc`, `consensus`) on the
+    # ring: the reference's 0.3 m at 0.3 m/s as 0.15 m + 0.5 s, and their speed commands
+    # through the robots' own lag rather than the MPC's tau (with 0.15 s ACC's and the
+    # consensus law's commands overshoot from period to period).
+    law_tau_s: 0.03
+    acc:
+      time_gap_s: 0.5
+      standstill_m: 0.15
+    cacc:
+      time_gap_s: 0.5
+      standstill_m: 0.15
+    path_cacc:
+      time_gap_s: 0.5
+      standstill_m: 0.15
+    consensus:
+      time_gap_s: 0.5
+      standstill_m: 0.15
 residual_learner_node:
   ros__parameters:
     output: residual

@@ -78,3 +78,41 @@ fn a_disturbed_single_robot_is_tracked_better_by_perl_than_physics_and_nn_and_be
 fn a_disturbed_robot_platoon_is_tracked_better_by_perl_than_physics_and_nn_and_best_offset_free_for_every_robot() {
     check_floor(&["params/robots_platoon.yaml"], "params/emulator/ring_3_robots_disturbed.yaml", 3);
 }
+
+/// The per-vehicle laws on the 3-robot ring. With the ring's spacing and the robots' lag
+/// (`params/robots_platoon.yaml`) each tracks the reference closer than the physics MPC
+/// without the braking rule acting. With their car defaults (5 m at a standstill on a
+/// 7.07 m ring) the first robot, left behind by the virtual leader, races round into the
+/// last one: the braking rule keeps it off, taking the last robot to stop at any moment
+/// (its command is decided after the first's; before, with the last robot taken to keep its
+/// deceleration, CACC touched 626 times).
+#[test]
+fn the_per_vehicle_laws_drive_the_robots_ring_without_touching() {
+    let emulator = "params/emulator/ring_3_robots_disturbed.yaml";
+    let (_, physics) = run(&["params/robots_platoon.yaml"], emulator, "physics");
+    let car_defaults: Vec<String> = ["acc", "cacc", "path_cacc", "consensus"]
+        .iter()
+        .flat_map(|law| {
+            let (gap, standstill) = if *law == "acc" {
+                (1.2, 5.0)
+            } else if *law == "consensus" {
+                (0.8, 15.0)
+            } else {
+                (0.5, 5.0)
+            };
+            [format!("platoon_mpc_node.{law}.time_gap_s={gap}"), format!("platoon_mpc_node.{law}.standstill_m={standstill}")]
+        })
+        .chain(["platoon_mpc_node.law_tau_s=0".to_owned()])
+        .collect();
+    let car: Vec<&str> = car_defaults.iter().flat_map(|s| ["--set", s.as_str()]).collect();
+    for law in ["acc", "cacc", "path_cacc", "consensus"] {
+        let (_, ring) = run(&["params/robots_platoon.yaml"], emulator, law);
+        assert_eq!(ring["collisions"], 0, "{law}: {ring}");
+        assert_eq!(ring["safety_braking"], 0, "{law}: {ring}");
+        assert!(ring["cae_p"].as_f64().unwrap() < physics["cae_p"].as_f64().unwrap(), "{law}: {ring}, physics {physics}");
+        let (_, cars) = run_with(&["params/robots_platoon.yaml"], emulator, law, &car);
+        assert_eq!(cars["collisions"], 0, "{law} with car defaults: {cars}");
+        assert!(cars["min_gap_m"].as_f64().unwrap() >= 0.15 - 1e-3, "{law} with car defaults: {cars}");
+        assert!(cars["safety_braking"].as_u64().unwrap() > 100, "{law} with car defaults: {cars}");
+    }
+}

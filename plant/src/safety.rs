@@ -148,6 +148,23 @@ impl Ahead {
     }
 }
 
+/// The vehicle ahead of the first follower, as the rule takes it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Leader {
+    /// It keeps its deceleration (none where it accelerates) until it stops: the leader's
+    /// reference, a vehicle of equation (1).
+    Keeping(VehicleKinematics),
+    /// A robot whose command of this period is not decided yet (the last robot, a lap
+    /// ahead of the first on the ring): it may stop at once, as a Zumo told to stop does.
+    MayStopAtOnce(VehicleKinematics),
+}
+
+impl From<VehicleKinematics> for Leader {
+    fn from(now: VehicleKinematics) -> Self {
+        Leader::Keeping(now)
+    }
+}
+
 /// One follower as the rule sees it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Follower {
@@ -279,9 +296,13 @@ impl SafetyLayer {
     /// The commands [m/s] the plant applies instead of `commands_mps`, as `timing` says they
     /// act (equation (1): at once, for the control period): each kept where it keeps the
     /// gap, else lowered. `leader` is the vehicle ahead of the first follower.
-    pub fn limit(&mut self, commands_mps: &[f64], leader: VehicleKinematics, followers: &[Follower], timing: Timing) -> Vec<f64> {
+    pub fn limit(&mut self, commands_mps: &[f64], leader: impl Into<Leader>, followers: &[Follower], timing: Timing) -> Vec<f64> {
         let mut out = Vec::with_capacity(commands_mps.len());
-        let mut ahead = Ahead::Keeping { now: leader, decel_mps2: leader.acceleration_mps2 };
+        let mut ahead = match leader.into() {
+            Leader::Keeping(now) => Ahead::Keeping { now, decel_mps2: now.acceleration_mps2 },
+            // Standing from now on: the worst its next command can do.
+            Leader::MayStopAtOnce(now) => Ahead::Commanded { now, arriving_mps: 0.0, holding_mps: 0.0 },
+        };
         for (follower, &command) in followers.iter().zip(commands_mps) {
             let plan = self.plan(follower, timing);
             let (error, error_ahead) = follower.errors_mps();

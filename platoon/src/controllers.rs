@@ -34,7 +34,7 @@ const OFFSET_FREE: [(&str, &str, &str); 3] = [(LEARNER_NODE, "estimator", "rls")
 const LAW_RESIDUAL_BOUND: (&str, &str, &str) = (LEARNER_NODE, "residual_bound_mps", "25");
 
 /// Every controller, in the order tables show them.
-pub const CONTROLLERS: [Controller; 9] = [
+pub const CONTROLLERS: [Controller; 11] = [
     Controller { name: "physics", label: "Physics", description: "The MPC with the physics model alone.", nodes: &[MPC_NODE], settings: &[], oracle: false },
     Controller {
         name: "nn",
@@ -101,6 +101,22 @@ pub const CONTROLLERS: [Controller; 9] = [
         description: "Ploeg et al.'s CACC per follower: ACC plus the desired acceleration of the vehicle ahead over V2V (platoon_mpc_node.cacc.*), on offset_free's correction as its low-level controller.",
         nodes: &[MPC_NODE, LEARNER_NODE],
         settings: &[(MPC_NODE, "law", "cacc"), OFFSET_FREE[0], OFFSET_FREE[1], OFFSET_FREE[2], LAW_RESIDUAL_BOUND],
+        oracle: false,
+    },
+    Controller {
+        name: "path_cacc",
+        label: "PATH CACC",
+        description: "PATH's CACC per follower (Milanés and Shladover 2014): a speed command from the gap error and its rate, the speed of the vehicle ahead over V2V (platoon_mpc_node.path_cacc.*), on offset_free's correction as its low-level controller.",
+        nodes: &[MPC_NODE, LEARNER_NODE],
+        settings: &[(MPC_NODE, "law", "path_cacc"), OFFSET_FREE[0], OFFSET_FREE[1], OFFSET_FREE[2], LAW_RESIDUAL_BOUND],
+        oracle: false,
+    },
+    Controller {
+        name: "consensus",
+        label: "Consensus",
+        description: "Santini et al.'s consensus law per follower, as Plexe runs it: towards the leader (its position and speed over V2V) and the vehicle ahead (radar) at once (platoon_mpc_node.consensus.*), on offset_free's correction as its low-level controller.",
+        nodes: &[MPC_NODE, LEARNER_NODE],
+        settings: &[(MPC_NODE, "law", "consensus"), OFFSET_FREE[0], OFFSET_FREE[1], OFFSET_FREE[2], LAW_RESIDUAL_BOUND],
         oracle: false,
     },
 ];

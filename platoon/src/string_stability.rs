@@ -196,7 +196,7 @@ pub fn sweep(config: &RunConfig, controller: &'static Controller, spec: &SweepSp
     for run in runs {
         let (gains, mpc, dt_s) = run?;
         frequencies.push(gains);
-        critical_time_gap_s = critical_time_gap(mpc.law, &mpc.acc, &mpc.cacc, dt_s);
+        critical_time_gap_s = critical_time_gap(&mpc.laws(), mpc.tau_of_laws(), dt_s);
     }
     Ok(Sweep { controller: controller.name, frequencies, critical_time_gap_s })
 }
@@ -244,7 +244,7 @@ fn at_frequency(config: &RunConfig, controller: &Controller, spec: &SweepSpec, f
     let gains: Vec<Option<f64>> = (0..spec.followers).map(|i| (!still(i) && !below_noise[i]).then(|| fits[i].amplitude / ahead(i).amplitude)).collect();
     let max_follower_gain = gains.iter().skip(1).flatten().copied().reduce(f64::max);
     let mpc = &params.mpc;
-    let analytic = string_gain(mpc.law, &mpc.acc, &mpc.cacc, dt, frequency_hz);
+    let analytic = string_gain(&mpc.laws(), mpc.tau_of_laws(), dt, frequency_hz);
     let (amplitudes_mps, standard_errors_mps) = fits.iter().map(|f| (f.amplitude, f.standard_error)).unzip();
     Ok((
         FrequencyGains {

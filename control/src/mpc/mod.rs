@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use qp::Problem;
 
-use crate::laws::{AccParams, CaccParams, Law, LawCore, Limits, Sensed};
+use crate::laws::{AccParams, Beacon, CaccParams, ConsensusParams, Law, LawCore, LawParams, Limits, PathCaccParams, Sensed};
 use param_schema::RangeError;
 use platoon_msgs::{PlatoonCommand, PlatoonReference, PlatoonState};
 use schemars::JsonSchema;
@@ -227,11 +227,19 @@ impl Default for DelayCompensation {
 #[serde(default, deny_unknown_fields)]
 pub struct MpcParams {
     /// What computes the commands: `mpc` (the paper's centralized MPC; every key below but
-    /// `acc` and `cacc` is its), or a classic law per follower, `acc` or `cacc`
-    /// (`platoon_control::laws`).
+    /// `acc`, `cacc`, `path_cacc` and `consensus` is its), or a classic law per follower,
+    /// `acc`, `cacc`, `path_cacc` or `consensus` (`platoon_control::laws`).
     pub law: Law,
     pub acc: AccParams,
+    /// Ploeg's CACC; its `v2v*` keys are the V2V links of every cooperative law.
     pub cacc: CaccParams,
+    pub path_cacc: PathCaccParams,
+    pub consensus: ConsensusParams,
+    /// The time constant through which the per-vehicle laws turn a desired acceleration `a`
+    /// into the speed command `u = v + a tau / dt`; 0: `tau_s`, the MPC's model (a plant
+    /// that answers faster than the model, as a robot does, takes a shorter one).
+    #[schemars(range(min = 0.0, max = 100.0), extend("x-unit" = "s"))]
+    pub law_tau_s: f64,
     /// Prediction horizon N.
     #[schemars(range(min = 2, max = 200), extend("x-unit" = "steps"))]
     pub horizon: usize,
@@ -287,6 +295,9 @@ impl Default for MpcParams {
             law: Law::Mpc,
             acc: AccParams::default(),
             cacc: CaccParams::default(),
+            path_cacc: PathCaccParams::default(),
+            consensus: ConsensusParams::default(),
+            law_tau_s: 0.0,
             horizon: 5,
             tau_s: vec![0.15],
             weights: Weights::default(),
@@ -329,6 +340,20 @@ impl MpcError {
 }
 
 impl MpcParams {
+    /// The time constant [s] the laws command through (`law_tau_s`, or the model's first).
+    pub fn tau_of_laws(&self) -> f64 {
+        if self.law_tau_s > 0.0 {
+            self.law_tau_s
+        } else {
+            self.tau_s[0]
+        }
+    }
+
+    /// The per-vehicle laws' parameters.
+    pub fn laws(&self) -> LawParams {
+        LawParams { law: self.law, acc: self.acc, cacc: self.cacc.clone(), path_cacc: self.path_cacc, consensus: self.consensus }
+    }
+
     /// The acceleration limits as the laws and the emergency braking take them.
     pub fn limits(&self) -> Limits {
         Limits { comfort_min_mps2: self.accel_min_mps2, max_mps2: self.accel_max_mps2, emergency_min_mps2: self.accel_emergency_mps2 }
@@ -469,7 +494,7 @@ impl MpcInput {
     pub fn braking_floor_mps2(&self, params: &MpcParams, i: usize) -> f64 {
         let (ahead_m, ahead_mps) = self.ahead(i);
         let [position_m, speed_mps, acceleration_mps2] = self.state[i];
-        let sensed = Sensed { gap_m: ahead_m - position_m, ahead_speed_mps: ahead_mps, ahead_desired_mps2: 0.0, speed_mps, acceleration_mps2 };
+        let sensed = Sensed { gap_m: ahead_m - position_m, ahead_speed_mps: ahead_mps, position_m, speed_mps, acceleration_mps2 };
         if params.limits().needed_deceleration(&sensed, params.gap_min_m, self.dt_s) > -params.accel_min_mps2 {
             params.accel_emergency_mps2
         } else {
@@ -776,7 +801,7 @@ impl std::fmt::Debug for MpcCore {
 impl MpcCore {
     pub fn new(params: MpcParams) -> Result<Self, MpcError> {
         params.validate()?;
-        let laws = LawCore::new(params.law, params.acc, params.cacc.clone());
+        let laws = LawCore::new(params.laws());
         Ok(Self { params, prepared: None, laws, planned: Default::default() })
     }
 
@@ -1045,18 +1070,18 @@ impl MpcCore {
             });
         }
         self.prepare(vehicles, input.dt_s)?;
-        let tau_s = self.tau_for(vehicles)?;
+        let tau_s = if self.params.law_tau_s > 0.0 { vec![self.params.law_tau_s; vehicles] } else { self.tau_for(vehicles)? };
         let start = Instant::now();
         let (dt, x) = (input.dt_s, &input.state);
         let p = &self.params;
         // The leader's desired acceleration is the acceleration it will have.
-        let leader_desired_mps2 = input.leader_acceleration_mps2[1];
-        let desired = self.laws.desired(vehicles, dt, input.step as f64 * dt, leader_desired_mps2, p.limits(), |i, ahead| {
+        let leader = Beacon { position_m: input.leader_position_m[0], speed_mps: input.leader_speed_mps[0], desired_mps2: input.leader_acceleration_mps2[1] };
+        let desired = self.laws.desired(dt, &tau_s, input.step as f64 * dt, leader, p.limits(), |i| {
             let (position_m, speed_mps) = match i {
-                0 => (input.leader_position_m[0], input.leader_speed_mps[0]),
+                0 => (leader.position_m, leader.speed_mps),
                 _ => (x[i - 1][0], x[i - 1][1]),
             };
-            Sensed { gap_m: position_m - x[i][0], ahead_speed_mps: speed_mps, ahead_desired_mps2: ahead, speed_mps: x[i][1], acceleration_mps2: x[i][2] }
+            Sensed { gap_m: position_m - x[i][0], ahead_speed_mps: speed_mps, position_m: x[i][0], speed_mps: x[i][1], acceleration_mps2: x[i][2] }
         });
         let speed_command_mps: Vec<f64> = desired.iter().zip(x).zip(&tau_s).map(|((a, x), tau)| x[1] + a * tau / dt).collect();
         let solve_time_s = start.elapsed().as_secs_f64();

@@ -3,7 +3,7 @@
 //! reference the robots follow around the ring.
 
 use crate::arbiter::{ResidualParams, TimingMode, TimingParams};
-use crate::safety::{Follower, Lag, SafetyLayer, SafetyParams, Timing};
+use crate::safety::{Follower, Lag, Leader, SafetyLayer, SafetyParams, Timing};
 use crate::scenario::{Road, Scenario, ScenarioError};
 use crate::vehicle::{MotorModel, VehicleKinematics};
 use param_schema::RangeError;
@@ -451,8 +451,10 @@ impl BridgeCore {
             })
             .collect();
         // Around the ring the first robot follows the last; a robot alone follows itself.
+        // The last robot's command of this period is decided after the first's: it may be
+        // a stop, which a Zumo carries out at once.
         let last = followers.last().map_or(VehicleKinematics { position_m: 0.0, speed_mps: 0.0, acceleration_mps2: 0.0 }, |f| f.now);
-        let ahead = VehicleKinematics { position_m: last.position_m + self.lap_m, ..last };
+        let ahead = Leader::MayStopAtOnce(VehicleKinematics { position_m: last.position_m + self.lap_m, ..last });
         let rule = Timing { period_s: timing.period_s, delay_s: timing.link_delay_s };
         let limited = self.safety.limit(&commands, ahead, &followers, rule);
         self.applied_mps = told.iter().zip(commands.iter().zip(limited)).map(|(&c, (&w, l))| if l < w { l } else { c }).collect();
