@@ -157,7 +157,23 @@ where
     Ok(())
 }
 
-fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, panel: &Panel) -> anyhow::Result<()>
+/// How the lines of a figure are stroked.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Strokes {
+    /// Each line one polyline (SVG: the viewer joins its segments).
+    Polylines,
+    /// Each segment on its own (PNG: plotters fills a thick polyline as one polygon, whose
+    /// inner corners shoot far out of the line where it turns sharply, as a chattering
+    /// speed does, and mark the figure outside the axes).
+    Segments,
+}
+
+/// Draws `panel` into `area`; the pixel columns and rows of its axes' box.
+fn draw_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    panel: &Panel,
+    strokes: Strokes,
+) -> anyhow::Result<(std::ops::Range<i32>, std::ops::Range<i32>)>
 where
     DB::ErrorType: 'static,
 {
@@ -198,11 +214,11 @@ where
     for s in &panel.series {
         let style = s.color.stroke_width(2);
         for run in clipped(&s.points, (x0, x1), (y0, y1)) {
-            if s.dashed {
-                chart.draw_series(DashedLineSeries::new(run, DASH.0, DASH.1, style))?;
-            } else {
-                chart.draw_series(LineSeries::new(run, style))?;
-            }
+            match (s.dashed, strokes) {
+                (true, _) => chart.draw_series(DashedLineSeries::new(run, DASH.0, DASH.1, style))?,
+                (false, Strokes::Polylines) => chart.draw_series(LineSeries::new(run, style))?,
+                (false, Strokes::Segments) => chart.draw_series(run.windows(2).map(|w| PathElement::new(w.to_vec(), style)))?,
+            };
         }
         if s.markers {
             let inside = s.points.iter().filter(|(x, y)| (x0..=x1).contains(x) && (y0..=y1).contains(y));
@@ -214,17 +230,17 @@ where
         legend_line(&legend_area, (8, 40, y), color, dashed)?;
         legend_area.draw(&Text::new(label, (48, y - 9), ("sans-serif", 15)))?;
     }
-    Ok(())
+    Ok(chart.plotting_area().get_pixel_range())
 }
 
-fn draw_figure<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, panels: &[Panel]) -> anyhow::Result<()>
+fn draw_figure<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, panels: &[Panel], strokes: Strokes) -> anyhow::Result<()>
 where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE)?;
     let areas = root.split_evenly((panels.len(), 1));
     for (area, panel) in areas.iter().zip(panels) {
-        draw_panel(area, panel)?;
+        draw_panel(area, panel, strokes)?;
     }
     root.present()?;
     Ok(())
@@ -236,8 +252,10 @@ fn write_figure(dir: &Path, name: &str, panels: &[Panel]) -> anyhow::Result<Vec<
     let png = dir.join(format!("{name}.png"));
     let svg = dir.join(format!("{name}.svg"));
     let h = SIZE.1 / 2 * panels.len() as u32;
-    draw_figure(BitMapBackend::new(&png, (SIZE.0, h)).into_drawing_area(), panels).with_context(|| format!("cannot draw {}", png.display()))?;
-    draw_figure(SVGBackend::new(&svg, (SIZE.0, h)).into_drawing_area(), panels).with_context(|| format!("cannot draw {}", svg.display()))?;
+    draw_figure(BitMapBackend::new(&png, (SIZE.0, h)).into_drawing_area(), panels, Strokes::Segments)
+        .with_context(|| format!("cannot draw {}", png.display()))?;
+    draw_figure(SVGBackend::new(&svg, (SIZE.0, h)).into_drawing_area(), panels, Strokes::Polylines)
+        .with_context(|| format!("cannot draw {}", svg.display()))?;
     Ok(vec![png, svg])
 }
 
@@ -511,5 +529,42 @@ mod tests {
         assert_eq!(clipped(&line, (0.0, 6.0), (0.0, 2.0)), vec![line.to_vec()]);
         assert!(clipped(&[(0.0, 5.0), (1.0, 6.0)], (0.0, 1.0), (0.0, 1.0)).is_empty());
         assert_eq!(clipped(&[(0.0, 0.0), (1.0, f64::NAN), (2.0, 0.0), (3.0, 0.0)], (0.0, 3.0), (-1.0, 1.0)), vec![vec![(2.0, 0.0), (3.0, 0.0)]]);
+    }
+
+    /// The pixels of `color` in a PNG of one panel drawn with `strokes` that lie outside its
+    /// axes' box (widened by the line's width) and left of the legend.
+    fn strays(series: Vec<(f64, f64)>, strokes: Strokes) -> usize {
+        register_font();
+        let (w, h) = (SIZE.0, SIZE.1 / 2);
+        let mut buffer = vec![255u8; (w * h * 3) as usize];
+        let panel = Panel {
+            title: String::new(),
+            x_label: "t",
+            y_label: "v",
+            series: vec![Series { label: "vehicle 1".into(), points: series, color: color(0), dashed: false, markers: false }],
+            log_x: false,
+        };
+        let (xs, ys) = {
+            let area = BitMapBackend::with_buffer(&mut buffer, (w, h)).into_drawing_area();
+            let range = draw_panel(&area, &panel, strokes).unwrap();
+            area.present().unwrap();
+            range
+        };
+        let RGBColor(r, g, b) = color(0);
+        (0..h as i32)
+            .flat_map(|y| (0..(w - LEGEND_W) as i32).map(move |x| (x, y)))
+            .filter(|&(x, y)| x < xs.start - 2 || x > xs.end + 2 || y < ys.start - 2 || y > ys.end + 2)
+            .filter(|&(x, y)| buffer[(3 * (y as u32 * w + x as u32)) as usize..][..3] == [r, g, b])
+            .count()
+    }
+
+    #[test]
+    fn a_chattering_line_leaves_no_marks_outside_the_axes() {
+        // A speed jumping between 0 and 0.7 m/s every 80 ms for 240 s, as a robot's under a
+        // law with a car's parameters: a turn of almost 180 degrees at every point.
+        let chatter: Vec<(f64, f64)> = (0..3000).map(|k| (0.08 * k as f64, if k % 2 == 0 { 0.0 } else { 0.7 })).collect();
+        assert_eq!(strays(chatter.clone(), Strokes::Segments), 0);
+        // One thick polyline is what marked the figures.
+        assert!(strays(chatter, Strokes::Polylines) > 100);
     }
 }
