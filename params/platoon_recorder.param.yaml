@@ -4,6 +4,8 @@ platoon_recorder:
   ros__parameters:
     # Bag file to write (its folder is created); empty writes `bags/run_<UTC date>_<time>.mcap`, with `_2`, `_3`, ... added where that name is taken.
     output: ""
+    # What the run is, written into each file's `platoon_run` metadata (`bag plot` titles its figures with it); `platoon run` gives its controller and scenario. Empty: none.
+    title: ""
     # Replace an existing bag at `output`; by default it is refused, as `ros2 bag record` refuses one.
     overwrite: false
     # Topics to record (names resolved in the node's namespace); empty records every topic whose message definition is known.

@@ -186,7 +186,11 @@ print("ok", total)
         .map(|c| (c[1].parse().unwrap(), c[2].to_owned()))
         .collect();
     let has = |t: &str| texts.iter().any(|(_, x)| x == t);
-    assert!(has("gap [m]") && has("speed [m/s]") && has("vehicle 4") && has("desired (dashed)") && has("actual (solid)"), "{texts:?}");
+    assert!(has("gap [m]") && has("speed [m/s]") && has("vehicle 4") && has("desired") && has("actual"), "{texts:?}");
+    // Titled with what the recorder was told was run, not the file's name.
+    let title = platoon_bag::Bag::open(&bag).unwrap().run_title().map(str::to_owned).expect("the run's title in the bag");
+    assert!(title.starts_with("PERL on "), "{title}");
+    assert!(has(&format!("{title}: gap to the vehicle ahead, desired and actual")), "{texts:?}");
     // Tick labels without -0 or needless decimals.
     let ticks: Vec<&str> = texts.iter().map(|(_, t)| t.as_str()).filter(|t| t.parse::<f64>().is_ok()).collect();
     assert!(ticks.len() > 20 && ticks.iter().all(|t| *t != "-0" && !t.ends_with(".0") && !t.starts_with("-0.0")), "{ticks:?}");
@@ -442,6 +446,9 @@ fn replay_learner_on_a_physics_bag_says_it_has_no_residuals() {
     let bag = dir.join("physics.mcap");
     let (ok, _, err) = platoon(&["run", "--in-process", "--set", "sim_node.sim.steps=60", "--record", bag.to_str().unwrap()]);
     assert!(ok, "{err}");
+    // An in-process run's bag says what was run too.
+    let title = platoon_bag::Bag::open(&bag).unwrap().run_title().map(str::to_owned);
+    assert!(title.as_deref().is_some_and(|t| t.starts_with("Physics on ")), "{title:?}");
     let (ok, out, err) = platoon(&["bag", "replay-learner", bag.to_str().unwrap()]);
     assert!(ok, "{err}");
     assert!(out.contains("recorded residual  none: the bag holds no platoon/residual") && !out.contains("NaN"), "{out}");

@@ -247,6 +247,10 @@ impl std::io::Seek for Sized {
     }
 }
 
+/// The MCAP metadata record that says what a run was: its `title` (controller and scenario),
+/// which `platoon bag plot` titles the run's figures with.
+pub const RUN_METADATA: &str = "platoon_run";
+
 /// A bag being written. Messages are counted per topic; `finish` writes the summary.
 pub struct BagWriter {
     path: PathBuf,
@@ -388,6 +392,12 @@ impl BagWriter {
             self.unflushed = 0;
         }
         Ok(())
+    }
+
+    /// Writes the [`RUN_METADATA`] record with `title`.
+    pub fn write_run_title(&mut self, title: &str) -> Result<(), BagError> {
+        let metadata = mcap::records::Metadata { name: RUN_METADATA.to_owned(), metadata: BTreeMap::from([("title".to_owned(), title.to_owned())]) };
+        self.mcap.write_metadata(&metadata).map_err(|e| self.write_err(e))
     }
 
     /// Writes the summary and closes the file.
@@ -574,6 +584,8 @@ pub struct Bag {
     pub path: PathBuf,
     pub channels: Vec<BagChannel>,
     pub messages: Vec<BagMessage>,
+    /// Its metadata records by name, each a map (the last of a name wins).
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
     /// Why it does not read to its end, if it does not: the messages are those before.
     pub finding: Option<Finding>,
 }
@@ -589,7 +601,20 @@ impl Bag {
         let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
         let stream = mcap::MessageStream::new_with_options(&bytes, options).map_err(|e| err(format!("not an MCAP file: {e}")))?;
         let closed = bytes.len() >= 2 * mcap::MAGIC.len() && bytes.ends_with(mcap::MAGIC);
-        let mut bag = Bag { path: path.to_owned(), channels: Vec::new(), messages: Vec::new(), finding: None };
+        // Metadata records lie between chunks: a pass over the records, up to the first
+        // unreadable one.
+        let metadata = mcap::read::LinearReader::new_with_options(&bytes, options)
+            .map(|records| {
+                records
+                    .map_while(Result::ok)
+                    .filter_map(|r| match r {
+                        mcap::records::Record::Metadata(m) => Some((m.name, m.metadata)),
+                        _ => None,
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        let mut bag = Bag { path: path.to_owned(), channels: Vec::new(), messages: Vec::new(), metadata, finding: None };
         let mut index: BTreeMap<u16, usize> = BTreeMap::new();
         for m in stream {
             let m = match m {
@@ -627,6 +652,11 @@ impl Bag {
             bag.finding = Some(Finding::Unfinished(format!("no footer after {} messages: a recording not closed", bag.messages.len())));
         }
         Ok(bag)
+    }
+
+    /// What the run recorded is, where the bag says ([`RUN_METADATA`]).
+    pub fn run_title(&self) -> Option<&str> {
+        self.metadata.get(RUN_METADATA)?.get("title").map(String::as_str)
     }
 
     /// The channel index of `topic`.

@@ -15,6 +15,9 @@ pub struct RecorderParams {
     /// Bag file to write (its folder is created); empty writes
     /// `bags/run_<UTC date>_<time>.mcap`, with `_2`, `_3`, ... added where that name is taken.
     pub output: String,
+    /// What the run is, written into each file's `platoon_run` metadata (`bag plot` titles
+    /// its figures with it); `platoon run` gives its controller and scenario. Empty: none.
+    pub title: String,
     /// Replace an existing bag at `output`; by default it is refused, as `ros2 bag record`
     /// refuses one.
     pub overwrite: bool,
@@ -75,6 +78,7 @@ impl Default for RecorderParams {
     fn default() -> Self {
         Self {
             output: String::new(),
+            title: String::new(),
             overwrite: false,
             topics: Vec::new(),
             topic_regex: String::new(),
@@ -138,7 +142,7 @@ impl RecorderParams {
                     message: format!("cannot create the bag: cannot create its folder {}: {e}", dir.display()),
                 })?;
             }
-            SplitWriter::create(&path, self.writer_options(), self.split()).map(|bag| (path, bag))
+            SplitWriter::create(&path, self.writer_options(), self.split(), &self.title).map(|bag| (path, bag))
         };
         if !self.output.is_empty() {
             return create(PathBuf::from(&self.output));
@@ -195,6 +199,8 @@ pub struct SplitWriter {
     base: PathBuf,
     options: WriterOptions,
     split: Option<Split>,
+    /// The run's title, written into every file (empty: none).
+    title: String,
     current: BagWriter,
     /// Log time of the current file's first message [ns].
     first_ns: Option<u64>,
@@ -209,11 +215,20 @@ impl SplitWriter {
         base.with_file_name(format!("{stem}_{n}.mcap"))
     }
 
-    /// Creates the first file: `base` itself, or its part 0 when splitting.
-    pub fn create(base: &Path, options: WriterOptions, split: Option<Split>) -> Result<Self, BagError> {
+    /// Creates the first file: `base` itself, or its part 0 when splitting; each file says
+    /// it records `title` (empty: nothing).
+    pub fn create(base: &Path, options: WriterOptions, split: Option<Split>, title: &str) -> Result<Self, BagError> {
         let first = if split.is_some() { Self::part_path(base, 0) } else { base.to_owned() };
-        let current = BagWriter::create(&first, options)?;
-        Ok(Self { base: base.to_owned(), options, split, current, first_ns: None, done: Vec::new() })
+        let current = Self::file(&first, options, title)?;
+        Ok(Self { base: base.to_owned(), options, split, title: title.to_owned(), current, first_ns: None, done: Vec::new() })
+    }
+
+    fn file(path: &Path, options: WriterOptions, title: &str) -> Result<BagWriter, BagError> {
+        let mut bag = BagWriter::create(path, options)?;
+        if !title.is_empty() {
+            bag.write_run_title(title)?;
+        }
+        Ok(bag)
     }
 
     /// The file being written.
@@ -228,7 +243,7 @@ impl SplitWriter {
             let too_long = split.max_duration_ns.zip(self.first_ns).is_some_and(|(max, first)| log_time_ns.saturating_sub(first) >= max);
             let too_big = split.max_size_bytes.is_some_and(|max| self.current.size_bytes() >= max);
             if too_long || too_big {
-                let next = BagWriter::create(&Self::part_path(&self.base, self.done.len() + 1), self.options)?;
+                let next = Self::file(&Self::part_path(&self.base, self.done.len() + 1), self.options, &self.title)?;
                 let full = std::mem::replace(&mut self.current, next);
                 self.done.push(full.path().to_owned());
                 full.finish()?;
@@ -291,16 +306,20 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         // By log time: 25 s of messages in files of 10 s hold 100, 100 and 50 of them.
         let by_time = RecorderParams { max_bag_duration_s: 10.0, compression: Compression::Lz4, ..Default::default() };
-        let mut w = SplitWriter::create(&dir.join("t.mcap"), by_time.writer_options(), by_time.split()).unwrap();
+        let mut w = SplitWriter::create(&dir.join("t.mcap"), by_time.writer_options(), by_time.split(), "CACC on a test").unwrap();
         clocks(&mut w, 0, 250);
         let files = w.finish().unwrap();
         assert_eq!(files, (0..3).map(|n| dir.join(format!("t_{n}.mcap"))).collect::<Vec<_>>());
         let counts: Vec<u64> = files.iter().map(|f| crate::info(f).unwrap().messages).collect();
         assert_eq!(counts, [100, 100, 50]);
+        // Every file says what it records.
+        for f in &files {
+            assert_eq!(crate::Bag::open(f).unwrap().run_title(), Some("CACC on a test"), "{}", f.display());
+        }
         assert_eq!(crate::info(&files[0]).unwrap().compression, ["lz4"]);
         // By size: with chunks of 1 KiB written as they fill, files of at least 4 KiB.
         let by_size = RecorderParams { max_bag_size_bytes: 4096, chunk_size_bytes: 1024, compression: Compression::None, ..Default::default() };
-        let mut w = SplitWriter::create(&dir.join("s.mcap"), by_size.writer_options(), by_size.split()).unwrap();
+        let mut w = SplitWriter::create(&dir.join("s.mcap"), by_size.writer_options(), by_size.split(), "").unwrap();
         clocks(&mut w, 0, 2000);
         let files = w.finish().unwrap();
         assert!(files.len() > 3, "{files:?}");
@@ -309,9 +328,10 @@ mod tests {
         assert!(infos[..infos.len() - 1].iter().all(|i| i.size_bytes >= 4096), "a file is closed only once full");
         assert_eq!(infos[0].compression, ["none"]);
         // One file without limits, under the name given.
-        let mut w = SplitWriter::create(&dir.join("one.mcap"), WriterOptions::default(), RecorderParams::default().split()).unwrap();
+        let mut w = SplitWriter::create(&dir.join("one.mcap"), WriterOptions::default(), RecorderParams::default().split(), "").unwrap();
         clocks(&mut w, 0, 10);
         assert_eq!(w.finish().unwrap(), [dir.join("one.mcap")]);
+        assert_eq!(crate::Bag::open(&dir.join("one.mcap")).unwrap().run_title(), None);
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -28,6 +28,8 @@ pub struct RecordedRun {
     /// States left out of the record because their step's reference is not in the bag (a
     /// recording stopped between the two, or a reference lost).
     pub unreferenced_states: usize,
+    /// What was run, as the bag says (`platoon run` writes its controller and scenario).
+    pub title: Option<String>,
 }
 
 /// The one topic of type `M` in `bag` (a bag of several platoons must be split first).
@@ -59,7 +61,7 @@ impl RecordedRun {
             bail!("{}: no state has its step's reference in the bag (step {} the first)", bag.path.display(), unreferenced[0].step);
         }
         let record = RunRecord::from_messages(states, commands, residuals, statuses);
-        Ok(Self { record, scenario, residual_by_step, command_by_step, unreferenced_states: unreferenced.len() })
+        Ok(Self { record, scenario, residual_by_step, command_by_step, unreferenced_states: unreferenced.len(), title: bag.run_title().map(str::to_owned) })
     }
 }
 

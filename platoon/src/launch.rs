@@ -627,6 +627,8 @@ pub struct Recording {
     pub path: PathBuf,
     /// Replace a bag that exists; by default the recorder refuses it.
     pub overwrite: bool,
+    /// What the run is, for the bag's metadata ([`platoon_bag::RUN_METADATA`]).
+    pub title: String,
 }
 
 /// How often a run is started before a held start ([`StartHeld`]) ends it.
@@ -712,7 +714,7 @@ pub async fn run_dds(
         (j.child, j.participant)
     };
     let mut recorder = match recording {
-        Some(Recording { path, overwrite }) => {
+        Some(Recording { path, overwrite, title }) => {
             let mut args = node_args(RECORDER_NODE, config);
             // The simulator is the clock: log times are simulation times.
             let sim_time = *plant == Plant::Sim;
@@ -728,6 +730,8 @@ pub async fn run_dds(
                 format!("topic_regex:={}", serde_json::to_string(&own)?),
                 "-p".to_owned(),
                 format!("overwrite:={overwrite}"),
+                "-p".to_owned(),
+                format!("title:={}", serde_json::to_string(title)?),
                 // Best effort, so that a recorder killed or stalled cannot hold the run's
                 // writers back: the first step waits until it has that step's messages
                 // ([`FirstStep`]; under DDS Security it loses what comes before it has the

@@ -1357,7 +1357,7 @@ fn bag_paths(args: &RunArgs, controllers: &[&'static Controller]) -> anyhow::Res
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty() && !d.exists()) {
             std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
         }
-        bags.push(Some(platoon::launch::Recording { path, overwrite: args.overwrite }));
+        bags.push(Some(platoon::launch::Recording { path, overwrite: args.overwrite, title: String::new() }));
     }
     Ok(bags)
 }
@@ -1387,7 +1387,7 @@ fn reserve_default_bags(controllers: &[&'static Controller]) -> anyhow::Result<V
         for c in controllers {
             let path = std::path::PathBuf::from(if controllers.len() == 1 { format!("{stem}.mcap") } else { format!("{stem}_{}.mcap", c.name) });
             match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
-                Ok(_) => bags.push(Some(platoon::launch::Recording { path, overwrite: true })),
+                Ok(_) => bags.push(Some(platoon::launch::Recording { path, overwrite: true, title: String::new() })),
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
                     // Taken: give back what this name reserved, and try the next.
                     bags.iter().flatten().for_each(|b: &platoon::launch::Recording| drop(std::fs::remove_file(&b.path)));
@@ -1404,6 +1404,8 @@ fn reserve_default_bags(controllers: &[&'static Controller]) -> anyhow::Result<V
 /// Runs one prepared run, in this process or as ROS 2 nodes.
 fn execute(args: &RunArgs, run: Prepared, rt: Option<&tokio::runtime::Runtime>) -> anyhow::Result<Outcome> {
     let Prepared { controller, config, params, sim, scenario, steps, plant, bag } = run;
+    // The bag says what was run, and its figures are titled so.
+    let bag = bag.map(|b| platoon::launch::Recording { title: format!("{} on {}", controller.label, scenario.source), ..b });
     let learner = if controller.learns() { Some(params.learner()?) } else { None };
     let started = Instant::now();
     let (record, seen) = match (sim, &plant, rt) {
@@ -1445,7 +1447,7 @@ fn execute(args: &RunArgs, run: Prepared, rt: Option<&tokio::runtime::Runtime>) 
     let metrics = metrics::evaluate(&record.states, &scenario, window);
     // An in-process run writes its bag now; a failure is reported after the metrics.
     let bag = match (&seen, bag) {
-        (None, Some(b)) => match platoon::run_bag::write(&b.path, b.overwrite, &record, &scenario, params.mpc.reference_len()) {
+        (None, Some(b)) => match platoon::run_bag::write(&b, &record, &scenario, params.mpc.reference_len()) {
             Ok(_) => Some(b.path),
             Err(e) => {
                 eprintln!("error: {e}");

@@ -2,7 +2,8 @@
 //! desired and actual gap to the vehicle ahead and speed of every follower (Fig. 6, with
 //! the gap in place of the positions, which lie on top of each other at this scale), their
 //! position and speed errors over time, and for a learning run the residual and the
-//! learner's losses (Figs. 9-12); for several bags one figure comparing them. Each panel
+//! learner's losses (Figs. 9-12); for several bags one figure comparing them. Figures are
+//! titled with what the bag says was run (controller and scenario). Each panel
 //! has its legend beside the data, lines are clipped to the panel's axes, and tick labels
 //! carry only the decimals their spacing needs.
 
@@ -42,8 +43,10 @@ struct Panel {
     log_x: bool,
 }
 
+/// The colour of line `i`: twenty distinct ones, the ten of matplotlib's `tab10` and then
+/// their light shades, so that neighbours in a platoon never share or resemble one.
 fn color(i: usize) -> RGBColor {
-    const COLORS: [RGBColor; 8] = [
+    const COLORS: [RGBColor; 20] = [
         RGBColor(31, 119, 180),
         RGBColor(255, 127, 14),
         RGBColor(44, 160, 44),
@@ -52,8 +55,49 @@ fn color(i: usize) -> RGBColor {
         RGBColor(140, 86, 75),
         RGBColor(227, 119, 194),
         RGBColor(127, 127, 127),
+        RGBColor(188, 189, 34),
+        RGBColor(23, 190, 207),
+        RGBColor(174, 199, 232),
+        RGBColor(255, 187, 120),
+        RGBColor(152, 223, 138),
+        RGBColor(255, 152, 150),
+        RGBColor(197, 176, 213),
+        RGBColor(196, 156, 148),
+        RGBColor(247, 182, 210),
+        RGBColor(199, 199, 199),
+        RGBColor(219, 219, 141),
+        RGBColor(158, 218, 229),
     ];
     COLORS[i % COLORS.len()]
+}
+
+/// Where a legend of `entries` goes in a panel `height_px` high, beside the data: the
+/// left end of each entry's line [px from the legend's corner], the font size and the
+/// column width [px]. One column of 24 px rows while they fit, then columns of denser rows
+/// side by side.
+fn legend_layout(entries: usize, height_px: u32) -> (Vec<(i32, i32)>, u32, usize) {
+    let usable = height_px.saturating_sub(60) as usize;
+    let (row, font, columns) = if entries * 24 <= usable {
+        (24, 15, 1)
+    } else {
+        let per_column = (usable / 16).max(1);
+        (16, 12, entries.div_ceil(per_column))
+    };
+    let rows = entries.div_ceil(columns).max(1);
+    let width = LEGEND_W as usize / columns;
+    let at = (0..entries).map(|j| ((8 + width * (j / rows)) as i32, (48 + row * (j % rows)) as i32)).collect();
+    (at, font, width)
+}
+
+/// `label` cut to what `width_px` holds in a `font` px font (about 0.6 em a character),
+/// an ellipsis where it was cut.
+fn fitted(label: &str, width_px: usize, font: u32) -> String {
+    let fits = (width_px as f64 / (0.6 * f64::from(font))) as usize;
+    if label.chars().count() <= fits {
+        label.to_owned()
+    } else {
+        label.chars().take(fits.saturating_sub(1)).chain(['…']).collect()
+    }
 }
 
 fn bounds(values: impl Iterator<Item = f64>) -> (f64, f64) {
@@ -124,7 +168,7 @@ fn clipped(points: &[(f64, f64)], (x0, x1): (f64, f64), (y0, y1): (f64, f64)) ->
 }
 
 /// The legend's entries: each label once, in its colour; where a panel mixes dashed and
-/// solid lines, one entry per style in grey.
+/// solid lines, a grey key of each style: desired (dashed) and actual (solid).
 fn legend_entries(panel: &Panel) -> Vec<(String, RGBColor, bool)> {
     let mut entries: Vec<(String, RGBColor, bool)> = Vec::new();
     for s in &panel.series {
@@ -134,7 +178,7 @@ fn legend_entries(panel: &Panel) -> Vec<(String, RGBColor, bool)> {
     }
     if panel.series.iter().any(|s| s.dashed) && panel.series.iter().any(|s| !s.dashed) {
         let grey = RGBColor(90, 90, 90);
-        entries.extend([("desired (dashed)".to_owned(), grey, true), ("actual (solid)".to_owned(), grey, false)]);
+        entries.extend([("desired".to_owned(), grey, true), ("actual".to_owned(), grey, false)]);
     }
     entries
 }
@@ -181,8 +225,10 @@ where
     let points = || panel.series.iter().flat_map(|s| s.points.iter());
     let (x0, x1) = bounds(points().map(|p| p.0));
     let (y0, y1) = bounds(points().map(|p| p.1));
+    // A long title in a smaller font, so that it fits above the axes.
+    let caption_px = (22 * 80 / panel.title.chars().count().max(80)).max(11) as u32;
     let mut chart = ChartBuilder::on(&data_area)
-        .caption(&panel.title, ("sans-serif", 22))
+        .caption(&panel.title, ("sans-serif", caption_px))
         .margin(12)
         .x_label_area_size(48)
         .y_label_area_size(72)
@@ -225,10 +271,13 @@ where
             chart.draw_series(inside.map(|&p| Circle::new(p, 4, s.color.stroke_width(2))))?;
         }
     }
-    for (j, (label, color, dashed)) in legend_entries(panel).into_iter().enumerate() {
-        let y = 48 + 24 * j as i32;
-        legend_line(&legend_area, (8, 40, y), color, dashed)?;
-        legend_area.draw(&Text::new(label, (48, y - 9), ("sans-serif", 15)))?;
+    let entries = legend_entries(panel);
+    let (at, font, width) = legend_layout(entries.len(), legend_area.dim_in_pixel().1);
+    let line_px = 2 * font as i32 + 2;
+    let text_px = width.saturating_sub(line_px as usize + 16);
+    for ((label, color, dashed), (x, y)) in entries.into_iter().zip(at) {
+        legend_line(&legend_area, (x, x + line_px, y), color, dashed)?;
+        legend_area.draw(&Text::new(fitted(&label, text_px, font), (x + line_px + 8, y - font as i32 * 3 / 5), ("sans-serif", font)))?;
     }
     Ok(chart.plotting_area().get_pixel_range())
 }
@@ -495,10 +544,12 @@ pub fn plot(runs: &[(String, RecordedRun)], dir: &Path) -> anyhow::Result<Vec<Pa
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut files = Vec::new();
     for (name, run) in runs {
-        files.extend(write_figure(dir, &format!("{name}_trajectories"), &trajectories(run, name))?);
-        files.extend(write_figure(dir, &format!("{name}_errors"), &errors(run, name))?);
+        // Titled with what the bag says was run, else the file's name.
+        let title = run.title.as_deref().unwrap_or(name);
+        files.extend(write_figure(dir, &format!("{name}_trajectories"), &trajectories(run, title))?);
+        files.extend(write_figure(dir, &format!("{name}_errors"), &errors(run, title))?);
         if !run.residual_by_step.is_empty() {
-            files.extend(write_figure(dir, &format!("{name}_learner"), &learner(run, name))?);
+            files.extend(write_figure(dir, &format!("{name}_learner"), &learner(run, title))?);
         }
     }
     if runs.len() > 1 {
@@ -556,6 +607,36 @@ mod tests {
             .filter(|&(x, y)| x < xs.start - 2 || x > xs.end + 2 || y < ys.start - 2 || y > ys.end + 2)
             .filter(|&(x, y)| buffer[(3 * (y as u32 * w + x as u32)) as usize..][..3] == [r, g, b])
             .count()
+    }
+
+    #[test]
+    fn the_legend_of_twenty_followers_fits_beside_its_panel_in_colours_neighbours_do_not_share() {
+        for i in 0..19 {
+            assert_ne!(color(i), color(i + 1));
+        }
+        let distinct: std::collections::BTreeSet<_> = (0..20)
+            .map(|i| {
+                let RGBColor(r, g, b) = color(i);
+                (r, g, b)
+            })
+            .collect();
+        assert_eq!(distinct.len(), 20);
+        // 20 followers and the dashed/solid keys, in a half-height panel of a figure.
+        for entries in [3, 14, 22, 40] {
+            let height = SIZE.1 / 2;
+            let (at, font, column) = legend_layout(entries, height);
+            assert_eq!(at.len(), entries);
+            // "vehicle 20", and any name cut to its column.
+            let (row, width) = (font as i32 + 4, 2 * font as i32 + 10 + 10 * font as i32 * 6 / 10);
+            let long = fitted(&"a bag of a very long name".repeat(4), column - (2 * font as usize + 18), font);
+            assert!(long.ends_with('…') && long.chars().count() as f64 * 0.6 * f64::from(font) <= (column - (2 * font as usize + 18)) as f64, "{long}");
+            for (j, &(x, y)) in at.iter().enumerate() {
+                assert!(x >= 0 && x + width <= LEGEND_W as i32 && y + row <= height as i32, "{entries} entries: entry {j} at ({x}, {y})");
+                for &(x2, y2) in &at[..j] {
+                    assert!((x - x2).abs() >= width || (y - y2).abs() >= row, "{entries} entries: entry {j} overprints");
+                }
+            }
+        }
     }
 
     #[test]

@@ -2,20 +2,23 @@
 //! eval`, `bag plot` and `bag replay-learner` work on the fast, deterministic runs too.
 
 use std::collections::BTreeMap;
-use std::path::Path;
 
 use node_runtime::TopicKind;
 use platoon_bag::{BagError, BagWriter, RecordedQos};
 use platoon_msgs::{PlatoonReference, ResidualCorrection};
 use platoon_plant::scenario::Scenario;
 
+use crate::launch::Recording;
 use crate::pipeline::RunRecord;
 
 /// Writes `record` (measured against `scenario`, each reference with `preview_steps` rows)
-/// to `path` (an existing file only with `overwrite`), in step order, logged at the states'
-/// stamps; returns the counts per topic.
-pub fn write(path: &Path, overwrite: bool, record: &RunRecord, scenario: &Scenario, preview_steps: usize) -> Result<BTreeMap<String, u64>, BagError> {
-    let mut bag = BagWriter::create(path, platoon_bag::WriterOptions { overwrite, ..Default::default() })?;
+/// to `to` (an existing file only with its `overwrite`), in step order, logged at the states'
+/// stamps, with its title; returns the counts per topic.
+pub fn write(to: &Recording, record: &RunRecord, scenario: &Scenario, preview_steps: usize) -> Result<BTreeMap<String, u64>, BagError> {
+    let mut bag = BagWriter::create(&to.path, platoon_bag::WriterOptions { overwrite: to.overwrite, ..Default::default() })?;
+    if !to.title.is_empty() {
+        bag.write_run_title(&to.title)?;
+    }
     let data = RecordedQos::of(&TopicKind::Data.qos());
     let latched = RecordedQos::of(&TopicKind::Latched.qos());
     let mut retrains = record.retrains.iter().peekable();
