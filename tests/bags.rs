@@ -170,7 +170,7 @@ print("ok", total)
     let figs = dir.join("figs");
     let (ok, text, err) = platoon(&["bag", "plot", bag.to_str().unwrap(), "--out", figs.to_str().unwrap()]);
     assert!(ok, "{err}");
-    for kind in ["trajectories", "errors", "learner"] {
+    for kind in ["trajectories", "errors", "spacing", "learner"] {
         let png = std::fs::read(figs.join(format!("run_{kind}.png"))).unwrap();
         assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "{kind}");
         assert!(png.len() > 20_000, "{kind}: a drawn figure, not an empty canvas");

@@ -87,3 +87,10 @@ fn slurm(dir: &Path, domain: u16, script: &str) -> std::process::Output {
     std::fs::write(dir.join("tune.sbatch"), script).unwrap();
     run(dir, domain, &all)
 }
+
+/// `docs/figures` holds what `scripts/figures` draws from fresh runs, byte for byte.
+#[test]
+fn the_figures_in_docs_are_a_fresh_runs() {
+    let out = std::process::Command::new(common::repo().join("scripts/figures")).arg("--check").output().unwrap();
+    assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+}

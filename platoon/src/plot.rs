@@ -1,7 +1,8 @@
 //! `platoon bag plot`: the paper's figures from recorded runs, as PNG and SVG. Per bag:
 //! desired and actual gap to the vehicle ahead and speed of every follower (Fig. 6, with
 //! the gap in place of the positions, which lie on top of each other at this scale), their
-//! position and speed errors over time, and for a learning run the residual and the
+//! position and speed errors over time, the leader's speed over each follower's spacing
+//! error (as the string-stability literature draws a manoeuvre), and for a learning run the residual and the
 //! learner's losses (Figs. 9-12); for several bags one figure comparing them. Figures are
 //! titled with what the bag says was run (controller and scenario). Each panel
 //! has its legend beside the data, lines are clipped to the panel's axes, and tick labels
@@ -400,6 +401,34 @@ fn trajectories(run: &RecordedRun, name: &str) -> Vec<Panel> {
         .collect()
 }
 
+/// The string-stability view: the leader's speed, and each follower's spacing error (its
+/// gap less the reference's gap), which grows along a string-unstable platoon.
+fn spacing(run: &RecordedRun, name: &str) -> Vec<Panel> {
+    let s = &run.scenario;
+    let leader = run.record.states.iter().map(|state| (state.step as f64 * s.dt_s, s.leader.speed_mps[state.step as usize])).collect();
+    let errors = gaps(run)
+        .into_iter()
+        .enumerate()
+        .map(|(i, (desired, actual))| Series {
+            label: format!("vehicle {}", i + 1),
+            points: actual.iter().zip(&desired).map(|(&(t, a), &(_, d))| (t, a - d)).collect(),
+            color: color(i),
+            dashed: false,
+            markers: false,
+        })
+        .collect();
+    vec![
+        Panel {
+            title: format!("{name}: the leader's speed"),
+            x_label: "time [s]",
+            y_label: "speed [m/s]",
+            series: vec![Series { label: "leader".to_owned(), points: leader, color: RGBColor(0, 0, 0), dashed: false, markers: false }],
+            log_x: false,
+        },
+        Panel { title: format!("{name}: spacing error, gap - reference gap"), x_label: "time [s]", y_label: "spacing error [m]", series: errors, log_x: false },
+    ]
+}
+
 fn errors(run: &RecordedRun, name: &str) -> Vec<Panel> {
     position_and_speed(run)
         .into_iter()
@@ -548,6 +577,7 @@ pub fn plot(runs: &[(String, RecordedRun)], dir: &Path) -> anyhow::Result<Vec<Pa
         let title = run.title.as_deref().unwrap_or(name);
         files.extend(write_figure(dir, &format!("{name}_trajectories"), &trajectories(run, title))?);
         files.extend(write_figure(dir, &format!("{name}_errors"), &errors(run, title))?);
+        files.extend(write_figure(dir, &format!("{name}_spacing"), &spacing(run, title))?);
         if !run.residual_by_step.is_empty() {
             files.extend(write_figure(dir, &format!("{name}_learner"), &learner(run, title))?);
         }
