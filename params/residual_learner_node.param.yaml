@@ -68,3 +68,10 @@ residual_learner_node:
       quadratic: 0.0
       # c0 [m/s].
       offset_mps: 0.0
+      per_vehicle:
+        # c1 per follower.
+        gain: []
+        # c2 per follower. Unit: 1/(m/s).
+        quadratic: []
+        # c0 per follower. Unit: m/s.
+        offset_mps: []

@@ -94,6 +94,17 @@ sim_node:
         offset_mps: -3.0
         # Standard deviation of the additive noise n. Range: [0, 100] m/s.
         noise_std_mps: 1.0
+        per_vehicle:
+          # `none`, `affine` or `quadratic` per follower. Range: each in one of none, affine, quadratic.
+          kind: []
+          # c1 per follower.
+          affine_gain: []
+          # c2 per follower. Unit: 1/(m/s).
+          quadratic_coefficient: []
+          # c0 per follower. Unit: m/s.
+          offset_mps: []
+          # The noise's standard deviation per follower. Range: each in [0, 100] m/s.
+          noise_std_mps: []
       motor:
         # Speed per unit of motor command, in the paper's units (615.4); the robot bridge reads it in mm/s per unit duty. Range: [1e-9, 1e6].
         alpha: 615.4

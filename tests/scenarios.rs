@@ -121,3 +121,47 @@ fn a_leaders_csv_drives_the_platoon_sampled_at_the_step_with_the_followers_from_
     assert!(err.contains("scenario.manoeuvre.speed_column = Speed1") && err.contains("Time,Speed_1,Speed_2,Speed_3,Speed_4,Speed_5"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A heterogeneous platoon from parameters alone: each follower's actuator off by its own
+/// offset. The oracle is handed each follower's map (the launcher derives
+/// `oracle.per_vehicle.*` from the simulator's), and its correction cancels every offset:
+/// the run is the physics MPC's on exact actuators, to rounding (one map for the platoon
+/// would leave each follower off by its offset's difference to it), while the physics MPC
+/// itself drifts off.
+#[test]
+fn a_heterogeneous_platoon_gives_each_follower_its_actuator_and_the_oracle_each_its_map() {
+    let run = |controller: &str, sets: &[&str]| -> serde_json::Value {
+        let mut args = vec!["run", "--in-process", "--no-record", "--json", "--controller", controller];
+        for s in sets {
+            args.extend(["--set", s]);
+        }
+        let out = std::process::Command::new(common::bin("platoon")).args(&args).output().unwrap();
+        assert!(out.status.success(), "{controller} {sets:?}: {}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let offsets = [
+        "sim_node.sim.error_model.kind=affine",
+        "sim_node.sim.error_model.affine_gain=1.0",
+        "sim_node.sim.error_model.noise_std_mps=0.0",
+        "sim_node.sim.error_model.per_vehicle.offset_mps=[-4.0, -2.0, 2.0, 4.0]",
+    ];
+    let exact = run("physics", &["sim_node.sim.error_model.kind=none"]);
+    let oracle = run("oracle", &offsets);
+    let physics = run("physics", &offsets);
+    for (o, e) in oracle["per_vehicle"].as_array().unwrap().iter().zip(exact["per_vehicle"].as_array().unwrap()) {
+        let (o, e) = (o["cae_p"].as_f64().unwrap(), e["cae_p"].as_f64().unwrap());
+        assert!((o - e).abs() <= 1e-6 * e.max(1.0), "oracle {o} against exact actuators {e}");
+    }
+    // Uncorrected, every follower drifts off.
+    let cae = |run: &serde_json::Value| -> Vec<f64> { run["per_vehicle"].as_array().unwrap().iter().map(|v| v["cae_p"].as_f64().unwrap()).collect() };
+    for (p, o) in cae(&physics).iter().zip(cae(&oracle)) {
+        assert!(*p > 10.0 * o, "physics {p} against the oracle's {o}");
+    }
+    // A list for another platoon is refused, naming it.
+    let out = std::process::Command::new(common::bin("platoon"))
+        .args(["run", "--in-process", "--no-record", "--set", "sim_node.sim.error_model.per_vehicle.offset_mps=[1.0, 2.0]"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("error_model.per_vehicle.offset_mps") && err.contains("one per follower (4)"), "{err}");
+}

@@ -83,6 +83,8 @@ pub struct SimCore {
     params: SimParams,
     scenario: Scenario,
     tau_s: Vec<f64>,
+    /// The actuator error model of each follower.
+    error_models: Vec<ErrorModel>,
     vehicles: Vec<VehicleKinematics>,
     actuator_speed_mps: Vec<f64>,
     applied_command_mps: Vec<f64>,
@@ -149,6 +151,7 @@ impl SimCore {
                 ),
             ));
         }
+        let error_models = params.error_model.per_follower(n)?;
         let available = scenario.len().saturating_sub(params.preview_steps) as u64;
         let steps = if params.steps == 0 { available } else { params.steps };
         if steps == 0 || steps > available {
@@ -174,6 +177,7 @@ impl SimCore {
             noise: NumpyLegacyNormal::new(params.seed),
             params,
             tau_s,
+            error_models,
             vehicles,
             actuator_speed_mps: start_speed.clone(),
             residual_mps: vec![0.0; start_speed.len()],
@@ -410,7 +414,7 @@ impl SimCore {
             // The reference code converts speed + residual to a motor command and back.
             let motor = self.params.motor;
             let q = motor.to_speed(motor.to_motor(command));
-            let s = self.params.error_model.apply(q, &mut self.noise);
+            let s = self.error_models[i].apply(q, &mut self.noise);
             let (next, limited) = self.vehicles[i].braked_step(s, dt, self.tau_s[i], self.params.braking_limit_mps2);
             self.braking_limited += u64::from(limited);
             self.vehicles[i] = next;
@@ -435,7 +439,7 @@ impl SimCore {
 mod tests {
     use super::*;
     use crate::channel::LinkParams;
-    use crate::vehicle::ErrorModelKind;
+    use crate::vehicle::{ErrorModelKind, VehicleErrors};
 
     /// One follower 50 m behind a leader standing still, at `speed_mps`, on an ideal actuator.
     fn standing_leader(speed_mps: f64) -> SimCore {
@@ -548,6 +552,33 @@ mod tests {
             assert_eq!(seen.measured, sim.stamp(measured as u64));
         }
         assert_eq!(sim.states_sent_lost(), (14, 3));
+    }
+
+    #[test]
+    fn each_follower_of_a_heterogeneous_platoon_has_its_own_actuator() {
+        // Three followers 1 km apart at 10 m/s: an exact actuator, the paper's affine one
+        // without noise, and the quadratic one with its offset raised to +1 m/s.
+        let speeds = vec![vec![10.0; 20]; 4];
+        let scenario = Scenario::from_speeds("test".into(), 0.1, speeds, &[3000.0, 2000.0, 1000.0, 0.0]).unwrap();
+        let per_vehicle = VehicleErrors {
+            kind: vec![ErrorModelKind::None, ErrorModelKind::Affine, ErrorModelKind::Quadratic],
+            offset_mps: vec![-3.0, -3.0, 1.0],
+            noise_std_mps: vec![0.0; 3],
+            ..Default::default()
+        };
+        let params = SimParams { error_model: ErrorModel { per_vehicle, ..Default::default() }, ..Default::default() };
+        let mut sim = SimCore::new(params.clone(), scenario.clone()).unwrap();
+        sim.apply(&[10.0; 3], None).unwrap();
+        let s: Vec<f64> = sim.state().vehicles.iter().map(|v| v.actuator_speed_mps).collect();
+        let want = [10.0, 1.1 * 10.0 - 3.0, 10.0 + 0.01 * 100.0 + 1.0];
+        for (i, (s, want)) in s.iter().zip(want).enumerate() {
+            assert!((s - want).abs() < 1e-9, "follower {}: actuator {s}, want {want}", i + 1);
+        }
+        // A list for another platoon is refused, naming it.
+        let mut wrong = params;
+        wrong.error_model.per_vehicle.affine_gain = vec![1.0, 1.2];
+        let err = SimCore::new(wrong, scenario).unwrap_err().to_string();
+        assert!(err.contains("error_model.per_vehicle.affine_gain") && err.contains("one per follower (3)"), "{err}");
     }
 
     #[test]

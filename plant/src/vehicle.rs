@@ -70,8 +70,9 @@ impl std::str::FromStr for ErrorModelKind {
 }
 
 /// Actuator error model `s = c1 q + c2 q^2 + c0 + n`, `n ~ N(0, noise_std^2)`, with the
-/// coefficients that do not belong to the chosen kind ignored.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+/// coefficients that do not belong to the chosen kind ignored; per follower where
+/// `per_vehicle` says.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct ErrorModel {
     /// `none`, `affine` or `quadratic`.
     pub kind: ErrorModelKind,
@@ -86,15 +87,87 @@ pub struct ErrorModel {
     /// Standard deviation of the additive noise n.
     #[schemars(range(min = 0.0, max = 100.0), extend("x-unit" = "m/s"))]
     pub noise_std_mps: f64,
+    #[serde(default)]
+    pub per_vehicle: VehicleErrors,
+}
+
+/// A heterogeneous platoon's actuators: per follower (the first first), the values that
+/// replace the ones above, each list empty (the value above for every follower) or one value
+/// per follower.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct VehicleErrors {
+    /// `none`, `affine` or `quadratic` per follower.
+    pub kind: Vec<ErrorModelKind>,
+    /// c1 per follower.
+    pub affine_gain: Vec<f64>,
+    /// c2 per follower.
+    #[schemars(extend("items" = {"type": "number", "x-unit": "1/(m/s)"}))]
+    pub quadratic_coefficient: Vec<f64>,
+    /// c0 per follower.
+    #[schemars(extend("items" = {"type": "number", "x-unit": "m/s"}))]
+    pub offset_mps: Vec<f64>,
+    /// The noise's standard deviation per follower.
+    #[schemars(extend("items" = {"type": "number", "minimum": 0.0, "maximum": 100.0, "x-unit": "m/s"}))]
+    pub noise_std_mps: Vec<f64>,
+}
+
+impl VehicleErrors {
+    /// The followers the lists are for: the longest one's length (0: none given).
+    pub fn followers(&self) -> usize {
+        [self.kind.len(), self.affine_gain.len(), self.quadratic_coefficient.len(), self.offset_mps.len(), self.noise_std_mps.len()]
+            .into_iter()
+            .max()
+            .unwrap_or(0)
+    }
 }
 
 impl Default for ErrorModel {
     fn default() -> Self {
-        Self { kind: ErrorModelKind::Quadratic, affine_gain: 1.1, quadratic_coefficient: 0.01, offset_mps: -3.0, noise_std_mps: 1.0 }
+        Self {
+            kind: ErrorModelKind::Quadratic,
+            affine_gain: 1.1,
+            quadratic_coefficient: 0.01,
+            offset_mps: -3.0,
+            noise_std_mps: 1.0,
+            per_vehicle: VehicleErrors::default(),
+        }
     }
 }
 
 impl ErrorModel {
+    /// The model of each of `followers` followers, `per_vehicle` applied; the key of a list
+    /// that is neither empty nor one per follower (the values' ranges are the schema's).
+    pub fn per_follower(&self, followers: usize) -> Result<Vec<ErrorModel>, param_schema::RangeError> {
+        fn pick<T: Copy + std::fmt::Debug>(key: &str, list: &[T], all: T, followers: usize) -> Result<Vec<T>, param_schema::RangeError> {
+            match list.len() {
+                0 => Ok(vec![all; followers]),
+                n if n == followers => Ok(list.to_vec()),
+                _ => Err(param_schema::RangeError {
+                    key: format!("error_model.per_vehicle.{key}"),
+                    value: format!("{list:?}"),
+                    allowed: format!("empty (the value above for all), or one per follower ({followers})"),
+                }),
+            }
+        }
+        let v = &self.per_vehicle;
+        let kind = pick("kind", &v.kind, self.kind, followers)?;
+        let gain = pick("affine_gain", &v.affine_gain, self.affine_gain, followers)?;
+        let quadratic = pick("quadratic_coefficient", &v.quadratic_coefficient, self.quadratic_coefficient, followers)?;
+        let offset = pick("offset_mps", &v.offset_mps, self.offset_mps, followers)?;
+        let noise = pick("noise_std_mps", &v.noise_std_mps, self.noise_std_mps, followers)?;
+        Ok((0..followers)
+            .map(|i| ErrorModel {
+                kind: kind[i],
+                affine_gain: gain[i],
+                quadratic_coefficient: quadratic[i],
+                offset_mps: offset[i],
+                noise_std_mps: noise[i],
+                per_vehicle: VehicleErrors::default(),
+            })
+            .collect())
+    }
+
     /// Speed the actuator produces for the commanded speed `q` [m/s]. Draws noise only when
     /// the model has any, one draw per call, so the draw sequence is the reference's.
     pub fn apply(&self, q: f64, noise: &mut NumpyLegacyNormal) -> f64 {

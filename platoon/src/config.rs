@@ -9,7 +9,7 @@ use std::path::PathBuf;
 
 use anyhow::Context as _;
 use node_runtime::{node::RUNTIME_KEYS, params::Source, ParamError, ParamSet};
-use platoon_control::learner::recursive::OracleParams;
+use platoon_control::learner::recursive::{OracleParams, OracleVehicles};
 use platoon_control::learner::{LearnerParams, ResidualLearner};
 use platoon_control::mpc::{MpcCore, MpcParams};
 use platoon_plant::robots::bridge::BridgeParams;
@@ -136,10 +136,27 @@ impl RunConfig {
         self.add_controller(controller);
         let mut params = self.resolve()?;
         if controller.oracle {
-            let oracle = oracle_of(&params.sim.sim.error_model);
+            let error_model = params.sim.sim.error_model.clone();
+            let oracle = oracle_of(&error_model);
             self.derive(&mut params, LEARNER_NODE, "oracle.gain", oracle.gain)?;
             self.derive(&mut params, LEARNER_NODE, "oracle.quadratic", oracle.quadratic)?;
             self.derive(&mut params, LEARNER_NODE, "oracle.offset_mps", oracle.offset_mps)?;
+            // A heterogeneous platoon: each follower's map (lists of the wrong length are the
+            // simulator's to refuse, naming their key).
+            let followers = error_model.per_vehicle.followers();
+            let mut oracle = oracle;
+            if let (true, Ok(models)) = (followers > 0, error_model.per_follower(followers)) {
+                let maps: Vec<OracleParams> = models.iter().map(oracle_of).collect();
+                let per_vehicle = OracleVehicles {
+                    gain: maps.iter().map(|m| m.gain).collect(),
+                    quadratic: maps.iter().map(|m| m.quadratic).collect(),
+                    offset_mps: maps.iter().map(|m| m.offset_mps).collect(),
+                };
+                self.derive(&mut params, LEARNER_NODE, "oracle.per_vehicle.gain", &per_vehicle.gain)?;
+                self.derive(&mut params, LEARNER_NODE, "oracle.per_vehicle.quadratic", &per_vehicle.quadratic)?;
+                self.derive(&mut params, LEARNER_NODE, "oracle.per_vehicle.offset_mps", &per_vehicle.offset_mps)?;
+                oracle.per_vehicle = per_vehicle;
+            }
             params.learner.oracle = oracle;
         }
         if params.origin_of(SIM_NODE, "sim.gap_min_m") == "default" {
@@ -206,8 +223,8 @@ impl RunConfig {
 fn oracle_of(m: &ErrorModel) -> OracleParams {
     match m.kind {
         ErrorModelKind::None => OracleParams::default(),
-        ErrorModelKind::Affine => OracleParams { gain: m.affine_gain, quadratic: 0.0, offset_mps: m.offset_mps },
-        ErrorModelKind::Quadratic => OracleParams { gain: 1.0, quadratic: m.quadratic_coefficient, offset_mps: m.offset_mps },
+        ErrorModelKind::Affine => OracleParams { gain: m.affine_gain, quadratic: 0.0, offset_mps: m.offset_mps, ..Default::default() },
+        ErrorModelKind::Quadratic => OracleParams { gain: 1.0, quadratic: m.quadratic_coefficient, offset_mps: m.offset_mps, ..Default::default() },
     }
 }
 

@@ -89,7 +89,7 @@ pub fn estimator_for(params: &LearnerParams) -> Box<dyn Estimator> {
         EstimatorKind::Net => Box::new(NetEstimator::new(params.net.clone(), params.warm_start, None)),
         EstimatorKind::Rls => Box::new(RlsEstimator::new(params.rls)),
         EstimatorKind::Observer => Box::new(ObserverEstimator::new(params.observer)),
-        EstimatorKind::Oracle => Box::new(OracleEstimator::new(params.oracle)),
+        EstimatorKind::Oracle => Box::new(OracleEstimator::new(params.oracle.clone())),
     }
 }
 

@@ -745,7 +745,7 @@ mod tests {
         // the fixed point's tolerance).
         let noise = |k: u64| 0.8 * (1.7 * k as f64).sin();
         let mut params = recursive(EstimatorKind::Oracle);
-        params.oracle = OracleParams { gain: 1.1, quadratic: 0.0, offset_mps: -3.0 };
+        params.oracle = OracleParams { gain: 1.1, quadratic: 0.0, offset_mps: -3.0, ..Default::default() };
         params.feedback_gain = 1.0;
         let (_, _, trace) = drive_trace(params.clone(), 100, |k, q| 1.1 * q - 3.0 + noise(k));
         for (k, (u, s)) in trace.iter().enumerate().skip(1) {

@@ -198,7 +198,7 @@ impl Estimator for ObserverEstimator {
 /// the simulator's error model has it: a reference line for what a perfect map gives, not
 /// a controller (no real actuator tells its map). The launcher copies the coefficients
 /// from the simulator's parameters.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct OracleParams {
     /// c1.
@@ -207,12 +207,38 @@ pub struct OracleParams {
     pub quadratic: f64,
     /// c0 [m/s].
     pub offset_mps: f64,
+    pub per_vehicle: OracleVehicles,
+}
+
+/// A heterogeneous platoon's maps: per follower (the first first) the coefficients that
+/// replace the ones above, each list empty (the value above for every follower) or one per
+/// follower.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct OracleVehicles {
+    /// c1 per follower.
+    pub gain: Vec<f64>,
+    /// c2 per follower.
+    #[schemars(extend("items" = {"type": "number", "x-unit": "1/(m/s)"}))]
+    pub quadratic: Vec<f64>,
+    /// c0 per follower.
+    #[schemars(extend("items" = {"type": "number", "x-unit": "m/s"}))]
+    pub offset_mps: Vec<f64>,
 }
 
 impl Default for OracleParams {
     /// The ideal actuator, `s = q`.
     fn default() -> Self {
-        Self { gain: 1.0, quadratic: 0.0, offset_mps: 0.0 }
+        Self { gain: 1.0, quadratic: 0.0, offset_mps: 0.0, per_vehicle: OracleVehicles::default() }
+    }
+}
+
+impl OracleParams {
+    /// (c1, c2, c0) of follower `vehicle`.
+    fn of(&self, vehicle: usize) -> (f64, f64, f64) {
+        let v = &self.per_vehicle;
+        let at = |list: &[f64], all: f64| list.get(vehicle).copied().unwrap_or(all);
+        (at(&v.gain, self.gain), at(&v.quadratic, self.quadratic), at(&v.offset_mps, self.offset_mps))
     }
 }
 
@@ -229,7 +255,7 @@ impl OracleEstimator {
 
 impl Estimator for OracleEstimator {
     fn configure(&mut self, params: &LearnerParams) {
-        self.params = params.oracle;
+        self.params.clone_from(&params.oracle);
     }
 
     fn retrains(&self) -> bool {
@@ -245,9 +271,9 @@ impl Estimator for OracleEstimator {
         f64::INFINITY
     }
 
-    fn predict(&mut self, _vehicle: usize, x: &[f64]) -> Option<f64> {
-        let (p, q) = (&self.params, x[0]);
-        Some(p.gain * q + p.quadratic * q * q + p.offset_mps - q)
+    fn predict(&mut self, vehicle: usize, x: &[f64]) -> Option<f64> {
+        let ((gain, quadratic, offset_mps), q) = (self.params.of(vehicle), x[0]);
+        Some(gain * q + quadratic * q * q + offset_mps - q)
     }
 
     fn clone_box(&self) -> Box<dyn Estimator> {
