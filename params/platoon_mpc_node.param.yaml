@@ -100,7 +100,7 @@ platoon_mpc_node:
     accel_min_mps2: -5.0
     # a_max of (22). Range: [0, 100] m/s^2.
     accel_max_mps2: 5.0
-    # Emergency deceleration, at most a_min: the per-vehicle laws, and the MPC's relaxed problem and fallback, brake up to it where braking at a_min (a comfort limit) could not keep the gap (the laws' standstill gap, the MPC's d_min) behind a vehicle ahead braking at a_min, and never otherwise; a_min itself turns that off (the laws as published, the MPC as the paper has it). Range: [-100, 0] m/s^2.
+    # Emergency deceleration, at most a_min: the per-vehicle laws, and the MPC's relaxed problem and fallback, brake up to it where braking at a_min (a comfort limit) could not keep the gap (the laws' standstill gap, the MPC's d_min) behind a vehicle ahead braking at a_min (or harder, where it does), and never otherwise; the MPC's commands too, behind a leader whose reference brakes harder than a_min within the horizon and behind a follower so braked (N steps show too little of such a stop). a_min itself turns that off (the laws as published, the MPC as the paper has it). Range: [-100, 0] m/s^2.
     accel_emergency_mps2: -8.0
     # How Clarabel poses the QP: `sparse` or `condensed` (BENCHMARKS.md: why sparse is the default). The active-set backend always solves the condensed form. Range: one of sparse, condensed.
     formulation: "sparse"

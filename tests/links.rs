@@ -160,4 +160,19 @@ fn the_readmes_road_tables_are_a_fresh_runs() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("the road tables differ from a fresh run") && err.contains("| offset_free | 1 + "), "{err}");
     std::fs::remove_dir_all(&dir).ok();
+    // What they show, ideal links and 0.1 s with bursty loss alike: no controller comes closer
+    // than d_min - 1 m (the laws: their own d0 - 1 m) on any manoeuvre but the uncorrected
+    // physics MPC, whose actuator runs 4.8 m/s faster than it is told at 100 km/h.
+    let tables = &readme[readme.find(platoon::road_table::BEGIN).unwrap()..readme.find(platoon::road_table::END).unwrap()];
+    let mut rows = 0;
+    for line in tables.lines().filter(|l| l.starts_with("| ") && !l.starts_with("| controller")) {
+        let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+        let (controller, gaps) = (cells[1], cells[4]);
+        let floor = if controller == "consensus" { 15.0 - 1.0 } else { 5.0 - 1.0 };
+        for gap in gaps.split('/').map(|g| g.trim().parse::<f64>().unwrap()) {
+            assert!(controller == "physics" || gap >= floor, "{controller}: smallest gap {gap} m in {line}");
+        }
+        rows += 1;
+    }
+    assert_eq!(rows, 4 * platoon::controllers::CONTROLLERS.len());
 }

@@ -69,12 +69,23 @@ fn gaps_of(bag: &std::path::Path, leader_m: impl Fn(u64) -> f64, gap_min_m: f64)
 #[test]
 fn a_run_that_collides_fails_and_says_so_in_process_over_dds_and_in_its_bag() {
     let dir = common::scratch("safety");
-    // A leader that stops within 5 m (40 m/s^2, a wall): no follower braking at the
-    // vehicles' 8 m/s^2 stops in its 20 m, so the plant's braking rule cannot save it.
+    // A leader that stops within 5 m (40 m/s^2, a wall) and an MPC that brakes at 1 m/s^2
+    // at most (its emergency braking off, which would see the wall coming in its reference
+    // and brake at 8 m/s^2 in time): from when the plant's braking rule sees the wall, no
+    // follower braking at the vehicles' 8 m/s^2 stops in its 20 m.
     let csv = braking(&dir, "braking", 40.0, 300);
     let bag = dir.join("braking.mcap");
     let run = |extra: &[&str]| {
-        let mut args = vec!["run", "--reference", csv.to_str().unwrap(), "--json", "--set", "platoon_mpc_node.accel_min_mps2=-1.0"];
+        let mut args = vec![
+            "run",
+            "--reference",
+            csv.to_str().unwrap(),
+            "--json",
+            "--set",
+            "platoon_mpc_node.accel_min_mps2=-1.0",
+            "--set",
+            "platoon_mpc_node.accel_emergency_mps2=-1.0",
+        ];
         args.extend(extra);
         common::isolated(68, &common::bin("platoon"), &args)
     };

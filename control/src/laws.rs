@@ -261,9 +261,14 @@ impl Limits {
     /// from now (the follower moves a step at its speed first); infinite where that room
     /// is gone already.
     pub fn needed_deceleration(&self, s: &Sensed, d0_m: f64, dt_s: f64) -> f64 {
-        let comfort = -self.comfort_min_mps2;
+        self.needed_deceleration_behind(s, d0_m, dt_s, -self.comfort_min_mps2)
+    }
+
+    /// [`Limits::needed_deceleration`] behind a vehicle ahead that brakes at
+    /// `ahead_decel_mps2` (positive) from now.
+    pub fn needed_deceleration_behind(&self, s: &Sensed, d0_m: f64, dt_s: f64, ahead_decel_mps2: f64) -> f64 {
         let (v, ahead) = (s.speed_mps.max(0.0), s.ahead_speed_mps.max(0.0));
-        let room = s.gap_m - d0_m - v * dt_s + ahead * ahead / (2.0 * comfort);
+        let room = s.gap_m - d0_m - v * dt_s + ahead * ahead / (2.0 * ahead_decel_mps2);
         if v == 0.0 {
             0.0
         } else if room > 0.0 {

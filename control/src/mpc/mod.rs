@@ -277,8 +277,10 @@ pub struct MpcParams {
     /// Emergency deceleration, at most a_min: the per-vehicle laws, and the MPC's relaxed
     /// problem and fallback, brake up to it where braking at a_min (a comfort limit) could
     /// not keep the gap (the laws' standstill gap, the MPC's d_min) behind a vehicle ahead
-    /// braking at a_min, and never otherwise; a_min itself turns that off (the laws as
-    /// published, the MPC as the paper has it).
+    /// braking at a_min (or harder, where it does), and never otherwise; the MPC's commands
+    /// too, behind a leader whose reference brakes harder than a_min within the horizon and
+    /// behind a follower so braked (N steps show too little of such a stop). a_min itself
+    /// turns that off (the laws as published, the MPC as the paper has it).
     #[schemars(range(min = -100.0, max = 0.0), extend("x-unit" = "m/s^2"))]
     pub accel_emergency_mps2: f64,
     /// How Clarabel poses the QP: `sparse` or `condensed` (BENCHMARKS.md: why sparse is
@@ -487,15 +489,36 @@ impl MpcInput {
         }
     }
 
-    /// The hardest the relaxed problem and the fallback may brake follower `i` [m/s^2]:
-    /// `accel_emergency_mps2` where braking at a_min could no longer stop it d_min behind
-    /// the vehicle ahead braking at a_min ([`Limits::needed_deceleration`], as the laws
-    /// decide it), a_min everywhere else.
-    pub fn braking_floor_mps2(&self, params: &MpcParams, i: usize) -> f64 {
+    /// The constant deceleration [m/s^2, positive] that stops follower `i` d_min behind the
+    /// vehicle ahead braking at `ahead_decel_mps2`, or at a_min where that is harder
+    /// ([`Limits::needed_deceleration_behind`]).
+    fn needed_deceleration_mps2(&self, params: &MpcParams, i: usize, ahead_decel_mps2: f64) -> f64 {
         let (ahead_m, ahead_mps) = self.ahead(i);
         let [position_m, speed_mps, acceleration_mps2] = self.state[i];
         let sensed = Sensed { gap_m: ahead_m - position_m, ahead_speed_mps: ahead_mps, position_m, speed_mps, acceleration_mps2 };
-        if params.limits().needed_deceleration(&sensed, params.gap_min_m, self.dt_s) > -params.accel_min_mps2 {
+        params.limits().needed_deceleration_behind(&sensed, params.gap_min_m, self.dt_s, ahead_decel_mps2.max(-params.accel_min_mps2))
+    }
+
+    /// How hard the leader's reference brakes at most over the window the MPC has of it
+    /// [m/s^2, positive; 0 where it does not].
+    fn leader_decel_mps2(&self) -> f64 {
+        (-self.leader_acceleration_mps2.iter().copied().fold(0.0, f64::min)).max(0.0)
+    }
+
+    /// How hard the vehicle ahead of follower `i` brakes [m/s^2, positive; 0 where it does
+    /// not]: the leader as [`MpcInput::leader_decel_mps2`], a follower its deceleration now.
+    fn ahead_decel_mps2(&self, i: usize) -> f64 {
+        match i {
+            0 => self.leader_decel_mps2(),
+            _ => (-self.state[i - 1][2]).max(0.0),
+        }
+    }
+
+    /// The hardest the relaxed problem and the fallback may brake follower `i` [m/s^2]:
+    /// `accel_emergency_mps2` where braking at a_min could no longer stop it d_min behind
+    /// the vehicle ahead ([`MpcInput::needed_deceleration_mps2`]), a_min everywhere else.
+    pub fn braking_floor_mps2(&self, params: &MpcParams, i: usize) -> f64 {
+        if self.needed_deceleration_mps2(params, i, self.ahead_decel_mps2(i)) > -params.accel_min_mps2 {
             params.accel_emergency_mps2
         } else {
             params.accel_min_mps2
@@ -993,10 +1016,34 @@ impl MpcCore {
         }
         let solve_time_s = start.elapsed().as_secs_f64();
         let fallback = command.is_none();
-        let (speed_command_mps, plan_mps) = match command {
+        let (mut speed_command_mps, mut plan_mps) = match command {
             Some(c) => (c.first, c.plan),
             None => (Self::fallback(&self.params, input, &prep.tau_s), Vec::new()),
         };
+        // N steps show too little of the road behind a vehicle braking harder than a_min:
+        // braking at a_min keeps d_min over them and not to a stop. Behind the leader's
+        // reference braking so, and behind a follower made to brake so here, where a_min can
+        // no longer stop a follower d_min behind, it brakes as hard as that takes, up to the
+        // emergency deceleration, as the laws do.
+        let p = &self.params;
+        let (n, comfort) = (p.horizon, -p.accel_min_mps2);
+        let mut ahead_decel = input.leader_decel_mps2();
+        for (i, command) in speed_command_mps.iter_mut().enumerate() {
+            let needed = input.needed_deceleration_mps2(p, i, ahead_decel);
+            let hard = p.accel_emergency_mps2 < p.accel_min_mps2 && ahead_decel > comfort && needed > comfort;
+            ahead_decel = 0.0;
+            if hard {
+                let decel = needed.min(-p.accel_emergency_mps2);
+                let braking = input.state[i][1] - decel * prep.tau_s[i] / input.dt_s;
+                if braking < *command {
+                    *command = braking;
+                    if let Some(first) = plan_mps.get_mut(i * n) {
+                        *first = braking;
+                    }
+                    ahead_decel = decel;
+                }
+            }
+        }
         let (full_braking, emergency_braking) = Self::braking(&self.params, input, &prep.tau_s, &speed_command_mps);
         Ok(MpcSolution {
             step: input.step,
