@@ -216,6 +216,39 @@ fn an_unrecoverable_gap_is_solved_relaxed_braking_at_the_emergency_deceleration_
 }
 
 #[test]
+fn behind_a_leader_braking_harder_than_a_min_the_followers_brake_as_hard_as_stopping_takes() {
+    // Two followers 20 m apart at 27.8 m/s behind a leader whose reference brakes at 8 m/s^2
+    // from step 2 on: braking at a_min (5) keeps d_min over the 5 steps, not to a stop.
+    let (v, decel, len) = (27.8, 8.0, paper_params().horizon + 1);
+    let mut inp = input(2, len);
+    let speed = |k: usize| if k < 2 { v } else { v - decel * DT * (k - 2) as f64 };
+    let positions = |start: f64| (0..len).scan(start, |x, k| Some(std::mem::replace(x, *x + speed(k) * DT))).collect::<Vec<f64>>();
+    let acceleration = || (0..len).map(|k| (speed(k + 1) - speed(k)) / DT).collect::<Vec<f64>>();
+    inp.leader_position_m = positions(40.0);
+    (inp.leader_speed_mps, inp.leader_acceleration_mps2) = ((0..len).map(speed).collect(), acceleration());
+    for (i, start) in [20.0, 0.0].into_iter().enumerate() {
+        let position_m = positions(start);
+        let acceleration_mps2 = acceleration();
+        inp.reference[i] = ReferenceWindow { position_m, speed_mps: (0..len).map(speed).collect(), acceleration_mps2 };
+        inp.state[i] = [start, v, 0.0];
+        inp.previous_input_mps[i] = v;
+    }
+    // The first follower must stop 5 m behind where the leader stops, 20 m ahead of it and
+    // braking at 8: from the next step, v^2 / (2 (20 - 5 - v dt + v^2 / 16)).
+    let needed = v * v / (2.0 * (20.0 - 5.0 - v * DT + v * v / (2.0 * decel)));
+    assert!(needed > 5.0 && needed < 8.0, "{needed}");
+    let tau = paper_params().tau_s[0];
+    let on = MpcCore::new(paper_params()).unwrap().solve(&inp).unwrap();
+    assert!((on.speed_command_mps[0] - (v - needed * tau / DT)).abs() < 1e-9, "{:?}", on.speed_command_mps);
+    // The second follows the first braking so, and is braked too; both flagged.
+    assert_eq!(on.emergency_braking, [true, true]);
+    // With the emergency deceleration off, the MPC as the paper has it: at most a_min.
+    let off = MpcCore::new(MpcParams { accel_emergency_mps2: -5.0, ..paper_params() }).unwrap().solve(&inp).unwrap();
+    assert_eq!(off.emergency_braking, [false, false]);
+    assert!(off.speed_command_mps[0] > on.speed_command_mps[0] + 1.0, "{:?} {:?}", off.speed_command_mps, on.speed_command_mps);
+}
+
+#[test]
 fn where_the_hard_problem_is_feasible_the_relaxed_ones_give_its_solution() {
     use platoon_control::mpc::{clarabel::ClarabelBackend, qp::PlatoonQp, qp::Problem, QpBackend, SolverParams, RELAXED_MAX_STEP_FRACTION};
     for formulation in [Formulation::Sparse, Formulation::Condensed] {

@@ -1026,7 +1026,7 @@ impl MpcCore {
         // no longer stop a follower d_min behind, it brakes as hard as that takes, up to the
         // emergency deceleration, as the laws do.
         let p = &self.params;
-        let (n, comfort) = (p.horizon, -p.accel_min_mps2);
+        let (per_follower, comfort) = (plan_mps.len() / vehicles, -p.accel_min_mps2);
         let mut ahead_decel = input.leader_decel_mps2();
         for (i, command) in speed_command_mps.iter_mut().enumerate() {
             let needed = input.needed_deceleration_mps2(p, i, ahead_decel);
@@ -1037,7 +1037,7 @@ impl MpcCore {
                 let braking = input.state[i][1] - decel * prep.tau_s[i] / input.dt_s;
                 if braking < *command {
                     *command = braking;
-                    if let Some(first) = plan_mps.get_mut(i * n) {
+                    if let Some(first) = plan_mps.get_mut(i * per_follower) {
                         *first = braking;
                     }
                     ahead_decel = decel;
