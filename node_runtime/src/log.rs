@@ -96,8 +96,13 @@ pub fn system_time_ns() -> i64 {
 
 /// Prints one message of logger `name` to standard error in the configured console format.
 pub fn console(level: LogLevel, name: &str, message: &str) {
+    use std::io::Write as _;
     let format = std::env::var(FORMAT_ENV).ok().filter(|f| !f.is_empty());
-    eprintln!("{}", format_line(format.as_deref().unwrap_or(DEFAULT_FORMAT), level, name, message, system_time_ns()));
+    let line = format!("{}\n", format_line(format.as_deref().unwrap_or(DEFAULT_FORMAT), level, name, message, system_time_ns()));
+    // One write for the line and its newline: the nodes of a run share the launcher's
+    // standard error, and `eprintln!` writes the two apart, so another process's line could
+    // land between them (a line of two messages, then an empty one).
+    std::io::stderr().write_all(line.as_bytes()).ok();
 }
 
 /// Throttling per key, as `RCLCPP_WARN_THROTTLE`: a key's message passes at most once per
