@@ -68,8 +68,8 @@ play=$!
 "$BIN/platoon" bag record -a -o "$DIR/stranger.mcap" > /dev/null 2>&1 &
 stranger=$!
 # The learner with its own identity, remapped to publish its output as the commands. It
-# is refused within seconds; once, with three secured tests at once on two CPUs, it had
-# not got that far after 20 s.
+# is refused within a second; the starts that hung for good here (twice, one in a hundred)
+# were RustDDS's deadlock at start (RELIABILITY.md, "Locks taken in opposite orders").
 ROS_SECURITY_ENABLE=true ROS_SECURITY_STRATEGY=Enforce ROS_SECURITY_KEYSTORE="$DIR/ks" \
     timeout 60 "$BIN/residual_learner_node" --ros-args -r platoon/residual:=platoon/physics_command > /dev/null 2> "$DIR/learner.err"
 echo "learner_exit $?"

@@ -353,11 +353,20 @@ impl RosNode {
         let spinner = node.spinner().context("cannot start the node's spinner")?;
         let logger = logger_name(&args.namespace, &args.name);
         let who = logger.clone();
-        tokio::spawn(async move {
+        let mut spin = Box::pin(async move {
             if let Err(e) = spinner.spin().await {
                 crate::log::console(LogLevel::Error, &who, &format!("the ROS 2 spinner stopped (parameter services, graph): {e}"));
             }
         });
+        // Under DDS Security, RustDDS 0.15.1 creates a reader holding its security plugins
+        // and then takes the participant's lock, and a topic the other way round: the
+        // spinner's first readers, created on a runtime worker while this thread created the
+        // node's topics, deadlocked a node at start (about one start in a hundred; RELIABILITY.md).
+        // The spinner creates them before its first await, so one poll here creates them
+        // before anything else of the node's; the runtime polls the task again at once.
+        if std::future::Future::poll(spin.as_mut(), &mut std::task::Context::from_waker(std::task::Waker::noop())).is_pending() {
+            tokio::spawn(spin);
+        }
         let this = Self { args, use_sim_time, context, node, sim_time_ns: AtomicI64::new(i64::MIN), logger, throttle: Throttle::default(), peers, health };
         if let Some(e) = &enclave {
             this.log(LogLevel::Info, &format!("DDS Security: enclave {} of keystore {}", e.name, e.keystore.display()));
