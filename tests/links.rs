@@ -163,7 +163,7 @@ fn the_readmes_road_tables_are_a_fresh_runs() {
     // What they show, ideal links and 0.1 s with bursty loss alike: no controller comes closer
     // than d_min - 1 m (the laws: their own d0 - 1 m) on any manoeuvre but the uncorrected
     // physics MPC, whose actuator runs 4.8 m/s faster than it is told at 100 km/h.
-    let tables = &readme[readme.find(platoon::road_table::BEGIN).unwrap()..readme.find(platoon::road_table::END).unwrap()];
+    let tables = &readme[readme.find(platoon::road_table::BEGIN).unwrap()..readme.find(platoon::road_table::COMPENSATION_TITLE).unwrap()];
     let mut rows = 0;
     for line in tables.lines().filter(|l| l.starts_with("| ") && !l.starts_with("| controller")) {
         let cells: Vec<&str> = line.split('|').map(str::trim).collect();

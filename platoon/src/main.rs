@@ -1131,7 +1131,7 @@ fn road_table(args: RoadTableArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let jobs = args.runs.jobs();
     let tables = tables(&config, project_file, jobs)?;
-    eprintln!("{} runs in {:.1} s on {jobs} threads", 8 * platoon::controllers::CONTROLLERS.len(), started.elapsed().as_secs_f64());
+    eprintln!("{} runs in {:.1} s on {jobs} threads", platoon::road_table::run_count(), started.elapsed().as_secs_f64());
     let read = |path: &Path| std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()));
     match (args.write, args.check) {
         (Some(path), _) => {

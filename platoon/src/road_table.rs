@@ -1,8 +1,9 @@
 //! `platoon road-table`: every controller on the manoeuvres the platooning literature drives
 //! and on the paper's Scenario 1, over ideal links and over late, bursty links: CAE_p, CAE_v,
-//! the smallest gap and the head-to-tail L2 gain of the spacing errors, as Markdown. The
-//! tables go into a file between markers (`--write`), and `--check` fails where the file's
-//! differ from a fresh run, so that the README's numbers are never stale.
+//! the smallest gap and the head-to-tail L2 gain of the spacing errors; and what the MPC's
+//! delay compensation gives `offset_free` over late links; as Markdown. The tables go into
+//! a file between markers (`--write`), and `--check` fails where the file's differ from a
+//! fresh run, so that the README's numbers are never stale.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -16,6 +17,8 @@ use crate::sweep::{parallel_map, run_metrics};
 pub const BEGIN: &str = "<!-- road-table: `platoon road-table --write FILE` writes what follows; do not edit by hand -->";
 /// The line after them.
 pub const END: &str = "<!-- /road-table -->";
+/// The title of the last table, what the delay compensation gives.
+pub const COMPENSATION_TITLE: &str = "offset_free with the MPC's delay compensation and without";
 
 /// One column group of the tables: a manoeuvre and the settings (node, key, value) that make
 /// it, after an optional parameter file.
@@ -42,13 +45,46 @@ pub fn manoeuvres() -> Vec<Manoeuvre> {
     ]
 }
 
+/// Settings of links: (node, key, value).
+type LinkSets = Vec<(&'static str, String, &'static str)>;
+
 /// The late links: 0.1 s, and 10 % of the messages lost in bursts of 0.5 s on average
 /// (Gilbert-Elliott, per message at 10 Hz), on every link a controller uses: the states to
 /// it, its commands back, and CACC's V2V link.
-pub fn late_links() -> Vec<(&'static str, String, &'static str)> {
+pub fn late_links() -> LinkSets {
     let links = [(SIM_NODE, "sim.channel.state"), (SIM_NODE, "sim.channel.command"), (MPC_NODE, "cacc.v2v")];
     let values = [("latency_s", "0.1"), ("burst.good_to_bad", "0.0222"), ("burst.bad_to_good", "0.2")];
     links.iter().flat_map(|&(node, link)| values.iter().map(move |&(key, value)| (node, format!("{link}.{key}"), value))).collect()
+}
+
+/// The links of the compensation table, each a row: latency on the state and command
+/// links, 0.1 s and 0.2 s, and [`late_links`].
+fn compensation_links() -> Vec<(&'static str, LinkSets)> {
+    let latency = |value| {
+        [SIM_NODE, SIM_NODE]
+            .into_iter()
+            .zip(["sim.channel.state.latency_s", "sim.channel.command.latency_s"])
+            .map(move |(n, k)| (n, k.to_owned(), value))
+            .collect()
+    };
+    vec![("0.1 s both ways", latency("0.1")), ("0.2 s both ways", latency("0.2")), ("0.1 s + bursty 10 % both ways", late_links())]
+}
+
+/// The columns of the compensation table: the paper's Scenario 1 (both actuator errors; the
+/// built-in scenario is its quadratic one) and the sinusoid with 20 m gaps (the last column,
+/// whose gain and smallest gap the table shows too).
+fn compensation_manoeuvres() -> Vec<Manoeuvre> {
+    let paper = |title, file| Manoeuvre { title, param_file: Some(file), sets: vec![] };
+    vec![
+        paper("Scenario 1 affine", "params/paper/scenario1_affine.yaml"),
+        paper("Scenario 1 quadratic", "params/paper/scenario1_quadratic.yaml"),
+        Manoeuvre { title: "sinusoid, 20 m gaps", param_file: None, sets: vec![(SIM_NODE, "scenario.manoeuvre.profile", "sinusoid")] },
+    ]
+}
+
+/// The runs [`tables`] makes.
+pub fn run_count() -> usize {
+    2 * manoeuvres().len() * CONTROLLERS.len() + compensation_manoeuvres().len() * (1 + 2 * compensation_links().len())
 }
 
 /// What the table shows of one run.
@@ -65,20 +101,35 @@ struct Cell {
 /// `base` (`project` resolves the manoeuvres' parameter files), on `jobs` threads.
 pub fn tables(base: &RunConfig, project: impl Fn(&Path) -> std::path::PathBuf, jobs: usize) -> anyhow::Result<String> {
     let manoeuvres = manoeuvres();
+    let configure = |m: &Manoeuvre, links: &[(&'static str, String, &'static str)]| {
+        let mut config = base.clone();
+        config.param_files.extend(m.param_file.map(|f| project(Path::new(f))));
+        for &(node, key, value) in &m.sets {
+            config.set(node, key, value);
+        }
+        for (node, key, value) in links {
+            config.set(node, key, value);
+        }
+        config
+    };
     let mut work: Vec<(RunConfig, &'static Controller)> = Vec::new();
     for m in &manoeuvres {
-        for late in [false, true] {
-            let mut config = base.clone();
-            config.param_files.extend(m.param_file.map(|f| project(Path::new(f))));
-            for &(node, key, value) in &m.sets {
-                config.set(node, key, value);
-            }
-            if late {
-                for (node, key, value) in late_links() {
-                    config.set(node, &key, value);
-                }
-            }
+        for links in [Vec::new(), late_links()] {
+            let config = configure(m, &links);
             work.extend(CONTROLLERS.iter().map(|c| (config.clone(), c)));
+        }
+    }
+    // offset_free over ideal links, then per row of links compensated and not, per column.
+    let offset_free = Controller::by_name("offset_free").expect("a controller");
+    let (columns, rows) = (compensation_manoeuvres(), compensation_links());
+    for m in &columns {
+        work.push((configure(m, &[]), offset_free));
+        for (_, links) in &rows {
+            for compensate in ["true", "false"] {
+                let mut config = configure(m, links);
+                config.set(MPC_NODE, "delay_compensation.enabled", compensate);
+                work.push((config, offset_free));
+            }
         }
     }
     let runs = parallel_map(&work, jobs, |(config, controller)| run_metrics(config, controller, 1), |_| ());
@@ -89,6 +140,10 @@ pub fn tables(base: &RunConfig, project: impl Fn(&Path) -> std::path::PathBuf, j
         cells.push(Cell { cae_p: t.cae_p, cae_v: t.cae_v, min_gap_m: m.min_gap_m, collisions: m.collisions, head_to_tail: m.string_stability.head_to_tail_l2 });
     }
     let n = CONTROLLERS.len();
+    let compensation = cells.split_off(2 * manoeuvres.len() * n);
+    let cae = |x: f64| if x >= 100.0 { format!("{x:.0}") } else { format!("{x:.1}") };
+    let gap = |c: &Cell| if c.collisions > 0 { format!("{:.2} (collision)", c.min_gap_m) } else { format!("{:.2}", c.min_gap_m) };
+    let gain = |c: &Cell| c.head_to_tail.map_or_else(|| "-".to_owned(), |g| format!("{g:.2}"));
     let mut out = String::new();
     for (k, m) in manoeuvres.iter().enumerate() {
         let (ideal, late) = (&cells[2 * k * n..(2 * k + 1) * n], &cells[(2 * k + 1) * n..(2 * k + 2) * n]);
@@ -96,12 +151,22 @@ pub fn tables(base: &RunConfig, project: impl Fn(&Path) -> std::path::PathBuf, j
         writeln!(out, "| controller | CAE_p | CAE_v | smallest gap [m] | head-to-tail L2 gain |\n|---|---|---|---|---|")?;
         for (c, (a, b)) in CONTROLLERS.iter().zip(ideal.iter().zip(late)) {
             let pair = |f: &dyn Fn(&Cell) -> String| format!("{} / {}", f(a), f(b));
-            let cae = |x: f64| if x >= 100.0 { format!("{x:.0}") } else { format!("{x:.1}") };
-            let gap = |c: &Cell| if c.collisions > 0 { format!("{:.2} (collision)", c.min_gap_m) } else { format!("{:.2}", c.min_gap_m) };
-            let gain = |c: &Cell| c.head_to_tail.map_or_else(|| "-".to_owned(), |g| format!("{g:.2}"));
             writeln!(out, "| {} | {} | {} | {} | {} |", c.name, pair(&|c| cae(c.cae_p)), pair(&|c| cae(c.cae_v)), pair(&gap), pair(&gain))?;
         }
         writeln!(out)?;
+    }
+    writeln!(out, "{COMPENSATION_TITLE}, seed 1: CAE_p, the sinusoid's head-to-tail L2 gain and smallest gap, compensated / not\n")?;
+    let titles: Vec<&str> = columns.iter().map(|m| m.title).collect();
+    writeln!(out, "| links | {} | sinusoid's gain | sinusoid's smallest gap [m] |\n|---|---|---|---|---|---|", titles.join(" | "))?;
+    let per_column = 1 + 2 * rows.len();
+    let column = |k: usize| &compensation[k * per_column..(k + 1) * per_column];
+    let sinusoid = column(columns.len() - 1);
+    let ideal: Vec<String> = (0..columns.len()).map(|k| cae(column(k)[0].cae_p)).collect();
+    writeln!(out, "| ideal | {} | {} | {} |", ideal.join(" | "), gain(&sinusoid[0]), gap(&sinusoid[0]))?;
+    for (r, (title, _)) in rows.iter().enumerate() {
+        let pair = |cells: &[Cell], f: &dyn Fn(&Cell) -> String| format!("{} / {}", f(&cells[1 + 2 * r]), f(&cells[2 + 2 * r]));
+        let caes: Vec<String> = (0..columns.len()).map(|k| pair(column(k), &|c| cae(c.cae_p))).collect();
+        writeln!(out, "| {title} | {} | {} | {} |", caes.join(" | "), pair(sinusoid, &gain), pair(sinusoid, &gap))?;
     }
     Ok(out.trim_end().to_owned())
 }
