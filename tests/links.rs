@@ -138,6 +138,27 @@ fn offset_free_stays_string_stable_on_the_sinusoid_with_100_and_200_ms_compensat
 }
 
 #[test]
+fn over_late_links_only_the_commands_the_plants_rule_lowered_count_as_its_braking() {
+    // Over a command link that delays and loses, a follower applies an older command or its
+    // plan's entry, not the step's: that is no braking by the plant. offset_free on the
+    // sinusoid keeps gaps of 17 m or more, far from the rule's 2 m: nothing to lower (an
+    // earlier count took every applied command below the step's, 1198 follower-steps).
+    // The uncorrected physics MPC comes to the rule's 2 m, and the rule holds it there.
+    let mut config = RunConfig::default();
+    config.set(SIM_NODE, "scenario.manoeuvre.profile", "sinusoid");
+    let links = platoon::road_table::late_links();
+    let late: Vec<(&str, &str, String)> = links.iter().map(|(n, k, v)| (*n, k.as_str(), v.to_string())).collect();
+    for (controller, braked) in [("offset_free", false), ("physics", true)] {
+        let (record, scenario) = run_on(&config, controller, &late);
+        let metrics = evaluate(&record.states, &scenario, MetricWindow::default());
+        let counted = platoon::bag_eval::solver_stats(&record).safety_braking;
+        assert_eq!(counted > 0, braked, "{controller}: {counted} follower-steps, smallest gap {} m", metrics.min_gap_m);
+        assert_eq!(metrics.min_gap_m < 10.0, braked, "{controller}: smallest gap {} m", metrics.min_gap_m);
+        assert_eq!(metrics.collisions, 0);
+    }
+}
+
+#[test]
 fn the_readmes_road_tables_are_a_fresh_runs() {
     let Some(data) = common::reference_data() else { return };
     let out = std::process::Command::new(common::bin("platoon"))

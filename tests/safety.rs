@@ -317,7 +317,9 @@ fn every_controller_brakes_harder_than_a_min_without_a_collision_where_the_leade
 fn a_platoon_cut_off_from_its_controller_while_the_leader_brakes_stops_without_a_collision() {
     // The leader brakes from 100 km/h to a stop at 8 m/s^2 from 5 s on; every follower's
     // commands arrive 0.1 s late, 10 % of them lost in bursts of 0.5 s, and none between
-    // 5 s and 7 s: each holds its last command, and its braking rule stops it.
+    // 5 s and 7 s. An MPC's follower drives on the last plan it holds, then ramps its last
+    // entry down (perl, rls and oracle stop so, on their own); a law's holds its last
+    // command, and the braking rule, which counts every follower-step it lowers, stops it.
     let sets = [
         "sim_node.scenario.manoeuvre.profile=braking",
         "sim_node.scenario.manoeuvre.target_speed_mps=0",
@@ -337,7 +339,9 @@ fn a_platoon_cut_off_from_its_controller_while_the_leader_brakes_stops_without_a
         let (collisions, min_gap) = (m["collisions"].as_u64(), m["min_gap_m"].as_f64().unwrap_or(f64::NAN));
         // The outage alone: 20 steps of 4 followers.
         let lost = m["commands_lost"].as_u64().unwrap_or_default();
-        if !out.status.success() || collisions != Some(0) || min_gap.is_nan() || min_gap <= 0.0 || lost < 80 || m["safety_braking"].as_u64() == Some(0) {
+        let law = controller.settings.iter().any(|&(_, key, _)| key == "law");
+        let unbraked_law = law && m["safety_braking"].as_u64() == Some(0);
+        if !out.status.success() || collisions != Some(0) || min_gap.is_nan() || min_gap <= 0.0 || lost < 80 || unbraked_law {
             failures.push(format!("{}: collisions {collisions:?}, min gap {min_gap:.2} m, {lost} lost, {m}", controller.name));
         }
     }

@@ -17,6 +17,9 @@ float64 residual_mps
 # Measured distance to the vehicle ahead, rear to front (the robots' infrared sensor) [m];
 # NaN when not measured or nothing is in range.
 float64 gap_ahead_m
+# True when the plant's braking rule lowered the command of the previous step to keep the
+# gap to the vehicle ahead (applied_command_mps is the lowered one).
+bool safety_braked
 # True when this vehicle's measurement is not current (a robot that disconnected), or is the
 # one the previous state carried (nothing newer came over the link).
 bool stale

@@ -227,6 +227,9 @@ ros_message! {
         pub residual_mps: f64,
         /// Measured distance to the vehicle ahead [m]; NaN when not measured.
         pub gap_ahead_m: f64,
+        /// The plant's braking rule lowered the command of the previous step (to
+        /// `applied_command_mps`).
+        pub safety_braked: bool,
         /// The measurement is not current.
         pub stale: bool,
         /// When it was measured (the header's stamp unless it came late; zero: not given).

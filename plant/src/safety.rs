@@ -216,16 +216,23 @@ pub struct SafetyLayer {
     params: SafetyParams,
     /// Follower-steps whose command the rule lowered.
     pub interventions: u64,
+    /// Per follower, whether the last [`SafetyLayer::limit`] lowered its command.
+    lowered: Vec<bool>,
 }
 
 impl SafetyLayer {
     pub fn new(params: SafetyParams) -> Result<Self, RangeError> {
         param_schema::check(&params)?;
-        Ok(Self { params, interventions: 0 })
+        Ok(Self { params, interventions: 0, lowered: Vec::new() })
     }
 
     pub fn params(&self) -> &SafetyParams {
         &self.params
+    }
+
+    /// Per follower, whether the last [`SafetyLayer::limit`] lowered its command.
+    pub fn lowered(&self) -> &[bool] {
+        &self.lowered
     }
 
     /// The smallest gap of `follower` to the vehicle `ahead` under `plan`, given actuator
@@ -298,6 +305,7 @@ impl SafetyLayer {
     /// gap, else lowered. `leader` is the vehicle ahead of the first follower.
     pub fn limit(&mut self, commands_mps: &[f64], leader: impl Into<Leader>, followers: &[Follower], timing: Timing) -> Vec<f64> {
         let mut out = Vec::with_capacity(commands_mps.len());
+        self.lowered.clear();
         let mut ahead = match leader.into() {
             Leader::Keeping(now) => Ahead::Keeping { now, decel_mps2: now.acceleration_mps2 },
             // Standing from now on: the worst its next command can do.
@@ -308,7 +316,8 @@ impl SafetyLayer {
             let (error, error_ahead) = follower.errors_mps();
             let gap_for = |c: f64| self.smallest_gap(follower, c + error, &ahead, &plan);
             let mut applied = command;
-            if gap_for(command) < self.params.gap_min_m {
+            let lowered = gap_for(command) < self.params.gap_min_m;
+            if lowered {
                 // The hardest braking the rule commands: at the limit over the period.
                 let full = (follower.lag.full_braking_actuator_mps(&self.params, &follower.now, timing.period_s) - error).min(command);
                 applied = if gap_for(full) < self.params.gap_min_m {
@@ -328,6 +337,7 @@ impl SafetyLayer {
                 };
                 self.interventions += 1;
             }
+            self.lowered.push(lowered);
             out.push(applied);
             // The next follower's vehicle ahead: this one, decelerating as its command will
             // make it.
@@ -392,6 +402,7 @@ mod tests {
         let out = layer.limit(&[20.0], at(30.0, 20.0), &[follower(0.0, 20.0)], PERIOD);
         assert_eq!(out, [20.0]);
         assert_eq!(layer.interventions, 0);
+        assert_eq!(layer.lowered(), [false]);
     }
 
     #[test]
@@ -404,10 +415,12 @@ mod tests {
         let mut layer = SafetyLayer::new(p).unwrap();
         let (dt, tau) = (0.1, 0.5);
         let mut f = at(0.0, 20.0);
-        let mut smallest = f64::INFINITY;
+        let (mut smallest, mut lowered) = (f64::INFINITY, 0);
         for _ in 0..400 {
             let view = Follower { now: f, lag: Lag::Equation1 { tau_s: tau }, actuator_error_mps: 0.0, previous_actuator_mps: f.speed_mps };
             let u = layer.limit(&[20.0], at(60.0, 0.0), &[view], Timing { period_s: dt, delay_s: 0.0 })[0];
+            assert_eq!(layer.lowered(), [u < 20.0]);
+            lowered += u64::from(layer.lowered()[0]);
             f = view.lag.advance(&f, u, dt);
             smallest = smallest.min(60.0 - f.position_m);
             assert!(f.acceleration_mps2 >= -p.max_decel_mps2 - 1e-9, "{f:?}");
@@ -417,6 +430,7 @@ mod tests {
         // reversing.
         assert!(f.speed_mps.abs() < 1e-6, "{f:?}");
         assert!(layer.interventions > 0);
+        assert_eq!(layer.interventions, lowered);
     }
 
     #[test]

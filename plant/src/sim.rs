@@ -271,6 +271,7 @@ impl SimCore {
                     residual_mps: self.residual_mps[i],
                     // The simulated vehicles carry no distance sensor.
                     gap_ahead_m: f64::NAN,
+                    safety_braked: self.safety.lowered().get(i).copied().unwrap_or(false),
                     stale: false,
                     measured: self.stamp(self.step),
                 })

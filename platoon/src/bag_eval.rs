@@ -174,16 +174,11 @@ pub struct BagEvaluation {
     pub unreferenced_states: usize,
 }
 
-/// Follower-steps whose applied command, as the next state carries it, is below the MPC's
-/// command of the step plus the residual applied with it.
+/// Follower-steps whose command the plant's braking rule lowered, as the next state says
+/// (`VehicleState.safety_braked`; over delaying command links the applied command is not
+/// the step's, so it cannot be compared with it).
 fn lowered_commands(record: &RunRecord) -> usize {
-    let next: BTreeMap<u64, &platoon_msgs::PlatoonState> = record.states.iter().map(|s| (s.step, s)).collect();
-    record
-        .solutions
-        .iter()
-        .filter_map(|sol| Some((sol, *next.get(&(sol.step + 1))?)))
-        .map(|(sol, after)| after.vehicles.iter().zip(&sol.speed_command_mps).filter(|(v, c)| v.applied_command_mps < *c + v.residual_mps).count())
-        .sum()
+    record.states.iter().map(|s| s.vehicles.iter().filter(|v| v.safety_braked).count()).sum()
 }
 
 pub fn solver_stats(record: &RunRecord) -> SolverStats {

@@ -418,6 +418,7 @@ impl BridgeCore {
                 applied_command_mps: self.applied_mps[i],
                 residual_mps: self.applied_residual_mps[i],
                 gap_ahead_m: o.map_or(f64::NAN, |o| o.gap_ahead_m),
+                safety_braked: self.safety.lowered().get(i).copied().unwrap_or(false),
                 stale: !fresh,
                 measured: stamp.clone(),
             })
@@ -561,8 +562,7 @@ mod tests {
             applied_command_mps: speed_mps,
             residual_mps: 0.0,
             gap_ahead_m: f64::NAN,
-            stale: false,
-            measured: Time::default(),
+            ..Default::default()
         };
         let fresh = CommandTiming { telemetry_age_s: &[0.0, 0.0], period_s: 0.08, link_delay_s: 0.01 };
         // At the start, 0.3 m apart and at rest: the reference's speeds pass unchanged; so
@@ -579,9 +579,10 @@ mod tests {
         assert_eq!(applied[0], 0.0);
         assert!(applied[1] < 0.4, "{applied:?}");
         assert_eq!(core.safety_interventions(), 1);
-        // The state reports what was applied, and the residual as given.
+        // The state reports what was applied, the residual as given, and which was braked.
         let v = core.vehicles(&[(None, true), (None, true)], &Time::default());
         assert_eq!((v[1].applied_command_mps, v[1].residual_mps), (applied[1], 0.1));
+        assert_eq!((v[0].safety_braked, v[1].safety_braked), (false, true));
         // 0.25 m behind at 0.4 m/s, told to keep it: 32 mm in the period, 40 mm braking at
         // 2 m/s^2 and 4 mm over the link leave more than 0.15 m; from telemetry 0.1 s old
         // the robot is 40 mm nearer, and the rule lowers the command.
