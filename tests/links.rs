@@ -143,7 +143,7 @@ fn over_late_links_only_the_commands_the_plants_rule_lowered_count_as_its_brakin
     // plan's entry, not the step's: that is no braking by the plant. offset_free on the
     // sinusoid keeps gaps of 17 m or more, far from the rule's 2 m: nothing to lower (an
     // earlier count took every applied command below the step's, 1198 follower-steps).
-    // The uncorrected physics MPC comes to the rule's 2 m, and the rule holds it there.
+    // The uncorrected physics MPC closes in to 1.5 m, and there the rule brakes it (134).
     let mut config = RunConfig::default();
     config.set(SIM_NODE, "scenario.manoeuvre.profile", "sinusoid");
     let links = platoon::road_table::late_links();
