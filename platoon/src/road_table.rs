@@ -45,13 +45,13 @@ pub fn manoeuvres() -> Vec<Manoeuvre> {
     ]
 }
 
-/// Settings of links: (node, key, value).
-type LinkSets = Vec<(&'static str, String, &'static str)>;
+/// A setting of a link: (node, key, value).
+type LinkSet = (&'static str, String, &'static str);
 
 /// The late links: 0.1 s, and 10 % of the messages lost in bursts of 0.5 s on average
 /// (Gilbert-Elliott, per message at 10 Hz), on every link a controller uses: the states to
 /// it, its commands back, and CACC's V2V link.
-pub fn late_links() -> LinkSets {
+pub fn late_links() -> Vec<LinkSet> {
     let links = [(SIM_NODE, "sim.channel.state"), (SIM_NODE, "sim.channel.command"), (MPC_NODE, "cacc.v2v")];
     let values = [("latency_s", "0.1"), ("burst.good_to_bad", "0.0222"), ("burst.bad_to_good", "0.2")];
     links.iter().flat_map(|&(node, link)| values.iter().map(move |&(key, value)| (node, format!("{link}.{key}"), value))).collect()
@@ -59,7 +59,7 @@ pub fn late_links() -> LinkSets {
 
 /// The links of the compensation table, each a row: latency on the state and command
 /// links, 0.1 s and 0.2 s, and [`late_links`].
-fn compensation_links() -> Vec<(&'static str, LinkSets)> {
+fn compensation_links() -> Vec<(&'static str, Vec<LinkSet>)> {
     let latency = |value| {
         [SIM_NODE, SIM_NODE]
             .into_iter()
@@ -101,7 +101,7 @@ struct Cell {
 /// `base` (`project` resolves the manoeuvres' parameter files), on `jobs` threads.
 pub fn tables(base: &RunConfig, project: impl Fn(&Path) -> std::path::PathBuf, jobs: usize) -> anyhow::Result<String> {
     let manoeuvres = manoeuvres();
-    let configure = |m: &Manoeuvre, links: &[(&'static str, String, &'static str)]| {
+    let configure = |m: &Manoeuvre, links: &[LinkSet]| {
         let mut config = base.clone();
         config.param_files.extend(m.param_file.map(|f| project(Path::new(f))));
         for &(node, key, value) in &m.sets {
